@@ -1,0 +1,5 @@
+# The paper's raw input/output form (no scaling, absolute estimate).
+defaults:
+  - laa
+  - _self_
+parameterisation: raw

@@ -1,0 +1,5 @@
+defaults:
+  - quick
+  - _self_
+num_episodes: 8
+episode_len: 100

@@ -1,0 +1,14 @@
+# The paper's cartpole (gym dynamics, l = 1 m, m_c = 5 kg, m_p = 1 kg). `env` goes to CartpoleEnv.
+name: cartpole
+env:
+  dt: 0.01           # s
+  force_mag: 10.0    # N, force +-F with equal probability
+  half_length: 1.0   # m
+  mass_cart: 5.0     # kg
+  mass_pole: 1.0     # kg
+  gravity: 9.8       # m/s^2
+  vel_limit: 10.0    # m/s, cart speed
+  integrator: euler
+components: [theta, theta_dot, x_dot]   # rad (unwrapped), rad/s, m/s
+angle_components: [0]
+baselines: [hold]                  # compared in the eval (laa_rl.evaluate.BASELINES)

@@ -1,0 +1,23 @@
+# Quick preset: the default job, a few minutes on a 2-core CPU.
+# Replay ratio = updates_per_step * batch_size / num_envs samples drawn per stored experience.
+enabled: true
+num_envs: 32           # episodes run side by side (one batched env)
+episodes: 128          # -> ceil(128 / 32) = 4 rounds
+episode_len: 1000      # slots per episode (paper: 40000)
+chunk_len: 50          # slots collected between update bursts (paper: 1)
+updates_per_step: 4.0  # gradient steps per batched slot -> replay ratio 4*256/32 = 32
+batch_size: 256
+buffer_size: 2000000
+lr: 1.0e-3             # paper: 1e-4 (the quick budget has ~16k updates, not ~8e6)
+weight_decay: 1.0e-3
+replay: transition     # transition (Algorithm 1) | sequence (slices with burn-in)
+replay_state: stored   # stored (R2D2-style (h, c) saved with each sample) | zero
+seq_len: 32            # sequence replay: slots per slice ...
+burn_in: 8             # ... of which the first burn_in only refresh the state
+learning_starts: 256   # experiences in the buffer before the first update
+scaling_warmup: 200    # slots of the warm-up rollout that fits the LAA's scales
+checkpoint_every: 1    # rounds between checkpoints
+save_buffer: true      # put the replay buffer in the checkpoint (exact resume)
+resume: auto           # auto | true | false (see laa_rl/train.py)
+init_from: null        # a checkpoint to start the weights from
+progress: true         # tqdm bar over frames

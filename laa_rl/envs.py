@@ -1,0 +1,154 @@
+"""``make_env``: a system, the network and the age layer from one config, seeded from one seed.
+
+    env = make_env({"name": "linear_vehicle"}, {"mode": "fixed", "p": 0.1, "q": 0.3},
+                   {"known_control": False}, num_envs=1024, seed=0)
+
+returns ``NetworkedEnv(system, Compose(NetworkTransform, AgeTransform, InitTracker))`` (plus
+``StepCounter(max_steps)`` when ``max_steps`` is given), a ``TransformedEnv`` whose
+``set_seed`` also reaches the transforms (TorchRL's ``TransformedEnv.set_seed`` seeds only
+the base env).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+import torch
+from torchrl.envs import Compose, EnvBase, InitTracker, StepCounter, TransformedEnv
+
+from laa_rl import keys
+from laa_rl.transforms import AgeTransform, NetworkTransform
+
+SYSTEMS = ("linear_vehicle", "cartpole")
+NETWORK_OPTIONS = frozenset(
+    {"mode", "p", "q", "q_range", "p_low", "allow_unstable", "check_finite", "capacity"}
+)
+AGE_OPTIONS = frozenset(
+    {"known_control", "noisy_age", "noise_scale_high", "noise_std_fraction", "target_dim"}
+)
+
+
+def derive_seeds(seed: int, n: int = 3) -> list[int]:
+    """``n`` independent 63-bit seeds from one seed (numpy ``SeedSequence.spawn``)."""
+    if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
+        raise ValueError(f"seed must be an int >= 0 or None, got {seed!r}")
+    children = np.random.SeedSequence(int(seed)).spawn(n)
+    return [int(c.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1)) for c in children]
+
+
+class NetworkedEnv(TransformedEnv):
+    """``TransformedEnv`` whose ``set_seed(seed)`` seeds the system and every transform.
+
+    The system gets the first seed derived from ``seed`` (:func:`derive_seeds`), the
+    ``NetworkTransform`` the second and the ``AgeTransform`` the third, exactly as
+    :func:`make_env` does, so ``env.set_seed(s)`` then ``env.reset()`` replays the episodes
+    of ``make_env(..., seed=s)``.
+    """
+
+    def set_seed(self, seed: int | None = None, static_seed: bool = False) -> int | None:
+        if seed is None:
+            return self.base_env.set_seed(None, static_seed=static_seed)
+        system_seed, network_seed, age_seed = derive_seeds(seed)
+        self.base_env.set_seed(system_seed, static_seed=True)
+        for transform in self.transform:
+            if isinstance(transform, NetworkTransform):
+                transform.set_seed(network_seed)
+            elif isinstance(transform, AgeTransform):
+                transform.set_seed(age_seed)
+        return seed if static_seed else derive_seeds(seed, 4)[3]
+
+
+def make_system(
+    system: Mapping[str, Any],
+    *,
+    num_envs: int = 1,
+    seed: int | None = None,
+    device: str | torch.device = "cpu",
+    dtype: torch.dtype = torch.float32,
+) -> EnvBase:
+    """The system env named by ``system["name"]`` with batch ``[num_envs]``."""
+    options = dict(system)
+    name = options.pop("name", None)
+    if name == "linear_vehicle":
+        from laa_rl.systems import LinearVehicleEnv as env_class
+    elif name == "cartpole":
+        from laa_rl.systems import CartpoleEnv as env_class
+    else:
+        raise ValueError(f"system name must be one of {SYSTEMS}, got {name!r}")
+    return env_class(batch_size=(num_envs,), device=device, dtype=dtype, seed=seed, **options)
+
+
+def _options(kind: str, config: Mapping[str, Any] | None, allowed: frozenset) -> dict:
+    options = {k: v for k, v in dict(config or {}).items() if k != "name"}
+    unknown = sorted(set(options) - allowed)
+    if unknown:
+        raise ValueError(f"unknown {kind} option(s) {unknown}; allowed: {sorted(allowed)}")
+    return options
+
+
+def make_network(network: Mapping[str, Any], *, seed: int | None = None) -> NetworkTransform:
+    """``NetworkTransform`` from a config ``{"mode": ..., "p": ..., "q": ..., ...}``."""
+    options = _options("network", network, NETWORK_OPTIONS)
+    mode = options.setdefault("mode", "fixed")
+    if mode == "fixed" and ("p" not in options or "q" not in options):
+        raise ValueError(f"a fixed network needs p and q, got {dict(network)}")
+    if mode == "varying":
+        options.pop("p", None), options.pop("q", None)
+    for key in ("p", "q"):
+        value = options.get(key)
+        if isinstance(value, (list, tuple)):
+            options[key] = torch.tensor(value, dtype=torch.float32)
+    if "q_range" in options:
+        options["q_range"] = tuple(options["q_range"])
+    return NetworkTransform(in_keys=[keys.MEASUREMENT], seed=seed, **options)
+
+
+def make_env(
+    system: Mapping[str, Any],
+    network: Mapping[str, Any],
+    age: Mapping[str, Any] | None = None,
+    *,
+    num_envs: int = 1,
+    seed: int | None = None,
+    device: str | torch.device = "cpu",
+    dtype: torch.dtype = torch.float32,
+    max_steps: int | None = None,
+) -> NetworkedEnv:
+    """The whole stack: system -> ``NetworkTransform`` -> ``AgeTransform`` -> ``InitTracker``.
+
+    Args:
+        system: ``{"name": "linear_vehicle" | "cartpole", **env kwargs}`` (see
+            :mod:`laa_rl.systems`).
+        network: ``{"mode": "fixed" | "varying", "p": .., "q": .., **NetworkTransform
+            options}`` (``p``/``q`` floats or per-env lists; ignored when varying).
+            A ``"name"`` entry is ignored (a config label).
+        age: ``{"known_control": bool, "noisy_age": bool, ...}`` (AgeTransform options).
+        num_envs: batch size; the env has ``batch_size=[num_envs]`` (also for 1).
+        seed: one seed for everything (system, queue, noisy age), split with
+            :func:`derive_seeds`; ``None`` draws it from torch's global RNG. A policy such as
+            ``RandomPolicy`` draws from torch's global RNG: seed that too.
+        device, dtype: of the system and every tensor of the stack.
+        max_steps: if given, a ``StepCounter(max_steps)`` truncates episodes (then
+            ``step_and_maybe_reset`` starts new ones, resetting only the finished envs).
+
+    Raises:
+        ValueError: unknown system name or option, bad probabilities, bad seed.
+    """
+    if not isinstance(num_envs, int) or num_envs < 1:
+        raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
+    if seed is None:
+        seed = int(torch.randint(0, 2**62, (), dtype=torch.int64))
+    system_seed, network_seed, age_seed = derive_seeds(seed)
+    base = make_system(system, num_envs=num_envs, seed=system_seed, device=device, dtype=dtype)
+    age_options = _options("age", age, AGE_OPTIONS)
+    age_options.setdefault("target_dim", getattr(base, "target_dim", None))
+    transforms = [
+        make_network(network, seed=network_seed),
+        AgeTransform(keys.MEASUREMENT, seed=age_seed, **age_options),
+        InitTracker(keys.IS_INIT),
+    ]
+    if max_steps is not None:
+        transforms.append(StepCounter(max_steps=max_steps))
+    return NetworkedEnv(base, Compose(*transforms))

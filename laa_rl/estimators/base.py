@@ -1,0 +1,194 @@
+"""Shared plumbing for laa-rl estimators (the interface of ``docs/TEAM.md``).
+
+Every estimator is a :class:`tensordict.nn.TensorDictModuleBase` that, for slot ``t``,
+reads at the root ``received_measurement`` (y~(t)), an age key (``"age"`` or
+``"noisy_age"``, [*B, 2]: state group, control group), ``received`` and ``is_init``, and
+writes its estimate y^(t) [*B, target_dim] to ``out_key``. Its recurrent state lives in
+the tensordict under ``f"{out_key}_<name>"``: read at the root, written to
+``("next", key)``, primed at reset by :meth:`EstimatorBase.make_tensordict_primer` (as
+TorchRL's ``LSTMModule``).
+
+This module keeps the pieces every estimator needs small and in one place:
+
+* :func:`state_key` -- the naming rule of state keys;
+* :class:`StepInputs` / :meth:`EstimatorBase.read_inputs` -- the inputs of one slot, cast to
+  float64, batch dims flattened to ``[N]``, with shape checks (``ValueError`` on bad dims);
+* :meth:`EstimatorBase.read_state` -- a state entry, zeros when the key is absent and every
+  env is at ``is_init`` (so a bare ``module(env.reset())`` works without a primer);
+* :func:`inferred_stamp` -- the stamp ``s = t - round(age)`` an estimator infers from the
+  state-group age;
+* :func:`check_choice` -- the ``ValueError`` for an option outside its allowed set.
+
+Subclasses implement ``_step(inputs, state) -> (estimate, new_state, extras)`` on flat
+``[N, ...]`` float64 tensors; :meth:`EstimatorBase.forward` does the reading and writing.
+Estimates are written in float64 whatever the input dtype (the filters are float64
+throughout; cast downstream if needed).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.data import Unbounded
+from torchrl.envs import TensorDictPrimer
+
+from laa_rl import keys
+
+AGE_KEYS = (keys.AGE, keys.NOISY_AGE)
+
+
+def state_key(out_key: str, name: str) -> str:
+    """Tensordict key of the state entry ``name`` of the estimator writing ``out_key``."""
+    return f"{out_key}_{name}"
+
+
+def check_choice(name: str, value: object, allowed: Iterable[object]) -> None:
+    """Raise ``ValueError`` naming ``value`` and the allowed set when it is not allowed."""
+    allowed = tuple(allowed)
+    if value not in allowed:
+        raise ValueError(f"{name}={value!r} is not supported; allowed: {allowed}")
+
+
+@dataclass
+class StepInputs:
+    """Inputs of one slot, flattened to ``N = prod(batch_size)`` envs.
+
+    Attributes:
+        measurement: y~(t) float64 [N, measurement_dim] (state part first, then control).
+        age: the age key, float64 [N, 2] (state group, control group), in slots.
+        received: bool [N], y~ was refreshed by a delivered packet in this slot.
+        is_init: bool [N], first slot of an episode (restart from y~(0), age 0).
+    """
+
+    measurement: torch.Tensor
+    age: torch.Tensor
+    received: torch.Tensor
+    is_init: torch.Tensor
+
+
+def inferred_stamp(slot: torch.Tensor, age: torch.Tensor) -> torch.Tensor:
+    """Stamp ``s = t - round(age_state)`` (int64 [N]) inferred from the state-group age.
+
+    With ``noisy_age`` the age is rounded to the nearest slot and clamped to ``>= 0``, so the
+    measurement is placed at the wrong slot exactly as an estimator with a bad clock would
+    place it; ``s`` never exceeds ``t``.
+    """
+    lag = torch.round(age[:, 0]).clamp_min(0).to(torch.int64)
+    return slot - lag
+
+
+class EstimatorBase(TensorDictModuleBase):
+    """Base of the estimators: key handling, input checks, primer, flat batched step.
+
+    Args:
+        measurement_dim: size of y (state part + control part); ``None``: not checked.
+        target_dim: size of the estimate (the state part of y).
+        age_key: ``"age"`` (true age) or ``"noisy_age"``.
+        out_key: key of the estimate; state keys are ``f"{out_key}_<name>"``.
+    """
+
+    #: state entries: name -> (shape per env, dtype); set by subclasses.
+    state_specs: Mapping[str, tuple[tuple[int, ...], torch.dtype]] = {}
+    #: extra root outputs (not state): name -> key suffix; written as ``f"{out_key}_<name>"``.
+    extra_outputs: tuple[str, ...] = ()
+
+    def __init__(
+        self,
+        measurement_dim: int | None,
+        target_dim: int,
+        age_key: str = keys.AGE,
+        out_key: str = keys.ESTIMATE,
+    ) -> None:
+        super().__init__()
+        check_choice("age_key", age_key, AGE_KEYS)
+        if not isinstance(out_key, str) or not out_key:
+            raise ValueError(f"out_key={out_key!r} must be a non-empty string")
+        self.measurement_dim = None if measurement_dim is None else int(measurement_dim)
+        self.target_dim = int(target_dim)
+        self.age_key = age_key
+        self.out_key = out_key
+        state = [self.key(n) for n in self.state_specs]
+        self.in_keys = [keys.RECEIVED_MEASUREMENT, age_key, keys.RECEIVED, keys.IS_INIT, *state]
+        extras = [self.key(n) for n in self.extra_outputs]
+        self.out_keys = [out_key, *extras, *[("next", k) for k in state]]
+
+    def key(self, name: str) -> str:
+        """State/extra key ``f"{out_key}_{name}"``."""
+        return state_key(self.out_key, name)
+
+    def make_tensordict_primer(self) -> TensorDictPrimer:
+        """The :class:`~torchrl.envs.TensorDictPrimer` that zero-fills the state at reset."""
+        specs = {
+            self.key(n): Unbounded(shape=shape, dtype=dtype)
+            for n, (shape, dtype) in self.state_specs.items()
+        }
+        return TensorDictPrimer(specs, expand_specs=True)
+
+    # --- reading ---------------------------------------------------------------------
+    def read_inputs(self, td: TensorDictBase) -> StepInputs:
+        """Read and check the inputs of one slot (float64, flat ``[N, ...]``)."""
+        meas = td.get(keys.RECEIVED_MEASUREMENT)
+        age = td.get(self.age_key)
+        if self.measurement_dim is not None and meas.shape[-1] != self.measurement_dim:
+            raise ValueError(
+                f"{keys.RECEIVED_MEASUREMENT} has last dim {meas.shape[-1]}; "
+                f"this estimator needs measurement_dim={self.measurement_dim}"
+            )
+        if age.shape[-1] != 2:
+            raise ValueError(f"{self.age_key} has last dim {age.shape[-1]}; expected 2")
+        if meas.shape[-1] < self.target_dim:
+            raise ValueError(
+                f"{keys.RECEIVED_MEASUREMENT} has last dim {meas.shape[-1]} < "
+                f"target_dim={self.target_dim}"
+            )
+        n = td.batch_size.numel()
+        return StepInputs(
+            measurement=meas.reshape(n, -1).to(torch.float64),
+            age=age.reshape(n, 2).to(torch.float64),
+            received=td.get(keys.RECEIVED).reshape(n).to(torch.bool),
+            is_init=td.get(keys.IS_INIT).reshape(n).to(torch.bool),
+        )
+
+    def read_state(self, td: TensorDictBase, inputs: StepInputs) -> dict[str, torch.Tensor]:
+        """State entries as flat ``[N, *shape]`` tensors; zeros if absent and all ``is_init``."""
+        n = inputs.is_init.shape[0]
+        out = {}
+        for name, (shape, dtype) in self.state_specs.items():
+            val = td.get(self.key(name), None)
+            if val is None:
+                if not bool(inputs.is_init.all()):
+                    raise ValueError(
+                        f"state key {self.key(name)!r} missing outside is_init; add "
+                        "estimator.make_tensordict_primer() to the env"
+                    )
+                val = torch.zeros((n, *shape), dtype=dtype, device=inputs.measurement.device)
+            out[name] = val.reshape(n, *shape).to(dtype)
+        return out
+
+    # --- one slot ----------------------------------------------------------------------
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        """Read the slot's inputs and state, run :meth:`_step`, write estimate and state."""
+        inputs = self.read_inputs(td)
+        state = self.read_state(td, inputs)
+        estimate, new_state, extras = self._step(inputs, state)
+        bshape = td.batch_size
+        td.set(self.out_key, estimate.reshape(*bshape, -1))
+        for name, val in extras.items():
+            td.set(self.key(name), val.reshape(*bshape, *val.shape[1:]))
+        for name, val in new_state.items():
+            td.set(("next", self.key(name)), val.reshape(*bshape, *val.shape[1:]))
+        return td
+
+    def _step(
+        self, inputs: StepInputs, state: dict[str, torch.Tensor]
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+        raise NotImplementedError
+
+
+def where_rows(mask: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``a`` where ``mask`` [N] else ``b``, broadcasting the mask over trailing dims."""
+    return torch.where(mask.reshape(-1, *([1] * (a.dim() - 1))), a, b)

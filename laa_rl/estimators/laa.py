@@ -1,0 +1,338 @@
+"""LAA: the paper's LSTM-based approximation architecture (section IV) as a TensorDict module.
+
+Architecture (paper, section IV)
+--------------------------------
+At slot ``t`` the network reads ``I(t) = [y^(t-1), y~(t), Delta(t)]`` (previous estimate, last
+received measurement, its per-group age) and computes::
+
+    h(t), c(t) = LSTMCell(phi(I(t)), (h(t-1), c(t-1)))      hidden size 64
+    o(t)       = ReLU(W_FC1 h(t) + b_FC1)                    FC1, 64 units
+    y^(t)      = psi(W_FC2 o(t) + b_FC2)                     FC2, linear, target_dim outputs
+
+``|I(t)| = target_dim + measurement_dim + 2`` (12 -> 4 for the linear vehicle, 9 -> 3 for the
+cartpole; 10 and 7 with ``use_age=False``). The parameter count is
+``4 (n_in 64 + 64 64 + 2 64) + (64 64 + 64) + (64 n_out + n_out)`` (``torch.nn.LSTMCell`` keeps
+both biases, as the paper's gate count does).
+
+Input scaling ``phi`` and output map ``psi``
+--------------------------------------------
+``parameterisation="raw"`` is the paper's form: ``phi`` is the identity and ``psi`` too, so the
+network sees positions of +-1000 m, unwrapped angles and ages of hundreds of slots as they are.
+
+``parameterisation="relative"`` (the default) keeps the same input and output sizes but
+re-expresses them around the last received measurement ``s~(t) = y~(t)[:target_dim]``:
+
+* ``(y^(t-1) - s~(t)) / delta_scale``: the previous estimate as an increment over ``s~(t)``;
+* ``wrap(y~(t)) / feature_scale``: the received measurement, angles (``angle_components``)
+  wrapped to [-pi, pi), each component divided by its physical range;
+* ``sign(Delta) log1p(|Delta|)`` (``age_transform="log1p"``), or ``Delta / age_scale``
+  (``"scale"``), or the raw age (``"none"``);
+* the output is an increment: ``y^(t) = s~(t) + delta_scale * o(t)``. FC2 starts near zero, so
+  an untrained LAA starts as the hold estimator ``y^(t) = s~(t)``.
+
+``delta_scale`` (per target component, in its units) defaults to the standard deviation of
+``y(t) - s~(t)`` on a warm-up rollout (:meth:`LAA.fit_scaling`); ``feature_scale`` to the
+root-mean-square of the wrapped measurement on it, unless given. Both are buffers, saved in
+the ``state_dict``.
+
+Recurrent state and resets
+--------------------------
+The state lives in the tensordict (read at the root, written to ``("next", key)``), named after
+``out_key``: ``f"{out_key}_prev"`` (y^(t-1), [*B, target_dim]), ``f"{out_key}_h"`` and
+``f"{out_key}_c"`` ([*B, 1, hidden], torchrl ``LSTMModule``'s layout with one layer).
+:meth:`LAA.make_tensordict_primer` gives the primer. Where ``is_init`` is set (slot 0 of an
+episode) the module restarts: ``h = c = 0`` and ``y^(-1) := y~(0)[:target_dim]``, the state part
+of the initial measurement (age 0), so the first increment input is zero.
+
+With ``carry_lstm_state=False`` the incoming ``(h, c)`` is ignored and zero at every slot: the
+LSTM then acts as a gated feed-forward net whose only recurrence is the fed-back estimate. This
+is the consistent test-time counterpart of replaying Algorithm 1's single transitions without
+any stored state (``train.replay_state=zero``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+from torchrl.data import Unbounded
+from torchrl.envs import TensorDictPrimer
+
+from laa_rl import keys
+
+PARAMETERISATIONS = ("relative", "raw")
+AGE_TRANSFORMS = ("log1p", "scale", "none")
+NUM_AGE_GROUPS = 2  # (state, control), see laa_rl.keys
+
+
+def laa_parameter_count(input_size: int, output_size: int, hidden_size: int = 64) -> int:
+    """Closed-form parameter count of an LAA (LSTM cell with two biases, FC1, FC2)."""
+    lstm = 4 * (input_size * hidden_size + hidden_size * hidden_size + 2 * hidden_size)
+    fc1 = hidden_size * hidden_size + hidden_size
+    fc2 = hidden_size * output_size + output_size
+    return lstm + fc1 + fc2
+
+
+def wrap_angle(x: torch.Tensor) -> torch.Tensor:
+    """Wrap angles in radians to [-pi, pi)."""
+    return torch.remainder(x + math.pi, 2 * math.pi) - math.pi
+
+
+def _check_choice(name: str, value: str, allowed: Sequence[str]) -> None:
+    if value not in allowed:
+        raise ValueError(f"{name}={value!r} is not one of {tuple(allowed)}")
+
+
+def _as_buffer(values: Sequence[float] | None, size: int, name: str) -> torch.Tensor:
+    if values is None:
+        return torch.ones(size)
+    out = torch.as_tensor(list(values), dtype=torch.float32)
+    if out.shape != (size,):
+        raise ValueError(f"{name} must have {size} entries, got {list(values)}")
+    if not bool((out > 0).all()):
+        raise ValueError(f"{name} entries must be > 0, got {list(values)}")
+    return out
+
+
+class LAA(TensorDictModuleBase):
+    """The paper's LSTM estimator, online inside ``env.rollout`` or a collector.
+
+    Args:
+        measurement_dim: size of ``y(t)`` (6 linear vehicle, 4 cartpole).
+        target_dim: number of estimated components, the first ``target_dim`` of ``y(t)``.
+        use_age: feed ``Delta(t)`` (2 entries: state and control group). ``False`` is the
+            paper's No-Age ablation.
+        age_key: ``"age"`` (true) or ``"noisy_age"``; can be changed after training.
+        out_key: where ``y^(t)`` goes; the recurrent keys are named after it.
+        hidden_size: LSTM and FC1 width (64 in the paper).
+        parameterisation: ``"relative"`` (default) or ``"raw"`` (paper), see the module doc.
+        feature_scale: per-measurement-component range for the relative form (units of y);
+            ``None`` fits it in :meth:`fit_scaling`.
+        delta_scale: per-target-component increment scale; ``None`` fits it.
+        angle_components: measurement indices that are angles in radians (wrapped).
+        age_transform: ``"log1p"``, ``"scale"`` (``Delta / age_scale``) or ``"none"``.
+        age_scale: divisor for ``age_transform="scale"``, in slots.
+        carry_lstm_state: carry ``(h, c)`` across slots (else zero every slot).
+    """
+
+    def __init__(
+        self,
+        measurement_dim: int,
+        target_dim: int,
+        *,
+        use_age: bool = True,
+        age_key: str = keys.AGE,
+        out_key: str = keys.ESTIMATE,
+        hidden_size: int = 64,
+        parameterisation: str = "relative",
+        feature_scale: Sequence[float] | None = None,
+        delta_scale: Sequence[float] | None = None,
+        angle_components: Sequence[int] = (),
+        age_transform: str = "log1p",
+        age_scale: float = 100.0,
+        carry_lstm_state: bool = True,
+    ) -> None:
+        super().__init__()
+        self.init_kwargs = {
+            k: v for k, v in locals().items() if k not in ("self", "__class__")
+        }
+        if not 0 < target_dim <= measurement_dim:
+            raise ValueError(
+                f"target_dim={target_dim} must be in [1, measurement_dim={measurement_dim}]"
+            )
+        if hidden_size < 1:
+            raise ValueError(f"hidden_size={hidden_size} must be >= 1")
+        _check_choice("parameterisation", parameterisation, PARAMETERISATIONS)
+        _check_choice("age_transform", age_transform, AGE_TRANSFORMS)
+        if age_scale <= 0:
+            raise ValueError(f"age_scale={age_scale} must be > 0")
+        bad = [i for i in angle_components if not 0 <= i < measurement_dim]
+        if bad:
+            raise ValueError(f"angle_components {bad} outside [0, {measurement_dim})")
+        self.measurement_dim = int(measurement_dim)
+        self.target_dim = int(target_dim)
+        self.use_age = bool(use_age)
+        self.age_key = age_key
+        self.out_key = out_key
+        self.hidden_size = int(hidden_size)
+        self.parameterisation = parameterisation
+        self.age_transform = age_transform
+        self.age_scale = float(age_scale)
+        self.angle_components = tuple(int(i) for i in angle_components)
+        self.carry_lstm_state = bool(carry_lstm_state)
+
+        self.lstm = nn.LSTMCell(self.input_size, hidden_size)
+        self.fc1 = nn.Linear(hidden_size, hidden_size)
+        self.fc2 = nn.Linear(hidden_size, target_dim)
+        if parameterisation == "relative":
+            with torch.no_grad():  # start as the hold estimator: increment ~ 0
+                self.fc2.weight.mul_(1e-2)
+                self.fc2.bias.zero_()
+        self.register_buffer("feature_scale", _as_buffer(feature_scale, measurement_dim, "feature_scale"))
+        self.register_buffer("delta_scale", _as_buffer(delta_scale, target_dim, "delta_scale"))
+        given = torch.tensor([feature_scale is not None, delta_scale is not None])
+        self.register_buffer("scale_given", given)
+        angle_mask = torch.zeros(measurement_dim, dtype=torch.bool)
+        angle_mask[list(self.angle_components)] = True
+        self.register_buffer("angle_mask", angle_mask, persistent=False)
+
+        self.prev_key = f"{out_key}_prev"
+        self.h_key = f"{out_key}_h"
+        self.c_key = f"{out_key}_c"
+        self.in_keys = [keys.RECEIVED_MEASUREMENT, keys.IS_INIT, self.prev_key, self.h_key]
+        self.in_keys += [self.c_key] + ([age_key] if use_age else [])
+        self.out_keys = [out_key] + [("next", k) for k in self.state_keys]
+
+    def clone(self, **overrides) -> LAA:
+        """A new LAA with the same weights and scales; ``overrides`` replace constructor
+        arguments (e.g. ``out_key``, ``age_key``, ``carry_lstm_state``; not the sizes)."""
+        kwargs = {**self.init_kwargs, **overrides}
+        new = type(self)(**kwargs)
+        new.load_state_dict(self.state_dict())
+        return new
+
+    # --- sizes and state ---------------------------------------------------------------
+    @property
+    def input_size(self) -> int:
+        """``|I(t)|``: target_dim + measurement_dim (+ 2 age entries if ``use_age``)."""
+        return self.target_dim + self.measurement_dim + (NUM_AGE_GROUPS if self.use_age else 0)
+
+    @property
+    def state_keys(self) -> list[str]:
+        """Recurrent keys in the tensordict: previous estimate, LSTM h, LSTM c."""
+        return [self.prev_key, self.h_key, self.c_key]
+
+    def make_tensordict_primer(self) -> TensorDictPrimer:
+        """The ``TensorDictPrimer`` registering the recurrent keys (zeros at reset)."""
+        hidden = (1, self.hidden_size)
+        return TensorDictPrimer(
+            {
+                self.prev_key: Unbounded(shape=(self.target_dim,)),
+                self.h_key: Unbounded(shape=hidden),
+                self.c_key: Unbounded(shape=hidden),
+            },
+            expand_specs=True,
+        )
+
+    def effective_state(
+        self, td: TensorDictBase
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(y^(t-1), h, c)`` the cell really uses at each slot of ``td`` (resets applied).
+
+        ``h, c`` are ``[*B, hidden]``. Works on any batch shape, e.g. a ``[N, T]`` rollout.
+        """
+        y_tilde = td.get(keys.RECEIVED_MEASUREMENT).to(self.feature_scale.dtype)
+        is_init = td.get(keys.IS_INIT)
+        anchor = y_tilde[..., : self.target_dim]
+        prev = td.get(self.prev_key, None)
+        h = td.get(self.h_key, None)
+        c = td.get(self.c_key, None)
+        if prev is None or h is None or c is None:
+            if not bool(is_init.all()):
+                raise ValueError(
+                    f"recurrent keys {self.state_keys} missing outside is_init; add "
+                    "LAA.make_tensordict_primer() to the env"
+                )
+            zeros = anchor.new_zeros(*anchor.shape[:-1], 1, self.hidden_size)
+            prev, h, c = anchor, zeros, zeros
+        prev = torch.where(is_init, anchor, prev.to(anchor.dtype))
+        h, c = h[..., 0, :].to(anchor.dtype), c[..., 0, :].to(anchor.dtype)
+        keep = is_init.logical_not() if self.carry_lstm_state else torch.zeros_like(is_init)
+        return prev, h * keep, c * keep
+
+    def age_input(self, td: TensorDictBase) -> torch.Tensor | None:
+        """The age entries the net reads (``None`` without age), float [*B, 2]."""
+        return td.get(self.age_key).to(self.feature_scale.dtype) if self.use_age else None
+
+    # --- the network ---------------------------------------------------------------------
+    def features(
+        self, prev: torch.Tensor, y_tilde: torch.Tensor, age: torch.Tensor | None
+    ) -> torch.Tensor:
+        """``phi(I(t))``: the network input built from the raw ``I(t)`` parts."""
+        if self.parameterisation == "raw":
+            parts = [prev, y_tilde] + ([age] if age is not None else [])
+            return torch.cat(parts, dim=-1)
+        anchor = y_tilde[..., : self.target_dim]
+        rel_prev = (prev - anchor) / self.delta_scale
+        absolute = torch.where(self.angle_mask, wrap_angle(y_tilde), y_tilde) / self.feature_scale
+        parts = [rel_prev, absolute]
+        if age is not None:
+            if self.age_transform == "log1p":
+                age = torch.sign(age) * torch.log1p(age.abs())
+            elif self.age_transform == "scale":
+                age = age / self.age_scale
+            parts.append(age)
+        return torch.cat(parts, dim=-1)
+
+    def decode(self, out: torch.Tensor, y_tilde: torch.Tensor) -> torch.Tensor:
+        """``psi``: the FC2 output as an estimate in the units of ``y``."""
+        if self.parameterisation == "raw":
+            return out
+        return y_tilde[..., : self.target_dim] + self.delta_scale * out
+
+    def step(
+        self,
+        prev: torch.Tensor,
+        y_tilde: torch.Tensor,
+        age: torch.Tensor | None,
+        h: torch.Tensor,
+        c: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """One slot, differentiable: returns ``(y^(t), h(t), c(t))``; ``h, c`` are [*B, hidden]."""
+        x = self.features(prev, y_tilde, age)
+        lead = x.shape[:-1]
+        h, c = self.lstm(x.reshape(-1, x.shape[-1]), (h.reshape(-1, self.hidden_size),
+                                                        c.reshape(-1, self.hidden_size)))
+        out = self.fc2(torch.relu(self.fc1(h)))
+        h = h.reshape(*lead, self.hidden_size)
+        c = c.reshape(*lead, self.hidden_size)
+        return self.decode(out.reshape(*lead, self.target_dim), y_tilde), h, c
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Write ``y^(t)`` to ``out_key`` and the next recurrent state to ``("next", ...)``."""
+        prev, h, c = self.effective_state(tensordict)
+        y_tilde = tensordict.get(keys.RECEIVED_MEASUREMENT).to(prev.dtype)
+        estimate, h, c = self.step(prev, y_tilde, self.age_input(tensordict), h, c)
+        tensordict.set(self.out_key, estimate)
+        tensordict.set(("next", self.prev_key), estimate)
+        tensordict.set(("next", self.h_key), h.unsqueeze(-2))
+        tensordict.set(("next", self.c_key), c.unsqueeze(-2))
+        return tensordict
+
+    # --- scaling ---------------------------------------------------------------------------
+    @torch.no_grad()
+    def fit_scaling(self, data: TensorDictBase, *, min_scale: float = 1e-3) -> None:
+        """Fit the scales not given at construction from a rollout (no-op for ``raw``).
+
+        ``data`` holds ``received_measurement`` (y~) and ``measurement`` (y) over any batch
+        shape. ``delta_scale`` becomes the std of ``y - y~`` over the target components,
+        ``feature_scale`` the RMS of the wrapped ``y~``; both floored at ``min_scale``.
+        """
+        if self.parameterisation == "raw":
+            self.scale_given.fill_(True)
+            return
+        y_tilde = data.get(keys.RECEIVED_MEASUREMENT).reshape(-1, self.measurement_dim).float()
+        truth = data.get(keys.MEASUREMENT).reshape(-1, self.measurement_dim).float()
+        if not bool(self.scale_given[0]):
+            wrapped = torch.where(self.angle_mask, wrap_angle(y_tilde), y_tilde)
+            self.feature_scale.copy_(wrapped.pow(2).mean(0).sqrt().clamp_min(min_scale))
+        if not bool(self.scale_given[1]):
+            delta = (truth - y_tilde)[:, : self.target_dim]
+            self.delta_scale.copy_(delta.std(0).clamp_min(min_scale))
+        self.scale_given.fill_(True)
+
+    @property
+    def scaling_fitted(self) -> bool:
+        """True once both scales are set (given or fitted)."""
+        return bool(self.scale_given.all())
+
+    def extra_repr(self) -> str:
+        return (
+            f"input_size={self.input_size}, target_dim={self.target_dim}, "
+            f"use_age={self.use_age}, age_key={self.age_key!r}, "
+            f"parameterisation={self.parameterisation!r}, carry_lstm_state={self.carry_lstm_state}"
+        )

@@ -1,0 +1,270 @@
+"""Run several estimators side by side on the same episodes and score them.
+
+One batched loop drives ``E`` episodes at once (``batch_size=[E]``); at every slot all
+estimators read the same tensordict (each has its own ``out_key`` and recurrent keys), the
+driver (``RandomPolicy`` by default) draws the controls, then the env steps::
+
+    td = env.reset()
+    for t in range(num_slots):
+        td = estimators(td); td = driver(td)        # one TensorDictSequential
+        accumulate (y^_k(t) - y(t)[:target_dim])^2 per episode, component, estimator
+        td = step_mdp(env.step(td))
+
+Only running sums are kept (no rollout is stored), so 200 episodes x 40000 slots fit.
+
+Metrics (per estimator)
+-----------------------
+With ``e_i(t) = y^_i(t) - y_i(t)`` and ``MSE_{k,i} = (1/T) sum_t e_i(t)^2`` in episode ``k``:
+
+* ``rmse_components[i] = sqrt(mean_k MSE_{k,i})`` in the unit of component ``i``;
+* ``rmse_total = sqrt(mean_k sum_i MSE_{k,i})``: the paper's estimation error, the square root
+  of the average squared measurement residual ``e^T e`` (so ``total^2 = sum_i comp_i^2``);
+* ``*_ci95``: a 95% interval over episodes, ``sqrt(m +- 1.96 s / sqrt(E))`` with ``m``, ``s``
+  the mean and standard deviation of the per-episode mean squared error (lower end clamped
+  at 0); episodes are i.i.d., so this is the normal interval of the mean mapped through
+  the square root.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
+from torchrl.envs import Compose, EnvBase, TransformedEnv
+from torchrl.envs.utils import RandomPolicy, step_mdp
+
+from laa_rl import keys
+
+Z95 = 1.959963984540054
+
+
+@dataclass
+class EstimatorScore:
+    """RMSE of one estimator over a set of episodes (units of the components)."""
+
+    rmse_total: float
+    rmse_total_ci95: tuple[float, float]
+    rmse_components: dict[str, float]
+    rmse_components_ci95: dict[str, tuple[float, float]]
+    num_episodes: int
+    num_slots: int
+
+    def as_dict(self) -> dict:
+        """JSON-friendly dict."""
+        return {
+            "rmse_total": self.rmse_total,
+            "rmse_total_ci95": list(self.rmse_total_ci95),
+            "rmse_components": self.rmse_components,
+            "rmse_components_ci95": {k: list(v) for k, v in self.rmse_components_ci95.items()},
+            "num_episodes": self.num_episodes,
+            "num_slots": self.num_slots,
+        }
+
+
+def _rmse_ci(mse_per_episode: torch.Tensor) -> tuple[float, tuple[float, float]]:
+    """``sqrt(mean)`` and the 95% interval of a per-episode MSE vector [E]."""
+    e = mse_per_episode.numel()
+    mean = float(mse_per_episode.mean())
+    half = Z95 * float(mse_per_episode.std()) / math.sqrt(e) if e > 1 else float("nan")
+    return math.sqrt(mean), (math.sqrt(max(mean - half, 0.0)), math.sqrt(mean + half))
+
+
+def score(sq_err_sum: torch.Tensor, num_slots: int, components: Sequence[str]) -> EstimatorScore:
+    """Metrics from per-episode sums of squared errors ``[E, D]`` over ``num_slots`` slots."""
+    if sq_err_sum.dim() != 2 or sq_err_sum.shape[-1] != len(components):
+        raise ValueError(
+            f"sq_err_sum must be [episodes, {len(components)}], got {list(sq_err_sum.shape)}"
+        )
+    mse = sq_err_sum.double() / num_slots  # [E, D]
+    total, total_ci = _rmse_ci(mse.sum(-1))
+    comps, comps_ci = {}, {}
+    for i, name in enumerate(components):
+        comps[name], comps_ci[name] = _rmse_ci(mse[:, i])
+    return EstimatorScore(total, total_ci, comps, comps_ci, mse.shape[0], num_slots)
+
+
+def with_primers(env: EnvBase, estimators: Mapping[str, TensorDictModuleBase]) -> EnvBase:
+    """``env`` with the ``TensorDictPrimer`` of every estimator that has recurrent state."""
+    primers = []
+    for est in estimators.values():
+        make = getattr(est, "make_tensordict_primer", None)
+        primer = make() if make is not None else None
+        if primer is not None and len(primer.primers.keys()) > 0:
+            primers.append(primer)
+    return TransformedEnv(env, Compose(*primers), auto_unwrap=False) if primers else env
+
+
+def run_episodes(
+    env: EnvBase,
+    estimators: Mapping[str, TensorDictModuleBase],
+    *,
+    num_slots: int,
+    target_dim: int,
+    driver: Callable[[TensorDictBase], TensorDictBase] | None = None,
+) -> dict[str, torch.Tensor]:
+    """Per-episode sums of squared errors ``{name: [E, target_dim]}`` (float64).
+
+    ``env`` is a batched env stack ``[E]`` (one episode per batch entry); every estimator
+    must write its own ``out_key``. The slots ``t = 0 .. num_slots - 1`` are scored.
+    """
+    if num_slots < 1:
+        raise ValueError(f"num_slots={num_slots} must be >= 1")
+    out_keys = {name: getattr(est, "out_key", keys.ESTIMATE) for name, est in estimators.items()}
+    if len(set(out_keys.values())) != len(out_keys):
+        raise ValueError(f"estimators must write distinct out_keys, got {out_keys}")
+    env = with_primers(env, estimators)
+    driver = RandomPolicy(env.action_spec) if driver is None else driver
+    policy = TensorDictSequential(*estimators.values(), driver)
+    sums = {name: None for name in estimators}
+    with torch.no_grad():
+        td = env.reset()
+        for t in range(num_slots):
+            td = policy(td)
+            truth = td.get(keys.MEASUREMENT)[..., :target_dim].double()
+            for name, key in out_keys.items():
+                err = (td.get(key).double() - truth).pow(2).reshape(-1, target_dim)
+                sums[name] = err if sums[name] is None else sums[name] + err
+            if t + 1 < num_slots:
+                td = step_mdp(env.step(td))
+    return sums
+
+
+def evaluate(
+    env: EnvBase,
+    estimators: Mapping[str, TensorDictModuleBase],
+    *,
+    num_slots: int,
+    components: Sequence[str],
+    driver: Callable[[TensorDictBase], TensorDictBase] | None = None,
+) -> dict[str, EstimatorScore]:
+    """Score ``estimators`` on the episodes of ``env`` (see the module docstring)."""
+    sums = run_episodes(
+        env, estimators, num_slots=num_slots, target_dim=len(components), driver=driver
+    )
+    return {name: score(s, num_slots, components) for name, s in sums.items()}
+
+
+# --------------------------------------------------------------------------- from a config
+def _hold(system: Mapping, dims: tuple[int, int], age_key: str, out_key: str):
+    from laa_rl.estimators.simple import HoldEstimator
+
+    return HoldEstimator(dims[1], dims[0], age_key=age_key, out_key=out_key)
+
+
+def _kalman(control_model: str):
+    def make(system: Mapping, dims: tuple[int, int], age_key: str, out_key: str):
+        from laa_rl.estimators.kalman import KalmanFilterEstimator
+
+        if system["name"] != "linear_vehicle":
+            raise ValueError(f"kalman_{control_model} needs system linear_vehicle, "
+                             f"got {system['name']!r}")
+        env = system.get("env", {})
+        return KalmanFilterEstimator(
+            control_model,
+            dt=float(env.get("dt", 0.1)),
+            noise_var=float(env.get("noise_var", 0.2)),
+            control_var=float(env.get("accel_max", 3.0)) ** 2 / 3.0,
+            age_key=age_key,
+            out_key=out_key,
+        )
+
+    return make
+
+
+def _ukf(control_model: str):
+    def make(system: Mapping, dims: tuple[int, int], age_key: str, out_key: str):
+        from laa_rl.estimators import ukf
+
+        if system["name"] != "cartpole":
+            raise ValueError(f"ukf_{control_model} needs system cartpole, got {system['name']!r}")
+        return ukf.UKFEstimator(control_model, age_key=age_key, out_key=out_key,
+                                **dict(system.get("env", {})))
+
+    return make
+
+
+#: baseline name -> factory(system_cfg, (measurement_dim, target_dim), age_key, out_key)
+BASELINES: dict[str, Callable] = {
+    "hold": _hold,
+    "kalman_noise": _kalman("noise"),
+    "kalman_held": _kalman("held"),
+    "kalman_known": _kalman("known"),
+    "ukf_noise": _ukf("noise"),
+    "ukf_held": _ukf("held"),
+    "ukf_known": _ukf("known"),
+}
+
+
+def make_baseline(name: str, system: Mapping, dims: tuple[int, int], age_key: str):
+    """Build the baseline ``name`` writing ``f"estimate_{name}"``."""
+    if name not in BASELINES:
+        raise ValueError(f"unknown baseline {name!r}; known: {sorted(BASELINES)}")
+    return BASELINES[name](system, dims, age_key, f"{keys.ESTIMATE}_{name}")
+
+
+def network_label(network: Mapping) -> str:
+    """Short label of a network setting, e.g. ``p=0.1,q=0.3`` or ``varying``."""
+    if network.get("mode", "fixed") == "fixed":
+        return f"p={network['p']:g},q={network['q']:g}"
+    return str(network.get("mode"))
+
+
+def evaluate_config(cfg, laa) -> dict:
+    """Evaluate ``laa`` and the configured baselines on held-out episodes (``cfg.eval``).
+
+    For every network setting in ``eval.networks`` (default: the training network) and age
+    key in ``eval.age_keys``, one batched loop runs ``eval.num_episodes`` episodes with all
+    estimators side by side, seeded ``seed + eval.seed_offset`` (never a training seed).
+    Returns the ``metrics.json`` dict.
+    """
+    from omegaconf import OmegaConf
+
+    from laa_rl.train import make_train_env, system_dims
+
+    ecfg = cfg.eval
+    system = OmegaConf.to_container(cfg.system, resolve=True)
+    networks = ecfg.networks if ecfg.networks is not None else [cfg.network]
+    names = list(ecfg.baselines if ecfg.baselines is not None else system["baselines"])
+    settings = []
+    for network in networks:
+        network = OmegaConf.to_container(OmegaConf.create(network), resolve=True)
+        for age_key in ecfg.age_keys:
+            sub = OmegaConf.merge(cfg, {"network": network})
+            env = make_train_env(sub, num_envs=int(ecfg.num_episodes),
+                                 seed=int(cfg.seed) + int(ecfg.seed_offset))
+            dims = system_dims(env)
+            ests = {"laa": laa.clone(out_key=f"{keys.ESTIMATE}_laa", age_key=age_key)}
+            for name in names:
+                ests[name] = make_baseline(name, system, dims, age_key)
+            scores = evaluate(env, ests, num_slots=int(ecfg.episode_len),
+                              components=list(cfg.system.components))
+            settings.append({
+                "label": f"{network_label(network)} {age_key}",
+                "network": network,
+                "age_key": age_key,
+                "estimators": {k: v.as_dict() for k, v in scores.items()},
+            })
+    return {"system": system["name"], "settings": settings}
+
+
+def table_from_metrics(metrics: Mapping) -> str:
+    """A plain-text table of a ``metrics.json`` dict: RMSE total, its 95% CI, components."""
+    lines = []
+    for setting in metrics["settings"]:
+        ests = setting["estimators"]
+        comps = list(next(iter(ests.values()))["rmse_components"])
+        if not lines:
+            header = f"{'setting':<26} {'estimator':<14} {'RMSE':>9} {'95% CI':>20}"
+            header += "".join(f" {c:>9}" for c in comps)
+            lines += [header, "-" * len(header)]
+        for name, s in ests.items():
+            lo, hi = s["rmse_total_ci95"]
+            row = f"{setting['label']:<26} {name:<14} {s['rmse_total']:>9.4g}"
+            row += f" {f'[{lo:.4g}, {hi:.4g}]':>20}"
+            row += "".join(f" {v:>9.4g}" for v in s["rmse_components"].values())
+            lines.append(row)
+    return "\n".join(lines)

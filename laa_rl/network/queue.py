@@ -1,0 +1,339 @@
+"""A batched discrete-time FCFS queue: Bernoulli(p) arrivals, geometric(q) service.
+
+Pure torch (no TorchRL). ``N`` independent queues advance together, one slot per
+:meth:`FCFSQueue.step`, following the timing contract of :mod:`laa_rl.keys`:
+
+1. slot counter ``t -> t + 1``;
+2. **arrival**: with probability ``p`` the payload given to ``step`` joins the tail with
+   stamp ``t + 1``;
+3. **service**: if the queue is non-empty, its head is delivered with probability ``q``
+   (so a packet arriving to an empty queue may leave in its own slot, system time 0, and at
+   most one packet leaves per slot).
+
+Storage is a per-env ring buffer of payloads and stamps, ``[N, capacity, *payload_shape]``.
+The buffer is infinite in effect: it doubles its capacity (for every env, keeping order)
+whenever a queue could overflow, so no packet is ever dropped and the invariant
+``arrivals == deliveries + length`` holds per env and per episode. The host-side check for
+growth is sync-free in the common case: the queue keeps a Python upper bound on the longest
+queue (it grows by at most one per slot) and reads the true maximum from the device only
+when that bound reaches the capacity; it then doubles the capacity if any queue is at least
+3/4 full, so reads stay rare.
+
+Time-varying mode (``mode="varying"``): at every reset, each reset env draws
+``q = 10**U`` with ``U ~ Uniform[log10 q_low, log10 q_high)`` and then
+``p = 10**V`` with ``V ~ Uniform[log10 p_low, log10 q)``: both log-uniform, lower ends
+closed, upper ends open (``torch.rand`` is on ``[0, 1)``), so ``p < q`` strictly and every
+drawn queue is stable. Defaults follow the paper: ``q`` in ``[1e-2, 1)``, ``p`` in
+``[1e-3, q)``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import torch
+
+from laa_rl.network.theory import check_probability, check_stable
+
+MODES = ("fixed", "varying")
+
+
+class Delivery(NamedTuple):
+    """What one slot delivers, per env.
+
+    Attributes:
+        delivered: bool ``[N]``, a packet completed service in this slot.
+        payload: ``[N, *payload_shape]``, its payload (zeros where nothing was delivered).
+        stamp: int64 ``[N]``, its generation slot (``-1`` where nothing was delivered).
+    """
+
+    delivered: torch.Tensor
+    payload: torch.Tensor
+    stamp: torch.Tensor
+
+
+def _per_env(name: str, value: float | torch.Tensor, n: int, dtype, device) -> torch.Tensor:
+    """``value`` (float, 0-d or ``n``-element tensor) as a ``[n]`` tensor, else ValueError."""
+    check_probability(name, value)
+    t = torch.as_tensor(value, dtype=dtype, device=device).flatten()
+    if t.numel() == 1:
+        return t.expand(n).clone()
+    if t.numel() != n:
+        raise ValueError(
+            f"per-env {name} has {t.numel()} entries but the batch has {n} envs; "
+            f"pass a float or a tensor with {n} entries"
+        )
+    return t.clone()
+
+
+class FCFSQueue:
+    """``N`` independent discrete-time FCFS queues with an infinite (growing) buffer.
+
+    Args:
+        num_envs: number of independent queues ``N``.
+        payload_shape: shape of one packet's payload (e.g. ``(measurement_dim,)``).
+        p: arrival probability per slot in ``(0, 1]``: float or ``N`` entries (fixed mode).
+        q: service success probability per slot in ``(0, 1]``: float or ``N`` entries.
+        mode: ``"fixed"`` (``p``, ``q`` as given) or ``"varying"`` (log-uniform redraw per
+            env at every reset; ``p`` and ``q`` are then ignored).
+        q_range: ``(low, high)`` of the varying-mode ``q``, ``0 < low < high <= 1``.
+        p_low: lower end of the varying-mode ``p``, ``0 < p_low < q_range[0]``.
+        allow_unstable: accept ``p >= q`` (the queue then grows without bound).
+        check_finite: raise ``ValueError`` if a payload holds NaN/inf (one host sync per
+            step; switch off for speed).
+        capacity: initial ring-buffer capacity per env (slots of storage).
+        dtype: dtype of the payload storage. ``p`` and ``q`` are float32.
+        device: device of every tensor and of the generator.
+        seed: seed of the queue's own ``torch.Generator`` (``None``: drawn from torch's
+            global RNG, so ``torch.manual_seed`` still makes runs reproducible).
+
+    Attributes (all ``[N]``): ``slot`` (int64, ``t``), ``length`` (int64, packets waiting or
+    in service), ``p``, ``q`` (float32), ``arrivals`` and ``deliveries`` (int64, counted since
+    the env's last reset).
+    """
+
+    def __init__(
+        self,
+        num_envs: int,
+        payload_shape: Sequence[int] = (),
+        p: float | torch.Tensor = 0.1,
+        q: float | torch.Tensor = 0.3,
+        *,
+        mode: str = "fixed",
+        q_range: tuple[float, float] = (1e-2, 1.0),
+        p_low: float = 1e-3,
+        allow_unstable: bool = False,
+        check_finite: bool = True,
+        capacity: int = 64,
+        dtype: torch.dtype = torch.float32,
+        device: torch.device | str | None = None,
+        seed: int | None = None,
+    ) -> None:
+        if not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        if not isinstance(capacity, int) or capacity < 1:
+            raise ValueError(f"capacity must be an int >= 1, got {capacity!r}")
+        self.num_envs = num_envs
+        self.payload_shape = torch.Size(payload_shape)
+        self.mode = mode
+        self.check_finite = check_finite
+        self.dtype = dtype
+        self.device = torch.device(device) if device is not None else torch.device("cpu")
+        self._log_q_range, self._log_p_low = self._check_ranges(q_range, p_low)
+        self.generator = torch.Generator(device=self.device)
+        self.manual_seed(seed)
+
+        n, dev = num_envs, self.device
+        if mode == "fixed":
+            p_t = _per_env("p", p, n, torch.float32, dev)
+            q_t = _per_env("q", q, n, torch.float32, dev)
+            if not allow_unstable:
+                check_stable(p_t, q_t)
+            self._pq = torch.stack([p_t, q_t])
+        else:
+            self._pq = torch.empty(2, n, dtype=torch.float32, device=dev)
+        self.slot = torch.zeros(n, dtype=torch.int64, device=dev)
+        # Per-episode counters [arrivals, deliveries]; they double as the ring pointers
+        # (tail, head): packet number k of env i lives in cell k mod capacity.
+        self._counts = torch.zeros(2, n, dtype=torch.int64, device=dev)
+        self._env_index = torch.arange(n, dtype=torch.int64, device=dev)
+        self._allocate(_next_power_of_two(capacity))
+        self._max_length_bound = 0
+        self.reset()
+
+    # The state tensors are replaced, never updated in place, so a caller may keep them.
+    @property
+    def p(self) -> torch.Tensor:
+        """float32 ``[N]``: arrival probability per slot (this episode's, in varying mode)."""
+        return self._pq[0]
+
+    @property
+    def q(self) -> torch.Tensor:
+        """float32 ``[N]``: service success probability per slot."""
+        return self._pq[1]
+
+    @property
+    def arrivals(self) -> torch.Tensor:
+        """int64 ``[N]``: packets that joined the queue since the env's last reset."""
+        return self._counts[0]
+
+    @property
+    def deliveries(self) -> torch.Tensor:
+        """int64 ``[N]``: packets delivered since the env's last reset."""
+        return self._counts[1]
+
+    @property
+    def length(self) -> torch.Tensor:
+        """int64 ``[N]``: packets waiting or in service (``arrivals - deliveries``)."""
+        return self._counts[0] - self._counts[1]
+
+    # ----------------------------------------------------------------------------- setup
+    @staticmethod
+    def _check_ranges(q_range: tuple[float, float], p_low: float) -> tuple[tuple, float]:
+        q_low, q_high = q_range
+        check_probability("q_range[0]", q_low)
+        check_probability("q_range[1]", q_high)
+        check_probability("p_low", p_low)
+        if not q_low < q_high:
+            raise ValueError(f"q_range must satisfy low < high, got {q_range!r}")
+        if not p_low < q_low:
+            raise ValueError(f"p_low must be < q_range[0]={q_low!r}, got {p_low!r}")
+        return (math.log10(q_low), math.log10(q_high)), math.log10(p_low)
+
+    def _allocate(self, capacity: int) -> None:
+        """Fresh storage, cell-major: cell ``c`` of env ``i`` is flat row ``c * N + i``."""
+        self.capacity = capacity
+        rows = capacity * self.num_envs
+        self._payloads = torch.zeros(
+            rows, *self.payload_shape, dtype=self.dtype, device=self.device
+        )
+        self._stamps = torch.zeros(rows, dtype=torch.int64, device=self.device)
+        self._zero = torch.zeros((), dtype=self.dtype, device=self.device)
+        self._no_stamp = torch.full((), -1, dtype=torch.int64, device=self.device)
+
+    def _rows(self, count: torch.Tensor) -> torch.Tensor:
+        """Flat storage rows of the packets with per-env sequence numbers ``count``."""
+        return torch.add(self._env_index, count & (self.capacity - 1), alpha=self.num_envs)
+
+    def manual_seed(self, seed: int | None) -> None:
+        """Re-seed the queue's generator (``None``: a seed from torch's global RNG)."""
+        if seed is None:
+            seed = int(torch.randint(0, 2**62, (), dtype=torch.int64))
+        self.generator.manual_seed(int(seed))
+
+    # ----------------------------------------------------------------------------- reset
+    def reset(self, mask: torch.Tensor | None = None) -> None:
+        """Empty the queues of the envs where ``mask`` (bool ``[N]``) is True (all if None).
+
+        Slot and counters restart at 0; varying mode redraws ``p`` and ``q`` of those envs.
+        The other envs are untouched (their packets, slot, counters, ``p`` and ``q``).
+        """
+        if mask is None:
+            self.slot = torch.zeros_like(self.slot)
+            self._counts = torch.zeros_like(self._counts)
+            self._max_length_bound = 0
+            if self.mode == "varying":
+                self._pq = self._draw_pq()
+            return
+        mask = mask.reshape(self.num_envs).to(device=self.device, dtype=torch.bool)
+        self.slot = self.slot.masked_fill(mask, 0)
+        self._counts = self._counts.masked_fill(mask, 0)
+        if self.mode == "varying":
+            self._pq = torch.where(mask, self._draw_pq(), self._pq)
+
+    def _draw_pq(self) -> torch.Tensor:
+        """``[p; q]`` ``[2, N]``: log-uniform ``q`` in ``[q_low, q_high)``, ``p`` in ``[p_low, q)``."""
+        u = torch.rand(2, self.num_envs, generator=self.generator, device=self.device)
+        u = u.to(torch.float64)
+        (lq_low, lq_high), lp_low = self._log_q_range, self._log_p_low
+        log_q = lq_low + (lq_high - lq_low) * u[0]
+        log_p = lp_low + (log_q - lp_low) * u[1]
+        q = torch.pow(10.0, log_q).to(torch.float32)
+        p = torch.pow(10.0, log_p).to(torch.float32)
+        # keep the upper ends open after rounding to float32
+        q_high = torch.tensor(10.0**lq_high, dtype=torch.float32, device=self.device)
+        q = torch.minimum(q, torch.nextafter(q_high, torch.zeros_like(q_high)))
+        p = torch.minimum(p, torch.nextafter(q, torch.zeros_like(q)))
+        return torch.stack([p, q])
+
+    # ------------------------------------------------------------------------------ step
+    def step(
+        self,
+        payload: torch.Tensor,
+        *,
+        arrive: torch.Tensor | None = None,
+        succeed: torch.Tensor | None = None,
+    ) -> Delivery:
+        """Advance every queue by one slot (arrival, then service) and return the delivery.
+
+        Args:
+            payload: ``[N, *payload_shape]``, the measurement generated in this slot; it
+                joins the queue with probability ``p`` (stamp: the new slot).
+            arrive: optional bool ``[N]`` overriding the Bernoulli(p) arrival draw.
+            succeed: optional bool ``[N]`` overriding the Bernoulli(q) service draw
+                (used only where the queue is non-empty). Both overrides are for tests and
+                trace-driven simulation.
+
+        Raises:
+            ValueError: ``payload`` of the wrong shape, or (``check_finite``) non-finite.
+        """
+        expected = (self.num_envs, *self.payload_shape)
+        if payload.shape != expected:
+            raise ValueError(f"payload must have shape {expected}, got {tuple(payload.shape)}")
+        if self.check_finite and not bool(torch.isfinite(payload).all()):
+            raise ValueError(
+                "a non-finite (NaN/inf) measurement reached the network; check the system, "
+                "or pass check_finite=False to skip this check"
+            )
+        self._ensure_capacity()
+        coins = self._coins(arrive, succeed)
+        self.slot = self.slot + 1
+        rows = self._rows(self._counts)  # [tail; head]
+        # Arrival. The tail cell is always free (length < capacity), so writing it for
+        # every env is harmless where nothing arrives: it stays outside the queue.
+        self._payloads.index_copy_(0, rows[0], payload.to(self.dtype))
+        self._stamps.index_copy_(0, rows[0], self.slot)
+        arrivals = self._counts[0] + coins[0]
+        # Service of the head (the packet that just arrived, if the queue was empty).
+        served = coins[1] & (arrivals > self._counts[1])
+        self._counts = torch.stack([arrivals, self._counts[1] + served])
+        mask = served.view(-1, *([1] * len(self.payload_shape)))
+        payload = torch.where(mask, self._payloads.index_select(0, rows[1]), self._zero)
+        stamp = torch.where(served, self._stamps.index_select(0, rows[1]), self._no_stamp)
+        return Delivery(served, payload, stamp)
+
+    def _coins(self, arrive: torch.Tensor | None, succeed: torch.Tensor | None) -> torch.Tensor:
+        """Bool ``[2, N]``: [arrival; service success] of this slot."""
+        if arrive is None or succeed is None:
+            u = torch.rand(
+                2, self.num_envs, generator=self.generator, device=self.device, dtype=torch.float32
+            )
+            coins = u < self._pq
+        if arrive is None and succeed is None:
+            return coins
+        arrive = coins[0] if arrive is None else arrive.to(self.device, torch.bool)
+        succeed = coins[1] if succeed is None else succeed.to(self.device, torch.bool)
+        return torch.stack([arrive.reshape(self.num_envs), succeed.reshape(self.num_envs)])
+
+    def _ensure_capacity(self) -> None:
+        """Grow the buffer before a slot in which some queue could overflow (rare sync)."""
+        if self._max_length_bound >= self.capacity:
+            longest = int(self.length.max())
+            self._max_length_bound = longest
+            if 4 * longest >= 3 * self.capacity:
+                self.grow(2 * self.capacity)
+        self._max_length_bound += 1
+
+    def grow(self, capacity: int) -> None:
+        """Re-allocate every ring buffer with ``capacity`` cells (a power of two).
+
+        Every queued packet keeps its sequence number, so order and content are unchanged.
+        """
+        if capacity < self.capacity or capacity & (capacity - 1):
+            raise ValueError(f"capacity must be a power of two >= {self.capacity}, got {capacity}")
+        old_cap, deliveries = self.capacity, self._counts[1]
+        cells = torch.arange(old_cap, device=self.device)[:, None]  # [old_cap, 1]
+        # sequence number of the packet (live or stale) held in each old cell
+        seq = deliveries + ((cells - deliveries) & (old_cap - 1))  # [old_cap, N]
+        old_rows = (cells * self.num_envs + self._env_index).flatten()
+        payloads, stamps = self._payloads[old_rows], self._stamps[old_rows]
+        self._allocate(capacity)
+        new_rows = self._rows(seq).flatten()
+        self._payloads[new_rows] = payloads
+        self._stamps[new_rows] = stamps
+
+    # -------------------------------------------------------------------------- helpers
+    def queued_stamps(self, env: int) -> torch.Tensor:
+        """Stamps of env ``env``'s queued packets, head first (for inspection and tests)."""
+        first, last = int(self._counts[1, env]), int(self._counts[0, env])
+        seq = torch.arange(first, last, device=self.device)
+        rows = env + (seq & (self.capacity - 1)) * self.num_envs
+        return self._stamps[rows]
+
+
+def _next_power_of_two(n: int) -> int:
+    return 1 << max(0, (n - 1).bit_length())

@@ -1,0 +1,27 @@
+"""Dynamic systems of the paper as batched pure-torch TorchRL envs.
+
+* :class:`LinearVehicleEnv`: the vehicle of eq. 7 (state ``(p_x, p_y, v_x, v_y)``,
+  action the acceleration), measurement ``(p, v, u(t-1))``.
+* :class:`CartpoleEnv`: gym's cartpole with the paper's parameters (eq. 8), action
+  ``Categorical(2)`` -> force ``-+F``, measurement ``(theta, theta_dot, x_dot, F(t-1))``.
+
+The model functions the filters use live beside them:
+:func:`laa_rl.systems.linear_vehicle.transition_matrices`,
+:func:`laa_rl.systems.linear_vehicle.process_noise_cov`,
+:func:`laa_rl.systems.cartpole.cartpole_step`.
+"""
+
+from laa_rl.systems.cartpole import CartpoleEnv, cartpole_step
+from laa_rl.systems.linear_vehicle import (
+    LinearVehicleEnv,
+    process_noise_cov,
+    transition_matrices,
+)
+
+__all__ = [
+    "CartpoleEnv",
+    "LinearVehicleEnv",
+    "cartpole_step",
+    "process_noise_cov",
+    "transition_matrices",
+]

@@ -1,0 +1,542 @@
+"""Training LAA by the paper's Algorithm 1, built from TorchRL parts.
+
+The loop (:func:`train`) reads top to bottom::
+
+    # Create environment   make_env(system, network, age) + the LAA's TensorDictPrimer
+    # Create model         make_laa(cfg, env)            (scales fitted on a warm-up rollout)
+    # Create replay buffer TensorDictReplayBuffer(LazyTensorStorage(buffer_size), sampler)
+    # Create optimizer     Adam(lr=1e-4, weight_decay=1e-3)
+    # Create logger        torchrl.record.loggers (CSV by default)
+    # Resume               model, optimizer, buffer, RNG states and counters from checkpoint.pt
+    # Main loop            per round: reset N envs; per chunk: env.rollout(chunk_len) with the
+                           online LAA + RandomPolicy; store experiences; gradient steps
+
+Episodes, rounds, replay ratio
+------------------------------
+``num_envs = N`` episodes run side by side as one batched env; a *round* is one batch of N
+episodes of ``episode_len`` slots, and training runs ``ceil(episodes / N)`` rounds. Within a
+round, every ``chunk_len`` slots the ``N * chunk_len`` new experiences go to the buffer and
+``updates_per_step * chunk_len`` gradient steps follow (fractional credit carried over), each
+on a mini-batch of ``batch_size`` samples. The *replay ratio* (samples drawn per experience
+stored) is therefore ``updates_per_step * batch_size / N``: 256 for the paper preset
+(N = 1, chunk_len = 1, one update per slot), and ``updates_per_step * 256 / N`` in general.
+
+Experience and recurrence (what a replayed sample's LSTM state is)
+-----------------------------------------------------------------
+An experience is the paper's ``{I(t), y(t)}``: ``prev`` = y^(t-1) (the online LAA's own previous
+estimate, after the ``is_init`` restart), ``y_tilde`` = y~(t), ``age`` = Delta(t), ``target`` =
+y(t)[:target_dim], plus the detached LSTM state ``(h, c)`` the online network entered slot t
+with (R2D2's stored state), ``is_init`` and a segment id ``traj``.
+
+* ``replay=transition`` (Algorithm 1): single transitions. ``replay_state=stored``: the cell
+  starts from the stored ``(h, c)``; at test the LSTM state is carried (consistent).
+  ``replay_state=zero``: the cell starts from zeros, as a literal reading of Algorithm 1 (it
+  stores only ``I(t)``); the LAA is then built with ``carry_lstm_state=False`` so the test
+  also zeroes ``(h, c)`` each slot and train and test agree.
+* ``replay=sequence``: slices of ``seq_len`` consecutive slots of one episode
+  (:class:`torchrl.data.replay_buffers.SliceSampler`), started from the stored (or zero)
+  state and the stored y^(t0-1); the first ``burn_in`` slots only refresh the state, the rest
+  carry the loss, and the estimate is fed back inside the slice (truncated BPTT through both
+  the LSTM state and y^(t-1)). A mini-batch holds ``batch_size // (seq_len - burn_in)``
+  slices, so about ``batch_size`` loss terms. At test the state is carried.
+
+The loss is Algorithm 1's: squared residual ``||y(t) - y^(t)||^2`` (units of y) summed over
+the target components and averaged over the mini-batch.
+
+Resume and determinism
+----------------------
+``checkpoint.pt`` is written (atomically) at the end of every ``checkpoint_every`` rounds:
+model, optimizer, the replay buffer (``save_buffer=true``; else it restarts empty, documented,
+and the resumed run then differs from an uninterrupted one), torch/numpy/python RNG states and
+every ``torch.Generator`` of the env stack, and the counters (round, frames, updates, update
+credit). Every round starts with a full reset, so a run restarted from a round boundary with
+the same config replays exactly what an uninterrupted run does: same seed, same result on
+CPU. A kill mid-round loses that round's progress only. ``resume=auto`` continues from the
+run directory's checkpoint if there is one; ``true`` requires it; ``false`` starts afresh.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+import time
+from collections.abc import Iterator, Mapping
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictSequential
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data.replay_buffers import RandomSampler, SliceSampler
+from torchrl.envs import EnvBase, TransformedEnv
+from torchrl.envs.utils import RandomPolicy, step_mdp
+from tqdm.auto import tqdm
+
+from laa_rl import keys
+from laa_rl.estimators.laa import LAA
+
+CHECKPOINT_NAME = "checkpoint.pt"
+REPLAY_MODES = ("transition", "sequence")
+REPLAY_STATES = ("stored", "zero")
+RESUME_MODES = ("auto", True, False)
+
+
+class NonFiniteLossError(FloatingPointError):
+    """Raised when a training loss is NaN or infinite; the last good checkpoint is kept."""
+
+
+@dataclass
+class Counters:
+    """Progress counters saved with the checkpoint."""
+
+    round: int = 0  # rounds completed
+    frames: int = 0  # env frames (slots x envs) collected
+    updates: int = 0  # gradient steps taken
+    credit: float = 0.0  # fractional update credit carried between chunks
+    segments: int = 0  # trajectory segments written (ids for the SliceSampler)
+
+
+@dataclass
+class TrainResult:
+    """What :func:`train` returns."""
+
+    model: LAA
+    counters: Counters
+    checkpoint: Path | None
+    losses: list[float] = field(default_factory=list)
+    seconds: float = 0.0
+    resumed: bool = False
+
+
+# --------------------------------------------------------------------------- helpers
+def _cfg_dict(cfg: Any) -> dict:
+    if isinstance(cfg, DictConfig):
+        return OmegaConf.to_container(cfg, resolve=True)  # type: ignore[return-value]
+    return dict(cfg) if cfg is not None else {}
+
+
+def seed_everything(seed: int) -> None:
+    """Seed python, numpy and torch's global RNG (RandomPolicy draws from the latter)."""
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def _find_generators(obj: Any, prefix: str = "env", seen: set | None = None) -> dict:
+    """Every ``torch.Generator`` reachable from an env stack, by attribute path."""
+    seen = set() if seen is None else seen
+    if id(obj) in seen:
+        return {}
+    seen.add(id(obj))
+    found: dict[str, torch.Generator] = {}
+    for name, value in sorted(vars(obj).items()) if hasattr(obj, "__dict__") else []:
+        path = f"{prefix}.{name}"
+        if isinstance(value, torch.Generator):
+            found[path] = value
+        elif isinstance(value, dict) and name in ("_modules",):
+            for k, v in value.items():
+                found.update(_find_generators(v, f"{prefix}.{k}", seen))
+        elif type(value).__module__.split(".")[0] in ("laa_rl", "torchrl"):
+            found.update(_find_generators(value, path, seen))
+    return found
+
+
+def rng_state(env: EnvBase | None = None) -> dict:
+    """RNG states of python, numpy, torch and every generator of ``env``."""
+    state = {
+        "python": random.getstate(),
+        "numpy": np.random.get_state(),
+        "torch": torch.get_rng_state(),
+    }
+    if env is not None:
+        state["env"] = {k: g.get_state() for k, g in _find_generators(env).items()}
+    return state
+
+
+def set_rng_state(state: Mapping, env: EnvBase | None = None) -> None:
+    """Restore what :func:`rng_state` saved."""
+    random.setstate(state["python"])
+    np.random.set_state(state["numpy"])
+    torch.set_rng_state(state["torch"])
+    if env is not None:
+        gens = _find_generators(env)
+        saved = state.get("env", {})
+        if set(gens) != set(saved):
+            raise ValueError(
+                f"checkpoint RNG streams {sorted(saved)} do not match this env's {sorted(gens)}"
+            )
+        for k, g in gens.items():
+            g.set_state(saved[k])
+
+
+# --------------------------------------------------------------------------- factories
+def make_train_env(cfg: DictConfig, *, num_envs: int, seed: int) -> EnvBase:
+    """The env stack of the config (``laa_rl.envs.make_env``), batched over ``num_envs``."""
+    from laa_rl.envs import make_env
+
+    system = {"name": cfg.system.name, **_cfg_dict(cfg.system.env)}
+    return make_env(
+        system,
+        _cfg_dict(cfg.network),
+        _cfg_dict(cfg.age),
+        num_envs=num_envs,
+        seed=seed,
+        device=cfg.device,
+    )
+
+
+def system_dims(env: EnvBase) -> tuple[int, int]:
+    """``(measurement_dim, target_dim)`` of the system under an env stack."""
+    base = env.base_env if isinstance(env, TransformedEnv) else env
+    while isinstance(base, TransformedEnv):
+        base = base.base_env
+    return int(base.measurement_dim), int(base.target_dim)
+
+
+def make_laa(cfg: DictConfig, measurement_dim: int, target_dim: int) -> LAA:
+    """The LAA of ``cfg.estimator`` for a system with these dims."""
+    est = cfg.estimator
+    replay_state = cfg.train.get("replay_state", "stored")
+    _check("train.replay_state", replay_state, REPLAY_STATES)
+    replay = cfg.train.get("replay", "transition")
+    _check("train.replay", replay, REPLAY_MODES)
+    return LAA(
+        measurement_dim,
+        target_dim,
+        use_age=bool(est.use_age),
+        age_key=str(est.age_key),
+        hidden_size=int(est.hidden_size),
+        parameterisation=str(est.parameterisation),
+        feature_scale=_opt_list(est.get("feature_scale")),
+        delta_scale=_opt_list(est.get("delta_scale")),
+        angle_components=list(cfg.system.get("angle_components", [])),
+        age_transform=str(est.age_transform),
+        age_scale=float(est.age_scale),
+        carry_lstm_state=not (replay == "transition" and replay_state == "zero"),
+    )
+
+
+def _opt_list(value: Any) -> list[float] | None:
+    return None if value is None else [float(v) for v in value]
+
+
+def _check(name: str, value: Any, allowed: tuple) -> None:
+    if value not in allowed:
+        raise ValueError(f"{name}={value!r} is not one of {allowed}")
+
+
+def make_replay_buffer(tcfg: DictConfig | Mapping) -> TensorDictReplayBuffer:
+    """``TensorDictReplayBuffer`` over ``LazyTensorStorage(buffer_size)``.
+
+    Transition replay samples ``batch_size`` experiences uniformly; sequence replay samples
+    ``batch_size // (seq_len - burn_in)`` slices of ``seq_len`` slots within one segment.
+    """
+    size = int(tcfg["buffer_size"])
+    if size < 1:
+        raise ValueError(f"train.buffer_size={size} must be >= 1")
+    if tcfg["replay"] == "sequence":
+        seq_len, burn_in = int(tcfg["seq_len"]), int(tcfg["burn_in"])
+        if not 0 <= burn_in < seq_len <= int(tcfg["chunk_len"]):
+            raise ValueError(
+                f"need 0 <= train.burn_in ({burn_in}) < train.seq_len ({seq_len}) "
+                f"<= train.chunk_len ({tcfg['chunk_len']})"
+            )
+        num_slices = max(1, int(tcfg["batch_size"]) // (seq_len - burn_in))
+        sampler = SliceSampler(slice_len=seq_len, traj_key="traj", strict_length=True)
+        batch = num_slices * seq_len
+    else:
+        sampler = RandomSampler()
+        batch = int(tcfg["batch_size"])
+    return TensorDictReplayBuffer(
+        storage=LazyTensorStorage(size), sampler=sampler, batch_size=batch
+    )
+
+
+def make_optimizer(model: torch.nn.Module, tcfg: DictConfig | Mapping) -> torch.optim.Adam:
+    """Adam with the paper's L2 weight decay (``torch.optim.Adam(weight_decay=...)``)."""
+    return torch.optim.Adam(
+        model.parameters(), lr=float(tcfg["lr"]), weight_decay=float(tcfg["weight_decay"])
+    )
+
+
+def make_logger(cfg: DictConfig, run_dir: Path):
+    """A ``torchrl.record.loggers`` logger (``logger.backend``: csv, tensorboard, wandb, none)."""
+    from torchrl.record.loggers import get_logger
+
+    backend = cfg.logger.backend
+    if backend in (None, "", "none"):
+        return None
+    kwargs = {}
+    if backend == "wandb":
+        kwargs["wandb_kwargs"] = {"project": cfg.logger.project, "dir": str(run_dir)}
+    return get_logger(backend, logger_name=str(run_dir / "logs"), experiment_name="laa",
+                      **kwargs)
+
+
+# --------------------------------------------------------------------------- experiences
+def experiences(laa: LAA, rollout: TensorDictBase, first_segment: int) -> TensorDict:
+    """The experiences of a ``[N, T]`` rollout, env-major (one segment id per env row)."""
+    prev, h, c = laa.effective_state(rollout)
+    n, t = rollout.batch_size
+    data = {
+        "prev": prev,
+        "y_tilde": rollout.get(keys.RECEIVED_MEASUREMENT).to(prev.dtype),
+        "h": h,
+        "c": c,
+        "target": rollout.get(keys.MEASUREMENT)[..., : laa.target_dim].to(prev.dtype),
+        "is_init": rollout.get(keys.IS_INIT),
+        "traj": (first_segment + torch.arange(n)).unsqueeze(-1).expand(n, t).clone(),
+    }
+    if laa.use_age:
+        data["age"] = laa.age_input(rollout)
+    return TensorDict(data, batch_size=[n, t]).reshape(-1)
+
+
+def _age(laa: LAA, batch: TensorDictBase) -> torch.Tensor | None:
+    return batch.get("age") if laa.use_age else None
+
+
+def transition_loss(laa: LAA, batch: TensorDictBase) -> torch.Tensor:
+    """Algorithm 1: one cell step per replayed experience from its stored (or zero) state."""
+    h, c = batch["h"], batch["c"]
+    if not laa.carry_lstm_state:
+        h, c = torch.zeros_like(h), torch.zeros_like(c)
+    est, _, _ = laa.step(batch["prev"], batch["y_tilde"], _age(laa, batch), h, c)
+    return (est - batch["target"]).pow(2).sum(-1).mean()
+
+
+def sequence_loss(
+    laa: LAA, batch: TensorDictBase, seq_len: int, burn_in: int, zero_state: bool
+) -> torch.Tensor:
+    """Slices ``[S, seq_len]``: burn-in, then the loss with the estimate fed back."""
+    batch = batch.reshape(-1, seq_len)
+    prev, h, c = batch["prev"][:, 0], batch["h"][:, 0], batch["c"][:, 0]
+    if zero_state:
+        h, c = torch.zeros_like(h), torch.zeros_like(c)
+    losses = []
+    for t in range(seq_len):
+        step = batch[:, t]
+        if t > 0:  # an episode start inside the slice restarts as online (stored values)
+            init = step["is_init"]
+            prev = torch.where(init, step["prev"], prev)
+            h, c = torch.where(init, step["h"], h), torch.where(init, step["c"], c)
+        with torch.set_grad_enabled(t >= burn_in and torch.is_grad_enabled()):
+            est, h, c = laa.step(prev, step["y_tilde"], _age(laa, step), h, c)
+        if t >= burn_in:
+            losses.append((est - step["target"]).pow(2).sum(-1))
+        prev = est
+    return torch.stack(losses, -1).mean()
+
+
+def make_loss_fn(laa: LAA, tcfg: DictConfig | Mapping):
+    """The loss of the configured replay mode, ``batch -> scalar``."""
+    if tcfg["replay"] == "sequence":
+        seq_len, burn_in = int(tcfg["seq_len"]), int(tcfg["burn_in"])
+        zero = tcfg["replay_state"] == "zero"
+        return lambda batch: sequence_loss(laa, batch, seq_len, burn_in, zero)
+    return lambda batch: transition_loss(laa, batch)
+
+
+# --------------------------------------------------------------------------- checkpoints
+def model_signature(cfg: DictConfig, laa: LAA) -> dict:
+    """What a checkpoint must match to be loaded: system, sizes, input form."""
+    return {
+        "system": str(cfg.system.name),
+        "measurement_dim": laa.measurement_dim,
+        "target_dim": laa.target_dim,
+        "input_size": laa.input_size,
+        "hidden_size": laa.hidden_size,
+        "use_age": laa.use_age,
+        "parameterisation": laa.parameterisation,
+    }
+
+
+def check_signature(saved: Mapping, expected: Mapping, path: Path) -> None:
+    """``ValueError`` when a checkpoint was made for another system or input size."""
+    diff = {k: (saved.get(k), v) for k, v in expected.items() if saved.get(k) != v}
+    if diff:
+        detail = ", ".join(f"{k}: checkpoint {a!r} vs this run {b!r}" for k, (a, b) in diff.items())
+        raise ValueError(f"checkpoint {path} does not fit this model ({detail})")
+
+
+def load_checkpoint(path: str | Path) -> dict:
+    """Load a checkpoint file; ``FileNotFoundError`` naming the path when missing."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    return torch.load(path, map_location="cpu", weights_only=False)
+
+
+def load_model(path: str | Path, cfg: DictConfig, laa: LAA) -> dict:
+    """Load a checkpoint's weights into ``laa`` after checking its signature."""
+    ckpt = load_checkpoint(path)
+    check_signature(ckpt["signature"], model_signature(cfg, laa), Path(path))
+    laa.load_state_dict(ckpt["model"])
+    return ckpt
+
+
+def save_checkpoint(path: Path, payload: dict) -> None:
+    """``torch.save`` to a temporary file, then an atomic rename."""
+    tmp = path.with_suffix(".tmp")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+
+
+# --------------------------------------------------------------------------- the loop
+def _chunks(episode_len: int, chunk_len: int) -> Iterator[int]:
+    done = 0
+    while done < episode_len:
+        step = min(chunk_len, episode_len - done)
+        yield step
+        done += step
+
+
+def _validate_train_cfg(t: Mapping) -> None:
+    for name in ("num_envs", "episodes", "episode_len", "chunk_len", "batch_size"):
+        if int(t[name]) < 1:
+            raise ValueError(f"train.{name}={t[name]} must be >= 1")
+    if float(t["updates_per_step"]) < 0:
+        raise ValueError(f"train.updates_per_step={t['updates_per_step']} must be >= 0")
+    if t["resume"] not in RESUME_MODES:
+        raise ValueError(f"train.resume={t['resume']!r} is not one of {RESUME_MODES}")
+
+
+def train(cfg: DictConfig, run_dir: str | Path) -> TrainResult:
+    """Train an LAA by Algorithm 1 (see the module docstring); returns the model and counters.
+
+    Writes ``checkpoint.pt`` and the logs under ``run_dir``. Raises ``NonFiniteLossError``
+    on a NaN/inf loss (the last good checkpoint stays), ``FileNotFoundError`` for a missing
+    checkpoint that ``train.resume=true`` or ``train.init_from`` asks for, ``ValueError`` for a
+    checkpoint of another system or input size.
+    """
+    tcfg = _cfg_dict(cfg.train)
+    _validate_train_cfg(tcfg)
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    ckpt_path = run_dir / CHECKPOINT_NAME
+    seed_everything(int(cfg.seed))
+    n_envs, episode_len = int(tcfg["num_envs"]), int(tcfg["episode_len"])
+    num_rounds = math.ceil(int(tcfg["episodes"]) / n_envs)
+
+    # Create environment
+    env = make_train_env(cfg, num_envs=n_envs, seed=int(cfg.seed))
+    measurement_dim, target_dim = system_dims(env)
+
+    # Create model
+    laa = make_laa(cfg, measurement_dim, target_dim)
+    env.append_transform(laa.make_tensordict_primer())
+    policy = TensorDictSequential(laa, RandomPolicy(env.action_spec))
+
+    # Create replay buffer
+    buffer = make_replay_buffer(tcfg)
+    loss_fn = make_loss_fn(laa, tcfg)
+
+    # Create optimizer
+    optimizer = make_optimizer(laa, tcfg)
+
+    # Create logger
+    logger = make_logger(cfg, run_dir)
+
+    # Resume (or initialise)
+    counters, resumed = Counters(), False
+    resume = tcfg["resume"]
+    if resume is True and not ckpt_path.is_file():
+        raise FileNotFoundError(f"train.resume=true but no checkpoint at {ckpt_path}")
+    if resume in ("auto", True) and ckpt_path.is_file():
+        ckpt = load_model(ckpt_path, cfg, laa)
+        optimizer.load_state_dict(ckpt["optimizer"])
+        if ckpt.get("buffer") is not None:
+            buffer.load_state_dict(ckpt["buffer"])
+        counters = Counters(**ckpt["counters"])
+        set_rng_state(ckpt["rng"], env)
+        resumed = True
+    else:
+        if tcfg.get("init_from"):
+            load_model(tcfg["init_from"], cfg, laa)
+        if not laa.scaling_fitted:
+            laa.fit_scaling(_warmup(env, policy, int(tcfg["scaling_warmup"])))
+
+    # Main loop
+    total_frames = num_rounds * n_envs * episode_len
+    pbar = tqdm(total=total_frames, initial=counters.frames, unit="frame",
+                disable=not tcfg.get("progress", True), desc="train LAA")
+    learning_starts = max(int(tcfg["learning_starts"]), 1)
+    losses: list[float] = []
+    start = time.perf_counter()
+    for _round in range(counters.round, num_rounds):
+        td = env.reset()
+        for steps in _chunks(episode_len, int(tcfg["chunk_len"])):
+            with torch.no_grad():
+                rollout = env.rollout(steps, policy, tensordict=td, auto_reset=False,
+                                      break_when_any_done=False)
+            td = step_mdp(rollout[..., -1])
+            buffer.extend(experiences(laa, rollout, counters.segments))
+            counters.segments += n_envs
+            counters.frames += n_envs * steps
+            counters.credit += steps * float(tcfg["updates_per_step"])
+            chunk_losses = []
+            while counters.credit >= 1:
+                counters.credit -= 1
+                if len(buffer) < learning_starts:
+                    continue
+                loss = loss_fn(buffer.sample())
+                if not torch.isfinite(loss):
+                    pbar.close()
+                    raise NonFiniteLossError(
+                        f"non-finite loss {loss.item()} at update {counters.updates + 1} "
+                        f"(round {counters.round}); stopped. Last good checkpoint kept: "
+                        f"{ckpt_path if ckpt_path.is_file() else 'none written yet'}"
+                    )
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                optimizer.step()
+                counters.updates += 1
+                chunk_losses.append(loss.item())
+            pbar.update(n_envs * steps)
+            if chunk_losses:
+                losses.append(float(np.mean(chunk_losses)))
+                pbar.set_postfix(loss=f"{losses[-1]:.4g}")
+                if logger is not None:
+                    logger.log_metrics({"train/loss": losses[-1], "train/updates":
+                                        counters.updates, "train/buffer": len(buffer)},
+                                       step=counters.frames)
+        counters.round += 1
+        every = int(tcfg["checkpoint_every"])
+        if every > 0 and (counters.round % every == 0 or counters.round == num_rounds):
+            save_checkpoint(ckpt_path, _payload(cfg, laa, optimizer, buffer, counters, env,
+                                                bool(tcfg["save_buffer"])))
+    pbar.close()
+    seconds = time.perf_counter() - start
+    if logger is not None:
+        logger.log_metrics({"train/seconds": seconds}, step=counters.frames)
+    return TrainResult(laa, counters, ckpt_path if ckpt_path.is_file() else None,
+                       losses, seconds, resumed)
+
+
+def _warmup(env: EnvBase, policy: TensorDictSequential, slots: int) -> TensorDictBase:
+    """A short rollout of the untrained LAA (about the hold estimator) to fit the scales."""
+    with torch.no_grad():
+        return env.rollout(max(slots, 2), policy, break_when_any_done=False)
+
+
+def _payload(cfg, laa, optimizer, buffer, counters, env, save_buffer: bool) -> dict:
+    return {
+        "signature": model_signature(cfg, laa),
+        "model": laa.state_dict(),
+        "optimizer": optimizer.state_dict(),
+        "buffer": buffer.state_dict() if save_buffer else None,
+        "counters": asdict(counters),
+        "rng": rng_state(env),
+        "config": _cfg_dict(cfg),
+    }
+
+
+def write_json(path: Path, data: Mapping) -> None:
+    """Write ``data`` as indented JSON."""
+    path.write_text(json.dumps(data, indent=2, sort_keys=False) + "\n")
