@@ -95,7 +95,8 @@ def make_network(network: Mapping[str, Any], *, seed: int | None = None) -> Netw
     if mode == "fixed" and ("p" not in options or "q" not in options):
         raise ValueError(f"a fixed network needs p and q, got {dict(network)}")
     if mode == "varying":
-        options.pop("p", None), options.pop("q", None)
+        options.pop("p", None)
+        options.pop("q", None)
     for key in ("p", "q"):
         value = options.get(key)
         if isinstance(value, (list, tuple)):

@@ -228,7 +228,8 @@ def evaluate_config(cfg, laa) -> dict:
     ecfg = cfg.eval
     system = OmegaConf.to_container(cfg.system, resolve=True)
     networks = ecfg.networks if ecfg.networks is not None else [cfg.network]
-    names = list(ecfg.baselines if ecfg.baselines is not None else system["baselines"])
+    default = "baselines_known_control" if cfg.age.get("known_control") else "baselines"
+    names = list(ecfg.baselines if ecfg.baselines is not None else system[default])
     settings = []
     for network in networks:
         network = OmegaConf.to_container(OmegaConf.create(network), resolve=True)

@@ -265,6 +265,28 @@ def make_optimizer(model: torch.nn.Module, tcfg: DictConfig | Mapping) -> torch.
     )
 
 
+def scheduled_lr(tcfg: Mapping, update: int, total_updates: int) -> float:
+    """Learning rate of gradient step ``update`` (0-based): ``constant`` (the paper) or
+    ``cosine`` from ``lr`` down to ``lr_min`` over the planned ``total_updates``.
+
+    A pure function of the step counter, so a resumed run follows the same schedule.
+    """
+    lr, schedule = float(tcfg["lr"]), tcfg.get("lr_schedule", "constant")
+    if schedule == "constant":
+        return lr
+    if schedule != "cosine":
+        raise ValueError(f"train.lr_schedule={schedule!r} is not one of ('constant', 'cosine')")
+    lr_min = float(tcfg.get("lr_min", 0.0))
+    frac = min(update / max(total_updates, 1), 1.0)
+    return lr_min + (lr - lr_min) * 0.5 * (1.0 + math.cos(math.pi * frac))
+
+
+def set_lr(optimizer: torch.optim.Optimizer, lr: float) -> None:
+    """Set the learning rate of every parameter group."""
+    for group in optimizer.param_groups:
+        group["lr"] = lr
+
+
 def make_logger(cfg: DictConfig, run_dir: Path):
     """A ``torchrl.record.loggers`` logger (``logger.backend``: csv, tensorboard, wandb, none)."""
     from torchrl.record.loggers import get_logger
@@ -451,9 +473,12 @@ def train(cfg: DictConfig, run_dir: str | Path) -> TrainResult:
     if resume in ("auto", True) and ckpt_path.is_file():
         ckpt = load_model(ckpt_path, cfg, laa)
         optimizer.load_state_dict(ckpt["optimizer"])
+        for group in optimizer.param_groups:  # the config's hyperparameters win
+            group.update(lr=float(tcfg["lr"]), weight_decay=float(tcfg["weight_decay"]))
         if ckpt.get("buffer") is not None:
             buffer.load_state_dict(ckpt["buffer"])
         counters = Counters(**ckpt["counters"])
+        env.reset()  # builds the lazily created generators of the stack, then restore them
         set_rng_state(ckpt["rng"], env)
         resumed = True
     else:
@@ -467,6 +492,7 @@ def train(cfg: DictConfig, run_dir: str | Path) -> TrainResult:
     pbar = tqdm(total=total_frames, initial=counters.frames, unit="frame",
                 disable=not tcfg.get("progress", True), desc="train LAA")
     learning_starts = max(int(tcfg["learning_starts"]), 1)
+    total_updates = int(num_rounds * episode_len * float(tcfg["updates_per_step"]))
     losses: list[float] = []
     start = time.perf_counter()
     for _round in range(counters.round, num_rounds):
@@ -493,6 +519,7 @@ def train(cfg: DictConfig, run_dir: str | Path) -> TrainResult:
                         f"(round {counters.round}); stopped. Last good checkpoint kept: "
                         f"{ckpt_path if ckpt_path.is_file() else 'none written yet'}"
                     )
+                set_lr(optimizer, scheduled_lr(tcfg, counters.updates, total_updates))
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 optimizer.step()

@@ -60,8 +60,10 @@ def main(argv: list[str] | None = None) -> TensorDictBase:
             f"{float(nxt['age'][t, 0]):3.0f}  {float(nxt['noisy_age'][t, 0]):9.2f}"
         )
     mean_age = float(nxt["age"][:, 0].mean())
-    print(f"mean age {mean_age:.2f} slots over {args.steps} slots; "
-          f"long-run mean {average_age(args.p, args.q):.2f}")
+    print(
+        f"mean age {mean_age:.2f} slots over {args.steps} slots; "
+        f"long-run mean {average_age(args.p, args.q):.2f}"
+    )
     return rollout
 
 

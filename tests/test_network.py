@@ -90,7 +90,11 @@ def test_hand_computed_timing():
         )
         held = int(out.stamp) if bool(out.delivered) else held
         assert int(queue.slot) == t
-        assert (bool(out.delivered), int(out.stamp), int(queue.length)) == (delivered, stamp, length)
+        assert (bool(out.delivered), int(out.stamp), int(queue.length)) == (
+            delivered,
+            stamp,
+            length,
+        )
         assert t - held == age
         expected_payload = float(stamp) if delivered else 0.0
         assert float(out.payload) == expected_payload  # the payload generated at its stamp
@@ -257,3 +261,10 @@ def test_non_finite_measurement_is_refused(bad):
 def test_wrong_payload_shape_is_refused():
     with pytest.raises(ValueError, match="payload must have shape"):
         FCFSQueue(2, (3,), 0.2, 0.3).step(torch.zeros(2, 4))
+
+
+def test_inactive_envs_do_not_advance():
+    queue = FCFSQueue(2, (1,), 1.0, 1.0, allow_unstable=True)
+    out = queue.step(torch.ones(2, 1), active=torch.tensor([True, False]))
+    assert queue.slot.tolist() == [1, 0] and out.delivered.tolist() == [True, False]
+    assert queue.arrivals.tolist() == [1, 0]

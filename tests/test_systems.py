@@ -406,3 +406,17 @@ def test_bad_model_arguments():
         transition_matrices(0.0)
     with pytest.raises(ValueError, match="noise_var"):
         process_noise_cov(-0.2)
+
+
+def test_model_functions_are_differentiable():
+    """The autograd path (used by torch.func, e.g. for an EKF) equals the fast path."""
+    gen = torch.Generator().manual_seed(0)
+    state = torch.randn(4, generator=gen, dtype=F64) * torch.tensor([100.0, 100, 3, 3])
+    accel = torch.tensor([1.0, -2.0], dtype=F64)
+    jac = torch.func.jacrev(lambda x: linear_vehicle_step(x, accel))(state)
+    np.testing.assert_allclose(jac.numpy(), hand_matrices(0.1)[0], rtol=1e-15)
+    for integrator in ("euler", "semi-implicit"):
+        fast = cartpole_step(state, 10.0, integrator=integrator)
+        slow = cartpole_step(state.clone().requires_grad_(), 10.0, integrator=integrator)
+        torch.testing.assert_close(slow.detach(), fast, rtol=0, atol=0)
+        slow.sum().backward()

@@ -84,6 +84,12 @@ def clock_stack(n=4, p=0.3, q=0.5, *, seed=0, horizon=None, network=None, age=No
     )
 
 
+def td_equal(a: TensorDictBase, b: TensorDictBase) -> bool:
+    """Same keys, and every entry equal."""
+    keys_a, keys_b = set(a.keys(True, True)), set(b.keys(True, True))
+    return keys_a == keys_b and all(torch.equal(a[k], b[k]) for k in keys_a)
+
+
 def policy(td: TensorDictBase) -> TensorDictBase:
     """A deterministic control that changes every slot (so u(t-1) is recognisable)."""
     return td.set("action", torch.sin(td.get("measurement")[..., :1] + 0.5))
@@ -99,7 +105,7 @@ def test_check_env_specs_stand_in(mode, known_control, noisy_age):
     )
     check_env_specs(env)
     td = env.rollout(3)
-    assert ("noisy_age" in td.keys()) == noisy_age
+    assert ("noisy_age" in td) == noisy_age
     assert td["next", "age"].shape == (4, 3, 2) and td["next", "received_stamp"].shape == (4, 3, 2)
     assert td["next", "slot"].dtype == torch.int64 and td["next", "delivered"].dtype == torch.bool
 
@@ -184,7 +190,7 @@ def test_noisy_age_model_and_true_age_untouched():
     kwargs = {"n": 512, "p": 0.05, "q": 0.5, "seed": 3}
     noisy = clock_stack(**kwargs).rollout(100, policy)
     plain = clock_stack(**kwargs, age={"noisy_age": False}).rollout(100, policy)
-    assert torch.equal(noisy.exclude("noisy_age", ("next", "noisy_age")), plain)
+    assert td_equal(noisy.exclude("noisy_age", ("next", "noisy_age")), plain)
     age, estimate = noisy["next", "age"], noisy["next", "noisy_age"]
     assert (estimate >= 0).all()
     assert (estimate[age == 0] == 0).all()
@@ -241,7 +247,7 @@ def test_long_run_mean_age_through_the_torchrl_stack():
     td.set("action", torch.zeros(len(p), 1))
     total, warmup, slots = torch.zeros(len(p), dtype=torch.float64), 300, 3000
     for t in range(warmup + slots):
-        td = step_mdp(env.step(td), keep_other=True)
+        td = step_mdp(env.step(td), keep_other=True, exclude_action=False)
         if t >= warmup:
             total += td["age"][:, 0]
     for k, (pk, qk) in enumerate(settings):
@@ -266,7 +272,7 @@ def test_same_seed_same_trajectory_different_seed_differs():
     def run(seed):
         return clock_stack(n=8, seed=seed).rollout(50, policy)
 
-    assert torch.equal(run(1), run(1))
+    assert td_equal(run(1), run(1))
     different = run(2)
     assert not torch.equal(run(1)["next", "delivered"], different["next", "delivered"])
     assert not torch.equal(run(1)["next", "noisy_age"], different["next", "noisy_age"])
@@ -278,7 +284,7 @@ def test_set_seed_on_transforms_replays():
     for transform in env.transform:
         if hasattr(transform, "set_seed"):
             transform.set_seed(0 if isinstance(transform, NetworkTransform) else 1)
-    assert torch.equal(env.rollout(30, policy), first)
+    assert td_equal(env.rollout(30, policy), first)
 
 
 # -------------------------------------------------------------------------- errors
@@ -331,3 +337,14 @@ def test_nan_measurement_reaching_the_network_raises():
 def test_forward_is_not_supported():
     with pytest.raises(NotImplementedError, match="stateful"):
         NetworkTransform()(TensorDict({}, []))
+
+
+def test_partial_step_advances_only_named_envs():
+    env = clock_stack(n=3, p=1.0, q=1.0, network={"allow_unstable": True})
+    td = env.reset()
+    td = policy(td)
+    td.set("_step", torch.tensor([True, False, True]))
+    nxt = env.step(td)["next"]
+    assert nxt["slot"][:, 0].tolist() == [1, 0, 1]
+    assert nxt["delivered"][:, 0].tolist() == [True, False, True]
+    assert nxt["age"][1].tolist() == [0.0, 0.0]

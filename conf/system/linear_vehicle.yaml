@@ -9,3 +9,4 @@ env:
 components: [p_x, p_y, v_x, v_y]   # the estimated part of y, units m, m, m/s, m/s
 angle_components: []               # measurement indices that are angles (wrapped by LAA)
 baselines: [hold, kalman_noise]    # compared in the eval (laa_rl.evaluate.BASELINES)
+baselines_known_control: [hold, kalman_known]  # ... with age.known_control=true

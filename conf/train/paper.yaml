@@ -12,6 +12,7 @@ updates_per_step: 1.0
 batch_size: 256
 buffer_size: 2000000
 lr: 1.0e-4
+lr_schedule: constant
 weight_decay: 1.0e-3
 learning_starts: 256
 checkpoint_every: 1

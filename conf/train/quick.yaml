@@ -9,6 +9,8 @@ updates_per_step: 4.0  # gradient steps per batched slot -> replay ratio 4*256/3
 batch_size: 256
 buffer_size: 2000000
 lr: 1.0e-3             # paper: 1e-4 (the quick budget has ~16k updates, not ~8e6)
+lr_schedule: cosine    # constant (paper) | cosine (lr -> lr_min over the planned updates)
+lr_min: 0.0
 weight_decay: 1.0e-3
 replay: transition     # transition (Algorithm 1) | sequence (slices with burn-in)
 replay_state: stored   # stored (R2D2-style (h, c) saved with each sample) | zero

@@ -49,8 +49,8 @@ packets are newer than the last one).
 Reset (``is_init``): the filter restarts from y~(0) (age 0), ``P = R``.
 
 The filter ignores the environment's position/velocity walls (a nonlinearity); the paper's
-TVKF does too. Everything is float64; the estimate and the current covariance (written to
-``f"{out_key}_cov"``, [*B, 4, 4]) are float64.
+TVKF does too. Everything is float64; the estimate and, with ``return_cov=True``, the
+current covariance (``f"{out_key}_cov"``, [*B, 4, 4]) are float64.
 
 Tensordict state (``f"{out_key}_<name>"``): ``anchor_mean`` [4], ``anchor_cov`` [4, 4],
 ``anchor_stamp`` [1] int64, ``slot`` [1] int64 (the filter's own slot counter),
@@ -129,9 +129,13 @@ class KalmanFilterEstimator(EstimatorBase):
         matrices: optional ``(F [n, n], B [n, c], Q [n, n])`` for another linear system
             (measurement ``[x, u]`` of size ``n + c``); default: eq. 7 from
             :mod:`laa_rl.systems.linear_vehicle`.
+        return_cov: also write the covariance at slot t to ``f"{out_key}_cov"`` (two more
+            batched matmuls per slot; off by default).
     """
 
     extra_outputs = ("cov",)
+    #: slots the module-side control history holds at first (doubled when a gap needs more)
+    initial_capacity = 16
 
     def __init__(
         self,
@@ -145,6 +149,7 @@ class KalmanFilterEstimator(EstimatorBase):
         out_key: str = keys.ESTIMATE,
         stale: str = "ignore",
         matrices: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
+        return_cov: bool = False,
     ) -> None:
         check_choice("control_model", control_model, CONTROL_MODELS)
         check_choice("stale", stale, STALE_POLICIES)
@@ -156,7 +161,9 @@ class KalmanFilterEstimator(EstimatorBase):
         f, b, q = (torch.as_tensor(m, dtype=_F64) for m in (f, b, q))
         n, c = b.shape
         if f.shape != (n, n) or q.shape != (n, n):
-            raise ValueError(f"matrices: F {tuple(f.shape)}, B {tuple(b.shape)}, Q {tuple(q.shape)}")
+            raise ValueError(
+                f"matrices: F {tuple(f.shape)}, B {tuple(b.shape)}, Q {tuple(q.shape)}"
+            )
         self.state_specs = {
             "anchor_mean": ((n,), _F64),
             "anchor_cov": ((n, n), _F64),
@@ -166,6 +173,9 @@ class KalmanFilterEstimator(EstimatorBase):
         }
         super().__init__(n + c, n, age_key, out_key)
         self.control_model, self.stale = control_model, stale
+        self.return_cov = bool(return_cov)
+        if not self.return_cov:
+            self.out_keys = [k for k in self.out_keys if k != self.key("cov")]
         self.n, self.c = n, c
         if control_model == "noise":
             q = q + control_var * b @ b.mT
@@ -175,10 +185,12 @@ class KalmanFilterEstimator(EstimatorBase):
         self._ring: torch.Tensor | None = None  # known mode: c(k) at [env, k % C]
 
     # --- module-side control history (known mode) ---------------------------------------
-    def _offset(self, slots: torch.Tensor) -> torch.Tensor:
-        """c(k) for k = ``slots`` [N] (must lie in the ring's window)."""
+    def _offset(self, slots: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
+        """c(k) for k = ``slots`` [K] of envs ``rows`` (all if None), in the ring's window."""
         ring = self._ring
-        return ring[torch.arange(ring.shape[0]), slots % ring.shape[1]]
+        if rows is None:
+            rows = torch.arange(ring.shape[0])
+        return ring[rows, slots % ring.shape[1]]
 
     def _advance_ring(self, slot: torch.Tensor, anchor: torch.Tensor, inp: StepInputs) -> None:
         """Write c(t) = F c(t-1) + B u(t-1) (0 at ``is_init``) at slot t for every env."""
@@ -191,12 +203,13 @@ class KalmanFilterEstimator(EstimatorBase):
         if self._ring is None or self._ring.shape[0] != n_env:
             if not bool(inp.is_init.all()):
                 raise ValueError("batch size changed outside a full reset (is_init everywhere)")
-            self._ring = torch.zeros(n_env, 64, self.n, dtype=_F64)
+            self._ring = torch.zeros(n_env, self.initial_capacity, self.n, dtype=_F64)
         self._grow_ring(int((slot - anchor).max()) + 1, slot - 1)
         prev = self._offset((slot - 1).clamp_min(0))
         u = inp.measurement[:, self.n :]
         c_t = prev @ self.F.mT + u @ self.B.mT
-        c_t = where_rows(inp.is_init, torch.zeros_like(c_t), c_t)
+        if bool(inp.is_init.any()):
+            c_t = where_rows(inp.is_init, torch.zeros_like(c_t), c_t)
         self._ring[torch.arange(n_env), slot % self._ring.shape[1]] = c_t
 
     def _grow_ring(self, need: int, last: torch.Tensor) -> None:
@@ -216,20 +229,29 @@ class KalmanFilterEstimator(EstimatorBase):
         self._ring = new
 
     # --- filter algebra -----------------------------------------------------------------
-    def _propagate(
-        self, mean: torch.Tensor, cov: torch.Tensor, anchor: torch.Tensor, k: torch.Tensor, u: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Predict k [N] slots from the anchor (mean, cov at stamp ``anchor``)."""
+    def _propagate_mean(
+        self,
+        mean: torch.Tensor,
+        anchor: torch.Tensor,
+        k: torch.Tensor,
+        held: torch.Tensor,
+        rows: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Mean ``k`` [K] slots after the anchor (``mean`` at stamp ``anchor``), envs ``rows``."""
         tab = self.tables
-        fk = tab.fpow[k]
         if self.control_model == "known":
-            c_a = self._offset(anchor)
-            m = ((mean - c_a)[:, None, :] @ fk.mT)[:, 0] + self._offset(anchor + k)
+            mean = mean - self._offset(anchor, rows)
+        m = (tab.fpow[k] * mean[:, None, :]).sum(-1)
+        if self.control_model == "known":
+            m = m + self._offset(anchor + k, rows)
         elif self.control_model == "held":
-            m = (mean[:, None, :] @ fk.mT + u[:, None, :] @ tab.gsum[k].mT)[:, 0]
-        else:
-            m = (mean[:, None, :] @ fk.mT)[:, 0]
-        return m, fk @ cov @ fk.mT + tab.qsum[k]
+            m = m + (tab.gsum[k] * held[:, None, :]).sum(-1)
+        return m
+
+    def _propagate_cov(self, cov: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        """``F^k P F^kT + Qsum_k``."""
+        fk = self.tables.fpow[k]
+        return fk @ cov @ fk.mT + self.tables.qsum[k]
 
     def _update(
         self, mean: torch.Tensor, cov: torch.Tensor, z: torch.Tensor
@@ -237,20 +259,32 @@ class KalmanFilterEstimator(EstimatorBase):
         """Kalman update with H = I (Joseph form, symmetrised)."""
         s = cov + self.R
         gain = torch.linalg.solve(s, cov).mT  # K = P S^-1 (P, S symmetric)
-        m = mean + ((z - mean)[:, None, :] @ gain.mT)[:, 0]
+        m = mean + (gain * (z - mean)[:, None, :]).sum(-1)
         i_kh = torch.eye(self.n, dtype=_F64) - gain
         p = i_kh @ cov @ i_kh.mT + gain @ self.R @ gain.mT
         return m, 0.5 * (p + p.mT)
 
-    def _step(self, inp: StepInputs, st: State) -> tuple[torch.Tensor, State, State]:
+    def _restart(self, inp: StepInputs, st: State) -> State:
+        """Envs at ``is_init`` restart from y~(0): slot 0, anchor 0, covariance R."""
         init = inp.is_init
         z, u_in = inp.measurement[:, : self.n], inp.measurement[:, self.n :]
-        zero = torch.zeros_like(st["slot"][:, 0])
-        slot = torch.where(init, zero, st["slot"][:, 0] + 1)
-        anchor = torch.where(init, zero, st["anchor_stamp"][:, 0])
-        mean = where_rows(init, z, st["anchor_mean"])
-        cov = where_rows(init, self.R.expand_as(st["anchor_cov"]), st["anchor_cov"])
-        held = where_rows(init, u_in, st["held_control"])
+        zero = torch.zeros_like(st["slot"])
+        return {
+            "anchor_mean": where_rows(init, z, st["anchor_mean"]),
+            "anchor_cov": where_rows(init, self.R.expand_as(st["anchor_cov"]), st["anchor_cov"]),
+            "anchor_stamp": where_rows(init, zero, st["anchor_stamp"]),
+            "slot": where_rows(init, zero - 1, st["slot"]),
+            "held_control": where_rows(init, u_in, st["held_control"]),
+        }
+
+    def _step(self, inp: StepInputs, st: State) -> tuple[torch.Tensor, State, State]:
+        init = inp.is_init
+        if bool(init.any()):
+            st = self._restart(inp, st)
+        z, u_in = inp.measurement[:, : self.n], inp.measurement[:, self.n :]
+        slot = st["slot"][:, 0] + 1
+        anchor = st["anchor_stamp"][:, 0]
+        mean, cov, held = st["anchor_mean"], st["anchor_cov"], st["held_control"]
         if self.control_model == "known":
             self._advance_ring(slot, anchor, inp)
         self.tables.ensure(int((slot - anchor).max()))
@@ -259,14 +293,18 @@ class KalmanFilterEstimator(EstimatorBase):
         if self.stale == "clamp":
             stamp = torch.maximum(stamp, torch.minimum(anchor + 1, slot))
         new = inp.received & ~init & (stamp > anchor)
-        stamp = torch.where(new, stamp, anchor)
-        prior_m, prior_p = self._propagate(mean, cov, anchor, stamp - anchor, held)
-        post_m, post_p = self._update(prior_m, prior_p, z)
-        mean, cov = where_rows(new, post_m, mean), where_rows(new, post_p, cov)
-        held = where_rows(new, u_in, held)
-        anchor = stamp
+        if bool(new.any()):
+            rows = new.nonzero()[:, 0]
+            a_r, s_r = anchor[rows], stamp[rows]
+            prior_m = self._propagate_mean(mean[rows], a_r, s_r - a_r, held[rows], rows)
+            prior_p = self._propagate_cov(cov[rows], s_r - a_r)
+            post_m, post_p = self._update(prior_m, prior_p, z[rows])
+            mean, cov = mean.index_put((rows,), post_m), cov.index_put((rows,), post_p)
+            held = held.index_put((rows,), u_in[rows])
+            anchor = anchor.index_put((rows,), s_r)
 
-        est_m, est_p = self._propagate(mean, cov, anchor, slot - anchor, held)
+        estimate = self._propagate_mean(mean, anchor, slot - anchor, held)
+        extras = {"cov": self._propagate_cov(cov, slot - anchor)} if self.return_cov else {}
         state = {
             "anchor_mean": mean,
             "anchor_cov": cov,
@@ -274,4 +312,4 @@ class KalmanFilterEstimator(EstimatorBase):
             "slot": slot[:, None],
             "held_control": held,
         }
-        return est_m, state, {"cov": est_p}
+        return estimate, state, extras

@@ -68,6 +68,24 @@ def _per_env(name: str, value: float | torch.Tensor, n: int, dtype, device) -> t
     return t.clone()
 
 
+def check_varying_ranges(
+    q_range: tuple[float, float], p_low: float
+) -> tuple[tuple[float, float], float]:
+    """Validate the varying-mode ranges; return ``(log10 q_low, log10 q_high), log10 p_low``.
+
+    Raises ``ValueError`` unless ``0 < p_low < q_low < q_high <= 1``.
+    """
+    q_low, q_high = q_range
+    check_probability("q_range[0]", q_low)
+    check_probability("q_range[1]", q_high)
+    check_probability("p_low", p_low)
+    if not q_low < q_high:
+        raise ValueError(f"q_range must satisfy low < high, got {q_range!r}")
+    if not p_low < q_low:
+        raise ValueError(f"p_low must be < q_range[0]={q_low!r}, got {p_low!r}")
+    return (math.log10(q_low), math.log10(q_high)), math.log10(p_low)
+
+
 class FCFSQueue:
     """``N`` independent discrete-time FCFS queues with an infinite (growing) buffer.
 
@@ -123,7 +141,7 @@ class FCFSQueue:
         self.check_finite = check_finite
         self.dtype = dtype
         self.device = torch.device(device) if device is not None else torch.device("cpu")
-        self._log_q_range, self._log_p_low = self._check_ranges(q_range, p_low)
+        self._log_q_range, self._log_p_low = check_varying_ranges(q_range, p_low)
         self.generator = torch.Generator(device=self.device)
         self.manual_seed(seed)
 
@@ -157,6 +175,11 @@ class FCFSQueue:
         return self._pq[1]
 
     @property
+    def probabilities(self) -> torch.Tensor:
+        """float32 ``[2, N]``: ``[p; q]`` (a new tensor at every reset; do not modify)."""
+        return self._pq
+
+    @property
     def arrivals(self) -> torch.Tensor:
         """int64 ``[N]``: packets that joined the queue since the env's last reset."""
         return self._counts[0]
@@ -172,18 +195,6 @@ class FCFSQueue:
         return self._counts[0] - self._counts[1]
 
     # ----------------------------------------------------------------------------- setup
-    @staticmethod
-    def _check_ranges(q_range: tuple[float, float], p_low: float) -> tuple[tuple, float]:
-        q_low, q_high = q_range
-        check_probability("q_range[0]", q_low)
-        check_probability("q_range[1]", q_high)
-        check_probability("p_low", p_low)
-        if not q_low < q_high:
-            raise ValueError(f"q_range must satisfy low < high, got {q_range!r}")
-        if not p_low < q_low:
-            raise ValueError(f"p_low must be < q_range[0]={q_low!r}, got {p_low!r}")
-        return (math.log10(q_low), math.log10(q_high)), math.log10(p_low)
-
     def _allocate(self, capacity: int) -> None:
         """Fresh storage, cell-major: cell ``c`` of env ``i`` is flat row ``c * N + i``."""
         self.capacity = capacity
@@ -192,7 +203,6 @@ class FCFSQueue:
             rows, *self.payload_shape, dtype=self.dtype, device=self.device
         )
         self._stamps = torch.zeros(rows, dtype=torch.int64, device=self.device)
-        self._zero = torch.zeros((), dtype=self.dtype, device=self.device)
         self._no_stamp = torch.full((), -1, dtype=torch.int64, device=self.device)
 
     def _rows(self, count: torch.Tensor) -> torch.Tensor:
@@ -226,7 +236,7 @@ class FCFSQueue:
             self._pq = torch.where(mask, self._draw_pq(), self._pq)
 
     def _draw_pq(self) -> torch.Tensor:
-        """``[p; q]`` ``[2, N]``: log-uniform ``q`` in ``[q_low, q_high)``, ``p`` in ``[p_low, q)``."""
+        """``[p; q]``, ``[2, N]``: log-uniform ``q``, then ``p`` (see the module docstring)."""
         u = torch.rand(2, self.num_envs, generator=self.generator, device=self.device)
         u = u.to(torch.float64)
         (lq_low, lq_high), lp_low = self._log_q_range, self._log_p_low
@@ -247,6 +257,7 @@ class FCFSQueue:
         *,
         arrive: torch.Tensor | None = None,
         succeed: torch.Tensor | None = None,
+        active: torch.Tensor | None = None,
     ) -> Delivery:
         """Advance every queue by one slot (arrival, then service) and return the delivery.
 
@@ -257,6 +268,8 @@ class FCFSQueue:
             succeed: optional bool ``[N]`` overriding the Bernoulli(q) service draw
                 (used only where the queue is non-empty). Both overrides are for tests and
                 trace-driven simulation.
+            active: optional bool ``[N]``: only these envs advance (partial steps); the
+                others keep their slot and queue and deliver nothing.
 
         Raises:
             ValueError: ``payload`` of the wrong shape, or (``check_finite``) non-finite.
@@ -264,25 +277,35 @@ class FCFSQueue:
         expected = (self.num_envs, *self.payload_shape)
         if payload.shape != expected:
             raise ValueError(f"payload must have shape {expected}, got {tuple(payload.shape)}")
-        if self.check_finite and not bool(torch.isfinite(payload).all()):
+        if self.check_finite and not _all_finite(payload):
             raise ValueError(
                 "a non-finite (NaN/inf) measurement reached the network; check the system, "
                 "or pass check_finite=False to skip this check"
             )
         self._ensure_capacity()
         coins = self._coins(arrive, succeed)
-        self.slot = self.slot + 1
+        if active is None:
+            self.slot = self.slot + 1
+        else:
+            active = active.reshape(self.num_envs).to(device=self.device, dtype=torch.bool)
+            coins = coins & active
+            self.slot = self.slot + active
         rows = self._rows(self._counts)  # [tail; head]
         # Arrival. The tail cell is always free (length < capacity), so writing it for
         # every env is harmless where nothing arrives: it stays outside the queue.
         self._payloads.index_copy_(0, rows[0], payload.to(self.dtype))
         self._stamps.index_copy_(0, rows[0], self.slot)
-        arrivals = self._counts[0] + coins[0]
-        # Service of the head (the packet that just arrived, if the queue was empty).
-        served = coins[1] & (arrivals > self._counts[1])
-        self._counts = torch.stack([arrivals, self._counts[1] + served])
+        # Service of the head (the packet that just arrived, if the queue was empty): a
+        # success moves the head on unless the queue is empty, i.e. deliveries can never
+        # overtake arrivals.
+        counts = self._counts + coins
+        torch.minimum(counts[1], counts[0], out=counts[1])
+        served = counts[1] > self._counts[1]
+        self._counts = counts
+        # zeros where nothing is delivered (a product: stored payloads are finite unless
+        # check_finite is off, in which case a non-finite stale payload may give NaN there)
         mask = served.view(-1, *([1] * len(self.payload_shape)))
-        payload = torch.where(mask, self._payloads.index_select(0, rows[1]), self._zero)
+        payload = self._payloads.index_select(0, rows[1]) * mask
         stamp = torch.where(served, self._stamps.index_select(0, rows[1]), self._no_stamp)
         return Delivery(served, payload, stamp)
 
@@ -333,6 +356,14 @@ class FCFSQueue:
         seq = torch.arange(first, last, device=self.device)
         rows = env + (seq & (self.capacity - 1)) * self.num_envs
         return self._stamps[rows]
+
+
+def _all_finite(x: torch.Tensor) -> bool:
+    """True iff no entry is NaN or +-inf (``x * 0`` is 0 exactly for finite entries only;
+    one reduction instead of ``isfinite(x).all()``'s four passes). One host sync."""
+    if not x.dtype.is_floating_point:
+        return True
+    return (x * 0).sum().item() == 0
 
 
 def _next_power_of_two(n: int) -> int:

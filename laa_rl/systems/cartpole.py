@@ -93,6 +93,10 @@ def cartpole_step(
     denom = (costheta * costheta).mul_(-mass_pole / total_mass).add_(4.0 / 3.0)
     thetaacc = thetaacc.div_(denom.mul_(half_length))
     xacc = torch.addcmul(temp, thetaacc, costheta, value=-polemass_length / total_mass)
+    if _needs_grad(state, force):  # out= does not support autograd: same sums, stacked
+        return _integrate_differentiable(
+            x, x_dot, theta, theta_dot, xacc, thetaacc, dt, vel_limit, integrator
+        )
     out = torch.empty((*batch, 4), dtype=state.dtype, device=state.device)
     new_x, new_x_dot, new_theta, new_theta_dot = out.unbind(-1)
     if integrator == "euler":
@@ -110,6 +114,36 @@ def cartpole_step(
         torch.add(theta_dot, thetaacc, alpha=dt, out=new_theta_dot)
         torch.add(theta, new_theta_dot, alpha=dt, out=new_theta)
     return out
+
+
+def _needs_grad(*tensors: torch.Tensor) -> bool:
+    return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
+
+
+def _integrate_differentiable(
+    x: torch.Tensor,
+    x_dot: torch.Tensor,
+    theta: torch.Tensor,
+    theta_dot: torch.Tensor,
+    xacc: torch.Tensor,
+    thetaacc: torch.Tensor,
+    dt: float,
+    vel_limit: float | None,
+    integrator: str,
+) -> torch.Tensor:
+    """The integrator step of :func:`cartpole_step` without ``out=`` (autograd, torch.func)."""
+
+    def clamp(v: torch.Tensor) -> torch.Tensor:
+        return v if vel_limit is None else v.clamp(-vel_limit, vel_limit)
+
+    if integrator == "euler":
+        new_x_dot = clamp(torch.add(x_dot, xacc, alpha=dt))
+        new = (torch.add(x, x_dot, alpha=dt), new_x_dot, torch.add(theta, theta_dot, alpha=dt))
+        return torch.stack((*new, torch.add(theta_dot, thetaacc, alpha=dt)), dim=-1)
+    new_x_dot = clamp(torch.add(x_dot, xacc, alpha=dt))
+    new_theta_dot = torch.add(theta_dot, thetaacc, alpha=dt)
+    new_x, new_theta = torch.add(x, new_x_dot, alpha=dt), torch.add(theta, new_theta_dot, alpha=dt)
+    return torch.stack((new_x, new_x_dot, new_theta, new_theta_dot), dim=-1)
 
 
 def cartpole_energy(

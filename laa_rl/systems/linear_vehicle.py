@@ -130,9 +130,17 @@ def apply_limits(
         vel_limit: speed limit per component, m/s.
 
     Returns:
-        a new tensor, same shape and dtype, inside the box.
+        a new tensor, same shape and dtype, inside the box (differentiable almost
+        everywhere, as ``clamp``).
     """
-    return _apply_limits_(state.clone(), pos_limit, vel_limit)
+    px, py, vx, vy = state.unbind(-1)
+    cols = []
+    for pos, vel in ((px, vx), (py, vy)):
+        vel = vel.clamp(-vel_limit, vel_limit)
+        outward = (pos * vel > 0) & (pos.abs() > pos_limit)
+        cols.append((pos.clamp(-pos_limit, pos_limit), vel.masked_fill(outward, 0.0)))
+    (px, vx), (py, vy) = cols
+    return torch.stack((px, py, vx, vy), dim=-1)
 
 
 def linear_vehicle_step(
@@ -159,17 +167,24 @@ def linear_vehicle_step(
     Returns:
         the next state ``[..., 4]``, in the promoted dtype of the inputs.
     """
-    shape = torch.broadcast_shapes(state.shape, (*accel.shape[:-1], 4))
-    dtype = torch.promote_types(state.dtype, accel.dtype)
-    nxt = torch.empty(shape, dtype=dtype, device=state.device)
     px, py, vx, vy = state.unbind(-1)
     ux, uy = accel.unbind(-1)
-    new_px, new_py, new_vx, new_vy = nxt.unbind(-1)
     half_dt2 = 0.5 * dt * dt
-    torch.add(px, vx, alpha=dt, out=new_px).add_(ux, alpha=half_dt2)
-    torch.add(py, vy, alpha=dt, out=new_py).add_(uy, alpha=half_dt2)
-    torch.add(vx, ux, alpha=dt, out=new_vx)
-    torch.add(vy, uy, alpha=dt, out=new_vy)
+    if torch.is_grad_enabled() and (state.requires_grad or accel.requires_grad):
+        # out= does not support autograd: the same sums, stacked
+        new = (torch.add(px, vx, alpha=dt), torch.add(py, vy, alpha=dt))
+        new = (torch.add(new[0], ux, alpha=half_dt2), torch.add(new[1], uy, alpha=half_dt2))
+        nxt = torch.stack((*new, torch.add(vx, ux, alpha=dt), torch.add(vy, uy, alpha=dt)), -1)
+        return apply_limits(nxt if noise is None else nxt + noise, pos_limit, vel_limit)
+    else:
+        shape = torch.broadcast_shapes(state.shape, (*accel.shape[:-1], 4))
+        dtype = torch.promote_types(state.dtype, accel.dtype)
+        nxt = torch.empty(shape, dtype=dtype, device=state.device)
+        new_px, new_py, new_vx, new_vy = nxt.unbind(-1)
+        torch.add(px, vx, alpha=dt, out=new_px).add_(ux, alpha=half_dt2)
+        torch.add(py, vy, alpha=dt, out=new_py).add_(uy, alpha=half_dt2)
+        torch.add(vx, ux, alpha=dt, out=new_vx)
+        torch.add(vy, uy, alpha=dt, out=new_vy)
     if noise is not None:
         nxt = nxt.add_(noise) if noise.shape == nxt.shape else nxt + noise
     return _apply_limits_(nxt, pos_limit, vel_limit)

@@ -108,7 +108,10 @@ class AgeTransform(Transform):
                 f"{noise_scale_high!r} and {noise_std_fraction!r}"
             )
         self.measurement_key = measurement_key
-        self.delivered_key, self.delivered_measurement_key = delivered_key, delivered_measurement_key
+        self.delivered_key, self.delivered_measurement_key = (
+            delivered_key,
+            delivered_measurement_key,
+        )
         self.delivered_stamp_key, self.slot_key = delivered_stamp_key, slot_key
         self.received_key, self.received_measurement_key = received_key, received_measurement_key
         self.received_stamp_key, self.age_key = received_stamp_key, age_key
@@ -135,7 +138,7 @@ class AgeTransform(Transform):
     def reset_key(self) -> NestedKey:
         return single_reset_key(self, self._reset_key)
 
-    def target_dim(self, measurement_dim: int) -> int:
+    def resolve_target_dim(self, measurement_dim: int) -> int:
         """The split index for a measurement of ``measurement_dim`` entries."""
         target_dim = self._target_dim
         if target_dim is None:
@@ -156,7 +159,7 @@ class AgeTransform(Transform):
         slot = tensordict_reset.get(self.slot_key)
         if self.generator is None or self.generator.device != measurement.device:
             self.generator = make_generator(measurement.device, self._seed)
-        self._split = self.target_dim(measurement.shape[-1])
+        self._split = self.resolve_target_dim(measurement.shape[-1])
         fresh_stamp = slot.expand(*slot.shape[:-1], 2)
         received_measurement, stamp = measurement.clone(), fresh_stamp.clone()
         mask = reset_mask(tensordict, self.reset_key)
@@ -169,9 +172,7 @@ class AgeTransform(Transform):
         received = torch.zeros(slot.shape, dtype=torch.bool, device=slot.device)
         return self._write(tensordict_reset, received, received_measurement, stamp, slot)
 
-    def _step(
-        self, tensordict: TensorDictBase, next_tensordict: TensorDictBase
-    ) -> TensorDictBase:
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         held = tensordict.get(self.received_measurement_key, None)
         held_stamp = tensordict.get(self.received_stamp_key, None)
         if held is None or held_stamp is None:
@@ -215,15 +216,15 @@ class AgeTransform(Transform):
 
     def _noisy(self, age: torch.Tensor) -> torch.Tensor:
         """``age * U(0, high) + N(0, (fraction * age)^2)`` = ``age * (U + fraction * Z)``."""
-        noise = torch.empty((2, *age.shape), dtype=age.dtype, device=age.device)
-        noise[0].uniform_(0.0, self.noise_scale_high, generator=self.generator)
-        noise[1].normal_(0.0, self.noise_std_fraction, generator=self.generator)
-        return (age * noise.sum(0)).clamp_min_(0.0)
+        gen = self.generator
+        z = torch.randn(age.shape, generator=gen, dtype=age.dtype, device=age.device)
+        noise = torch.empty_like(age).uniform_(0.0, self.noise_scale_high, generator=gen)
+        return noise.add_(z, alpha=self.noise_std_fraction).mul_(age).clamp_min_(0.0)
 
     # --------------------------------------------------------------------------- specs
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         measurement_spec = observation_spec[self.measurement_key]
-        self.target_dim(measurement_spec.shape[-1])  # validate early
+        self.resolve_target_dim(measurement_spec.shape[-1])  # validate early
         batch, device = observation_spec.shape, observation_spec.device
         dtype = measurement_spec.dtype
         observation_spec[self.received_key] = Categorical(

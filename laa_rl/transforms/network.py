@@ -18,7 +18,8 @@ slot's outputs. Consequences, as for any stateful simulator:
   device changes (batch-unlocked envs such as ``PendulumEnv`` get their batch at reset);
 * the queue is not part of ``state_dict()``; under ``SerialEnv``/``ParallelEnv`` every
   worker holds its own queue;
-* partial steps (a ``"_step"`` mask) are not supported: every env advances one slot.
+* partial steps (a ``"_step"`` mask in the input) advance only the named envs; the others
+  keep their slot and queue and deliver nothing.
 
 Seeding
 -------
@@ -39,7 +40,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from laa_rl import keys
-from laa_rl.network.queue import MODES, FCFSQueue
+from laa_rl.network.queue import MODES, FCFSQueue, check_varying_ranges
 from laa_rl.network.theory import check_probability, check_stable
 
 INT64_MAX = torch.iinfo(torch.int64).max
@@ -92,16 +93,13 @@ def _check_pq(p, q, mode: str, allow_unstable: bool) -> None:
         return
     check_probability("p", p)
     check_probability("q", q)
+    sizes = {v.numel() for v in (p, q) if isinstance(v, torch.Tensor) and v.numel() > 1}
+    if len(sizes) > 1:
+        raise ValueError(
+            f"per-env p and q must have the same number of entries, got {sorted(sizes)}"
+        )
     if not allow_unstable:
-        check_stable(p, q)
-    for name, value in (("p", p), ("q", q)):
-        if isinstance(value, torch.Tensor) and value.ndim > 0 and value.numel() > 1:
-            other = q if name == "p" else p
-            if isinstance(other, torch.Tensor) and other.numel() not in (1, value.numel()):
-                raise ValueError(
-                    f"per-env p and q must have the same number of entries, got "
-                    f"{p.numel()} and {q.numel()}"
-                )
+        check_stable(torch.as_tensor(p).flatten(), torch.as_tensor(q).flatten())
 
 
 class NetworkTransform(Transform):
@@ -181,7 +179,7 @@ class NetworkTransform(Transform):
         if len(in_keys) != 1:
             raise ValueError(f"NetworkTransform takes exactly one in_key, got {in_keys}")
         _check_pq(p, q, mode, allow_unstable)
-        FCFSQueue._check_ranges(q_range, p_low)
+        check_varying_ranges(q_range, p_low)
         self._key_names = {
             "slot": slot_key,
             "delivered": delivered_key,
@@ -269,14 +267,13 @@ class NetworkTransform(Transform):
         no_stamp = torch.full((n,), -1, dtype=torch.int64, device=measurement.device)
         return self._write(tensordict_reset, zeros, nothing, no_stamp)
 
-    def _step(
-        self, tensordict: TensorDictBase, next_tensordict: TensorDictBase
-    ) -> TensorDictBase:
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         if self.queue is None:
             raise RuntimeError("NetworkTransform: call env.reset() before env.step()")
         measurement = next_tensordict.get(self.in_keys[0])
         queue = self.queue
-        delivery = queue.step(measurement.reshape(queue.num_envs, *queue.payload_shape))
+        payload = measurement.reshape(queue.num_envs, *queue.payload_shape)
+        delivery = queue.step(payload, active=tensordict.get("_step", None))
         payload = delivery.payload.view(measurement.shape)
         return self._write(next_tensordict, delivery.delivered, payload, delivery.stamp)
 
@@ -295,9 +292,10 @@ class NetworkTransform(Transform):
         td.set(names["delivered_measurement"], payload)
         td.set(names["delivered_stamp"], stamp.view(shape))
         td.set(names["queue_length"], queue.length.view(shape))
-        # p, q are copied: a consumer may modify its tensordict in place
-        td.set(names["network_p"], queue.p.to(dtype, copy=True).view(shape))
-        td.set(names["network_q"], queue.q.to(dtype, copy=True).view(shape))
+        # fresh copies (one op for both): TorchRL may write into a tensordict's entries
+        pq = queue.probabilities.to(dtype, copy=True)
+        td.set(names["network_p"], pq[0].view(shape))
+        td.set(names["network_q"], pq[1].view(shape))
         return td
 
     # --------------------------------------------------------------------------- specs

@@ -1,0 +1,37 @@
+"""Estimators: y^(t) from y~(t), its age and the estimator's own state.
+
+All share the interface of :class:`laa_rl.estimators.base.EstimatorBase` (read
+``received_measurement``, an age key, ``received``, ``is_init``; write ``out_key``; state
+under ``f"{out_key}_<name>"`` with primers), so one evaluation loop runs them all.
+
+* :class:`KalmanFilterEstimator` -- infinite-buffer TVKF, linear vehicle (known / held /
+  noise controls).
+* :class:`UKFEstimator` -- unscented KF with the same aged-packet handling, cartpole.
+* :class:`HoldEstimator`, :class:`DeadReckoningEstimator` -- model-free floors.
+* ``LAA`` -- the paper's LSTM estimator (``laa_rl.estimators.laa``), imported lazily.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from laa_rl.estimators.kalman import KalmanFilterEstimator
+from laa_rl.estimators.simple import DeadReckoningEstimator, HoldEstimator
+from laa_rl.estimators.ukf import UKFEstimator
+
+__all__ = [
+    "LAA",
+    "DeadReckoningEstimator",
+    "HoldEstimator",
+    "KalmanFilterEstimator",
+    "UKFEstimator",
+]
+
+
+def __getattr__(name: str) -> Any:
+    """Import ``LAA`` (and its torch.nn dependencies) only when asked for."""
+    if name == "LAA":
+        from laa_rl.estimators.laa import LAA
+
+        return LAA
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,0 +1,165 @@
+"""Filter-steps/s of the batched KF / UKF vs a Python loop over filterpy filters.
+
+``python scripts/bench.py filters [--batch 200 --slots 2000 --ps 0.01,0.1,0.297 --q 0.3]``
+
+Inputs are recorded once from the real stack (``make_env``, known controls, float64), then
+replayed slot by slot into (a) the batched estimator and (b) one filterpy filter per env
+doing the same work (history, reset to the prior at the stamp, update, predict forward).
+filterpy runs on ``--ref-envs`` envs and its rate is per env-slot, so both rates are
+filter-steps/s (env-slots per second). The UKF's filterpy model is the same cartpole in
+numpy. Torch runs with ``--threads`` intra-op threads (1: the ops are tiny).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+import torch
+from filterpy.kalman import KalmanFilter, MerweScaledSigmaPoints, UnscentedKalmanFilter
+from tensordict import TensorDict
+from torchrl.envs.utils import RandomPolicy
+
+from laa_rl.envs import make_env
+from laa_rl.estimators import KalmanFilterEstimator, UKFEstimator
+
+IN_KEYS = ("received_measurement", "age", "received", "is_init")
+
+
+def record(system: str, p: float, q: float, batch: int, slots: int, seed: int) -> dict:
+    """Slot-by-slot estimator inputs [N, T, ...] from make_env with known controls."""
+    torch.manual_seed(seed)
+    env = make_env(
+        {"name": system},
+        {"mode": "fixed", "p": p, "q": q},
+        {"known_control": True},
+        num_envs=batch,
+        seed=seed,
+        dtype=torch.float64,
+    )
+    roll = env.rollout(slots, policy=RandomPolicy(env.action_spec))
+    return {k: roll[k] for k in IN_KEYS}
+
+
+def time_batched(est, data: dict) -> float:
+    n, t_len = data["received"].shape[:2]
+    state = None
+    start = time.perf_counter()
+    for t in range(t_len):
+        td = TensorDict({k: v[:, t] for k, v in data.items()}, [n])
+        if state is not None:
+            td.update(state)
+        state = est(td)["next"]
+    return n * t_len / (time.perf_counter() - start)
+
+
+def np_cartpole(s: np.ndarray, force: float, dt: float = 0.01) -> np.ndarray:
+    th, thd, xd = s[0], s[1], s[2]
+    temp = (force + thd * thd * np.sin(th)) / 6.0
+    thacc = (9.8 * np.sin(th) - np.cos(th) * temp) / (4 / 3 - np.cos(th) ** 2 / 6.0)
+    xacc = temp - thacc * np.cos(th) / 6.0
+    return np.array([th + dt * thd, thd + dt * thacc, min(max(xd + dt * xacc, -10), 10)])
+
+
+def make_kf(est: KalmanFilterEstimator):
+    kf = KalmanFilter(dim_x=4, dim_z=4, dim_u=2)
+    kf.F, kf.B, kf.Q = est.F.numpy(), est.B.numpy(), est.Q.numpy()
+    kf.H, kf.R = np.eye(4), est.R.numpy()
+    return kf, lambda f, u: f.predict(u=u), lambda f, z, *_: f.update(z)
+
+
+def make_ukf(est: UKFEstimator):
+    pts = MerweScaledSigmaPoints(3, alpha=1.0, beta=2.0, kappa=0.0)
+    ukf = UnscentedKalmanFilter(
+        3, 3, 0.01, hx=lambda s: s, fx=lambda s, dt, u: np_cartpole(s, u), points=pts
+    )
+    ukf.Q, ukf.R = est.Q.numpy(), est.R.numpy()
+
+    def update(f, z, x, p):
+        f.sigmas_f = pts.sigma_points(x, p)
+        f.update(z)
+
+    return ukf, lambda f, u: f.predict(u=float(u[0])), update
+
+
+def time_filterpy(factory, est, data: dict, n_ref: int) -> float:
+    """Known controls: the control in y~(t) is u(t-1)."""
+    d = est.target_dim
+    meas = data["received_measurement"].numpy()
+    age = data["age"].numpy()[..., 0]
+    rec = data["received"].numpy()[..., 0]
+    t_len = rec.shape[1]
+    start = time.perf_counter()
+    for i in range(n_ref):
+        f, predict, update = factory(est)
+        x, p, anchor = meas[i, 0, :d].copy(), est.R.numpy().copy(), 0
+        hist, ctrl = {0: (x, p)}, {}
+        for t in range(1, t_len):
+            ctrl[t - 1] = meas[i, t, d:]
+            f.x, f.P = x, p
+            predict(f, ctrl[t - 1])
+            hist[t] = (f.x, f.P)
+            s = t - int(round(age[i, t]))
+            if rec[i, t] and s > anchor:
+                f.x, f.P = hist[s]
+                update(f, meas[i, t, :d], f.x, f.P)
+                anchor, hist[s] = s, (f.x, f.P)
+                for k in range(s + 1, t + 1):
+                    predict(f, ctrl[k - 1])
+                    hist[k] = (f.x, f.P)
+            x, p = f.x, f.P
+    return n_ref * t_len / (time.perf_counter() - start)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--batch", type=int, default=200)
+    parser.add_argument("--slots", type=int, default=2000)
+    parser.add_argument("--ref-envs", type=int, default=10)
+    parser.add_argument("--ps", default="0.01,0.1,0.297")
+    parser.add_argument("--q", type=float, default=0.3)
+    parser.add_argument("--filters", default="kf,ukf")
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", default=None, help="write the results here")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    systems = {
+        "kf": ("linear_vehicle", KalmanFilterEstimator, make_kf),
+        "ukf": ("cartpole", UKFEstimator, make_ukf),
+    }
+    results = []
+    for name in args.filters.split(","):
+        system, cls, factory = systems[name]
+        for p in (float(v) for v in args.ps.split(",")):
+            data = record(system, p, args.q, args.batch, args.slots, args.seed)
+            est = cls("known")
+            ours = time_batched(est, data)
+            ref = time_filterpy(factory, est, data, args.ref_envs)
+            eval_h = 200 * 40000 / ours / 3600
+            row = dict(
+                filter=name,
+                p=p,
+                q=args.q,
+                batch=args.batch,
+                slots=args.slots,
+                batched_steps_per_s=ours,
+                filterpy_steps_per_s=ref,
+                speedup=ours / ref,
+                eval_200x40000_hours=eval_h,
+            )
+            results.append(row)
+            print(
+                f"{name:3s} p={p:<6} batched {ours:10.0f} steps/s  filterpy {ref:8.0f} "
+                f"steps/s  x{ours / ref:6.1f}  200x40000 eval: {eval_h:6.2f} h",
+                flush=True,
+            )
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(results, fh, indent=2)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,113 @@
+"""scripts/run.py end to end (subprocess, tiny budget) and the Hydra config surface."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from hydra.errors import ConfigCompositionException
+from omegaconf.errors import ConfigAttributeError, ConfigKeyError
+
+ROOT = Path(__file__).resolve().parents[1]
+CONF = str(ROOT / "conf")
+TINY = ["train=tiny", "eval=tiny", "train.progress=false"]
+
+
+def run_script(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "HYDRA_FULL_ERROR": "0"}
+    return subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "run.py"), *args],
+        cwd=cwd, env=env, capture_output=True, text=True, timeout=300,
+    )
+
+
+def test_run_script_end_to_end_writes_config_checkpoint_metrics_logs(tmp_path):
+    run_dir = tmp_path / "run"
+    proc = run_script(*TINY, "+experiment=ablation_noage", f"hydra.run.dir={run_dir}",
+                      cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert (run_dir / ".hydra" / "config.yaml").is_file()
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    setting = metrics["settings"][0]
+    assert setting["network"] == {"mode": "fixed", "p": 0.1, "q": 0.3}
+    assert set(setting["estimators"]) == {"laa", "hold", "kalman_noise"}
+    laa = setting["estimators"]["laa"]
+    assert set(laa["rmse_components"]) == {"p_x", "p_y", "v_x", "v_y"}
+    lo, hi = laa["rmse_total_ci95"]
+    assert lo <= laa["rmse_total"] <= hi
+    ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    assert ckpt["signature"]["input_size"] == 10  # no age: 4 + 6
+    assert list(run_dir.glob("logs/**/train/loss.csv"))
+    assert "kalman_noise" in proc.stdout and "RMSE" in proc.stdout
+    # the same command again resumes the finished run from its checkpoint (no new updates)
+    again = run_script(*TINY, "+experiment=ablation_noage", f"hydra.run.dir={run_dir}",
+                       cwd=tmp_path)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert json.loads((run_dir / "metrics.json").read_text())["train"]["resumed"] is True
+
+
+def test_unknown_key_and_unknown_experiment_fail_in_the_script(tmp_path):
+    proc = run_script(*TINY, "train.no_such_key=1", cwd=tmp_path)
+    assert proc.returncode != 0
+    assert "no_such_key" in proc.stderr
+
+
+def _compose(*overrides: str):
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        return compose(config_name="config", overrides=list(overrides))
+
+
+def test_default_config_is_the_quick_linear_vehicle_job():
+    cfg = _compose()
+    assert (cfg.system.name, cfg.network.p, cfg.network.q) == ("linear_vehicle", 0.1, 0.3)
+    assert cfg.estimator.parameterisation == "relative"
+    paper = _compose("train=paper").train
+    assert (paper.num_envs, paper.episodes, paper.episode_len) == (1, 200, 40000)
+    assert (paper.updates_per_step, paper.batch_size, paper.buffer_size) == (1.0, 256, 2000000)
+    assert (paper.lr, paper.weight_decay, paper.lr_schedule) == (1e-4, 1e-3, "constant")
+
+
+@pytest.mark.parametrize(
+    ("experiment", "check"),
+    [
+        ("fixed", lambda c: list(c.eval.age_keys) == ["age", "noisy_age"]),
+        ("varying", lambda c: c.network.mode == "varying" and len(c.eval.networks) == 6),
+        ("ablation_noage", lambda c: c.estimator.use_age is False),
+        ("known_control", lambda c: c.age.known_control is True),
+    ],
+)
+def test_experiments_compose(experiment, check):
+    assert check(_compose(f"+experiment={experiment}"))
+
+
+def test_paper_grid_group_holds_the_six_settings():
+    grid = {(c.network.p, c.network.q) for c in (
+        _compose(f"+pq={name}") for name in
+        ["q03_p001", "q03_p01", "q03_p0297", "q05_p001", "q05_p03", "q05_p0499"])}
+    assert grid == {(0.01, 0.3), (0.1, 0.3), (0.297, 0.3), (0.01, 0.5), (0.3, 0.5), (0.499, 0.5)}
+
+
+@pytest.mark.parametrize("override", ["train.nope=1", "nope=1", "network.p_typo=0.2"])
+def test_struct_mode_rejects_unknown_keys(override):
+    with pytest.raises((ConfigCompositionException, ConfigAttributeError, ConfigKeyError)):
+        _compose(override)
+
+
+def test_unknown_experiment_is_an_error():
+    with pytest.raises(ConfigCompositionException, match="experiment"):
+        _compose("+experiment=no_such_experiment")
+
+
+@pytest.mark.parametrize("launcher", ["joblib", "local", "slurm"])
+def test_launcher_configs_compose(launcher):
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        cfg = compose(config_name="config", overrides=[f"hydra/launcher={launcher}"],
+                      return_hydra_config=True)
+    target = cfg.hydra.launcher._target_
+    assert ("Slurm" in target) if launcher == "slurm" else ("Joblib" in target)

@@ -1,0 +1,169 @@
+"""Algorithm 1 training: learns (beats hold on held-out episodes), resumes exactly, fails clearly."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+import laa_rl.train as train_mod
+from laa_rl.evaluate import evaluate_config
+from laa_rl.train import NonFiniteLossError, load_model, make_laa, train
+
+CONF = str(Path(__file__).resolve().parents[1] / "conf")
+TINY = ["train=tiny", "eval=tiny", "logger.backend=none", "train.progress=false"]
+
+
+def cfg_of(*overrides: str):
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        return compose(config_name="config", overrides=[*TINY, *overrides])
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_short_seeded_training_beats_hold_on_held_out_episodes(tmp_path):
+    cfg = cfg_of(
+        "train.num_envs=16", "train.episodes=32", "train.episode_len=200",
+        "train.updates_per_step=2", "eval.num_episodes=32", "eval.episode_len=300",
+        "eval.baselines=[hold]",
+    )
+    result = train(cfg, tmp_path)
+    assert result.counters.updates > 500
+    metrics = evaluate_config(cfg, result.model.eval())
+    est = metrics["settings"][0]["estimators"]
+    laa, hold = est["laa"]["rmse_total"], est["hold"]["rmse_total"]
+    assert laa < 0.8 * hold, (laa, hold)
+    # the paper's total is the root of the summed component MSEs
+    comps = est["laa"]["rmse_components"].values()
+    assert laa == pytest.approx(sum(c * c for c in comps) ** 0.5, rel=1e-9)
+
+
+def test_sequence_replay_trains_and_lowers_the_loss(tmp_path):
+    cfg = cfg_of("train=sequence", "train.progress=false", "train.num_envs=8",
+                 "train.episodes=16", "train.episode_len=100", "train.chunk_len=50",
+                 "train.seq_len=16", "train.burn_in=4", "train.updates_per_step=0.5",
+                 "train.buffer_size=10000", "train.scaling_warmup=50")
+    result = train(cfg, tmp_path)
+    assert result.counters.updates == 2 * 100 * 0.5
+    first, last = result.losses[0], result.losses[-1]
+    assert last < first
+
+
+class _Killed(RuntimeError):
+    pass
+
+
+def _state(result):
+    model = {k: v.clone() for k, v in result.model.state_dict().items()}
+    return model, vars(result.counters)
+
+
+@pytest.mark.parametrize("replay", ["transition", "sequence"])
+def test_resume_after_a_kill_equals_the_uninterrupted_run(tmp_path, monkeypatch, replay):
+    overrides = ["train.episodes=24", "train.episode_len=60", "train.chunk_len=20",
+                 "train.seq_len=10", "train.burn_in=2", f"train.replay={replay}"]
+    cfg = cfg_of(*overrides)
+    straight = _state(train(cfg, tmp_path / "straight"))
+
+    # kill in the middle of round 3 (after the round-2 checkpoint), then rerun the same job
+    calls = {"n": 0}
+    real_step_mdp = train_mod.step_mdp
+
+    def dying_step_mdp(td):
+        calls["n"] += 1
+        if calls["n"] == 2 * 3 + 2:  # 3 chunks per round: round 3, second chunk
+            raise _Killed("simulated kill")
+        return real_step_mdp(td)
+
+    monkeypatch.setattr(train_mod, "step_mdp", dying_step_mdp)
+    with pytest.raises(_Killed):
+        train(cfg, tmp_path / "killed")
+    monkeypatch.setattr(train_mod, "step_mdp", real_step_mdp)
+    saved = torch.load(tmp_path / "killed" / "checkpoint.pt", weights_only=False)
+    assert saved["counters"]["round"] == 2
+    resumed = train(cfg, tmp_path / "killed")
+    assert resumed.resumed
+    model, counters = _state(resumed)
+    assert counters == straight[1]
+    for name, value in straight[0].items():
+        assert torch.equal(model[name], value), name
+
+
+def test_same_seed_same_result_and_other_seed_differs(tmp_path):
+    a = train(cfg_of(), tmp_path / "a").model.state_dict()
+    b = train(cfg_of(), tmp_path / "b").model.state_dict()
+    c = train(cfg_of("seed=1"), tmp_path / "c").model.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert not torch.equal(a["fc2.weight"], c["fc2.weight"])
+
+
+@pytest.fixture(scope="module")
+def linear_checkpoint(tmp_path_factory) -> Path:
+    run = tmp_path_factory.mktemp("ckpt")
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        cfg = compose(config_name="config", overrides=TINY)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    train(cfg, run)
+    torch.set_num_threads(threads)
+    return run / "checkpoint.pt"
+
+
+@pytest.mark.parametrize(
+    ("overrides", "match"),
+    [
+        (["system=cartpole"], "system: checkpoint 'linear_vehicle' vs this run 'cartpole'"),
+        (["estimator.use_age=false"], "input_size: checkpoint 12 vs this run 10"),
+    ],
+)
+def test_checkpoint_of_another_system_or_input_size_is_refused(linear_checkpoint, overrides,
+                                                               match):
+    cfg = cfg_of(*overrides)
+    dims = (4, 3) if "system=cartpole" in overrides else (6, 4)
+    with pytest.raises(ValueError, match=match):
+        load_model(linear_checkpoint, cfg, make_laa(cfg, *dims))
+
+
+def test_missing_checkpoint_is_a_clear_error(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no checkpoint at"):
+        train(cfg_of("train.resume=true"), tmp_path)
+    missing = tmp_path / "nope.pt"
+    with pytest.raises(FileNotFoundError, match="checkpoint not found: .*nope.pt"):
+        train(cfg_of(f"train.init_from={missing}"), tmp_path / "other")
+
+
+def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(linear_checkpoint, tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    ckpt = run / "checkpoint.pt"
+    ckpt.write_bytes(linear_checkpoint.read_bytes())
+    digest = hashlib.sha256(ckpt.read_bytes()).hexdigest()
+    # continue the finished run for more rounds with an absurd step size: Adam moves every
+    # weight by ~1e30, the estimate overflows and the loss is inf
+    cfg = cfg_of("train.lr=1e30", "train.episodes=32")
+    with pytest.raises(NonFiniteLossError, match="non-finite loss .* Last good checkpoint kept"):
+        train(cfg, run)
+    assert hashlib.sha256(ckpt.read_bytes()).hexdigest() == digest
+
+
+@pytest.mark.parametrize(
+    ("override", "match"),
+    [
+        ("train.replay=lstm", "train.replay='lstm'"),
+        ("train.replay_state=random", "train.replay_state='random'"),
+        ("train.num_envs=0", "train.num_envs=0"),
+        ("train.resume=maybe", "train.resume='maybe'"),
+    ],
+)
+def test_bad_train_options_raise_value_error(tmp_path, override, match):
+    with pytest.raises(ValueError, match=match):
+        train(cfg_of(override), tmp_path)
