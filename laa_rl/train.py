@@ -216,6 +216,7 @@ def make_laa(cfg: DictConfig, measurement_dim: int, target_dim: int) -> LAA:
         feature_scale=_opt_list(est.get("feature_scale")),
         delta_scale=_opt_list(est.get("delta_scale")),
         angle_components=list(cfg.system.get("angle_components", [])),
+        invariant_components=list(cfg.system.get("invariant_components", [])),
         age_transform=str(est.age_transform),
         age_scale=float(est.age_scale),
         carry_lstm_state=not (replay == "transition" and replay_state == "zero"),

@@ -24,7 +24,11 @@ re-expresses them around the last received measurement ``s~(t) = y~(t)[:target_d
 
 * ``(y^(t-1) - s~(t)) / delta_scale``: the previous estimate as an increment over ``s~(t)``;
 * ``wrap(y~(t)) / feature_scale``: the received measurement, angles (``angle_components``)
-  wrapped to [-pi, pi), each component divided by its physical range;
+  wrapped to [-pi, pi), each component divided by its physical range; components listed in
+  ``invariant_components`` (the vehicle's positions) are zeroed here and enter only through
+  the increment. The dynamics do not depend on them (away from the walls), and an absolute
+  position lets the net recognise, and memorise, individual training episodes (measured: train
+  loss 7 against a held-out 21 with positions in, see the README);
 * ``sign(Delta) log1p(|Delta|)`` (``age_transform="log1p"``), or ``Delta / age_scale``
   (``"scale"``), or the raw age (``"none"``);
 * the output is an increment: ``y^(t) = s~(t) + delta_scale * o(t)``. FC2 starts near zero, so
@@ -114,6 +118,9 @@ class LAA(TensorDictModuleBase):
             ``None`` fits it in :meth:`fit_scaling`.
         delta_scale: per-target-component increment scale; ``None`` fits it.
         angle_components: measurement indices that are angles in radians (wrapped).
+        invariant_components: measurement indices whose absolute value the relative form does
+            not feed (their slot of ``y~`` is zero): the vehicle's positions, under which the
+            dynamics are translation-invariant away from the walls.
         age_transform: ``"log1p"``, ``"scale"`` (``Delta / age_scale``) or ``"none"``.
         age_scale: divisor for ``age_transform="scale"``, in slots.
         carry_lstm_state: carry ``(h, c)`` across slots (else zero every slot).
@@ -132,6 +139,7 @@ class LAA(TensorDictModuleBase):
         feature_scale: Sequence[float] | None = None,
         delta_scale: Sequence[float] | None = None,
         angle_components: Sequence[int] = (),
+        invariant_components: Sequence[int] = (),
         age_transform: str = "log1p",
         age_scale: float = 100.0,
         carry_lstm_state: bool = True,
@@ -150,9 +158,11 @@ class LAA(TensorDictModuleBase):
         _check_choice("age_transform", age_transform, AGE_TRANSFORMS)
         if age_scale <= 0:
             raise ValueError(f"age_scale={age_scale} must be > 0")
-        bad = [i for i in angle_components if not 0 <= i < measurement_dim]
-        if bad:
-            raise ValueError(f"angle_components {bad} outside [0, {measurement_dim})")
+        for name, idx in (("angle_components", angle_components),
+                          ("invariant_components", invariant_components)):
+            bad = [i for i in idx if not 0 <= i < measurement_dim]
+            if bad:
+                raise ValueError(f"{name} {bad} outside [0, {measurement_dim})")
         self.measurement_dim = int(measurement_dim)
         self.target_dim = int(target_dim)
         self.use_age = bool(use_age)
@@ -179,6 +189,10 @@ class LAA(TensorDictModuleBase):
         angle_mask = torch.zeros(measurement_dim, dtype=torch.bool)
         angle_mask[list(self.angle_components)] = True
         self.register_buffer("angle_mask", angle_mask, persistent=False)
+        self.invariant_components = tuple(int(i) for i in invariant_components)
+        absolute_mask = torch.ones(measurement_dim)
+        absolute_mask[list(self.invariant_components)] = 0.0
+        self.register_buffer("absolute_mask", absolute_mask, persistent=False)
 
         self.prev_key = f"{out_key}_prev"
         self.h_key = f"{out_key}_h"
@@ -259,6 +273,7 @@ class LAA(TensorDictModuleBase):
         anchor = y_tilde[..., : self.target_dim]
         rel_prev = (prev - anchor) / self.delta_scale
         absolute = torch.where(self.angle_mask, wrap_angle(y_tilde), y_tilde) / self.feature_scale
+        absolute = absolute * self.absolute_mask
         parts = [rel_prev, absolute]
         if age is not None:
             if self.age_transform == "log1p":
