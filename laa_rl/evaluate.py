@@ -160,8 +160,9 @@ def _kalman(control_model: str):
         from laa_rl.estimators.kalman import KalmanFilterEstimator
 
         if system["name"] != "linear_vehicle":
-            raise ValueError(f"kalman_{control_model} needs system linear_vehicle, "
-                             f"got {system['name']!r}")
+            raise ValueError(
+                f"kalman_{control_model} needs system linear_vehicle, got {system['name']!r}"
+            )
         env = system.get("env", {})
         return KalmanFilterEstimator(
             control_model,
@@ -181,8 +182,9 @@ def _ukf(control_model: str):
 
         if system["name"] != "cartpole":
             raise ValueError(f"ukf_{control_model} needs system cartpole, got {system['name']!r}")
-        return ukf.UKFEstimator(control_model, age_key=age_key, out_key=out_key,
-                                **dict(system.get("env", {})))
+        return ukf.UKFEstimator(
+            control_model, age_key=age_key, out_key=out_key, **dict(system.get("env", {}))
+        )
 
     return make
 
@@ -193,7 +195,6 @@ BASELINES: dict[str, Callable] = {
     "kalman_noise": _kalman("noise"),
     "kalman_held": _kalman("held"),
     "kalman_known": _kalman("known"),
-    "ukf_noise": _ukf("noise"),
     "ukf_held": _ukf("held"),
     "ukf_known": _ukf("known"),
 }
@@ -218,7 +219,9 @@ def evaluate_config(cfg, laa) -> dict:
 
     For every network setting in ``eval.networks`` (default: the training network) and age
     key in ``eval.age_keys``, one batched loop runs ``eval.num_episodes`` episodes with all
-    estimators side by side, seeded ``seed + eval.seed_offset`` (never a training seed).
+    estimators side by side, seeded ``seed + eval.seed_offset`` (never a training seed): the env
+    stack and, in a forked RNG, the controls, so every estimator and every run configuration
+    with the same seed sees the same episodes.
     Returns the ``metrics.json`` dict.
     """
     from omegaconf import OmegaConf
@@ -235,20 +238,28 @@ def evaluate_config(cfg, laa) -> dict:
         network = OmegaConf.to_container(OmegaConf.create(network), resolve=True)
         for age_key in ecfg.age_keys:
             sub = OmegaConf.merge(cfg, {"network": network})
-            env = make_train_env(sub, num_envs=int(ecfg.num_episodes),
-                                 seed=int(cfg.seed) + int(ecfg.seed_offset))
+            eval_seed = int(cfg.seed) + int(ecfg.seed_offset)
+            env = make_train_env(sub, num_envs=int(ecfg.num_episodes), seed=eval_seed)
             dims = system_dims(env)
             ests = {"laa": laa.clone(out_key=f"{keys.ESTIMATE}_laa", age_key=age_key)}
             for name in names:
                 ests[name] = make_baseline(name, system, dims, age_key)
-            scores = evaluate(env, ests, num_slots=int(ecfg.episode_len),
-                              components=list(cfg.system.components))
-            settings.append({
-                "label": f"{network_label(network)} {age_key}",
-                "network": network,
-                "age_key": age_key,
-                "estimators": {k: v.as_dict() for k, v in scores.items()},
-            })
+            with torch.random.fork_rng(devices=[]):  # controls independent of training
+                torch.manual_seed(eval_seed)
+                scores = evaluate(
+                    env,
+                    ests,
+                    num_slots=int(ecfg.episode_len),
+                    components=list(cfg.system.components),
+                )
+            settings.append(
+                {
+                    "label": f"{network_label(network)} {age_key}",
+                    "network": network,
+                    "age_key": age_key,
+                    "estimators": {k: v.as_dict() for k, v in scores.items()},
+                }
+            )
     return {"system": system["name"], "settings": settings}
 
 

@@ -124,22 +124,32 @@ def _cfg_dict(cfg: Any) -> dict:
 def seed_everything(seed: int) -> None:
     """Seed python, numpy and torch's global RNG (RandomPolicy draws from the latter)."""
     random.seed(seed)
-    np.random.seed(seed % 2**32)
+    np.random.seed(seed % 2**32)  # noqa: NPY002 (the global RNG is what we must seed)
     torch.manual_seed(seed)
 
 
+_SKIP_ATTRS = ("_parent", "_container")  # back-references of torchrl transforms
+
+
 def _find_generators(obj: Any, prefix: str = "env", seen: set | None = None) -> dict:
-    """Every ``torch.Generator`` reachable from an env stack, by attribute path."""
+    """Every ``torch.Generator`` reachable from an env stack, by attribute path.
+
+    Walks the attributes of laa_rl/torchrl objects and ``nn.Module`` children (not the
+    transforms' back-references to their env), each object and generator once.
+    """
     seen = set() if seen is None else seen
-    if id(obj) in seen:
+    if id(obj) in seen or not hasattr(obj, "__dict__"):
         return {}
     seen.add(id(obj))
     found: dict[str, torch.Generator] = {}
-    for name, value in sorted(vars(obj).items()) if hasattr(obj, "__dict__") else []:
+    for name, value in sorted(vars(obj).items()):
         path = f"{prefix}.{name}"
+        if name in _SKIP_ATTRS or id(value) in seen:
+            continue
         if isinstance(value, torch.Generator):
+            seen.add(id(value))
             found[path] = value
-        elif isinstance(value, dict) and name in ("_modules",):
+        elif name == "_modules" and isinstance(value, dict):
             for k, v in value.items():
                 found.update(_find_generators(v, f"{prefix}.{k}", seen))
         elif type(value).__module__.split(".")[0] in ("laa_rl", "torchrl"):
@@ -151,7 +161,7 @@ def rng_state(env: EnvBase | None = None) -> dict:
     """RNG states of python, numpy, torch and every generator of ``env``."""
     state = {
         "python": random.getstate(),
-        "numpy": np.random.get_state(),
+        "numpy": np.random.get_state(),  # noqa: NPY002
         "torch": torch.get_rng_state(),
     }
     if env is not None:
@@ -162,7 +172,7 @@ def rng_state(env: EnvBase | None = None) -> dict:
 def set_rng_state(state: Mapping, env: EnvBase | None = None) -> None:
     """Restore what :func:`rng_state` saved."""
     random.setstate(state["python"])
-    np.random.set_state(state["numpy"])
+    np.random.set_state(state["numpy"])  # noqa: NPY002
     torch.set_rng_state(state["torch"])
     if env is not None:
         gens = _find_generators(env)
@@ -298,8 +308,7 @@ def make_logger(cfg: DictConfig, run_dir: Path):
     kwargs = {}
     if backend == "wandb":
         kwargs["wandb_kwargs"] = {"project": cfg.logger.project, "dir": str(run_dir)}
-    return get_logger(backend, logger_name=str(run_dir / "logs"), experiment_name="laa",
-                      **kwargs)
+    return get_logger(backend, logger_name=str(run_dir / "logs"), experiment_name="laa", **kwargs)
 
 
 # --------------------------------------------------------------------------- experiences
@@ -490,8 +499,13 @@ def train(cfg: DictConfig, run_dir: str | Path) -> TrainResult:
 
     # Main loop
     total_frames = num_rounds * n_envs * episode_len
-    pbar = tqdm(total=total_frames, initial=counters.frames, unit="frame",
-                disable=not tcfg.get("progress", True), desc="train LAA")
+    pbar = tqdm(
+        total=total_frames,
+        initial=counters.frames,
+        unit="frame",
+        disable=not tcfg.get("progress", True),
+        desc="train LAA",
+    )
     learning_starts = max(int(tcfg["learning_starts"]), 1)
     total_updates = int(num_rounds * episode_len * float(tcfg["updates_per_step"]))
     losses: list[float] = []
@@ -500,8 +514,9 @@ def train(cfg: DictConfig, run_dir: str | Path) -> TrainResult:
         td = env.reset()
         for steps in _chunks(episode_len, int(tcfg["chunk_len"])):
             with torch.no_grad():
-                rollout = env.rollout(steps, policy, tensordict=td, auto_reset=False,
-                                      break_when_any_done=False)
+                rollout = env.rollout(
+                    steps, policy, tensordict=td, auto_reset=False, break_when_any_done=False
+                )
             td = step_mdp(rollout[..., -1])
             buffer.extend(experiences(laa, rollout, counters.segments))
             counters.segments += n_envs
@@ -531,20 +546,28 @@ def train(cfg: DictConfig, run_dir: str | Path) -> TrainResult:
                 losses.append(float(np.mean(chunk_losses)))
                 pbar.set_postfix(loss=f"{losses[-1]:.4g}")
                 if logger is not None:
-                    logger.log_metrics({"train/loss": losses[-1], "train/updates":
-                                        counters.updates, "train/buffer": len(buffer)},
-                                       step=counters.frames)
+                    logger.log_metrics(
+                        {
+                            "train/loss": losses[-1],
+                            "train/updates": counters.updates,
+                            "train/buffer": len(buffer),
+                        },
+                        step=counters.frames,
+                    )
         counters.round += 1
         every = int(tcfg["checkpoint_every"])
         if every > 0 and (counters.round % every == 0 or counters.round == num_rounds):
-            save_checkpoint(ckpt_path, _payload(cfg, laa, optimizer, buffer, counters, env,
-                                                bool(tcfg["save_buffer"])))
+            save_checkpoint(
+                ckpt_path,
+                _payload(cfg, laa, optimizer, buffer, counters, env, bool(tcfg["save_buffer"])),
+            )
     pbar.close()
     seconds = time.perf_counter() - start
     if logger is not None:
         logger.log_metrics({"train/seconds": seconds}, step=counters.frames)
-    return TrainResult(laa, counters, ckpt_path if ckpt_path.is_file() else None,
-                       losses, seconds, resumed)
+    return TrainResult(
+        laa, counters, ckpt_path if ckpt_path.is_file() else None, losses, seconds, resumed
+    )
 
 
 def _warmup(env: EnvBase, policy: TensorDictSequential, slots: int) -> TensorDictBase:

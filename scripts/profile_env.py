@@ -11,7 +11,7 @@ microseconds per step, next to TorchRL's ``PendulumEnv`` measured in the same ru
 * ``step_mdp + maybe_reset``: the rest of ``step_and_maybe_reset``.
 
     python scripts/profile_env.py [--batch 1024 16384] [--system linear_vehicle]
-        [--steps 200] [--cprofile]
+        [--steps 200] [--threads 1] [--cprofile]
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ import pstats
 import time
 from collections.abc import Callable
 
+import torch
 from torchrl.envs.custom import PendulumEnv
 
 from laa_rl.envs import make_env
@@ -30,16 +31,20 @@ NETWORK = {"mode": "fixed", "p": 0.1, "q": 0.3}
 
 
 def _us(fn: Callable[[], object], steps: int) -> float:
-    """Median-of-3 microseconds per call of ``fn`` over ``steps`` calls (after warm-up)."""
+    """Best-of-5 CPU microseconds per call of ``fn`` over ``steps`` calls (after warm-up).
+
+    Process CPU time, not wall time: on a shared machine it leaves out the time the
+    process waits for a core (run with ``--threads 1`` so it is also one core's time).
+    """
     for _ in range(10):
         fn()
     runs = []
-    for _ in range(3):
-        start = time.perf_counter()
+    for _ in range(5):
+        start = time.process_time()
         for _ in range(steps):
             fn()
-        runs.append((time.perf_counter() - start) / steps * 1e6)
-    return sorted(runs)[1]
+        runs.append((time.process_time() - start) / steps * 1e6)
+    return min(runs)
 
 
 def breakdown(system: str, batch: int, steps: int) -> dict[str, float]:
@@ -109,8 +114,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--batch", type=int, nargs="+", default=[1024, 16384])
     parser.add_argument("--system", default="linear_vehicle")
     parser.add_argument("--steps", type=int, default=200)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     parser.add_argument("--cprofile", action="store_true", help="also print a cProfile")
     args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
     for batch in args.batch:
         rows = breakdown(args.system, batch, args.steps)
         pendulum = pendulum_us(batch, args.steps)

@@ -27,9 +27,9 @@ from omegaconf import DictConfig, OmegaConf
 from laa_rl.evaluate import evaluate_config, table_from_metrics
 from laa_rl.train import (
     NonFiniteLossError,
+    load_model,
     make_laa,
     make_train_env,
-    load_model,
     system_dims,
     train,
     write_json,
@@ -62,8 +62,12 @@ def main(cfg: DictConfig) -> float:
             print(f"error: {err}", file=sys.stderr)
             sys.exit(1)
         laa = result.model
-        train_info = {"counters": vars(result.counters), "seconds": result.seconds,
-                      "resumed": result.resumed, "network": OmegaConf.to_container(cfg.network)}
+        train_info = {
+            "counters": vars(result.counters),
+            "seconds": result.seconds,
+            "resumed": result.resumed,
+            "network": OmegaConf.to_container(cfg.network),
+        }
     else:
         laa, train_info = load_for_eval(cfg)
 

@@ -39,9 +39,9 @@ def _td(batch, m=6, d=4, is_init=False, seed=0, hidden=64, state=True):
 @pytest.mark.parametrize(("m", "d", "use_age"), list(PINNED))
 def test_input_size_and_parameter_count_pinned(m, d, use_age):
     laa = LAA(m, d, use_age=use_age)
-    assert laa.input_size == {(6, True): 12, (6, False): 10, (4, True): 9, (4, False): 7}[
-        (m, use_age)
-    ]
+    assert (
+        laa.input_size == {(6, True): 12, (6, False): 10, (4, True): 9, (4, False): 7}[(m, use_age)]
+    )
     n_params = sum(p.numel() for p in laa.parameters())
     assert n_params == PINNED[(m, d, use_age)]
     assert laa_parameter_count(laa.input_size, d) == PINNED[(m, d, use_age)]
@@ -128,8 +128,13 @@ def test_relative_form_untrained_is_close_to_hold_and_decodes_increments():
 
 def test_angle_wrapping_makes_estimate_equivariant_to_full_turns():
     """Cartpole: adding 2 pi k to theta in y~ and y^(t-1) shifts y^ by exactly 2 pi k."""
-    laa = LAA(4, 3, angle_components=[0], feature_scale=[math.pi, 5.0, 10.0, 10.0],
-              delta_scale=[0.1, 1.0, 1.0])
+    laa = LAA(
+        4,
+        3,
+        angle_components=[0],
+        feature_scale=[math.pi, 5.0, 10.0, 10.0],
+        delta_scale=[0.1, 1.0, 1.0],
+    )
     td = _td((8,), m=4, d=3, seed=3)
     shifted = td.clone()
     turns = torch.randint(-500, 500, (8, 1)).float() * 2 * math.pi

@@ -23,14 +23,17 @@ def run_script(*args: str, cwd: Path) -> subprocess.CompletedProcess:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "HYDRA_FULL_ERROR": "0"}
     return subprocess.run(
         [sys.executable, str(ROOT / "scripts" / "run.py"), *args],
-        cwd=cwd, env=env, capture_output=True, text=True, timeout=300,
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
 
 
 def test_run_script_end_to_end_writes_config_checkpoint_metrics_logs(tmp_path):
     run_dir = tmp_path / "run"
-    proc = run_script(*TINY, "+experiment=ablation_noage", f"hydra.run.dir={run_dir}",
-                      cwd=tmp_path)
+    proc = run_script(*TINY, "+experiment=ablation_noage", f"hydra.run.dir={run_dir}", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert (run_dir / ".hydra" / "config.yaml").is_file()
     metrics = json.loads((run_dir / "metrics.json").read_text())
@@ -46,8 +49,9 @@ def test_run_script_end_to_end_writes_config_checkpoint_metrics_logs(tmp_path):
     assert list(run_dir.glob("logs/**/train/loss.csv"))
     assert "kalman_noise" in proc.stdout and "RMSE" in proc.stdout
     # the same command again resumes the finished run from its checkpoint (no new updates)
-    again = run_script(*TINY, "+experiment=ablation_noage", f"hydra.run.dir={run_dir}",
-                       cwd=tmp_path)
+    again = run_script(
+        *TINY, "+experiment=ablation_noage", f"hydra.run.dir={run_dir}", cwd=tmp_path
+    )
     assert again.returncode == 0, again.stderr[-3000:]
     assert json.loads((run_dir / "metrics.json").read_text())["train"]["resumed"] is True
 
@@ -87,9 +91,13 @@ def test_experiments_compose(experiment, check):
 
 
 def test_paper_grid_group_holds_the_six_settings():
-    grid = {(c.network.p, c.network.q) for c in (
-        _compose(f"+pq={name}") for name in
-        ["q03_p001", "q03_p01", "q03_p0297", "q05_p001", "q05_p03", "q05_p0499"])}
+    grid = {
+        (c.network.p, c.network.q)
+        for c in (
+            _compose(f"+pq={name}")
+            for name in ["q03_p001", "q03_p01", "q03_p0297", "q05_p001", "q05_p03", "q05_p0499"]
+        )
+    }
     assert grid == {(0.01, 0.3), (0.1, 0.3), (0.297, 0.3), (0.01, 0.5), (0.3, 0.5), (0.499, 0.5)}
 
 
@@ -107,7 +115,8 @@ def test_unknown_experiment_is_an_error():
 @pytest.mark.parametrize("launcher", ["joblib", "local", "slurm"])
 def test_launcher_configs_compose(launcher):
     with initialize_config_dir(config_dir=CONF, version_base="1.3"):
-        cfg = compose(config_name="config", overrides=[f"hydra/launcher={launcher}"],
-                      return_hydra_config=True)
+        cfg = compose(
+            config_name="config", overrides=[f"hydra/launcher={launcher}"], return_hydra_config=True
+        )
     target = cfg.hydra.launcher._target_
     assert ("Slurm" in target) if launcher == "slurm" else ("Joblib" in target)

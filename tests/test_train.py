@@ -1,4 +1,4 @@
-"""Algorithm 1 training: learns (beats hold on held-out episodes), resumes exactly, fails clearly."""
+"""Algorithm 1 training: beats hold on held-out episodes, resumes exactly, fails clearly."""
 
 from __future__ import annotations
 
@@ -32,8 +32,12 @@ def _one_thread():
 
 def test_short_seeded_training_beats_hold_on_held_out_episodes(tmp_path):
     cfg = cfg_of(
-        "train.num_envs=16", "train.episodes=32", "train.episode_len=200",
-        "train.updates_per_step=2", "eval.num_episodes=32", "eval.episode_len=300",
+        "train.num_envs=16",
+        "train.episodes=32",
+        "train.episode_len=200",
+        "train.updates_per_step=2",
+        "eval.num_episodes=32",
+        "eval.episode_len=300",
         "eval.baselines=[hold]",
     )
     result = train(cfg, tmp_path)
@@ -48,10 +52,19 @@ def test_short_seeded_training_beats_hold_on_held_out_episodes(tmp_path):
 
 
 def test_sequence_replay_trains_and_lowers_the_loss(tmp_path):
-    cfg = cfg_of("train=sequence", "train.progress=false", "train.num_envs=8",
-                 "train.episodes=16", "train.episode_len=100", "train.chunk_len=50",
-                 "train.seq_len=16", "train.burn_in=4", "train.updates_per_step=0.5",
-                 "train.buffer_size=10000", "train.scaling_warmup=50")
+    cfg = cfg_of(
+        "train=sequence",
+        "train.progress=false",
+        "train.num_envs=8",
+        "train.episodes=16",
+        "train.episode_len=100",
+        "train.chunk_len=50",
+        "train.seq_len=16",
+        "train.burn_in=4",
+        "train.updates_per_step=0.5",
+        "train.buffer_size=10000",
+        "train.scaling_warmup=50",
+    )
     result = train(cfg, tmp_path)
     assert result.counters.updates == 2 * 100 * 0.5
     first, last = result.losses[0], result.losses[-1]
@@ -69,8 +82,14 @@ def _state(result):
 
 @pytest.mark.parametrize("replay", ["transition", "sequence"])
 def test_resume_after_a_kill_equals_the_uninterrupted_run(tmp_path, monkeypatch, replay):
-    overrides = ["train.episodes=24", "train.episode_len=60", "train.chunk_len=20",
-                 "train.seq_len=10", "train.burn_in=2", f"train.replay={replay}"]
+    overrides = [
+        "train.episodes=24",
+        "train.episode_len=60",
+        "train.chunk_len=20",
+        "train.seq_len=10",
+        "train.burn_in=2",
+        f"train.replay={replay}",
+    ]
     cfg = cfg_of(*overrides)
     straight = _state(train(cfg, tmp_path / "straight"))
 
@@ -125,8 +144,7 @@ def linear_checkpoint(tmp_path_factory) -> Path:
         (["estimator.use_age=false"], "input_size: checkpoint 12 vs this run 10"),
     ],
 )
-def test_checkpoint_of_another_system_or_input_size_is_refused(linear_checkpoint, overrides,
-                                                               match):
+def test_checkpoint_of_another_system_or_input_size_is_refused(linear_checkpoint, overrides, match):
     cfg = cfg_of(*overrides)
     dims = (4, 3) if "system=cartpole" in overrides else (6, 4)
     with pytest.raises(ValueError, match=match):

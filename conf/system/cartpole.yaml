@@ -12,5 +12,5 @@ env:
 components: [theta, theta_dot, x_dot]   # rad (unwrapped), rad/s, m/s
 angle_components: [0]
 invariant_components: []
-baselines: [hold]                  # compared in the eval (laa_rl.evaluate.BASELINES)
-baselines_known_control: [hold]  # ... with age.known_control=true
+baselines: [hold, ukf_held]         # compared in the eval (laa_rl.evaluate.BASELINES)
+baselines_known_control: [hold, ukf_known]  # ... with age.known_control=true

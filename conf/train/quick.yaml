@@ -1,11 +1,11 @@
 # Quick preset: the default job, a few minutes on a 2-core CPU.
 # Replay ratio = updates_per_step * batch_size / num_envs samples drawn per stored experience.
 enabled: true
-num_envs: 32           # episodes run side by side (one batched env)
-episodes: 128          # -> ceil(128 / 32) = 4 rounds
+num_envs: 128          # episodes run side by side (one batched env)
+episodes: 512          # -> ceil(512 / 128) = 4 rounds, 512k frames
 episode_len: 1000      # slots per episode (paper: 40000)
 chunk_len: 50          # slots collected between update bursts (paper: 1)
-updates_per_step: 4.0  # gradient steps per batched slot -> replay ratio 4*256/32 = 32
+updates_per_step: 4.0  # gradient steps per batched slot -> replay ratio 4*256/128 = 8
 batch_size: 256
 buffer_size: 2000000
 lr: 1.0e-3             # paper: 1e-4 (the quick budget has ~16k updates, not ~8e6)

@@ -27,8 +27,8 @@ re-expresses them around the last received measurement ``s~(t) = y~(t)[:target_d
   wrapped to [-pi, pi), each component divided by its physical range; components listed in
   ``invariant_components`` (the vehicle's positions) are zeroed here and enter only through
   the increment. The dynamics do not depend on them (away from the walls), and an absolute
-  position lets the net recognise, and memorise, individual training episodes (measured: train
-  loss 7 against a held-out 21 with positions in, see the README);
+  position lets the net recognise, and memorise, individual training episodes (see the
+  README for the measured effect);
 * ``sign(Delta) log1p(|Delta|)`` (``age_transform="log1p"``), or ``Delta / age_scale``
   (``"scale"``), or the raw age (``"none"``);
 * the output is an increment: ``y^(t) = s~(t) + delta_scale * o(t)``. FC2 starts near zero, so
@@ -145,9 +145,7 @@ class LAA(TensorDictModuleBase):
         carry_lstm_state: bool = True,
     ) -> None:
         super().__init__()
-        self.init_kwargs = {
-            k: v for k, v in locals().items() if k not in ("self", "__class__")
-        }
+        self.init_kwargs = {k: v for k, v in locals().items() if k not in ("self", "__class__")}
         if not 0 < target_dim <= measurement_dim:
             raise ValueError(
                 f"target_dim={target_dim} must be in [1, measurement_dim={measurement_dim}]"
@@ -158,8 +156,10 @@ class LAA(TensorDictModuleBase):
         _check_choice("age_transform", age_transform, AGE_TRANSFORMS)
         if age_scale <= 0:
             raise ValueError(f"age_scale={age_scale} must be > 0")
-        for name, idx in (("angle_components", angle_components),
-                          ("invariant_components", invariant_components)):
+        for name, idx in (
+            ("angle_components", angle_components),
+            ("invariant_components", invariant_components),
+        ):
             bad = [i for i in idx if not 0 <= i < measurement_dim]
             if bad:
                 raise ValueError(f"{name} {bad} outside [0, {measurement_dim})")
@@ -182,7 +182,9 @@ class LAA(TensorDictModuleBase):
             with torch.no_grad():  # start as the hold estimator: increment ~ 0
                 self.fc2.weight.mul_(1e-2)
                 self.fc2.bias.zero_()
-        self.register_buffer("feature_scale", _as_buffer(feature_scale, measurement_dim, "feature_scale"))
+        self.register_buffer(
+            "feature_scale", _as_buffer(feature_scale, measurement_dim, "feature_scale")
+        )
         self.register_buffer("delta_scale", _as_buffer(delta_scale, target_dim, "delta_scale"))
         given = torch.tensor([feature_scale is not None, delta_scale is not None])
         self.register_buffer("scale_given", given)
@@ -300,8 +302,10 @@ class LAA(TensorDictModuleBase):
         """One slot, differentiable: returns ``(y^(t), h(t), c(t))``; ``h, c`` are [*B, hidden]."""
         x = self.features(prev, y_tilde, age)
         lead = x.shape[:-1]
-        h, c = self.lstm(x.reshape(-1, x.shape[-1]), (h.reshape(-1, self.hidden_size),
-                                                        c.reshape(-1, self.hidden_size)))
+        h, c = self.lstm(
+            x.reshape(-1, x.shape[-1]),
+            (h.reshape(-1, self.hidden_size), c.reshape(-1, self.hidden_size)),
+        )
         out = self.fc2(torch.relu(self.fc1(h)))
         h = h.reshape(*lead, self.hidden_size)
         c = c.reshape(*lead, self.hidden_size)

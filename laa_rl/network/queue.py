@@ -196,14 +196,20 @@ class FCFSQueue:
 
     # ----------------------------------------------------------------------------- setup
     def _allocate(self, capacity: int) -> None:
-        """Fresh storage, cell-major: cell ``c`` of env ``i`` is flat row ``c * N + i``."""
+        """Fresh storage, cell-major: cell ``c`` of env ``i`` is flat row ``c * N + i``.
+
+        One extra last row holds the "nothing delivered" packet (zero payload, stamp -1):
+        a slot without delivery reads that row, so masking happens on the ``[N]`` row
+        indices instead of on the ``[N, *payload_shape]`` payloads.
+        """
         self.capacity = capacity
         rows = capacity * self.num_envs
         self._payloads = torch.zeros(
-            rows, *self.payload_shape, dtype=self.dtype, device=self.device
+            rows + 1, *self.payload_shape, dtype=self.dtype, device=self.device
         )
-        self._stamps = torch.zeros(rows, dtype=torch.int64, device=self.device)
-        self._no_stamp = torch.full((), -1, dtype=torch.int64, device=self.device)
+        self._stamps = torch.zeros(rows + 1, dtype=torch.int64, device=self.device)
+        self._stamps[rows] = -1
+        self._empty_row = torch.full((), rows, dtype=torch.int64, device=self.device)
 
     def _rows(self, count: torch.Tensor) -> torch.Tensor:
         """Flat storage rows of the packets with per-env sequence numbers ``count``."""
@@ -302,12 +308,10 @@ class FCFSQueue:
         torch.minimum(counts[1], counts[0], out=counts[1])
         served = counts[1] > self._counts[1]
         self._counts = counts
-        # zeros where nothing is delivered (a product: stored payloads are finite unless
-        # check_finite is off, in which case a non-finite stale payload may give NaN there)
-        mask = served.view(-1, *([1] * len(self.payload_shape)))
-        payload = self._payloads.index_select(0, rows[1]) * mask
-        stamp = torch.where(served, self._stamps.index_select(0, rows[1]), self._no_stamp)
-        return Delivery(served, payload, stamp)
+        # envs that deliver nothing read the empty row (zeros, stamp -1)
+        head = torch.where(served, rows[1], self._empty_row)
+        payload = self._payloads.index_select(0, head)
+        return Delivery(served, payload, self._stamps.index_select(0, head))
 
     def _coins(self, arrive: torch.Tensor | None, succeed: torch.Tensor | None) -> torch.Tensor:
         """Bool ``[2, N]``: [arrival; service success] of this slot."""
@@ -344,7 +348,7 @@ class FCFSQueue:
         seq = deliveries + ((cells - deliveries) & (old_cap - 1))  # [old_cap, N]
         old_rows = (cells * self.num_envs + self._env_index).flatten()
         payloads, stamps = self._payloads[old_rows], self._stamps[old_rows]
-        self._allocate(capacity)
+        self._allocate(capacity)  # (a new empty row, at the new end)
         new_rows = self._rows(seq).flatten()
         self._payloads[new_rows] = payloads
         self._stamps[new_rows] = stamps
@@ -359,11 +363,15 @@ class FCFSQueue:
 
 
 def _all_finite(x: torch.Tensor) -> bool:
-    """True iff no entry is NaN or +-inf (``x * 0`` is 0 exactly for finite entries only;
-    one reduction instead of ``isfinite(x).all()``'s four passes). One host sync."""
+    """True iff no entry is NaN or +-inf. One host sync.
+
+    The sum of finite entries is finite unless it overflows, so the common case costs one
+    reduction; only a non-finite sum (a NaN/inf entry, or an overflow) pays for the exact
+    ``isfinite(x).all()``.
+    """
     if not x.dtype.is_floating_point:
         return True
-    return (x * 0).sum().item() == 0
+    return math.isfinite(x.sum().item()) or bool(torch.isfinite(x).all())
 
 
 def _next_power_of_two(n: int) -> int:

@@ -79,9 +79,11 @@ def cartpole_step(
     """
     _check_integrator(integrator)
     force = torch.as_tensor(force, dtype=state.dtype, device=state.device)
-    batch = torch.broadcast_shapes(state.shape[:-1], force.shape)
-    if batch != state.shape[:-1]:
-        state = state.expand(*batch, 4)
+    batch = state.shape[:-1]
+    if force.shape != batch:  # (broadcast_shapes costs more than the step at small batch)
+        batch = torch.broadcast_shapes(batch, force.shape)
+        if batch != state.shape[:-1]:
+            state = state.expand(*batch, 4)
     x, x_dot, theta, theta_dot = state.unbind(-1)
     total_mass = mass_pole + mass_cart
     polemass_length = mass_pole * half_length
@@ -353,7 +355,7 @@ class CartpoleEnv(BatchedSystemEnv):
         return self._output(state, self._measure(state, force), reward=False)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDict:
-        force = self._forces[tensordict.get(keys.ACTION)]
+        force = torch.take(self._forces, tensordict.get(keys.ACTION))  # 0 -> -F, 1 -> +F
         state = cartpole_step(self._state, force, **self._step_kwargs)
         mask = self._step_mask(tensordict)
         if mask is not None:

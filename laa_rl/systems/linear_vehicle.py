@@ -98,15 +98,15 @@ def process_noise_cov(
 def _apply_limits_(state: torch.Tensor, pos_limit: float, vel_limit: float) -> torch.Tensor:
     """In-place version of :func:`apply_limits` (``state`` must own its memory).
 
-    Works on single columns: on CPU an op on one strided column is several times cheaper
-    than on a ``[..., 2]`` strided slice.
+    Works on the ``[..., 2]`` position and velocity halves (few ops: at small batch each
+    torch call costs more than its arithmetic). The outward test may use the unclamped
+    velocity: clamping never changes a sign, so the mask equals the rule's.
     """
-    px, py, vx, vy = state.unbind(-1)
-    for pos, vel in ((px, vx), (py, vy)):
-        vel.clamp_(-vel_limit, vel_limit)
-        outward = (pos * vel > 0).logical_and_(pos.abs() > pos_limit)
-        vel.masked_fill_(outward, 0.0)
-        pos.clamp_(-pos_limit, pos_limit)
+    pos, vel = state[..., :2], state[..., 2:]
+    outward = (pos * vel > 0).logical_and_(pos.abs() > pos_limit)
+    vel.masked_fill_(outward, 0.0)
+    vel.clamp_(-vel_limit, vel_limit)
+    pos.clamp_(-pos_limit, pos_limit)
     return state
 
 
@@ -167,24 +167,24 @@ def linear_vehicle_step(
     Returns:
         the next state ``[..., 4]``, in the promoted dtype of the inputs.
     """
-    px, py, vx, vy = state.unbind(-1)
-    ux, uy = accel.unbind(-1)
     half_dt2 = 0.5 * dt * dt
-    if torch.is_grad_enabled() and (state.requires_grad or accel.requires_grad):
-        # out= does not support autograd: the same sums, stacked
+    fast = (
+        state.shape[:-1] == accel.shape[:-1]
+        and state.dtype == accel.dtype
+        and not (torch.is_grad_enabled() and (state.requires_grad or accel.requires_grad))
+    )
+    if not fast:  # broadcasting, mixed dtypes or autograd: out= supports none of them
+        px, py, vx, vy = state.unbind(-1)
+        ux, uy = accel.unbind(-1)
         new = (torch.add(px, vx, alpha=dt), torch.add(py, vy, alpha=dt))
         new = (torch.add(new[0], ux, alpha=half_dt2), torch.add(new[1], uy, alpha=half_dt2))
         nxt = torch.stack((*new, torch.add(vx, ux, alpha=dt), torch.add(vy, uy, alpha=dt)), -1)
         return apply_limits(nxt if noise is None else nxt + noise, pos_limit, vel_limit)
-    else:
-        shape = torch.broadcast_shapes(state.shape, (*accel.shape[:-1], 4))
-        dtype = torch.promote_types(state.dtype, accel.dtype)
-        nxt = torch.empty(shape, dtype=dtype, device=state.device)
-        new_px, new_py, new_vx, new_vy = nxt.unbind(-1)
-        torch.add(px, vx, alpha=dt, out=new_px).add_(ux, alpha=half_dt2)
-        torch.add(py, vy, alpha=dt, out=new_py).add_(uy, alpha=half_dt2)
-        torch.add(vx, ux, alpha=dt, out=new_vx)
-        torch.add(vy, uy, alpha=dt, out=new_vy)
+    # the same sums, on the position / velocity halves (the env's hot path)
+    nxt = torch.empty_like(state, memory_format=torch.contiguous_format)
+    pos, vel = state[..., :2], state[..., 2:]
+    torch.add(pos, vel, alpha=dt, out=nxt[..., :2]).add_(accel, alpha=half_dt2)
+    torch.add(vel, accel, alpha=dt, out=nxt[..., 2:])
     if noise is not None:
         nxt = nxt.add_(noise) if noise.shape == nxt.shape else nxt + noise
     return _apply_limits_(nxt, pos_limit, vel_limit)
