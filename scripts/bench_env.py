@@ -4,7 +4,7 @@ Every env runs the same loop: random controls from the action spec, then
 ``env.step_and_maybe_reset`` (the step path TorchRL's collectors use). The reference envs
 are measured in the same run, so read the ratios, not the absolute numbers.
 
-    python scripts/bench.py env [--batch 1 64 1024 16384] [--seconds 1.5]
+    python scripts/bench.py env [--batch 1 64 1024 16384] [--seconds 1.5] [--threads 1]
 """
 
 from __future__ import annotations
@@ -74,7 +74,16 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch", type=int, nargs="+", default=[1, 64, 1024, 16384])
     parser.add_argument("--seconds", type=float, default=1.5, help="timed seconds per cell")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch threads (default: torch's). On a shared machine use 1: ops on more "
+        "than 32768 elements go multi-threaded and stall when another process holds a core",
+    )
     args = parser.parse_args(argv)
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
 
     columns = {
         "stack linear": lambda b: stack_stepper("linear_vehicle", b),

@@ -67,14 +67,12 @@ def breakdown(system: str, batch: int, steps: int) -> dict[str, float]:
     for transform in env.transform:
         # each transform sees what the previous ones wrote (its inputs)
         rows[f"{type(transform).__name__}._step"] = _us(
-            lambda t=transform: t._step(td, nxt.copy()), steps
+            lambda t=transform, seen=nxt: t._step(td, seen.copy()), steps
         )
         nxt = transform._step(td, nxt)
     rows["TransformedEnv.step"] = _us(lambda: env.step(td.exclude("next")), steps)
     stepped = env.step(td.exclude("next"))
-    rows["step_mdp + maybe_reset"] = _us(
-        lambda: env.maybe_reset(env._step_mdp(stepped)), steps
-    )
+    rows["step_mdp + maybe_reset"] = _us(lambda: env.maybe_reset(env._step_mdp(stepped)), steps)
     return rows
 
 

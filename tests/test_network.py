@@ -258,6 +258,29 @@ def test_non_finite_measurement_is_refused(bad):
     FCFSQueue(2, (2,), 0.2, 0.3, check_finite=False).step(payload)  # opt-out works
 
 
+def test_finite_payload_whose_sum_overflows_is_accepted():
+    """The finiteness check sums the payload first; an overflowing sum of finite entries
+    (float16 max is 65504) must fall back to the exact check, not raise."""
+    queue = FCFSQueue(2, (2,), 1.0, 1.0, allow_unstable=True, dtype=torch.float16)
+    payload = torch.full((2, 2), 60000.0, dtype=torch.float16)
+    assert torch.isinf(payload.sum())
+    out = queue.step(payload)
+    assert torch.equal(out.payload, payload)
+
+
+def test_stale_cells_never_leak_into_an_empty_delivery():
+    """Slots without a delivery read zeros and stamp -1, also after the ring has held
+    (and grown over) real packets."""
+    queue = FCFSQueue(3, (2,), 0.9, 0.95, seed=0, capacity=1)
+    never = torch.zeros(3, dtype=torch.bool)
+    for t in range(1, 40):
+        out = queue.step(torch.full((3, 2), float(t)), succeed=never if t < 20 else None)
+        idle = ~out.delivered
+        assert (out.payload[idle] == 0).all() and (out.stamp[idle] == -1).all()
+        assert torch.equal(out.payload[~idle, 0], out.stamp[~idle].to(torch.float32))
+    assert queue.capacity >= 16  # it grew while nothing was served
+
+
 def test_wrong_payload_shape_is_refused():
     with pytest.raises(ValueError, match="payload must have shape"):
         FCFSQueue(2, (3,), 0.2, 0.3).step(torch.zeros(2, 4))

@@ -146,11 +146,14 @@ class EstimatorBase(TensorDictModuleBase):
                 f"target_dim={self.target_dim}"
             )
         n = td.batch_size.numel()
+        received, is_init = td.get(keys.RECEIVED), td.get(keys.IS_INIT)
+        if td.batch_dims != 1:  # flatten (views where possible); [N] batches skip this
+            meas, age = meas.reshape(n, -1), age.reshape(n, 2)
         return StepInputs(
-            measurement=meas.reshape(n, -1).to(torch.float64),
-            age=age.reshape(n, 2).to(torch.float64),
-            received=td.get(keys.RECEIVED).reshape(n).to(torch.bool),
-            is_init=td.get(keys.IS_INIT).reshape(n).to(torch.bool),
+            measurement=meas.to(torch.float64),
+            age=age.to(torch.float64),
+            received=received.reshape(n).to(torch.bool),
+            is_init=is_init.reshape(n).to(torch.bool),
         )
 
     def read_state(self, td: TensorDictBase, inputs: StepInputs) -> dict[str, torch.Tensor]:
@@ -166,7 +169,9 @@ class EstimatorBase(TensorDictModuleBase):
                         "estimator.make_tensordict_primer() to the env"
                     )
                 val = torch.zeros((n, *shape), dtype=dtype, device=inputs.measurement.device)
-            out[name] = val.reshape(n, *shape).to(dtype)
+            if val.dim() != 1 + len(shape):
+                val = val.reshape(n, *shape)
+            out[name] = val.to(dtype)
         return out
 
     # --- one slot ----------------------------------------------------------------------
@@ -176,11 +181,16 @@ class EstimatorBase(TensorDictModuleBase):
         state = self.read_state(td, inputs)
         estimate, new_state, extras = self._step(inputs, state)
         bshape = td.batch_size
-        td.set(self.out_key, estimate.reshape(*bshape, -1))
+        flat = td.batch_dims == 1
+
+        def shaped(val: torch.Tensor) -> torch.Tensor:
+            return val if flat else val.reshape(*bshape, *val.shape[1:])
+
+        td.set(self.out_key, shaped(estimate))
         for name, val in extras.items():
-            td.set(self.key(name), val.reshape(*bshape, *val.shape[1:]))
+            td.set(self.key(name), shaped(val))
         for name, val in new_state.items():
-            td.set(("next", self.key(name)), val.reshape(*bshape, *val.shape[1:]))
+            td.set(("next", self.key(name)), shaped(val))
         return td
 
     def _step(

@@ -17,8 +17,11 @@ reset, or with the noise switched off) and changes the posterior by ~1e-9 (relat
 
 Cost. ``F`` is time invariant, so the module keeps tables of ``F^k``,
 ``Qsum_k = sum_{j<k} F^j Q F^{jT}`` and ``Gsum_k = sum_{j<k} F^j B`` (grown by doubling when a
-gap needs more): propagating the anchor over any number of slots costs O(1) batched ops,
-with no loop over slots or envs.
+gap needs more). Between packets the estimate is propagated one slot at a time
+(``m <- F m + B u``: one ``addmm``, as filterpy's ``predict``); a packet is processed only on
+the rows that received one, with the tables: prior at the stamp, update, estimate at ``t``
+in O(1) batched ops whatever the gap -- no loop over slots or envs. The per-slot cost is a
+handful of torch ops plus, on slots where some env receives, ~50 small ops on those rows.
 
 Control models (``control_model``):
 
@@ -52,9 +55,11 @@ The filter ignores the environment's position/velocity walls (a nonlinearity); t
 TVKF does too. Everything is float64; the estimate and, with ``return_cov=True``, the
 current covariance (``f"{out_key}_cov"``, [*B, 4, 4]) are float64.
 
-Tensordict state (``f"{out_key}_<name>"``): ``anchor_mean`` [4], ``anchor_cov`` [4, 4],
-``anchor_stamp`` [1] int64, ``slot`` [1] int64 (the filter's own slot counter),
-``held_control`` [2].
+Tensordict state (``f"{out_key}_<name>"``): ``mean`` [n] (the estimate at ``t``),
+``anchor`` [n + n*n + c] (the anchor packed as ``[m_a - c(a) (known) or m_a, P_a (row-major),
+held control]``) and ``since_anchor`` [1] int64 (``t - a``, slots since the stamp of the newest
+packet used). Module side (known mode): a ring of ``c(k)`` indexed by the module's own call
+counter, so lookups go by lag (``t - s``) and need no per-env slot.
 """
 
 from __future__ import annotations
@@ -66,7 +71,6 @@ from laa_rl.estimators.base import (
     EstimatorBase,
     StepInputs,
     check_choice,
-    inferred_stamp,
     where_rows,
 )
 
@@ -112,6 +116,17 @@ class PowerTables:
             self.fpow = torch.cat([self.fpow, fm @ self.fpow])
             self.qsum = torch.cat([self.qsum, qm + fm @ self.qsum @ fm.mT])
             self.gsum = torch.cat([self.gsum, gm + fm @ self.gsum])
+        self._packed = None
+
+    @property
+    def packed(self) -> torch.Tensor:
+        """``[size, n*n + n*n + n*c]``: ``F^k``, ``Qsum_k``, ``Gsum_k`` flattened (one gather)."""
+        if getattr(self, "_packed", None) is None or self._packed.shape[0] != self.size:
+            k = self.size
+            self._packed = torch.cat(
+                [self.fpow.reshape(k, -1), self.qsum.reshape(k, -1), self.gsum.reshape(k, -1)], 1
+            )
+        return self._packed
 
 
 class KalmanFilterEstimator(EstimatorBase):
@@ -129,8 +144,8 @@ class KalmanFilterEstimator(EstimatorBase):
         matrices: optional ``(F [n, n], B [n, c], Q [n, n])`` for another linear system
             (measurement ``[x, u]`` of size ``n + c``); default: eq. 7 from
             :mod:`laa_rl.systems.linear_vehicle`.
-        return_cov: also write the covariance at slot t to ``f"{out_key}_cov"`` (two more
-            batched matmuls per slot; off by default).
+        return_cov: also write the covariance at slot t to ``f"{out_key}_cov"`` (a table
+            gather and two batched matmuls per slot; off by default).
     """
 
     extra_outputs = ("cov",)
@@ -165,11 +180,9 @@ class KalmanFilterEstimator(EstimatorBase):
                 f"matrices: F {tuple(f.shape)}, B {tuple(b.shape)}, Q {tuple(q.shape)}"
             )
         self.state_specs = {
-            "anchor_mean": ((n,), _F64),
-            "anchor_cov": ((n, n), _F64),
-            "anchor_stamp": ((1,), torch.int64),
-            "slot": ((1,), torch.int64),
-            "held_control": ((c,), _F64),
+            "mean": ((n,), _F64),
+            "anchor": ((n + n * n + c,), _F64),
+            "since_anchor": ((1,), torch.int64),
         }
         super().__init__(n + c, n, age_key, out_key)
         self.control_model, self.stale = control_model, stale
@@ -180,136 +193,170 @@ class KalmanFilterEstimator(EstimatorBase):
         if control_model == "noise":
             q = q + control_var * b @ b.mT
         self.F, self.B, self.Q = f, b, q
+        self.meas_var = float(meas_var)
         self.R = meas_var * torch.eye(n, dtype=_F64)
         self.tables = PowerTables(f, b, q)
-        self._ring: torch.Tensor | None = None  # known mode: c(k) at [env, k % C]
+        self._ft, self._bt = f.mT.contiguous(), b.mT.contiguous()
+        self._eye = torch.eye(n, dtype=_F64)
+        self._ring: torch.Tensor | None = None  # known mode: c(k) at [call k % C, env]
+        self._calls = 0  # module call counter (the ring's clock)
 
     # --- module-side control history (known mode) ---------------------------------------
-    def _offset(self, slots: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
-        """c(k) for k = ``slots`` [K] of envs ``rows`` (all if None), in the ring's window."""
-        ring = self._ring
-        if rows is None:
-            rows = torch.arange(ring.shape[0])
-        return ring[rows, slots % ring.shape[1]]
-
-    def _advance_ring(self, slot: torch.Tensor, anchor: torch.Tensor, inp: StepInputs) -> None:
-        """Write c(t) = F c(t-1) + B u(t-1) (0 at ``is_init``) at slot t for every env."""
+    def _advance_ring(self, inp: StepInputs, ub: torch.Tensor, since: torch.Tensor) -> torch.Tensor:
+        """c(t) = F c(t-1) + B u(t-1) (0 at ``is_init``), written at the ring's current slot."""
         if bool((inp.age[:, 1] != 0).any()):
             raise ValueError(
                 "control_model='known' needs control age 0 (the age layer's known_control "
                 f"mode); got control ages up to {float(inp.age[:, 1].abs().max())}"
             )
-        n_env = slot.shape[0]
-        if self._ring is None or self._ring.shape[0] != n_env:
+        n_env = ub.shape[0]
+        if self._ring is None or self._ring.shape[1] != n_env:
             if not bool(inp.is_init.all()):
                 raise ValueError("batch size changed outside a full reset (is_init everywhere)")
-            self._ring = torch.zeros(n_env, self.initial_capacity, self.n, dtype=_F64)
-        self._grow_ring(int((slot - anchor).max()) + 1, slot - 1)
-        prev = self._offset((slot - 1).clamp_min(0))
-        u = inp.measurement[:, self.n :]
-        c_t = prev @ self.F.mT + u @ self.B.mT
+            self._ring = torch.zeros(self.initial_capacity, n_env, self.n, dtype=_F64)
+        self._grow_ring(int(since.max()) + 1)
+        g = self._calls
+        cap = self._ring.shape[0]
+        c_t = torch.addmm(ub, self._ring[(g - 1) % cap], self._ft, out=self._ring[g % cap])
         if bool(inp.is_init.any()):
-            c_t = where_rows(inp.is_init, torch.zeros_like(c_t), c_t)
-        self._ring[torch.arange(n_env), slot % self._ring.shape[1]] = c_t
+            c_t.masked_fill_(inp.is_init[:, None], 0.0)
+        return c_t
 
-    def _grow_ring(self, need: int, last: torch.Tensor) -> None:
-        """Make the ring hold ``need`` slots, keeping slots ``last - C + 1 .. last``."""
+    def _grow_ring(self, need: int) -> None:
+        """Make the ring hold ``need`` calls, keeping the last ``C`` ones."""
         old = self._ring
-        cap = old.shape[1]
+        cap = old.shape[0]
         if need <= cap:
             return
         new_cap = cap
         while new_cap < need:
             new_cap *= 2
-        new = torch.zeros(old.shape[0], new_cap, self.n, dtype=_F64)
-        slots = last[:, None] - torch.arange(cap)[None, :]  # [N, C]
-        rows = torch.arange(old.shape[0])[:, None].expand_as(slots)
-        ok = slots >= 0
-        new[rows[ok], slots[ok] % new_cap] = old[rows[ok], slots[ok] % cap]
+        new = old.new_zeros(new_cap, *old.shape[1:])
+        back = self._calls - 1 - torch.arange(cap)  # calls held: g-1, g-2, ..., g-C
+        new[back % new_cap] = old[back % cap]
         self._ring = new
 
+    def _ring_at_lag(self, lag: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+        """c(t - lag) of envs ``rows`` [K]."""
+        return self._ring[(self._calls - lag) % self._ring.shape[0], rows]
+
     # --- filter algebra -----------------------------------------------------------------
-    def _propagate_mean(
-        self,
-        mean: torch.Tensor,
-        anchor: torch.Tensor,
-        k: torch.Tensor,
-        held: torch.Tensor,
-        rows: torch.Tensor | None = None,
-    ) -> torch.Tensor:
-        """Mean ``k`` [K] slots after the anchor (``mean`` at stamp ``anchor``), envs ``rows``."""
-        tab = self.tables
-        if self.control_model == "known":
-            mean = mean - self._offset(anchor, rows)
-        m = (tab.fpow[k] * mean[:, None, :]).sum(-1)
-        if self.control_model == "known":
-            m = m + self._offset(anchor + k, rows)
-        elif self.control_model == "held":
-            m = m + (tab.gsum[k] * held[:, None, :]).sum(-1)
-        return m
-
-    def _propagate_cov(self, cov: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
-        """``F^k P F^kT + Qsum_k``."""
-        fk = self.tables.fpow[k]
-        return fk @ cov @ fk.mT + self.tables.qsum[k]
-
     def _update(
         self, mean: torch.Tensor, cov: torch.Tensor, z: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Kalman update with H = I (Joseph form, symmetrised)."""
+        """Kalman update with H = I (Joseph form, symmetrised); means as columns [K, n, 1]."""
         s = cov + self.R
-        gain = torch.linalg.solve(s, cov).mT  # K = P S^-1 (P, S symmetric)
-        m = mean + (gain * (z - mean)[:, None, :]).sum(-1)
-        i_kh = torch.eye(self.n, dtype=_F64) - gain
-        p = i_kh @ cov @ i_kh.mT + gain @ self.R @ gain.mT
+        gain = torch.linalg.solve_ex(s, cov)[0].mT  # K = P S^-1 (P, S symmetric)
+        m = torch.baddbmm(mean, gain, z - mean)
+        i_kh = self._eye - gain
+        p = torch.baddbmm(i_kh @ cov @ i_kh.mT, gain, gain.mT, alpha=self.meas_var)
         return m, 0.5 * (p + p.mT)
 
+    def _split(self, anchor: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        n = self.n
+        off = anchor[:, :n]
+        cov = anchor[:, n : n + n * n].reshape(-1, n, n)
+        return off, cov, anchor[:, n + n * n :]
+
+    def _packets(
+        self,
+        inp: StepInputs,
+        since: torch.Tensor,
+        anchor: torch.Tensor,
+        mean: torch.Tensor,
+        c_t: torch.Tensor | None,
+        cand: torch.Tensor,
+    ) -> torch.Tensor:
+        """Process the packets of envs ``cand``: ``since`` and ``mean`` (fresh tensors) are
+        updated in place; returns the new ``anchor`` (the input is left untouched).
+
+        Written for few, tiny ops (their fixed cost dominates): one gather per input, one
+        table gather for the powers at the gap (stamp - anchor) and at the lag (t - stamp).
+        """
+        rows = cand.nonzero()[:, 0]
+        k = rows.numel()
+        if k == 0:
+            return anchor
+        n, c = self.n, self.c
+        lag = torch.round(inp.age[rows, 0]).clamp_min_(0).to(torch.int64)
+        d = since[rows]
+        if self.stale == "clamp":  # stamp >= anchor + 1 (but <= t)
+            lag = torch.minimum(lag, (d - 1).clamp_min(0))
+        ok = lag < d  # stamp newer than the anchor
+        if not bool(ok.all()):
+            rows, lag, d = rows[ok], lag[ok], d[ok]
+            k = rows.numel()
+            if k == 0:
+                return anchor
+        self.tables.ensure(int(d.max()))
+        tab = self.tables.packed[torch.cat([d - lag, lag])]  # [2K, 2 n^2 + n c]
+        f_gap, q_gap = tab[:k, : n * n].view(k, n, n), tab[:k, n * n : 2 * n * n].view(k, n, n)
+        f_lag = tab[k:, : n * n].view(k, n, n)
+        a_r, meas = anchor[rows], inp.measurement[rows]
+        off, cov = a_r[:, :n, None], a_r[:, n : n + n * n].view(k, n, n)
+        z, u_new = meas[:, :n, None], meas[:, n:]
+        prior_m = f_gap @ off  # [K, n, 1]
+        if self.control_model == "known":
+            c_s = self._ring_at_lag(lag, rows)[:, :, None]
+            prior_m = prior_m + c_s
+        elif self.control_model == "held":
+            g_gap = tab[:k, 2 * n * n :].view(k, n, c)
+            prior_m = torch.baddbmm(prior_m, g_gap, a_r[:, n + n * n :, None])
+        prior_p = torch.baddbmm(q_gap, f_gap @ cov, f_gap.mT)
+        post_m, post_p = self._update(prior_m, prior_p, z)
+        if self.control_model == "known":
+            post_m = post_m - c_s  # the anchor keeps m_a - c(a)
+            est = torch.baddbmm(c_t[rows, :, None], f_lag, post_m)
+        elif self.control_model == "held":
+            g_lag = tab[k:, 2 * n * n :].view(k, n, c)
+            est = torch.baddbmm(g_lag @ u_new[:, :, None], f_lag, post_m)
+        else:
+            est = f_lag @ post_m
+        mean.index_put_((rows,), est[:, :, 0])
+        since.index_put_((rows,), lag)
+        return anchor.index_put((rows,), torch.cat([post_m[:, :, 0], post_p.flatten(1), u_new], 1))
+
     def _restart(self, inp: StepInputs, st: State) -> State:
-        """Envs at ``is_init`` restart from y~(0): slot 0, anchor 0, covariance R."""
+        """Envs at ``is_init`` restart from y~(0): age 0, covariance R."""
         init = inp.is_init
-        z, u_in = inp.measurement[:, : self.n], inp.measurement[:, self.n :]
-        zero = torch.zeros_like(st["slot"])
+        z = inp.measurement[:, : self.n]
+        start = torch.cat(
+            [z, self.R.reshape(1, -1).expand(z.shape[0], -1), inp.measurement[:, self.n :]], 1
+        )
         return {
-            "anchor_mean": where_rows(init, z, st["anchor_mean"]),
-            "anchor_cov": where_rows(init, self.R.expand_as(st["anchor_cov"]), st["anchor_cov"]),
-            "anchor_stamp": where_rows(init, zero, st["anchor_stamp"]),
-            "slot": where_rows(init, zero - 1, st["slot"]),
-            "held_control": where_rows(init, u_in, st["held_control"]),
+            "mean": where_rows(init, z, st["mean"]),
+            "anchor": where_rows(init, start, st["anchor"]),
+            "since_anchor": st["since_anchor"].masked_fill(init[:, None], -1),
         }
 
     def _step(self, inp: StepInputs, st: State) -> tuple[torch.Tensor, State, State]:
         init = inp.is_init
-        if bool(init.any()):
+        any_init = bool(init.any())
+        if any_init:
             st = self._restart(inp, st)
-        z, u_in = inp.measurement[:, : self.n], inp.measurement[:, self.n :]
-        slot = st["slot"][:, 0] + 1
-        anchor = st["anchor_stamp"][:, 0]
-        mean, cov, held = st["anchor_mean"], st["anchor_cov"], st["held_control"]
+        self._calls += 1
+        since = st["since_anchor"][:, 0] + 1  # a fresh tensor: updated in place below
+        anchor = st["anchor"]
+        u_in = inp.measurement[:, self.n :]
+        mean = st["mean"]
+        c_t = None
         if self.control_model == "known":
-            self._advance_ring(slot, anchor, inp)
-        self.tables.ensure(int((slot - anchor).max()))
-
-        stamp = inferred_stamp(slot, inp.age)
-        if self.stale == "clamp":
-            stamp = torch.maximum(stamp, torch.minimum(anchor + 1, slot))
-        new = inp.received & ~init & (stamp > anchor)
-        if bool(new.any()):
-            rows = new.nonzero()[:, 0]
-            a_r, s_r = anchor[rows], stamp[rows]
-            prior_m = self._propagate_mean(mean[rows], a_r, s_r - a_r, held[rows], rows)
-            prior_p = self._propagate_cov(cov[rows], s_r - a_r)
-            post_m, post_p = self._update(prior_m, prior_p, z[rows])
-            mean, cov = mean.index_put((rows,), post_m), cov.index_put((rows,), post_p)
-            held = held.index_put((rows,), u_in[rows])
-            anchor = anchor.index_put((rows,), s_r)
-
-        estimate = self._propagate_mean(mean, anchor, slot - anchor, held)
-        extras = {"cov": self._propagate_cov(cov, slot - anchor)} if self.return_cov else {}
-        state = {
-            "anchor_mean": mean,
-            "anchor_cov": cov,
-            "anchor_stamp": anchor[:, None],
-            "slot": slot[:, None],
-            "held_control": held,
-        }
-        return estimate, state, extras
+            ub = u_in @ self._bt
+            c_t = self._advance_ring(inp, ub, since)
+            mean = torch.addmm(ub, mean, self._ft)
+        elif self.control_model == "held":
+            mean = torch.addmm(anchor[:, self.n + self.n * self.n :] @ self._bt, mean, self._ft)
+        else:
+            mean = mean @ self._ft
+        if any_init:
+            mean = where_rows(init, inp.measurement[:, : self.n], mean)
+        cand = inp.received & ~init if any_init else inp.received
+        anchor = self._packets(inp, since, anchor, mean, c_t, cand)
+        extras = {}
+        if self.return_cov:
+            self.tables.ensure(int(since.max()))
+            fk = self.tables.fpow[since]
+            cov = self._split(anchor)[1]
+            extras["cov"] = fk @ cov @ fk.mT + self.tables.qsum[since]
+        state = {"mean": mean, "anchor": anchor, "since_anchor": since[:, None]}
+        return mean, state, extras

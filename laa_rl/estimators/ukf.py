@@ -54,7 +54,6 @@ from laa_rl.estimators.base import (
     EstimatorBase,
     StepInputs,
     check_choice,
-    inferred_stamp,
     where_rows,
 )
 
@@ -62,6 +61,43 @@ State = dict[str, torch.Tensor]
 CONTROL_MODELS = ("known", "held")
 _F64 = torch.float64
 N_STATE = 3
+
+
+def _ut_maps(
+    wm: torch.Tensor, wc: torch.Tensor, spread: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """Constant linear maps of the unscented step (filter order f = (theta, theta_dot, x_dot),
+    gym order g = (x, x_dot, theta, theta_dot), x = 0).
+
+    * ``sigma_map`` [3 * 4, 4 * 7]: ``[mean | L]`` ([3, 4], ``L`` the lower Cholesky factor of
+      ``P``) -> the 7 sigma points in gym order, component-major ``[4, 7]``:
+      ``x``, ``x + sqrt(n + lambda) L[:, k]``, ``x - sqrt(n + lambda) L[:, k]`` (filterpy).
+    * ``stats_map`` [7 * 4, 3 + 3 * 7]: propagated points ``[7, 4]`` -> the mean ``sum Wm f(s)``
+      and ``Y = (f(s) - m) sqrt|Wc|`` ([3, 7]), so ``P = Y diag(sign Wc) Y^T + Q``.
+    """
+    n_sig = 2 * N_STATE + 1
+    gym_of = (2, 3, 1)  # gym index of theta, theta_dot, x_dot
+    coef = torch.zeros(n_sig, N_STATE + 1, dtype=_F64)  # sigma s = coef[s] @ [mean, L cols]
+    coef[:, 0] = 1.0
+    root = torch.sqrt(spread)
+    for k in range(N_STATE):
+        coef[1 + k, 1 + k], coef[1 + N_STATE + k, 1 + k] = root, -root
+    sigma_map = torch.zeros(N_STATE, N_STATE + 1, 4, n_sig, dtype=_F64)
+    for i, gi in enumerate(gym_of):
+        sigma_map[i, :, gi, :] = coef.mT
+    center = torch.eye(n_sig, dtype=_F64) - wm[None, :]  # dev_s' = sum_s center[s', s] f_s
+    scaled = wc.abs().sqrt()[:, None] * center
+    stats_map = torch.zeros(n_sig, 4, N_STATE + N_STATE * n_sig, dtype=_F64)
+    for i, gi in enumerate(gym_of):
+        stats_map[:, gi, i] = wm
+        stats_map[:, gi, N_STATE + i * n_sig : N_STATE + (i + 1) * n_sig] = scaled.mT
+    sign = torch.sign(wc)
+    wsign = None if bool((sign > 0).all()) else sign
+    return (
+        sigma_map.reshape(N_STATE * (N_STATE + 1), 4 * n_sig),
+        stats_map.reshape(n_sig * 4, -1),
+        wsign,
+    )
 
 
 def merwe_weights(n: int, alpha: float, beta: float, kappa: float) -> tuple[torch.Tensor, ...]:
@@ -94,8 +130,7 @@ class UKFEstimator(EstimatorBase):
     state_specs = {
         "mean": ((N_STATE,), _F64),
         "cov": ((N_STATE, N_STATE), _F64),
-        "anchor_stamp": ((1,), torch.int64),
-        "slot": ((1,), torch.int64),
+        "since_anchor": ((1,), torch.int64),
         "held_control": ((1,), _F64),
     }
     #: slots the module-side history holds at first (doubled when a gap needs more)
@@ -151,9 +186,13 @@ class UKFEstimator(EstimatorBase):
         if control_model == "held":
             b = self._force_response()
             self.Q = self.Q + 2 * force_mag**2 * b[:, None] * b[None, :]
-        self._hist_m: torch.Tensor | None = None  # [N, C, 3]
-        self._hist_p: torch.Tensor | None = None  # [N, C, 3, 3]
-        self._ctrl: torch.Tensor | None = None  # [N, C], force applied at slot k (known)
+        self._sigma_map, self._stats_map, self._wsign = _ut_maps(self.wm, self.wc, self.spread)
+        self._calls = 0  # module call counter: the clock of the rings below
+        self._hist_m: torch.Tensor | None = None  # [C, N, 3], mean at call k % C
+        self._hist_p: torch.Tensor | None = None  # [C, N, 3, 3]
+        self._ctrl: torch.Tensor | None = None  # [C, N], force applied from call k to k + 1
+        self._buf_m: torch.Tensor | None = None  # [D + 1, N, 3] catch-up work space
+        self._buf_p: torch.Tensor | None = None
 
     # --- model --------------------------------------------------------------------------
     def fx(self, state: torch.Tensor, force: torch.Tensor) -> torch.Tensor:
@@ -168,125 +207,193 @@ class UKFEstimator(EstimatorBase):
         out = self.fx(rest, torch.tensor([1.0, -1.0], dtype=_F64))
         return (out[0] - out[1]) / 2.0
 
+    def _unscented(
+        self,
+        mean: torch.Tensor,
+        cov: torch.Tensor,
+        force: torch.Tensor,
+        out_m: torch.Tensor,
+        out_p: torch.Tensor,
+        infos: list[torch.Tensor],
+    ) -> None:
+        """One unscented prediction of ``K`` rows into ``out_m`` [K, 3], ``out_p`` [K, 3, 3].
+
+        Six torch ops around the model: Cholesky (unchecked; ``info`` goes to ``infos``),
+        ``[mean | L]`` -> sigma points (one matmul with a constant map), the model on all
+        7 points at once ([K, 7, 4], gym order), points -> mean and scaled deviations (one
+        matmul), ``P = Y Y^T + Q`` (one ``baddbmm``).
+        """
+        k = mean.shape[0]
+        chol, info = torch.linalg.cholesky_ex(cov)
+        infos.append(info)
+        sig = (torch.cat([mean[:, :, None], chol], 2).view(k, -1) @ self._sigma_map).view(k, 4, -1)
+        nxt = self.step_fn(sig.mT, force[:, None], **self.model_kwargs)
+        stats = nxt.reshape(k, -1) @ self._stats_map
+        out_m.copy_(stats[:, :N_STATE])
+        y = stats[:, N_STATE:].view(k, N_STATE, -1)
+        y_left = y if self._wsign is None else y * self._wsign
+        torch.baddbmm(self.Q, y_left, y.mT, out=out_p)
+
+    @staticmethod
+    def _check_infos(infos: list[torch.Tensor]) -> None:
+        if infos and bool(torch.cat(infos).any()):
+            raise torch.linalg.LinAlgError(
+                "UKF covariance lost positive definiteness (Cholesky failed); "
+                "increase process_var or meas_var"
+            )
+
     def predict(
         self, mean: torch.Tensor, cov: torch.Tensor, force: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Unscented prediction of one slot: mean [K, 3], cov [K, 3, 3], force [K]."""
-        chol = torch.linalg.cholesky(self.spread * cov)  # columns = sigma offsets
-        offs = chol.mT  # [K, 3, 3], row k = column k of chol
-        sig = torch.cat([mean[:, None], mean[:, None] + offs, mean[:, None] - offs], 1)
-        sf = self.fx(sig, force[:, None])
-        m = torch.einsum("s,ksi->ki", self.wm, sf)
-        dev = sf - m[:, None]
-        p = (dev * self.wc[None, :, None]).mT @ dev
-        return m, 0.5 * (p + p.mT) + self.Q
+        out_m, out_p, infos = torch.empty_like(mean), torch.empty_like(cov), []
+        self._unscented(mean, cov, force.to(_F64), out_m, out_p, infos)
+        self._check_infos(infos)
+        return out_m, out_p
 
     def update(
         self, mean: torch.Tensor, cov: torch.Tensor, z: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Update with an exact-ish measurement of the state (H = I)."""
         s = cov + self.R
-        gain = torch.linalg.solve(s, cov).mT
-        m = mean + ((z - mean)[:, None, :] @ gain.mT)[:, 0]
-        p = cov - gain @ s @ gain.mT
+        gain = torch.linalg.solve_ex(s, cov)[0].mT
+        m = torch.baddbmm(mean[:, :, None], gain, (z - mean)[:, :, None])[:, :, 0]
+        p = torch.baddbmm(cov, gain @ s, gain.mT, alpha=-1.0)
         return m, 0.5 * (p + p.mT)
 
     # --- module-side history ------------------------------------------------------------
-    def _ensure_history(
-        self, n_env: int, need: int, last: torch.Tensor, init: torch.Tensor
-    ) -> None:
-        if self._hist_m is None or self._hist_m.shape[0] != n_env:
+    def _ensure_history(self, n_env: int, need: int, init: torch.Tensor) -> None:
+        """Rings of ``C >= need`` calls for ``n_env`` envs (grown by doubling)."""
+        if self._hist_m is None or self._hist_m.shape[1] != n_env:
             if not bool(init.all()):
                 raise ValueError("batch size changed outside a full reset (is_init everywhere)")
             cap = self.initial_capacity
-            self._hist_m = torch.zeros(n_env, cap, N_STATE, dtype=_F64)
-            self._hist_p = torch.zeros(n_env, cap, N_STATE, N_STATE, dtype=_F64)
-            self._ctrl = torch.zeros(n_env, cap, dtype=_F64)
-        cap = self._hist_m.shape[1]
+            self._hist_m = torch.zeros(cap, n_env, N_STATE, dtype=_F64)
+            self._hist_p = torch.zeros(cap, n_env, N_STATE, N_STATE, dtype=_F64)
+            self._ctrl = torch.zeros(cap, n_env, dtype=_F64)
+            self._buf_m, self._buf_p = (
+                torch.empty_like(self._hist_m),
+                torch.empty_like(self._hist_p),
+            )
+        cap = self._hist_m.shape[0]
         if need <= cap:
             return
         new_cap = cap
         while new_cap < need:
             new_cap *= 2
-        slots = last[:, None] - torch.arange(cap)[None, :]
-        rows = torch.arange(n_env)[:, None].expand_as(slots)
-        ok = slots >= 0
-        r, old_i, new_i = rows[ok], slots[ok] % cap, slots[ok] % new_cap
+        back = self._calls - 1 - torch.arange(cap)  # calls held: g-1, ..., g-C
         for name in ("_hist_m", "_hist_p", "_ctrl"):
             old = getattr(self, name)
-            new = old.new_zeros(n_env, new_cap, *old.shape[2:])
-            new[r, new_i] = old[r, old_i]
+            new = old.new_zeros(new_cap, *old.shape[1:])
+            new[back % new_cap] = old[back % cap]
             setattr(self, name, new)
+        self._buf_m, self._buf_p = torch.empty_like(self._hist_m), torch.empty_like(self._hist_p)
 
     def _catch_up(
         self,
-        rows: torch.Tensor,
-        stamp: torch.Tensor,
-        slot: torch.Tensor,
-        mean: torch.Tensor,
-        cov: torch.Tensor,
+        steps: torch.Tensor,
+        start_m: torch.Tensor,
+        start_p: torch.Tensor,
         held: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Propagate posteriors at ``stamp`` [K] to ``slot`` [K], writing the history."""
-        lag = slot - stamp
-        cap = self._hist_m.shape[1]
-        for j in range(int(lag.max())):
-            act = lag > j
-            k = stamp + j  # step k -> k + 1
-            force = self._ctrl[rows, k % cap] if self.control_model == "known" else held
-            m_new, p_new = self.predict(mean, cov, force)
-            mean, cov = where_rows(act, m_new, mean), where_rows(act, p_new, cov)
-            idx = (k + 1) % cap
-            r_act, i_act = rows[act], idx[act]
-            self._hist_m[r_act, i_act] = m_new[act]
-            self._hist_p[r_act, i_act] = p_new[act]
-        return mean, cov
+        """Propagate every env ``steps[i]`` slots from ``start`` to now, writing the rings.
+
+        All rows end at the current call, so the work is aligned at its end: with the rows
+        sorted by ``steps`` (descending), the rows still active at step ``j`` of ``D =
+        max(steps)`` are a prefix, and each step works on contiguous slices of a
+        ``[D + 1, N]`` work space (no masks, no gathers): ``D`` unscented steps per slot,
+        each on the rows that still need it.
+        """
+        d_max = int(steps.max())
+        if d_max == 0:
+            return start_m, start_p
+        n_env = steps.shape[0]
+        g, cap = self._calls, self._hist_m.shape[0]
+        order = torch.argsort(steps, descending=True, stable=True)
+        s_sorted = steps[order]
+        col0 = d_max - s_sorted  # first column (the start) of each sorted row
+        at_least = torch.bincount(s_sorted, minlength=d_max + 1).flip(0).cumsum(0).flip(0)
+        active = at_least[d_max - torch.arange(d_max)].tolist()  # rows active at step j
+        bm, bp = self._buf_m, self._buf_p
+        cols = torch.arange(n_env)
+        bm[col0, cols] = start_m[order]
+        bp[col0, cols] = start_p[order]
+        ring_cols = (g - d_max + torch.arange(d_max + 1)) % cap
+        if self.control_model == "known":
+            forces = self._ctrl[ring_cols[:-1, None], order[None, :]]  # [D, N]
+        else:
+            forces = held[order].expand(d_max, n_env)
+        infos: list[torch.Tensor] = []
+        for j, n in enumerate(active):
+            self._unscented(
+                bm[j, :n], bp[j, :n], forces[j, :n], bm[j + 1, :n], bp[j + 1, :n], infos
+            )
+        self._check_infos(infos)
+        valid = torch.arange(d_max)[:, None] >= col0[None, :]  # [D, N]: start .. t - 1
+        jj, ii = valid.nonzero().unbind(1)
+        where = (ring_cols[jj], order[ii])
+        self._hist_m.index_put_(where, bm[jj, ii])
+        self._hist_p.index_put_(where, bp[jj, ii])
+        inv = torch.empty_like(order)
+        inv[order] = cols
+        return bm[d_max, inv], bp[d_max, inv]
 
     # --- one slot -----------------------------------------------------------------------
     def _step(self, inp: StepInputs, st: State) -> tuple[torch.Tensor, State, State]:
         init = inp.is_init
         n_env = init.shape[0]
         z, u_in = inp.measurement[:, :N_STATE], inp.measurement[:, N_STATE]
-        zero = torch.zeros_like(st["slot"][:, 0])
-        slot = torch.where(init, zero, st["slot"][:, 0] + 1)
-        anchor = torch.where(init, zero, st["anchor_stamp"][:, 0])
-        held = torch.where(init, u_in, st["held_control"][:, 0])
-        r_full = self.R.expand(n_env, N_STATE, N_STATE)
-        mean = where_rows(init, z, st["mean"])
-        cov = where_rows(init, r_full, st["cov"])
+        any_init = bool(init.any())
+        since = st["since_anchor"][:, 0] + 1
+        held, mean, cov = st["held_control"][:, 0], st["mean"], st["cov"]
+        if any_init:
+            since = since.masked_fill(init, 0)
+            held = torch.where(init, u_in, held)
+            mean = where_rows(init, z, mean)
+            cov = where_rows(init, self.R.expand(n_env, N_STATE, N_STATE), cov)
         if self.control_model == "known" and bool((inp.age[:, 1] != 0).any()):
             raise ValueError("control_model='known' needs control age 0 (known_control mode)")
-        self._ensure_history(n_env, int((slot - anchor).max()) + 1, slot - 1, init)
-        cap = self._hist_m.shape[1]
-        env = torch.arange(n_env)
+        self._calls += 1
+        g = self._calls
+        self._ensure_history(n_env, int(since.max()) + 1, init)
+        cap = self._hist_m.shape[0]
+        self._ctrl[(g - 1) % cap] = u_in  # moves call g - 1 -> g
 
-        force = u_in if self.control_model == "known" else held  # moves t-1 -> t
-        self._ctrl[env, (slot - 1).clamp_min(0) % cap] = u_in
-        pred_m, pred_p = self.predict(mean, cov, force)
-        mean, cov = where_rows(init, mean, pred_m), where_rows(init, cov, pred_p)
-        self._hist_m[env, slot % cap] = mean
-        self._hist_p[env, slot % cap] = cov
-
-        stamp = inferred_stamp(slot, inp.age)
-        if self.stale == "clamp":
-            stamp = torch.maximum(stamp, torch.minimum(anchor + 1, slot))
-        new = inp.received & ~init & (stamp > anchor)
-        if bool(new.any()):
-            rows = env[new]
-            s = stamp[new]
-            post_m, post_p = self.update(
-                self._hist_m[rows, s % cap], self._hist_p[rows, s % cap], z[new]
-            )
-            self._hist_m[rows, s % cap], self._hist_p[rows, s % cap] = post_m, post_p
-            held = torch.where(new, u_in, held)
-            cur_m, cur_p = self._catch_up(rows, s, slot[new], post_m, post_p, held[new])
-            mean, cov = mean.index_put((rows,), cur_m), cov.index_put((rows,), cur_p)
-            anchor = torch.where(new, stamp, anchor)
+        lag = torch.round(inp.age[:, 0]).clamp_min_(0).to(torch.int64)
+        if self.stale == "clamp":  # stamp >= anchor + 1 (but <= t)
+            lag = torch.minimum(lag, (since - 1).clamp_min(0))
+        new = inp.received & (lag < since)
+        if any_init:
+            new &= ~init
+        steps = torch.ones_like(since).masked_fill_(init, 0) if any_init else torch.ones_like(since)
+        late = None  # envs with a packet of age 0: updated after the one-step prediction
+        start_m, start_p, held_loop = mean, cov, held
+        rows = new.nonzero()[:, 0]
+        if rows.numel():
+            lag_r = lag[rows]
+            early = lag_r > 0
+            late = rows[~early]
+            er, el = rows[early], lag_r[early]
+            if er.numel():
+                where = ((g - el) % cap, er)
+                post_m, post_p = self.update(self._hist_m[where], self._hist_p[where], z[er])
+                start_m = mean.index_put((er,), post_m)
+                start_p = cov.index_put((er,), post_p)
+                steps.index_put_((er,), el)
+                held_loop = held.index_put((er,), u_in[er])
+            held = held.index_put((rows,), u_in[rows])
+            since = since.index_put((rows,), lag_r)
+        force = held_loop if self.control_model == "held" else None
+        mean, cov = self._catch_up(steps, start_m, start_p, force)
+        if late is not None and late.numel():
+            post_m, post_p = self.update(mean[late], cov[late], z[late])
+            mean, cov = mean.index_put((late,), post_m), cov.index_put((late,), post_p)
+        self._hist_m[g % cap] = mean
+        self._hist_p[g % cap] = cov
         state = {
             "mean": mean,
             "cov": cov,
-            "anchor_stamp": anchor[:, None],
-            "slot": slot[:, None],
+            "since_anchor": since[:, None],
             "held_control": held[:, None],
         }
         return mean, state, {}
