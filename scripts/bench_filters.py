@@ -1,13 +1,25 @@
 """Filter-steps/s of the batched KF / UKF vs a Python loop over filterpy filters.
 
-``python scripts/bench.py filters [--batch 200 --slots 2000 --ps 0.01,0.1,0.297 --q 0.3]``
+``python scripts/bench.py filters [--batch 200 --slots 2000 --ps 0.01,0.1,0.297 --q 0.3
+--models known]``
 
 Inputs are recorded once from the real stack (``make_env``, known controls, float64), then
 replayed slot by slot into (a) the batched estimator and (b) one filterpy filter per env
 doing the same work (history, reset to the prior at the stamp, update, predict forward).
 filterpy runs on ``--ref-envs`` envs and its rate is per env-slot, so both rates are
 filter-steps/s (env-slots per second). The UKF's filterpy model is the same cartpole in
-numpy. Torch runs with ``--threads`` intra-op threads (1: the ops are tiny).
+numpy. Torch runs with ``--threads`` intra-op threads (1: the ops are tiny). ``--models``
+times the batched filters under each control model (``held``/``noise`` do the same work as
+``known``, so they are compared with the same filterpy loop; a model a filter lacks is
+skipped).
+
+Evaluation time (``eval_200x40000_*``). The UKF's cost per slot grows with ``D_t``, the
+largest age among the envs receiving at ``t``, and at heavy load the queue (hence the age)
+is still growing after ``--slots`` slots, so the plain extrapolation ``200 * 40000 / rate``
+(``..._naive_h``) is biased low. ``..._model_h`` fits ``time per slot = a + b * D_t`` on the
+timed run (least squares) and sums it over a 40000-slot, ``--batch``-env FCFS Geo/Geo/1
+simulation (numpy, the timing contract of ``laa_rl/keys.py``), i.e. one real episode length;
+for the KF (cost independent of the age) the two agree.
 """
 
 from __future__ import annotations
@@ -26,6 +38,7 @@ from laa_rl.envs import make_env
 from laa_rl.estimators import KalmanFilterEstimator, UKFEstimator
 
 IN_KEYS = ("received_measurement", "age", "received", "is_init")
+CONTROL_MODELS = {"kf": ("known", "held", "noise"), "ukf": ("known", "held")}
 
 
 def record(system: str, p: float, q: float, batch: int, slots: int, seed: int) -> dict:
@@ -43,16 +56,57 @@ def record(system: str, p: float, q: float, batch: int, slots: int, seed: int) -
     return {k: roll[k] for k in IN_KEYS}
 
 
-def time_batched(est, data: dict) -> float:
+def time_batched(est, data: dict, per_slot: list[float] | None = None) -> float:
+    """Env-slots per second; the duration of each slot is appended to ``per_slot``."""
     n, t_len = data["received"].shape[:2]
     state = None
-    start = time.perf_counter()
+    start = last = time.perf_counter()
     for t in range(t_len):
         td = TensorDict({k: v[:, t] for k, v in data.items()}, [n])
         if state is not None:
             td.update(state)
         state = est(td)["next"]
+        if per_slot is not None:
+            now = time.perf_counter()
+            per_slot.append(now - last)
+            last = now
     return n * t_len / (time.perf_counter() - start)
+
+
+def depth(received: np.ndarray, age: np.ndarray) -> np.ndarray:
+    """D_t = max(1, largest age among the envs receiving at t), [T] (received/age [N, T])."""
+    lag = np.where(received, np.rint(age), 0.0)
+    return np.maximum(lag.max(0), 1.0)
+
+
+def simulate_depth(rng: np.random.Generator, n_env: int, n_slots: int, p: float, q: float):
+    """D_t of a FCFS Geo/Geo/1 episode (arrival then service in each slot), [n_slots]."""
+    arrivals = np.zeros((n_env, n_slots + 1), dtype=np.int64)
+    head = np.zeros(n_env, dtype=np.int64)
+    tail = np.zeros(n_env, dtype=np.int64)
+    rows = np.arange(n_env)
+    out = np.ones(n_slots)
+    for t in range(1, n_slots + 1):
+        arrive = rng.random(n_env) < p
+        arrivals[rows[arrive], tail[arrive]] = t
+        tail += arrive
+        serve = (tail > head) & (rng.random(n_env) < q)
+        if serve.any():
+            out[t - 1] = max(1, int((t - arrivals[rows[serve], head[serve]]).max()))
+        head += serve
+    return out
+
+
+def eval_hours(per_slot: list[float], data: dict, p: float, q: float, seed: int) -> float:
+    """Hours of a 200-episode x 40000-slot evaluation, from ``a + b * D_t`` (see docstring)."""
+    n = data["received"].shape[0]
+    d_t = depth(data["received"].numpy()[..., 0], data["age"].numpy()[..., 0])
+    secs = np.asarray(per_slot)
+    design = np.stack([np.ones_like(d_t), d_t], 1)[1:]  # slot 0 is the reset
+    (a, b), *_ = np.linalg.lstsq(design, secs[1:], rcond=None)
+    d_eval = simulate_depth(np.random.default_rng(seed + 1), n, 40000, p, q)
+    episode_s = float((a + b * d_eval).sum())
+    return episode_s * (200 / n) / 3600
 
 
 def np_cartpole(s: np.ndarray, force: float, dt: float = 0.01) -> np.ndarray:
@@ -121,6 +175,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--ps", default="0.01,0.1,0.297")
     parser.add_argument("--q", type=float, default=0.3)
     parser.add_argument("--filters", default="kf,ukf")
+    parser.add_argument("--models", default="known", help="e.g. known,held,noise")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", default=None, help="write the results here")
@@ -131,31 +186,38 @@ def main(argv: list[str] | None = None) -> None:
         "ukf": ("cartpole", UKFEstimator, make_ukf),
     }
     results = []
+    models = args.models.split(",")
     for name in args.filters.split(","):
         system, cls, factory = systems[name]
         for p in (float(v) for v in args.ps.split(",")):
             data = record(system, p, args.q, args.batch, args.slots, args.seed)
-            est = cls("known")
-            ours = time_batched(est, data)
-            ref = time_filterpy(factory, est, data, args.ref_envs)
-            eval_h = 200 * 40000 / ours / 3600
-            row = dict(
-                filter=name,
-                p=p,
-                q=args.q,
-                batch=args.batch,
-                slots=args.slots,
-                batched_steps_per_s=ours,
-                filterpy_steps_per_s=ref,
-                speedup=ours / ref,
-                eval_200x40000_hours=eval_h,
-            )
-            results.append(row)
-            print(
-                f"{name:3s} p={p:<6} batched {ours:10.0f} steps/s  filterpy {ref:8.0f} "
-                f"steps/s  x{ours / ref:6.1f}  200x40000 eval: {eval_h:6.2f} h",
-                flush=True,
-            )
+            ref = time_filterpy(factory, cls("known"), data, args.ref_envs)
+            for model in models:
+                if model not in CONTROL_MODELS[name]:
+                    continue
+                per_slot: list[float] = []
+                ours = time_batched(cls(model), data, per_slot)
+                row = dict(
+                    filter=name,
+                    model=model,
+                    p=p,
+                    q=args.q,
+                    batch=args.batch,
+                    slots=args.slots,
+                    batched_steps_per_s=ours,
+                    filterpy_steps_per_s=ref,
+                    speedup=ours / ref,
+                    eval_200x40000_naive_h=200 * 40000 / ours / 3600,
+                    eval_200x40000_model_h=eval_hours(per_slot, data, p, args.q, args.seed),
+                )
+                results.append(row)
+                print(
+                    f"{name:3s} {model:5s} p={p:<6} batched {ours:9.0f} steps/s  filterpy "
+                    f"{ref:7.0f} steps/s  x{ours / ref:6.1f}  200x40000 eval: "
+                    f"{row['eval_200x40000_naive_h'] * 60:7.1f} min naive, "
+                    f"{row['eval_200x40000_model_h'] * 60:7.1f} min a+b*D_t",
+                    flush=True,
+                )
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(results, fh, indent=2)

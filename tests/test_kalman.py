@@ -209,8 +209,8 @@ def test_noise_free_known_controls_are_exact():
 @pytest.mark.slow
 def test_long_outages_stay_psd_and_finite():
     rng = np.random.default_rng(4)
-    n_env, n_slots = 3, 40000
-    received, stamp = simulate_network(rng, n_env, n_slots, p=0.001, q=0.3)
+    n_env, n_slots = 3, 10000  # outages of up to ~4900 slots, 15 packets after them
+    received, stamp = simulate_network(rng, n_env, n_slots, p=0.0005, q=0.3)
     x, u = simulate_vehicle(rng, n_env, n_slots)
     meas, age = age_inputs(x, u, received, stamp, known_control=False)
     assert age[:, :, 0].max() > 2000

@@ -200,11 +200,12 @@ class KalmanFilterEstimator(EstimatorBase):
         self._eye = torch.eye(n, dtype=_F64)
         self._ring: torch.Tensor | None = None  # known mode: c(k) at [call k % C, env]
         self._calls = 0  # module call counter (the ring's clock)
+        self._since_bound = 0  # python upper bound of max(since_anchor)
 
     # --- module-side control history (known mode) ---------------------------------------
     def _advance_ring(self, inp: StepInputs, ub: torch.Tensor, since: torch.Tensor) -> torch.Tensor:
         """c(t) = F c(t-1) + B u(t-1) (0 at ``is_init``), written at the ring's current slot."""
-        if bool((inp.age[:, 1] != 0).any()):
+        if bool(inp.age[:, 1].any()):  # any non-zero control age
             raise ValueError(
                 "control_model='known' needs control age 0 (the age layer's known_control "
                 f"mode); got control ages up to {float(inp.age[:, 1].abs().max())}"
@@ -214,7 +215,10 @@ class KalmanFilterEstimator(EstimatorBase):
             if not bool(inp.is_init.all()):
                 raise ValueError("batch size changed outside a full reset (is_init everywhere)")
             self._ring = torch.zeros(self.initial_capacity, n_env, self.n, dtype=_F64)
-        self._grow_ring(int(since.max()) + 1)
+        self._since_bound += 1  # upper bound of since.max(): exact max only when needed
+        if self._since_bound >= self._ring.shape[0]:
+            self._since_bound = int(since.max())
+            self._grow_ring(self._since_bound + 1)
         g = self._calls
         cap = self._ring.shape[0]
         c_t = torch.addmm(ub, self._ring[(g - 1) % cap], self._ft, out=self._ring[g % cap])

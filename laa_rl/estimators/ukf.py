@@ -28,19 +28,31 @@ state-dependent force uncertainty.
 Aged measurements (as the paper modifies the UKF): between packets the filter predicts;
 when a packet of stamp ``s = t - round(age)`` newer than the last one arrives at ``t``, the
 posterior at ``s`` is computed from the prior at ``s`` and propagated to ``t`` with the model.
-The module keeps, per env, a ring buffer of the filter's own mean and covariance for every
-slot from the last stamp to now (rewritten by each catch-up, so the prior at ``s`` is a
-lookup conditioned on everything received), and in ``"known"`` mode the applied controls.
-The catch-up is one loop of ``max(t - s)`` steps per slot over the envs that received, masked
--- inherently sequential for a nonlinear model. Memory: ``N x C x (3 + 9 + 1) x 8`` bytes,
-``C`` the longest gap since the last packet, rounded up to a power of two. One module
-instance serves one batch of envs, called once per slot in order; ``is_init`` restarts an
-env (mean y~(0), covariance ``R``). Stale packets (``s <= a``) are ignored or clamped as in
-:class:`~laa_rl.estimators.KalmanFilterEstimator`.
+The module keeps a ring buffer of the filter's own mean and covariance for every slot
+from each env's last stamp to now (rewritten by each catch-up, so the prior at ``s`` is a
+lookup conditioned on everything received), and in ``"known"`` mode the applied controls;
+the rings are indexed by the module's call counter, so lookups go by lag ``t - s``.
+
+Cost. Each slot is one loop of ``D = max(t - s)`` unscented steps (``D = 1`` when nobody
+receives a packet older than the slot): every env needs ``steps_i`` steps ending now (``1``:
+the one-slot prediction; ``t - s`` after a packet of stamp ``s``; ``0`` at ``is_init``), so
+the rows are sorted by ``steps_i`` and the rows still active at step ``j`` are a prefix,
+processed as contiguous slices of a ``[D + 1, N]`` work space (no masks, no per-step
+gathers); the history is written back once per slot. One unscented step is six torch ops
+around one call of the model on all ``[K, 7, 4]`` sigma points (Cholesky, sigma points and
+moments as matmuls with constant maps, ``P = Y Y^T + Q`` as one ``baddbmm``), so its cost is
+dominated by the model call. The sequential depth ``D`` is inherent to a nonlinear model.
+A packet of age 0 is applied after the one-slot prediction, as in the per-slot algorithm.
+Memory: ``2 x N x C x (3 + 9) x 8 + N x C x 8`` bytes, ``C`` the longest gap since the last
+packet, rounded up to a power of two. One module instance serves one batch of envs, called
+once per slot in order; ``is_init`` restarts an env (mean y~(0), covariance ``R``). Stale
+packets (``s <= a``) are ignored or clamped as in
+:class:`~laa_rl.estimators.KalmanFilterEstimator`. A covariance that loses positive
+definiteness raises ``torch.linalg.LinAlgError`` (checked once per slot).
 
 Tensordict state (``f"{out_key}_<name>"``): ``mean`` [3], ``cov`` [3, 3] (at slot ``t``),
-``anchor_stamp`` [1] int64, ``slot`` [1] int64, ``held_control`` [1] (N). Estimates are
-float64.
+``since_anchor`` [1] int64 (``t - a``, slots since the newest stamp used), ``held_control``
+[1] (N). Estimates are float64.
 """
 
 from __future__ import annotations
@@ -188,6 +200,7 @@ class UKFEstimator(EstimatorBase):
             self.Q = self.Q + 2 * force_mag**2 * b[:, None] * b[None, :]
         self._sigma_map, self._stats_map, self._wsign = _ut_maps(self.wm, self.wc, self.spread)
         self._calls = 0  # module call counter: the clock of the rings below
+        self._since_bound = 0  # python upper bound of max(since_anchor)
         self._hist_m: torch.Tensor | None = None  # [C, N, 3], mean at call k % C
         self._hist_p: torch.Tensor | None = None  # [C, N, 3, 3]
         self._ctrl: torch.Tensor | None = None  # [C, N], force applied from call k to k + 1
@@ -351,11 +364,14 @@ class UKFEstimator(EstimatorBase):
             held = torch.where(init, u_in, held)
             mean = where_rows(init, z, mean)
             cov = where_rows(init, self.R.expand(n_env, N_STATE, N_STATE), cov)
-        if self.control_model == "known" and bool((inp.age[:, 1] != 0).any()):
+        if self.control_model == "known" and bool(inp.age[:, 1].any()):
             raise ValueError("control_model='known' needs control age 0 (known_control mode)")
         self._calls += 1
         g = self._calls
-        self._ensure_history(n_env, int(since.max()) + 1, init)
+        self._since_bound += 1  # upper bound of since.max(): exact max only when needed
+        if self._hist_m is None or self._since_bound >= self._hist_m.shape[0]:
+            self._since_bound = int(since.max())
+        self._ensure_history(n_env, self._since_bound + 1, init)
         cap = self._hist_m.shape[0]
         self._ctrl[(g - 1) % cap] = u_in  # moves call g - 1 -> g
 
