@@ -25,14 +25,17 @@ Experience and recurrence (what a replayed sample's LSTM state is)
 -----------------------------------------------------------------
 An experience is the paper's ``{I(t), y(t)}``: ``prev`` = y^(t-1) (the online LAA's own previous
 estimate, after the ``is_init`` restart), ``y_tilde`` = y~(t), ``age`` = Delta(t), ``target`` =
-y(t)[:target_dim], plus the detached LSTM state ``(h, c)`` the online network entered slot t
-with (R2D2's stored state), ``is_init`` and a segment id ``traj``.
+y(t)[:target_dim], plus ``is_init``, a segment id ``traj`` and, where the replay reads it
+(``replay_state=stored`` or ``replay=sequence``), the detached LSTM state ``(h, c)`` the online
+network entered slot t with (R2D2's stored state).
 
 * ``replay=transition`` (Algorithm 1): single transitions. ``replay_state=stored``: the cell
   starts from the stored ``(h, c)``; at test the LSTM state is carried (consistent).
   ``replay_state=zero``: the cell starts from zeros, as a literal reading of Algorithm 1 (it
   stores only ``I(t)``); the LAA is then built with ``carry_lstm_state=False`` so the test
-  also zeroes ``(h, c)`` each slot and train and test agree.
+  also zeroes ``(h, c)`` each slot and train and test agree: the recurrence is the fed-back
+  y^(t-1) alone. This is the default; it measured better than ``stored``, whose stored states
+  come from older weights than the ones replaying them (see the README).
 * ``replay=sequence``: slices of ``seq_len`` consecutive slots of one episode
   (:class:`torchrl.data.replay_buffers.SliceSampler`), started from the stored (or zero)
   state and the stored y^(t0-1); the first ``burn_in`` slots only refresh the state, the rest
@@ -312,19 +315,25 @@ def make_logger(cfg: DictConfig, run_dir: Path):
 
 
 # --------------------------------------------------------------------------- experiences
-def experiences(laa: LAA, rollout: TensorDictBase, first_segment: int) -> TensorDict:
-    """The experiences of a ``[N, T]`` rollout, env-major (one segment id per env row)."""
+def experiences(
+    laa: LAA, rollout: TensorDictBase, first_segment: int, *, with_state: bool = True
+) -> TensorDict:
+    """The experiences of a ``[N, T]`` rollout, env-major (one segment id per env row).
+
+    ``with_state=False`` leaves out the LSTM state ``(h, c)`` (128 floats a sample), which
+    transition replay from zero state never reads.
+    """
     prev, h, c = laa.effective_state(rollout)
     n, t = rollout.batch_size
     data = {
         "prev": prev,
         "y_tilde": rollout.get(keys.RECEIVED_MEASUREMENT).to(prev.dtype),
-        "h": h,
-        "c": c,
         "target": rollout.get(keys.MEASUREMENT)[..., : laa.target_dim].to(prev.dtype),
         "is_init": rollout.get(keys.IS_INIT),
         "traj": (first_segment + torch.arange(n)).unsqueeze(-1).expand(n, t).clone(),
     }
+    if with_state:
+        data["h"], data["c"] = h, c
     if laa.use_age:
         data["age"] = laa.age_input(rollout)
     return TensorDict(data, batch_size=[n, t]).reshape(-1)
@@ -336,9 +345,10 @@ def _age(laa: LAA, batch: TensorDictBase) -> torch.Tensor | None:
 
 def transition_loss(laa: LAA, batch: TensorDictBase) -> torch.Tensor:
     """Algorithm 1: one cell step per replayed experience from its stored (or zero) state."""
-    h, c = batch["h"], batch["c"]
-    if not laa.carry_lstm_state:
-        h, c = torch.zeros_like(h), torch.zeros_like(c)
+    if laa.carry_lstm_state:
+        h, c = batch["h"], batch["c"]
+    else:
+        h = c = batch["prev"].new_zeros(*batch.batch_size, laa.hidden_size)
     est, _, _ = laa.step(batch["prev"], batch["y_tilde"], _age(laa, batch), h, c)
     return (est - batch["target"]).pow(2).sum(-1).mean()
 
@@ -468,6 +478,7 @@ def train(cfg: DictConfig, run_dir: str | Path) -> TrainResult:
     # Create replay buffer
     buffer = make_replay_buffer(tcfg)
     loss_fn = make_loss_fn(laa, tcfg)
+    with_state = tcfg["replay"] == "sequence" or tcfg["replay_state"] == "stored"
 
     # Create optimizer
     optimizer = make_optimizer(laa, tcfg)
@@ -518,7 +529,7 @@ def train(cfg: DictConfig, run_dir: str | Path) -> TrainResult:
                     steps, policy, tensordict=td, auto_reset=False, break_when_any_done=False
                 )
             td = step_mdp(rollout[..., -1])
-            buffer.extend(experiences(laa, rollout, counters.segments))
+            buffer.extend(experiences(laa, rollout, counters.segments, with_state=with_state))
             counters.segments += n_envs
             counters.frames += n_envs * steps
             counters.credit += steps * float(tcfg["updates_per_step"])

@@ -7,13 +7,16 @@ episode_len: 1000      # slots per episode (paper: 40000)
 chunk_len: 50          # slots collected between update bursts (paper: 1)
 updates_per_step: 4.0  # gradient steps per batched slot -> replay ratio 4*256/128 = 8
 batch_size: 256
-buffer_size: 2000000
+buffer_size: 524288    # holds all 512k frames (no eviction); the paper preset has 2e6
 lr: 1.0e-3             # paper: 1e-4 (the quick budget has ~16k updates, not ~8e6)
 lr_schedule: cosine    # constant (paper) | cosine (lr -> lr_min over the planned updates)
 lr_min: 0.0
 weight_decay: 1.0e-3
 replay: transition     # transition (Algorithm 1) | sequence (slices with burn-in)
-replay_state: stored   # stored (R2D2-style (h, c) saved with each sample) | zero
+# zero: a replayed transition starts its LSTM cell from zeros (a literal Algorithm 1, which
+# stores only I(t)) and the test zeroes (h, c) every slot too; stored: R2D2-style (h, c) saved
+# with each sample, state carried at test. zero measured better (README).
+replay_state: zero
 seq_len: 32            # sequence replay: slots per slice ...
 burn_in: 8             # ... of which the first burn_in only refresh the state
 learning_starts: 256   # experiences in the buffer before the first update

@@ -29,8 +29,8 @@ re-expresses them around the last received measurement ``s~(t) = y~(t)[:target_d
   the increment. The dynamics do not depend on them (away from the walls), and an absolute
   position lets the net recognise, and memorise, individual training episodes (see the
   README for the measured effect);
-* ``sign(Delta) log1p(|Delta|)`` (``age_transform="log1p"``), or ``Delta / age_scale``
-  (``"scale"``), or the raw age (``"none"``);
+* ``Delta / age_scale`` (``age_transform="scale"``, default, ``age_scale`` = 100 slots), or
+  ``sign(Delta) log1p(|Delta|)`` (``"log1p"``), or the raw age (``"none"``);
 * the output is an increment: ``y^(t) = s~(t) + delta_scale * o(t)``. FC2 starts near zero, so
   an untrained LAA starts as the hold estimator ``y^(t) = s~(t)``.
 
@@ -121,7 +121,7 @@ class LAA(TensorDictModuleBase):
         invariant_components: measurement indices whose absolute value the relative form does
             not feed (their slot of ``y~`` is zero): the vehicle's positions, under which the
             dynamics are translation-invariant away from the walls.
-        age_transform: ``"log1p"``, ``"scale"`` (``Delta / age_scale``) or ``"none"``.
+        age_transform: ``"scale"`` (``Delta / age_scale``), ``"log1p"`` or ``"none"``.
         age_scale: divisor for ``age_transform="scale"``, in slots.
         carry_lstm_state: carry ``(h, c)`` across slots (else zero every slot).
     """
@@ -140,7 +140,7 @@ class LAA(TensorDictModuleBase):
         delta_scale: Sequence[float] | None = None,
         angle_components: Sequence[int] = (),
         invariant_components: Sequence[int] = (),
-        age_transform: str = "log1p",
+        age_transform: str = "scale",
         age_scale: float = 100.0,
         carry_lstm_state: bool = True,
     ) -> None:
