@@ -23,11 +23,34 @@ With ``e_i(t) = y^_i(t) - y_i(t)`` and ``MSE_{k,i} = (1/T) sum_t e_i(t)^2`` in e
   the mean and standard deviation of the per-episode mean squared error (lower end clamped
   at 0); episodes are i.i.d., so this is the normal interval of the mean mapped through
   the square root.
+
+From a config (:func:`evaluate_config`, what ``scripts/run.py`` calls)
+---------------------------------------------------------------------
+Per network setting of ``eval.networks`` (default: the training network) there is ONE rollout
+pass of ``eval.num_episodes x eval.episode_len`` slots in which every estimator of the run
+(the LAA and ``eval.baselines``) runs once per age key of ``eval.age_keys``: ``age`` (true
+age) and/or ``noisy_age`` (the age layer's ``Delta x U(0, 2) + N(0, (0.1 Delta)^2)``, a key
+of its own: it reaches only the estimators built with it, never the ground truth ``y(t)`` or
+the true age). All of them thus see the same trajectories, packets and controls.
+``metrics.json`` holds one ``settings`` entry per (network, age key), ``eval`` (budget,
+seed, wall seconds) and ``run`` (what the LAA is: system, training network, age, control),
+which :mod:`laa_rl.report` reads to draw the paper's figures.
+
+Cost (2-core CPU, one thread, 200 episodes; measured with ``scripts/bench_eval.py``-style
+runs, see the README): the env stack is about 1.8 ms a slot, the LAA and each Kalman filter
+about 1-1.5 ms; the UKF's catch-up is sequential in the age, about 25-50 ms a slot at
+``p = 0.297, q = 0.3`` (hours for 200 x 40000): use the ``eval=reduced`` preset there.
+
+Evaluating a checkpoint (``train.enabled=false``, ``+experiment=evaluate``):
+:func:`config_for_checkpoint` rebuilds the run's model-defining sections (system, network,
+age, estimator, train, seed) from the config stored in the checkpoint and keeps this
+command's ``eval``, ``device``, ``num_threads`` and ``logger``.
 """
 
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
@@ -200,11 +223,19 @@ BASELINES: dict[str, Callable] = {
 }
 
 
-def make_baseline(name: str, system: Mapping, dims: tuple[int, int], age_key: str):
-    """Build the baseline ``name`` writing ``f"estimate_{name}"``."""
+def make_baseline(
+    name: str,
+    system: Mapping,
+    dims: tuple[int, int],
+    age_key: str,
+    out_key: str | None = None,
+):
+    """Build the baseline ``name`` reading ``age_key``, writing ``out_key``
+    (default ``f"estimate_{name}"``)."""
     if name not in BASELINES:
         raise ValueError(f"unknown baseline {name!r}; known: {sorted(BASELINES)}")
-    return BASELINES[name](system, dims, age_key, f"{keys.ESTIMATE}_{name}")
+    out_key = f"{keys.ESTIMATE}_{name}" if out_key is None else out_key
+    return BASELINES[name](system, dims, age_key, out_key)
 
 
 def network_label(network: Mapping) -> str:
@@ -214,15 +245,71 @@ def network_label(network: Mapping) -> str:
     return str(network.get("mode"))
 
 
-def evaluate_config(cfg, laa) -> dict:
-    """Evaluate ``laa`` and the configured baselines on held-out episodes (``cfg.eval``).
+def baseline_names(cfg) -> list[str]:
+    """The baselines of a run: ``eval.baselines`` (a list, or a mapping from system name to a
+    list), else ``system.baselines`` (``system.baselines_known_control`` with known control).
+    """
+    from omegaconf import OmegaConf
 
-    For every network setting in ``eval.networks`` (default: the training network) and age
-    key in ``eval.age_keys``, one batched loop runs ``eval.num_episodes`` episodes with all
-    estimators side by side, seeded ``seed + eval.seed_offset`` (never a training seed): the env
-    stack and, in a forked RNG, the controls, so every estimator and every run configuration
-    with the same seed sees the same episodes.
-    Returns the ``metrics.json`` dict.
+    chosen = cfg.eval.baselines
+    if chosen is not None:
+        if OmegaConf.is_config(chosen):
+            chosen = OmegaConf.to_container(chosen, resolve=True)
+        if isinstance(chosen, Mapping):
+            if cfg.system.name not in chosen:
+                raise ValueError(
+                    f"eval.baselines has no entry for system {cfg.system.name!r}; "
+                    f"it has {sorted(chosen)}"
+                )
+            chosen = chosen[cfg.system.name]
+        names = [str(n) for n in chosen]
+    else:
+        default = "baselines_known_control" if cfg.age.get("known_control") else "baselines"
+        names = [str(n) for n in cfg.system[default]]
+    unknown = [n for n in names if n not in BASELINES]
+    if unknown:
+        raise ValueError(f"unknown baseline(s) {unknown}; known: {sorted(BASELINES)}")
+    return names
+
+
+def eval_estimators(
+    laa: TensorDictModuleBase | None,
+    names: Sequence[str],
+    system: Mapping,
+    dims: tuple[int, int],
+    age_keys: Sequence[str],
+) -> dict[tuple[str, str], TensorDictModuleBase]:
+    """One instance of every estimator per age key, ``{(name, age_key): module}``.
+
+    Each writes ``f"estimate_{name}_{age_key}"`` (so all coexist in one rollout) and keeps its
+    own recurrent state; ``laa`` (if given) is cloned with the age key as ``"laa"``.
+    """
+    ests: dict[tuple[str, str], TensorDictModuleBase] = {}
+    for age_key in age_keys:
+        if age_key not in (keys.AGE, keys.NOISY_AGE):
+            raise ValueError(f"eval.age_keys entry {age_key!r} is not one of ('age', 'noisy_age')")
+        if laa is not None:
+            out_key = f"{keys.ESTIMATE}_laa_{age_key}"
+            ests[("laa", age_key)] = laa.clone(out_key=out_key, age_key=age_key).eval()
+        for name in names:
+            out_key = f"{keys.ESTIMATE}_{name}_{age_key}"
+            ests[(name, age_key)] = make_baseline(name, system, dims, age_key, out_key)
+    return ests
+
+
+def evaluate_network(
+    cfg,
+    laa: TensorDictModuleBase | None,
+    network: Mapping,
+    *,
+    names: Sequence[str],
+    age_keys: Sequence[str],
+) -> tuple[dict[str, dict[str, EstimatorScore]], float]:
+    """All estimators x age keys on one network setting, in one batched rollout pass.
+
+    Returns ``({age_key: {name: score}}, wall seconds)``. Every estimator and age key sees the
+    same trajectories, packets and controls; the noisy age is a separate key of the age
+    layer, so it reaches only the estimators built with it, never the truth or the true age.
     """
     from omegaconf import OmegaConf
 
@@ -230,37 +317,94 @@ def evaluate_config(cfg, laa) -> dict:
 
     ecfg = cfg.eval
     system = OmegaConf.to_container(cfg.system, resolve=True)
+    sub = OmegaConf.merge(cfg, {"network": dict(network)})
+    eval_seed = int(cfg.seed) + int(ecfg.seed_offset)
+    env = make_train_env(sub, num_envs=int(ecfg.num_episodes), seed=eval_seed)
+    ests = eval_estimators(laa, names, system, system_dims(env), age_keys)
+    flat = {f"{name}@{age_key}": est for (name, age_key), est in ests.items()}
+    start = time.perf_counter()
+    with torch.random.fork_rng(devices=[]):  # controls independent of training
+        torch.manual_seed(eval_seed)
+        scores = evaluate(
+            env, flat, num_slots=int(ecfg.episode_len), components=list(cfg.system.components)
+        )
+    seconds = time.perf_counter() - start
+    by_age: dict[str, dict[str, EstimatorScore]] = {a: {} for a in age_keys}
+    for (name, age_key), _ in ests.items():
+        by_age[age_key][name] = scores[f"{name}@{age_key}"]
+    return by_age, seconds
+
+
+def run_info(cfg) -> dict:
+    """What a run's LAA is (for collecting runs into figures): system, training network,
+    use of age, known control, parameterisation, seed, checkpoint evaluated."""
+    from omegaconf import OmegaConf
+
+    return {
+        "system": str(cfg.system.name),
+        "train_network": OmegaConf.to_container(cfg.network, resolve=True),
+        "use_age": bool(cfg.estimator.use_age),
+        "known_control": bool(cfg.age.get("known_control", False)),
+        "parameterisation": str(cfg.estimator.parameterisation),
+        "trained_here": bool(cfg.train.enabled),
+        "checkpoint": cfg.eval.get("checkpoint"),
+        "seed": int(cfg.seed),
+    }
+
+
+def evaluate_config(cfg, laa) -> dict:
+    """Evaluate ``laa`` and the configured baselines on held-out episodes (``cfg.eval``).
+
+    For every network setting in ``eval.networks`` (default: the training network), one
+    batched loop runs ``eval.num_episodes`` episodes of ``eval.episode_len`` slots with every
+    estimator side by side, one instance per age key of ``eval.age_keys`` (``age``: the true
+    age; ``noisy_age``: the paper's noisy age, which only the estimators read). The env stack
+    and, in a forked RNG, the controls are seeded ``seed + eval.seed_offset`` (never a
+    training seed), so every estimator, age key and run with the same seed sees the same
+    episodes. ``laa=None`` scores the baselines only.
+
+    Returns the ``metrics.json`` dict: ``settings`` holds one entry per (network, age key)
+    with ``label``, ``network``, ``age_key``, ``seconds`` (wall time of the shared pass) and
+    ``estimators`` (``{name: EstimatorScore.as_dict()}``); ``eval`` the budget; ``run``
+    :func:`run_info`.
+    """
+    from omegaconf import OmegaConf
+
+    ecfg = cfg.eval
     networks = ecfg.networks if ecfg.networks is not None else [cfg.network]
-    default = "baselines_known_control" if cfg.age.get("known_control") else "baselines"
-    names = list(ecfg.baselines if ecfg.baselines is not None else system[default])
+    age_keys = [str(a) for a in ecfg.age_keys]
+    if not age_keys:
+        raise ValueError("eval.age_keys is empty; use [age], [noisy_age] or [age, noisy_age]")
+    names = baseline_names(cfg)
     settings = []
+    total = 0.0
     for network in networks:
         network = OmegaConf.to_container(OmegaConf.create(network), resolve=True)
-        for age_key in ecfg.age_keys:
-            sub = OmegaConf.merge(cfg, {"network": network})
-            eval_seed = int(cfg.seed) + int(ecfg.seed_offset)
-            env = make_train_env(sub, num_envs=int(ecfg.num_episodes), seed=eval_seed)
-            dims = system_dims(env)
-            ests = {"laa": laa.clone(out_key=f"{keys.ESTIMATE}_laa", age_key=age_key)}
-            for name in names:
-                ests[name] = make_baseline(name, system, dims, age_key)
-            with torch.random.fork_rng(devices=[]):  # controls independent of training
-                torch.manual_seed(eval_seed)
-                scores = evaluate(
-                    env,
-                    ests,
-                    num_slots=int(ecfg.episode_len),
-                    components=list(cfg.system.components),
-                )
+        by_age, seconds = evaluate_network(cfg, laa, network, names=names, age_keys=age_keys)
+        total += seconds
+        for age_key, scores in by_age.items():
             settings.append(
                 {
                     "label": f"{network_label(network)} {age_key}",
                     "network": network,
                     "age_key": age_key,
+                    "seconds": seconds,
                     "estimators": {k: v.as_dict() for k, v in scores.items()},
                 }
             )
-    return {"system": system["name"], "settings": settings}
+    return {
+        "system": str(cfg.system.name),
+        "settings": settings,
+        "eval": {
+            "num_episodes": int(ecfg.num_episodes),
+            "episode_len": int(ecfg.episode_len),
+            "seed": int(cfg.seed) + int(ecfg.seed_offset),
+            "age_keys": age_keys,
+            "baselines": names,
+            "seconds": total,
+        },
+        "run": run_info(cfg),
+    }
 
 
 def table_from_metrics(metrics: Mapping) -> str:
@@ -280,3 +424,24 @@ def table_from_metrics(metrics: Mapping) -> str:
             row += "".join(f" {v:>9.4g}" for v in s["rmse_components"].values())
             lines.append(row)
     return "\n".join(lines)
+
+
+#: sections of a checkpoint's config that define its model and its training network
+CHECKPOINT_SECTIONS = ("system", "network", "age", "estimator", "train", "seed")
+
+
+def config_for_checkpoint(cfg, stored: Mapping | None):
+    """The config to evaluate a checkpoint with: ``stored`` (the config saved in the
+    checkpoint) for :data:`CHECKPOINT_SECTIONS`, this command's ``cfg`` for the rest
+    (``eval`` above all); ``train.enabled`` stays false. ``stored=None``: ``cfg`` unchanged.
+    """
+    from omegaconf import OmegaConf
+
+    if stored is None:
+        return cfg
+    merged = OmegaConf.to_container(cfg, resolve=True)
+    for section in CHECKPOINT_SECTIONS:
+        if section in stored:
+            merged[section] = stored[section]
+    merged["train"] = {**dict(merged["train"]), "enabled": False}
+    return OmegaConf.create(merged)

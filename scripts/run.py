@@ -8,6 +8,8 @@
     python scripts/run.py -m +pq='glob(*)' hydra/launcher=joblib   # in parallel, locally
     python scripts/run.py -m +pq='glob(*)' hydra/launcher=slurm    # Slurm via submitit
     python scripts/run.py hydra.run.dir=outputs/run1        # re-run the same line to resume
+    python scripts/run.py +experiment=evaluate checkpoint=outputs/run1/checkpoint.pt eval=paper
+    python scripts/run.py -m +experiment=fig3_known_control # one paper figure (conf/experiment)
 
 Each run directory holds ``.hydra/`` (the composed config), ``checkpoint.pt``,
 ``metrics.json`` (RMSE per estimator, total and per component with 95% CIs, per network
@@ -24,9 +26,10 @@ import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
-from laa_rl.evaluate import evaluate_config, table_from_metrics
+from laa_rl.evaluate import config_for_checkpoint, evaluate_config, table_from_metrics
 from laa_rl.train import (
     NonFiniteLossError,
+    load_checkpoint,
     load_model,
     make_laa,
     make_train_env,
@@ -37,13 +40,19 @@ from laa_rl.train import (
 
 
 def load_for_eval(cfg: DictConfig):
-    """The LAA of ``eval.checkpoint`` (``train.enabled=false``), checked against the config."""
+    """The LAA of ``eval.checkpoint`` (``train.enabled=false``) and the config to evaluate it
+    with: the checkpoint's own system/network/age/estimator/train/seed, this command's eval
+    (``laa_rl.evaluate.config_for_checkpoint``); the weights are checked against it."""
     if not cfg.eval.checkpoint:
-        raise ValueError("train.enabled=false needs eval.checkpoint=<path to checkpoint.pt>")
+        raise ValueError(
+            "train.enabled=false needs eval.checkpoint=<path to checkpoint.pt> "
+            "(or +experiment=evaluate checkpoint=<path>)"
+        )
+    cfg = config_for_checkpoint(cfg, load_checkpoint(cfg.eval.checkpoint).get("config"))
     env = make_train_env(cfg, num_envs=1, seed=int(cfg.seed))
     laa = make_laa(cfg, *system_dims(env))
     load_model(cfg.eval.checkpoint, cfg, laa)
-    return laa, {}
+    return laa, {"checkpoint": str(cfg.eval.checkpoint)}, cfg
 
 
 @hydra.main(config_path="../conf", config_name="config", version_base="1.3")
@@ -69,7 +78,7 @@ def main(cfg: DictConfig) -> float:
             "network": OmegaConf.to_container(cfg.network),
         }
     else:
-        laa, train_info = load_for_eval(cfg)
+        laa, train_info, cfg = load_for_eval(cfg)
 
     # Evaluate (all estimators on the same held-out episodes)
     metrics = evaluate_config(cfg, laa.eval())
