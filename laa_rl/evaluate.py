@@ -317,7 +317,8 @@ def evaluate_network(
 
     ecfg = cfg.eval
     system = OmegaConf.to_container(cfg.system, resolve=True)
-    sub = OmegaConf.merge(cfg, {"network": dict(network)})
+    sub = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
+    sub.network = dict(network)  # replaced, not merged: a varying training network has other keys
     eval_seed = int(cfg.seed) + int(ecfg.seed_offset)
     env = make_train_env(sub, num_envs=int(ecfg.num_episodes), seed=eval_seed)
     ests = eval_estimators(laa, names, system, system_dims(env), age_keys)

@@ -67,3 +67,62 @@ def plot_age_vs_rate(
     fig.savefig(path, dpi=150)
     plt.close(fig)
     return path
+
+
+def plot_rmse_bars(
+    groups: Mapping[str, Mapping[str, tuple[float, float, float]]],
+    path: str | Path,
+    *,
+    title: str = "",
+    xlabel: str = "arrival probability p",
+    ylabel: str = "RMSE",
+    series: Sequence[str] | None = None,
+    log_y: bool = True,
+) -> Path:
+    """Figures 3-7: grouped bars of RMSE per estimator (series) at each network setting.
+
+    Args:
+        groups: ``{x label (e.g. "0.01"): {series: (rmse, ci_low, ci_high)}}``, in the units of
+            the estimated components; the 95% interval is drawn as an error bar. A series
+            missing at some x leaves a gap.
+        path: PNG file to write (parent folders are created).
+        title, xlabel, ylabel: axis texts.
+        series: order of the bars in a group (default: order of first appearance).
+        log_y: logarithmic RMSE axis (the estimators differ by orders of magnitude).
+
+    Returns:
+        The path written.
+    """
+    if not groups:
+        raise ValueError("groups is empty: nothing to plot")
+    if series is None:
+        series = []
+        for group in groups.values():
+            series += [s for s in group if s not in series]
+    n = max(len(series), 1)
+    width = 0.8 / n
+    fig, ax = plt.subplots(figsize=(max(5.0, 1.2 + 0.45 * n * len(groups)), 3.8))
+    for i, name in enumerate(series):
+        xs, ys, lo, hi = [], [], [], []
+        for j, group in enumerate(groups.values()):
+            if name in group:
+                value, low, high = group[name]
+                xs.append(j - 0.4 + width * (i + 0.5))
+                ys.append(value)
+                lo.append(max(value - low, 0.0))
+                hi.append(max(high - value, 0.0))
+        ax.bar(xs, ys, width, yerr=[lo, hi], capsize=2, color=f"C{i % 10}", label=name)
+    ax.set_xticks(range(len(groups)), list(groups))
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    if log_y:
+        ax.set_yscale("log")
+    ax.set_title(title, fontsize=9)
+    ax.grid(True, axis="y", which="both", alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=150)
+    plt.close(fig)
+    return path

@@ -13,7 +13,11 @@ Measured side by side in one process, same model (one LAA), same batch (256), on
   the ``make_env`` stack with the LAA primer, online LAA + ``RandomPolicy``, then
   ``experiences`` + ``buffer.extend``; plain: the same system step
   (``linear_vehicle_step``), the same queue (``FCFSQueue``), the age bookkeeping and the LAA
-  step written out in a loop of tensors, into a preallocated ring buffer.
+  step written out in a loop of tensors, into a preallocated ring buffer. This plain side
+  bypasses the TorchRL env stack (and skips its noisy age, freshness check, action clamp,
+  ``InitTracker``, primer and spec checks), so its ratio is the *full* one. The
+  ``same stack`` row drives the same ``make_env`` stack by hand (``env.step`` /
+  ``step_mdp``, LAA step on raw tensors, same ring): the like-for-like ratio of what is ours.
 
 ``--profile cprofile`` (or ``torch``) prints where the TorchRL pipeline spends its time.
 """
@@ -169,6 +173,55 @@ class PlainCollector:
             self.stamp = torch.where(got.delivered, got.stamp.float(), self.stamp)
 
 
+class PlainStackCollector:
+    """Like-for-like plain side: the same ``make_env`` stack driven by hand.
+
+    A Python loop of ``env.step`` / ``step_mdp`` with the LAA step on raw tensors and the
+    same ``RandomPolicy`` draw, into the preallocated ring of :class:`PlainCollector`. It
+    does every piece of env-stack work the TorchRL side does (system, queue, age and noisy
+    age, ``InitTracker``, spec checks), so the ratio against it isolates what is ours:
+    ``env.rollout``, the LAA as a TensorDict module, ``experiences`` and ``buffer.extend``.
+    """
+
+    def __init__(self, laa: LAA, num_envs: int, capacity: int, seed: int = 0) -> None:
+        self.env = make_env(
+            {"name": "linear_vehicle"},
+            {"mode": "fixed", "p": 0.1, "q": 0.3},
+            {"known_control": False},
+            num_envs=num_envs,
+            seed=seed,
+        )
+        self.laa, self.n = laa, num_envs
+        self.ring = PlainCollector.__new__(PlainCollector)
+        self.ring.ring = {k: torch.zeros(capacity, d) for k, d in FIELDS.items()}
+        self.ring.n, self.ring.capacity, self.ring.cursor, self.ring.size = num_envs, capacity, 0, 0
+        self.td = self.env.reset()
+        y_tilde = self.td["received_measurement"]
+        self.prev = y_tilde[:, :4].clone()
+        self.h = torch.zeros(num_envs, 64)
+        self.c = torch.zeros(num_envs, 64)
+        self.low, self.high = -3.0, 3.0
+
+    @torch.no_grad()
+    def collect(self, slots: int) -> None:
+        td = self.td
+        for _ in range(slots):
+            y_tilde, age = td["received_measurement"], td["age"]
+            est, h, c = self.laa.step(self.prev, y_tilde, age, self.h, self.c)
+            self.ring.write(
+                prev=self.prev,
+                y_tilde=y_tilde,
+                age=age,
+                h=self.h,
+                c=self.c,
+                target=td["measurement"][:, :4],
+            )
+            self.prev, self.h, self.c = est, h, c
+            td["action"] = (2 * torch.rand(self.n, 2) - 1) * 3.0
+            td = step_mdp(self.env.step(td))
+        self.td = td
+
+
 def plain_updates(laa, ring, size, opt, n: int, batch: int) -> None:
     for _ in range(n):
         idx = torch.randint(size, (batch,))
@@ -219,6 +272,13 @@ def main(argv: list[str] | None = None) -> dict:
     results["plain"]["env_steps_per_s"] = best_rate(
         lambda: plain.collect(args.chunk_len * args.collect_chunks), frames, args.repeats
     )
+    stack = PlainStackCollector(plain_laa, args.num_envs, capacity=1_000_000)
+    stack.collect(args.chunk_len)
+    results["plain_stack"] = {
+        "env_steps_per_s": best_rate(
+            lambda: stack.collect(args.chunk_len * args.collect_chunks), frames, args.repeats
+        )
+    }
 
     # same data on both sides for the updates: copy the TorchRL storage into the ring
     stored = buffer.storage[: len(buffer)]
@@ -266,6 +326,9 @@ def main(argv: list[str] | None = None) -> dict:
     for k in ("updates_per_s", "env_steps_per_s"):
         tr, pl = results["torchrl"][k], results["plain"][k]
         print(f"{k:<22} {tr:>10.1f} {pl:>10.1f} {ratios[k]:>7.2f}")
+    tr, st = results["torchrl"]["env_steps_per_s"], results["plain_stack"]["env_steps_per_s"]
+    ratios["env_steps_per_s_same_stack"] = tr / st
+    print(f"{'env_steps (same stack)':<22} {tr:>10.1f} {st:>10.1f} {tr / st:>7.2f}")
     seq = results["torchrl"]["sequence_updates_per_s"]
     print(f"{'sequence_updates_per_s':<22} {seq:>10.1f}")
     if args.profile != "none":

@@ -55,21 +55,15 @@ def load_for_eval(cfg: DictConfig):
     return laa, {"checkpoint": str(cfg.eval.checkpoint)}, cfg
 
 
-@hydra.main(config_path="../conf", config_name="config", version_base="1.3")
-def main(cfg: DictConfig) -> float:
-    """Train, evaluate, write ``metrics.json``; returns the LAA's RMSE (first setting)."""
-    # Create run directory
-    run_dir = Path(HydraConfig.get().runtime.output_dir)
-    if cfg.num_threads:
-        torch.set_num_threads(int(cfg.num_threads))
+def run(cfg: DictConfig, run_dir: Path) -> dict:
+    """Train (or load ``eval.checkpoint``), evaluate, write ``run_dir/metrics.json``.
 
+    The body of :func:`main` without Hydra, so tests can call it on a composed config.
+    Raises ``NonFiniteLossError`` when training diverges.
+    """
     # Train (Algorithm 1)
     if cfg.train.enabled:
-        try:
-            result = train(cfg, run_dir)
-        except NonFiniteLossError as err:
-            print(f"error: {err}", file=sys.stderr)
-            sys.exit(1)
+        result = train(cfg, run_dir)
         laa = result.model
         train_info = {
             "counters": vars(result.counters),
@@ -83,7 +77,23 @@ def main(cfg: DictConfig) -> float:
     # Evaluate (all estimators on the same held-out episodes)
     metrics = evaluate_config(cfg, laa.eval())
     metrics["train"] = train_info
+    run_dir.mkdir(parents=True, exist_ok=True)
     write_json(run_dir / "metrics.json", metrics)
+    return metrics
+
+
+@hydra.main(config_path="../conf", config_name="config", version_base="1.3")
+def main(cfg: DictConfig) -> float:
+    """Train, evaluate, write ``metrics.json``; returns the LAA's RMSE (first setting)."""
+    # Create run directory
+    run_dir = Path(HydraConfig.get().runtime.output_dir)
+    if cfg.num_threads:
+        torch.set_num_threads(int(cfg.num_threads))
+    try:
+        metrics = run(cfg, run_dir)
+    except NonFiniteLossError as err:
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(1)
     print(table_from_metrics(metrics))
     print(f"results in {run_dir}")
     return float(metrics["settings"][0]["estimators"]["laa"]["rmse_total"])

@@ -215,8 +215,7 @@ class KalmanFilterEstimator(EstimatorBase):
             if not bool(inp.is_init.all()):
                 raise ValueError("batch size changed outside a full reset (is_init everywhere)")
             self._ring = torch.zeros(self.initial_capacity, n_env, self.n, dtype=_F64)
-        self._since_bound += 1  # upper bound of since.max(): exact max only when needed
-        if self._since_bound >= self._ring.shape[0]:
+        if self._since_bound >= self._ring.shape[0]:  # the bound is advanced by _step
             self._since_bound = int(since.max())
             self._grow_ring(self._since_bound + 1)
         g = self._calls
@@ -282,8 +281,8 @@ class KalmanFilterEstimator(EstimatorBase):
         if k == 0:
             return anchor
         n, c = self.n, self.c
-        lag = torch.round(inp.age[rows, 0]).clamp_min_(0).to(torch.int64)
-        d = since[rows]
+        lag = inp.age.index_select(0, rows)[:, 0].round().clamp_min_(0).to(torch.int64)
+        d = since.index_select(0, rows)
         if self.stale == "clamp":  # stamp >= anchor + 1 (but <= t)
             lag = torch.minimum(lag, (d - 1).clamp_min(0))
         ok = lag < d  # stamp newer than the anchor
@@ -292,11 +291,13 @@ class KalmanFilterEstimator(EstimatorBase):
             k = rows.numel()
             if k == 0:
                 return anchor
-        self.tables.ensure(int(d.max()))
-        tab = self.tables.packed[torch.cat([d - lag, lag])]  # [2K, 2 n^2 + n c]
+        if self._since_bound >= self.tables.size:  # d <= since.max() <= the bound
+            self._since_bound = int(since.max())
+            self.tables.ensure(self._since_bound)
+        tab = self.tables.packed.index_select(0, torch.cat([d - lag, lag]))  # [2K, 2n^2 + nc]
         f_gap, q_gap = tab[:k, : n * n].view(k, n, n), tab[:k, n * n : 2 * n * n].view(k, n, n)
         f_lag = tab[k:, : n * n].view(k, n, n)
-        a_r, meas = anchor[rows], inp.measurement[rows]
+        a_r, meas = anchor.index_select(0, rows), inp.measurement.index_select(0, rows)
         off, cov = a_r[:, :n, None], a_r[:, n : n + n * n].view(k, n, n)
         z, u_new = meas[:, :n, None], meas[:, n:]
         prior_m = f_gap @ off  # [K, n, 1]
@@ -310,15 +311,16 @@ class KalmanFilterEstimator(EstimatorBase):
         post_m, post_p = self._update(prior_m, prior_p, z)
         if self.control_model == "known":
             post_m = post_m - c_s  # the anchor keeps m_a - c(a)
-            est = torch.baddbmm(c_t[rows, :, None], f_lag, post_m)
+            est = torch.baddbmm(c_t.index_select(0, rows)[:, :, None], f_lag, post_m)
         elif self.control_model == "held":
             g_lag = tab[k:, 2 * n * n :].view(k, n, c)
             est = torch.baddbmm(g_lag @ u_new[:, :, None], f_lag, post_m)
         else:
             est = f_lag @ post_m
-        mean.index_put_((rows,), est[:, :, 0])
-        since.index_put_((rows,), lag)
-        return anchor.index_put((rows,), torch.cat([post_m[:, :, 0], post_p.flatten(1), u_new], 1))
+        mean.index_copy_(0, rows, est[:, :, 0])
+        since.index_copy_(0, rows, lag)
+        new_anchor = torch.cat([post_m[:, :, 0], post_p.flatten(1), u_new], 1)
+        return anchor.index_copy(0, rows, new_anchor)
 
     def _restart(self, inp: StepInputs, st: State) -> State:
         """Envs at ``is_init`` restart from y~(0): age 0, covariance R."""
@@ -340,6 +342,7 @@ class KalmanFilterEstimator(EstimatorBase):
             st = self._restart(inp, st)
         self._calls += 1
         since = st["since_anchor"][:, 0] + 1  # a fresh tensor: updated in place below
+        self._since_bound += 1  # upper bound of since.max(): exact max only when needed
         anchor = st["anchor"]
         u_in = inp.measurement[:, self.n :]
         mean = st["mean"]

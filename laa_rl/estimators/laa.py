@@ -63,6 +63,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
+from torch.nn import functional as F
 from torchrl.data import Unbounded
 from torchrl.envs import TensorDictPrimer
 
@@ -84,6 +85,11 @@ def laa_parameter_count(input_size: int, output_size: int, hidden_size: int = 64
 def wrap_angle(x: torch.Tensor) -> torch.Tensor:
     """Wrap angles in radians to [-pi, pi)."""
     return torch.remainder(x + math.pi, 2 * math.pi) - math.pi
+
+
+def _as_dtype(x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """``x.to(dtype)``, skipping the call when it would be a no-op."""
+    return x if x.dtype == dtype else x.to(dtype)
 
 
 def _check_choice(name: str, value: str, allowed: Sequence[str]) -> None:
@@ -195,6 +201,8 @@ class LAA(TensorDictModuleBase):
         absolute_mask = torch.ones(measurement_dim)
         absolute_mask[list(self.invariant_components)] = 0.0
         self.register_buffer("absolute_mask", absolute_mask, persistent=False)
+        self._has_angles = bool(self.angle_components)  # skip the wrap when there are none
+        self._has_invariant = bool(self.invariant_components)
 
         self.prev_key = f"{out_key}_prev"
         self.h_key = f"{out_key}_h"
@@ -241,7 +249,7 @@ class LAA(TensorDictModuleBase):
 
         ``h, c`` are ``[*B, hidden]``. Works on any batch shape, e.g. a ``[N, T]`` rollout.
         """
-        y_tilde = td.get(keys.RECEIVED_MEASUREMENT).to(self.feature_scale.dtype)
+        y_tilde = _as_dtype(td.get(keys.RECEIVED_MEASUREMENT), self.feature_scale.dtype)
         is_init = td.get(keys.IS_INIT)
         anchor = y_tilde[..., : self.target_dim]
         prev = td.get(self.prev_key, None)
@@ -255,14 +263,17 @@ class LAA(TensorDictModuleBase):
                 )
             zeros = anchor.new_zeros(*anchor.shape[:-1], 1, self.hidden_size)
             prev, h, c = anchor, zeros, zeros
-        prev = torch.where(is_init, anchor, prev.to(anchor.dtype))
-        h, c = h[..., 0, :].to(anchor.dtype), c[..., 0, :].to(anchor.dtype)
-        keep = is_init.logical_not() if self.carry_lstm_state else torch.zeros_like(is_init)
+        dtype = anchor.dtype
+        prev = torch.where(is_init, anchor, _as_dtype(prev, dtype))
+        h, c = _as_dtype(h[..., 0, :], dtype), _as_dtype(c[..., 0, :], dtype)
+        if not self.carry_lstm_state:
+            return prev, torch.zeros_like(h), torch.zeros_like(c)
+        keep = is_init.logical_not()
         return prev, h * keep, c * keep
 
     def age_input(self, td: TensorDictBase) -> torch.Tensor | None:
         """The age entries the net reads (``None`` without age), float [*B, 2]."""
-        return td.get(self.age_key).to(self.feature_scale.dtype) if self.use_age else None
+        return _as_dtype(td.get(self.age_key), self.feature_scale.dtype) if self.use_age else None
 
     # --- the network ---------------------------------------------------------------------
     def features(
@@ -274,8 +285,11 @@ class LAA(TensorDictModuleBase):
             return torch.cat(parts, dim=-1)
         anchor = y_tilde[..., : self.target_dim]
         rel_prev = (prev - anchor) / self.delta_scale
-        absolute = torch.where(self.angle_mask, wrap_angle(y_tilde), y_tilde) / self.feature_scale
-        absolute = absolute * self.absolute_mask
+        if self._has_angles:
+            y_tilde = torch.where(self.angle_mask, wrap_angle(y_tilde), y_tilde)
+        absolute = y_tilde / self.feature_scale
+        if self._has_invariant:  # a multiply by ones would change nothing
+            absolute = absolute * self.absolute_mask
         parts = [rel_prev, absolute]
         if age is not None:
             if self.age_transform == "log1p":
@@ -302,11 +316,17 @@ class LAA(TensorDictModuleBase):
         """One slot, differentiable: returns ``(y^(t), h(t), c(t))``; ``h, c`` are [*B, hidden]."""
         x = self.features(prev, y_tilde, age)
         lead = x.shape[:-1]
-        h, c = self.lstm(
+        lstm, fc1, fc2 = self.lstm, self.fc1, self.fc2
+        # the ops of LSTMCell / Linear.forward, without the per-call module overhead
+        h, c = torch._VF.lstm_cell(
             x.reshape(-1, x.shape[-1]),
             (h.reshape(-1, self.hidden_size), c.reshape(-1, self.hidden_size)),
+            lstm.weight_ih,
+            lstm.weight_hh,
+            lstm.bias_ih,
+            lstm.bias_hh,
         )
-        out = self.fc2(torch.relu(self.fc1(h)))
+        out = F.linear(torch.relu(F.linear(h, fc1.weight, fc1.bias)), fc2.weight, fc2.bias)
         h = h.reshape(*lead, self.hidden_size)
         c = c.reshape(*lead, self.hidden_size)
         return self.decode(out.reshape(*lead, self.target_dim), y_tilde), h, c
@@ -314,7 +334,7 @@ class LAA(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Write ``y^(t)`` to ``out_key`` and the next recurrent state to ``("next", ...)``."""
         prev, h, c = self.effective_state(tensordict)
-        y_tilde = tensordict.get(keys.RECEIVED_MEASUREMENT).to(prev.dtype)
+        y_tilde = _as_dtype(tensordict.get(keys.RECEIVED_MEASUREMENT), prev.dtype)
         estimate, h, c = self.step(prev, y_tilde, self.age_input(tensordict), h, c)
         tensordict.set(self.out_key, estimate)
         tensordict.set(("next", self.prev_key), estimate)

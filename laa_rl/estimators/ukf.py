@@ -204,8 +204,8 @@ class UKFEstimator(EstimatorBase):
         self._hist_m: torch.Tensor | None = None  # [C, N, 3], mean at call k % C
         self._hist_p: torch.Tensor | None = None  # [C, N, 3, 3]
         self._ctrl: torch.Tensor | None = None  # [C, N], force applied from call k to k + 1
-        self._buf_m: torch.Tensor | None = None  # [D + 1, N, 3] catch-up work space
-        self._buf_p: torch.Tensor | None = None
+        self._buf_mc: torch.Tensor | None = None  # [D + 1, N, 3, 4] catch-up work space
+        self._buf_p: torch.Tensor | None = None  # [D + 1, N, 3, 3]
 
     # --- model --------------------------------------------------------------------------
     def fx(self, state: torch.Tensor, force: torch.Tensor) -> torch.Tensor:
@@ -222,7 +222,7 @@ class UKFEstimator(EstimatorBase):
 
     def _unscented(
         self,
-        mean: torch.Tensor,
+        mean_l: torch.Tensor,
         cov: torch.Tensor,
         force: torch.Tensor,
         out_m: torch.Tensor,
@@ -231,16 +231,21 @@ class UKFEstimator(EstimatorBase):
     ) -> None:
         """One unscented prediction of ``K`` rows into ``out_m`` [K, 3], ``out_p`` [K, 3, 3].
 
+        ``mean_l`` [K, 3, 4] holds the mean in column 0; the Cholesky factor of ``cov`` is
+        written into the other columns (work space). ``force`` is ``[K, 7]`` (one per sigma point, an expanded view: the model then needs
+        no broadcasting).
+
         Six torch ops around the model: Cholesky (unchecked; ``info`` goes to ``infos``),
         ``[mean | L]`` -> sigma points (one matmul with a constant map), the model on all
         7 points at once ([K, 7, 4], gym order), points -> mean and scaled deviations (one
         matmul), ``P = Y Y^T + Q`` (one ``baddbmm``).
         """
-        k = mean.shape[0]
+        k = mean_l.shape[0]
         chol, info = torch.linalg.cholesky_ex(cov)
         infos.append(info)
-        sig = (torch.cat([mean[:, :, None], chol], 2).view(k, -1) @ self._sigma_map).view(k, 4, -1)
-        nxt = self.step_fn(sig.mT, force[:, None], **self.model_kwargs)
+        mean_l[:, :, 1:].copy_(chol)
+        sig = (mean_l.view(k, -1) @ self._sigma_map).view(k, 4, -1)
+        nxt = self.step_fn(sig.mT, force, **self.model_kwargs)
         stats = nxt.reshape(k, -1) @ self._stats_map
         out_m.copy_(stats[:, :N_STATE])
         y = stats[:, N_STATE:].view(k, N_STATE, -1)
@@ -260,7 +265,10 @@ class UKFEstimator(EstimatorBase):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Unscented prediction of one slot: mean [K, 3], cov [K, 3, 3], force [K]."""
         out_m, out_p, infos = torch.empty_like(mean), torch.empty_like(cov), []
-        self._unscented(mean, cov, force.to(_F64), out_m, out_p, infos)
+        mean_l = mean.new_empty(mean.shape[0], N_STATE, N_STATE + 1)
+        mean_l[:, :, 0] = mean
+        force = force.to(_F64)[:, None].expand(-1, 2 * N_STATE + 1)
+        self._unscented(mean_l, cov, force, out_m, out_p, infos)
         self._check_infos(infos)
         return out_m, out_p
 
@@ -284,10 +292,7 @@ class UKFEstimator(EstimatorBase):
             self._hist_m = torch.zeros(cap, n_env, N_STATE, dtype=_F64)
             self._hist_p = torch.zeros(cap, n_env, N_STATE, N_STATE, dtype=_F64)
             self._ctrl = torch.zeros(cap, n_env, dtype=_F64)
-            self._buf_m, self._buf_p = (
-                torch.empty_like(self._hist_m),
-                torch.empty_like(self._hist_p),
-            )
+            self._new_buffers()
         cap = self._hist_m.shape[0]
         if need <= cap:
             return
@@ -300,7 +305,13 @@ class UKFEstimator(EstimatorBase):
             new = old.new_zeros(new_cap, *old.shape[1:])
             new[back % new_cap] = old[back % cap]
             setattr(self, name, new)
-        self._buf_m, self._buf_p = torch.empty_like(self._hist_m), torch.empty_like(self._hist_p)
+        self._new_buffers()
+
+    def _new_buffers(self) -> None:
+        """Catch-up work space as long as the rings: ``[mean | L]`` and the covariance."""
+        cap, n_env = self._hist_m.shape[:2]
+        self._buf_mc = self._hist_m.new_empty(cap, n_env, N_STATE, N_STATE + 1)
+        self._buf_p = torch.empty_like(self._hist_p)
 
     def _catch_up(
         self,
@@ -327,7 +338,8 @@ class UKFEstimator(EstimatorBase):
         col0 = d_max - s_sorted  # first column (the start) of each sorted row
         at_least = torch.bincount(s_sorted, minlength=d_max + 1).flip(0).cumsum(0).flip(0)
         active = at_least[d_max - torch.arange(d_max)].tolist()  # rows active at step j
-        bm, bp = self._buf_m, self._buf_p
+        bmc, bp = self._buf_mc, self._buf_p
+        bm = bmc[..., 0]  # the means; the other columns take each step's Cholesky factor
         cols = torch.arange(n_env)
         bm[col0, cols] = start_m[order]
         bp[col0, cols] = start_p[order]
@@ -336,10 +348,11 @@ class UKFEstimator(EstimatorBase):
             forces = self._ctrl[ring_cols[:-1, None], order[None, :]]  # [D, N]
         else:
             forces = held[order].expand(d_max, n_env)
+        forces = forces[:, :, None].expand(d_max, n_env, 2 * N_STATE + 1)  # per sigma point
         infos: list[torch.Tensor] = []
         for j, n in enumerate(active):
             self._unscented(
-                bm[j, :n], bp[j, :n], forces[j, :n], bm[j + 1, :n], bp[j + 1, :n], infos
+                bmc[j, :n], bp[j, :n], forces[j, :n], bm[j + 1, :n], bp[j + 1, :n], infos
             )
         self._check_infos(infos)
         valid = torch.arange(d_max)[:, None] >= col0[None, :]  # [D, N]: start .. t - 1

@@ -78,44 +78,54 @@ def cartpole_step(
         the next state ``[..., 4]`` with ``state``'s dtype (``force`` is cast to it).
     """
     _check_integrator(integrator)
-    force = torch.as_tensor(force, dtype=state.dtype, device=state.device)
+    if not (isinstance(force, torch.Tensor) and force.dtype == state.dtype):
+        force = torch.as_tensor(force, dtype=state.dtype, device=state.device)
     batch = state.shape[:-1]
-    if force.shape != batch:  # (broadcast_shapes costs more than the step at small batch)
-        batch = torch.broadcast_shapes(batch, force.shape)
+    if force.shape != batch:
+        batch = _broadcast_shape(batch, force.shape)
         if batch != state.shape[:-1]:
             state = state.expand(*batch, 4)
     x, x_dot, theta, theta_dot = state.unbind(-1)
     total_mass = mass_pole + mass_cart
     polemass_length = mass_pole * half_length
     costheta, sintheta = torch.cos(theta), torch.sin(theta)
-    # few fused / in-place ops on fresh intermediates: this is the env's hot path
+    # few fused / in-place ops on fresh intermediates: this is the env's and the UKF's hot
+    # path, where the fixed cost of each torch op dominates
     temp = torch.addcmul(force, theta_dot * theta_dot, sintheta, value=polemass_length)
     temp = temp.div_(total_mass)
     thetaacc = torch.mul(sintheta, gravity).addcmul_(costheta, temp, value=-1.0)
     denom = (costheta * costheta).mul_(-mass_pole / total_mass).add_(4.0 / 3.0)
     thetaacc = thetaacc.div_(denom.mul_(half_length))
     xacc = torch.addcmul(temp, thetaacc, costheta, value=-polemass_length / total_mass)
-    if _needs_grad(state, force):  # out= does not support autograd: same sums, stacked
+    if _needs_grad(state, force):  # in-place clamps on views: keep autograd out of them
         return _integrate_differentiable(
             x, x_dot, theta, theta_dot, xacc, thetaacc, dt, vel_limit, integrator
         )
-    out = torch.empty((*batch, 4), dtype=state.dtype, device=state.device)
-    new_x, new_x_dot, new_theta, new_theta_dot = out.unbind(-1)
-    if integrator == "euler":
-        torch.add(x, x_dot, alpha=dt, out=new_x)
-        torch.add(x_dot, xacc, alpha=dt, out=new_x_dot)
-        torch.add(theta, theta_dot, alpha=dt, out=new_theta)
-        torch.add(theta_dot, thetaacc, alpha=dt, out=new_theta_dot)
+    if integrator == "euler":  # every coordinate from the old derivatives: one add
+        deriv = torch.stack((x_dot, xacc, theta_dot, thetaacc), dim=-1)
+        out = torch.add(state, deriv, alpha=dt)
         if vel_limit is not None:
-            new_x_dot.clamp_(-vel_limit, vel_limit)
-    else:  # semi-implicit
-        torch.add(x_dot, xacc, alpha=dt, out=new_x_dot)
-        if vel_limit is not None:
-            new_x_dot.clamp_(-vel_limit, vel_limit)
-        torch.add(x, new_x_dot, alpha=dt, out=new_x)
-        torch.add(theta_dot, thetaacc, alpha=dt, out=new_theta_dot)
-        torch.add(theta, new_theta_dot, alpha=dt, out=new_theta)
-    return out
+            out[..., 1].clamp_(-vel_limit, vel_limit)
+        return out
+    # semi-implicit: the velocities first (one add), then the positions with the new ones
+    vel = torch.stack((x_dot, theta_dot), dim=-1).add_(torch.stack((xacc, thetaacc), -1), alpha=dt)
+    if vel_limit is not None:
+        vel[..., 0].clamp_(-vel_limit, vel_limit)
+    pos = torch.stack((x, theta), dim=-1).add_(vel, alpha=dt)
+    return torch.stack((pos, vel), dim=-1).flatten(-2)
+
+
+def _broadcast_shape(a: torch.Size, b: torch.Size) -> torch.Size:
+    """``torch.broadcast_shapes(a, b)`` in plain Python (that one costs more than a step)."""
+    if len(a) < len(b):
+        a, b = b, a
+    lead = len(a) - len(b)
+    dims = list(a[:lead])
+    for i, j in zip(a[lead:], b, strict=True):
+        if i != j and i != 1 and j != 1:
+            return torch.broadcast_shapes(a, b)  # raises the usual error
+        dims.append(j if i == 1 else i)
+    return torch.Size(dims)
 
 
 def _needs_grad(*tensors: torch.Tensor) -> bool:

@@ -1,0 +1,369 @@
+"""Collect run directories into the paper's figures (Figs. 3-7) and a markdown table.
+
+A run directory is what ``scripts/run.py`` writes: ``metrics.json`` (the RMSE of every
+estimator per tested network setting and age key, plus ``run``: what its LAA is) and
+``.hydra/config.yaml`` (read when ``metrics.json`` has no ``run`` entry). Every
+(run, setting, estimator) becomes one :class:`Record`; a :class:`FigureSpec` selects records
+and names their series; :func:`figure_groups` arranges them as ``{p: {series: record}}``
+per figure, for :func:`laa_rl.plots.plot_rmse_bars` and :func:`markdown_table`.
+
+The figures (``<name>_<system>_q<q>``), each with the hold floor and, for the linear
+vehicle, the noise-control KF, next to the estimators of the paper's figure:
+
+* ``fig3_known_control``: LAA trained with known control vs TVKF / UKF knowing every
+  control (runs with ``age.known_control=true``, tested on their training network).
+* ``fig4_age_vs_noage``: LAA, LAA without age, TVKF / UKF holding the last control
+  (controls over the network; fixed-network runs on their training network).
+* ``fig5_noisy_age``: the with-age runs of Fig. 4, every estimator with the true and the
+  noisy age (drawn where a run was tested with ``noisy_age``).
+* ``fig6_varying_vs_fixed`` (q = 0.3, 0.5) and ``fig7_varying_vs_fixed`` (q = 0.007): the
+  LAA trained on the time-varying network vs the LAAs trained on each fixed setting (drawn
+  where a time-varying run exists).
+
+When several runs give a value for the same (figure, p, series), e.g. the baselines that
+every run scores on the same held-out episodes, the first run (sorted by path) is used and
+the number of runs is reported; differing values are listed in :attr:`Report.conflicts`.
+"""
+
+from __future__ import annotations
+
+import csv
+import glob
+import json
+import math
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+FIG7_Q = 0.007  # the slow network of Fig. 7
+
+#: display names of the estimators (``laa_rl.evaluate.BASELINES`` plus ``laa``)
+DISPLAY = {
+    "hold": "hold",
+    "kalman_noise": "KF (noise control)",
+    "kalman_held": "TVKF (held control)",
+    "kalman_known": "TVKF (known control)",
+    "ukf_held": "UKF (held control)",
+    "ukf_known": "UKF (known control)",
+}
+
+
+@dataclass(frozen=True)
+class Record:
+    """One estimator's score on one tested network setting and age key, in one run."""
+
+    run: str
+    system: str
+    estimator: str
+    age_key: str
+    test_p: float
+    test_q: float
+    train_mode: str  # fixed | varying
+    train_p: float | None
+    train_q: float | None
+    use_age: bool
+    known_control: bool
+    rmse: float
+    ci_low: float
+    ci_high: float
+    components: Mapping[str, float] = field(default_factory=dict)
+    num_episodes: int = 0
+    num_slots: int = 0
+
+    @property
+    def on_training_network(self) -> bool:
+        """Tested on the fixed network it was trained on."""
+        return (
+            self.train_mode == "fixed"
+            and _same(self.train_p, self.test_p)
+            and _same(self.train_q, self.test_q)
+        )
+
+    @property
+    def label(self) -> str:
+        """Series name: the estimator, for LAA with how it was trained."""
+        if self.estimator != "laa":
+            return DISPLAY.get(self.estimator, self.estimator)
+        if self.known_control:
+            return "LAA (known control)"
+        if self.train_mode != "fixed":
+            return "LAA (time-varying)"
+        return "LAA" if self.use_age else "LAA (no age)"
+
+
+def _same(a: float | None, b: float | None) -> bool:
+    return a is not None and b is not None and math.isclose(a, b, rel_tol=1e-9)
+
+
+# --------------------------------------------------------------------------- loading
+def _run_info(run_dir: Path, metrics: Mapping) -> dict:
+    """``metrics["run"]``, else the same facts from ``.hydra/config.yaml``."""
+    if "run" in metrics:
+        return dict(metrics["run"])
+    cfg_path = run_dir / ".hydra" / "config.yaml"
+    if not cfg_path.is_file():
+        raise ValueError(f"{run_dir}: metrics.json has no 'run' entry and there is no {cfg_path}")
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.load(cfg_path)
+    return {
+        "system": str(cfg.system.name),
+        "train_network": OmegaConf.to_container(cfg.network, resolve=True),
+        "use_age": bool(cfg.estimator.use_age),
+        "known_control": bool(cfg.age.get("known_control", False)),
+    }
+
+
+def load_run(run_dir: str | Path) -> list[Record]:
+    """The records of one run directory (``ValueError`` if it has no ``metrics.json``)."""
+    run_dir = Path(run_dir)
+    path = run_dir / "metrics.json"
+    if not path.is_file():
+        raise ValueError(f"{run_dir} is not a run directory: no metrics.json")
+    metrics = json.loads(path.read_text())
+    info = _run_info(run_dir, metrics)
+    train_net = info["train_network"]
+    fixed = train_net.get("mode", "fixed") == "fixed"
+    records = []
+    for setting in metrics["settings"]:
+        net = setting["network"]
+        if net.get("mode", "fixed") != "fixed":
+            continue  # a varying test network has no single p to plot against
+        for name, s in setting["estimators"].items():
+            lo, hi = s["rmse_total_ci95"]
+            records.append(
+                Record(
+                    run=str(run_dir),
+                    system=str(info["system"]),
+                    estimator=name,
+                    age_key=setting.get("age_key", "age"),
+                    test_p=float(net["p"]),
+                    test_q=float(net["q"]),
+                    train_mode="fixed" if fixed else str(train_net.get("mode")),
+                    train_p=float(train_net["p"]) if fixed else None,
+                    train_q=float(train_net["q"]) if fixed else None,
+                    use_age=bool(info["use_age"]),
+                    known_control=bool(info["known_control"]),
+                    rmse=float(s["rmse_total"]),
+                    ci_low=float(lo),
+                    ci_high=float(hi),
+                    components=dict(s.get("rmse_components", {})),
+                    num_episodes=int(s.get("num_episodes", 0)),
+                    num_slots=int(s.get("num_slots", 0)),
+                )
+            )
+    return records
+
+
+def find_runs(patterns: Iterable[str | Path]) -> list[Path]:
+    """Run directories (holding ``metrics.json``) at or below the paths / globs given."""
+    runs: set[Path] = set()
+    for pattern in patterns:
+        matches = glob.glob(str(pattern), recursive=True) or []
+        for match in map(Path, matches):
+            if (match / "metrics.json").is_file():
+                runs.add(match)
+            elif match.is_dir():
+                runs.update(p.parent for p in match.rglob("metrics.json"))
+            elif match.name == "metrics.json":
+                runs.add(match.parent)
+    return sorted(runs)
+
+
+def collect(patterns: Iterable[str | Path]) -> list[Record]:
+    """Every record of every run found by :func:`find_runs`."""
+    return [r for run in find_runs(patterns) for r in load_run(run)]
+
+
+# --------------------------------------------------------------------------- figures
+@dataclass(frozen=True)
+class FigureSpec:
+    """A figure: which records it shows and under which series name (None: not shown)."""
+
+    name: str
+    title: str
+    series: Callable[[Record], str | None]
+    needs: Callable[[list[Record]], bool] = lambda records: True
+
+
+def _baseline_or_laa(keep_laa: Callable[[Record], bool]) -> Callable[[Record], str | None]:
+    def series(r: Record) -> str | None:
+        if r.estimator == "laa":
+            return r.label if keep_laa(r) else None
+        return r.label
+
+    return series
+
+
+def _fig3(r: Record) -> str | None:
+    if not (r.known_control and r.age_key == "age" and r.on_training_network):
+        return None
+    return r.label
+
+
+def _fig4(r: Record) -> str | None:
+    if r.known_control or r.age_key != "age" or not r.on_training_network:
+        return None
+    return r.label
+
+
+def _fig5(r: Record) -> str | None:
+    if r.known_control or not r.on_training_network or not r.use_age:
+        return None
+    return f"{r.label}, {'noisy' if r.age_key == 'noisy_age' else 'true'} age"
+
+
+def _fig67(r: Record) -> str | None:
+    if r.known_control or r.age_key != "age" or not r.use_age:
+        return None
+    if r.estimator == "laa":
+        if r.train_mode != "fixed":
+            return r.label
+        return "LAA (fixed network)" if r.on_training_network else None
+    return r.label
+
+
+def _has_noisy(records: list[Record]) -> bool:
+    return any(r.age_key == "noisy_age" for r in records)
+
+
+def _has_varying(records: list[Record]) -> bool:
+    return any(r.estimator == "laa" and r.train_mode != "fixed" for r in records)
+
+
+FIGURES = (
+    FigureSpec("fig3_known_control", "known control: LAA vs model-based filters", _fig3),
+    FigureSpec("fig4_age_vs_noage", "controls over the network: with and without age", _fig4),
+    FigureSpec("fig5_noisy_age", "true vs noisy age at test time", _fig5, _has_noisy),
+    FigureSpec(
+        "fig6_varying_vs_fixed",
+        "trained on a time-varying vs the fixed network",
+        _fig67,
+        _has_varying,
+    ),
+)
+
+
+@dataclass
+class Figure:
+    """The numbers of one figure panel: ``groups[p][series] = record``."""
+
+    name: str
+    title: str
+    system: str
+    q: float
+    groups: dict[float, dict[str, Record]]
+    counts: dict[tuple[float, str], int]
+
+    @property
+    def series(self) -> list[str]:
+        """Series names in order of first appearance (LAA first)."""
+        names: list[str] = []
+        for group in self.groups.values():
+            names += [s for s in group if s not in names]
+        return sorted(names, key=lambda s: (not s.startswith("LAA"), names.index(s)))
+
+
+@dataclass
+class Report:
+    """All figures found in a set of records, and the values that disagreed across runs."""
+
+    figures: list[Figure]
+    conflicts: list[str]
+
+
+def _figure_name(spec: FigureSpec, q: float) -> str:
+    if spec.name == "fig6_varying_vs_fixed" and math.isclose(q, FIG7_Q):
+        return "fig7_varying_vs_fixed"
+    return spec.name
+
+
+def figure_groups(records: Iterable[Record], specs: Iterable[FigureSpec] = FIGURES) -> Report:
+    """Arrange ``records`` into the figures of ``specs``, one per (figure, system, q)."""
+    records = sorted(records, key=lambda r: (r.run, r.test_p))
+    figures, conflicts = [], []
+    for spec in specs:
+        panels: dict[tuple[str, float], list[tuple[str, Record]]] = {}
+        for r in records:
+            name = spec.series(r)
+            if name is not None:
+                panels.setdefault((r.system, r.test_q), []).append((name, r))
+        for (system, q), items in sorted(panels.items()):
+            if not spec.needs([r for _, r in items]) or not any(
+                r.estimator == "laa" for _, r in items
+            ):
+                continue
+            groups: dict[float, dict[str, Record]] = {}
+            counts: dict[tuple[float, str], int] = {}
+            for name, r in items:
+                group = groups.setdefault(r.test_p, {})
+                counts[(r.test_p, name)] = counts.get((r.test_p, name), 0) + 1
+                if name not in group:
+                    group[name] = r
+                elif not math.isclose(group[name].rmse, r.rmse, rel_tol=1e-9):
+                    conflicts.append(
+                        f"{spec.name} {system} q={q:g} p={r.test_p:g} {name}: "
+                        f"{group[name].rmse:.6g} ({group[name].run}) vs {r.rmse:.6g} ({r.run})"
+                    )
+            fig_name = _figure_name(spec, q)
+            groups = dict(sorted(groups.items()))
+            figures.append(Figure(fig_name, spec.title, system, q, groups, counts))
+    return Report(figures, conflicts)
+
+
+def figure_file_stem(fig: Figure) -> str:
+    """``<name>_<system>_q<q>`` (``.`` -> ``p``), e.g. ``fig3_known_control_cartpole_q0p3``."""
+    return f"{fig.name}_{fig.system}_q{fig.q:g}".replace(".", "p")
+
+
+# --------------------------------------------------------------------------- table
+def _cell(r: Record | None) -> str:
+    if r is None:
+        return "-"
+    return f"{r.rmse:.4g} [{r.ci_low:.3g}, {r.ci_high:.3g}]"
+
+
+def markdown_table(report: Report) -> str:
+    """One markdown table per figure: rows p, columns series, cells RMSE [95% CI]."""
+    lines = ["# RMSE behind the figures", ""]
+    lines += [
+        "RMSE = sqrt(mean over slots and episodes of ||y - y^||^2) over the estimated "
+        "components (their units), with a 95% confidence interval over episodes.",
+        "",
+    ]
+    for fig in report.figures:
+        series = fig.series
+        any_rec = next(iter(next(iter(fig.groups.values())).values()))
+        lines += [
+            f"## {figure_file_stem(fig)}",
+            "",
+            f"{fig.title}; system {fig.system}, q = {fig.q:g}; "
+            f"{any_rec.num_episodes} episodes x {any_rec.num_slots} slots.",
+            "",
+            "| p | " + " | ".join(series) + " |",
+            "|---|" + "---|" * len(series),
+        ]
+        for p, group in fig.groups.items():
+            lines.append(f"| {p:g} | " + " | ".join(_cell(group.get(s)) for s in series) + " |")
+        lines.append("")
+    if report.conflicts:
+        lines += ["## Values that differed across runs (first run used)", ""]
+        lines += [f"- {c}" for c in report.conflicts] + [""]
+    return "\n".join(lines)
+
+
+def write_records_csv(records: Iterable[Record], path: str | Path) -> Path:
+    """Every record as one CSV row (components as ``rmse_<name>`` columns)."""
+    records = list(records)
+    comps = sorted({c for r in records for c in r.components})
+    path = Path(path)
+    with path.open("w", newline="") as f:
+        writer = csv.writer(f)
+        base = [k for k in asdict(records[0]) if k != "components"] if records else []
+        writer.writerow(base + ["label"] + [f"rmse_{c}" for c in comps])
+        for r in records:
+            row = asdict(r)
+            writer.writerow(
+                [row[k] for k in base] + [r.label] + [r.components.get(c, "") for c in comps]
+            )
+    return path

@@ -1,0 +1,160 @@
+"""Evaluation: the RMSE formula on a hand-computed case, noisy age only reaches estimators."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+from tensordict import TensorDict
+
+from laa_rl import keys
+from laa_rl.envs import make_env
+from laa_rl.estimators.laa import LAA
+from laa_rl.estimators.simple import HoldEstimator
+from laa_rl.evaluate import (
+    Z95,
+    baseline_names,
+    config_for_checkpoint,
+    evaluate,
+    evaluate_config,
+    score,
+)
+
+CONF = str(Path(__file__).resolve().parents[1] / "conf")
+TINY = ["train=tiny", "eval=tiny", "logger.backend=none", "train.progress=false"]
+
+
+def cfg_of(*overrides: str):
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        return compose(config_name="config", overrides=[*TINY, *overrides])
+
+
+class ScriptedEnv:
+    """Two episodes, one state component: y(t) = t (episode 0) and 2 t (episode 1); a packet
+    with the fresh measurement is received at slot 2 only (else y~ = y(0) = 0 is held)."""
+
+    def __init__(self) -> None:
+        self.t = 0
+
+    def _td(self, t: int) -> TensorDict:
+        y = torch.tensor([[t, 0.0], [2.0 * t, 0.0]])
+        fresh = t == 2
+        held = t >= 2  # y~ = y(2) from slot 2 on
+        y_tilde = torch.tensor([[2.0, 0.0], [4.0, 0.0]]) if held else torch.zeros(2, 2)
+        age = torch.full((2, 2), float(t - 2 if held else t))
+        return TensorDict(
+            {
+                keys.MEASUREMENT: y,
+                keys.RECEIVED_MEASUREMENT: y_tilde,
+                keys.AGE: age,
+                keys.RECEIVED: torch.full((2, 1), fresh),
+                keys.IS_INIT: torch.full((2, 1), t == 0),
+            },
+            batch_size=[2],
+        )
+
+    def reset(self) -> TensorDict:
+        self.t = 0
+        return self._td(0)
+
+    def step(self, td: TensorDict) -> TensorDict:
+        self.t += 1
+        td.set("next", self._td(self.t))
+        return td
+
+
+def test_hold_rmse_on_a_scripted_trajectory_equals_the_hand_computed_value():
+    # hold errors y~ - y over slots 0..3: episode 0: 0, -1, 0, -1 -> MSE 2/4 = 0.5;
+    # episode 1: 0, -2, 0, -2 -> MSE 8/4 = 2. RMSE = sqrt((0.5 + 2) / 2) = sqrt(1.25).
+    hold = HoldEstimator(1, 2, out_key="estimate_hold")
+    scores = evaluate(
+        ScriptedEnv(), {"hold": hold}, num_slots=4, components=["x"], driver=lambda td: td
+    )
+    s = scores["hold"]
+    assert s.rmse_total == pytest.approx(math.sqrt(1.25), rel=1e-12)
+    assert s.rmse_components["x"] == pytest.approx(math.sqrt(1.25), rel=1e-12)
+    half = Z95 * math.sqrt(((0.5 - 1.25) ** 2 + (2 - 1.25) ** 2) / 1) / math.sqrt(2)
+    assert s.rmse_total_ci95 == pytest.approx(
+        (math.sqrt(max(1.25 - half, 0)), math.sqrt(1.25 + half))
+    )
+    assert (s.num_episodes, s.num_slots) == (2, 4)
+
+
+def test_score_total_is_root_of_summed_component_mses():
+    # two episodes, two components, sums of squared errors over 2 slots
+    sums = torch.tensor([[2.0, 4.0], [6.0, 0.0]])
+    s = score(sums, 2, ["a", "b"])
+    # per-episode MSE: [1, 2] and [3, 0]; totals 3 and 3
+    assert s.rmse_components == pytest.approx({"a": math.sqrt(2.0), "b": math.sqrt(1.0)})
+    assert s.rmse_total == pytest.approx(math.sqrt(3.0))
+    assert s.rmse_total_ci95 == pytest.approx((math.sqrt(3.0), math.sqrt(3.0)))  # std 0
+    with pytest.raises(ValueError, match="episodes, 3"):
+        score(sums, 2, ["a", "b", "c"])
+
+
+def test_noisy_age_leaves_truth_true_age_and_packets_untouched():
+    net = {"mode": "fixed", "p": 0.1, "q": 0.3}
+    runs = {}
+    for noisy in (True, False):
+        env = make_env({"name": "linear_vehicle"}, net, {"noisy_age": noisy}, num_envs=4, seed=3)
+        torch.manual_seed(0)
+        runs[noisy] = env.rollout(200, break_when_any_done=False)
+    for key in (keys.MEASUREMENT, keys.STATE, keys.AGE, keys.RECEIVED_MEASUREMENT, keys.RECEIVED):
+        assert torch.equal(runs[True].get(key), runs[False].get(key)), key
+    noisy, true = runs[True].get(keys.NOISY_AGE), runs[True].get(keys.AGE)
+    aged = true > 0
+    assert bool((noisy[aged] != true[aged]).any())
+    assert bool((noisy >= 0).all())
+
+
+def test_every_estimator_runs_per_age_key_in_one_pass_and_hold_ignores_the_age():
+    cfg = cfg_of(
+        "eval.num_episodes=6",
+        "eval.episode_len=150",
+        "eval.age_keys=[age,noisy_age]",
+        "eval.baselines=[hold,kalman_noise,kalman_held]",
+    )
+    laa = LAA(6, 4, feature_scale=[1.0] * 6, delta_scale=[1.0] * 4, carry_lstm_state=False)
+    with torch.no_grad():  # make the LAA read its age input strongly
+        laa.lstm.weight_ih.normal_(0.0, 1.0)
+        laa.fc2.weight.normal_(0.0, 1.0)
+    metrics = evaluate_config(cfg, laa)
+    by_key = {s["age_key"]: s for s in metrics["settings"]}
+    assert set(by_key) == {"age", "noisy_age"}
+    assert by_key["age"]["seconds"] == by_key["noisy_age"]["seconds"]  # one shared pass
+    true, noisy = by_key["age"]["estimators"], by_key["noisy_age"]["estimators"]
+    assert set(true) == set(noisy) == {"laa", "hold", "kalman_noise", "kalman_held"}
+    # same trajectories and packets: the age-blind hold scores exactly the same
+    assert noisy["hold"] == true["hold"]
+    for name in ("laa", "kalman_held"):  # these read the age they were built with
+        assert noisy[name]["rmse_total"] != true[name]["rmse_total"], name
+    assert metrics["eval"]["num_episodes"] == 6 and metrics["run"]["use_age"] is True
+
+
+def test_baselines_per_system_mapping_and_defaults():
+    mapping = "eval.baselines={linear_vehicle:[hold,kalman_held],cartpole:[ukf_held]}"
+    assert baseline_names(cfg_of(mapping)) == ["hold", "kalman_held"]
+    assert baseline_names(cfg_of(mapping, "system=cartpole")) == ["ukf_held"]
+    assert baseline_names(cfg_of()) == ["hold", "kalman_noise"]  # system.baselines
+    known = baseline_names(cfg_of("age.known_control=true"))
+    assert known == list(cfg_of().system.baselines_known_control)
+    with pytest.raises(ValueError, match="no entry for system 'cartpole'"):
+        baseline_names(cfg_of("eval.baselines={linear_vehicle:[hold]}", "system=cartpole"))
+    with pytest.raises(ValueError, match="unknown baseline"):
+        baseline_names(cfg_of("eval.baselines=[nope]"))
+    with pytest.raises(ValueError, match="eval.age_keys entry 'true_age'"):
+        evaluate_config(cfg_of("eval.age_keys=[true_age]", "eval.baselines=[hold]"), None)
+
+
+def test_checkpoint_config_defines_the_model_and_the_command_the_eval():
+    command = cfg_of("train.enabled=false", "eval.episode_len=7", "network.p=0.2")
+    stored = OmegaConf.to_container(cfg_of("system=cartpole", "estimator.use_age=false"))
+    merged = config_for_checkpoint(command, stored)
+    assert merged.system.name == "cartpole" and merged.estimator.use_age is False
+    assert merged.network.p == 0.1  # the checkpoint's training network
+    assert merged.eval.episode_len == 7 and merged.train.enabled is False
+    assert config_for_checkpoint(command, None) is command
