@@ -36,10 +36,12 @@ the true age). All of them thus see the same trajectories, packets and controls.
 seed, wall seconds) and ``run`` (what the LAA is: system, training network, age, control),
 which :mod:`laa_rl.report` reads to draw the paper's figures.
 
-Cost (2-core CPU, one thread, 200 episodes; measured with ``scripts/bench_eval.py``-style
-runs, see the README): the env stack is about 1.8 ms a slot, the LAA and each Kalman filter
-about 1-1.5 ms; the UKF's catch-up is sequential in the age, about 25-50 ms a slot at
-``p = 0.297, q = 0.3`` (hours for 200 x 40000): use the ``eval=reduced`` preset there.
+Cost (measured on the shared 2-core CPU, one torch thread, 200 episodes in one batch): the
+linear vehicle with LAA + hold + 3 KFs runs at ~6 ms a slot (~4 min for 200 x 40000 with
+one age key, ~5.5 min with both); the cartpole with LAA + hold + UKF at ~9 ms a slot for
+p = 0.1, but at p = 0.297, q = 0.3 the UKF's catch-up is sequential in the age (~230 slots
+on average there) and costs ~57 ms a slot over the first 2500 slots, growing as the queue
+fills: an hour or more for 200 x 40000. ``eval=reduced`` (200 x 4000) keeps that to minutes.
 
 Evaluating a checkpoint (``train.enabled=false``, ``+experiment=evaluate``):
 :func:`config_for_checkpoint` rebuilds the run's model-defining sections (system, network,

@@ -150,10 +150,10 @@ class EstimatorBase(TensorDictModuleBase):
         if td.batch_dims != 1:  # flatten (views where possible); [N] batches skip this
             meas, age = meas.reshape(n, -1), age.reshape(n, 2)
         return StepInputs(
-            measurement=meas.to(torch.float64),
-            age=age.to(torch.float64),
-            received=received.reshape(n).to(torch.bool),
-            is_init=is_init.reshape(n).to(torch.bool),
+            measurement=_as(meas, torch.float64),
+            age=_as(age, torch.float64),
+            received=_as(received.reshape(n), torch.bool),
+            is_init=_as(is_init.reshape(n), torch.bool),
         )
 
     def read_state(self, td: TensorDictBase, inputs: StepInputs) -> dict[str, torch.Tensor]:
@@ -171,7 +171,7 @@ class EstimatorBase(TensorDictModuleBase):
                 val = torch.zeros((n, *shape), dtype=dtype, device=inputs.measurement.device)
             if val.dim() != 1 + len(shape):
                 val = val.reshape(n, *shape)
-            out[name] = val.to(dtype)
+            out[name] = _as(val, dtype)
         return out
 
     # --- one slot ----------------------------------------------------------------------
@@ -197,6 +197,11 @@ class EstimatorBase(TensorDictModuleBase):
         self, inputs: StepInputs, state: dict[str, torch.Tensor]
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor], dict[str, torch.Tensor]]:
         raise NotImplementedError
+
+
+def _as(val: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """``val.to(dtype)``, skipping the call (a fixed cost per slot) when it is a no-op."""
+    return val if val.dtype == dtype else val.to(dtype)
 
 
 def where_rows(mask: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

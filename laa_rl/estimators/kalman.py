@@ -203,7 +203,9 @@ class KalmanFilterEstimator(EstimatorBase):
         self._since_bound = 0  # python upper bound of max(since_anchor)
 
     # --- module-side control history (known mode) ---------------------------------------
-    def _advance_ring(self, inp: StepInputs, ub: torch.Tensor, since: torch.Tensor) -> torch.Tensor:
+    def _advance_ring(
+        self, inp: StepInputs, ub: torch.Tensor, since: torch.Tensor, any_init: bool
+    ) -> torch.Tensor:
         """c(t) = F c(t-1) + B u(t-1) (0 at ``is_init``), written at the ring's current slot."""
         if bool(inp.age[:, 1].any()):  # any non-zero control age
             raise ValueError(
@@ -221,7 +223,7 @@ class KalmanFilterEstimator(EstimatorBase):
         g = self._calls
         cap = self._ring.shape[0]
         c_t = torch.addmm(ub, self._ring[(g - 1) % cap], self._ft, out=self._ring[g % cap])
-        if bool(inp.is_init.any()):
+        if any_init:
             c_t.masked_fill_(inp.is_init[:, None], 0.0)
         return c_t
 
@@ -252,8 +254,9 @@ class KalmanFilterEstimator(EstimatorBase):
         gain = torch.linalg.solve_ex(s, cov)[0].mT  # K = P S^-1 (P, S symmetric)
         m = torch.baddbmm(mean, gain, z - mean)
         i_kh = self._eye - gain
-        p = torch.baddbmm(i_kh @ cov @ i_kh.mT, gain, gain.mT, alpha=self.meas_var)
-        return m, 0.5 * (p + p.mT)
+        jcj = torch.bmm(torch.bmm(i_kh, cov), i_kh.mT)  # bmm: matmul's reshapes cost more
+        p = torch.baddbmm(jcj, gain, gain.mT, alpha=self.meas_var)
+        return m, torch.add(p, p.mT).mul_(0.5)
 
     def _split(self, anchor: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         n = self.n
@@ -300,23 +303,23 @@ class KalmanFilterEstimator(EstimatorBase):
         a_r, meas = anchor.index_select(0, rows), inp.measurement.index_select(0, rows)
         off, cov = a_r[:, :n, None], a_r[:, n : n + n * n].view(k, n, n)
         z, u_new = meas[:, :n, None], meas[:, n:]
-        prior_m = f_gap @ off  # [K, n, 1]
+        prior_m = torch.bmm(f_gap, off)  # [K, n, 1]
         if self.control_model == "known":
             c_s = self._ring_at_lag(lag, rows)[:, :, None]
             prior_m = prior_m + c_s
         elif self.control_model == "held":
             g_gap = tab[:k, 2 * n * n :].view(k, n, c)
             prior_m = torch.baddbmm(prior_m, g_gap, a_r[:, n + n * n :, None])
-        prior_p = torch.baddbmm(q_gap, f_gap @ cov, f_gap.mT)
+        prior_p = torch.baddbmm(q_gap, torch.bmm(f_gap, cov), f_gap.mT)
         post_m, post_p = self._update(prior_m, prior_p, z)
         if self.control_model == "known":
             post_m = post_m - c_s  # the anchor keeps m_a - c(a)
             est = torch.baddbmm(c_t.index_select(0, rows)[:, :, None], f_lag, post_m)
         elif self.control_model == "held":
             g_lag = tab[k:, 2 * n * n :].view(k, n, c)
-            est = torch.baddbmm(g_lag @ u_new[:, :, None], f_lag, post_m)
+            est = torch.baddbmm(torch.bmm(g_lag, u_new[:, :, None]), f_lag, post_m)
         else:
-            est = f_lag @ post_m
+            est = torch.bmm(f_lag, post_m)
         mean.index_copy_(0, rows, est[:, :, 0])
         since.index_copy_(0, rows, lag)
         new_anchor = torch.cat([post_m[:, :, 0], post_p.flatten(1), u_new], 1)
@@ -348,13 +351,15 @@ class KalmanFilterEstimator(EstimatorBase):
         mean = st["mean"]
         c_t = None
         if self.control_model == "known":
-            ub = u_in @ self._bt
-            c_t = self._advance_ring(inp, ub, since)
+            ub = torch.mm(u_in, self._bt)
+            c_t = self._advance_ring(inp, ub, since, any_init)
             mean = torch.addmm(ub, mean, self._ft)
         elif self.control_model == "held":
-            mean = torch.addmm(anchor[:, self.n + self.n * self.n :] @ self._bt, mean, self._ft)
+            mean = torch.addmm(
+                torch.mm(anchor[:, self.n + self.n * self.n :], self._bt), mean, self._ft
+            )
         else:
-            mean = mean @ self._ft
+            mean = torch.mm(mean, self._ft)
         if any_init:
             mean = where_rows(init, inp.measurement[:, : self.n], mean)
         cand = inp.received & ~init if any_init else inp.received

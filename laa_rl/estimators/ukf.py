@@ -232,13 +232,13 @@ class UKFEstimator(EstimatorBase):
         """One unscented prediction of ``K`` rows into ``out_m`` [K, 3], ``out_p`` [K, 3, 3].
 
         ``mean_l`` [K, 3, 4] holds the mean in column 0; the Cholesky factor of ``cov`` is
-        written into the other columns (work space). ``force`` is ``[K, 7]`` (one per sigma point, an expanded view: the model then needs
-        no broadcasting).
+        written into the other columns (work space, so no concatenation). ``force`` is
+        ``[K, 7]``, one per sigma point (an expanded view: the model needs no broadcasting).
 
-        Six torch ops around the model: Cholesky (unchecked; ``info`` goes to ``infos``),
-        ``[mean | L]`` -> sigma points (one matmul with a constant map), the model on all
-        7 points at once ([K, 7, 4], gym order), points -> mean and scaled deviations (one
-        matmul), ``P = Y Y^T + Q`` (one ``baddbmm``).
+        Seven torch ops around the model: Cholesky (unchecked; ``info`` goes to ``infos``),
+        copied next to the mean, ``[mean | L]`` -> sigma points (one matmul with a constant
+        map), the model on all 7 points at once ([K, 7, 4], gym order), points -> mean and
+        scaled deviations (one matmul), ``P = Y Y^T + Q`` (one ``baddbmm``).
         """
         k = mean_l.shape[0]
         chol, info = torch.linalg.cholesky_ex(cov)
@@ -279,8 +279,8 @@ class UKFEstimator(EstimatorBase):
         s = cov + self.R
         gain = torch.linalg.solve_ex(s, cov)[0].mT
         m = torch.baddbmm(mean[:, :, None], gain, (z - mean)[:, :, None])[:, :, 0]
-        p = torch.baddbmm(cov, gain @ s, gain.mT, alpha=-1.0)
-        return m, 0.5 * (p + p.mT)
+        p = torch.baddbmm(cov, torch.bmm(gain, s), gain.mT, alpha=-1.0)
+        return m, torch.add(p, p.mT).mul_(0.5)
 
     # --- module-side history ------------------------------------------------------------
     def _ensure_history(self, n_env: int, need: int, init: torch.Tensor) -> None:
@@ -334,20 +334,23 @@ class UKFEstimator(EstimatorBase):
         n_env = steps.shape[0]
         g, cap = self._calls, self._hist_m.shape[0]
         order = torch.argsort(steps, descending=True, stable=True)
-        s_sorted = steps[order]
+        s_sorted = steps.index_select(0, order)
         col0 = d_max - s_sorted  # first column (the start) of each sorted row
-        at_least = torch.bincount(s_sorted, minlength=d_max + 1).flip(0).cumsum(0).flip(0)
-        active = at_least[d_max - torch.arange(d_max)].tolist()  # rows active at step j
+        counts = torch.bincount(s_sorted, minlength=d_max + 1).tolist()
+        active, n_active = [], 0  # rows active at step j: steps >= d_max - j (python: tiny)
+        for d in range(d_max, 0, -1):
+            n_active += counts[d]
+            active.append(n_active)
         bmc, bp = self._buf_mc, self._buf_p
         bm = bmc[..., 0]  # the means; the other columns take each step's Cholesky factor
         cols = torch.arange(n_env)
-        bm[col0, cols] = start_m[order]
-        bp[col0, cols] = start_p[order]
+        bm[col0, cols] = start_m.index_select(0, order)
+        bp[col0, cols] = start_p.index_select(0, order)
         ring_cols = (g - d_max + torch.arange(d_max + 1)) % cap
         if self.control_model == "known":
             forces = self._ctrl[ring_cols[:-1, None], order[None, :]]  # [D, N]
         else:
-            forces = held[order].expand(d_max, n_env)
+            forces = held.index_select(0, order).expand(d_max, n_env)
         forces = forces[:, :, None].expand(d_max, n_env, 2 * N_STATE + 1)  # per sigma point
         infos: list[torch.Tensor] = []
         for j, n in enumerate(active):
@@ -360,9 +363,9 @@ class UKFEstimator(EstimatorBase):
         where = (ring_cols[jj], order[ii])
         self._hist_m.index_put_(where, bm[jj, ii])
         self._hist_p.index_put_(where, bp[jj, ii])
-        inv = torch.empty_like(order)
-        inv[order] = cols
-        return bm[d_max, inv], bp[d_max, inv]
+        # back to env order: scatter the sorted rows (no inverse permutation)
+        end_m = torch.empty_like(start_m).index_copy_(0, order, bm[d_max])
+        return end_m, torch.empty_like(start_p).index_copy_(0, order, bp[d_max])
 
     # --- one slot -----------------------------------------------------------------------
     def _step(self, inp: StepInputs, st: State) -> tuple[torch.Tensor, State, State]:
@@ -399,24 +402,26 @@ class UKFEstimator(EstimatorBase):
         start_m, start_p, held_loop = mean, cov, held
         rows = new.nonzero()[:, 0]
         if rows.numel():
-            lag_r = lag[rows]
+            lag_r = lag.index_select(0, rows)
             early = lag_r > 0
             late = rows[~early]
             er, el = rows[early], lag_r[early]
             if er.numel():
                 where = ((g - el) % cap, er)
-                post_m, post_p = self.update(self._hist_m[where], self._hist_p[where], z[er])
-                start_m = mean.index_put((er,), post_m)
-                start_p = cov.index_put((er,), post_p)
-                steps.index_put_((er,), el)
-                held_loop = held.index_put((er,), u_in[er])
-            held = held.index_put((rows,), u_in[rows])
-            since = since.index_put((rows,), lag_r)
+                z_er = z.index_select(0, er)
+                post_m, post_p = self.update(self._hist_m[where], self._hist_p[where], z_er)
+                start_m = mean.index_copy(0, er, post_m)
+                start_p = cov.index_copy(0, er, post_p)
+                steps.index_copy_(0, er, el)
+                held_loop = held.index_copy(0, er, u_in.index_select(0, er))
+            held = held.index_copy(0, rows, u_in.index_select(0, rows))
+            since = since.index_copy(0, rows, lag_r)
         force = held_loop if self.control_model == "held" else None
         mean, cov = self._catch_up(steps, start_m, start_p, force)
         if late is not None and late.numel():
-            post_m, post_p = self.update(mean[late], cov[late], z[late])
-            mean, cov = mean.index_put((late,), post_m), cov.index_put((late,), post_p)
+            pick = (t.index_select(0, late) for t in (mean, cov, z))
+            post_m, post_p = self.update(*pick)
+            mean, cov = mean.index_copy(0, late, post_m), cov.index_copy(0, late, post_p)
         self._hist_m[g % cap] = mean
         self._hist_p[g % cap] = cov
         state = {
