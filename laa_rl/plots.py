@@ -61,12 +61,7 @@ def plot_age_vs_rate(
     ax.set_title("Average age of FCFS Geo/Geo/1 updates")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=150)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def plot_rmse_bars(
@@ -120,6 +115,11 @@ def plot_rmse_bars(
     ax.set_title(title, fontsize=9)
     ax.grid(True, axis="y", which="both", alpha=0.3)
     ax.legend(fontsize=7, ncol=2)
+    return _save(fig, path)
+
+
+def _save(fig: plt.Figure, path: str | Path) -> Path:
+    """Write ``fig`` as a 150-dpi PNG at ``path`` (parents created) and close it."""
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

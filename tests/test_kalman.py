@@ -13,6 +13,7 @@ import importlib.util
 import numpy as np
 import pytest
 import torch
+from _driver import drive
 from filterpy.kalman import KalmanFilter
 from tensordict import TensorDict
 
@@ -90,31 +91,10 @@ def age_inputs(x, u, received, stamp, known_control: bool):
 
 def run(est, meas, age, received, is_init=None, out=None):
     """Drive ``est`` slot by slot as env.rollout would; returns estimates [T+1, N, d]."""
-    n_t, n_env = received.shape
-    if is_init is None:
-        is_init = np.zeros_like(received)
-        is_init[0] = True
-    state, outs, covs = None, [], []
-    for t in range(n_t):
-        td = TensorDict(
-            {
-                "received_measurement": torch.as_tensor(meas[t]),
-                "age": torch.as_tensor(age[t]),
-                "received": torch.as_tensor(received[t])[:, None],
-                "is_init": torch.as_tensor(is_init[t])[:, None],
-            },
-            [n_env],
-        )
-        if state is not None:
-            td.update(state)
-        td = est(td)
-        state = td["next"]
-        outs.append(td[est.out_key])
-        if out is not None:
-            covs.append(td[est.key("cov")])
-    if out is not None:
-        out["cov"] = torch.stack(covs)
-    return torch.stack(outs)
+    if out is None:
+        return drive(est, meas, age, received, is_init)
+    estimates, out["cov"] = drive(est, meas, age, received, is_init, cov=True)
+    return estimates
 
 
 def filterpy_reference(meas, age, received, control_model, matrices, meas_var, u_true):

@@ -11,8 +11,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from _driver import drive
 from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
-from tensordict import TensorDict
 
 from laa_rl.estimators.ukf import UKFEstimator, merwe_weights
 
@@ -77,28 +77,7 @@ def simulate(rng, n_env, n_slots, p, q, known_control):
 
 
 def run(est, meas, age, received, is_init=None):
-    n_t, n_env = received.shape
-    if is_init is None:
-        is_init = np.zeros_like(received)
-        is_init[0] = True
-    state, outs, covs = None, [], []
-    for t in range(n_t):
-        td = TensorDict(
-            {
-                "received_measurement": torch.as_tensor(meas[t]),
-                "age": torch.as_tensor(age[t]),
-                "received": torch.as_tensor(received[t])[:, None],
-                "is_init": torch.as_tensor(is_init[t])[:, None],
-            },
-            [n_env],
-        )
-        if state is not None:
-            td.update(state)
-        td = est(td)
-        state = td["next"]
-        outs.append(td[est.out_key])
-        covs.append(state[est.key("cov")])
-    return torch.stack(outs), torch.stack(covs)
+    return drive(est, meas, age, received, is_init, cov=True)
 
 
 def filterpy_reference(meas, age, received, f_true, est: UKFEstimator):
