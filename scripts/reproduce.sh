@@ -15,7 +15,9 @@ cd "$(dirname "$0")/.."
 JOBS="${JOBS:-2}"
 SWEEP="multirun/reference"
 LAUNCH=(hydra/launcher=local "hydra.launcher.n_jobs=${JOBS}")
-BUDGET=(train=quick eval=reduced train.progress=false)
+BUDGET=(train=quick eval=reduced train.progress=false train.save_buffer=false)
+# SYSTEM=linear_vehicle restricts every sweep to one system (outputs/reference/ was made so).
+if [ -n "${SYSTEM:-}" ]; then BUDGET+=("system=${SYSTEM}"); fi
 
 for exp in fig3_known_control fig4_age_vs_noage fig67_varying fig7_fixed; do
   python scripts/run.py -m "+experiment=${exp}" "${BUDGET[@]}" "${LAUNCH[@]}" \
@@ -23,4 +25,6 @@ for exp in fig3_known_control fig4_age_vs_noage fig67_varying fig7_fixed; do
 done
 
 python scripts/make_figures.py "${SWEEP}" --out outputs/reference
+python scripts/collect_runs.py "${SWEEP}" outputs/reference/runs
+python scripts/age_vs_rate.py --out outputs/reference/fig2_age_vs_rate
 echo "figures and table in outputs/reference/ (runs in ${SWEEP}/)"
