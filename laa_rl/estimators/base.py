@@ -196,7 +196,8 @@ class EstimatorBase(TensorDictModuleBase):
     def _step(
         self, inputs: StepInputs, state: dict[str, torch.Tensor]
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor], dict[str, torch.Tensor]]:
-        raise NotImplementedError
+        """One slot: ``(estimate, new_state, extras)``; every estimator defines it."""
+        raise NotImplementedError(f"{type(self).__name__} does not define _step")
 
 
 def _as(val: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
