@@ -1,0 +1,7 @@
+- system=cartpole
+- network.p=0.1
+- +experiment=fig3_known_control
+- train=quick
+- eval=reduced
+- train.progress=False
+- train.save_buffer=False
