@@ -1,4 +1,5 @@
-"""Drives an estimator slot by slot over recorded inputs, as ``env.rollout`` would."""
+"""Test helpers shared by the filter tests: an independent FCFS Geo/Geo/1 simulation and a
+slot-by-slot estimator driver (as ``env.rollout`` would call it)."""
 
 from __future__ import annotations
 
@@ -39,3 +40,24 @@ def drive(est, meas, age, received, is_init=None, cov: bool = False):
     if cov:
         return torch.stack(outs), torch.stack(covs)
     return torch.stack(outs)
+
+
+def simulate_network(rng: np.random.Generator, n_env: int, n_slots: int, p: float, q: float):
+    """FCFS Geo/Geo/1 (arrival, then service, per slot), infinite buffer, written in numpy
+    independently of ``laa_rl.network``: returns received ``[T+1, N]`` bool, stamp ``[T+1, N]``."""
+    arrivals = np.zeros((n_env, n_slots + 1), dtype=np.int64)
+    head = np.zeros(n_env, dtype=np.int64)
+    tail = np.zeros(n_env, dtype=np.int64)
+    rows = np.arange(n_env)
+    received = np.zeros((n_slots + 1, n_env), dtype=bool)
+    stamp = np.zeros((n_slots + 1, n_env), dtype=np.int64)
+    for t in range(1, n_slots + 1):
+        arrive = rng.random(n_env) < p
+        arrivals[rows[arrive], tail[arrive]] = t
+        tail += arrive
+        serve = (tail > head) & (rng.random(n_env) < q)
+        stamp[t] = stamp[t - 1]
+        stamp[t, serve] = arrivals[rows[serve], head[serve]]
+        head += serve
+        received[t] = serve
+    return received, stamp

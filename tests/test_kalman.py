@@ -13,7 +13,7 @@ import importlib.util
 import numpy as np
 import pytest
 import torch
-from _driver import drive
+from _driver import drive, simulate_network
 from filterpy.kalman import KalmanFilter
 from tensordict import TensorDict
 
@@ -37,26 +37,6 @@ def vehicle_matrices(noise_var: float = 0.2) -> tuple[torch.Tensor, torch.Tensor
     f[0, 2] = f[1, 3] = DT
     b = torch.tensor([[DT**2 / 2, 0], [0, DT**2 / 2], [DT, 0], [0, DT]], dtype=torch.float64)
     return f, b, noise_var * torch.eye(4, dtype=torch.float64)
-
-
-def simulate_network(rng: np.random.Generator, n_env: int, n_slots: int, p: float, q: float):
-    """FCFS Geo/Geo/1, infinite buffer: returns received [T+1, N] bool, stamp [T+1, N]."""
-    arrivals = np.zeros((n_env, n_slots + 1), dtype=np.int64)
-    head = np.zeros(n_env, dtype=np.int64)
-    tail = np.zeros(n_env, dtype=np.int64)
-    rows = np.arange(n_env)
-    received = np.zeros((n_slots + 1, n_env), dtype=bool)
-    stamp = np.zeros((n_slots + 1, n_env), dtype=np.int64)
-    for t in range(1, n_slots + 1):
-        arrive = rng.random(n_env) < p
-        arrivals[rows[arrive], tail[arrive]] = t
-        tail += arrive
-        serve = (tail > head) & (rng.random(n_env) < q)
-        stamp[t] = stamp[t - 1]
-        stamp[t, serve] = arrivals[rows[serve], head[serve]]
-        head += serve
-        received[t] = serve
-    return received, stamp
 
 
 def simulate_vehicle(rng, n_env, n_slots, noise_var=0.2, matrices=None):

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from _driver import drive
+from _driver import drive, simulate_network
 from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
 
 from laa_rl.estimators.ukf import UKFEstimator, merwe_weights
@@ -36,24 +36,6 @@ def np_cartpole(s: np.ndarray, force: float) -> np.ndarray:
     thacc = (g * np.sin(th) - np.cos(th) * temp) / (l * (4 / 3 - mp * np.cos(th) ** 2 / m))
     xacc = temp - mp * l * thacc * np.cos(th) / m
     return np.stack([th + DT * thd, thd + DT * thacc, np.clip(xd + DT * xacc, -10, 10)], -1)
-
-
-def simulate_network(rng, n_env, n_slots, p, q):
-    """FCFS Geo/Geo/1 (arrival then service per slot): received [T+1, N], stamp [T+1, N]."""
-    arrivals = np.zeros((n_env, n_slots + 1), dtype=np.int64)
-    head, tail, rows = np.zeros(n_env, int), np.zeros(n_env, int), np.arange(n_env)
-    received = np.zeros((n_slots + 1, n_env), dtype=bool)
-    stamp = np.zeros((n_slots + 1, n_env), dtype=np.int64)
-    for t in range(1, n_slots + 1):
-        arrive = rng.random(n_env) < p
-        arrivals[rows[arrive], tail[arrive]] = t
-        tail += arrive
-        serve = (tail > head) & (rng.random(n_env) < q)
-        stamp[t] = stamp[t - 1]
-        stamp[t, serve] = arrivals[rows[serve], head[serve]]
-        head += serve
-        received[t] = serve
-    return received, stamp
 
 
 def simulate(rng, n_env, n_slots, p, q, known_control):
