@@ -57,7 +57,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.envs import Compose, EnvBase, TransformedEnv
 from torchrl.envs.utils import RandomPolicy, step_mdp
@@ -130,32 +130,79 @@ def run_episodes(
     num_slots: int,
     target_dim: int,
     driver: Callable[[TensorDictBase], TensorDictBase] | None = None,
+    defer: bool = True,
 ) -> dict[str, torch.Tensor]:
     """Per-episode sums of squared errors ``{name: [E, target_dim]}`` (float64).
 
     ``env`` is a batched env stack ``[E]`` (one episode per batch entry); every estimator
     must write its own ``out_key``. The slots ``t = 0 .. num_slots - 1`` are scored.
+
+    With ``defer`` (the default), the estimators with a batched whole-sequence path
+    (``fast_sequence``: the KF and the UKF) are not stepped in the loop: their inputs and the
+    truth are recorded (``[E, T]``, about ``E x T x 100`` bytes for the linear vehicle with
+    two age keys) and each runs once over the whole sequence afterwards
+    (:meth:`~laa_rl.estimators.base.EstimatorBase.filter_sequence`). A filter reads nothing
+    but the env's outputs and its estimate never reaches the env or another estimator, so the
+    scores are those of the slot-by-slot run (equal to rounding; tested).
     """
     if num_slots < 1:
         raise ValueError(f"num_slots={num_slots} must be >= 1")
     out_keys = {name: getattr(est, "out_key", keys.ESTIMATE) for name, est in estimators.items()}
     if len(set(out_keys.values())) != len(out_keys):
         raise ValueError(f"estimators must write distinct out_keys, got {out_keys}")
-    env = with_primers(env, estimators)
+    fast = {n for n, est in estimators.items() if getattr(est, "fast_sequence", False)}
+    deferred = {n: est for n, est in estimators.items() if defer and n in fast}
+    stepped = {name: est for name, est in estimators.items() if name not in deferred}
+    env = with_primers(env, stepped)
     driver = RandomPolicy(env.action_spec) if driver is None else driver
-    policy = TensorDictSequential(*estimators.values(), driver)
-    sums = {name: None for name in estimators}
+    policy = TensorDictSequential(*stepped.values(), driver)
+    sums = {name: None for name in stepped}
+    recorder = _InputRecorder(deferred.values(), env.batch_size, num_slots) if deferred else None
     with torch.no_grad():
         td = env.reset()
         for t in range(num_slots):
             td = policy(td)
             truth = td.get(keys.MEASUREMENT)[..., :target_dim].double()
-            for name, key in out_keys.items():
-                err = (td.get(key).double() - truth).pow(2).reshape(-1, target_dim)
+            for name in stepped:
+                err = (td.get(out_keys[name]).double() - truth).pow(2).reshape(-1, target_dim)
                 sums[name] = err if sums[name] is None else sums[name] + err
+            if recorder is not None:
+                recorder.record(t, td, truth)
             if t + 1 < num_slots:
                 td = step_mdp(env.step(td))
-    return sums
+        for name, est in deferred.items():
+            sums[name] = recorder.squared_error_sums(est)
+    return {name: sums[name] for name in estimators}
+
+
+class _InputRecorder:
+    """The inputs of the deferred estimators and the truth, slot by slot, into ``[E, T]``
+    buffers; then each estimator's whole-sequence squared-error sums ``[E, target_dim]``."""
+
+    def __init__(self, estimators, batch_size: torch.Size, num_slots: int) -> None:
+        self.keys = [keys.RECEIVED_MEASUREMENT, keys.RECEIVED, keys.IS_INIT]
+        self.keys += sorted({est.age_key for est in estimators})
+        self.num_envs, self.num_slots = batch_size.numel(), num_slots
+        self.buffers: dict[str, torch.Tensor] | None = None
+        self.truth: torch.Tensor | None = None
+
+    def record(self, t: int, td: TensorDictBase, truth: torch.Tensor) -> None:
+        n = self.num_envs
+        values = {key: td.get(key).reshape(n, -1) for key in self.keys}
+        truth = truth.reshape(n, -1)
+        if self.buffers is None:
+            shape = (n, self.num_slots)
+            self.buffers = {k: v.new_empty(*shape, v.shape[-1]) for k, v in values.items()}
+            self.truth = truth.new_empty(*shape, truth.shape[-1])
+        for key, value in values.items():
+            self.buffers[key][:, t] = value
+        self.truth[:, t] = truth
+
+    def squared_error_sums(self, est) -> torch.Tensor:
+        needed = [keys.RECEIVED_MEASUREMENT, keys.RECEIVED, keys.IS_INIT, est.age_key]
+        seq = TensorDict({k: self.buffers[k] for k in needed}, [self.num_envs, self.num_slots])
+        estimate = est.filter_sequence(seq).get(est.out_key)
+        return (estimate.double() - self.truth).pow(2).sum(1)
 
 
 def evaluate(
@@ -165,10 +212,17 @@ def evaluate(
     num_slots: int,
     components: Sequence[str],
     driver: Callable[[TensorDictBase], TensorDictBase] | None = None,
+    defer: bool = True,
 ) -> dict[str, EstimatorScore]:
-    """Score ``estimators`` on the episodes of ``env`` (see the module docstring)."""
+    """Score ``estimators`` on the episodes of ``env`` (see the module docstring and
+    :func:`run_episodes` for ``defer``)."""
     sums = run_episodes(
-        env, estimators, num_slots=num_slots, target_dim=len(components), driver=driver
+        env,
+        estimators,
+        num_slots=num_slots,
+        target_dim=len(components),
+        driver=driver,
+        defer=defer,
     )
     return {name: score(s, num_slots, components) for name, s in sums.items()}
 

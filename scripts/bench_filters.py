@@ -1,11 +1,13 @@
 """Filter-steps/s of the batched KF / UKF vs a Python loop over filterpy filters.
 
 ``python scripts/bench.py filters [--batch 200 --slots 2000 --ps 0.01,0.1,0.297 --q 0.3
---models known]``
+--models known --eval-slots 40000]``
 
 Inputs are recorded once from the real stack (``make_env``, known controls, float64), then
-replayed slot by slot into (a) the batched estimator and (b) one filterpy filter per env
-doing the same work (history, reset to the prior at the stamp, update, predict forward).
+fed to (a) the batched estimator slot by slot (``stepped``: the module as ``env.rollout``
+calls it), (b) the batched estimator's whole-sequence path (``sequence``:
+``filter_sequence``, what the evaluation uses) and (c) one filterpy filter per env doing the
+same work (history, reset to the prior at the stamp, update, predict forward).
 filterpy runs on ``--ref-envs`` envs and its rate is per env-slot, so both rates are
 filter-steps/s (env-slots per second). The UKF's filterpy model is the same cartpole in
 numpy. Torch runs with ``--threads`` intra-op threads (1: the ops are tiny). ``--models``
@@ -13,7 +15,11 @@ times the batched filters under each control model (``held``/``noise`` do the sa
 ``known``, so they are compared with the same filterpy loop; a model a filter lacks is
 skipped).
 
-Evaluation time (``eval_200x40000_*``). The UKF's cost per slot grows with ``D_t``, the
+Evaluation time. ``eval_sequence_min`` is measured: the sequence path over ``--batch`` envs x
+``--eval-slots`` slots (40000: one paper episode) of a FCFS Geo/Geo/1 simulation (numpy; the
+filters' cost depends on the packets' timing, not on the measured values, which are drawn at
+random), scaled to 200 episodes. For the stepped path (``eval_200x40000_*``, modelled): its
+cost per slot grows with ``D_t``, the
 largest age among the envs receiving at ``t``, and at heavy load the queue (hence the age)
 is still growing after ``--slots`` slots, so the plain extrapolation ``200 * 40000 / rate``
 (``..._naive_h``) is biased low. ``..._model_h`` fits ``time per slot = a + b * D_t`` on the
@@ -71,6 +77,54 @@ def time_batched(est, data: dict, per_slot: list[float] | None = None) -> float:
             per_slot.append(now - last)
             last = now
     return n * t_len / (time.perf_counter() - start)
+
+
+def time_sequence(est, data: dict) -> float:
+    """Env-slots per second of ``est.filter_sequence`` over the recorded inputs."""
+    n, t_len = data["received"].shape[:2]
+    td = TensorDict(dict(data), [n, t_len])
+    start = time.perf_counter()
+    est.filter_sequence(td)
+    return n * t_len / (time.perf_counter() - start)
+
+
+def synthetic_inputs(est, n_env: int, n_slots: int, p: float, q: float, seed: int) -> dict:
+    """Known-control inputs [N, T, ...] with the packets of a numpy FCFS simulation."""
+    rng = np.random.default_rng(seed)
+    received, stamp = simulate_packets(rng, n_env, n_slots, p, q)
+    slots = np.arange(n_slots)[None]
+    meas_dim = est.measurement_dim
+    meas = 0.05 * rng.standard_normal((n_env, n_slots, meas_dim))
+    meas[..., est.target_dim :] = rng.choice([-10.0, 10.0], (n_env, n_slots, 1))
+    age = np.stack([slots - stamp, np.zeros_like(stamp)], -1).astype(np.float64)
+    is_init = np.zeros((n_env, n_slots, 1), dtype=bool)
+    is_init[:, 0] = True
+    return {
+        "received_measurement": torch.from_numpy(meas),
+        "age": torch.from_numpy(age),
+        "received": torch.from_numpy(received[..., None]),
+        "is_init": torch.from_numpy(is_init),
+    }
+
+
+def simulate_packets(rng: np.random.Generator, n_env: int, n_slots: int, p: float, q: float):
+    """received [N, T] and the stamp of the newest received packet [N, T] (0 before any)."""
+    arrivals = np.zeros((n_env, n_slots + 1), dtype=np.int64)
+    head = np.zeros(n_env, dtype=np.int64)
+    tail = np.zeros(n_env, dtype=np.int64)
+    rows = np.arange(n_env)
+    received = np.zeros((n_env, n_slots), dtype=bool)
+    stamp = np.zeros((n_env, n_slots), dtype=np.int64)
+    for t in range(1, n_slots):
+        arrive = rng.random(n_env) < p
+        arrivals[rows[arrive], tail[arrive]] = t
+        tail += arrive
+        serve = (tail > head) & (rng.random(n_env) < q)
+        stamp[:, t] = stamp[:, t - 1]
+        stamp[serve, t] = arrivals[rows[serve], head[serve]]
+        head += serve
+        received[:, t] = serve
+    return received, stamp
 
 
 def depth(received: np.ndarray, age: np.ndarray) -> np.ndarray:
@@ -177,6 +231,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--filters", default="kf,ukf")
     parser.add_argument("--models", default="known", help="e.g. known,held,noise")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--eval-slots", type=int, default=40000, help="0: skip")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", default=None, help="write the results here")
     args = parser.parse_args(argv)
@@ -197,6 +252,7 @@ def main(argv: list[str] | None = None) -> None:
                     continue
                 per_slot: list[float] = []
                 ours = time_batched(cls(model), data, per_slot)
+                seq = time_sequence(cls(model), data)
                 row = dict(
                     filter=name,
                     model=model,
@@ -204,18 +260,28 @@ def main(argv: list[str] | None = None) -> None:
                     q=args.q,
                     batch=args.batch,
                     slots=args.slots,
-                    batched_steps_per_s=ours,
+                    stepped_steps_per_s=ours,
+                    sequence_steps_per_s=seq,
                     filterpy_steps_per_s=ref,
-                    speedup=ours / ref,
+                    speedup_stepped=ours / ref,
+                    speedup_sequence=seq / ref,
                     eval_200x40000_naive_h=200 * 40000 / ours / 3600,
                     eval_200x40000_model_h=eval_hours(per_slot, data, p, args.q, args.seed),
                 )
+                if args.eval_slots:
+                    est = cls(model)
+                    long = synthetic_inputs(est, args.batch, args.eval_slots, p, args.q, args.seed)
+                    if model != "known":
+                        long["age"][..., 1] = long["age"][..., 0]
+                    rate = time_sequence(est, long)
+                    row["eval_sequence_min"] = 200 * args.eval_slots / rate / 60
                 results.append(row)
                 print(
-                    f"{name:3s} {model:5s} p={p:<6} batched {ours:9.0f} steps/s  filterpy "
-                    f"{ref:7.0f} steps/s  x{ours / ref:6.1f}  200x40000 eval: "
-                    f"{row['eval_200x40000_naive_h'] * 60:7.1f} min naive, "
-                    f"{row['eval_200x40000_model_h'] * 60:7.1f} min a+b*D_t",
+                    f"{name:3s} {model:5s} p={p:<6} filterpy {ref:7.0f} steps/s | stepped "
+                    f"{ours:9.0f} x{ours / ref:6.1f} | sequence {seq:10.0f} x{seq / ref:7.1f} | "
+                    f"200x{args.eval_slots} eval, sequence: "
+                    f"{row.get('eval_sequence_min', float('nan')):6.2f} min (stepped, "
+                    f"modelled: {row['eval_200x40000_model_h'] * 60:7.1f} min)",
                     flush=True,
                 )
     if args.json:

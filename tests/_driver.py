@@ -42,6 +42,25 @@ def drive(est, meas, age, received, is_init=None, cov: bool = False):
     return torch.stack(outs)
 
 
+def drive_sequence(est, meas, age, received, is_init=None):
+    """``est.filter_sequence`` over the same ``[T, N, ...]`` arrays as :func:`drive`;
+    returns estimates ``[T, N, d]``."""
+    n_t, n_env = received.shape
+    if is_init is None:
+        is_init = np.zeros_like(received)
+        is_init[0] = True
+    td = TensorDict(
+        {
+            "received_measurement": torch.as_tensor(meas).transpose(0, 1),
+            est.age_key: torch.as_tensor(age).transpose(0, 1),
+            "received": torch.as_tensor(received).T[..., None],
+            "is_init": torch.as_tensor(is_init).T[..., None],
+        },
+        [n_env, n_t],
+    )
+    return est.filter_sequence(td)[est.out_key].transpose(0, 1)
+
+
 def simulate_network(rng: np.random.Generator, n_env: int, n_slots: int, p: float, q: float):
     """FCFS Geo/Geo/1 (arrival, then service, per slot), infinite buffer, written in numpy
     independently of ``laa_rl.network``: returns received ``[T+1, N]`` bool, stamp ``[T+1, N]``."""

@@ -13,7 +13,7 @@ import importlib.util
 import numpy as np
 import pytest
 import torch
-from _driver import drive, simulate_network
+from _driver import drive, drive_sequence, simulate_network
 from filterpy.kalman import KalmanFilter
 from tensordict import TensorDict
 
@@ -110,8 +110,9 @@ def filterpy_reference(meas, age, received, control_model, matrices, meas_var, u
     return np.stack(out)
 
 
+@pytest.mark.parametrize("path", ["stepped", "sequence"])
 @pytest.mark.parametrize("control_model", ["known", "held", "noise"])
-def test_matches_filterpy(control_model):
+def test_matches_filterpy(control_model, path):
     rng = np.random.default_rng(1)
     n_slots = 600
     received, stamp = simulate_network(rng, 1, n_slots, p=0.15, q=0.3)
@@ -120,7 +121,8 @@ def test_matches_filterpy(control_model):
     assert received.sum() > 50 and age[:, 0, 0].max() > 10  # intermittent and aged
     mats = vehicle_matrices()
     est = KalmanFilterEstimator(control_model, matrices=mats)
-    got = run(est, meas, age, received)[:, 0].numpy()
+    driver = run if path == "stepped" else drive_sequence
+    got = driver(est, meas, age, received)[:, 0].numpy()
     ref = filterpy_reference(
         meas[:, 0], age[:, 0], received[:, 0], control_model, mats, 1e-9, u[:, 0]
     )

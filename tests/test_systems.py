@@ -11,7 +11,7 @@ from tensordict import TensorDict
 from torchrl.envs.utils import RandomPolicy, check_env_specs
 
 from laa_rl.systems import CartpoleEnv, LinearVehicleEnv
-from laa_rl.systems.cartpole import cartpole_energy, cartpole_step
+from laa_rl.systems.cartpole import cartpole_energy, cartpole_step, cartpole_step_components
 from laa_rl.systems.linear_vehicle import (
     apply_limits,
     linear_vehicle_step,
@@ -280,6 +280,20 @@ def test_linear_step_broadcasts_and_keeps_dtype():
     out = linear_vehicle_step(state, accel)
     assert out.shape == (3, 9, 4) and out.dtype == F64
     torch.testing.assert_close(out[1, 4], linear_vehicle_step(state[1, 4], accel[1, 0]))
+
+
+@pytest.mark.parametrize("integrator", ["euler", "semi-implicit"])
+def test_component_step_equals_the_state_step(integrator):
+    gen = torch.Generator().manual_seed(0)
+    state = torch.randn(7, 50, 4, generator=gen, dtype=torch.float64) * 4  # some clamp at 10
+    force = torch.randn(7, 50, generator=gen, dtype=torch.float64) * 10
+    want = cartpole_step(state, force, integrator=integrator)
+    comps = state.permute(2, 0, 1)  # component-major, as the UKF's sequence path holds them
+    x_dot, theta, theta_dot = cartpole_step_components(
+        comps[1], comps[2], comps[3], force, integrator=integrator
+    )
+    assert float(want[..., 1].abs().max()) == 10.0
+    torch.testing.assert_close(torch.stack([x_dot, theta, theta_dot], -1), want[..., 1:])
 
 
 # --- cartpole: gymnasium -----------------------------------------------------------------

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from _driver import drive, simulate_network
+from _driver import drive, drive_sequence, simulate_network
 from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
 
 from laa_rl.estimators.ukf import UKFEstimator, merwe_weights
@@ -99,13 +99,17 @@ def test_weights_match_filterpy():
         assert np.allclose(wm.numpy(), pts.Wm) and np.allclose(wc.numpy(), pts.Wc)
 
 
+@pytest.mark.parametrize("path", ["stepped", "sequence"])
 @pytest.mark.parametrize("control_model", ["known", "held"])
-def test_matches_filterpy(control_model):
+def test_matches_filterpy(control_model, path):
     rng = np.random.default_rng(11)
     x, f, meas, age, received = simulate(rng, 1, 500, 0.15, 0.3, control_model == "known")
     assert received.sum() > 40 and age[:, 0, 0].max() > 10
     est = UKFEstimator(control_model, process_var=1e-6)
-    got, _ = run(est, meas, age, received)
+    if path == "stepped":
+        got, _ = run(est, meas, age, received)
+    else:
+        got = drive_sequence(est, meas, age, received)
     ref = filterpy_reference(meas[:, 0], age[:, 0], received[:, 0], f[:, 0], est)
     assert np.abs(got[:, 0].numpy() - ref).max() < 1e-9 * max(1.0, np.abs(ref).max())
 

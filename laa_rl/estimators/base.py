@@ -17,7 +17,12 @@ This module keeps the pieces every estimator needs small and in one place:
   env is at ``is_init`` (so a bare ``module(env.reset())`` works without a primer);
 * :func:`inferred_stamp` -- the stamp ``s = t - round(age)`` an estimator infers from the
   state-group age;
-* :func:`check_choice` -- the ``ValueError`` for an option outside its allowed set.
+* :func:`check_choice` -- the ``ValueError`` for an option outside its allowed set;
+* :meth:`EstimatorBase.filter_sequence` -- the whole-sequence path: run over a time-stacked
+  tensordict ``[*B, T]`` (what ``env.rollout`` returns, time last) and write the estimate of
+  every slot. The default steps :meth:`_step` slot by slot on raw tensors; the filters
+  override :meth:`_filter_sequence` with an exact batched algorithm
+  (:mod:`laa_rl.estimators.sequence`), which is what the evaluation uses.
 
 Subclasses implement ``_step(inputs, state) -> (estimate, new_state, extras)`` on flat
 ``[N, ...]`` float64 tensors; :meth:`EstimatorBase.forward` does the reading and writing.
@@ -55,7 +60,8 @@ def check_choice(name: str, value: object, allowed: Iterable[object]) -> None:
 
 @dataclass
 class StepInputs:
-    """Inputs of one slot, flattened to ``N = prod(batch_size)`` envs.
+    """Inputs of one slot, flattened to ``N = prod(batch_size)`` envs; or of a sequence of
+    ``T`` slots, with every field carrying a time dim after the env dim (``[N, T, ...]``).
 
     Attributes:
         measurement: y~(t) float64 [N, measurement_dim] (state part first, then control).
@@ -68,6 +74,12 @@ class StepInputs:
     age: torch.Tensor
     received: torch.Tensor
     is_init: torch.Tensor
+
+    def at(self, t: int) -> StepInputs:
+        """The inputs of slot ``t`` of a sequence (views)."""
+        return StepInputs(
+            self.measurement[:, t], self.age[:, t], self.received[:, t], self.is_init[:, t]
+        )
 
 
 def inferred_stamp(slot: torch.Tensor, age: torch.Tensor) -> torch.Tensor:
@@ -129,8 +141,9 @@ class EstimatorBase(TensorDictModuleBase):
         return TensorDictPrimer(specs, expand_specs=True)
 
     # --- reading ---------------------------------------------------------------------
-    def read_inputs(self, td: TensorDictBase) -> StepInputs:
-        """Read and check the inputs of one slot (float64, flat ``[N, ...]``)."""
+    def read_inputs(self, td: TensorDictBase, time_dim: bool = False) -> StepInputs:
+        """Read and check the inputs of one slot (float64, flat ``[N, ...]``); with
+        ``time_dim=True`` the last batch dim of ``td`` is time: ``[N, T, ...]``."""
         meas = td.get(keys.RECEIVED_MEASUREMENT)
         age = td.get(self.age_key)
         if self.measurement_dim is not None and meas.shape[-1] != self.measurement_dim:
@@ -145,15 +158,19 @@ class EstimatorBase(TensorDictModuleBase):
                 f"{keys.RECEIVED_MEASUREMENT} has last dim {meas.shape[-1]} < "
                 f"target_dim={self.target_dim}"
             )
-        n = td.batch_size.numel()
+        lead = (td.batch_size.numel(),)
+        if time_dim:
+            if td.batch_dims < 1:
+                raise ValueError("a sequence needs a time dim: batch_size [*B, T]")
+            lead = (td.batch_size[:-1].numel(), td.batch_size[-1])
         received, is_init = td.get(keys.RECEIVED), td.get(keys.IS_INIT)
-        if td.batch_dims != 1:  # flatten (views where possible); [N] batches skip this
-            meas, age = meas.reshape(n, -1), age.reshape(n, 2)
+        if td.batch_dims != len(lead):  # flatten (views where possible); [N] batches skip this
+            meas, age = meas.reshape(*lead, -1), age.reshape(*lead, 2)
         return StepInputs(
             measurement=_as(meas, torch.float64),
             age=_as(age, torch.float64),
-            received=_as(received.reshape(n), torch.bool),
-            is_init=_as(is_init.reshape(n), torch.bool),
+            received=_as(received.reshape(lead), torch.bool),
+            is_init=_as(is_init.reshape(lead), torch.bool),
         )
 
     def read_state(self, td: TensorDictBase, inputs: StepInputs) -> dict[str, torch.Tensor]:
@@ -198,6 +215,37 @@ class EstimatorBase(TensorDictModuleBase):
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor], dict[str, torch.Tensor]]:
         """One slot: ``(estimate, new_state, extras)``; every estimator defines it."""
         raise NotImplementedError(f"{type(self).__name__} does not define _step")
+
+    # --- a whole sequence ---------------------------------------------------------------
+    #: True where :meth:`_filter_sequence` is a batched algorithm faster than stepping
+    #: (the evaluation then runs the estimator after the rollout, on its recorded inputs)
+    fast_sequence: bool = False
+
+    def filter_sequence(self, td: TensorDictBase) -> TensorDictBase:
+        """Estimate every slot of a time-stacked tensordict ``[*B, T]`` (time last, as
+        ``env.rollout`` returns it; root keys are the slot's inputs) into ``out_key``
+        ``[*B, T, target_dim]`` (float64). Each ``[*B]`` row is one env from its first slot,
+        which must be ``is_init``; the result equals calling the module slot by slot.
+        """
+        inputs = self.read_inputs(td, time_dim=True)
+        if not bool(inputs.is_init[:, 0].all()):
+            raise ValueError(f"filter_sequence needs {keys.IS_INIT} at slot 0 of every env")
+        estimate = self._filter_sequence(inputs)
+        td.set(self.out_key, estimate.reshape(*td.batch_size, -1))
+        return td
+
+    def _filter_sequence(self, inputs: StepInputs) -> torch.Tensor:
+        """Estimates ``[N, T, target_dim]`` of a sequence; by default :meth:`_step` slot by
+        slot (state starts at zeros, as at a reset)."""
+        n, t_len = inputs.is_init.shape
+        out = inputs.measurement.new_empty(n, t_len, self.target_dim)
+        state = {
+            name: torch.zeros((n, *shape), dtype=dtype, device=out.device)
+            for name, (shape, dtype) in self.state_specs.items()
+        }
+        for t in range(t_len):
+            out[:, t], state, _ = self._step(inputs.at(t), state)
+        return out
 
 
 def _as(val: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:

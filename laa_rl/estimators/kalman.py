@@ -60,6 +60,14 @@ Tensordict state (``f"{out_key}_<name>"``): ``mean`` [n] (the estimate at ``t``)
 held control]``) and ``since_anchor`` [1] int64 (``t - a``, slots since the stamp of the newest
 packet used). Module side (known mode): a ring of ``c(k)`` indexed by the module's own call
 counter, so lookups go by lag (``t - s``) and need no per-env slot.
+
+Whole sequences (:meth:`~laa_rl.estimators.base.EstimatorBase.filter_sequence`, what the
+evaluation uses; ``stale="ignore"``): the same filter reordered
+(:mod:`laa_rl.estimators.sequence`). The chain of posteriors runs once per event rank
+(batched over envs; ~15 ops whatever the gaps, thanks to the tables) and every slot's
+estimate ``F^L post + control term`` (``L`` the age of the anchor) is then one batched
+gather-and-multiply over ``[N, T]``; the per-slot work left is the open-loop control
+response of the ``known`` model (one ``addmm`` a slot).
 """
 
 from __future__ import annotations
@@ -73,6 +81,7 @@ from laa_rl.estimators.base import (
     check_choice,
     where_rows,
 )
+from laa_rl.estimators.sequence import PacketEvents, packet_events
 
 State = dict[str, torch.Tensor]
 CONTROL_MODELS = ("known", "held", "noise")
@@ -149,6 +158,7 @@ class KalmanFilterEstimator(EstimatorBase):
     """
 
     extra_outputs = ("cov",)
+    fast_sequence = True
     #: slots the module-side control history holds at first (doubled when a gap needs more)
     initial_capacity = 16
 
@@ -372,3 +382,106 @@ class KalmanFilterEstimator(EstimatorBase):
             extras["cov"] = fk @ cov @ fk.mT + self.tables.qsum[since]
         state = {"mean": mean, "anchor": anchor, "since_anchor": since[:, None]}
         return mean, state, extras
+
+    # --- a whole sequence -------------------------------------------------------------
+    def _filter_sequence(self, inputs: StepInputs) -> torch.Tensor:
+        """Estimates [N, T, n] of a sequence (see the module docstring)."""
+        if self.stale != "ignore":
+            return super()._filter_sequence(inputs)
+        if self.control_model == "known" and bool(inputs.age[..., 1].any()):
+            raise ValueError(
+                "control_model='known' needs control age 0 (the age layer's known_control "
+                f"mode); got control ages up to {float(inputs.age[..., 1].abs().max())}"
+            )
+        ev = packet_events(inputs.received, inputs.is_init, inputs.age[..., 0])
+        n = self.n
+        at_event = inputs.measurement[ev.env, ev.slot]
+        z, u_event = at_event[:, :n], at_event[:, n:]
+        response = self._control_response(inputs) if self.control_model == "known" else None
+        self.tables.ensure(int((ev.next_slot - 1 - ev.stamp).max()))
+        offset, cov = self._posteriors(ev, z, u_event, response)
+        return self._propagate_to_slots(ev, offset, cov, u_event, response)
+
+    def _control_response(self, inputs: StepInputs) -> torch.Tensor:
+        """Open-loop control response ``c(t) = F c(t-1) + B u(t-1)``, 0 at ``is_init``
+        (the ``known`` model; [N, T, n]); ``u(t-1)`` is the control part of y~(t)."""
+        n_env, t_len = inputs.is_init.shape
+        ub = inputs.measurement[..., self.n :] @ self._bt  # [N, T, n]
+        out = torch.empty_like(ub)
+        out[:, 0] = 0.0
+        inits = inputs.is_init[:, 1:].any(0).tolist()
+        for t in range(1, t_len):
+            torch.addmm(ub[:, t], out[:, t - 1], self._ft, out=out[:, t])
+            if inits[t - 1]:
+                out[:, t].masked_fill_(inputs.is_init[:, t, None], 0.0)
+        return out
+
+    def _posteriors(
+        self,
+        ev: PacketEvents,
+        z: torch.Tensor,
+        u_event: torch.Tensor,
+        response: torch.Tensor | None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The chain of posteriors at the events' stamps, one event rank at a time.
+
+        Returns the anchors as the per-slot filter keeps them: ``m_a - c(a)`` (``known``)
+        or ``m_a`` [M, n], and ``P_a`` [M, n, n].
+        """
+        n, c, m = self.n, self.c, ev.env.numel()
+        c_stamp = response[ev.env, ev.stamp] if response is not None else None
+        gap = ev.stamp - ev.stamp.roll(1)  # to the previous event (same env where used)
+        offset = z.new_empty(m, n)
+        cov = z.new_empty(m, n, n)
+        start_cov = self.R.expand(m, n, n)
+        for r, ids in enumerate(ev.by_rank()):
+            if r == 0:  # every env's first slot: a restart, c = 0
+                offset[ids], cov[ids] = z[ids], self.R
+                continue
+            k = ids.numel()
+            prev = ids - 1
+            tab = self.tables.packed.index_select(0, gap.index_select(0, ids))
+            f_gap = tab[:, : n * n].view(k, n, n)
+            q_gap = tab[:, n * n : 2 * n * n].view(k, n, n)
+            prior_m = torch.bmm(f_gap, offset.index_select(0, prev)[:, :, None])
+            if c_stamp is not None:
+                c_s = c_stamp.index_select(0, ids)[:, :, None]
+                prior_m = prior_m + c_s
+            elif self.control_model == "held":
+                g_gap = tab[:, 2 * n * n :].view(k, n, c)
+                prior_m = torch.baddbmm(prior_m, g_gap, u_event.index_select(0, prev)[:, :, None])
+            prior_p = torch.baddbmm(q_gap, torch.bmm(f_gap, cov.index_select(0, prev)), f_gap.mT)
+            post_m, post_p = self._update(prior_m, prior_p, z.index_select(0, ids)[:, :, None])
+            if c_stamp is not None:
+                post_m = post_m - c_s
+            restart = ev.is_init.index_select(0, ids)
+            offset[ids] = where_rows(restart, z.index_select(0, ids), post_m[:, :, 0])
+            cov[ids] = where_rows(restart, start_cov[:k], post_p)
+        return offset, cov
+
+    def _propagate_to_slots(
+        self,
+        ev: PacketEvents,
+        offset: torch.Tensor,
+        cov: torch.Tensor,
+        u_event: torch.Tensor,
+        response: torch.Tensor | None,
+        chunk: int = 2048,
+    ) -> torch.Tensor:
+        """Every slot's estimate from its newest event: ``F^L offset + term``, [N, T, n]."""
+        n = self.n
+        n_env, t_len = ev.latest.shape
+        out = offset.new_empty(n_env, t_len, n)
+        fpow, gsum = self.tables.fpow, self.tables.gsum
+        slots = torch.arange(t_len)
+        for lo in range(0, t_len, chunk):
+            hi = min(lo + chunk, t_len)
+            k = ev.latest[:, lo:hi]
+            lag = slots[lo:hi] - ev.stamp[k]  # [N, Tc]: slots since the anchor's stamp
+            est = (fpow[lag] @ offset[k][..., None])[..., 0]
+            if response is not None:
+                est += response[:, lo:hi]
+            elif self.control_model == "held":
+                est += (gsum[lag] @ u_event[k][..., None])[..., 0]
+            out[:, lo:hi] = est
+        return out

@@ -50,6 +50,14 @@ packets (``s <= a``) are ignored or clamped as in
 :class:`~laa_rl.estimators.KalmanFilterEstimator`. A covariance that loses positive
 definiteness raises ``torch.linalg.LinAlgError`` (checked once per slot).
 
+Whole sequences (:meth:`~laa_rl.estimators.base.EstimatorBase.filter_sequence`, what the
+evaluation uses; ``stale="ignore"``): the same filter reordered
+(:mod:`laa_rl.estimators.sequence`). First the chain of posteriors, in stamp order: one
+unscented step a slot for all envs, plus an update where some env has a packet with that
+stamp. Then every event's posterior is propagated to the slots it serves, all events at once
+in blocks sorted by length (the rows still going at step ``j`` are a prefix), so the
+sequential depth is paid once per block instead of once per slot, on large batches.
+
 Tensordict state (``f"{out_key}_<name>"``): ``mean`` [3], ``cov`` [3, 3] (at slot ``t``),
 ``since_anchor`` [1] int64 (``t - a``, slots since the newest stamp used), ``held_control``
 [1] (N). Estimates are float64.
@@ -68,6 +76,7 @@ from laa_rl.estimators.base import (
     check_choice,
     where_rows,
 )
+from laa_rl.estimators.sequence import PacketEvents, packet_events
 
 State = dict[str, torch.Tensor]
 CONTROL_MODELS = ("known", "held")
@@ -147,6 +156,9 @@ class UKFEstimator(EstimatorBase):
     }
     #: slots the module-side history holds at first (doubled when a gap needs more)
     initial_capacity = 16
+    fast_sequence = True
+    #: events propagated together by the whole-sequence path
+    block_rows = 16384
 
     def __init__(
         self,
@@ -431,3 +443,145 @@ class UKFEstimator(EstimatorBase):
             "held_control": held[:, None],
         }
         return mean, state, {}
+
+    # --- a whole sequence -------------------------------------------------------------
+    def _unscented_columns(
+        self, mean: torch.Tensor, cov: torch.Tensor, force: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """One unscented prediction of ``K`` rows stored component-major: ``mean`` [3, K],
+        ``cov`` [3, 3, K], ``force`` [K]; returns the new (mean, cov) in that layout.
+
+        The large-batch form of :meth:`_unscented` (same sigma points, weights and moments):
+        every op is elementwise over contiguous ``[K]`` or ``[7, K]`` rows, the Cholesky
+        factor of the 3 x 3 covariance is written out in closed form (a batched LAPACK call
+        per matrix costs more than the whole step), and the model is
+        :func:`~laa_rl.systems.cartpole.cartpole_step_components`. A covariance that is not
+        positive definite gives NaN, caught by the caller.
+        """
+        from laa_rl.systems.cartpole import cartpole_step_components
+
+        l00 = cov[0, 0].sqrt()
+        l10, l20 = cov[1, 0] / l00, cov[2, 0] / l00
+        l11 = (cov[1, 1] - l10 * l10).sqrt()
+        l21 = (cov[2, 1] - l20 * l10) / l11
+        l22 = (cov[2, 2] - l20 * l20 - l21 * l21).sqrt()
+        zero = torch.zeros_like(l00)
+        root = float(self.spread.sqrt())
+        spread = torch.stack(  # [3 comp, 3 cols, K]: sqrt(n + lambda) L
+            [
+                torch.stack([l00, zero, zero]),
+                torch.stack([l10, l11, zero]),
+                torch.stack([l20, l21, l22]),
+            ]
+        ).mul_(root)
+        centre = mean[:, None]
+        sigma = torch.cat([centre, centre + spread, centre - spread], 1)  # [3, 7, K]
+        xd, th, thd = cartpole_step_components(
+            sigma[2], sigma[0], sigma[1], force[None], **self.model_kwargs
+        )
+        pts = torch.stack([th, thd, xd])  # [3, 7, K], filter order
+        new_mean = torch.einsum("s,csk->ck", self.wm, pts)
+        dev = pts - new_mean[:, None]
+        weighted = dev * self.wc[:, None]
+        new_cov = torch.empty_like(cov)
+        for i in range(N_STATE):
+            for j in range(i + 1):
+                new_cov[i, j] = (weighted[i] * dev[j]).sum(0).add_(self.Q[i, j])
+                if j != i:
+                    new_cov[j, i] = new_cov[i, j]
+        return new_mean, new_cov
+
+    def _filter_sequence(self, inputs: StepInputs) -> torch.Tensor:
+        """Estimates [N, T, 3] of a sequence (see the module docstring)."""
+        if self.stale != "ignore":
+            return super()._filter_sequence(inputs)
+        if self.control_model == "known" and bool(inputs.age[..., 1].any()):
+            raise ValueError("control_model='known' needs control age 0 (known_control mode)")
+        ev = packet_events(inputs.received, inputs.is_init, inputs.age[..., 0])
+        at_event = inputs.measurement[ev.env, ev.slot]
+        z, u_event = at_event[:, :N_STATE], at_event[:, N_STATE]
+        force = inputs.measurement[..., N_STATE]  # [N, T]: known: applied from t - 1 to t
+        post_m, post_p = self._posteriors(ev, z, u_event, force)
+        return self._propagate_to_slots(ev, post_m, post_p, u_event, force)
+
+    def _force_expanded(self, force: torch.Tensor) -> torch.Tensor:
+        return force[:, None].expand(-1, 2 * N_STATE + 1)
+
+    def _posteriors(
+        self, ev: PacketEvents, z: torch.Tensor, u_event: torch.Tensor, force: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The posteriors at the events' stamps [M, 3], [M, 3, 3]: the filter run in stamp
+        order (one unscented step a slot for every env, an update at each event's stamp)."""
+        n_env, t_len = ev.latest.shape
+        m = ev.env.numel()
+        by_stamp = torch.argsort(ev.stamp, stable=True)
+        groups = torch.split(by_stamp, torch.bincount(ev.stamp, minlength=t_len).tolist())
+        first = groups[0]  # every env restarts at slot 0 (stamp 0)
+        work = z.new_empty(n_env, N_STATE, N_STATE + 1)
+        mean = work[:, :, 0]
+        mean[ev.env[first]] = z[first]
+        cov = self.R.expand(n_env, N_STATE, N_STATE).clone()
+        held = torch.empty_like(force[:, 0])
+        held[ev.env[first]] = u_event[first]
+        post_m, post_p = z.new_empty(m, N_STATE), z.new_empty(m, N_STATE, N_STATE)
+        post_m[first], post_p[first] = z[first], self.R
+        restart_cov = self.R.expand(n_env, N_STATE, N_STATE)
+        infos: list[torch.Tensor] = []
+        for tau in range(1, t_len):
+            f = force[:, tau] if self.control_model == "known" else held
+            self._unscented(work, cov, self._force_expanded(f), mean, cov, infos)
+            ids = groups[tau]
+            if ids.numel() == 0:
+                continue
+            rows = ev.env.index_select(0, ids)
+            z_ids = z.index_select(0, ids)
+            pm, pp = self.update(mean.index_select(0, rows), cov.index_select(0, rows), z_ids)
+            restart = ev.is_init.index_select(0, ids)
+            if bool(restart.any()):
+                pm = where_rows(restart, z_ids, pm)
+                pp = where_rows(restart, restart_cov[: ids.numel()], pp)
+            mean[rows], cov[rows] = pm, pp
+            held[rows] = u_event.index_select(0, ids)
+            post_m[ids], post_p[ids] = pm, pp
+        self._check_infos(infos)
+        return post_m, post_p
+
+    def _propagate_to_slots(
+        self,
+        ev: PacketEvents,
+        post_m: torch.Tensor,
+        post_p: torch.Tensor,
+        u_event: torch.Tensor,
+        force: torch.Tensor,
+    ) -> torch.Tensor:
+        """Every event's posterior propagated over the slots it serves, ``[d_k, d_{k+1})``,
+        in blocks of :attr:`block_rows` events sorted by length; returns [N, T, 3]."""
+        n_env, t_len = ev.latest.shape
+        out = post_m.new_empty(n_env * t_len, N_STATE)
+        steps = ev.next_slot - 1 - ev.stamp  # propagation steps of each event
+        first_out = ev.slot - ev.stamp  # its first output step: the age at delivery
+        base = ev.env * t_len + ev.stamp  # flat index of its stamp
+        force_flat = force.reshape(-1)
+        for block in torch.split(torch.argsort(steps, descending=True), self.block_rows):
+            b_steps, b_base, b_first = steps[block], base[block], first_out[block]
+            n_max = int(b_steps[0])
+            # rows still going at step j (a prefix): those with steps >= j
+            active = torch.bincount(b_steps, minlength=n_max + 1).flip(0).cumsum(0).flip(0)
+            active = active.tolist()
+            mean = post_m[block].T.contiguous()  # [3, B]
+            cov = post_p[block].permute(1, 2, 0).contiguous()  # [3, 3, B]
+            now = b_first == 0
+            out[b_base[now]] = mean[:, now].T
+            held = u_event[block]
+            for j in range(1, n_max + 1):
+                k = active[j]
+                f = force_flat[b_base[:k] + j] if self.control_model == "known" else held[:k]
+                mean[:, :k], cov[:, :, :k] = self._unscented_columns(mean[:, :k], cov[:, :, :k], f)
+                serving = (b_first[:k] <= j).nonzero()[:, 0]
+                out[b_base[serving] + j] = mean[:, serving].T
+            if not bool(torch.isfinite(mean).all()):
+                raise torch.linalg.LinAlgError(
+                    "UKF covariance lost positive definiteness (Cholesky failed); "
+                    "increase process_var or meas_var"
+                )
+        return out.view(n_env, t_len, N_STATE)

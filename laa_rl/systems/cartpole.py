@@ -18,7 +18,13 @@ from torchrl.data import Categorical, Composite, Unbounded
 from laa_rl import keys
 from laa_rl.systems._base import BatchedSystemEnv, check_finite_positive, check_positive
 
-__all__ = ["INTEGRATORS", "CartpoleEnv", "cartpole_energy", "cartpole_step"]
+__all__ = [
+    "INTEGRATORS",
+    "CartpoleEnv",
+    "cartpole_energy",
+    "cartpole_step",
+    "cartpole_step_components",
+]
 
 INTEGRATORS = ("euler", "semi-implicit")
 
@@ -86,17 +92,9 @@ def cartpole_step(
         if batch != state.shape[:-1]:
             state = state.expand(*batch, 4)
     x, x_dot, theta, theta_dot = state.unbind(-1)
-    total_mass = mass_pole + mass_cart
-    polemass_length = mass_pole * half_length
-    costheta, sintheta = torch.cos(theta), torch.sin(theta)
-    # few fused / in-place ops on fresh intermediates: this is the env's and the UKF's hot
-    # path, where the fixed cost of each torch op dominates
-    temp = torch.addcmul(force, theta_dot * theta_dot, sintheta, value=polemass_length)
-    temp = temp.div_(total_mass)
-    thetaacc = torch.mul(sintheta, gravity).addcmul_(costheta, temp, value=-1.0)
-    denom = (costheta * costheta).mul_(-mass_pole / total_mass).add_(4.0 / 3.0)
-    thetaacc = thetaacc.div_(denom.mul_(half_length))
-    xacc = torch.addcmul(temp, thetaacc, costheta, value=-polemass_length / total_mass)
+    xacc, thetaacc = _accelerations(
+        theta, theta_dot, force, half_length, mass_cart, mass_pole, gravity
+    )
     if _needs_grad(state, force):  # in-place clamps on views: keep autograd out of them
         return _integrate_differentiable(
             x, x_dot, theta, theta_dot, xacc, thetaacc, dt, vel_limit, integrator
@@ -144,18 +142,88 @@ def _integrate_differentiable(
     integrator: str,
 ) -> torch.Tensor:
     """The integrator step of :func:`cartpole_step` without ``out=`` (autograd, torch.func)."""
-
-    def clamp(v: torch.Tensor) -> torch.Tensor:
-        return v if vel_limit is None else v.clamp(-vel_limit, vel_limit)
-
-    if integrator == "euler":
-        new_x_dot = clamp(torch.add(x_dot, xacc, alpha=dt))
-        new = (torch.add(x, x_dot, alpha=dt), new_x_dot, torch.add(theta, theta_dot, alpha=dt))
-        return torch.stack((*new, torch.add(theta_dot, thetaacc, alpha=dt)), dim=-1)
-    new_x_dot = clamp(torch.add(x_dot, xacc, alpha=dt))
-    new_theta_dot = torch.add(theta_dot, thetaacc, alpha=dt)
-    new_x, new_theta = torch.add(x, new_x_dot, alpha=dt), torch.add(theta, new_theta_dot, alpha=dt)
+    new_x_dot, new_theta, new_theta_dot = _integrate_components(
+        x_dot, theta, theta_dot, xacc, thetaacc, dt, vel_limit, integrator
+    )
+    new_x = torch.add(x, x_dot if integrator == "euler" else new_x_dot, alpha=dt)
     return torch.stack((new_x, new_x_dot, new_theta, new_theta_dot), dim=-1)
+
+
+def _accelerations(
+    theta: torch.Tensor,
+    theta_dot: torch.Tensor,
+    force: torch.Tensor,
+    half_length: float,
+    mass_cart: float,
+    mass_pole: float,
+    gravity: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(x_acc, theta_acc)`` of eq. 8, in gymnasium's order of evaluation."""
+    total_mass = mass_pole + mass_cart
+    polemass_length = mass_pole * half_length
+    costheta, sintheta = torch.cos(theta), torch.sin(theta)
+    # few fused / in-place ops on fresh intermediates: this is the env's and the UKF's hot
+    # path, where the fixed cost of each torch op dominates
+    temp = torch.addcmul(force, theta_dot * theta_dot, sintheta, value=polemass_length)
+    temp = temp.div_(total_mass)
+    thetaacc = torch.mul(sintheta, gravity).addcmul_(costheta, temp, value=-1.0)
+    denom = (costheta * costheta).mul_(-mass_pole / total_mass).add_(4.0 / 3.0)
+    thetaacc = thetaacc.div_(denom.mul_(half_length))
+    xacc = torch.addcmul(temp, thetaacc, costheta, value=-polemass_length / total_mass)
+    return xacc, thetaacc
+
+
+def _integrate_components(
+    x_dot: torch.Tensor,
+    theta: torch.Tensor,
+    theta_dot: torch.Tensor,
+    xacc: torch.Tensor,
+    thetaacc: torch.Tensor,
+    dt: float,
+    vel_limit: float | None,
+    integrator: str,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """New ``(x_dot, theta, theta_dot)`` by the integrator of :func:`cartpole_step`."""
+    new_x_dot = torch.add(x_dot, xacc, alpha=dt)
+    if vel_limit is not None:
+        new_x_dot = new_x_dot.clamp(-vel_limit, vel_limit)
+    new_theta_dot = torch.add(theta_dot, thetaacc, alpha=dt)
+    moved_by = theta_dot if integrator == "euler" else new_theta_dot
+    return new_x_dot, torch.add(theta, moved_by, alpha=dt), new_theta_dot
+
+
+def cartpole_step_components(
+    x_dot: torch.Tensor,
+    theta: torch.Tensor,
+    theta_dot: torch.Tensor,
+    force: torch.Tensor | float,
+    *,
+    dt: float = 0.01,
+    half_length: float = 1.0,
+    mass_cart: float = 5.0,
+    mass_pole: float = 1.0,
+    gravity: float = 9.8,
+    vel_limit: float | None = 10.0,
+    integrator: str = "euler",
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`cartpole_step` on separate component tensors, without the cart position.
+
+    No derivative depends on ``x``, so ``(x_dot, theta, theta_dot)`` evolve on their own.
+    Components of any (equal, broadcastable) shape and memory layout: the UKF's
+    whole-sequence path keeps its sigma points component-major (``[7, K]`` each), where
+    :func:`cartpole_step`'s ``[..., 4]`` layout would make every op strided. Same
+    arithmetic, in the same order, as :func:`cartpole_step` (tested equal).
+
+    Returns:
+        the new ``(x_dot, theta, theta_dot)``.
+    """
+    _check_integrator(integrator)
+    if not isinstance(force, torch.Tensor):
+        force = torch.as_tensor(force, dtype=theta.dtype, device=theta.device)
+    xacc, thetaacc = _accelerations(
+        theta, theta_dot, force, half_length, mass_cart, mass_pole, gravity
+    )
+    return _integrate_components(x_dot, theta, theta_dot, xacc, thetaacc, dt, vel_limit, integrator)
 
 
 def cartpole_energy(

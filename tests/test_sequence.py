@@ -1,0 +1,161 @@
+"""The whole-sequence path of the filters: the events it derives, and equality with the
+slot-by-slot modules (noisy ages, stale packets, restarts mid-sequence), and the deferred
+evaluation that uses it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from _driver import drive, drive_sequence, simulate_network
+
+from laa_rl.envs import make_env
+from laa_rl.estimators import KalmanFilterEstimator, UKFEstimator
+from laa_rl.estimators.sequence import packet_events
+from laa_rl.evaluate import evaluate, make_baseline
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_events_of_a_hand_written_case():
+    # env 0, slot:  0  1  2  3  4  5  6  7  8
+    received = [[0, 1, 1, 1, 0, 1, 1, 1, 1], [0, 0, 0, 0, 1, 0, 0, 0, 0]]
+    age = [[0, 1, 1, 3, 9, 1, 0, 2, 0.4], [0, 1, 2, 3, 2, 3, 4, 5, 6]]
+    is_init = [[1, 0, 0, 0, 0, 0, 1, 0, 0], [1, 0, 0, 0, 0, 0, 0, 0, 0]]
+    # env 0: slot 1 (stamp 0) and 3 (stamp 0) are not newer than the anchor: ignored; slot 6
+    # restarts (its packet is ignored); slot 7 (stamp 5 < 6) is stale; slot 8 (age 0.4
+    # rounds to 0) is used. env 1: the packet of slot 4 (stamp 2).
+    ev = packet_events(
+        torch.tensor(received, dtype=torch.bool),
+        torch.tensor(is_init, dtype=torch.bool),
+        torch.tensor(age, dtype=torch.float64),
+    )
+    assert ev.env.tolist() == [0, 0, 0, 0, 0, 1, 1]
+    assert ev.slot.tolist() == [0, 2, 5, 6, 8, 0, 4]
+    assert ev.stamp.tolist() == [0, 1, 4, 6, 8, 0, 2]
+    assert ev.is_init.tolist() == [True, False, False, True, False, True, False]
+    assert ev.next_slot.tolist() == [2, 5, 6, 8, 9, 4, 9]
+    assert ev.rank.tolist() == [0, 1, 2, 3, 4, 0, 1]
+    assert ev.latest.tolist() == [[0, 0, 1, 1, 1, 2, 3, 3, 4], [5, 5, 5, 5, 6, 6, 6, 6, 6]]
+    assert [ids.tolist() for ids in ev.by_rank()] == [[0, 5], [1, 6], [2], [3], [4]]
+
+
+def _inputs(system: str, known_control: bool, n_env=6, n_slots=400, p=0.25, q=0.3):
+    """Estimator inputs [T, N, ...] from the real stack, with a restart mid-sequence in half
+    the envs (the filters see only their inputs, so an is_init anywhere is a restart)."""
+    env = make_env(
+        {"name": system},
+        {"mode": "fixed", "p": p, "q": q},
+        {"known_control": known_control},
+        num_envs=n_env,
+        seed=5,
+        dtype=torch.float64,
+    )
+    torch.manual_seed(5)
+    roll = env.rollout(n_slots)
+    is_init = roll["is_init"][..., 0].T.numpy().copy()
+    is_init[n_slots // 2, ::2] = True
+    return {
+        "meas": roll["received_measurement"].transpose(0, 1).numpy(),
+        "age": roll["age"].transpose(0, 1).numpy(),
+        "noisy_age": roll["noisy_age"].transpose(0, 1).numpy(),
+        "received": roll["received"][..., 0].T.numpy(),
+        "is_init": is_init,
+    }
+
+
+CASES = [
+    (KalmanFilterEstimator, "linear_vehicle", "known"),
+    (KalmanFilterEstimator, "linear_vehicle", "held"),
+    (KalmanFilterEstimator, "linear_vehicle", "noise"),
+    (UKFEstimator, "cartpole", "known"),
+    (UKFEstimator, "cartpole", "held"),
+]
+
+
+@pytest.mark.parametrize("age_key", ["age", "noisy_age"])
+@pytest.mark.parametrize(("cls", "system", "model"), CASES)
+def test_sequence_equals_slot_by_slot(cls, system, model, age_key):
+    data = _inputs(system, known_control=model == "known")
+    args = (data["meas"], data[age_key], data["received"], data["is_init"])
+    stepped = drive(cls(model), *args)
+    whole = drive_sequence(cls(model), *args)
+    scale = max(1.0, float(stepped.abs().max()))
+    assert float((whole - stepped).abs().max()) < 1e-9 * scale
+
+
+def test_clamp_policy_falls_back_to_stepping():
+    data = _inputs("linear_vehicle", known_control=False, n_env=3, n_slots=150)
+    args = (data["meas"], data["noisy_age"], data["received"], data["is_init"])
+    stepped = drive(KalmanFilterEstimator("held", stale="clamp"), *args)
+    whole = drive_sequence(KalmanFilterEstimator("held", stale="clamp"), *args)
+    torch.testing.assert_close(whole, stepped, rtol=0, atol=1e-9)
+
+
+def test_sequence_needs_a_restart_at_slot_zero():
+    rng = np.random.default_rng(0)
+    received, stamp = simulate_network(rng, 2, 20, 0.3, 0.5)
+    meas = rng.normal(size=(21, 2, 4))
+    age = np.stack([np.arange(21)[:, None] - stamp] * 2, -1).astype(float)
+    is_init = np.zeros_like(received)
+    with pytest.raises(ValueError, match="is_init at slot 0"):
+        drive_sequence(UKFEstimator("held"), meas, age, received, is_init)
+
+
+def test_column_step_equals_the_per_row_step():
+    """The large-batch unscented step (closed-form Cholesky, component-major) against the
+    per-row one (LAPACK Cholesky, matmuls with the sigma-point maps)."""
+    est = UKFEstimator("held", alpha=0.5, kappa=1.0)  # a negative Wc[0] too
+    gen = torch.Generator().manual_seed(0)
+    k = 64
+    mean = torch.randn(k, 3, generator=gen, dtype=torch.float64)
+    a = torch.randn(k, 3, 3, generator=gen, dtype=torch.float64) * 0.1
+    cov = a @ a.mT + 1e-3 * torch.eye(3, dtype=torch.float64)
+    force = torch.randn(k, generator=gen, dtype=torch.float64) * 10
+    ref_m, ref_p = est.predict(mean, cov, force)
+    got_m, got_p = est._unscented_columns(mean.T.contiguous(), cov.permute(1, 2, 0), force)
+    torch.testing.assert_close(got_m.T, ref_m, rtol=0, atol=1e-12)
+    torch.testing.assert_close(got_p.permute(2, 0, 1), ref_p, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("system", "known", "names"),
+    [
+        ("linear_vehicle", False, ["hold", "kalman_noise", "kalman_held"]),
+        ("linear_vehicle", True, ["kalman_known"]),
+        ("cartpole", False, ["ukf_held"]),
+        ("cartpole", True, ["ukf_known"]),
+    ],
+)
+def test_deferred_evaluation_scores_as_stepping(system, known, names):
+    dims = (6, 4) if system == "linear_vehicle" else (4, 3)
+    components = [f"c{i}" for i in range(dims[1])]
+    scores = {}
+    for defer in (True, False):
+        env = make_env(
+            {"name": system},
+            {"mode": "fixed", "p": 0.2, "q": 0.3},
+            {"known_control": known},
+            num_envs=8,
+            seed=3,
+            dtype=torch.float64,
+        )
+        ests = {
+            f"{n}@{a}": make_baseline(n, {"name": system}, dims, a, f"estimate_{n}_{a}")
+            for n in names
+            for a in ("age", "noisy_age")
+        }
+        torch.manual_seed(0)
+        scores[defer] = evaluate(env, ests, num_slots=300, components=components, defer=defer)
+    for name, stepped in scores[False].items():
+        deferred = scores[True][name]
+        assert deferred.rmse_total == pytest.approx(stepped.rmse_total, rel=1e-9, abs=1e-12)
+        for c in components:
+            got, want = deferred.rmse_components[c], stepped.rmse_components[c]
+            assert got == pytest.approx(want, rel=1e-9, abs=1e-12)
