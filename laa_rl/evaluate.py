@@ -137,13 +137,20 @@ def run_episodes(
     ``env`` is a batched env stack ``[E]`` (one episode per batch entry); every estimator
     must write its own ``out_key``. The slots ``t = 0 .. num_slots - 1`` are scored.
 
-    With ``defer`` (the default), the estimators with a batched whole-sequence path
-    (``fast_sequence``: the KF and the UKF) are not stepped in the loop: their inputs and the
-    truth are recorded (``[E, T]``, about ``E x T x 100`` bytes for the linear vehicle with
-    two age keys) and each runs once over the whole sequence afterwards
-    (:meth:`~laa_rl.estimators.base.EstimatorBase.filter_sequence`). A filter reads nothing
-    but the env's outputs and its estimate never reaches the env or another estimator, so the
-    scores are those of the slot-by-slot run (equal to rounding; tested).
+    With ``defer`` (the default), the estimators with a whole-sequence path
+    (``fast_sequence``: the LAA, hold, dead reckoning, the KF and the UKF) are not stepped in
+    the loop: their inputs and ``y(t)`` are recorded (``[E, T]``; about ``E x T x 110`` bytes
+    for the linear vehicle with two age keys: 0.9 GB at 200 x 40000) and each runs once over
+    the whole sequence afterwards (``filter_sequence``). An estimator reads nothing but the
+    env's outputs and its estimate never reaches the env (the driver draws the controls) or
+    another estimator, so the scores are those of the slot-by-slot run (equal to rounding;
+    tested) -- as long as ``driver`` ignores the estimates, which is what deferring assumes.
+
+    A ``known``-control filter (``kalman_known``, ``ukf_known``) deferred in a run whose
+    controls come over the network is given the known-control view of the same slots:
+    ``y~(t)``'s state part with the applied control ``u(t-1)`` (the control part of ``y(t)``)
+    at control age 0 -- what the age layer's ``known_control`` mode would show. It is then the
+    known-control bar on the very same trajectories and packets.
     """
     if num_slots < 1:
         raise ValueError(f"num_slots={num_slots} must be >= 1")
@@ -157,7 +164,7 @@ def run_episodes(
     driver = RandomPolicy(env.action_spec) if driver is None else driver
     policy = TensorDictSequential(*stepped.values(), driver)
     sums = {name: None for name in stepped}
-    recorder = _InputRecorder(deferred.values(), env.batch_size, num_slots) if deferred else None
+    recorder = _InputRecorder(deferred.values(), num_slots) if deferred else None
     with torch.no_grad():
         td = env.reset()
         for t in range(num_slots):
@@ -167,42 +174,53 @@ def run_episodes(
                 err = (td.get(out_keys[name]).double() - truth).pow(2).reshape(-1, target_dim)
                 sums[name] = err if sums[name] is None else sums[name] + err
             if recorder is not None:
-                recorder.record(t, td, truth)
+                recorder.record(t, td)
             if t + 1 < num_slots:
                 td = step_mdp(env.step(td))
         for name, est in deferred.items():
-            sums[name] = recorder.squared_error_sums(est)
+            sums[name] = recorder.squared_error_sums(est, target_dim)
     return {name: sums[name] for name in estimators}
 
 
 class _InputRecorder:
-    """The inputs of the deferred estimators and the truth, slot by slot, into ``[E, T]``
+    """The inputs of the deferred estimators and ``y(t)``, slot by slot, into ``[E, T]``
     buffers; then each estimator's whole-sequence squared-error sums ``[E, target_dim]``."""
 
-    def __init__(self, estimators, batch_size: torch.Size, num_slots: int) -> None:
-        self.keys = [keys.RECEIVED_MEASUREMENT, keys.RECEIVED, keys.IS_INIT]
+    def __init__(self, estimators, num_slots: int) -> None:
+        self.keys = [keys.RECEIVED_MEASUREMENT, keys.RECEIVED, keys.IS_INIT, keys.MEASUREMENT]
         self.keys += sorted({est.age_key for est in estimators})
-        self.num_envs, self.num_slots = batch_size.numel(), num_slots
+        self.num_envs, self.num_slots = 0, num_slots
         self.buffers: dict[str, torch.Tensor] | None = None
-        self.truth: torch.Tensor | None = None
 
-    def record(self, t: int, td: TensorDictBase, truth: torch.Tensor) -> None:
-        n = self.num_envs
+    def record(self, t: int, td: TensorDictBase) -> None:
+        n = self.num_envs = td.batch_size.numel()
         values = {key: td.get(key).reshape(n, -1) for key in self.keys}
-        truth = truth.reshape(n, -1)
         if self.buffers is None:
             shape = (n, self.num_slots)
             self.buffers = {k: v.new_empty(*shape, v.shape[-1]) for k, v in values.items()}
-            self.truth = truth.new_empty(*shape, truth.shape[-1])
         for key, value in values.items():
             self.buffers[key][:, t] = value
-        self.truth[:, t] = truth
 
-    def squared_error_sums(self, est) -> torch.Tensor:
-        needed = [keys.RECEIVED_MEASUREMENT, keys.RECEIVED, keys.IS_INIT, est.age_key]
-        seq = TensorDict({k: self.buffers[k] for k in needed}, [self.num_envs, self.num_slots])
-        estimate = est.filter_sequence(seq).get(est.out_key)
-        return (estimate.double() - self.truth).pow(2).sum(1)
+    def sequence(self, est) -> TensorDict:
+        """The estimator's inputs as a ``[E, T]`` tensordict; a ``known``-control filter in
+        a run whose controls come over the network gets the known-control view."""
+        seq = TensorDict(
+            {k: v for k, v in self.buffers.items() if k != keys.MEASUREMENT},
+            [self.num_envs, self.num_slots],
+        )
+        age = seq.get(est.age_key)
+        if getattr(est, "control_model", None) == "known" and bool(age[..., 1].any()):
+            d = est.target_dim
+            meas = seq.get(keys.RECEIVED_MEASUREMENT)
+            applied = self.buffers[keys.MEASUREMENT][..., d:].to(meas.dtype)  # u(t - 1)
+            seq.set(keys.RECEIVED_MEASUREMENT, torch.cat([meas[..., :d], applied], -1))
+            seq.set(est.age_key, torch.stack([age[..., 0], torch.zeros_like(age[..., 0])], -1))
+        return seq
+
+    def squared_error_sums(self, est, target_dim: int) -> torch.Tensor:
+        estimate = est.filter_sequence(self.sequence(est)).get(est.out_key)
+        truth = self.buffers[keys.MEASUREMENT][..., :target_dim].double()
+        return (estimate.double() - truth).pow(2).sum(1)
 
 
 def evaluate(
@@ -360,6 +378,7 @@ def evaluate_network(
     *,
     names: Sequence[str],
     age_keys: Sequence[str],
+    defer: bool = True,
 ) -> tuple[dict[str, dict[str, EstimatorScore]], float]:
     """All estimators x age keys on one network setting, in one batched rollout pass.
 
@@ -383,7 +402,11 @@ def evaluate_network(
     with torch.random.fork_rng(devices=[]):  # controls independent of training
         torch.manual_seed(eval_seed)
         scores = evaluate(
-            env, flat, num_slots=int(ecfg.episode_len), components=list(cfg.system.components)
+            env,
+            flat,
+            num_slots=int(ecfg.episode_len),
+            components=list(cfg.system.components),
+            defer=defer,
         )
     seconds = time.perf_counter() - start
     by_age: dict[str, dict[str, EstimatorScore]] = {a: {} for a in age_keys}

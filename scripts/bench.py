@@ -6,6 +6,8 @@ read as ratios on whatever machine runs them (never as timed assertions in the t
 * ``env``:     env-steps/s of the full stack vs TorchRL's ``PendulumEnv`` and gymnasium's
   vectorised CartPole, at batch 1, 64, 1024 and 16384;
 * ``filters``: filter-steps/s of the batched KF / UKF vs a Python loop over filterpy;
+* ``eval``:    wall time of one 200 x 40000 evaluation pass (LAA, hold, filters) vs the
+  slot-by-slot path of the same evaluation;
 * ``train``:   gradient updates/s and env-steps/s of the TorchRL training pipeline vs a
   plain PyTorch loop doing the same work.
 """
@@ -16,7 +18,12 @@ import importlib
 import sys
 from pathlib import Path
 
-BENCHMARKS = {"env": "bench_env", "filters": "bench_filters", "train": "bench_train"}
+BENCHMARKS = {
+    "env": "bench_env",
+    "filters": "bench_filters",
+    "eval": "bench_eval",
+    "train": "bench_train",
+}
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 from _driver import drive, drive_sequence, simulate_network
+from tensordict import TensorDict
 
 from laa_rl.envs import make_env
 from laa_rl.estimators import KalmanFilterEstimator, UKFEstimator
@@ -151,11 +152,96 @@ def test_deferred_evaluation_scores_as_stepping(system, known, names):
             for n in names
             for a in ("age", "noisy_age")
         }
+        if not known:  # the LAA too (untrained: the feedback of its estimate is what counts)
+            from laa_rl.estimators import LAA
+
+            torch.manual_seed(1)
+            ests["laa"] = LAA(*dims, out_key="estimate_laa", feature_scale=[3.0] * dims[0])
         torch.manual_seed(0)
         scores[defer] = evaluate(env, ests, num_slots=300, components=components, defer=defer)
     for name, stepped in scores[False].items():
         deferred = scores[True][name]
-        assert deferred.rmse_total == pytest.approx(stepped.rmse_total, rel=1e-9, abs=1e-12)
+        rel = 1e-5 if name == "laa" else 1e-9  # the LAA is float32
+        assert deferred.rmse_total == pytest.approx(stepped.rmse_total, rel=rel, abs=1e-12)
         for c in components:
             got, want = deferred.rmse_components[c], stepped.rmse_components[c]
-            assert got == pytest.approx(want, rel=1e-9, abs=1e-12)
+            assert got == pytest.approx(want, rel=rel, abs=1e-12)
+
+
+@pytest.mark.parametrize(
+    "kwargs", [{}, {"carry_lstm_state": False}, {"use_age": False}, {"parameterisation": "raw"}]
+)
+def test_laa_sequence_equals_slot_by_slot(kwargs):
+    from laa_rl.estimators import LAA
+
+    torch.manual_seed(0)
+    laa = LAA(6, 4, feature_scale=[5.0, 5.0, 2.0, 2.0, 3.0, 3.0], **kwargs)
+    with torch.no_grad():  # a net far from the hold estimator, so the feedback matters
+        for param in laa.parameters():
+            param.normal_(0.0, 0.3)
+    data = _inputs("linear_vehicle", known_control=False, n_slots=120)
+    meas, age = torch.as_tensor(data["meas"]).float(), torch.as_tensor(data["age"]).float()
+    is_init = torch.as_tensor(data["is_init"])
+    stepped, state = [], None
+    with torch.no_grad():
+        for t in range(meas.shape[0]):
+            td = TensorDict(
+                {"received_measurement": meas[t], "age": age[t], "is_init": is_init[t, :, None]},
+                [meas.shape[1]],
+            )
+            if state is not None:
+                td.update(state)
+            td = laa(td)
+            state = td["next"]
+            stepped.append(td[laa.out_key])
+        seq = TensorDict(
+            {
+                "received_measurement": meas.transpose(0, 1),
+                "age": age.transpose(0, 1),
+                "is_init": is_init.T[..., None],
+            },
+            [meas.shape[1], meas.shape[0]],
+        )
+        whole = laa.filter_sequence(seq)[laa.out_key].transpose(0, 1)
+    torch.testing.assert_close(whole, torch.stack(stepped), rtol=1e-5, atol=1e-5)
+    assert float((whole[1:] - whole[:-1]).abs().max()) > 0.1  # it moves: a real comparison
+
+
+def test_simple_estimators_sequence_equals_slot_by_slot():
+    from laa_rl.estimators import DeadReckoningEstimator, HoldEstimator
+
+    data = _inputs("linear_vehicle", known_control=False, n_slots=80)
+    args = (data["meas"], data["noisy_age"], data["received"], data["is_init"])
+    for est in (HoldEstimator(4, 6), DeadReckoningEstimator()):
+        stepped = []
+        for t in range(len(data["received"])):  # stateless: one module call per slot
+            td = TensorDict(
+                {
+                    "received_measurement": torch.as_tensor(args[0][t]),
+                    "age": torch.as_tensor(args[1][t]),
+                    "received": torch.as_tensor(args[2][t])[:, None],
+                    "is_init": torch.as_tensor(args[3][t])[:, None],
+                },
+                [args[0].shape[1]],
+            )
+            stepped.append(est(td)[est.out_key])
+        torch.testing.assert_close(drive_sequence(est, *args), torch.stack(stepped))
+
+
+def test_known_control_filter_in_a_network_control_run_gets_the_applied_controls():
+    """``kalman_known`` deferred in a network-control run scores as in the known-control run
+    of the same seed (same trajectories, packets and ages; only y~'s control part differs)."""
+    net = {"mode": "fixed", "p": 0.2, "q": 0.3}
+    scores = {}
+    for known in (True, False):
+        env = make_env(
+            {"name": "linear_vehicle"}, net, {"known_control": known}, num_envs=6, seed=4
+        )
+        est = make_baseline("kalman_known", {"name": "linear_vehicle"}, (6, 4), "age")
+        torch.manual_seed(0)
+        scores[known] = evaluate(env, {"kf": est}, num_slots=300, components=list("abcd"))["kf"]
+    assert scores[False].rmse_total == pytest.approx(scores[True].rmse_total, rel=1e-12)
+    env = make_env({"name": "linear_vehicle"}, net, {"known_control": False}, num_envs=2, seed=4)
+    est = make_baseline("kalman_known", {"name": "linear_vehicle"}, (6, 4), "age")
+    with pytest.raises(ValueError, match="control age 0"):  # stepped, it cannot be given them
+        evaluate(env, {"kf": est}, num_slots=20, components=list("abcd"), defer=False)

@@ -342,6 +342,47 @@ class LAA(TensorDictModuleBase):
         tensordict.set(("next", self.c_key), c.unsqueeze(-2))
         return tensordict
 
+    # --- a whole sequence ------------------------------------------------------------------
+    #: the evaluation runs the LAA after the rollout, on its recorded inputs
+    fast_sequence = True
+
+    def filter_sequence(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Estimate every slot of a time-stacked tensordict ``[*B, T]`` (time last, as
+        ``env.rollout`` returns it) into ``out_key`` ``[*B, T, target_dim]``.
+
+        The same cell as :meth:`forward`, stepped over the time dim on plain tensors (no
+        tensordict per slot); the state starts as at ``is_init``, which slot 0 of every row
+        must be. The estimate feeds back into the next slot's input, so the loop is
+        sequential in time; it is the recurrence of :meth:`forward`, so the estimates equal
+        a slot-by-slot rollout.
+        """
+        n_t = tensordict.batch_size[-1]
+        lead = tensordict.batch_size[:-1]
+        dtype = self.feature_scale.dtype
+        y_seq = _as_dtype(tensordict.get(keys.RECEIVED_MEASUREMENT), dtype)
+        y_seq = y_seq.reshape(-1, n_t, self.measurement_dim)
+        is_init = tensordict.get(keys.IS_INIT).reshape(-1, n_t)
+        age = self.age_input(tensordict)
+        age = None if age is None else age.reshape(-1, n_t, NUM_AGE_GROUPS)
+        if not bool(is_init[:, 0].all()):
+            raise ValueError(f"filter_sequence needs {keys.IS_INIT} at slot 0 of every env")
+        restarts = is_init.any(0).tolist()
+        out = y_seq.new_empty(y_seq.shape[0], n_t, self.target_dim)
+        zeros = y_seq.new_zeros(y_seq.shape[0], self.hidden_size)
+        prev, h, c = y_seq[:, 0, : self.target_dim], zeros, zeros
+        for t in range(n_t):
+            y_t = y_seq[:, t]
+            if restarts[t]:
+                init = is_init[:, t, None]
+                prev = torch.where(init, y_t[:, : self.target_dim], prev)
+                h, c = h.masked_fill(init, 0.0), c.masked_fill(init, 0.0)
+            if not self.carry_lstm_state:
+                h, c = zeros, zeros
+            prev, h, c = self.step(prev, y_t, None if age is None else age[:, t], h, c)
+            out[:, t] = prev
+        tensordict.set(self.out_key, out.reshape(*lead, n_t, self.target_dim))
+        return tensordict
+
     # --- scaling ---------------------------------------------------------------------------
     @torch.no_grad()
     def fit_scaling(self, data: TensorDictBase, *, min_scale: float = 1e-3) -> None:

@@ -2,8 +2,8 @@
 
 Any estimator worth its model must beat these. Neither keeps recurrent state: the age layer
 already holds y~(t) and its age, so both are pure functions of the slot's inputs (they still
-expose an empty :meth:`make_tensordict_primer` for a uniform interface). Estimates are
-float64.
+expose an empty :meth:`make_tensordict_primer` for a uniform interface), and their
+whole-sequence path is one vectorised expression. Estimates are float64.
 """
 
 from __future__ import annotations
@@ -38,8 +38,13 @@ class HoldEstimator(EstimatorBase):
             raise ValueError(f"target_dim={target_dim} must be >= 1")
         super().__init__(measurement_dim, target_dim, age_key, out_key)
 
+    fast_sequence = True
+
     def _step(self, inputs: StepInputs, state: State) -> tuple[torch.Tensor, State, State]:
         return inputs.measurement[:, : self.target_dim], {}, {}
+
+    def _filter_sequence(self, inputs: StepInputs) -> torch.Tensor:
+        return inputs.measurement[..., : self.target_dim]
 
 
 class DeadReckoningEstimator(EstimatorBase):
@@ -63,8 +68,13 @@ class DeadReckoningEstimator(EstimatorBase):
         super().__init__(6, 4, age_key, out_key)
         self.dt = float(dt)
 
+    fast_sequence = True
+
     def _step(self, inputs: StepInputs, state: State) -> tuple[torch.Tensor, State, State]:
-        y = inputs.measurement
-        elapsed_s = inputs.age[:, :1].clamp_min(0) * self.dt
-        pos = y[:, 0:2] + y[:, 2:4] * elapsed_s
-        return torch.cat([pos, y[:, 2:4]], dim=-1), {}, {}
+        return self._filter_sequence(inputs), {}, {}
+
+    def _filter_sequence(self, inputs: StepInputs) -> torch.Tensor:
+        y = inputs.measurement  # [N, 6] or [N, T, 6]: pure in the slot's inputs
+        elapsed_s = inputs.age[..., :1].clamp_min(0) * self.dt
+        pos = y[..., 0:2] + y[..., 2:4] * elapsed_s
+        return torch.cat([pos, y[..., 2:4]], dim=-1)
