@@ -1,16 +1,20 @@
 """Run several estimators side by side on the same episodes and score them.
 
-One batched loop drives ``E`` episodes at once (``batch_size=[E]``); at every slot all
-estimators read the same tensordict (each has its own ``out_key`` and recurrent keys), the
-driver (``RandomPolicy`` by default) draws the controls, then the env steps::
+One batched loop drives ``E`` episodes at once (``batch_size=[E]``); the driver
+(``RandomPolicy`` by default) draws the controls, then the env steps; the estimators' inputs
+are recorded. Every estimator then runs once over the recorded sequence
+(``filter_sequence``; each has its own ``out_key``), and is scored::
 
     td = env.reset()
     for t in range(num_slots):
-        td = estimators(td); td = driver(td)        # one TensorDictSequential
-        accumulate (y^_k(t) - y(t)[:target_dim])^2 per episode, component, estimator
+        td = driver(td); record(td)                  # y~(t), ages, received, is_init, y(t)
         td = step_mdp(env.step(td))
+    for est in estimators:
+        sum over t of (y^_k(t) - y(t)[:target_dim])^2 per episode and component
 
-Only running sums are kept (no rollout is stored), so 200 episodes x 40000 slots fit.
+An estimator without a whole-sequence path (``fast_sequence`` false), or every estimator with
+``defer=False``, is stepped inside the loop instead (``TensorDictSequential(estimators,
+driver)``) and its squared errors accumulate online; both give the same scores.
 
 Metrics (per estimator)
 -----------------------
@@ -36,12 +40,13 @@ the true age). All of them thus see the same trajectories, packets and controls.
 seed, wall seconds) and ``run`` (what the LAA is: system, training network, age, control),
 which :mod:`laa_rl.report` reads to draw the paper's figures.
 
-Cost (measured on the shared 2-core CPU, one torch thread, 200 episodes in one batch): the
-linear vehicle with LAA + hold + 3 KFs runs at ~6 ms a slot (~4 min for 200 x 40000 with
-one age key, ~5.5 min with both); the cartpole with LAA + hold + UKF at ~9 ms a slot for
-p = 0.1, but at p = 0.297, q = 0.3 the UKF's catch-up is sequential in the age (~230 slots
-on average there) and costs ~57 ms a slot over the first 2500 slots, growing as the queue
-fills: an hour or more for 200 x 40000. ``eval=reduced`` (200 x 4000) keeps that to minutes.
+Cost (measured on the shared 2-core CPU, one torch thread, 200 episodes x 40000 slots, one
+network setting, true age; ``scripts/bench.py eval``): 1.84 min for the linear vehicle with
+LAA + hold + the KF with ``noise``, ``held`` and ``known`` controls; 2.77 min for the
+cartpole with LAA + hold + the UKF with ``held`` and ``known`` controls at p = 0.1, q = 0.3.
+The UKF's work grows with the age (each packet is propagated from its stamp), so heavy load
+costs more: CARTPOLE_P0297 at p = 0.297, q = 0.3. Memory: the recorded inputs, about 110
+bytes per episode-slot (0.9 GB at 200 x 40000 for the vehicle with two age keys).
 
 Evaluating a checkpoint (``train.enabled=false``, ``+experiment=evaluate``):
 :func:`config_for_checkpoint` rebuilds the run's model-defining sections (system, network,

@@ -204,11 +204,13 @@ def _fig3(r: Record) -> str | None:
 def _fig4(r: Record) -> str | None:
     if r.known_control or r.age_key != "age" or not r.on_training_network:
         return None
-    return r.label
+    return None if math.isclose(r.test_q, FIG7_Q) else r.label  # Fig. 7's slow network
 
 
 def _fig5(r: Record) -> str | None:
     if r.known_control or not r.on_training_network or not r.use_age:
+        return None
+    if math.isclose(r.test_q, FIG7_Q):
         return None
     return f"{r.label}, {'noisy' if r.age_key == 'noisy_age' else 'true'} age"
 

@@ -120,6 +120,14 @@ def fake_runs(tmp_path) -> Path:
         tests=[(0.01, 0.3), (0.1, 0.3), (0.0007, 0.007)],
         scores={"laa": 2.5, "hold": 20.0, "kalman_held": 4.0},
     )
+    # a fixed model of Fig. 7 (q = 0.007): in Fig. 7, not a Fig. 4 / 5 panel of its own
+    fake_run(
+        root,
+        "fixed_q0007",
+        train={"mode": "fixed", "p": 0.0007, "q": 0.007},
+        scores={"laa": 7.0, "hold": 20.0, "kalman_held": 4.0},
+        age_keys=("age", "noisy_age"),
+    )
     return root
 
 
@@ -148,7 +156,8 @@ def test_runs_become_the_paper_figures_with_the_right_series(fake_runs):
     assert fig6.groups[0.1]["LAA (time-varying)"].rmse == 2.5
     assert fig6.groups[0.1]["LAA (fixed network)"].rmse == 2.0
     fig7 = figs["fig7_varying_vs_fixed_linear_vehicle_q0p007"]
-    assert list(fig7.groups) == [0.0007] and "LAA (fixed network)" not in fig7.series
+    assert list(fig7.groups) == [0.0007]
+    assert fig7.groups[0.0007]["LAA (fixed network)"].rmse == 7.0
     # the baselines differ between the varying run and the fixed runs: reported, first kept
     assert any("fig6_varying_vs_fixed" in c and "hold" in c for c in report.conflicts)
     table = markdown_table(report)

@@ -1,7 +1,8 @@
 # The paper's evaluation: 200 episodes x 40000 slots.
-# Measured (2-core CPU, 1 thread): linear vehicle, LAA + hold + 3 KFs: ~4 min per network
-# setting and age key; cartpole with the UKF at p = 0.297, q = 0.3: an hour or more
-# (sequential catch-up over ~230-slot ages). eval=reduced is 1/10 of the slots.
+# Measured (2-core CPU, 1 thread, scripts/bench.py eval, one setting, true age): linear
+# vehicle, LAA + hold + 3 KFs: 1.84 min; cartpole, LAA + hold + 2 UKFs at p = 0.1, q = 0.3:
+# 2.77 min (more at heavy load: the UKF's work grows with the age). Memory ~0.9 GB.
+# eval=reduced is 1/10 of the slots.
 defaults:
   - quick
   - _self_

@@ -1,6 +1,5 @@
 # Reduced budget for the paper's experiments: the paper's 200 episodes, 4000 slots each
-# (1/10 of the paper's 40000). Measured (2-core CPU, 1 thread): linear vehicle, LAA + hold +
-# 3 KFs ~25 s per network setting and age key; cartpole UKF at p = 0.297, q = 0.3 ~4 min.
+# (1/10 of the paper's 40000): about a tenth of eval=paper's time (see conf/eval/paper.yaml).
 defaults:
   - quick
   - _self_
