@@ -447,6 +447,9 @@ def _validate_train_cfg(t: Mapping) -> None:
         raise ValueError(f"train.updates_per_step={t['updates_per_step']} must be >= 0")
     if t["resume"] not in RESUME_MODES:
         raise ValueError(f"train.resume={t['resume']!r} is not one of {RESUME_MODES}")
+    norm = t.get("max_grad_norm")
+    if norm is not None and not float(norm) > 0:
+        raise ValueError(f"train.max_grad_norm={norm} must be > 0 (or null: no clipping)")
 
 
 def train(cfg: DictConfig, run_dir: str | Path) -> TrainResult:
@@ -459,6 +462,8 @@ def train(cfg: DictConfig, run_dir: str | Path) -> TrainResult:
     """
     tcfg = _cfg_dict(cfg.train)
     _validate_train_cfg(tcfg)
+    max_grad_norm = tcfg.get("max_grad_norm")
+    max_grad_norm = None if max_grad_norm is None else float(max_grad_norm)
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     ckpt_path = run_dir / CHECKPOINT_NAME
@@ -549,6 +554,8 @@ def train(cfg: DictConfig, run_dir: str | Path) -> TrainResult:
                 set_lr(optimizer, scheduled_lr(tcfg, counters.updates, total_updates))
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
+                if max_grad_norm is not None:  # against a step that kills the ReLU layer
+                    torch.nn.utils.clip_grad_norm_(laa.parameters(), max_grad_norm)
                 optimizer.step()
                 counters.updates += 1
                 chunk_losses.append(loss.item())

@@ -8,7 +8,7 @@
 # Budget: train=quick (512 episodes x 1000 slots, ~16k updates per model) and eval=reduced
 # (200 episodes x 4000 slots per tested setting). Runs: fig3 6, fig4 24 (its with-age runs
 # also give Fig. 5 and the fixed models of Fig. 6), fig67_varying 2, fig7_fixed 6 = 38
-# models. The cartpole UKF at p = 0.297 dominates the evaluation (~4 min per run there).
+# models. About 20 min per system with 2 jobs on the project's 2-core CPU.
 # Seed 0 everywhere, so every run scores its baselines on the same held-out episodes.
 set -euo pipefail
 cd "$(dirname "$0")/.."

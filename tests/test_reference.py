@@ -10,7 +10,10 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 REFERENCE = ROOT / "outputs" / "reference"
-VARYING = REFERENCE / "runs" / "fig67_varying" / "linear_vehicle_default"
+VARYING = {
+    system: REFERENCE / "runs" / "fig67_varying" / f"{system}_default"
+    for system in ("linear_vehicle", "cartpole")
+}
 
 
 def test_reference_is_small():
@@ -18,12 +21,13 @@ def test_reference_is_small():
     assert size < 20 * 2**20, f"outputs/reference/ is {size / 2**20:.1f} MiB (limit 20)"
 
 
-def test_pretrained_varying_laa_evaluates_without_training(tmp_path):
+@pytest.mark.parametrize("system", sorted(VARYING))
+def test_pretrained_varying_laa_evaluates_without_training(tmp_path, system):
     cmd = [
         sys.executable,
         str(ROOT / "scripts" / "run.py"),
         "+experiment=evaluate",
-        f"checkpoint={VARYING / 'checkpoint.pt'}",
+        f"checkpoint={VARYING[system] / 'checkpoint.pt'}",
         "eval=tiny",
         f"hydra.run.dir={tmp_path}",
     ]
@@ -31,12 +35,14 @@ def test_pretrained_varying_laa_evaluates_without_training(tmp_path):
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     scores = metrics["settings"][0]["estimators"]
     assert metrics["train"]["checkpoint"].endswith("checkpoint.pt")
+    assert metrics["run"]["system"] == system
     # a trained model is far better than hold on the varying network it was trained on
     assert scores["laa"]["rmse_total"] < 0.8 * scores["hold"]["rmse_total"]
 
 
-def test_reference_table_matches_the_run_metrics():
-    metrics = json.loads((VARYING / "metrics.json").read_text())
+@pytest.mark.parametrize("system", sorted(VARYING))
+def test_reference_table_matches_the_run_metrics(system):
+    metrics = json.loads((VARYING[system] / "metrics.json").read_text())
     first = metrics["settings"][0]
     laa = first["estimators"]["laa"]["rmse_total"]
     table = (REFERENCE / "results.md").read_text()
@@ -46,3 +52,13 @@ def test_reference_table_matches_the_run_metrics():
 @pytest.mark.parametrize("png", sorted(REFERENCE.glob("*.png")), ids=lambda p: p.name)
 def test_reference_figures_are_png(png):
     assert png.read_bytes().startswith(b"\x89PNG")
+
+
+def test_readme_shows_only_figures_that_exist():
+    import re
+
+    readme = (ROOT / "README.md").read_text()
+    images = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", readme)
+    assert len(images) >= 16  # Fig. 2 and Figs. 3-7 for both systems
+    missing = [path for path in images if not (ROOT / path).is_file()]
+    assert not missing, missing

@@ -1,0 +1,7 @@
+- system=cartpole
+- network.p=0.0035
+- +experiment=fig7_fixed
+- train=quick
+- eval=reduced
+- train.progress=False
+- train.save_buffer=False
