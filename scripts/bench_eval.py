@@ -48,6 +48,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--episodes", type=int, default=200)
     parser.add_argument("--slots", type=int, default=40000)
     parser.add_argument("--reference-slots", type=int, default=2000, help="0: skip")
+    parser.add_argument("--baselines", default=None, help="comma-separated; default: all above")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--json", default=None, help="write the results here")
     args = parser.parse_args(argv)
@@ -58,7 +59,7 @@ def main(argv: list[str] | None = None) -> None:
     network = {"mode": "fixed", "p": args.p, "q": args.q}
     cfg.network = network
     laa = make_laa(cfg, *system_dims(make_train_env(cfg, num_envs=1, seed=0))).eval()
-    names = BASELINES[args.system]
+    names = args.baselines.split(",") if args.baselines else BASELINES[args.system]
     row = dict(vars(args))
     row["seconds"] = timed(cfg, laa, network, names, args.slots, True)
     total = row["seconds"]

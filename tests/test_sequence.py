@@ -16,14 +16,6 @@ from laa_rl.estimators.sequence import packet_events
 from laa_rl.evaluate import evaluate, make_baseline
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def test_events_of_a_hand_written_case():
     # env 0, slot:  0  1  2  3  4  5  6  7  8
     received = [[0, 1, 1, 1, 0, 1, 1, 1, 1], [0, 0, 0, 0, 1, 0, 0, 0, 0]]

@@ -117,6 +117,7 @@ def test_partial_reset_touches_only_reset_envs(cls, only_reset_key):
     kwargs = {"noise_var": 0.0} if cls is LinearVehicleEnv else {}
     env = cls([6], seed=3, dtype=F64, **kwargs)
     policy = RandomPolicy(env.action_spec)
+    torch.manual_seed(0)  # the random pushes: unseeded, the cartpole could stay in +-0.05
     td = env.reset()
     for _ in range(5):
         td = env.step(policy(td))["next"]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
@@ -125,6 +126,25 @@ def test_same_seed_same_result_and_other_seed_differs(tmp_path):
     assert not torch.equal(a["fc2.weight"], c["fc2.weight"])
 
 
+def test_gradient_clipping_bounds_every_step(tmp_path, monkeypatch):
+    """With ``max_grad_norm`` every optimizer step sees a global gradient norm within it."""
+    norms = []
+    step = torch.optim.Adam.step
+
+    def recording_step(self, *args, **kwargs):
+        grads = [p.grad for group in self.param_groups for p in group["params"]]
+        norms.append(float(torch.linalg.vector_norm(torch.stack([g.norm() for g in grads]))))
+        return step(self, *args, **kwargs)
+
+    monkeypatch.setattr(torch.optim.Adam, "step", recording_step)
+    train(cfg_of(), tmp_path / "free")
+    free, norms[:] = list(norms), []
+    limit = 0.5 * float(np.median(free))  # binding on about half of the steps
+    train(cfg_of(f"train.max_grad_norm={limit}"), tmp_path / "clipped")
+    assert len(norms) == len(free) > 10
+    assert max(norms) <= limit * (1 + 1e-5) < max(free)
+
+
 @pytest.fixture(scope="module")
 def linear_checkpoint(tmp_path_factory) -> Path:
     run = tmp_path_factory.mktemp("ckpt")
@@ -180,6 +200,7 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(linear_checkpo
         ("train.replay_state=random", "train.replay_state='random'"),
         ("train.num_envs=0", "train.num_envs=0"),
         ("train.resume=maybe", "train.resume='maybe'"),
+        ("train.max_grad_norm=0", "train.max_grad_norm=0"),
     ],
 )
 def test_bad_train_options_raise_value_error(tmp_path, override, match):

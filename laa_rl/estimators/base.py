@@ -225,7 +225,8 @@ class EstimatorBase(TensorDictModuleBase):
         """Estimate every slot of a time-stacked tensordict ``[*B, T]`` (time last, as
         ``env.rollout`` returns it; root keys are the slot's inputs) into ``out_key``
         ``[*B, T, target_dim]`` (float64). Each ``[*B]`` row is one env from its first slot,
-        which must be ``is_init``; the result equals calling the module slot by slot.
+        which must be ``is_init``; the result equals calling the module slot by slot. Only the
+        estimate is written (no recurrent state, no extra outputs such as a covariance).
         """
         inputs = self.read_inputs(td, time_dim=True)
         if not bool(inputs.is_init[:, 0].all()):

@@ -211,6 +211,12 @@ class UKFEstimator(EstimatorBase):
             b = self._force_response()
             self.Q = self.Q + 2 * force_mag**2 * b[:, None] * b[None, :]
         self._sigma_map, self._stats_map, self._wsign = _ut_maps(self.wm, self.wc, self.spread)
+        # the whole-sequence step's constants (see _unscented_columns)
+        self._root = float(self.spread.sqrt())
+        kw = self.model_kwargs
+        self._physics = {k: kw[k] for k in ("half_length", "mass_cart", "mass_pole", "gravity")}
+        self._integration = {k: kw[k] for k in ("dt", "vel_limit", "integrator")}
+        self._q_column = self.Q.reshape(-1, 1)
         self._calls = 0  # module call counter: the clock of the rings below
         self._since_bound = 0  # python upper bound of max(since_anchor)
         self._hist_m: torch.Tensor | None = None  # [C, N, 3], mean at call k % C
@@ -451,45 +457,68 @@ class UKFEstimator(EstimatorBase):
         """One unscented prediction of ``K`` rows stored component-major: ``mean`` [3, K],
         ``cov`` [3, 3, K], ``force`` [K]; returns the new (mean, cov) in that layout.
 
-        The large-batch form of :meth:`_unscented` (same sigma points, weights and moments):
-        every op is elementwise over contiguous ``[K]`` or ``[7, K]`` rows, the Cholesky
-        factor of the 3 x 3 covariance is written out in closed form (a batched LAPACK call
-        per matrix costs more than the whole step), and the model is
-        :func:`~laa_rl.systems.cartpole.cartpole_step_components`. A covariance that is not
+        The large-batch form of :meth:`_unscented` (same sigma points, weights and moments),
+        written for few passes over memory: every op is elementwise over contiguous rows, the
+        Cholesky factor of the 3 x 3 covariance is written out in closed form (a batched
+        LAPACK call per matrix costs more than the whole step), and the structure of the
+        sigma points is used. ``L`` is lower triangular in the order (theta, theta_dot,
+        x_dot), so the points along its last two columns keep the centre's theta, and those
+        along the last one its theta_dot too: the 7 points have 5 distinct (theta,
+        theta_dot), and the model's accelerations, which depend on nothing else, are
+        evaluated on those 5 (:func:`~laa_rl.systems.cartpole.cartpole_accelerations`,
+        then :func:`~laa_rl.systems.cartpole.cartpole_integrate`). A covariance that is not
         positive definite gives NaN, caught by the caller.
         """
-        from laa_rl.systems.cartpole import cartpole_step_components
+        from laa_rl.systems.cartpole import cartpole_accelerations, cartpole_integrate
 
-        l00 = cov[0, 0].sqrt()
-        l10, l20 = cov[1, 0] / l00, cov[2, 0] / l00
-        l11 = (cov[1, 1] - l10 * l10).sqrt()
-        l21 = (cov[2, 1] - l20 * l10) / l11
-        l22 = (cov[2, 2] - l20 * l20 - l21 * l21).sqrt()
-        zero = torch.zeros_like(l00)
-        root = float(self.spread.sqrt())
-        spread = torch.stack(  # [3 comp, 3 cols, K]: sqrt(n + lambda) L
-            [
-                torch.stack([l00, zero, zero]),
-                torch.stack([l10, l11, zero]),
-                torch.stack([l20, l21, l22]),
-            ]
-        ).mul_(root)
-        centre = mean[:, None]
-        sigma = torch.cat([centre, centre + spread, centre - spread], 1)  # [3, 7, K]
-        xd, th, thd = cartpole_step_components(
-            sigma[2], sigma[0], sigma[1], force[None], **self.model_kwargs
+        th, thd, xd = mean.unbind(0)
+        a00, _, _, a10, a11, _, a20, a21, a22 = cov.reshape(9, -1).unbind(0)
+        root = self._root
+        l00 = a00.sqrt()
+        l10, l20 = a10 / l00, a20 / l00
+        l11 = (a11 - l10 * l10).sqrt()
+        l21 = (a21 - l20 * l10) / l11
+        l22 = (a22 - l20 * l20 - l21 * l21).sqrt()
+        d_th, d_thd0, d_thd1 = l00 * root, l10 * root, l11 * root
+        d_xd = (l20 * root, l21 * root, l22 * root)
+        # the 5 distinct (theta, theta_dot): sigma points 0, 1, 2, 4, 5 (3 and 6 = point 0)
+        th5 = torch.stack([th, th + d_th, th, th - d_th, th])
+        thd5 = torch.stack([thd, thd + d_thd0, thd + d_thd1, thd - d_thd0, thd - d_thd1])
+        xd7 = torch.stack([xd, *(xd + d for d in d_xd), *(xd - d for d in d_xd)])
+        xacc5, thacc5 = cartpole_accelerations(th5, thd5, force[None], **self._physics)
+        xd7, th5, thd5 = cartpole_integrate(
+            xd7, th5, thd5, xacc5.index_select(0, self._point_of), thacc5, **self._integration
         )
-        pts = torch.stack([th, thd, xd])  # [3, 7, K], filter order
-        new_mean = torch.einsum("s,csk->ck", self.wm, pts)
-        dev = pts - new_mean[:, None]
-        weighted = dev * self.wc[:, None]
-        new_cov = torch.empty_like(cov)
-        for i in range(N_STATE):
-            for j in range(i + 1):
-                new_cov[i, j] = (weighted[i] * dev[j]).sum(0).add_(self.Q[i, j])
-                if j != i:
-                    new_cov[j, i] = new_cov[i, j]
-        return new_mean, new_cov
+        w5m, w5c, wc_merge = self._merged_weights
+        m_th, m_thd, m_xd = w5m @ th5, w5m @ thd5, self.wm @ xd7
+        dev_th, dev_thd, dev_xd = th5 - m_th, thd5 - m_thd, xd7 - m_xd
+        xd_weighted5 = wc_merge @ dev_xd  # [5, K]: Wc-weighted x_dot deviations, merged
+        c_tt = w5c @ (dev_th * dev_th)
+        c_td = w5c @ (dev_th * dev_thd)
+        c_dd = w5c @ (dev_thd * dev_thd)
+        c_tx = (dev_th * xd_weighted5).sum(0)
+        c_dx = (dev_thd * xd_weighted5).sum(0)
+        c_xx = self.wc @ (dev_xd * dev_xd)
+        new_cov = torch.stack([c_tt, c_td, c_tx, c_td, c_dd, c_dx, c_tx, c_dx, c_xx])
+        new_cov += self._q_column
+        return torch.stack([m_th, m_thd, m_xd]), new_cov.view(N_STATE, N_STATE, -1)
+
+    @property
+    def _merged_weights(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Weights over the 5 distinct (theta, theta_dot) points (Wm, Wc summed over the
+        points they stand for) and the [5, 7] map summing Wc-weighted x_dot deviations."""
+        cached = getattr(self, "_merged", None)
+        if cached is None:
+            merge = torch.zeros(5, 2 * N_STATE + 1, dtype=_F64)
+            merge[self._point_of, torch.arange(2 * N_STATE + 1)] = 1.0
+            cached = (merge @ self.wm, merge @ self.wc, merge * self.wc)
+            self._merged = cached
+        return cached
+
+    @property
+    def _point_of(self) -> torch.Tensor:
+        """For each of the 7 sigma points, its distinct (theta, theta_dot) point (of 5)."""
+        return torch.tensor([0, 1, 2, 0, 3, 4, 0])
 
     def _filter_sequence(self, inputs: StepInputs) -> torch.Tensor:
         """Estimates [N, T, 3] of a sequence (see the module docstring)."""

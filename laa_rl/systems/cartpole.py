@@ -21,7 +21,9 @@ from laa_rl.systems._base import BatchedSystemEnv, check_finite_positive, check_
 __all__ = [
     "INTEGRATORS",
     "CartpoleEnv",
+    "cartpole_accelerations",
     "cartpole_energy",
+    "cartpole_integrate",
     "cartpole_step",
     "cartpole_step_components",
 ]
@@ -92,8 +94,14 @@ def cartpole_step(
         if batch != state.shape[:-1]:
             state = state.expand(*batch, 4)
     x, x_dot, theta, theta_dot = state.unbind(-1)
-    xacc, thetaacc = _accelerations(
-        theta, theta_dot, force, half_length, mass_cart, mass_pole, gravity
+    xacc, thetaacc = cartpole_accelerations(
+        theta,
+        theta_dot,
+        force,
+        half_length=half_length,
+        mass_cart=mass_cart,
+        mass_pole=mass_pole,
+        gravity=gravity,
     )
     if _needs_grad(state, force):  # in-place clamps on views: keep autograd out of them
         return _integrate_differentiable(
@@ -142,23 +150,28 @@ def _integrate_differentiable(
     integrator: str,
 ) -> torch.Tensor:
     """The integrator step of :func:`cartpole_step` without ``out=`` (autograd, torch.func)."""
-    new_x_dot, new_theta, new_theta_dot = _integrate_components(
-        x_dot, theta, theta_dot, xacc, thetaacc, dt, vel_limit, integrator
+    new_x_dot, new_theta, new_theta_dot = cartpole_integrate(
+        x_dot, theta, theta_dot, xacc, thetaacc, dt=dt, vel_limit=vel_limit, integrator=integrator
     )
     new_x = torch.add(x, x_dot if integrator == "euler" else new_x_dot, alpha=dt)
     return torch.stack((new_x, new_x_dot, new_theta, new_theta_dot), dim=-1)
 
 
-def _accelerations(
+def cartpole_accelerations(
     theta: torch.Tensor,
     theta_dot: torch.Tensor,
     force: torch.Tensor,
-    half_length: float,
-    mass_cart: float,
-    mass_pole: float,
-    gravity: float,
+    *,
+    half_length: float = 1.0,
+    mass_cart: float = 5.0,
+    mass_pole: float = 1.0,
+    gravity: float = 9.8,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(x_acc, theta_acc)`` of eq. 8, in gymnasium's order of evaluation."""
+    """``(x_acc, theta_acc)`` of eq. 8 (m/s^2, rad/s^2), in gymnasium's order of evaluation.
+
+    Neither depends on ``x`` or ``x_dot``: the UKF evaluates them once for sigma points that
+    differ only in ``x_dot``.
+    """
     total_mass = mass_pole + mass_cart
     polemass_length = mass_pole * half_length
     costheta, sintheta = torch.cos(theta), torch.sin(theta)
@@ -173,21 +186,26 @@ def _accelerations(
     return xacc, thetaacc
 
 
-def _integrate_components(
+def cartpole_integrate(
     x_dot: torch.Tensor,
     theta: torch.Tensor,
     theta_dot: torch.Tensor,
-    xacc: torch.Tensor,
-    thetaacc: torch.Tensor,
-    dt: float,
-    vel_limit: float | None,
-    integrator: str,
+    x_acc: torch.Tensor,
+    theta_acc: torch.Tensor,
+    *,
+    dt: float = 0.01,
+    vel_limit: float | None = 10.0,
+    integrator: str = "euler",
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """New ``(x_dot, theta, theta_dot)`` by the integrator of :func:`cartpole_step`."""
-    new_x_dot = torch.add(x_dot, xacc, alpha=dt)
+    """New ``(x_dot, theta, theta_dot)`` by the integrator of :func:`cartpole_step`.
+
+    The cart's ``(x_dot, x_acc)`` and the pole's ``(theta, theta_dot, theta_acc)`` never
+    mix, so the two groups may have different shapes.
+    """
+    new_x_dot = torch.add(x_dot, x_acc, alpha=dt)
     if vel_limit is not None:
         new_x_dot = new_x_dot.clamp(-vel_limit, vel_limit)
-    new_theta_dot = torch.add(theta_dot, thetaacc, alpha=dt)
+    new_theta_dot = torch.add(theta_dot, theta_acc, alpha=dt)
     moved_by = theta_dot if integrator == "euler" else new_theta_dot
     return new_x_dot, torch.add(theta, moved_by, alpha=dt), new_theta_dot
 
@@ -220,10 +238,18 @@ def cartpole_step_components(
     _check_integrator(integrator)
     if not isinstance(force, torch.Tensor):
         force = torch.as_tensor(force, dtype=theta.dtype, device=theta.device)
-    xacc, thetaacc = _accelerations(
-        theta, theta_dot, force, half_length, mass_cart, mass_pole, gravity
+    xacc, thetaacc = cartpole_accelerations(
+        theta,
+        theta_dot,
+        force,
+        half_length=half_length,
+        mass_cart=mass_cart,
+        mass_pole=mass_pole,
+        gravity=gravity,
     )
-    return _integrate_components(x_dot, theta, theta_dot, xacc, thetaacc, dt, vel_limit, integrator)
+    return cartpole_integrate(
+        x_dot, theta, theta_dot, xacc, thetaacc, dt=dt, vel_limit=vel_limit, integrator=integrator
+    )
 
 
 def cartpole_energy(
