@@ -87,6 +87,7 @@ from laa_rl.estimators.laa import LAA
 CHECKPOINT_NAME = "checkpoint.pt"
 REPLAY_MODES = ("transition", "sequence")
 REPLAY_STATES = ("stored", "zero")
+LOSS_UNITS = ("measurement", "increment")
 RESUME_MODES = ("auto", True, False)
 
 
@@ -377,12 +378,33 @@ def sequence_loss(
 
 
 def make_loss_fn(laa: LAA, tcfg: DictConfig | Mapping):
-    """The loss of the configured replay mode, ``batch -> scalar``."""
+    """The loss of the configured replay mode, ``batch -> scalar``.
+
+    ``train.loss_units``: ``"measurement"`` (the paper's) is the squared error in the units
+    of ``y``; ``"increment"`` (the presets' default) divides it by ``mean(delta_scale^2)``,
+    the LAA's squared increment scale (a constant: same minimiser, same weighting of
+    components). With
+    Adam's coupled L2 weight decay the balance between the loss gradient and the decay
+    depends on the units: where the errors are small (cartpole, p = 0.3, q = 0.5) the decay
+    wins, every weight goes to 0 and the LAA ends as the hold estimator; in increment units
+    the loss gradient is O(1) for every system.
+    """
+    units = tcfg.get("loss_units", "increment")
+    _check("train.loss_units", units, LOSS_UNITS)
     if tcfg["replay"] == "sequence":
         seq_len, burn_in = int(tcfg["seq_len"]), int(tcfg["burn_in"])
         zero = tcfg["replay_state"] == "zero"
-        return lambda batch: sequence_loss(laa, batch, seq_len, burn_in, zero)
-    return lambda batch: transition_loss(laa, batch)
+
+        def loss(batch):
+            return sequence_loss(laa, batch, seq_len, burn_in, zero)
+    else:
+
+        def loss(batch):
+            return transition_loss(laa, batch)
+
+    if units == "measurement":
+        return loss
+    return lambda batch: loss(batch) / laa.delta_scale.pow(2).mean()
 
 
 # --------------------------------------------------------------------------- checkpoints
@@ -554,7 +576,7 @@ def train(cfg: DictConfig, run_dir: str | Path) -> TrainResult:
                 set_lr(optimizer, scheduled_lr(tcfg, counters.updates, total_updates))
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
-                if max_grad_norm is not None:  # against a step that kills the ReLU layer
+                if max_grad_norm is not None:
                     torch.nn.utils.clip_grad_norm_(laa.parameters(), max_grad_norm)
                 optimizer.step()
                 counters.updates += 1

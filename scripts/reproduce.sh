@@ -15,7 +15,10 @@ cd "$(dirname "$0")/.."
 JOBS="${JOBS:-2}"
 SWEEP="multirun/reference"
 LAUNCH=(hydra/launcher=local "hydra.launcher.n_jobs=${JOBS}")
-BUDGET=(train=quick eval=reduced train.progress=false train.save_buffer=false)
+# train.loss_units=measurement: the paper's loss, what outputs/reference/ was made with (the
+# presets now default to increment units; see conf/train/quick.yaml and the README)
+BUDGET=(train=quick eval=reduced train.progress=false train.save_buffer=false
+  train.loss_units=measurement)
 # SYSTEM=linear_vehicle restricts every sweep to one system (outputs/reference/ was made so).
 if [ -n "${SYSTEM:-}" ]; then BUDGET+=("system=${SYSTEM}"); fi
 

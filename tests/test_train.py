@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
+from tensordict import TensorDict
 
 import laa_rl.train as train_mod
 from laa_rl.evaluate import evaluate_config
@@ -126,6 +127,25 @@ def test_same_seed_same_result_and_other_seed_differs(tmp_path):
     assert not torch.equal(a["fc2.weight"], c["fc2.weight"])
 
 
+def test_increment_units_divide_the_loss_by_the_squared_increment_scale():
+    cfg = cfg_of()
+    laa = make_laa(cfg, 6, 4)
+    laa.delta_scale.copy_(torch.tensor([2.0, 2.0, 0.5, 0.5]))
+    gen = torch.Generator().manual_seed(0)
+    batch = TensorDict(
+        {
+            "prev": torch.randn(8, 4, generator=gen),
+            "y_tilde": torch.randn(8, 6, generator=gen),
+            "target": torch.randn(8, 4, generator=gen),
+            "age": torch.rand(8, 2, generator=gen) * 10,
+        },
+        [8],
+    )
+    measured = train_mod.make_loss_fn(laa, {**cfg.train, "loss_units": "measurement"})(batch)
+    scaled = train_mod.make_loss_fn(laa, {**cfg.train, "loss_units": "increment"})(batch)
+    torch.testing.assert_close(scaled, measured / ((4 + 4 + 0.25 + 0.25) / 4))
+
+
 def test_gradient_clipping_bounds_every_step(tmp_path, monkeypatch):
     """With ``max_grad_norm`` every optimizer step sees a global gradient norm within it."""
     norms = []
@@ -201,6 +221,7 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(linear_checkpo
         ("train.num_envs=0", "train.num_envs=0"),
         ("train.resume=maybe", "train.resume='maybe'"),
         ("train.max_grad_norm=0", "train.max_grad_norm=0"),
+        ("train.loss_units=radians", "train.loss_units='radians'"),
     ],
 )
 def test_bad_train_options_raise_value_error(tmp_path, override, match):

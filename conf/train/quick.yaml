@@ -12,10 +12,12 @@ lr: 1.0e-3             # paper: 1e-4 (the quick budget has ~16k updates, not ~8e
 lr_schedule: cosine    # constant (paper) | cosine (lr -> lr_min over the planned updates)
 lr_min: 0.0
 weight_decay: 1.0e-3
-# clip the global gradient norm before each step (null: no clipping, Algorithm 1 as written).
-# Seen without it: the cartpole at p = 0.3, q = 0.5 lost its whole ReLU layer to a large early
-# step and weight decay took the dead weights to 0, leaving the hold estimator (README).
+# clip the global gradient norm before each step (null: no clipping, Algorithm 1 as written)
 max_grad_norm: null
+# increment: the squared error divided by the LAA's squared increment scale (a constant), so
+# Adam's coupled L2 decay does not outweigh small errors; measurement: the paper's loss in
+# y's units (the reference runs; there the cartpole at p = 0.3, q = 0.5 collapsed to hold).
+loss_units: increment
 replay: transition     # transition (Algorithm 1) | sequence (slices with burn-in)
 # zero: a replayed transition starts its LSTM cell from zeros (a literal Algorithm 1, which
 # stores only I(t)) and the test zeroes (h, c) every slot too; stored: R2D2-style (h, c) saved
