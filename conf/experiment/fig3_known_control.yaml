@@ -11,7 +11,8 @@
 #   python scripts/make_figures.py 'multirun/*/*' --out figures/          # then the figure
 #
 # Without -m it is one run at p = 0.1 (the sweep below is Hydra's multirun sweep).
-# The cartpole's UKF is slow at p = 0.297 (sequential catch-up): eval=reduced there.
+# At p = 0.297 the cartpole UKF costs most (its work grows with the ~230-slot age): ~2.5 min
+# of an eval=paper pass (scripts/bench.py filters).
 defaults:
   - override /network: fixed
 age:
