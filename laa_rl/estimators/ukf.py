@@ -217,6 +217,13 @@ class UKFEstimator(EstimatorBase):
         self._physics = {k: kw[k] for k in ("half_length", "mass_cart", "mass_pole", "gravity")}
         self._integration = {k: kw[k] for k in ("dt", "vel_limit", "integrator")}
         self._q_column = self.Q.reshape(-1, 1)
+        # sigma point -> its distinct (theta, theta_dot) point of 5; the weights over those 5
+        # (Wm, Wc summed over the points each stands for) and the [5, 7] map that sums the
+        # Wc-weighted x_dot deviations likewise
+        self._point_of = torch.tensor([0, 1, 2, 0, 3, 4, 0])
+        merge = torch.zeros(5, 2 * N_STATE + 1, dtype=_F64)
+        merge[self._point_of, torch.arange(2 * N_STATE + 1)] = 1.0
+        self._merged_weights = (merge @ self.wm, merge @ self.wc, merge * self.wc)
         self._calls = 0  # module call counter: the clock of the rings below
         self._since_bound = 0  # python upper bound of max(since_anchor)
         self._hist_m: torch.Tensor | None = None  # [C, N, 3], mean at call k % C
@@ -502,23 +509,6 @@ class UKFEstimator(EstimatorBase):
         new_cov = torch.stack([c_tt, c_td, c_tx, c_td, c_dd, c_dx, c_tx, c_dx, c_xx])
         new_cov += self._q_column
         return torch.stack([m_th, m_thd, m_xd]), new_cov.view(N_STATE, N_STATE, -1)
-
-    @property
-    def _merged_weights(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Weights over the 5 distinct (theta, theta_dot) points (Wm, Wc summed over the
-        points they stand for) and the [5, 7] map summing Wc-weighted x_dot deviations."""
-        cached = getattr(self, "_merged", None)
-        if cached is None:
-            merge = torch.zeros(5, 2 * N_STATE + 1, dtype=_F64)
-            merge[self._point_of, torch.arange(2 * N_STATE + 1)] = 1.0
-            cached = (merge @ self.wm, merge @ self.wc, merge * self.wc)
-            self._merged = cached
-        return cached
-
-    @property
-    def _point_of(self) -> torch.Tensor:
-        """For each of the 7 sigma points, its distinct (theta, theta_dot) point (of 5)."""
-        return torch.tensor([0, 1, 2, 0, 3, 4, 0])
 
     def _filter_sequence(self, inputs: StepInputs) -> torch.Tensor:
         """Estimates [N, T, 3] of a sequence (see the module docstring)."""
