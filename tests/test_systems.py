@@ -11,7 +11,12 @@ from tensordict import TensorDict
 from torchrl.envs.utils import RandomPolicy, check_env_specs
 
 from laa_rl.systems import CartpoleEnv, LinearVehicleEnv
-from laa_rl.systems.cartpole import cartpole_energy, cartpole_step, cartpole_step_components
+from laa_rl.systems.cartpole import (
+    cartpole_accelerations,
+    cartpole_energy,
+    cartpole_integrate,
+    cartpole_step,
+)
 from laa_rl.systems.linear_vehicle import (
     apply_limits,
     linear_vehicle_step,
@@ -290,8 +295,9 @@ def test_component_step_equals_the_state_step(integrator):
     force = torch.randn(7, 50, generator=gen, dtype=torch.float64) * 10
     want = cartpole_step(state, force, integrator=integrator)
     comps = state.permute(2, 0, 1)  # component-major, as the UKF's sequence path holds them
-    x_dot, theta, theta_dot = cartpole_step_components(
-        comps[1], comps[2], comps[3], force, integrator=integrator
+    accelerations = cartpole_accelerations(comps[2], comps[3], force)
+    x_dot, theta, theta_dot = cartpole_integrate(
+        comps[1], comps[2], comps[3], *accelerations, integrator=integrator
     )
     assert float(want[..., 1].abs().max()) == 10.0
     torch.testing.assert_close(torch.stack([x_dot, theta, theta_dot], -1), want[..., 1:])

@@ -25,7 +25,6 @@ __all__ = [
     "cartpole_energy",
     "cartpole_integrate",
     "cartpole_step",
-    "cartpole_step_components",
 ]
 
 INTEGRATORS = ("euler", "semi-implicit")
@@ -170,7 +169,8 @@ def cartpole_accelerations(
     """``(x_acc, theta_acc)`` of eq. 8 (m/s^2, rad/s^2), in gymnasium's order of evaluation.
 
     Neither depends on ``x`` or ``x_dot``: the UKF evaluates them once for sigma points that
-    differ only in ``x_dot``.
+    differ only in ``x_dot``. With :func:`cartpole_integrate`, this is :func:`cartpole_step`
+    on separate component tensors of any shape and layout (tested equal).
     """
     total_mass = mass_pole + mass_cart
     polemass_length = mass_pole * half_length
@@ -208,48 +208,6 @@ def cartpole_integrate(
     new_theta_dot = torch.add(theta_dot, theta_acc, alpha=dt)
     moved_by = theta_dot if integrator == "euler" else new_theta_dot
     return new_x_dot, torch.add(theta, moved_by, alpha=dt), new_theta_dot
-
-
-def cartpole_step_components(
-    x_dot: torch.Tensor,
-    theta: torch.Tensor,
-    theta_dot: torch.Tensor,
-    force: torch.Tensor | float,
-    *,
-    dt: float = 0.01,
-    half_length: float = 1.0,
-    mass_cart: float = 5.0,
-    mass_pole: float = 1.0,
-    gravity: float = 9.8,
-    vel_limit: float | None = 10.0,
-    integrator: str = "euler",
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """:func:`cartpole_step` on separate component tensors, without the cart position.
-
-    No derivative depends on ``x``, so ``(x_dot, theta, theta_dot)`` evolve on their own.
-    Components of any (equal, broadcastable) shape and memory layout: the UKF's
-    whole-sequence path keeps its sigma points component-major (``[7, K]`` each), where
-    :func:`cartpole_step`'s ``[..., 4]`` layout would make every op strided. Same
-    arithmetic, in the same order, as :func:`cartpole_step` (tested equal).
-
-    Returns:
-        the new ``(x_dot, theta, theta_dot)``.
-    """
-    _check_integrator(integrator)
-    if not isinstance(force, torch.Tensor):
-        force = torch.as_tensor(force, dtype=theta.dtype, device=theta.device)
-    xacc, thetaacc = cartpole_accelerations(
-        theta,
-        theta_dot,
-        force,
-        half_length=half_length,
-        mass_cart=mass_cart,
-        mass_pole=mass_pole,
-        gravity=gravity,
-    )
-    return cartpole_integrate(
-        x_dot, theta, theta_dot, xacc, thetaacc, dt=dt, vel_limit=vel_limit, integrator=integrator
-    )
 
 
 def cartpole_energy(
