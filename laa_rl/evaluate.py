@@ -174,7 +174,8 @@ def run_episodes(
         td = env.reset()
         for t in range(num_slots):
             td = policy(td)
-            truth = td.get(keys.MEASUREMENT)[..., :target_dim].double()
+            if stepped:
+                truth = td.get(keys.MEASUREMENT)[..., :target_dim].double()
             for name in stepped:
                 err = (td.get(out_keys[name]).double() - truth).pow(2).reshape(-1, target_dim)
                 sums[name] = err if sums[name] is None else sums[name] + err
