@@ -22,15 +22,6 @@ from laa_rl.estimators.kalman import KalmanFilterEstimator
 DT = 0.1
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny batched linear algebra: intra-op threads only contend on a shared 2-core box."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
-
-
 def vehicle_matrices(noise_var: float = 0.2) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Eq. 7 written out independently of laa_rl.systems."""
     f = torch.eye(4, dtype=torch.float64)

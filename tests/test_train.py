@@ -24,14 +24,6 @@ def cfg_of(*overrides: str):
         return compose(config_name="config", overrides=[*TINY, *overrides])
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def test_short_seeded_training_beats_hold_on_held_out_episodes(tmp_path):
     cfg = cfg_of(
         "train.num_envs=16",

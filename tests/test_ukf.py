@@ -19,15 +19,6 @@ from laa_rl.estimators.ukf import UKFEstimator, merwe_weights
 DT, FORCE = 0.01, 10.0
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny batched linear algebra: intra-op threads only contend on a shared 2-core box."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
-
-
 def np_cartpole(s: np.ndarray, force: float) -> np.ndarray:
     """One explicit-Euler step on (theta, theta_dot, x_dot) [..., 3] (gymnasium's equations)."""
     th, thd, xd = s[..., 0], s[..., 1], s[..., 2]
