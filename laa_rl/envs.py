@@ -26,7 +26,14 @@ NETWORK_OPTIONS = frozenset(
     {"mode", "p", "q", "q_range", "p_low", "allow_unstable", "check_finite", "capacity"}
 )
 AGE_OPTIONS = frozenset(
-    {"known_control", "noisy_age", "noise_scale_high", "noise_std_fraction", "target_dim"}
+    {
+        "known_control",
+        "noisy_age",
+        "noisy_age_model",
+        "noise_scale_high",
+        "noise_std_fraction",
+        "target_dim",
+    }
 )
 
 
@@ -125,7 +132,8 @@ def make_env(
         network: ``{"mode": "fixed" | "varying", "p": .., "q": .., **NetworkTransform
             options}`` (``p``/``q`` floats or per-env lists; ignored when varying).
             A ``"name"`` entry is ignored (a config label).
-        age: ``{"known_control": bool, "noisy_age": bool, ...}`` (AgeTransform options).
+        age: ``{"known_control": bool, "noisy_age": bool, "noisy_age_model": "per_packet" |
+            "per_slot", ...}`` (AgeTransform options).
         num_envs: batch size; the env has ``batch_size=[num_envs]`` (also for 1).
         seed: one seed for everything (system, queue, noisy age), split with
             :func:`derive_seeds`; ``None`` draws it from torch's global RNG. A policy such as

@@ -58,7 +58,10 @@ RECEIVED = "received"  # bool [*B, 1], y~ was refreshed by a delivered packet th
 RECEIVED_MEASUREMENT = "received_measurement"  # y~(t), float [*B, measurement_dim]
 RECEIVED_STAMP = "received_stamp"  # int64 [*B, 2], U_t per group (state, control)
 AGE = "age"  # true age Delta(t) per group, float [*B, 2]
-NOISY_AGE = "noisy_age"  # Delta(t) * U(0, 2) + N(0, (0.1 Delta(t))^2), float [*B, 2]
+# noisy age, float [*B, 2]: per packet (default), the received packet's delay D estimated
+# once as D * U(0, 2) + N(0, (0.1 D)^2), then + 1 a slot; per slot, Delta(t) redrawn so
+NOISY_AGE = "noisy_age"
+NOISY_AGE_OFFSET = "noisy_age_offset"  # per-packet state: noisy_age - age, float [*B, 2]
 
 # --- episode bookkeeping (torchrl.envs.InitTracker) -------------------------------------
 IS_INIT = "is_init"  # bool [*B, 1], first slot of an episode

@@ -186,9 +186,12 @@ def test_known_control_is_current_with_age_zero():
 
 
 # ------------------------------------------------------------------------ noisy age
-def test_noisy_age_model_and_true_age_untouched():
+V_STD = math.sqrt(4 / 12)  # std of U(0, 2)
+
+
+def test_per_slot_noisy_age_model_and_true_age_untouched():
     kwargs = {"n": 512, "p": 0.05, "q": 0.5, "seed": 3}
-    noisy = clock_stack(**kwargs).rollout(100, policy)
+    noisy = clock_stack(**kwargs, age={"noisy_age_model": "per_slot"}).rollout(100, policy)
     plain = clock_stack(**kwargs, age={"noisy_age": False}).rollout(100, policy)
     assert td_equal(noisy.exclude("noisy_age", ("next", "noisy_age")), plain)
     age, estimate = noisy["next", "age"], noisy["next", "noisy_age"]
@@ -199,6 +202,125 @@ def test_noisy_age_model_and_true_age_untouched():
     assert float(ratio.std()) == pytest.approx(math.sqrt(4 / 12 + 0.01), rel=0.02)
     # fresh draws per slot: consecutive slots of the same (held) age differ
     assert not torch.equal(estimate[:, 1:], estimate[:, :-1])
+
+
+class FixedNetwork(NetworkTransform):
+    """Delivers the packets of a fixed schedule: ``deliveries[t] = stamp`` (or absent)."""
+
+    def __init__(self, deliveries: dict[int, int]) -> None:
+        super().__init__(1.0, 1.0, allow_unstable=True)
+        self.deliveries = deliveries
+
+    def _step(self, tensordict, next_tensordict):
+        next_tensordict = super()._step(tensordict, next_tensordict)
+        slot = int(next_tensordict["slot"])
+        stamp = self.deliveries.get(slot, -1)
+        measurement = next_tensordict["measurement"]
+        delivered = torch.tensor([stamp >= 0])
+        payload = torch.tensor([float(stamp), -float(stamp), 0.0]) if stamp >= 0 else measurement
+        next_tensordict.set("delivered", delivered)
+        next_tensordict.set("delivered_stamp", torch.tensor([stamp]))
+        next_tensordict.set("delivered_measurement", payload * delivered)
+        return next_tensordict
+
+
+@pytest.mark.parametrize("known_control", [False, True])
+def test_per_packet_noisy_age_hand_computed(known_control):
+    """Packets (stamp 2 at slot 5, stamp 4 at slot 6, stamp 9 at slot 12) and a generator
+    seeded as the transform's: between receptions the noisy age is the true age plus a
+    constant offset, and each offset is ``max(0, D (V + 0.1 Z)) - D`` for the delay D at
+    reception, V and Z drawn in the transform's order (randn, then uniform)."""
+    deliveries = {5: 2, 6: 4, 12: 9}
+    env = TransformedEnv(
+        ClockEnv(()),
+        Compose(
+            FixedNetwork(deliveries),
+            AgeTransform(seed=7, known_control=known_control),
+        ),
+    )
+    nxt = env.rollout(15, lambda td: td.set("action", torch.zeros(1)))["next"]
+    gen = torch.Generator().manual_seed(7)
+    expected_age, expected_noisy, offset, stamp = [], [], 0.0, 0
+    for slot in range(1, 16):
+        z = torch.randn((1,), generator=gen)  # drawn every slot, used on a reception
+        v = torch.empty(1).uniform_(0.0, 2.0, generator=gen)
+        if slot in deliveries:
+            stamp, delay = deliveries[slot], float(slot - deliveries[slot])
+            offset = max(0.0, delay * float(v + 0.1 * z)) - delay
+        expected_age.append(slot - stamp)
+        expected_noisy.append(slot - stamp + offset)
+    assert nxt["age"][:, 0].tolist() == expected_age
+    assert nxt["received"][:, 0].tolist() == [s in deliveries for s in range(1, 16)]
+    assert torch.allclose(nxt["noisy_age"][:, 0], torch.tensor(expected_noisy), atol=1e-5)
+    # the offset is constant between receptions, and not zero (it was drawn)
+    offsets = (nxt["noisy_age"] - nxt["age"])[:, 0]
+    assert torch.allclose(offsets[4:5], torch.zeros(1) + offsets[4]) and offsets[4] != 0
+    assert torch.allclose(offsets[5:11], offsets[5].expand(6))
+    assert (offsets[:4] == 0).all()  # before the first packet: y(0) with noisy age 0
+    if known_control:
+        assert (nxt["noisy_age"][:, 1] == 0).all() and (nxt["age"][:, 1] == 0).all()
+    else:  # one packet carries both groups: one draw for both
+        assert torch.equal(nxt["noisy_age"][:, 1], nxt["noisy_age"][:, 0])
+
+
+def clamped_draw_moments(fraction: float, high: float = 2.0) -> tuple[float, float]:
+    """Mean and variance of ``max(0, V + fraction * Z)``, ``V ~ U(0, high)``, ``Z ~ N(0, 1)``:
+    the Gaussian partial moments in closed form, integrated over ``V`` (trapezoid)."""
+    v = torch.linspace(0.0, high, 200_001, dtype=torch.float64)
+    if fraction == 0:
+        first, second = v, v**2
+    else:
+        a = v / fraction
+        cdf, pdf = torch.special.ndtr(a), torch.exp(-(a**2) / 2) / math.sqrt(2 * math.pi)
+        first = v * cdf + fraction * pdf
+        second = (v**2 + fraction**2) * cdf + v * fraction * pdf
+    mean = float(torch.trapezoid(first, v)) / high
+    return mean, float(torch.trapezoid(second, v)) / high - mean**2
+
+
+def test_per_packet_draws_have_the_papers_distribution():
+    """Estimated delay / D at every reception with D >= 1 is ``max(0, V + 0.1 Z)``: its mean
+    (about 1, E[V] = 1) and variance match the closed form within 4 standard errors, and the
+    variance without the Gaussian term lies more than 6 standard errors away (so a dropped
+    Gaussian term fails this test)."""
+    env = clock_stack(n=4096, p=0.2, q=0.3, seed=5)
+    nxt = env.rollout(150, policy)["next"]
+    received = nxt["received"][..., 0]
+    delay = (nxt["slot"] - nxt["delivered_stamp"])[..., 0].double()
+    noisy, age = nxt["noisy_age"][..., 0].double(), nxt["age"][..., 0].double()
+    # noisy age = age + offset; the offset changes only at receptions
+    offset = noisy - age
+    previous = torch.cat([torch.zeros(len(offset), 1, dtype=offset.dtype), offset[:, :-1]], 1)
+    assert torch.allclose(offset[~received], previous[~received], atol=1e-3)
+    at = received & (delay >= 1)
+    ratio = noisy[at] / delay[at]
+    n = ratio.numel()
+    assert n > 80_000
+    mean, variance = clamped_draw_moments(0.1)
+    assert mean == pytest.approx(1.0, abs=2e-3)  # the clamp moves the mean by ~1e-3
+    assert float(ratio.mean()) == pytest.approx(mean, abs=4 * math.sqrt(variance / n))
+    mu4 = 16 / 80 + 6 * V_STD**2 * 0.01 + 3 * 0.01**2  # 4th central moment of V + 0.1 Z
+    se_var = math.sqrt((mu4 - variance**2) / n)
+    assert float(ratio.var()) == pytest.approx(variance, abs=4 * se_var)
+    _, variance_without_gaussian = clamped_draw_moments(0.0)
+    assert abs(variance_without_gaussian - variance) > 6 * se_var
+
+
+def test_noisy_age_model_refuses_unknown_values():
+    with pytest.raises(ValueError, match=r"noisy_age_model must be one of \('per_packet'"):
+        AgeTransform(noisy_age_model="per_step")
+
+
+def test_noisy_age_reset_is_zero_and_partial_reset_keeps_offsets():
+    env = clock_stack(n=6, p=0.4, q=0.45)
+    td = step_mdp(env.rollout(40, policy, return_contiguous=True)[..., -1])
+    assert (td["noisy_age_offset"] != 0).any()
+    before = td.clone()
+    mask = torch.tensor([True, False, False, True, False, False])
+    td = env.reset(td.set("_reset", mask.unsqueeze(-1)))
+    assert (td["noisy_age"][mask] == 0).all() and (td["noisy_age_offset"][mask] == 0).all()
+    assert torch.equal(td["noisy_age_offset"][~mask], before["noisy_age_offset"][~mask])
+    assert torch.equal(td["noisy_age"][~mask], before["noisy_age"][~mask])
 
 
 # ----------------------------------------------------------------- partial resets

@@ -15,12 +15,22 @@ reset envs. The module holds only the generator of the noisy age.
 
 Noisy age (the paper's imperfect time synchronisation)
 ------------------------------------------------------
-``noisy_age = Delta * U + N(0, (0.1 Delta)^2)``, ``U ~ Uniform(0, 2)``, drawn independently
-per env, per group and per slot (the paper's literal model), then clamped at ``>= 0``
-(a negative age estimate carries no meaning; the clamp keeps the key a valid age). It is a
-separate key: the true age and the ground truth are never altered, so an estimator can be
-fed either (``"age"`` or ``"noisy_age"``); the No-Age ablation is an estimator that reads
-neither. ``noisy_age=False`` omits the key (and its random draws) for speed.
+The paper motivates the noisy age by delay estimates (round-trip-time based time
+synchronisation), so by default (``noisy_age_model="per_packet"``) the error belongs to a
+packet: when a fresher packet is received in slot ``t`` with true delay ``D = t - U_t``,
+its delay is estimated once as ``D_hat = max(0, D * V + N(0, (0.1 D)^2))``,
+``V ~ Uniform(0, 2)``; from then on the estimated age grows by one per slot like the true
+one, ``noisy_age(t') = D_hat + (t' - t) = age(t') + (D_hat - D)``, until the next
+reception. One packet carries both groups, so both groups of one packet share one draw; in
+known-control mode the control group has age 0 and noisy age 0. At reset the noisy age is 0.
+The offset ``D_hat - D`` (per group, float) is the noisy age's state; it lives in the
+tensordict with ``y~`` and the stamps. ``noisy_age_model="per_slot"`` is the paper's literal
+model: ``noisy_age = Delta * V + N(0, (0.1 Delta)^2)`` redrawn independently per env, per
+group and per slot from the current age (no state). Either way the estimate is clamped at
+``>= 0`` (a negative age carries no meaning) and is a separate key: the true age and the
+ground truth are never altered, so an estimator can be fed either (``"age"`` or
+``"noisy_age"``); the No-Age ablation is an estimator that reads neither.
+``noisy_age=False`` omits the key (and its random draws) for speed.
 """
 
 from __future__ import annotations
@@ -39,6 +49,8 @@ from laa_rl.transforms.network import (
     reset_mask,
     single_reset_key,
 )
+
+NOISY_AGE_MODELS = ("per_packet", "per_slot")
 
 
 class AgeTransform(Transform):
@@ -61,20 +73,25 @@ class AgeTransform(Transform):
         known_control: the estimator knows the control: the control part of ``y~`` is the
             current measurement's (``u(t-1)``), with stamp ``t`` and age 0.
         noisy_age: also write ``noisy_age_key`` (default True).
-        noise_scale_high: upper end of the uniform scale ``U`` (paper: 2).
-        noise_std_fraction: std of the additive Gaussian as a fraction of the age (0.1).
+        noisy_age_model: ``"per_packet"`` (default: one delay-estimate error per received
+            packet, then growing by one a slot) or ``"per_slot"`` (a fresh draw every slot
+            from the current age); see the module docstring.
+        noise_scale_high: upper end of the uniform scale ``V`` (paper: 2).
+        noise_std_fraction: std of the additive Gaussian as a fraction of the delay (per
+            packet) or of the age (per slot) (paper: 0.1).
         seed: seed of the noisy-age generator (``None``: torch's global RNG); see
             :meth:`set_seed`.
         delivered_key, delivered_measurement_key, delivered_stamp_key, slot_key: inputs,
             written by ``NetworkTransform`` (defaults from :mod:`laa_rl.keys`).
         received_key, received_measurement_key, received_stamp_key, age_key,
-        noisy_age_key: outputs (defaults from :mod:`laa_rl.keys`).
+        noisy_age_key, noisy_age_offset_key: outputs (defaults from :mod:`laa_rl.keys`);
+            the offset ``noisy_age - age`` is written in the per-packet model only.
         reset_key: the partial-reset key; defaults to the parent env's only reset key.
 
     Writes: ``received`` bool ``[*B, 1]`` (a fresher packet arrived in this slot),
     ``received_measurement`` ``[*B, D]`` (``y~(t)``), ``received_stamp`` int64 ``[*B, 2]``,
     ``age`` ``[*B, 2]`` and ``noisy_age`` ``[*B, 2]`` (float, the measurement's dtype, in
-    slots).
+    slots), and, per packet, ``noisy_age_offset`` ``[*B, 2]`` (its state).
     """
 
     invertible = False
@@ -86,6 +103,7 @@ class AgeTransform(Transform):
         *,
         known_control: bool = False,
         noisy_age: bool = True,
+        noisy_age_model: str = "per_packet",
         noise_scale_high: float = 2.0,
         noise_std_fraction: float = 0.1,
         seed: int | None = None,
@@ -98,6 +116,7 @@ class AgeTransform(Transform):
         received_stamp_key: NestedKey = keys.RECEIVED_STAMP,
         age_key: NestedKey = keys.AGE,
         noisy_age_key: NestedKey = keys.NOISY_AGE,
+        noisy_age_offset_key: NestedKey = keys.NOISY_AGE_OFFSET,
         reset_key: NestedKey | None = None,
     ) -> None:
         if target_dim is not None and (not isinstance(target_dim, int) or target_dim < 0):
@@ -106,6 +125,10 @@ class AgeTransform(Transform):
             raise ValueError(
                 "noise_scale_high and noise_std_fraction must be >= 0, got "
                 f"{noise_scale_high!r} and {noise_std_fraction!r}"
+            )
+        if noisy_age_model not in NOISY_AGE_MODELS:
+            raise ValueError(
+                f"noisy_age_model must be one of {NOISY_AGE_MODELS}, got {noisy_age_model!r}"
             )
         self.measurement_key = measurement_key
         self.delivered_key, self.delivered_measurement_key = (
@@ -116,10 +139,14 @@ class AgeTransform(Transform):
         self.received_key, self.received_measurement_key = received_key, received_measurement_key
         self.received_stamp_key, self.age_key = received_stamp_key, age_key
         self.noisy_age_key = noisy_age_key if noisy_age else None
+        self.noisy_age_model = noisy_age_model
+        per_packet = noisy_age and noisy_age_model == "per_packet"
+        self.noisy_age_offset_key = noisy_age_offset_key if per_packet else None
         in_keys = [measurement_key, delivered_key, delivered_measurement_key]
         in_keys += [delivered_stamp_key, slot_key]
         out_keys = [received_key, received_measurement_key, received_stamp_key, age_key]
         out_keys += [noisy_age_key] if noisy_age else []
+        out_keys += [noisy_age_offset_key] if per_packet else []
         super().__init__(in_keys=in_keys, out_keys=out_keys)
         self._target_dim = target_dim
         self.known_control = known_control
@@ -162,6 +189,11 @@ class AgeTransform(Transform):
         self._split = self.resolve_target_dim(measurement.shape[-1])
         fresh_stamp = slot.expand(*slot.shape[:-1], 2)
         received_measurement, stamp = measurement.clone(), fresh_stamp.clone()
+        offset = None
+        if self.noisy_age_offset_key is not None:
+            offset = torch.zeros(
+                stamp.shape, dtype=self._age_dtype(measurement), device=slot.device
+            )
         mask = reset_mask(tensordict, self.reset_key)
         old_measurement = tensordict.get(self.received_measurement_key, None)
         old_stamp = tensordict.get(self.received_stamp_key, None)
@@ -169,8 +201,11 @@ class AgeTransform(Transform):
             keep = ~mask.unsqueeze(-1)  # partial reset: the other envs keep their state
             received_measurement = torch.where(keep, old_measurement, received_measurement)
             stamp = torch.where(keep, old_stamp, stamp)
+            old_offset = None if offset is None else tensordict.get(self.noisy_age_offset_key, None)
+            if old_offset is not None:
+                offset = torch.where(keep, old_offset, offset)
         received = torch.zeros(slot.shape, dtype=torch.bool, device=slot.device)
-        return self._write(tensordict_reset, received, received_measurement, stamp, slot)
+        return self._write(tensordict_reset, received, received_measurement, stamp, slot, offset)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         held = tensordict.get(self.received_measurement_key, None)
@@ -195,7 +230,37 @@ class AgeTransform(Transform):
             measurement = torch.cat([measurement[..., : self._split], control], -1)
         else:
             stamp = torch.where(received, stamp_in, held_stamp)
-        return self._write(next_tensordict, received, measurement, stamp, slot)
+        offset = None
+        if self.noisy_age_offset_key is not None:
+            offset = self._packet_offset(tensordict, received, slot - stamp_in, measurement)
+        return self._write(next_tensordict, received, measurement, stamp, slot, offset)
+
+    def _packet_offset(
+        self,
+        tensordict: TensorDictBase,
+        received: torch.Tensor,
+        delay: torch.Tensor,
+        measurement: torch.Tensor,
+    ) -> torch.Tensor:
+        """Per-packet model: the offset ``noisy_age - age`` ``[*B, 2]`` after this slot.
+
+        A received packet of delay ``D`` gets ``D_hat - D`` with ``D_hat = max(0, D (V + f Z))``
+        (one draw shared by both groups); otherwise the held offset is kept. In known-control
+        mode the control group's offset stays 0.
+        """
+        held = tensordict.get(self.noisy_age_offset_key, None)
+        if held is None:
+            raise KeyError(
+                f"AgeTransform: {self.noisy_age_offset_key!r} missing from the root "
+                "tensordict; step the tensordict returned by env.reset() (or step_mdp of the "
+                "last step)"
+            )
+        delay = delay.to(held.dtype)
+        fresh = self._noisy(delay) - delay  # [*B, 1]: one draw per packet
+        offset = torch.where(received, fresh, held)
+        if self.known_control:
+            offset = torch.cat([offset[..., :1], torch.zeros_like(offset[..., 1:])], -1)
+        return offset
 
     def _write(
         self,
@@ -204,15 +269,23 @@ class AgeTransform(Transform):
         measurement: torch.Tensor,
         stamp: torch.Tensor,
         slot: torch.Tensor,
+        offset: torch.Tensor | None = None,
     ) -> TensorDictBase:
-        age = (slot - stamp).to(measurement.dtype)
+        age = (slot - stamp).to(self._age_dtype(measurement))
         td.set(self.received_key, received)
         td.set(self.received_measurement_key, measurement)
         td.set(self.received_stamp_key, stamp)
         td.set(self.age_key, age)
-        if self.noisy_age_key is not None:
+        if offset is not None:
+            td.set(self.noisy_age_offset_key, offset)
+            td.set(self.noisy_age_key, (age + offset).clamp_min_(0.0))
+        elif self.noisy_age_key is not None:
             td.set(self.noisy_age_key, self._noisy(age))
         return td
+
+    @staticmethod
+    def _age_dtype(measurement: torch.Tensor) -> torch.dtype:
+        return measurement.dtype
 
     def _noisy(self, age: torch.Tensor) -> torch.Tensor:
         """``age * U(0, high) + N(0, (fraction * age)^2)`` = ``age * (U + fraction * Z)``."""
@@ -241,10 +314,15 @@ class AgeTransform(Transform):
         measurement_spec = observation_spec[self.measurement_key]
         batch, device = observation_spec.shape, observation_spec.device
         stamp = Bounded(0, INT64_MAX, shape=(*batch, 2), dtype=torch.int64, device=device)
-        return {
+        specs = {
             self.received_measurement_key: measurement_spec.clone(),
             self.received_stamp_key: stamp,
         }
+        if self.noisy_age_offset_key is not None:  # noisy_age - age >= -age: unbounded
+            specs[self.noisy_age_offset_key] = Unbounded(
+                shape=(*batch, 2), dtype=measurement_spec.dtype, device=device
+            )
+        return specs
 
     def transform_input_spec(self, input_spec: Composite) -> Composite:
         observation_spec = self.parent.output_spec["full_observation_spec"]
