@@ -43,8 +43,9 @@ network entered slot t with (R2D2's stored state).
   the LSTM state and y^(t-1)). A mini-batch holds ``batch_size // (seq_len - burn_in)``
   slices, so about ``batch_size`` loss terms. At test the state is carried.
 
-The loss is Algorithm 1's: squared residual ``||y(t) - y^(t)||^2`` (units of y) summed over
-the target components and averaged over the mini-batch.
+The loss is Algorithm 1's, squared residual ``||y(t) - y^(t)||^2`` summed over the target
+components and averaged over the mini-batch, optionally age-balanced
+(``train.loss_weighting``, :func:`make_loss_reduction`).
 
 Resume and determinism
 ----------------------
@@ -65,7 +66,7 @@ import math
 import os
 import random
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -88,7 +89,15 @@ CHECKPOINT_NAME = "checkpoint.pt"
 REPLAY_MODES = ("transition", "sequence")
 REPLAY_STATES = ("stored", "zero")
 LOSS_UNITS = ("measurement", "increment")
+LOSS_WEIGHTINGS = ("none", "hold", "age_power")
 RESUME_MODES = ("auto", True, False)
+#: the scale warm-up's env seed is ``seed + SCALING_SEED_OFFSET`` (evaluation uses
+#: ``seed + eval.seed_offset``, 1000 by default)
+SCALING_SEED_OFFSET = 7919
+
+
+#: ``(squared_error [..., C], loss_age [..., 1] or None) -> scalar loss``
+LossReduction = Callable[[torch.Tensor, "torch.Tensor | None"], torch.Tensor]
 
 
 class NonFiniteLossError(FloatingPointError):
@@ -234,6 +243,7 @@ def make_laa(cfg: DictConfig, measurement_dim: int, target_dim: int) -> LAA:
         age_transform=str(est.age_transform),
         age_scale=float(est.age_scale),
         carry_lstm_state=not (replay == "transition" and replay_state == "zero"),
+        increment_scale=str(est.get("increment_scale", "constant")),
     )
 
 
@@ -337,6 +347,8 @@ def experiences(
         data["h"], data["c"] = h, c
     if laa.use_age:
         data["age"] = laa.age_input(rollout)
+    # the true state-group age, which the age-balanced loss weights by (whatever the LAA reads)
+    data["loss_age"] = rollout.get(keys.AGE)[..., :1].to(prev.dtype)
     return TensorDict(data, batch_size=[n, t]).reshape(-1)
 
 
@@ -344,25 +356,37 @@ def _age(laa: LAA, batch: TensorDictBase) -> torch.Tensor | None:
     return batch.get("age") if laa.use_age else None
 
 
-def transition_loss(laa: LAA, batch: TensorDictBase) -> torch.Tensor:
+def paper_reduction(squared_error: torch.Tensor, loss_age: torch.Tensor) -> torch.Tensor:
+    """Algorithm 1's loss: ``||y(t) - y^(t)||^2`` summed over components, mean over samples."""
+    return squared_error.sum(-1).mean()
+
+
+def transition_loss(
+    laa: LAA, batch: TensorDictBase, reduction: LossReduction = paper_reduction
+) -> torch.Tensor:
     """Algorithm 1: one cell step per replayed experience from its stored (or zero) state."""
     if laa.carry_lstm_state:
         h, c = batch["h"], batch["c"]
     else:
         h = c = batch["prev"].new_zeros(*batch.batch_size, laa.hidden_size)
     est, _, _ = laa.step(batch["prev"], batch["y_tilde"], _age(laa, batch), h, c)
-    return (est - batch["target"]).pow(2).sum(-1).mean()
+    return reduction((est - batch["target"]).pow(2), batch.get("loss_age", None))
 
 
 def sequence_loss(
-    laa: LAA, batch: TensorDictBase, seq_len: int, burn_in: int, zero_state: bool
+    laa: LAA,
+    batch: TensorDictBase,
+    seq_len: int,
+    burn_in: int,
+    zero_state: bool,
+    reduction: LossReduction = paper_reduction,
 ) -> torch.Tensor:
     """Slices ``[S, seq_len]``: burn-in, then the loss with the estimate fed back."""
     batch = batch.reshape(-1, seq_len)
     prev, h, c = batch["prev"][:, 0], batch["h"][:, 0], batch["c"][:, 0]
     if zero_state:
         h, c = torch.zeros_like(h), torch.zeros_like(c)
-    losses = []
+    squared_errors = []
     for t in range(seq_len):
         step = batch[:, t]
         if t > 0:  # an episode start inside the slice restarts as online (stored values)
@@ -372,39 +396,78 @@ def sequence_loss(
         with torch.set_grad_enabled(t >= burn_in and torch.is_grad_enabled()):
             est, h, c = laa.step(prev, step["y_tilde"], _age(laa, step), h, c)
         if t >= burn_in:
-            losses.append((est - step["target"]).pow(2).sum(-1))
+            squared_errors.append((est - step["target"]).pow(2))
         prev = est
-    return torch.stack(losses, -1).mean()
+    loss_age = batch.get("loss_age", None)
+    loss_age = None if loss_age is None else loss_age[:, burn_in:]
+    return reduction(torch.stack(squared_errors, 1), loss_age)
 
 
-def make_loss_fn(laa: LAA, tcfg: DictConfig | Mapping):
-    """The loss of the configured replay mode, ``batch -> scalar``.
+def make_loss_reduction(laa: LAA, tcfg: DictConfig | Mapping) -> LossReduction:
+    """``(squared_error [..., C], loss_age [..., 1]) -> scalar`` of the configured loss.
 
-    ``train.loss_units``: ``"measurement"`` (the paper's) is the squared error in the units
-    of ``y``; ``"increment"`` (the presets' default) divides it by ``mean(delta_scale^2)``,
-    the LAA's squared increment scale (a constant: same minimiser, same weighting of
-    components). With
-    Adam's coupled L2 weight decay the balance between the loss gradient and the decay
-    depends on the units: where the errors are small (cartpole, p = 0.3, q = 0.5) the decay
-    wins, every weight goes to 0 and the LAA ends as the hold estimator; in increment units
-    the loss gradient is O(1) for every system.
+    ``train.loss_weighting`` (what each sample counts for):
+
+    * ``"none"``: Algorithm 1's unweighted mean;
+    * ``"hold"``: each component's squared error divided by ``sigma_c(Delta)^2``, the hold
+      estimator's mean squared error at that sample's state-group age (the LAA's fitted
+      curve, :meth:`~laa_rl.estimators.laa.LAA.hold_error_at`): every age counts by how much
+      better than holding the estimate is, so the rare long outages, whose errors are
+      orders of magnitude larger, no longer drown the frequent fresh slots. The weight
+      depends on the input alone, so the minimiser for each input is unchanged;
+    * ``"age_power"``: a weighted mean with weights ``(1 + Delta / loss_age_scale) **
+      -loss_age_power``.
+
+    ``train.loss_units`` applies to ``none`` and ``age_power``: ``"measurement"`` (the
+    paper's) keeps the units of ``y``; ``"increment"`` divides by ``mean(delta_scale^2)``, a
+    constant (same minimiser). With Adam's coupled L2 weight decay the balance between the
+    loss gradient and the decay depends on the units: where the errors are small (cartpole,
+    p = 0.3, q = 0.5) the decay wins, every weight goes to 0 and the LAA ends as the hold
+    estimator; in increment units (and with ``hold``, which is unitless) the loss gradient
+    is O(1) for every system.
     """
     units = tcfg.get("loss_units", "increment")
     _check("train.loss_units", units, LOSS_UNITS)
+    weighting = tcfg.get("loss_weighting", "none")
+    _check("train.loss_weighting", weighting, LOSS_WEIGHTINGS)
+    if weighting == "hold":
+        return lambda sq, age: (sq / laa.hold_error_at(_need(age)).pow(2)).sum(-1).mean()
+    if weighting == "age_power":
+        age_scale = _positive_finite("train.loss_age_scale", tcfg.get("loss_age_scale", 10.0))
+        power = _positive_finite("train.loss_age_power", tcfg.get("loss_age_power", 3.0))
+
+        def reduction(sq, age):
+            weight = (1.0 + _need(age) / age_scale).pow(-power)
+            return (sq.sum(-1, keepdim=True) * weight).sum() / weight.sum()
+    else:
+        reduction = paper_reduction
+    if units == "measurement":
+        return reduction
+    return lambda sq, age: reduction(sq, age) / laa.delta_scale.pow(2).mean()
+
+
+def make_loss_fn(laa: LAA, tcfg: DictConfig | Mapping):
+    """The loss of the configured replay mode and weighting, ``batch -> scalar``
+    (see :func:`make_loss_reduction`)."""
+    reduction = make_loss_reduction(laa, tcfg)
     if tcfg["replay"] == "sequence":
         seq_len, burn_in = int(tcfg["seq_len"]), int(tcfg["burn_in"])
         zero = tcfg["replay_state"] == "zero"
+        return lambda batch: sequence_loss(laa, batch, seq_len, burn_in, zero, reduction)
+    return lambda batch: transition_loss(laa, batch, reduction)
 
-        def loss(batch):
-            return sequence_loss(laa, batch, seq_len, burn_in, zero)
-    else:
 
-        def loss(batch):
-            return transition_loss(laa, batch)
+def _need(loss_age: torch.Tensor | None) -> torch.Tensor:
+    if loss_age is None:
+        raise KeyError("an age-weighted loss needs 'loss_age' in the batch (see experiences())")
+    return loss_age
 
-    if units == "measurement":
-        return loss
-    return lambda batch: loss(batch) / laa.delta_scale.pow(2).mean()
+
+def _positive_finite(name: str, value: Any) -> float:
+    value = float(value)
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"{name}={value} must be a finite number > 0")
+    return value
 
 
 # --------------------------------------------------------------------------- checkpoints
@@ -462,9 +525,12 @@ def _chunks(episode_len: int, chunk_len: int) -> Iterator[int]:
 
 
 def _validate_train_cfg(t: Mapping) -> None:
-    for name in ("num_envs", "episodes", "episode_len", "chunk_len", "batch_size"):
+    names = ("num_envs", "episodes", "episode_len", "chunk_len", "batch_size", "scaling_envs")
+    for name in names:
         if int(t[name]) < 1:
             raise ValueError(f"train.{name}={t[name]} must be >= 1")
+    if int(t["scaling_warmup"]) < 2:
+        raise ValueError(f"train.scaling_warmup={t['scaling_warmup']} must be >= 2 (slots)")
     if float(t["updates_per_step"]) < 0:
         raise ValueError(f"train.updates_per_step={t['updates_per_step']} must be >= 0")
     if t["resume"] not in RESUME_MODES:
@@ -533,7 +599,7 @@ def train(cfg: DictConfig, run_dir: str | Path) -> TrainResult:
         if tcfg.get("init_from"):
             load_model(tcfg["init_from"], cfg, laa)
         if not laa.scaling_fitted:
-            laa.fit_scaling(_warmup(env, policy, int(tcfg["scaling_warmup"])))
+            laa.fit_scaling(scaling_rollout(cfg))
 
     # Main loop
     total_frames = num_rounds * n_envs * episode_len
@@ -610,10 +676,18 @@ def train(cfg: DictConfig, run_dir: str | Path) -> TrainResult:
     )
 
 
-def _warmup(env: EnvBase, policy: TensorDictSequential, slots: int) -> TensorDictBase:
-    """A short rollout of the untrained LAA (about the hold estimator) to fit the scales."""
+def scaling_rollout(cfg: DictConfig) -> TensorDictBase:
+    """The warm-up that fits the LAA's scales: ``train.scaling_envs`` episodes of
+    ``train.scaling_warmup`` slots under the random controls, on its own env stack.
+
+    Its size is its own, not the training run's (``num_envs`` is 1 in the paper preset), so
+    every preset fits the same scales for a system and network; its seed is derived from the
+    run's seed and kept apart from the training and evaluation streams.
+    """
+    envs, slots = int(cfg.train.scaling_envs), int(cfg.train.scaling_warmup)
+    env = make_train_env(cfg, num_envs=envs, seed=int(cfg.seed) + SCALING_SEED_OFFSET)
     with torch.no_grad():
-        return env.rollout(max(slots, 2), policy, break_when_any_done=False)
+        return env.rollout(max(slots, 2), RandomPolicy(env.action_spec), break_when_any_done=False)
 
 
 def _payload(cfg, laa, optimizer, buffer, counters, env, save_buffer: bool) -> dict:

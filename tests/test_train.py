@@ -133,8 +133,9 @@ def test_increment_units_divide_the_loss_by_the_squared_increment_scale():
         },
         [8],
     )
-    measured = train_mod.make_loss_fn(laa, {**cfg.train, "loss_units": "measurement"})(batch)
-    scaled = train_mod.make_loss_fn(laa, {**cfg.train, "loss_units": "increment"})(batch)
+    unweighted = {**cfg.train, "loss_weighting": "none"}
+    measured = train_mod.make_loss_fn(laa, {**unweighted, "loss_units": "measurement"})(batch)
+    scaled = train_mod.make_loss_fn(laa, {**unweighted, "loss_units": "increment"})(batch)
     torch.testing.assert_close(scaled, measured / ((4 + 4 + 0.25 + 0.25) / 4))
 
 

@@ -10,3 +10,6 @@ age_transform: scale     # scale (Delta / age_scale) | log1p | none; scale measu
 age_scale: 100.0         # slots, for age_transform=scale
 feature_scale: null      # per measurement component; null: RMS on the warm-up rollout
 delta_scale: null        # per target component; null: std of y - y~ on the warm-up rollout
+# what one unit of FC2's output is worth: constant (delta_scale) | age (the hold estimator's
+# error at the current state-group age, fitted on the warm-up; needs use_age)
+increment_scale: constant

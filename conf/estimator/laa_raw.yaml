@@ -3,3 +3,4 @@ defaults:
   - laa
   - _self_
 parameterisation: raw
+increment_scale: constant  # the age-scaled increment needs the relative form

@@ -18,6 +18,12 @@ max_grad_norm: null
 # Adam's coupled L2 decay does not outweigh small errors; measurement: the paper's loss in
 # y's units (the reference runs; there the cartpole at p = 0.3, q = 0.5 collapsed to hold).
 loss_units: increment
+# what each replayed sample counts for: none (Algorithm 1) | hold (each squared error over the
+# hold estimator's mean squared error at that age: long outages no longer drown fresh slots)
+# | age_power (weights (1 + age / loss_age_scale) ** -loss_age_power)
+loss_weighting: hold
+loss_age_scale: 10.0   # slots, for loss_weighting=age_power
+loss_age_power: 3.0
 replay: transition     # transition (Algorithm 1) | sequence (slices with burn-in)
 # zero: a replayed transition starts its LSTM cell from zeros (a literal Algorithm 1, which
 # stores only I(t)) and the test zeroes (h, c) every slot too; stored: R2D2-style (h, c) saved
@@ -26,7 +32,10 @@ replay_state: zero
 seq_len: 32            # sequence replay: slots per slice ...
 burn_in: 8             # ... of which the first burn_in only refresh the state
 learning_starts: 256   # experiences in the buffer before the first update
-scaling_warmup: 200    # slots of the warm-up rollout that fits the LAA's scales
+# the warm-up rollout that fits the LAA's scales: its own scaling_envs episodes of
+# scaling_warmup slots (random controls), whatever num_envs is, so every preset fits the same
+scaling_envs: 256
+scaling_warmup: 1000
 checkpoint_every: 1    # rounds between checkpoints
 save_buffer: true      # put the replay buffer in the checkpoint (exact resume)
 resume: auto           # auto | true | false (see laa_rl/train.py)

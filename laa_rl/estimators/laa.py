@@ -39,6 +39,22 @@ re-expresses them around the last received measurement ``s~(t) = y~(t)[:target_d
 root-mean-square of the wrapped measurement on it, unless given. Both are buffers, saved in
 the ``state_dict``.
 
+The hold error by age
+---------------------
+:meth:`LAA.fit_scaling` also fits ``sigma_c(Delta)``, the root-mean-square error of the hold
+estimator ``y(t)[c] - s~(t)[c]`` as a function of the state-group age, on a grid uniform in
+``log1p(Delta)`` (:data:`AGE_GRID_STEP`; ages 0, 0.65, 1.7, 3.5, ... slots), interpolated
+log-linearly between grid points and held flat beyond the last populated one; sparse points
+are interpolated from their neighbours, the curve is made non-decreasing, and age 0 (where
+hold is exact) takes the one-slot value. It serves two purposes:
+
+* ``increment_scale="age"``: the output increment is scaled by it,
+  ``y^(t) = s~(t) + sigma(Delta(t)) * o(t)``, so one unit of FC2's output is "the hold
+  estimator's typical error at this age", from an age-0 increment of ~0 to the hundreds of
+  metres of an outage; ``"constant"`` (the default before) uses ``delta_scale``;
+* the age-balanced training loss (``train.loss_weighting=hold``, :mod:`laa_rl.train`), which
+  divides each squared error by ``sigma_c(Delta)^2``.
+
 Recurrent state and resets
 --------------------------
 The state lives in the tensordict (read at the root, written to ``("next", key)``), named after
@@ -71,7 +87,14 @@ from laa_rl import keys
 
 PARAMETERISATIONS = ("relative", "raw")
 AGE_TRANSFORMS = ("log1p", "scale", "none")
+INCREMENT_SCALES = ("constant", "age")
 NUM_AGE_GROUPS = 2  # (state, control), see laa_rl.keys
+#: spacing of the hold-error grid in log1p(age): points at expm1(k * step) slots
+AGE_GRID_STEP = 0.5
+#: grid points: the last is expm1(31 * 0.5) ~ 5.4e6 slots, beyond any episode
+AGE_GRID_SIZE = 32
+#: fewer warm-up samples than this at a grid point: interpolated from its neighbours
+MIN_GRID_SAMPLES = 32
 
 
 def laa_parameter_count(input_size: int, output_size: int, hidden_size: int = 64) -> int:
@@ -130,6 +153,9 @@ class LAA(TensorDictModuleBase):
         age_transform: ``"scale"`` (``Delta / age_scale``), ``"log1p"`` or ``"none"``.
         age_scale: divisor for ``age_transform="scale"``, in slots.
         carry_lstm_state: carry ``(h, c)`` across slots (else zero every slot).
+        increment_scale: ``"constant"`` (``delta_scale``) or ``"age"`` (the fitted hold
+            error at the state-group age, see the module doc; needs ``use_age`` and the
+            ``relative`` form).
     """
 
     def __init__(
@@ -149,6 +175,7 @@ class LAA(TensorDictModuleBase):
         age_transform: str = "scale",
         age_scale: float = 100.0,
         carry_lstm_state: bool = True,
+        increment_scale: str = "constant",
     ) -> None:
         super().__init__()
         self.init_kwargs = {k: v for k, v in locals().items() if k not in ("self", "__class__")}
@@ -162,6 +189,12 @@ class LAA(TensorDictModuleBase):
         _check_choice("age_transform", age_transform, AGE_TRANSFORMS)
         if age_scale <= 0:
             raise ValueError(f"age_scale={age_scale} must be > 0")
+        _check_choice("increment_scale", increment_scale, INCREMENT_SCALES)
+        if increment_scale == "age" and (not use_age or parameterisation != "relative"):
+            raise ValueError(
+                "increment_scale='age' needs use_age=True and parameterisation='relative' "
+                f"(got use_age={use_age}, parameterisation={parameterisation!r})"
+            )
         for name, idx in (
             ("angle_components", angle_components),
             ("invariant_components", invariant_components),
@@ -180,6 +213,7 @@ class LAA(TensorDictModuleBase):
         self.age_scale = float(age_scale)
         self.angle_components = tuple(int(i) for i in angle_components)
         self.carry_lstm_state = bool(carry_lstm_state)
+        self.increment_scale = increment_scale
 
         self.lstm = nn.LSTMCell(self.input_size, hidden_size)
         self.fc1 = nn.Linear(hidden_size, hidden_size)
@@ -192,6 +226,9 @@ class LAA(TensorDictModuleBase):
             "feature_scale", _as_buffer(feature_scale, measurement_dim, "feature_scale")
         )
         self.register_buffer("delta_scale", _as_buffer(delta_scale, target_dim, "delta_scale"))
+        # sigma_c(Delta) on the age grid, [AGE_GRID_SIZE, target_dim]; fitted with the scales
+        self.register_buffer("hold_error", torch.ones(AGE_GRID_SIZE, target_dim))
+        self._register_load_state_dict_pre_hook(_default_hold_error)
         given = torch.tensor([feature_scale is not None, delta_scale is not None])
         self.register_buffer("scale_given", given)
         angle_mask = torch.zeros(measurement_dim, dtype=torch.bool)
@@ -299,11 +336,29 @@ class LAA(TensorDictModuleBase):
             parts.append(age)
         return torch.cat(parts, dim=-1)
 
-    def decode(self, out: torch.Tensor, y_tilde: torch.Tensor) -> torch.Tensor:
+    def hold_error_at(self, age: torch.Tensor) -> torch.Tensor:
+        """``sigma(Delta)`` [*B, target_dim]: the fitted hold error at the state-group age
+        ``age[..., 0]`` (slots), log-linear between grid points, flat past the grid."""
+        position = torch.log1p(age[..., 0].clamp_min(0.0)) / AGE_GRID_STEP
+        position = position.clamp(max=AGE_GRID_SIZE - 1.0)
+        low = position.floor().long().clamp(max=AGE_GRID_SIZE - 2)
+        frac = (position - low).unsqueeze(-1)
+        log_error = self.hold_error.log()
+        return torch.exp(torch.lerp(log_error[low], log_error[low + 1], frac))
+
+    def output_scale(self, age: torch.Tensor | None) -> torch.Tensor:
+        """What one unit of FC2's output is worth, per target component (units of y)."""
+        if self.increment_scale == "age":
+            return self.hold_error_at(age)
+        return self.delta_scale
+
+    def decode(
+        self, out: torch.Tensor, y_tilde: torch.Tensor, age: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """``psi``: the FC2 output as an estimate in the units of ``y``."""
         if self.parameterisation == "raw":
             return out
-        return y_tilde[..., : self.target_dim] + self.delta_scale * out
+        return y_tilde[..., : self.target_dim] + self.output_scale(age) * out
 
     def step(
         self,
@@ -329,7 +384,7 @@ class LAA(TensorDictModuleBase):
         out = F.linear(torch.relu(F.linear(h, fc1.weight, fc1.bias)), fc2.weight, fc2.bias)
         h = h.reshape(*lead, self.hidden_size)
         c = c.reshape(*lead, self.hidden_size)
-        return self.decode(out.reshape(*lead, self.target_dim), y_tilde), h, c
+        return self.decode(out.reshape(*lead, self.target_dim), y_tilde, age), h, c
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Write ``y^(t)`` to ``out_key`` and the next recurrent state to ``("next", ...)``."""
@@ -389,20 +444,26 @@ class LAA(TensorDictModuleBase):
         """Fit the scales not given at construction from a rollout (no-op for ``raw``).
 
         ``data`` holds ``received_measurement`` (y~) and ``measurement`` (y) over any batch
-        shape. ``delta_scale`` becomes the std of ``y - y~`` over the target components,
-        ``feature_scale`` the RMS of the wrapped ``y~``; both floored at ``min_scale``.
+        shape, and ``age`` for the hold-error curve (kept as it is when absent).
+        ``delta_scale`` becomes the std of ``y - y~`` over the target components,
+        ``feature_scale`` the RMS of the wrapped ``y~``; all floored at ``min_scale``. The
+        hold-error curve is fitted for the ``raw`` form too (the balanced loss reads it).
         """
+        y_tilde = data.get(keys.RECEIVED_MEASUREMENT).reshape(-1, self.measurement_dim).float()
+        truth = data.get(keys.MEASUREMENT).reshape(-1, self.measurement_dim).float()
+        hold_delta = (truth - y_tilde)[:, : self.target_dim]
+        age = data.get(keys.AGE, None)
+        if age is not None:
+            age = age.reshape(-1, NUM_AGE_GROUPS)[:, 0].float()
+            self.hold_error.copy_(fit_hold_error(hold_delta, age, min_scale=min_scale))
         if self.parameterisation == "raw":
             self.scale_given.fill_(True)
             return
-        y_tilde = data.get(keys.RECEIVED_MEASUREMENT).reshape(-1, self.measurement_dim).float()
-        truth = data.get(keys.MEASUREMENT).reshape(-1, self.measurement_dim).float()
         if not bool(self.scale_given[0]):
             wrapped = torch.where(self.angle_mask, wrap_angle(y_tilde), y_tilde)
             self.feature_scale.copy_(wrapped.pow(2).mean(0).sqrt().clamp_min(min_scale))
         if not bool(self.scale_given[1]):
-            delta = (truth - y_tilde)[:, : self.target_dim]
-            self.delta_scale.copy_(delta.std(0).clamp_min(min_scale))
+            self.delta_scale.copy_(hold_delta.std(0).clamp_min(min_scale))
         self.scale_given.fill_(True)
 
     @property
@@ -414,5 +475,56 @@ class LAA(TensorDictModuleBase):
         return (
             f"input_size={self.input_size}, target_dim={self.target_dim}, "
             f"use_age={self.use_age}, age_key={self.age_key!r}, "
-            f"parameterisation={self.parameterisation!r}, carry_lstm_state={self.carry_lstm_state}"
+            f"parameterisation={self.parameterisation!r}, "
+            f"carry_lstm_state={self.carry_lstm_state}, increment_scale={self.increment_scale!r}"
         )
+
+
+def _default_hold_error(state_dict, prefix, *args, **kwargs) -> None:
+    """Checkpoints made before the hold-error curve load with a flat one (unused by them)."""
+    key = prefix + "hold_error"
+    if key not in state_dict and prefix + "delta_scale" in state_dict:
+        delta = state_dict[prefix + "delta_scale"]
+        state_dict[key] = delta.expand(AGE_GRID_SIZE, delta.shape[-1]).clone()
+
+
+def fit_hold_error(
+    hold_delta: torch.Tensor, age: torch.Tensor, *, min_scale: float = 1e-3
+) -> torch.Tensor:
+    """``sigma_c`` on the age grid [AGE_GRID_SIZE, C] from samples of ``y - y~`` [S, C] and
+    their state-group ages [S] (slots).
+
+    Each sample goes to its nearest grid point in ``log1p(age)``; a point with at least
+    :data:`MIN_GRID_SAMPLES` samples gets their root-mean-square; the others are
+    interpolated (log-linearly) between populated neighbours and held flat past the last
+    one; the curve is then made non-decreasing in age and floored at ``min_scale``, and age
+    0 (hold's error is 0 there) takes the value of the next point (about one slot).
+    """
+    point = torch.round(torch.log1p(age.clamp_min(0.0)) / AGE_GRID_STEP).long()
+    point = point.clamp(max=AGE_GRID_SIZE - 1)
+    channels = hold_delta.shape[-1]
+    sums = hold_delta.new_zeros(AGE_GRID_SIZE, channels).index_add_(0, point, hold_delta.pow(2))
+    counts = torch.bincount(point, minlength=AGE_GRID_SIZE).to(hold_delta.dtype)
+    populated = counts >= MIN_GRID_SAMPLES
+    if not bool(populated.any()):  # too little data: one RMS for every age
+        rms = hold_delta.pow(2).mean(0).sqrt().clamp_min(min_scale)
+        return rms.expand(AGE_GRID_SIZE, channels).clone()
+    log_rms = (sums / counts.clamp_min(1.0).unsqueeze(-1)).sqrt().clamp_min(min_scale).log()
+    grid = torch.arange(AGE_GRID_SIZE, dtype=hold_delta.dtype)
+    known = grid[populated]
+    filled = torch.stack([_interp(grid, known, log_rms[populated, c]) for c in range(channels)], -1)
+    filled = filled.exp().cummax(0).values.clamp_min(min_scale)
+    # age 0 is a fresh measurement, which hold gets exactly right: give it the one-slot
+    # error, so a fresh slot weighs like a one-slot-old one and not 1 / min_scale^2
+    filled[0] = filled[1]
+    return filled
+
+
+def _interp(x: torch.Tensor, xp: torch.Tensor, fp: torch.Tensor) -> torch.Tensor:
+    """``numpy.interp`` in torch: linear between ``(xp, fp)``, flat outside (xp ascending)."""
+    right = torch.searchsorted(xp, x).clamp(1, max(len(xp) - 1, 1))
+    left = right - 1
+    if len(xp) == 1:
+        return fp.expand_as(x).clone()
+    frac = ((x - xp[left]) / (xp[right] - xp[left])).clamp(0.0, 1.0)
+    return fp[left] + frac * (fp[right] - fp[left])
