@@ -61,13 +61,11 @@ run directory's checkpoint if there is one; ``true`` requires it; ``false`` star
 
 from __future__ import annotations
 
-import json
 import math
-import os
 import random
 import time
 from collections.abc import Callable, Iterator, Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -83,9 +81,17 @@ from torchrl.envs.utils import RandomPolicy, step_mdp
 from tqdm.auto import tqdm
 
 from laa_rl import keys
+from laa_rl.checkpoint import (
+    CHECKPOINT_NAME,
+    apply_model,
+    load_model,
+    make_payload,
+    resume_checkpoint,
+    save_checkpoint,
+)
 from laa_rl.estimators.laa import LAA
+from laa_rl.rundir import trim_csv_logs
 
-CHECKPOINT_NAME = "checkpoint.pt"
 REPLAY_MODES = ("transition", "sequence")
 REPLAY_STATES = ("stored", "zero")
 LOSS_UNITS = ("measurement", "increment")
@@ -470,51 +476,6 @@ def _positive_finite(name: str, value: Any) -> float:
     return value
 
 
-# --------------------------------------------------------------------------- checkpoints
-def model_signature(cfg: DictConfig, laa: LAA) -> dict:
-    """What a checkpoint must match to be loaded: system, sizes, input form."""
-    return {
-        "system": str(cfg.system.name),
-        "measurement_dim": laa.measurement_dim,
-        "target_dim": laa.target_dim,
-        "input_size": laa.input_size,
-        "hidden_size": laa.hidden_size,
-        "use_age": laa.use_age,
-        "parameterisation": laa.parameterisation,
-    }
-
-
-def check_signature(saved: Mapping, expected: Mapping, path: Path) -> None:
-    """``ValueError`` when a checkpoint was made for another system or input size."""
-    diff = {k: (saved.get(k), v) for k, v in expected.items() if saved.get(k) != v}
-    if diff:
-        detail = ", ".join(f"{k}: checkpoint {a!r} vs this run {b!r}" for k, (a, b) in diff.items())
-        raise ValueError(f"checkpoint {path} does not fit this model ({detail})")
-
-
-def load_checkpoint(path: str | Path) -> dict:
-    """Load a checkpoint file; ``FileNotFoundError`` naming the path when missing."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {path}")
-    return torch.load(path, map_location="cpu", weights_only=False)
-
-
-def load_model(path: str | Path, cfg: DictConfig, laa: LAA) -> dict:
-    """Load a checkpoint's weights into ``laa`` after checking its signature."""
-    ckpt = load_checkpoint(path)
-    check_signature(ckpt["signature"], model_signature(cfg, laa), Path(path))
-    laa.load_state_dict(ckpt["model"])
-    return ckpt
-
-
-def save_checkpoint(path: Path, payload: dict) -> None:
-    """``torch.save`` to a temporary file, then an atomic rename."""
-    tmp = path.with_suffix(".tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
-
-
 # --------------------------------------------------------------------------- the loop
 def _chunks(episode_len: int, chunk_len: int) -> Iterator[int]:
     done = 0
@@ -582,10 +543,12 @@ def train(cfg: DictConfig, run_dir: str | Path) -> TrainResult:
     # Resume (or initialise)
     counters, resumed = Counters(), False
     resume = tcfg["resume"]
-    if resume is True and not ckpt_path.is_file():
+    found = resume_checkpoint(run_dir) if resume in ("auto", True) else None
+    if resume is True and found is None:
         raise FileNotFoundError(f"train.resume=true but no checkpoint at {ckpt_path}")
-    if resume in ("auto", True) and ckpt_path.is_file():
-        ckpt = load_model(ckpt_path, cfg, laa)
+    if found is not None:
+        ckpt = found[1]
+        apply_model(ckpt, found[0], cfg, laa)
         optimizer.load_state_dict(ckpt["optimizer"])
         for group in optimizer.param_groups:  # the config's hyperparameters win
             group.update(lr=float(tcfg["lr"]), weight_decay=float(tcfg["weight_decay"]))
@@ -595,6 +558,9 @@ def train(cfg: DictConfig, run_dir: str | Path) -> TrainResult:
         env.reset()  # builds the lazily created generators of the stack, then restore them
         set_rng_state(ckpt["rng"], env)
         resumed = True
+        trim_csv_logs(run_dir / "logs", counters.frames)  # rows of the rounds to redo
+        if counters.round >= num_rounds:
+            logger = None  # finished already: a rerun logs nothing
     else:
         if tcfg.get("init_from"):
             load_model(tcfg["init_from"], cfg, laa)
@@ -663,10 +629,9 @@ def train(cfg: DictConfig, run_dir: str | Path) -> TrainResult:
         counters.round += 1
         every = int(tcfg["checkpoint_every"])
         if every > 0 and (counters.round % every == 0 or counters.round == num_rounds):
-            save_checkpoint(
-                ckpt_path,
-                _payload(cfg, laa, optimizer, buffer, counters, env, bool(tcfg["save_buffer"])),
-            )
+            rng, keep = rng_state(env), bool(tcfg["save_buffer"])
+            payload = make_payload(cfg, laa, optimizer, buffer, counters, rng, save_buffer=keep)
+            save_checkpoint(ckpt_path, payload)
     pbar.close()
     seconds = time.perf_counter() - start
     if logger is not None:
@@ -688,20 +653,3 @@ def scaling_rollout(cfg: DictConfig) -> TensorDictBase:
     env = make_train_env(cfg, num_envs=envs, seed=int(cfg.seed) + SCALING_SEED_OFFSET)
     with torch.no_grad():
         return env.rollout(max(slots, 2), RandomPolicy(env.action_spec), break_when_any_done=False)
-
-
-def _payload(cfg, laa, optimizer, buffer, counters, env, save_buffer: bool) -> dict:
-    return {
-        "signature": model_signature(cfg, laa),
-        "model": laa.state_dict(),
-        "optimizer": optimizer.state_dict(),
-        "buffer": buffer.state_dict() if save_buffer else None,
-        "counters": asdict(counters),
-        "rng": rng_state(env),
-        "config": _cfg_dict(cfg),
-    }
-
-
-def write_json(path: Path, data: Mapping) -> None:
-    """Write ``data`` as indented JSON."""
-    path.write_text(json.dumps(data, indent=2, sort_keys=False) + "\n")

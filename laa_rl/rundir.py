@@ -1,0 +1,265 @@
+"""A run directory: owned by one live run, rerun only with the settings of its model.
+
+Ownership (:class:`RunLock`)
+----------------------------
+A run holds ``run.lock`` in its directory for as long as it works there. The lock is the
+kernel's (``fcntl.flock``), so it is released however the run ends, SIGKILL included, and a
+lock left by a dead run is taken over with a warning naming it. The file says who holds it
+(pid, host, start time, command), and a second run on the same directory is refused with
+that line, before it writes anything there (its Hydra log line aside). On a file system
+without ``flock`` (some network mounts) the run goes on unlocked, with a warning.
+
+Reruns (:func:`changed_settings`)
+---------------------------------
+Rerunning a directory resumes its checkpoint. The model-defining settings (the config
+sections ``system``, ``network``, ``age``, ``estimator``, ``train``, ``seed``, less the keys
+of :data:`RUN_CONTROL_KEYS`, which only steer the run) must then be those the checkpoint
+was trained with; :mod:`laa_rl.jobs` refuses a rerun that changes them, naming each
+setting, unless ``allow_config_change=true`` (then the stored model goes on training under
+the new settings, and ``metrics.json`` lists the changes). ``eval``, ``device``,
+``num_threads`` and ``logger`` may change freely: rerunning a finished directory with
+``eval=paper`` re-evaluates its model.
+
+Files
+-----
+:func:`record_config` writes ``.hydra/`` (``config.yaml``: the effective config of the run,
+``hydra.yaml``, ``overrides.yaml``) once the run owns the directory and its config passed
+every check: a refused run leaves the record of the run that owns the directory as it was.
+:func:`write_json` writes strict JSON (a NaN or inf is written as ``null``).
+:func:`trim_csv_logs` drops the CSV log rows past a checkpoint, so a resumed run does not
+log the same steps twice.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import logging
+import math
+import os
+import socket
+import sys
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from omegaconf import DictConfig, OmegaConf
+
+LOCK_NAME = "run.lock"
+#: the config sections that define a run's model (and its training network)
+MODEL_SECTIONS = ("system", "network", "age", "estimator", "train", "seed")
+#: keys of those sections that steer the run, not the model
+RUN_CONTROL_KEYS = frozenset(
+    {
+        "train.enabled",
+        "train.progress",
+        "train.resume",
+        "train.checkpoint_every",
+        "train.save_buffer",
+        "train.init_from",
+    }
+)
+
+log = logging.getLogger(__name__)
+
+
+class RunDirectoryBusyError(RuntimeError):
+    """Another live run owns the run directory."""
+
+
+class ConfigChangedError(ValueError):
+    """A rerun of a run directory with other model-defining settings than its checkpoint's."""
+
+
+# --------------------------------------------------------------------------- ownership
+class RunLock:
+    """Own ``run_dir`` while the ``with`` block runs (see the module docstring).
+
+    Raises :class:`RunDirectoryBusyError` naming the holder when another live process holds
+    it. Not re-entrant: a second ``RunLock`` on the same directory in the same process is
+    refused too.
+    """
+
+    def __init__(self, run_dir: str | Path) -> None:
+        self.path = Path(run_dir) / LOCK_NAME
+        self._fd: int | None = None
+
+    def __enter__(self) -> RunLock:
+        self.acquire()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
+
+    def acquire(self) -> None:
+        """Take the lock, or raise :class:`RunDirectoryBusyError`."""
+        try:
+            import fcntl
+        except ImportError:  # not a POSIX system
+            log.warning("cannot lock %s on this platform: the run is not protected", self.path)
+            return
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        while True:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = _read_holder(fd)
+                os.close(fd)
+                raise RunDirectoryBusyError(
+                    f"run directory {self.path.parent} is in use by another run ({holder}). "
+                    "Wait for it to finish, or choose another directory (hydra.run.dir=...)"
+                ) from None
+            except OSError as err:
+                os.close(fd)
+                log.warning(
+                    "cannot lock %s (%s): two runs on this directory would not be stopped",
+                    self.path,
+                    err,
+                )
+                return
+            if _same_file(fd, self.path):
+                break
+            os.close(fd)  # the holder removed the file meanwhile: lock the new one
+        previous = _read_holder(fd, default="")
+        if previous:
+            log.warning(
+                "%s: the run that held it ended without releasing it (%s)", self.path, previous
+            )
+        os.ftruncate(fd, 0)
+        os.write(fd, (json.dumps(holder_info()) + "\n").encode())
+        os.fsync(fd)
+        self._fd = fd
+
+    def release(self) -> None:
+        """Give the lock back (the file goes first, so no one locks a removed file)."""
+        if self._fd is None:
+            return
+        self.path.unlink(missing_ok=True)
+        os.close(self._fd)
+        self._fd = None
+
+
+def holder_info() -> dict:
+    """Who holds a lock: pid, host, start time (UTC, ISO 8601), command line."""
+    return {
+        "pid": os.getpid(),
+        "host": socket.gethostname(),
+        "started": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "command": " ".join(sys.argv),
+    }
+
+
+def _read_holder(fd: int, default: str = "holder unknown") -> str:
+    os.lseek(fd, 0, os.SEEK_SET)
+    text = os.read(fd, 65536).decode(errors="replace").strip()
+    try:
+        info = json.loads(text)
+        return (
+            f"pid {info['pid']} on host {info['host']}, started {info['started']}, "
+            f"command: {info['command']}"
+        )
+    except (ValueError, KeyError, TypeError):
+        return text or default
+
+
+def _same_file(fd: int, path: Path) -> bool:
+    try:
+        return os.fstat(fd).st_ino == os.stat(path).st_ino
+    except FileNotFoundError:
+        return False
+
+
+# --------------------------------------------------------------------------- reruns
+def model_settings(cfg: DictConfig | Mapping) -> dict[str, Any]:
+    """The model-defining settings of a config, ``{"network.p": 0.1, ...}`` (resolved)."""
+    if isinstance(cfg, DictConfig):
+        cfg = OmegaConf.to_container(cfg, resolve=True)
+    flat: dict[str, Any] = {}
+    for section in MODEL_SECTIONS:
+        if section in cfg:
+            flat.update(_flatten(cfg[section], section))
+    return {k: v for k, v in flat.items() if k not in RUN_CONTROL_KEYS}
+
+
+def changed_settings(
+    before: DictConfig | Mapping, after: DictConfig | Mapping
+) -> list[tuple[str, Any, Any]]:
+    """``[(setting, value before, value after)]`` for every model-defining setting that
+    differs (a setting present on one side only has ``None`` on the other)."""
+    old, new = model_settings(before), model_settings(after)
+    return [
+        (key, old.get(key), new.get(key))
+        for key in sorted(old.keys() | new.keys())
+        if old.get(key) != new.get(key)
+    ]
+
+
+def describe_changes(changes: list[tuple[str, Any, Any]], before: str, after: str) -> str:
+    """One line per changed setting: ``network.p: 0.1 (before), 0.2 (after)``."""
+    return "\n".join(f"  {k}: {a!r} ({before}), {b!r} ({after})" for k, a, b in changes)
+
+
+def _flatten(value: Any, prefix: str) -> dict[str, Any]:
+    if isinstance(value, Mapping):
+        out: dict[str, Any] = {}
+        for key, item in value.items():
+            out.update(_flatten(item, f"{prefix}.{key}"))
+        return out
+    return {prefix: value}
+
+
+# --------------------------------------------------------------------------- files
+def record_config(run_dir: str | Path, cfg: DictConfig | Mapping) -> Path:
+    """Write ``run_dir/.hydra/config.yaml`` (and, under Hydra, ``hydra.yaml`` and
+    ``overrides.yaml``, as Hydra itself would); returns the ``.hydra`` directory."""
+    from hydra.core.hydra_config import HydraConfig
+
+    out = Path(run_dir) / ".hydra"
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = cfg if isinstance(cfg, DictConfig) else OmegaConf.create(dict(cfg))
+    OmegaConf.save(cfg, out / "config.yaml")
+    if HydraConfig.initialized():
+        hydra_cfg = HydraConfig.get()
+        OmegaConf.save(OmegaConf.create({"hydra": hydra_cfg}), out / "hydra.yaml")
+        OmegaConf.save(hydra_cfg.overrides.task, out / "overrides.yaml")
+    return out
+
+
+def strict_json(data: Any) -> Any:
+    """``data`` with every NaN or infinite float replaced by ``None`` (JSON ``null``)."""
+    if isinstance(data, float):
+        return data if math.isfinite(data) else None
+    if isinstance(data, Mapping):
+        return {k: strict_json(v) for k, v in data.items()}
+    if isinstance(data, (list, tuple)):
+        return [strict_json(v) for v in data]
+    return data
+
+
+def write_json(path: str | Path, data: Mapping) -> None:
+    """Write ``data`` as indented, strict JSON (NaN and inf as ``null``), atomically."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(strict_json(data), indent=2, allow_nan=False) + "\n")
+    tmp.replace(path)
+
+
+def trim_csv_logs(log_dir: str | Path, last_step: int) -> list[Path]:
+    """Drop the rows past ``last_step`` from the ``step,value`` CSV logs under ``log_dir``
+    (torchrl's ``CSVLogger``); returns the files changed."""
+    changed = []
+    for path in sorted(Path(log_dir).rglob("*.csv")):
+        rows = path.read_text().splitlines(keepends=True)
+        kept = [row for row in rows if _step(row) <= last_step]
+        if len(kept) != len(rows):
+            path.write_text("".join(kept))
+            changed.append(path)
+    return changed
+
+
+def _step(row: str) -> float:
+    try:
+        return float(row.split(",", 1)[0])
+    except ValueError:
+        return -math.inf  # a header or a line torchrl did not write: kept
