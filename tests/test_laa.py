@@ -48,16 +48,45 @@ def test_input_size_and_parameter_count_pinned(m, d, use_age):
 
 
 @pytest.mark.parametrize("batch", [(5,), (2, 3)])
-def test_forward_shapes_and_state_keys(batch):
+def test_forward_is_per_env_and_writes_the_state_it_computed(batch):
+    """Every batch entry is computed on its own (one env at a time gives the same numbers),
+    the estimate is fed back as ``("next", prev)`` and the next ``(h, c)`` is the state that
+    the following slot starts from (same numbers as :meth:`LAA.step` from that state)."""
     laa = LAA(6, 4)
-    out = laa(_td(batch))
-    assert out["estimate"].shape == (*batch, 4)
-    assert out["next", "estimate_prev"].shape == (*batch, 4)
-    assert out["next", "estimate_h"].shape == (*batch, 1, 64)
-    assert out["next", "estimate_c"].shape == (*batch, 1, 64)
-    assert torch.equal(out["next", "estimate_prev"], out["estimate"])
+    with torch.no_grad():
+        laa.fc2.weight.normal_(0.0, 1.0)  # make the output depend visibly on the state
+        out = laa(_td(batch))
+        flat = _td(batch).reshape(-1)
+        for i in range(flat.batch_size[0]):
+            one = laa(flat[i : i + 1].clone())
+            torch.testing.assert_close(one["estimate"][0], out["estimate"].reshape(-1, 4)[i])
+            h_one = one["next", "estimate_h"][0]
+            torch.testing.assert_close(h_one, out["next", "estimate_h"].reshape(-1, 1, 64)[i])
+        assert out["next", "estimate_h"].shape == out["next", "estimate_c"].shape == (*batch, 1, 64)
+        assert torch.equal(out["next", "estimate_prev"], out["estimate"])
+        # the next slot, stepped from the written state, continues the recurrence
+        nxt = _td(batch, seed=1)
+        for k in laa.state_keys:
+            nxt[k] = out["next", k]
+        expected, _, _ = laa.step(
+            out["estimate"],
+            nxt[keys.RECEIVED_MEASUREMENT],
+            nxt[keys.AGE],
+            out["next", "estimate_h"][..., 0, :],
+            out["next", "estimate_c"][..., 0, :],
+        )
+        torch.testing.assert_close(laa(nxt)["estimate"], expected)
+        stale = laa.step(
+            out["estimate"],
+            nxt[keys.RECEIVED_MEASUREMENT],
+            nxt[keys.AGE],
+            torch.zeros(*batch, 64),
+            torch.zeros(*batch, 64),
+        )[0]
+        assert float((stale - expected).abs().max()) > 1e-3  # the state really matters
     primer = laa.make_tensordict_primer()
     assert set(primer.primers.keys()) == {"estimate_prev", "estimate_h", "estimate_c"}
+    assert primer.primers["estimate_h"].shape[-2:] == (1, 64)
 
 
 def test_raw_form_matches_reference_lstm_with_feedback():
