@@ -10,7 +10,7 @@ from gymnasium.envs.classic_control.cartpole import CartPoleEnv as GymCartPole
 from tensordict import TensorDict
 from torchrl.envs.utils import RandomPolicy, check_env_specs
 
-from laa_rl.systems import CartpoleEnv, LinearVehicleEnv
+from laa_rl.systems import CartpoleEnv, CartpoleParams, LinearVehicleEnv, LinearVehicleParams
 from laa_rl.systems.cartpole import (
     cartpole_accelerations,
     cartpole_energy,
@@ -293,11 +293,12 @@ def test_component_step_equals_the_state_step(integrator):
     gen = torch.Generator().manual_seed(0)
     state = torch.randn(7, 50, 4, generator=gen, dtype=torch.float64) * 4  # some clamp at 10
     force = torch.randn(7, 50, generator=gen, dtype=torch.float64) * 10
-    want = cartpole_step(state, force, integrator=integrator)
+    params = CartpoleParams(integrator=integrator)
+    want = cartpole_step(state, force, params)
     comps = state.permute(2, 0, 1)  # component-major, as the UKF's sequence path holds them
-    accelerations = cartpole_accelerations(comps[2], comps[3], force)
+    accelerations = cartpole_accelerations(comps[2], comps[3], force, params)
     x_dot, theta, theta_dot = cartpole_integrate(
-        comps[1], comps[2], comps[3], *accelerations, integrator=integrator
+        comps[1], comps[2], comps[3], *accelerations, params
     )
     assert float(want[..., 1].abs().max()) == 10.0
     torch.testing.assert_close(torch.stack([x_dot, theta, theta_dot], -1), want[..., 1:])
@@ -326,7 +327,7 @@ def test_cartpole_matches_gymnasium_one_step(integrator):
     out = env.step(td.set("action", torch.tensor(actions)))["next"]
     np.testing.assert_allclose(out["state"].numpy(), expected, rtol=1e-12, atol=1e-12)
     forces = torch.where(torch.tensor(actions) == 1, 10.0, -10.0).to(F64)
-    model = cartpole_step(torch.tensor(states), forces, integrator=integrator)
+    model = cartpole_step(torch.tensor(states), forces, CartpoleParams(integrator=integrator))
     np.testing.assert_allclose(model.numpy(), expected, rtol=1e-12, atol=1e-12)
 
 
@@ -384,9 +385,9 @@ def test_euler_spins_up_semi_implicit_does_not():
     energy0 = cartpole_energy(state)
     drift = {}
     for integrator in ("euler", "semi-implicit"):
-        s = state
+        s, params = state, CartpoleParams(integrator=integrator, vel_limit=None)
         for _ in range(2000):
-            s = cartpole_step(s, 0.0, integrator=integrator, vel_limit=None)
+            s = cartpole_step(s, 0.0, params)
         drift[integrator] = cartpole_energy(s) - energy0
     assert (drift["euler"] > 5.0).all()  # measured +6.9 .. +7.7 J
     assert (drift["semi-implicit"].abs() < 0.6).all()  # measured -0.4 .. -0.1 J
@@ -422,7 +423,7 @@ def test_bad_constructor_arguments(cls, kwargs, match):
 
 def test_bad_model_arguments():
     with pytest.raises(ValueError, match="integrator"):
-        cartpole_step(torch.zeros(4), 0.0, integrator="rk4")
+        CartpoleParams(integrator="rk4")
     with pytest.raises(ValueError, match="dt"):
         transition_matrices(0.0)
     with pytest.raises(ValueError, match="noise_var"):
@@ -437,7 +438,62 @@ def test_model_functions_are_differentiable():
     jac = torch.func.jacrev(lambda x: linear_vehicle_step(x, accel))(state)
     np.testing.assert_allclose(jac.numpy(), hand_matrices(0.1)[0], rtol=1e-15)
     for integrator in ("euler", "semi-implicit"):
-        fast = cartpole_step(state, 10.0, integrator=integrator)
-        slow = cartpole_step(state.clone().requires_grad_(), 10.0, integrator=integrator)
+        params = CartpoleParams(integrator=integrator)
+        fast = cartpole_step(state, 10.0, params)
+        slow = cartpole_step(state.clone().requires_grad_(), 10.0, params)
         torch.testing.assert_close(slow.detach(), fast, rtol=0, atol=0)
         slow.sum().backward()
+
+
+# --- parameters ------------------------------------------------------------------------------
+def test_params_hold_the_papers_values():
+    """The defaults are the paper's (cartpole: l = 1 m, m_c = 5 kg, m_p = 1 kg, dt = 0.01 s;
+    vehicle: dt = 0.1 s, w ~ N(0, 0.2 I), U[-3, 3]^2), typed in here independently."""
+    cart = CartpoleParams()
+    assert (cart.dt, cart.force_mag, cart.half_length, cart.mass_cart, cart.mass_pole) == (
+        0.01,
+        10.0,
+        1.0,
+        5.0,
+        1.0,
+    )
+    assert (cart.gravity, cart.vel_limit, cart.integrator) == (9.8, 10.0, "euler")
+    lin = LinearVehicleParams()
+    assert (lin.dt, lin.noise_var, lin.accel_max, lin.pos_limit, lin.vel_limit) == (
+        0.1,
+        0.2,
+        3.0,
+        1000.0,
+        10.0,
+    )
+    assert (lin.init_pos_high, lin.init_vel_high, lin.control_var) == (1000.0, 10.0, 3.0)
+    assert CartpoleEnv([2]).params == cart and LinearVehicleEnv([2]).params == lin
+
+
+def test_params_reach_the_env_and_the_model():
+    heavy = CartpoleParams(mass_pole=2.0, integrator="semi-implicit")
+    env = CartpoleEnv([3], dtype=F64, seed=0, mass_pole=2, integrator="semi-implicit")
+    assert env.params == heavy and isinstance(env.params.mass_pole, float)
+    td = env.reset()
+    state = td["state"].clone()
+    out = env.step(td.set("action", torch.tensor([0, 1, 1])))["next"]["state"]
+    forces = torch.tensor([-10.0, 10.0, 10.0], dtype=F64)
+    torch.testing.assert_close(out, cartpole_step(state, forces, heavy), rtol=0, atol=0)
+    assert not torch.allclose(out, cartpole_step(state, forces))  # the default differs
+    assert CartpoleEnv(params=heavy, dt=0.02).params == CartpoleParams(
+        mass_pole=2.0, integrator="semi-implicit", dt=0.02
+    )
+
+
+def test_params_overrides_and_bad_fields():
+    with pytest.raises(ValueError, match=r"unknown CartpoleParams field\(s\) \['length'\]"):
+        CartpoleEnv(length=1.0)
+    with pytest.raises(ValueError, match="unknown LinearVehicleParams"):
+        LinearVehicleEnv(masscart=1.0)
+    with pytest.raises(ValueError, match="params must be a CartpoleParams"):
+        CartpoleEnv(params=LinearVehicleParams())
+    assert CartpoleParams(vel_limit=float("inf")).vel_limit is None  # no clamp
+    # the initial box follows the box unless given (the default is "the box", not 1000 m)
+    assert LinearVehicleEnv(pos_limit=500.0).params.init_pos_high == 500.0
+    with pytest.raises(ValueError, match="init_pos_limit"):
+        LinearVehicleParams(pos_limit=float("inf"))  # an unbounded initial box

@@ -65,8 +65,6 @@ Tensordict state (``f"{out_key}_<name>"``): ``mean`` [3], ``cov`` [3, 3] (at slo
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 import torch
 
 from laa_rl import keys
@@ -77,6 +75,8 @@ from laa_rl.estimators.base import (
     where_rows,
 )
 from laa_rl.estimators.sequence import PacketEvents, packet_events
+from laa_rl.systems.cartpole import cartpole_accelerations, cartpole_integrate, cartpole_step
+from laa_rl.systems.params import CartpoleParams, with_overrides
 
 State = dict[str, torch.Tensor]
 CONTROL_MODELS = ("known", "held")
@@ -164,14 +164,7 @@ class UKFEstimator(EstimatorBase):
         self,
         control_model: str = "known",
         *,
-        dt: float = 0.01,
-        force_mag: float = 10.0,
-        half_length: float = 1.0,
-        mass_cart: float = 5.0,
-        mass_pole: float = 1.0,
-        gravity: float = 9.8,
-        vel_limit: float | None = 10.0,
-        integrator: str = "euler",
+        params: CartpoleParams | None = None,
         process_var: float = 1e-9,
         meas_var: float = 1e-9,
         alpha: float = 1.0,
@@ -180,29 +173,18 @@ class UKFEstimator(EstimatorBase):
         age_key: str = keys.AGE,
         out_key: str = keys.ESTIMATE,
         stale: str = "ignore",
-        step_fn: Callable[..., torch.Tensor] | None = None,
+        **overrides: float | str | None,
     ) -> None:
         check_choice("control_model", control_model, CONTROL_MODELS)
         check_choice("stale", stale, ("ignore", "clamp"))
-        check_choice("integrator", integrator, ("euler", "semi-implicit"))
-        for name, val in (("meas_var", meas_var), ("alpha", alpha), ("dt", dt)):
+        self.params = with_overrides(CartpoleParams, params, overrides)
+        for name, val in (("meas_var", meas_var), ("alpha", alpha)):
             if not val > 0:
                 raise ValueError(f"{name}={val} must be > 0")
         if not process_var >= 0:
             raise ValueError(f"process_var={process_var} must be >= 0")
         super().__init__(N_STATE + 1, N_STATE, age_key, out_key)
-        if step_fn is None:
-            from laa_rl.systems.cartpole import cartpole_step as step_fn
-        self.step_fn = step_fn
-        self.model_kwargs = dict(
-            dt=dt,
-            half_length=half_length,
-            mass_cart=mass_cart,
-            mass_pole=mass_pole,
-            gravity=gravity,
-            vel_limit=vel_limit,
-            integrator=integrator,
-        )
+        force_mag = self.params.force_mag
         self.control_model, self.stale = control_model, stale
         self.wm, self.wc, self.spread = merwe_weights(N_STATE, alpha, beta, kappa)
         self.R = meas_var * torch.eye(N_STATE, dtype=_F64)
@@ -213,9 +195,6 @@ class UKFEstimator(EstimatorBase):
         self._sigma_map, self._stats_map, self._wsign = _ut_maps(self.wm, self.wc, self.spread)
         # the whole-sequence step's constants (see _unscented_columns)
         self._root = float(self.spread.sqrt())
-        kw = self.model_kwargs
-        self._physics = {k: kw[k] for k in ("half_length", "mass_cart", "mass_pole", "gravity")}
-        self._integration = {k: kw[k] for k in ("dt", "vel_limit", "integrator")}
         self._q_column = self.Q.reshape(-1, 1)
         # sigma point -> its distinct (theta, theta_dot) point of 5; the weights over those 5
         # (Wm, Wc summed over the points each stands for) and the [5, 7] map that sums the
@@ -237,7 +216,7 @@ class UKFEstimator(EstimatorBase):
         """One slot of the model on filter states ``(theta, theta_dot, x_dot)`` [..., 3]."""
         th, thd, xd = state.unbind(-1)
         gym = torch.stack([torch.zeros_like(th), xd, th, thd], -1)
-        nxt = self.step_fn(gym, force, **self.model_kwargs)
+        nxt = cartpole_step(gym, force, self.params)
         return torch.stack([nxt[..., 2], nxt[..., 3], nxt[..., 1]], -1)
 
     def _force_response(self) -> torch.Tensor:
@@ -270,7 +249,7 @@ class UKFEstimator(EstimatorBase):
         infos.append(info)
         mean_l[:, :, 1:].copy_(chol)
         sig = (mean_l.view(k, -1) @ self._sigma_map).view(k, 4, -1)
-        nxt = self.step_fn(sig.mT, force, **self.model_kwargs)
+        nxt = cartpole_step(sig.mT, force, self.params)
         stats = nxt.reshape(k, -1) @ self._stats_map
         out_m.copy_(stats[:, :N_STATE])
         y = stats[:, N_STATE:].view(k, N_STATE, -1)
@@ -476,8 +455,6 @@ class UKFEstimator(EstimatorBase):
         then :func:`~laa_rl.systems.cartpole.cartpole_integrate`). A covariance that is not
         positive definite gives NaN, caught by the caller.
         """
-        from laa_rl.systems.cartpole import cartpole_accelerations, cartpole_integrate
-
         th, thd, xd = mean.unbind(0)
         a00, _, _, a10, a11, _, a20, a21, a22 = cov.reshape(9, -1).unbind(0)
         root = self._root
@@ -492,9 +469,9 @@ class UKFEstimator(EstimatorBase):
         th5 = torch.stack([th, th + d_th, th, th - d_th, th])
         thd5 = torch.stack([thd, thd + d_thd0, thd + d_thd1, thd - d_thd0, thd - d_thd1])
         xd7 = torch.stack([xd, *(xd + d for d in d_xd), *(xd - d for d in d_xd)])
-        xacc5, thacc5 = cartpole_accelerations(th5, thd5, force[None], **self._physics)
+        xacc5, thacc5 = cartpole_accelerations(th5, thd5, force[None], self.params)
         xd7, th5, thd5 = cartpole_integrate(
-            xd7, th5, thd5, xacc5.index_select(0, self._point_of), thacc5, **self._integration
+            xd7, th5, thd5, xacc5.index_select(0, self._point_of), thacc5, self.params
         )
         w5m, w5c, wc_merge = self._merged_weights
         m_th, m_thd, m_xd = w5m @ th5, w5m @ thd5, self.wm @ xd7

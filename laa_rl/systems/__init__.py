@@ -5,8 +5,10 @@
 * :class:`CartpoleEnv`: gym's cartpole with the paper's parameters (eq. 8), action
   ``Categorical(2)`` -> force ``-+F``, measurement ``(theta, theta_dot, x_dot, F(t-1))``.
 
-The model functions the filters use live beside them:
-:func:`laa_rl.systems.linear_vehicle.transition_matrices`,
+Their parameters, with every default, are one frozen dataclass each
+(:class:`CartpoleParams`, :class:`LinearVehicleParams`, in :mod:`laa_rl.systems.params`),
+shared by the env, its model functions and the filters. The model functions the filters
+use live beside the envs: :func:`laa_rl.systems.linear_vehicle.transition_matrices`,
 :func:`laa_rl.systems.linear_vehicle.process_noise_cov`,
 :func:`laa_rl.systems.cartpole.cartpole_step`.
 """
@@ -17,10 +19,13 @@ from laa_rl.systems.linear_vehicle import (
     process_noise_cov,
     transition_matrices,
 )
+from laa_rl.systems.params import CartpoleParams, LinearVehicleParams
 
 __all__ = [
     "CartpoleEnv",
+    "CartpoleParams",
     "LinearVehicleEnv",
+    "LinearVehicleParams",
     "cartpole_step",
     "process_noise_cov",
     "transition_matrices",

@@ -8,7 +8,6 @@ reproduces gymnasium's states to rounding.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import torch
@@ -16,37 +15,28 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
 
 from laa_rl import keys
-from laa_rl.systems._base import BatchedSystemEnv, check_finite_positive, check_positive
+from laa_rl.systems._base import BatchedSystemEnv
+from laa_rl.systems.params import INTEGRATORS, CartpoleParams, with_overrides
 
 __all__ = [
+    "DEFAULT_CARTPOLE",
     "INTEGRATORS",
     "CartpoleEnv",
+    "CartpoleParams",
     "cartpole_accelerations",
     "cartpole_energy",
     "cartpole_integrate",
     "cartpole_step",
 ]
 
-INTEGRATORS = ("euler", "semi-implicit")
-
-
-def _check_integrator(integrator: str) -> str:
-    if integrator not in INTEGRATORS:
-        raise ValueError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
-    return integrator
+#: the paper's cartpole, the default of every function and class here
+DEFAULT_CARTPOLE = CartpoleParams()
 
 
 def cartpole_step(
     state: torch.Tensor,
     force: torch.Tensor | float,
-    *,
-    dt: float = 0.01,
-    half_length: float = 1.0,
-    mass_cart: float = 5.0,
-    mass_pole: float = 1.0,
-    gravity: float = 9.8,
-    vel_limit: float | None = 10.0,
-    integrator: str = "euler",
+    params: CartpoleParams = DEFAULT_CARTPOLE,
 ) -> torch.Tensor:
     """One step of the cartpole (eq. 8), as gymnasium computes it.
 
@@ -64,9 +54,8 @@ def cartpole_step(
     higher and ends up spinning, ``theta`` (never wrapped) growing without bound. The
     semi-implicit rule drifts some 20 times slower, and downwards (slightly dissipative
     for this coupled system). See :func:`cartpole_energy`. After the update the cart
-    velocity is clamped to
-    ``[-vel_limit, vel_limit]`` (in ``"semi-implicit"`` mode before it moves the cart);
-    gymnasium clamps nothing.
+    velocity is clamped to ``[-vel_limit, vel_limit]`` (in ``"semi-implicit"`` mode before
+    it moves the cart); gymnasium clamps nothing.
 
     Args:
         state: ``[..., 4]`` in gym order ``(x [m], x_dot [m/s], theta [rad],
@@ -74,17 +63,11 @@ def cartpole_step(
             sigma points ``[B, 2n+1, 4]``).
         force: force on the cart in newtons, a float or a tensor broadcast against
             ``state[..., 0]``.
-        dt: time step, s.
-        half_length: half the pole's length ``l``, m.
-        mass_cart, mass_pole: ``m_c`` and ``m_p``, kg.
-        gravity: ``g``, m/s^2.
-        vel_limit: cart speed limit, m/s (``None``: no clamp, as gymnasium).
-        integrator: ``"euler"`` or ``"semi-implicit"``.
+        params: the cartpole (default: the paper's).
 
     Returns:
         the next state ``[..., 4]`` with ``state``'s dtype (``force`` is cast to it).
     """
-    _check_integrator(integrator)
     if not (isinstance(force, torch.Tensor) and force.dtype == state.dtype):
         force = torch.as_tensor(force, dtype=state.dtype, device=state.device)
     batch = state.shape[:-1]
@@ -93,27 +76,20 @@ def cartpole_step(
         if batch != state.shape[:-1]:
             state = state.expand(*batch, 4)
     x, x_dot, theta, theta_dot = state.unbind(-1)
-    xacc, thetaacc = cartpole_accelerations(
-        theta,
-        theta_dot,
-        force,
-        half_length=half_length,
-        mass_cart=mass_cart,
-        mass_pole=mass_pole,
-        gravity=gravity,
-    )
+    x_acc, theta_acc = cartpole_accelerations(theta, theta_dot, force, params)
     if _needs_grad(state, force):  # in-place clamps on views: keep autograd out of them
-        return _integrate_differentiable(
-            x, x_dot, theta, theta_dot, xacc, thetaacc, dt, vel_limit, integrator
-        )
-    if integrator == "euler":  # every coordinate from the old derivatives: one add
-        deriv = torch.stack((x_dot, xacc, theta_dot, thetaacc), dim=-1)
+        return _integrate_differentiable(x, x_dot, theta, theta_dot, x_acc, theta_acc, params)
+    dt, vel_limit = params.dt, params.vel_limit
+    if params.integrator == "euler":  # every coordinate from the old derivatives: one add
+        deriv = torch.stack((x_dot, x_acc, theta_dot, theta_acc), dim=-1)
         out = torch.add(state, deriv, alpha=dt)
         if vel_limit is not None:
             out[..., 1].clamp_(-vel_limit, vel_limit)
         return out
     # semi-implicit: the velocities first (one add), then the positions with the new ones
-    vel = torch.stack((x_dot, theta_dot), dim=-1).add_(torch.stack((xacc, thetaacc), -1), alpha=dt)
+    vel = torch.stack((x_dot, theta_dot), dim=-1).add_(
+        torch.stack((x_acc, theta_acc), -1), alpha=dt
+    )
     if vel_limit is not None:
         vel[..., 0].clamp_(-vel_limit, vel_limit)
     pos = torch.stack((x, theta), dim=-1).add_(vel, alpha=dt)
@@ -142,17 +118,16 @@ def _integrate_differentiable(
     x_dot: torch.Tensor,
     theta: torch.Tensor,
     theta_dot: torch.Tensor,
-    xacc: torch.Tensor,
-    thetaacc: torch.Tensor,
-    dt: float,
-    vel_limit: float | None,
-    integrator: str,
+    x_acc: torch.Tensor,
+    theta_acc: torch.Tensor,
+    params: CartpoleParams,
 ) -> torch.Tensor:
     """The integrator step of :func:`cartpole_step` without ``out=`` (autograd, torch.func)."""
     new_x_dot, new_theta, new_theta_dot = cartpole_integrate(
-        x_dot, theta, theta_dot, xacc, thetaacc, dt=dt, vel_limit=vel_limit, integrator=integrator
+        x_dot, theta, theta_dot, x_acc, theta_acc, params
     )
-    new_x = torch.add(x, x_dot if integrator == "euler" else new_x_dot, alpha=dt)
+    moved_by = x_dot if params.integrator == "euler" else new_x_dot
+    new_x = torch.add(x, moved_by, alpha=params.dt)
     return torch.stack((new_x, new_x_dot, new_theta, new_theta_dot), dim=-1)
 
 
@@ -160,11 +135,7 @@ def cartpole_accelerations(
     theta: torch.Tensor,
     theta_dot: torch.Tensor,
     force: torch.Tensor,
-    *,
-    half_length: float = 1.0,
-    mass_cart: float = 5.0,
-    mass_pole: float = 1.0,
-    gravity: float = 9.8,
+    params: CartpoleParams = DEFAULT_CARTPOLE,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """``(x_acc, theta_acc)`` of eq. 8 (m/s^2, rad/s^2), in gymnasium's order of evaluation.
 
@@ -172,18 +143,18 @@ def cartpole_accelerations(
     differ only in ``x_dot``. With :func:`cartpole_integrate`, this is :func:`cartpole_step`
     on separate component tensors of any shape and layout (tested equal).
     """
-    total_mass = mass_pole + mass_cart
-    polemass_length = mass_pole * half_length
+    total_mass, polemass_length = params.total_mass, params.polemass_length
+    mass_pole = params.mass_pole
     costheta, sintheta = torch.cos(theta), torch.sin(theta)
     # few fused / in-place ops on fresh intermediates: this is the env's and the UKF's hot
     # path, where the fixed cost of each torch op dominates
     temp = torch.addcmul(force, theta_dot * theta_dot, sintheta, value=polemass_length)
     temp = temp.div_(total_mass)
-    thetaacc = torch.mul(sintheta, gravity).addcmul_(costheta, temp, value=-1.0)
+    theta_acc = torch.mul(sintheta, params.gravity).addcmul_(costheta, temp, value=-1.0)
     denom = (costheta * costheta).mul_(-mass_pole / total_mass).add_(4.0 / 3.0)
-    thetaacc = thetaacc.div_(denom.mul_(half_length))
-    xacc = torch.addcmul(temp, thetaacc, costheta, value=-polemass_length / total_mass)
-    return xacc, thetaacc
+    theta_acc = theta_acc.div_(denom.mul_(params.half_length))
+    x_acc = torch.addcmul(temp, theta_acc, costheta, value=-polemass_length / total_mass)
+    return x_acc, theta_acc
 
 
 def cartpole_integrate(
@@ -192,32 +163,23 @@ def cartpole_integrate(
     theta_dot: torch.Tensor,
     x_acc: torch.Tensor,
     theta_acc: torch.Tensor,
-    *,
-    dt: float = 0.01,
-    vel_limit: float | None = 10.0,
-    integrator: str = "euler",
+    params: CartpoleParams = DEFAULT_CARTPOLE,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """New ``(x_dot, theta, theta_dot)`` by the integrator of :func:`cartpole_step`.
 
     The cart's ``(x_dot, x_acc)`` and the pole's ``(theta, theta_dot, theta_acc)`` never
     mix, so the two groups may have different shapes.
     """
+    dt = params.dt
     new_x_dot = torch.add(x_dot, x_acc, alpha=dt)
-    if vel_limit is not None:
-        new_x_dot = new_x_dot.clamp(-vel_limit, vel_limit)
+    if params.vel_limit is not None:
+        new_x_dot = new_x_dot.clamp(-params.vel_limit, params.vel_limit)
     new_theta_dot = torch.add(theta_dot, theta_acc, alpha=dt)
-    moved_by = theta_dot if integrator == "euler" else new_theta_dot
+    moved_by = theta_dot if params.integrator == "euler" else new_theta_dot
     return new_x_dot, torch.add(theta, moved_by, alpha=dt), new_theta_dot
 
 
-def cartpole_energy(
-    state: torch.Tensor,
-    *,
-    half_length: float = 1.0,
-    mass_cart: float = 5.0,
-    mass_pole: float = 1.0,
-    gravity: float = 9.8,
-) -> torch.Tensor:
+def cartpole_energy(state: torch.Tensor, params: CartpoleParams = DEFAULT_CARTPOLE) -> torch.Tensor:
     """Total mechanical energy (J) of the cartpole, zero potential at the pivot height.
 
     Cart ``m_c`` at ``x``; the pole is a uniform rod of mass ``m_p``, length ``2 l``,
@@ -226,17 +188,18 @@ def cartpole_energy(
 
     Args:
         state: ``[..., 4]`` gym-order state.
+        params: the cartpole (``dt``, ``vel_limit`` and ``integrator`` unused).
 
     Returns:
         ``[...]`` energy.
     """
     _, x_dot, theta, theta_dot = state.unbind(-1)
-    l, m_c, m_p = half_length, mass_cart, mass_pole
+    l, m_c, m_p = params.half_length, params.mass_cart, params.mass_pole
     vx = x_dot + l * torch.cos(theta) * theta_dot
     vy = -l * torch.sin(theta) * theta_dot
     kinetic = 0.5 * m_c * x_dot**2 + 0.5 * m_p * (vx**2 + vy**2)
     kinetic = kinetic + 0.5 * (m_p * l**2 / 3.0) * theta_dot**2
-    return kinetic + m_p * gravity * l * torch.cos(theta)
+    return kinetic + m_p * params.gravity * l * torch.cos(theta)
 
 
 class CartpoleEnv(BatchedSystemEnv):
@@ -312,14 +275,13 @@ class CartpoleEnv(BatchedSystemEnv):
     | `device`      | CPU       | torch device of every tensor and of the generator   |
     | `dtype`       | `float32` | floating dtype of states and measurements           |
     | `seed`        | random    | seed of the env's `torch.Generator` (initial states) |
-    | `dt`          | `0.01`    | time step, s (gym's `tau`)                           |
-    | `force_mag`   | `10.0`    | push magnitude F, N                                  |
-    | `half_length` | `1.0`     | half the pole length l, m (gym's `length`)           |
-    | `mass_cart`   | `5.0`     | m_c, kg                                              |
-    | `mass_pole`   | `1.0`     | m_p, kg                                              |
-    | `gravity`     | `9.8`     | g, m/s^2                                             |
-    | `vel_limit`   | `10.0`    | cart speed limit, m/s (`inf`: none)                  |
-    | `integrator`  | `"euler"` | `"euler"` or `"semi-implicit"`                       |
+    | `params`      | paper's   | a `CartpoleParams`: the physics (see below)         |
+    | `**overrides` |           | fields of `params` to replace, e.g. `dt=0.02`        |
+
+    The parameters and their defaults live in :class:`~laa_rl.systems.params.CartpoleParams`
+    (``env.params``): ``dt = 0.01`` s, ``force_mag = 10`` N, ``half_length = 1`` m (gym's
+    ``length``), ``mass_cart = 5`` kg, ``mass_pole = 1`` kg, ``gravity = 9.8`` m/s^2,
+    ``vel_limit = 10`` m/s, ``integrator = "euler"``.
 
     Examples:
         >>> from torchrl.envs.utils import RandomPolicy
@@ -342,48 +304,23 @@ class CartpoleEnv(BatchedSystemEnv):
         device: torch.device | str | None = None,
         dtype: torch.dtype = torch.float32,
         seed: int | None = None,
-        dt: float = 0.01,
-        force_mag: float = 10.0,
-        half_length: float = 1.0,
-        mass_cart: float = 5.0,
-        mass_pole: float = 1.0,
-        gravity: float = 9.8,
-        vel_limit: float = 10.0,
-        integrator: str = "euler",
+        params: CartpoleParams | None = None,
+        **overrides: float | str | None,
     ) -> None:
-        self.dt = check_finite_positive("dt", dt)
-        self.force_mag = check_finite_positive("force_mag", force_mag, allow_zero=True)
-        self.half_length = check_finite_positive("half_length", half_length)
-        self.mass_cart = check_finite_positive("mass_cart", mass_cart)
-        self.mass_pole = check_finite_positive("mass_pole", mass_pole)
-        self.gravity = float(gravity)
-        if not math.isfinite(self.gravity):
-            raise ValueError(f"gravity must be a finite float, got {gravity!r}")
-        self.vel_limit = check_positive("vel_limit", vel_limit)
-        self.integrator = _check_integrator(integrator)
+        self.params = with_overrides(CartpoleParams, params, overrides)
         super().__init__(batch_size, device=device, dtype=dtype, seed=seed)
         self._make_specs()
-        self._forces = torch.tensor(
-            [-self.force_mag, self.force_mag], dtype=self.dtype, device=self.device
-        )
+        force_mag = self.params.force_mag
+        self._forces = torch.tensor([-force_mag, force_mag], dtype=self.dtype, device=self.device)
         self._state = torch.zeros(
             (*self.batch_size, self.state_dim), dtype=self.dtype, device=self.device
         )
         self._last_force = torch.zeros(self.batch_size, dtype=self.dtype, device=self.device)
-        self._step_kwargs = self.model_kwargs
 
     @property
-    def model_kwargs(self) -> dict:
-        """The keyword arguments of :func:`cartpole_step` that reproduce this env."""
-        return {
-            "dt": self.dt,
-            "half_length": self.half_length,
-            "mass_cart": self.mass_cart,
-            "mass_pole": self.mass_pole,
-            "gravity": self.gravity,
-            "vel_limit": None if math.isinf(self.vel_limit) else self.vel_limit,
-            "integrator": self.integrator,
-        }
+    def dt(self) -> float:
+        """The time step (one slot), s."""
+        return self.params.dt
 
     def _make_specs(self) -> None:
         batch, dev, dtype = self.batch_size, self.device, self.dtype
@@ -418,7 +355,7 @@ class CartpoleEnv(BatchedSystemEnv):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDict:
         force = torch.take(self._forces, tensordict.get(keys.ACTION))  # 0 -> -F, 1 -> +F
-        state = cartpole_step(self._state, force, **self._step_kwargs)
+        state = cartpole_step(self._state, force, self.params)
         mask = self._step_mask(tensordict)
         if mask is not None:
             state = torch.where(mask[..., None], state, self._state)

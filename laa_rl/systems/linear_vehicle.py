@@ -14,15 +14,21 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Composite
 
 from laa_rl import keys
-from laa_rl.systems._base import BatchedSystemEnv, check_finite_positive, check_positive
+from laa_rl.systems._base import BatchedSystemEnv, check_finite_positive
+from laa_rl.systems.params import LinearVehicleParams, with_overrides
 
 __all__ = [
+    "DEFAULT_VEHICLE",
     "LinearVehicleEnv",
+    "LinearVehicleParams",
     "apply_limits",
     "linear_vehicle_step",
     "process_noise_cov",
     "transition_matrices",
 ]
+
+#: the paper's vehicle, whose fields are the defaults of the functions here
+DEFAULT_VEHICLE = LinearVehicleParams()
 
 
 def _as_param(
@@ -34,7 +40,7 @@ def _as_param(
 
 
 def transition_matrices(
-    dt: float | torch.Tensor = 0.1,
+    dt: float | torch.Tensor = DEFAULT_VEHICLE.dt,
     *,
     dtype: torch.dtype | None = None,
     device: torch.device | str | None = None,
@@ -71,7 +77,7 @@ def transition_matrices(
 
 
 def process_noise_cov(
-    noise_var: float | torch.Tensor = 0.2,
+    noise_var: float | torch.Tensor = DEFAULT_VEHICLE.noise_var,
     *,
     dtype: torch.dtype | None = None,
     device: torch.device | str | None = None,
@@ -111,7 +117,9 @@ def _apply_limits_(state: torch.Tensor, pos_limit: float, vel_limit: float) -> t
 
 
 def apply_limits(
-    state: torch.Tensor, pos_limit: float = 1000.0, vel_limit: float = 10.0
+    state: torch.Tensor,
+    pos_limit: float = DEFAULT_VEHICLE.pos_limit,
+    vel_limit: float = DEFAULT_VEHICLE.vel_limit,
 ) -> torch.Tensor:
     """The boundary rule of the vehicle, applied after each linear update.
 
@@ -148,9 +156,9 @@ def linear_vehicle_step(
     accel: torch.Tensor,
     noise: torch.Tensor | None = None,
     *,
-    dt: float = 0.1,
-    pos_limit: float = 1000.0,
-    vel_limit: float = 10.0,
+    dt: float = DEFAULT_VEHICLE.dt,
+    pos_limit: float = DEFAULT_VEHICLE.pos_limit,
+    vel_limit: float = DEFAULT_VEHICLE.vel_limit,
 ) -> torch.Tensor:
     """One step of eq. 7 followed by the boundary rule of :func:`apply_limits`.
 
@@ -254,13 +262,13 @@ class LinearVehicleEnv(BatchedSystemEnv):
     | `device`         | CPU           | torch device of every tensor and of the generator    |
     | `dtype`          | `float32`     | floating dtype of states, measurements and actions   |
     | `seed`           | random        | seed of the env's `torch.Generator`                   |
-    | `dt`             | `0.1`         | time step, s                                          |
-    | `noise_var`      | `0.2`         | variance of each component of `w`, (m or m/s)^2       |
-    | `accel_max`      | `3.0`         | action bound, m/s^2                                   |
-    | `pos_limit`      | `1000.0`      | position box half-width, m                            |
-    | `vel_limit`      | `10.0`        | speed limit per component, m/s                        |
-    | `init_pos_limit` | `pos_limit`   | initial positions ~ U(-init_pos_limit, +), m          |
-    | `init_vel_limit` | `vel_limit`   | initial velocities ~ U(-init_vel_limit, +), m/s       |
+    | `params`         | paper's       | a `LinearVehicleParams`: the physics (see below)      |
+    | `**overrides`    |               | fields of `params` to replace, e.g. `noise_var=0.0`   |
+
+    The parameters and their defaults live in
+    :class:`~laa_rl.systems.params.LinearVehicleParams` (``env.params``): ``dt = 0.1`` s,
+    ``noise_var = 0.2``, ``accel_max = 3`` m/s^2, ``pos_limit = 1000`` m, ``vel_limit = 10``
+    m/s, ``init_pos_limit`` / ``init_vel_limit`` (default: the box).
 
     Seeding: one ``torch.Generator`` per env instance draws the initial states and the
     noise, so the same seed and the same actions give the same trajectories. A
@@ -286,47 +294,37 @@ class LinearVehicleEnv(BatchedSystemEnv):
         device: torch.device | str | None = None,
         dtype: torch.dtype = torch.float32,
         seed: int | None = None,
-        dt: float = 0.1,
-        noise_var: float = 0.2,
-        accel_max: float = 3.0,
-        pos_limit: float = 1000.0,
-        vel_limit: float = 10.0,
-        init_pos_limit: float | None = None,
-        init_vel_limit: float | None = None,
+        params: LinearVehicleParams | None = None,
+        **overrides: float | None,
     ) -> None:
-        self.dt = check_finite_positive("dt", dt)
-        self.noise_var = check_finite_positive("noise_var", noise_var, allow_zero=True)
-        self.accel_max = check_finite_positive("accel_max", accel_max)
-        self.pos_limit = check_positive("pos_limit", pos_limit)
-        self.vel_limit = check_positive("vel_limit", vel_limit)
-        init_pos = pos_limit if init_pos_limit is None else init_pos_limit
-        init_vel = vel_limit if init_vel_limit is None else init_vel_limit
-        self.init_pos_limit = check_finite_positive("init_pos_limit", init_pos, allow_zero=True)
-        self.init_vel_limit = check_finite_positive("init_vel_limit", init_vel, allow_zero=True)
-        if self.init_pos_limit > self.pos_limit or self.init_vel_limit > self.vel_limit:
-            raise ValueError(
-                f"init_pos_limit must be in [0, pos_limit={self.pos_limit}] and init_vel_limit"
-                f" in [0, vel_limit={self.vel_limit}], got {self.init_pos_limit}, "
-                f"{self.init_vel_limit}"
-            )
+        self.params = with_overrides(LinearVehicleParams, params, overrides)
         super().__init__(batch_size, device=device, dtype=dtype, seed=seed)
-        self._noise_std = self.noise_var**0.5
+        self._noise_std = self.params.noise_var**0.5
         self._make_specs()
         shape = (*self.batch_size, self.state_dim)
         self._state = torch.zeros(shape, dtype=self.dtype, device=self.device)
         self._last_u = torch.zeros(
             (*self.batch_size, self.control_dim), dtype=self.dtype, device=self.device
         )
+        init_pos, init_vel = self.params.init_pos_high, self.params.init_vel_high
         self._init_high = torch.tensor(
-            [self.init_pos_limit] * 2 + [self.init_vel_limit] * 2,
-            dtype=self.dtype,
-            device=self.device,
+            [init_pos] * 2 + [init_vel] * 2, dtype=self.dtype, device=self.device
         )
+
+    @property
+    def dt(self) -> float:
+        """The time step (one slot), s."""
+        return self.params.dt
 
     def _make_specs(self) -> None:
         batch, dev, dtype = self.batch_size, self.device, self.dtype
-        state_high = torch.tensor([self.pos_limit] * 2 + [self.vel_limit] * 2, dtype=dtype)
-        meas_high = torch.cat((state_high, torch.full((2,), self.accel_max, dtype=dtype)))
+        pos_limit, vel_limit, accel_max = (
+            self.params.pos_limit,
+            self.params.vel_limit,
+            self.params.accel_max,
+        )
+        state_high = torch.tensor([pos_limit] * 2 + [vel_limit] * 2, dtype=dtype)
+        meas_high = torch.cat((state_high, torch.full((2,), accel_max, dtype=dtype)))
         self.observation_spec = Composite(
             {
                 keys.MEASUREMENT: Bounded(
@@ -346,7 +344,7 @@ class LinearVehicleEnv(BatchedSystemEnv):
             device=dev,
         )
         self.action_spec = Bounded(
-            -self.accel_max, self.accel_max, shape=(*batch, 2), dtype=dtype, device=dev
+            -accel_max, accel_max, shape=(*batch, 2), dtype=dtype, device=dev
         )
 
     def _measure(self, state: torch.Tensor, last_u: torch.Tensor) -> torch.Tensor:
@@ -367,14 +365,21 @@ class LinearVehicleEnv(BatchedSystemEnv):
         return self._output(state, self._measure(state, last_u), reward=False)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDict:
-        u = tensordict.get(keys.ACTION).clamp(-self.accel_max, self.accel_max)
+        accel_max = self.params.accel_max
+        u = tensordict.get(keys.ACTION).clamp(-accel_max, accel_max)
         noise = None
         if self._noise_std > 0.0:
             noise = torch.randn(
                 self._state.shape, generator=self.rng, dtype=self.dtype, device=self.device
             ).mul_(self._noise_std)
+        params = self.params
         state = linear_vehicle_step(
-            self._state, u, noise, dt=self.dt, pos_limit=self.pos_limit, vel_limit=self.vel_limit
+            self._state,
+            u,
+            noise,
+            dt=params.dt,
+            pos_limit=params.pos_limit,
+            vel_limit=params.vel_limit,
         )
         mask = self._step_mask(tensordict)
         if mask is not None:
