@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import math
 from pathlib import Path
 
 import numpy as np
@@ -45,24 +46,32 @@ def test_short_seeded_training_beats_hold_on_held_out_episodes(tmp_path):
     assert laa == pytest.approx(sum(c * c for c in comps) ** 0.5, rel=1e-9)
 
 
-def test_sequence_replay_trains_and_lowers_the_loss(tmp_path):
+def test_sequence_replay_trains_beats_hold_and_lowers_the_loss(tmp_path):
     cfg = cfg_of(
         "train=sequence",
         "train.progress=false",
-        "train.num_envs=8",
-        "train.episodes=16",
-        "train.episode_len=100",
+        "train.num_envs=16",
+        "train.episodes=32",
+        "train.episode_len=200",
         "train.chunk_len=50",
         "train.seq_len=16",
         "train.burn_in=4",
-        "train.updates_per_step=0.5",
+        "train.updates_per_step=1",
         "train.buffer_size=10000",
         "train.scaling_warmup=50",
+        "++train.loss_weighting=none",
+        "eval.num_episodes=32",
+        "eval.episode_len=300",
+        "eval.baselines=[hold]",
     )
     result = train(cfg, tmp_path)
-    assert result.counters.updates == 2 * 100 * 0.5
-    first, last = result.losses[0], result.losses[-1]
-    assert last < first
+    assert result.counters.updates == 2 * 200 * 1
+    # measured (seeds 0, 1): the mean chunk loss falls from 6.4 / 4.0 (first two chunks) to
+    # 2.5 / 1.7 (last two); LAA / hold on held-out episodes 0.66 / 0.70
+    losses = result.losses
+    assert np.mean(losses[-2:]) < 0.6 * np.mean(losses[:2]), losses
+    est = evaluate_config(cfg, result.model.eval())["settings"][0]["estimators"]
+    assert est["laa"]["rmse_total"] < 0.8 * est["hold"]["rmse_total"]
 
 
 class _Killed(RuntimeError):
@@ -119,24 +128,38 @@ def test_same_seed_same_result_and_other_seed_differs(tmp_path):
     assert not torch.equal(a["fc2.weight"], c["fc2.weight"])
 
 
-def test_increment_units_divide_the_loss_by_the_squared_increment_scale():
+def test_transition_loss_in_both_units_equals_the_hand_formula():
+    """An LAA whose FC2 has zero weights and bias b outputs y~[:4] + delta_scale * b whatever
+    its input; the loss is then written out by hand (loss_weighting none)."""
     cfg = cfg_of()
     laa = make_laa(cfg, 6, 4)
     laa.delta_scale.copy_(torch.tensor([2.0, 2.0, 0.5, 0.5]))
+    with torch.no_grad():
+        laa.fc2.weight.zero_()
+        laa.fc2.bias.copy_(torch.tensor([0.5, -1.0, 2.0, 0.0]))  # delta_scale * b = [1, -2, 1, 0]
     gen = torch.Generator().manual_seed(0)
+    y_tilde = torch.randn(2, 6, generator=gen)  # the controls and prev must not matter
+    y_tilde[:, :4] = torch.tensor([[0.0, 0, 0, 0], [1, 1, 1, 1]])
     batch = TensorDict(
         {
-            "prev": torch.randn(8, 4, generator=gen),
-            "y_tilde": torch.randn(8, 6, generator=gen),
-            "target": torch.randn(8, 4, generator=gen),
-            "age": torch.rand(8, 2, generator=gen) * 10,
+            "prev": torch.randn(2, 4, generator=gen),
+            "y_tilde": y_tilde,
+            "target": torch.tensor([[1.0, 0, 1, 1], [0, 0, 0, 0]]),
+            "age": torch.rand(2, 2, generator=gen) * 10,
+            "loss_age": torch.tensor([[3.0], [0.0]]),
+            "h": torch.randn(2, 64, generator=gen),
+            "c": torch.randn(2, 64, generator=gen),
+            "is_init": torch.zeros(2, 1, dtype=torch.bool),
         },
-        [8],
+        [2],
     )
-    unweighted = {**cfg.train, "loss_weighting": "none"}
-    measured = train_mod.make_loss_fn(laa, {**unweighted, "loss_units": "measurement"})(batch)
-    scaled = train_mod.make_loss_fn(laa, {**unweighted, "loss_units": "increment"})(batch)
-    torch.testing.assert_close(scaled, measured / ((4 + 4 + 0.25 + 0.25) / 4))
+    # errors est - target: [0, -2, 0, -1] (sum of squares 5) and [2, -1, 2, 1] (10): mean 7.5
+    tcfg = {**cfg.train, "loss_weighting": "none"}
+    measured = train_mod.make_loss_fn(laa, {**tcfg, "loss_units": "measurement"})(batch)
+    scaled = train_mod.make_loss_fn(laa, {**tcfg, "loss_units": "increment"})(batch)
+    torch.testing.assert_close(measured, torch.tensor(7.5))
+    # increment units: divided by mean(delta_scale^2) = (4 + 4 + 0.25 + 0.25) / 4 = 2.125
+    torch.testing.assert_close(scaled, torch.tensor(7.5 / 2.125))
 
 
 def test_gradient_clipping_bounds_every_step(tmp_path, monkeypatch):
@@ -156,6 +179,51 @@ def test_gradient_clipping_bounds_every_step(tmp_path, monkeypatch):
     train(cfg_of(f"train.max_grad_norm={limit}"), tmp_path / "clipped")
     assert len(norms) == len(free) > 10
     assert max(norms) <= limit * (1 + 1e-5) < max(free)
+
+
+def test_cosine_schedule_against_the_closed_form():
+    tcfg = {"lr": 1e-3, "lr_min": 1e-4, "lr_schedule": "cosine"}
+    # lr_min + (lr - lr_min) (1 + cos(pi k / K)) / 2 with K = 8, by hand
+    expected = {0: 1e-3, 2: 1e-4 + 9e-4 * (1 + math.sqrt(0.5)) / 2, 4: 5.5e-4, 8: 1e-4, 20: 1e-4}
+    for update, lr in expected.items():
+        assert train_mod.scheduled_lr(tcfg, update, 8) == pytest.approx(lr, rel=1e-12)
+    constant = {"lr": 3e-4, "lr_schedule": "constant"}
+    assert {train_mod.scheduled_lr(constant, k, 8) for k in (0, 5, 99)} == {3e-4}
+    with pytest.raises(ValueError, match="lr_schedule='linear'"):
+        train_mod.scheduled_lr({"lr": 1e-3, "lr_schedule": "linear"}, 0, 8)
+
+
+def test_every_gradient_step_uses_the_scheduled_learning_rate(tmp_path, monkeypatch):
+    used = []
+    step = torch.optim.Adam.step
+
+    def recording_step(self, *args, **kwargs):
+        used.append(self.param_groups[0]["lr"])
+        return step(self, *args, **kwargs)
+
+    monkeypatch.setattr(torch.optim.Adam, "step", recording_step)
+    cfg = cfg_of("train.lr_schedule=cosine", "train.lr=2e-3", "train.lr_min=2e-4")
+    train(cfg, tmp_path)
+    # 2 rounds x 100 slots x 1 update planned; the first chunk (8 x 25 = 200 < 256
+    # experiences, learning_starts) takes none of its 25, so the 175 steps run k = 0 .. 174
+    total = 2 * 100
+    assert len(used) == 175
+    for k, lr in enumerate(used):
+        assert lr == pytest.approx(2e-4 + 1.8e-3 * (1 + math.cos(math.pi * k / total)) / 2)
+
+
+def test_init_from_starts_from_the_checkpoint_weights_and_scales(tmp_path):
+    first = train(cfg_of(), tmp_path / "first")
+    trained = first.model.state_dict()
+    # no gradient step: the run ends with exactly the weights and scales it was given
+    frozen = cfg_of(f"train.init_from={first.checkpoint}", "train.updates_per_step=0")
+    loaded = train(frozen, tmp_path / "loaded").model.state_dict()
+    assert set(loaded) == set(trained)
+    for name, value in trained.items():
+        assert torch.equal(loaded[name], value), name
+    # without init_from the same run keeps its fresh initialisation, not the trained weights
+    fresh = train(cfg_of("train.updates_per_step=0"), tmp_path / "fresh").model.state_dict()
+    assert not torch.equal(fresh["fc2.weight"], trained["fc2.weight"])
 
 
 @pytest.fixture(scope="module")
