@@ -11,10 +11,11 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 from tensordict import TensorDict
 
+import laa_rl.train as train_mod
 from laa_rl import keys
 from laa_rl.envs import make_env
 from laa_rl.estimators.laa import LAA
-from laa_rl.estimators.simple import HoldEstimator
+from laa_rl.estimators.simple import DeadReckoningEstimator, HoldEstimator
 from laa_rl.evaluate import (
     Z95,
     baseline_names,
@@ -82,6 +83,133 @@ def test_hold_rmse_on_a_scripted_trajectory_equals_the_hand_computed_value():
         (math.sqrt(max(1.25 - half, 0)), math.sqrt(1.25 + half))
     )
     assert (s.num_episodes, s.num_slots) == (2, 4)
+
+
+class ScriptedVehicle:
+    """Two episodes of a vehicle moving along x with v_x(t) = t and p_x(t) = t (t - 1) / 2
+    (episode 1: twice that), every slot of length 1; y~ is y(0) at slots 0-1, the packet of
+    stamp 1 from slot 2 on (age 1, then 2), and the fresh y(4) at slot 4 (age 0)."""
+
+    STAMPS = (0, 0, 1, 1, 4)  # stamp of y~ at slots 0..4
+
+    def __init__(self) -> None:
+        self.t = 0
+
+    @staticmethod
+    def y(t: int) -> torch.Tensor:
+        one = torch.tensor([t * (t - 1) / 2, 0.0, float(t), 0.0, float(t > 0), 0.0])
+        return torch.stack([one, 2 * one])
+
+    def _td(self, t: int) -> TensorDict:
+        stamp = self.STAMPS[t]
+        return TensorDict(
+            {
+                keys.MEASUREMENT: self.y(t),
+                keys.RECEIVED_MEASUREMENT: self.y(stamp),
+                keys.AGE: torch.full((2, 2), float(t - stamp)),
+                keys.RECEIVED: torch.full((2, 1), t in (2, 4)),
+                keys.IS_INIT: torch.full((2, 1), t == 0),
+            },
+            batch_size=[2],
+        )
+
+    def reset(self) -> TensorDict:
+        self.t = 0
+        return self._td(0)
+
+    def step(self, td: TensorDict) -> TensorDict:
+        self.t += 1
+        td.set("next", self._td(self.t))
+        return td
+
+
+VEHICLE = ["p_x", "p_y", "v_x", "v_y"]
+
+
+@pytest.mark.parametrize("defer", [True, False])
+def test_dead_reckoning_rmse_on_a_scripted_trajectory_by_hand(defer):
+    # episode 0, slots 0..4: truth (p_x, v_x) = (0,0) (0,1) (1,2) (3,3) (6,4); dead reckoning
+    # p~ + v~ age, v~: (0,0) (0,0) (0+1*1, 1) (0+1*2, 1) (6,4): errors p_x 0 0 0 -1 0,
+    # v_x 0 -1 -1 -2 0: sums 1 and 6, MSE 0.2 and 1.2; episode 1 four times that
+    dead = DeadReckoningEstimator(dt=1.0, out_key="estimate_dr")
+    scores = evaluate(
+        ScriptedVehicle(),
+        {"dr": dead},
+        num_slots=5,
+        components=VEHICLE,
+        driver=lambda td: td,
+        defer=defer,
+    )["dr"]
+    assert scores.rmse_components == pytest.approx(
+        {"p_x": math.sqrt(0.5), "p_y": 0.0, "v_x": math.sqrt(3.0), "v_y": 0.0}, rel=1e-12
+    )
+    assert scores.rmse_total == pytest.approx(math.sqrt((1.4 + 5.6) / 2), rel=1e-12)
+    half = Z95 * math.sqrt((1.4 - 3.5) ** 2 + (5.6 - 3.5) ** 2) / math.sqrt(2)
+    assert scores.rmse_total_ci95 == pytest.approx((0.0, math.sqrt(3.5 + half)))
+
+
+def test_an_lAA_with_hand_set_weights_scores_by_hand():
+    """FC2 with zero weights and bias b: y^ = y~[:4] + delta_scale * b at every slot, i.e.
+    hold's estimate shifted by b = (0.5, 0, -0.5, 0) (delta_scale 1)."""
+    laa = LAA(6, 4, feature_scale=[1.0] * 6, delta_scale=[1.0] * 4, out_key="estimate_laa")
+    with torch.no_grad():
+        laa.fc2.weight.zero_()
+        laa.fc2.bias.copy_(torch.tensor([0.5, 0.0, -0.5, 0.0]))
+    scores = evaluate(
+        ScriptedVehicle(), {"laa": laa}, num_slots=5, components=VEHICLE, driver=lambda td: td
+    )["laa"]
+    # hold's errors, episode 0: p_x 0 0 -1 -3 0, v_x 0 -1 -1 -2 0 (episode 1: twice that);
+    # plus b: p_x sums 7.25 and 33.25, v_x sums 11.25 and 33.25, over 5 slots
+    mse_px, mse_vx = [7.25 / 5, 33.25 / 5], [11.25 / 5, 33.25 / 5]
+    assert scores.rmse_components["p_x"] == pytest.approx(math.sqrt(sum(mse_px) / 2), rel=1e-6)
+    assert scores.rmse_components["v_x"] == pytest.approx(math.sqrt(sum(mse_vx) / 2), rel=1e-6)
+    assert scores.rmse_components["p_y"] == scores.rmse_components["v_y"] == 0.0
+    total = (mse_px[0] + mse_vx[0] + mse_px[1] + mse_vx[1]) / 2
+    assert scores.rmse_total == pytest.approx(math.sqrt(total), rel=1e-6)
+
+
+def test_evaluation_episodes_are_not_training_episodes(monkeypatch, tmp_path):
+    """Every env that training builds (the scale warm-up, the training rounds) starts from
+    other initial states than the evaluation's (eval.seed_offset), even with as many envs."""
+    starts: dict[str, list[tuple]] = {"train": [], "eval": []}
+    phase = {"now": "train"}
+    real = train_mod.make_train_env
+
+    def recording_make_train_env(*args, **kwargs):
+        env = real(*args, **kwargs)
+        reset = env.reset
+
+        def recording_reset(*a, **k):
+            td = reset(*a, **k)
+            starts[phase["now"]] += [tuple(row) for row in td[keys.MEASUREMENT].tolist()]
+            return td
+
+        env.reset = recording_reset
+        return env
+
+    monkeypatch.setattr(train_mod, "make_train_env", recording_make_train_env)
+    cfg = cfg_of("eval.baselines=[hold]")
+    assert cfg.train.num_envs == cfg.eval.num_episodes  # the same batch: no help from shapes
+    result = train_mod.train(cfg, tmp_path)
+    phase["now"] = "eval"
+    evaluate_config(cfg, result.model.eval())
+    assert len(starts["train"]) >= 2 * cfg.train.num_envs and starts["eval"]
+    assert not set(starts["eval"]) & set(starts["train"])
+
+
+def test_each_eval_network_is_the_one_evaluated():
+    """A setting of ``eval.networks`` scores as the same network given as the training
+    network (same held-out episodes): the entry, not the training network, is simulated."""
+    nets = [{"mode": "fixed", "p": 0.02, "q": 0.3}, {"mode": "fixed", "p": 0.25, "q": 0.3}]
+    spec = "eval.networks=[{mode:fixed,p:0.02,q:0.3},{mode:fixed,p:0.25,q:0.3}]"
+    both = evaluate_config(cfg_of(spec, "eval.baselines=[hold]"), None)["settings"]
+    assert [s["network"] for s in both] == nets
+    for setting, net in zip(both, nets, strict=True):
+        alone = cfg_of(f"network.p={net['p']}", f"network.q={net['q']}", "eval.baselines=[hold]")
+        single = evaluate_config(alone, None)["settings"][0]
+        assert setting["estimators"] == single["estimators"], net
+    # and the two settings do differ (hold's error grows with the age)
+    assert both[0]["estimators"]["hold"]["rmse_total"] > both[1]["estimators"]["hold"]["rmse_total"]
 
 
 def test_score_total_is_root_of_summed_component_mses():
