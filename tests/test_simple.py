@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import importlib.util
-
 import pytest
 import torch
 from tensordict import TensorDict
+from torchrl.envs.utils import RandomPolicy
 
+from laa_rl.envs import make_env
 from laa_rl.estimators import DeadReckoningEstimator, HoldEstimator
 
 
@@ -72,12 +72,7 @@ def test_bad_inputs():
         HoldEstimator(4)(slot_td(torch.zeros(1, 6), torch.zeros(1, 3)))
 
 
-@pytest.mark.skipif(importlib.util.find_spec("laa_rl.envs") is None, reason="make_env not yet")
 def test_dead_reckoning_beats_hold_on_the_vehicle():
-    from torchrl.envs.utils import RandomPolicy
-
-    from laa_rl.envs import make_env
-
     torch.manual_seed(0)
     env = make_env(
         {"name": "linear_vehicle"}, {"mode": "fixed", "p": 0.1, "q": 0.3}, num_envs=8, seed=1
