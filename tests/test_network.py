@@ -12,19 +12,27 @@ from laa_rl.network import FCFSQueue, average_age
 PAPER_LIKE = [(0.01, 0.3), (0.1, 0.3), (0.2, 0.3), (0.05, 0.5), (0.3, 0.5), (0.45, 0.5)]
 
 
-def run_ages(queue: FCFSQueue, slots: int, warmup: int) -> torch.Tensor:
-    """Per-env mean true age over ``slots`` slots after ``warmup``, held-stamp bookkeeping
-    done here, independently of the transforms."""
+def run_ages(queue: FCFSQueue, slots: int, warmup: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-env time averages over ``slots`` slots after ``warmup`` of the true age and of
+    the *queueing gap* ``newest arrival stamp - delivered stamp`` (= true age minus the age
+    since the newest arrival), held-stamp bookkeeping done here, independently of the
+    transforms; arrivals are read off the queue's arrival counter."""
     n = queue.num_envs
     held = torch.zeros(n, dtype=torch.int64)
-    total = torch.zeros(n, dtype=torch.float64)
+    newest = torch.zeros(n, dtype=torch.int64)
+    arrivals = queue.arrivals.clone()
+    age_sum = torch.zeros(n, dtype=torch.float64)
+    gap_sum = torch.zeros(n, dtype=torch.float64)
     payload = torch.zeros(n, 1)
     for t in range(warmup + slots):
         delivery = queue.step(payload)
         held = torch.where(delivery.delivered, delivery.stamp, held)
+        newest = torch.where(queue.arrivals != arrivals, queue.slot, newest)
+        arrivals = queue.arrivals
         if t >= warmup:
-            total += queue.slot - held
-    return total / slots
+            age_sum += queue.slot - held
+            gap_sum += newest - held
+    return age_sum / slots, gap_sum / slots
 
 
 # --------------------------------------------------------------------------- theory
@@ -109,9 +117,29 @@ def test_p_one_q_one_delivers_every_slot_with_age_zero():
 
 
 # --------------------------------------------------------------------- long-run age
+#: standard errors a simulated mean may lie from the truth: a false alarm has probability
+#: ~7e-6 per check (normal tail), so a reseed passes, and a real shift larger than the band
+#: fails
+K_SE = 4.5
+
+
+def _mean_and_se(per_env: torch.Tensor) -> tuple[float, float]:
+    """Mean over independent envs and its standard error (sample std / sqrt(n))."""
+    return float(per_env.mean()), float(per_env.std()) / math.sqrt(per_env.numel())
+
+
 def test_long_run_mean_age_matches_closed_form():
-    """All six settings in one batched queue (per-env p, q); within 2% of average_age."""
-    envs_per = {0.01: 1024}  # p=0.01 has ~100-slot cycles: more envs for the same precision
+    """All six settings in one batched queue (per-env p, q), against average_age.
+
+    Tolerances come from the sample: each env's time average is one independent draw, so
+    the standard error of the mean over envs is std / sqrt(n), and the check is K_SE of them.
+    Two estimators: the plain mean age, and a control-variate one, the mean queueing gap
+    plus 1/p - 1, the exact mean of the age since the newest arrival (the q = 1 age, 0..Y-1
+    over geometric cycles). The gap drops the variance of the long arrival gaps: at p = 0.01
+    its standard error is 0.009 slots against 0.31 for the plain mean, so a +1-slot shift
+    of the age is caught at every setting (the band is < 0.5 slot), not just at high rates.
+    """
+    envs_per = {0.01: 1024}  # p=0.01 has ~100-slot cycles: more envs for the plain mean
     p_list, q_list = [], []
     for p, q in PAPER_LIKE:
         n = envs_per.get(p, 256)
@@ -119,13 +147,19 @@ def test_long_run_mean_age_matches_closed_form():
         q_list += [q] * n
     p_t, q_t = torch.tensor(p_list), torch.tensor(q_list)
     queue = FCFSQueue(len(p_list), (1,), p_t, q_t, check_finite=False, seed=1234)
-    ages = run_ages(queue, slots=20000, warmup=2000)
+    ages, gaps = run_ages(queue, slots=20000, warmup=2000)
     start = 0
     for p, q in PAPER_LIKE:
         n = envs_per.get(p, 256)
-        simulated = float(ages[start : start + n].mean())
+        rows = slice(start, start + n)
         start += n
-        assert simulated == pytest.approx(average_age(p, q), rel=0.02), (p, q)
+        closed = float(average_age(p, q))
+        plain, plain_se = _mean_and_se(ages[rows])
+        assert abs(plain - closed) < K_SE * plain_se, (p, q, plain, closed, plain_se)
+        gap, gap_se = _mean_and_se(gaps[rows])
+        controlled = gap + 1 / p - 1
+        assert abs(controlled - closed) < K_SE * gap_se, (p, q, controlled, closed, gap_se)
+        assert K_SE * gap_se < 0.5  # a +1-slot offset of the age would fail
 
 
 # ------------------------------------------------------------------ storage, counters
@@ -162,7 +196,10 @@ def test_arrivals_equal_deliveries_plus_queued_random_coins():
         delivered_count += queue.step(torch.randn(64, 3)).delivered
     assert torch.equal(delivered_count, queue.deliveries)
     assert torch.equal(queue.arrivals, queue.deliveries + queue.length)
-    assert queue.arrivals.sum() > 0.25 * 3000 * 64  # arrivals at rate p really happened
+    # arrivals at rate p: Binomial(3000 x 64, 0.28) total, within K_SE standard deviations
+    trials = 3000 * 64
+    sd = math.sqrt(trials * 0.28 * 0.72)
+    assert abs(int(queue.arrivals.sum()) - trials * 0.28) < K_SE * sd
     queued = sum(len(queue.queued_stamps(i)) for i in range(64))
     assert queued == int(queue.length.sum())
 
@@ -200,12 +237,17 @@ def test_varying_mode_draws_in_ranges_and_redraws_per_episode():
     p, q = queue.p.clone(), queue.q.clone()
     assert (q >= 1e-2).all() and (q < 1).all()
     assert (p >= 1e-3).all() and (p < q).all()
-    # log-uniform: log10 q ~ U[-2, 0), log10 p | q ~ U[-3, log10 q)
-    log_q = q.log10()
-    assert float(log_q.mean()) == pytest.approx(-1.0, abs=0.02)
-    assert float(((log_q + 2) / 2).std()) == pytest.approx(math.sqrt(1 / 12), rel=0.03)
-    frac = (p.log10() + 3) / (log_q + 3)
-    assert float(frac.mean()) == pytest.approx(0.5, abs=0.01)
+    # log-uniform: log10 q ~ U[-2, 0), log10 p | q ~ U[-3, log10 q); so u = (log10 q + 2) / 2
+    # and frac = (log10 p + 3) / (log10 q + 3) are U[0, 1): mean 1/2, sd sqrt(1/12); the
+    # sample sd has standard error sqrt((mu4 - sd^4) / (4 sd^2 n)), mu4 = 1/80 for U[0, 1)
+    n, sd = 20000, math.sqrt(1 / 12)
+    mean_se = sd / math.sqrt(n)
+    sd_se = math.sqrt((1 / 80 - sd**4) / (4 * sd**2 * n))
+    u = (q.log10() + 2) / 2
+    frac = (p.log10() + 3) / (q.log10() + 3)
+    for sample in (u, frac):
+        assert float(sample.mean()) == pytest.approx(0.5, abs=K_SE * mean_se)
+        assert float(sample.std()) == pytest.approx(sd, abs=K_SE * sd_se)
     mask = torch.zeros(20000, dtype=torch.bool)
     mask[:10] = True
     queue.reset(mask)
