@@ -23,7 +23,17 @@ from laa_rl.transforms import AgeTransform, NetworkTransform
 
 SYSTEMS = ("linear_vehicle", "cartpole")
 NETWORK_OPTIONS = frozenset(
-    {"mode", "p", "q", "q_range", "p_low", "allow_unstable", "check_finite", "capacity"}
+    {
+        "mode",
+        "p",
+        "q",
+        "q_range",
+        "p_low",
+        "allow_unstable",
+        "check_finite",
+        "diagnostics",
+        "capacity",
+    }
 )
 AGE_OPTIONS = frozenset(
     {

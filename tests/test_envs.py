@@ -21,14 +21,12 @@ STACK_KEYS = [
     keys.DELIVERED,
     keys.DELIVERED_MEASUREMENT,
     keys.DELIVERED_STAMP,
-    keys.QUEUE_LENGTH,
-    keys.NETWORK_P,
-    keys.NETWORK_Q,
     keys.RECEIVED,
     keys.RECEIVED_MEASUREMENT,
     keys.RECEIVED_STAMP,
     keys.AGE,
     keys.NOISY_AGE,
+    keys.NOISY_AGE_OFFSET,
     keys.IS_INIT,
 ]
 
@@ -132,7 +130,7 @@ def test_make_env_bad_config_raises(system, network, age, match):
 def test_per_env_p_q_lists():
     env = make_env(
         {"name": "linear_vehicle"},
-        {"mode": "fixed", "p": [0.1, 0.2], "q": [0.3, 0.5]},
+        {"mode": "fixed", "p": [0.1, 0.2], "q": [0.3, 0.5], "diagnostics": True},
         num_envs=2,
         seed=0,
     )
@@ -185,7 +183,7 @@ def test_parallel_env_specs_and_matches_single_envs():
 
 # ----------------------------------------------------------------- reuse script
 def test_pendulum_reuse_script_runs(capsys):
-    path = Path(__file__).resolve().parents[1] / "scripts" / "pendulum_reuse.py"
+    path = Path(__file__).resolve().parents[1] / "examples" / "pendulum_reuse.py"
     spec = importlib.util.spec_from_file_location("pendulum_reuse", path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)

@@ -21,6 +21,7 @@ from torchrl.envs.utils import check_env_specs, step_mdp
 
 from laa_rl.network import average_age
 from laa_rl.transforms import AgeTransform, NetworkTransform
+from laa_rl.transforms.age import noise_block_slots
 
 
 class ClockEnv(EnvBase):
@@ -76,7 +77,7 @@ class ClockEnv(EnvBase):
 
 
 def clock_stack(n=4, p=0.3, q=0.5, *, seed=0, horizon=None, network=None, age=None):
-    network = {"seed": seed, **(network or {})}
+    network = {"seed": seed, "diagnostics": True, **(network or {})}
     age = {"seed": seed + 1, **(age or {})}
     return TransformedEnv(
         ClockEnv((n,), horizon=horizon),
@@ -229,7 +230,8 @@ def test_per_packet_noisy_age_hand_computed(known_control):
     """Packets (stamp 2 at slot 5, stamp 4 at slot 6, stamp 9 at slot 12) and a generator
     seeded as the transform's: between receptions the noisy age is the true age plus a
     constant offset, and each offset is ``max(0, D (V + 0.1 Z)) - D`` for the delay D at
-    reception, V and Z drawn in the transform's order (randn, then uniform)."""
+    reception, with the V and Z of that slot drawn as the transform draws them (a block of
+    K slots: K uniforms, then K normals)."""
     deliveries = {5: 2, 6: 4, 12: 9}
     env = TransformedEnv(
         ClockEnv(()),
@@ -240,13 +242,16 @@ def test_per_packet_noisy_age_hand_computed(known_control):
     )
     nxt = env.rollout(15, lambda td: td.set("action", torch.zeros(1)))["next"]
     gen = torch.Generator().manual_seed(7)
+    block = noise_block_slots(1)
+    assert block >= 15  # one block serves the whole rollout
+    v = 2.0 * torch.rand(block, 1, generator=gen)  # V ~ U(0, 2) of slots 1, 2, ...
+    z = torch.randn(block, 1, generator=gen)
     expected_age, expected_noisy, offset, stamp = [], [], 0.0, 0
     for slot in range(1, 16):
-        z = torch.randn((1,), generator=gen)  # drawn every slot, used on a reception
-        v = torch.empty(1).uniform_(0.0, 2.0, generator=gen)
         if slot in deliveries:
             stamp, delay = deliveries[slot], float(slot - deliveries[slot])
-            offset = max(0.0, delay * float(v + 0.1 * z)) - delay
+            w = float(v[slot - 1] + 0.1 * z[slot - 1])
+            offset = max(0.0, delay * w) - delay
         expected_age.append(slot - stamp)
         expected_noisy.append(slot - stamp + offset)
     assert nxt["age"][:, 0].tolist() == expected_age
@@ -411,7 +416,7 @@ def test_set_seed_on_transforms_replays():
 
 # -------------------------------------------------------------------------- errors
 def test_bad_arguments_raise():
-    with pytest.raises(ValueError, match="exactly one in_key"):
+    with pytest.raises(ValueError, match="in_keys takes exactly one key"):
         NetworkTransform(0.1, 0.3, in_keys=["a", "b"])
     with pytest.raises(ValueError, match=r"p must lie in \(0, 1\]"):
         NetworkTransform(1.5, 0.3)

@@ -29,15 +29,20 @@ drawn queue is stable. Defaults follow the paper: ``q`` in ``[1e-2, 1)``, ``p`` 
 
 from __future__ import annotations
 
+import copy
 import math
-from collections.abc import Sequence
-from typing import NamedTuple
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any, NamedTuple
 
 import torch
 
 from laa_rl.network.theory import check_probability, check_stable
 
 MODES = ("fixed", "varying")
+#: about how many uniforms one block draw makes (see :class:`FCFSQueue`)
+BLOCK_NUMBERS = 32768
+#: the most slots one block of draws serves
+MAX_BLOCK_SLOTS = 256
 
 
 class Delivery(NamedTuple):
@@ -110,6 +115,12 @@ class FCFSQueue:
     Attributes (all ``[N]``): ``slot`` (int64, ``t``), ``length`` (int64, packets waiting or
     in service), ``p``, ``q`` (float32), ``arrivals`` and ``deliveries`` (int64, counted since
     the env's last reset).
+
+    Random numbers are drawn in blocks: one ``torch.rand(K, 2, N)`` serves the arrival and
+    service coins of the next ``K`` slots (``K * 2N`` about :data:`BLOCK_NUMBERS`, at most
+    :data:`MAX_BLOCK_SLOTS`). On the CPU a block holds exactly the numbers that ``K`` calls of
+    ``torch.rand(2, N)`` would draw, so fixed-mode runs equal one draw per slot; in varying
+    mode the ``p``, ``q`` draws of a reset come after the pending block.
     """
 
     def __init__(
@@ -129,11 +140,11 @@ class FCFSQueue:
         device: torch.device | str | None = None,
         seed: int | None = None,
     ) -> None:
-        if not isinstance(num_envs, int) or num_envs < 1:
+        if not isinstance(num_envs, int) or isinstance(num_envs, bool) or num_envs < 1:
             raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
-        if not isinstance(capacity, int) or capacity < 1:
+        if not isinstance(capacity, int) or isinstance(capacity, bool) or capacity < 1:
             raise ValueError(f"capacity must be an int >= 1, got {capacity!r}")
         self.num_envs = num_envs
         self.payload_shape = torch.Size(payload_shape)
@@ -143,6 +154,8 @@ class FCFSQueue:
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self._log_q_range, self._log_p_low = check_varying_ranges(q_range, p_low)
         self.generator = torch.Generator(device=self.device)
+        self._block_slots = max(1, min(MAX_BLOCK_SLOTS, BLOCK_NUMBERS // (2 * num_envs)))
+        self._discard_block()
         self.manual_seed(seed)
 
         n, dev = num_envs, self.device
@@ -154,16 +167,21 @@ class FCFSQueue:
             self._pq = torch.stack([p_t, q_t])
         else:
             self._pq = torch.empty(2, n, dtype=torch.float32, device=dev)
-        self.slot = torch.zeros(n, dtype=torch.int64, device=dev)
-        # Per-episode counters [arrivals, deliveries]; they double as the ring pointers
-        # (tail, head): packet number k of env i lives in cell k mod capacity.
-        self._counts = torch.zeros(2, n, dtype=torch.int64, device=dev)
+        # [slot; arrivals; deliveries] per env: one add advances all three. The per-episode
+        # counters double as the ring pointers (tail, head): packet number k of env i lives
+        # in cell k mod capacity.
+        self._state = torch.zeros(3, n, dtype=torch.int64, device=dev)
         self._env_index = torch.arange(n, dtype=torch.int64, device=dev)
         self._allocate(_next_power_of_two(capacity))
         self._max_length_bound = 0
         self.reset()
 
     # The state tensors are replaced, never updated in place, so a caller may keep them.
+    @property
+    def slot(self) -> torch.Tensor:
+        """int64 ``[N]``: the current slot ``t`` (0 at reset)."""
+        return self._state[0]
+
     @property
     def p(self) -> torch.Tensor:
         """float32 ``[N]``: arrival probability per slot (this episode's, in varying mode)."""
@@ -182,17 +200,17 @@ class FCFSQueue:
     @property
     def arrivals(self) -> torch.Tensor:
         """int64 ``[N]``: packets that joined the queue since the env's last reset."""
-        return self._counts[0]
+        return self._state[1]
 
     @property
     def deliveries(self) -> torch.Tensor:
         """int64 ``[N]``: packets delivered since the env's last reset."""
-        return self._counts[1]
+        return self._state[2]
 
     @property
     def length(self) -> torch.Tensor:
         """int64 ``[N]``: packets waiting or in service (``arrivals - deliveries``)."""
-        return self._counts[0] - self._counts[1]
+        return self._state[1] - self._state[2]
 
     # ----------------------------------------------------------------------------- setup
     def _allocate(self, capacity: int) -> None:
@@ -216,10 +234,56 @@ class FCFSQueue:
         return torch.add(self._env_index, count & (self.capacity - 1), alpha=self.num_envs)
 
     def manual_seed(self, seed: int | None) -> None:
-        """Re-seed the queue's generator (``None``: a seed from torch's global RNG)."""
+        """Re-seed the queue's generator (``None``: a seed from torch's global RNG).
+
+        Draws still pending in the current block are discarded, so the stream restarts.
+        """
         if seed is None:
             seed = int(torch.randint(0, 2**62, (), dtype=torch.int64))
         self.generator.manual_seed(int(seed))
+        self._discard_block()
+
+    # ---------------------------------------------------------------- state management
+    def clone(self) -> FCFSQueue:
+        """An independent copy: same packets, slots, counters and generator state."""
+        other = copy.copy(self)
+        for name, value in vars(self).items():
+            if isinstance(value, torch.Tensor):
+                setattr(other, name, value.clone())
+        other.generator = _clone_generator(self.generator)
+        return other
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to rebuild the queue (tensors cloned, the generator's state)."""
+        state = {k: v.clone() if isinstance(v, torch.Tensor) else v for k, v in vars(self).items()}
+        state["generator"] = self.generator.get_state()
+        return state
+
+    @classmethod
+    def from_state_dict(cls, state: Mapping[str, Any]) -> FCFSQueue:
+        """The queue saved by :meth:`state_dict`."""
+        queue = cls.__new__(cls)
+        vars(queue).update({k: v for k, v in state.items() if k != "generator"})
+        queue.generator = torch.Generator(device=queue.device)
+        queue.generator.set_state(state["generator"])
+        return queue
+
+    def apply(self, fn: Callable[[torch.Tensor], torch.Tensor]) -> None:
+        """Apply ``fn`` to every tensor (as ``nn.Module._apply`` does for ``.to()``).
+
+        On a new device the generator is rebuilt there, seeded from the old one (the draws
+        then differ from those the old device would have made); a new float dtype becomes
+        the payload storage dtype.
+        """
+        for name, value in list(vars(self).items()):
+            if isinstance(value, torch.Tensor):
+                setattr(self, name, fn(value))
+        device, self.dtype = self._state.device, self._payloads.dtype
+        if device != self.device:
+            seed = int(torch.randint(0, 2**62, (), generator=self.generator))
+            self.device, self.generator = device, torch.Generator(device=device)
+            self.generator.manual_seed(seed)
+            self._discard_block()
 
     # ----------------------------------------------------------------------------- reset
     def reset(self, mask: torch.Tensor | None = None) -> None:
@@ -229,17 +293,18 @@ class FCFSQueue:
         The other envs are untouched (their packets, slot, counters, ``p`` and ``q``).
         """
         if mask is None:
-            self.slot = torch.zeros_like(self.slot)
-            self._counts = torch.zeros_like(self._counts)
+            self._state = torch.zeros_like(self._state)
             self._max_length_bound = 0
             if self.mode == "varying":
                 self._pq = self._draw_pq()
-            return
-        mask = mask.reshape(self.num_envs).to(device=self.device, dtype=torch.bool)
-        self.slot = self.slot.masked_fill(mask, 0)
-        self._counts = self._counts.masked_fill(mask, 0)
-        if self.mode == "varying":
-            self._pq = torch.where(mask, self._draw_pq(), self._pq)
+        else:
+            mask = mask.reshape(self.num_envs).to(device=self.device, dtype=torch.bool)
+            self._state = self._state.masked_fill(mask, 0)
+            if self.mode == "varying":
+                self._pq = torch.where(mask, self._draw_pq(), self._pq)
+        if self.mode == "varying" and self._block_pos < self._block_slots:
+            pending = slice(self._block_pos, None)  # the coins still to come use the new p, q
+            self._increments[pending, 1:] = self._uniforms[pending] < self._pq
 
     def _draw_pq(self) -> torch.Tensor:
         """``[p; q]``, ``[2, N]``: log-uniform ``q``, then ``p`` (see the module docstring)."""
@@ -289,42 +354,58 @@ class FCFSQueue:
                 "or pass check_finite=False to skip this check"
             )
         self._ensure_capacity()
-        coins = self._coins(arrive, succeed)
-        if active is None:
-            self.slot = self.slot + 1
-        else:
-            active = active.reshape(self.num_envs).to(device=self.device, dtype=torch.bool)
-            coins = coins & active
-            self.slot = self.slot + active
-        rows = self._rows(self._counts)  # [tail; head]
+        increment = self._increments_of_slot(arrive, succeed)  # [1; arrive; succeed]
+        if active is not None:
+            active = active.reshape(self.num_envs).to(device=self.device, dtype=torch.int64)
+            increment = increment * active
+        state = self._state
+        new = state + increment
+        # a success moves the head on unless the queue is empty: deliveries never overtake
+        # arrivals (the packet that just arrived to an empty queue can leave at once)
+        torch.minimum(new[2], new[1], out=new[2])
+        served = new[2] > state[2]
+        rows = self._rows(state[1:])  # [tail; head] before the slot
         # Arrival. The tail cell is always free (length < capacity), so writing it for
         # every env is harmless where nothing arrives: it stays outside the queue.
         self._payloads.index_copy_(0, rows[0], payload.to(self.dtype))
-        self._stamps.index_copy_(0, rows[0], self.slot)
-        # Service of the head (the packet that just arrived, if the queue was empty): a
-        # success moves the head on unless the queue is empty, i.e. deliveries can never
-        # overtake arrivals.
-        counts = self._counts + coins
-        torch.minimum(counts[1], counts[0], out=counts[1])
-        served = counts[1] > self._counts[1]
-        self._counts = counts
+        self._stamps.index_copy_(0, rows[0], new[0])
+        self._state = new
         # envs that deliver nothing read the empty row (zeros, stamp -1)
         head = torch.where(served, rows[1], self._empty_row)
         payload = self._payloads.index_select(0, head)
         return Delivery(served, payload, self._stamps.index_select(0, head))
 
-    def _coins(self, arrive: torch.Tensor | None, succeed: torch.Tensor | None) -> torch.Tensor:
-        """Bool ``[2, N]``: [arrival; service success] of this slot."""
-        if arrive is None or succeed is None:
-            u = torch.rand(
-                2, self.num_envs, generator=self.generator, device=self.device, dtype=torch.float32
-            )
-            coins = u < self._pq
+    def _increments_of_slot(
+        self, arrive: torch.Tensor | None, succeed: torch.Tensor | None
+    ) -> torch.Tensor:
+        """Int64 ``[3, N]``: ``[1; arrival; service success]`` of this slot."""
+        if arrive is not None and succeed is not None:  # trace-driven: no draw
+            ones = torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
+            coins = [ones, arrive.reshape(self.num_envs), succeed.reshape(self.num_envs)]
+            return torch.stack([c.to(self.device, torch.int64) for c in coins])
+        if self._block_pos == self._block_slots:
+            self._draw_block()
+        increment = self._increments[self._block_pos]
+        self._block_pos += 1
         if arrive is None and succeed is None:
-            return coins
-        arrive = coins[0] if arrive is None else arrive.to(self.device, torch.bool)
-        succeed = coins[1] if succeed is None else succeed.to(self.device, torch.bool)
-        return torch.stack([arrive.reshape(self.num_envs), succeed.reshape(self.num_envs)])
+            return increment
+        increment = increment.clone()
+        for row, override in ((1, arrive), (2, succeed)):
+            if override is not None:
+                increment[row] = override.reshape(self.num_envs).to(self.device, torch.int64)
+        return increment
+
+    def _draw_block(self) -> None:
+        """The coins of the next ``K`` slots: uniforms ``[K, 2, N]`` and increments."""
+        k, n = self._block_slots, self.num_envs
+        self._uniforms = torch.rand(k, 2, n, generator=self.generator, device=self.device)
+        self._increments = torch.ones(k, 3, n, dtype=torch.int64, device=self.device)
+        self._increments[:, 1:] = self._uniforms < self._pq
+        self._block_pos = 0
+
+    def _discard_block(self) -> None:
+        self._uniforms = self._increments = None
+        self._block_pos = self._block_slots
 
     def _ensure_capacity(self) -> None:
         """Grow the buffer before a slot in which some queue could overflow (rare sync)."""
@@ -342,7 +423,7 @@ class FCFSQueue:
         """
         if capacity < self.capacity or capacity & (capacity - 1):
             raise ValueError(f"capacity must be a power of two >= {self.capacity}, got {capacity}")
-        old_cap, deliveries = self.capacity, self._counts[1]
+        old_cap, deliveries = self.capacity, self._state[2]
         cells = torch.arange(old_cap, device=self.device)[:, None]  # [old_cap, 1]
         # sequence number of the packet (live or stale) held in each old cell
         seq = deliveries + ((cells - deliveries) & (old_cap - 1))  # [old_cap, N]
@@ -356,10 +437,17 @@ class FCFSQueue:
     # -------------------------------------------------------------------------- helpers
     def queued_stamps(self, env: int) -> torch.Tensor:
         """Stamps of env ``env``'s queued packets, head first (for inspection and tests)."""
-        first, last = int(self._counts[1, env]), int(self._counts[0, env])
+        first, last = int(self._state[2, env]), int(self._state[1, env])
         seq = torch.arange(first, last, device=self.device)
         rows = env + (seq & (self.capacity - 1)) * self.num_envs
         return self._stamps[rows]
+
+
+def _clone_generator(generator: torch.Generator) -> torch.Generator:
+    """A new generator on the same device, in the same state."""
+    other = torch.Generator(device=generator.device)
+    other.set_state(generator.get_state())
+    return other
 
 
 def _all_finite(x: torch.Tensor) -> bool:

@@ -16,8 +16,11 @@ Number = float | int
 def check_probability(name: str, value: Number | torch.Tensor) -> None:
     """Raise ``ValueError`` unless every entry of ``value`` lies in ``(0, 1]``.
 
-    NaN is rejected too (it lies in no range).
+    NaN is rejected too (it lies in no range), and so are bools (``True`` is no probability,
+    even though Python reads it as 1).
     """
+    if isinstance(value, bool) or (isinstance(value, torch.Tensor) and value.dtype == torch.bool):
+        raise ValueError(f"{name} must be a number in (0, 1], got the bool {value!r}")
     if isinstance(value, torch.Tensor):
         bad = ~((value > 0) & (value <= 1))
         if bool(bad.any()):

@@ -3,15 +3,17 @@
 Reads what :class:`~laa_rl.transforms.NetworkTransform` delivered in this slot and keeps,
 per env, the freshest measurement received so far, ``y~(t)``, and its age
 ``Delta(t) = t - U_t`` per group (``[..., 0]`` the state part, ``measurement[...,
-:target_dim]``; ``[..., 1]`` the control part, ``measurement[..., target_dim:]``).
+:target_dim]``; ``[..., 1]`` the control part, ``measurement[..., target_dim:]``; the split
+is along the last dim of the measurement).
 
 State in the tensordict
 -----------------------
-The transform is functional in its state, as TorchRL's ``StepCounter``: ``y~`` and the
-stamps ``U_t`` are read from the root tensordict (slot ``t``) and written to ``"next"``
-(slot ``t + 1``); they are also registered in the env's state spec, so batched envs
-(``SerialEnv``/``ParallelEnv``) send them to their workers. Partial resets touch only the
-reset envs. The module holds only the generator of the noisy age.
+The transform is functional in its state, as TorchRL's ``StepCounter``: ``y~``, the stamps
+``U_t`` and the noisy age's offset are read from the root tensordict (slot ``t``) and
+written to ``"next"`` (slot ``t + 1``); they are also registered in the env's state spec,
+so batched envs (``SerialEnv``/``ParallelEnv``) send them to their workers. Partial resets
+(and a base env's native auto-reset) touch only the reset envs. The module holds only the
+generator of the noisy age (it follows ``clone()``, ``.to()`` and ``state_dict()``).
 
 Noisy age (the paper's imperfect time synchronisation)
 ------------------------------------------------------
@@ -26,14 +28,29 @@ known-control mode the control group has age 0 and noisy age 0. At reset the noi
 The offset ``D_hat - D`` (per group, float) is the noisy age's state; it lives in the
 tensordict with ``y~`` and the stamps. ``noisy_age_model="per_slot"`` is the paper's literal
 model: ``noisy_age = Delta * V + N(0, (0.1 Delta)^2)`` redrawn independently per env, per
-group and per slot from the current age (no state). Either way the estimate is clamped at
-``>= 0`` (a negative age carries no meaning) and is a separate key: the true age and the
-ground truth are never altered, so an estimator can be fed either (``"age"`` or
-``"noisy_age"``); the No-Age ablation is an estimator that reads neither.
-``noisy_age=False`` omits the key (and its random draws) for speed.
+group and per slot from the current age (no state). Either way the estimate is ``>= 0`` (a
+negative age carries no meaning) and is a separate key: the true age and the ground truth
+are never altered, so an estimator can be fed either (``"age"`` or ``"noisy_age"``); the
+No-Age ablation is an estimator that reads neither. ``noisy_age=False`` omits the key (and
+its random draws) for speed.
+
+The draws ``V + 0.1 Z`` are made in blocks of slots (:func:`noise_block_slots`): one
+``torch.rand`` and one ``torch.randn`` serve the next ``K`` slots. Seeding follows
+:mod:`laa_rl.transforms._common` (``seed=None``: re-seeded from torch's global RNG at every
+full reset).
+
+Dtypes
+------
+``received_measurement`` keeps the measurement's dtype (and shape ``[*B, *F]``, any
+``F``, also a scalar ``F = ()``); ages are in the measurement's float dtype, or float32 for
+integer and bool measurements (e.g. FrozenLake's state index).
 """
 
 from __future__ import annotations
+
+import inspect
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import torch
 from tensordict import TensorDictBase
@@ -42,15 +59,38 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from laa_rl import keys
-from laa_rl.transforms.network import (
+from laa_rl.transforms._common import (
     FORWARD_ERROR,
     INT64_MAX,
+    check_seed,
+    clone_generator,
+    float_dtype,
     make_generator,
+    one_key,
+    require,
+    require_spec,
     reset_mask,
     single_reset_key,
 )
 
 NOISY_AGE_MODELS = ("per_packet", "per_slot")
+#: about how many noise draws one block makes (see :func:`noise_block_slots`)
+NOISE_BLOCK_NUMBERS = 16384
+#: the most slots one block of noise draws serves
+MAX_NOISE_BLOCK_SLOTS = 256
+ORDER_HINT = (
+    "AgeTransform reads what NetworkTransform writes: put NetworkTransform before "
+    "AgeTransform in the Compose, and give both the same key names"
+)
+STATE_HINT = (
+    "step the tensordict returned by env.reset() (or step_mdp of the last step), which "
+    "carries the age layer's state"
+)
+
+
+def noise_block_slots(draws_per_slot: int) -> int:
+    """Slots served by one block of noise draws, for ``draws_per_slot`` draws a slot."""
+    return max(1, min(MAX_NOISE_BLOCK_SLOTS, NOISE_BLOCK_NUMBERS // max(1, draws_per_slot)))
 
 
 class AgeTransform(Transform):
@@ -62,16 +102,20 @@ class AgeTransform(Transform):
     ages 0 and ``received`` False (no packet).
 
     Args:
-        measurement_key: the system's measurement ``y(t)`` (read at reset, and every slot in
-            known-control mode). Defaults to ``"measurement"``.
-        target_dim: split index: ``measurement[..., :target_dim]`` is the state group,
-            the rest the control group. ``None``: the base env's ``target_dim`` attribute
-            if it has one, else the whole measurement (an empty control group, whose age
-            then follows the state group).
+        in_keys: the system's measurement ``y(t)``, read at reset (and every slot in
+            known-control mode): one key, or a list of one. Defaults to ``"measurement"``.
+        out_keys: the key of ``y~(t)``, one key. Defaults to ``"received_measurement"``.
 
     Keyword Args:
+        target_dim: split index along the measurement's last dim:
+            ``measurement[..., :target_dim]`` is the state group, the rest the control
+            group. ``None``: the ``target_dim`` class attribute of the base env (laa-rl's
+            systems have one) if the env is reached through ``TransformedEnv`` layers only,
+            else the whole measurement (an empty control group, whose age then follows the
+            state group). Behind ``SerialEnv``/``ParallelEnv`` pass it explicitly: the
+            transform never queries a batched env's workers.
         known_control: the estimator knows the control: the control part of ``y~`` is the
-            current measurement's (``u(t-1)``), with stamp ``t`` and age 0.
+            current measurement's (``u(t-1)``), with stamp ``t``, age 0 and noisy age 0.
         noisy_age: also write ``noisy_age_key`` (default True).
         noisy_age_model: ``"per_packet"`` (default: one delay-estimate error per received
             packet, then growing by one a slot) or ``"per_slot"`` (a fresh draw every slot
@@ -79,47 +123,72 @@ class AgeTransform(Transform):
         noise_scale_high: upper end of the uniform scale ``V`` (paper: 2).
         noise_std_fraction: std of the additive Gaussian as a fraction of the delay (per
             packet) or of the age (per slot) (paper: 0.1).
-        seed: seed of the noisy-age generator (``None``: torch's global RNG); see
-            :meth:`set_seed`.
-        delivered_key, delivered_measurement_key, delivered_stamp_key, slot_key: inputs,
-            written by ``NetworkTransform`` (defaults from :mod:`laa_rl.keys`).
-        received_key, received_measurement_key, received_stamp_key, age_key,
-        noisy_age_key, noisy_age_offset_key: outputs (defaults from :mod:`laa_rl.keys`);
-            the offset ``noisy_age - age`` is written in the per-packet model only.
+        seed: seed of the noisy-age generator (``None``: re-seeded from torch's global RNG
+            at every full reset); see :meth:`set_seed`.
+        delivered_measurement_key, delivered_stamp_key, slot_key: inputs, written by
+            ``NetworkTransform`` (defaults from :mod:`laa_rl.keys`); a delivered stamp of
+            ``-1`` means "nothing delivered".
+        received_key, received_stamp_key, age_key, noisy_age_key, noisy_age_offset_key:
+            the other outputs (defaults from :mod:`laa_rl.keys`); the offset
+            ``noisy_age - age`` is written in the per-packet model only.
         reset_key: the partial-reset key; defaults to the parent env's only reset key.
 
     Writes: ``received`` bool ``[*B, 1]`` (a fresher packet arrived in this slot),
-    ``received_measurement`` ``[*B, D]`` (``y~(t)``), ``received_stamp`` int64 ``[*B, 2]``,
-    ``age`` ``[*B, 2]`` and ``noisy_age`` ``[*B, 2]`` (float, the measurement's dtype, in
-    slots), and, per packet, ``noisy_age_offset`` ``[*B, 2]`` (its state).
+    ``received_measurement`` ``[*B, *F]`` (``y~(t)``, the measurement's dtype),
+    ``received_stamp`` int64 ``[*B, 2]``, ``age`` and ``noisy_age`` ``[*B, 2]`` (in slots,
+    ``>= 0``, float: see the module docstring), and, per packet, ``noisy_age_offset``
+    ``[*B, 2]`` (its state).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl.envs import Compose, GymEnv, TransformedEnv
+        >>> from laa_rl.transforms import AgeTransform, NetworkTransform
+        >>> env = TransformedEnv(
+        ...     GymEnv("CartPole-v1"),
+        ...     Compose(
+        ...         NetworkTransform(0.3, 0.5, in_keys=["observation"], seed=0),
+        ...         AgeTransform(in_keys=["observation"], out_keys=["received_observation"]),
+        ...     ),
+        ... )
+        >>> td = env.reset()
+        >>> td["age"], bool((td["received_observation"] == td["observation"]).all())
+        (tensor([0., 0.]), True)
+        >>> nxt = env.rollout(8, break_when_any_done=False)["next"]
+        >>> bool((nxt["age"] == (nxt["slot"] - nxt["received_stamp"])).all())
+        True
+        >>> bool((nxt["noisy_age"] >= 0).all()), nxt["noisy_age"].shape
+        (True, torch.Size([8, 2]))
     """
 
     invertible = False
 
     def __init__(
         self,
-        measurement_key: NestedKey = keys.MEASUREMENT,
-        target_dim: int | None = None,
+        in_keys: NestedKey | Sequence[NestedKey] | None = None,
+        out_keys: NestedKey | Sequence[NestedKey] | None = None,
         *,
+        target_dim: int | None = None,
         known_control: bool = False,
         noisy_age: bool = True,
         noisy_age_model: str = "per_packet",
         noise_scale_high: float = 2.0,
         noise_std_fraction: float = 0.1,
         seed: int | None = None,
-        delivered_key: NestedKey = keys.DELIVERED,
         delivered_measurement_key: NestedKey = keys.DELIVERED_MEASUREMENT,
         delivered_stamp_key: NestedKey = keys.DELIVERED_STAMP,
         slot_key: NestedKey = keys.SLOT,
         received_key: NestedKey = keys.RECEIVED,
-        received_measurement_key: NestedKey = keys.RECEIVED_MEASUREMENT,
         received_stamp_key: NestedKey = keys.RECEIVED_STAMP,
         age_key: NestedKey = keys.AGE,
         noisy_age_key: NestedKey = keys.NOISY_AGE,
         noisy_age_offset_key: NestedKey = keys.NOISY_AGE_OFFSET,
         reset_key: NestedKey | None = None,
     ) -> None:
-        if target_dim is not None and (not isinstance(target_dim, int) or target_dim < 0):
+        in_key = one_key(in_keys, "AgeTransform in_keys", keys.MEASUREMENT)
+        out_key = one_key(out_keys, "AgeTransform out_keys", keys.RECEIVED_MEASUREMENT)
+        if target_dim is not None and (
+            not isinstance(target_dim, int) or isinstance(target_dim, bool) or target_dim < 0
+        ):
             raise ValueError(f"target_dim must be an int >= 0 or None, got {target_dim!r}")
         if not noise_scale_high >= 0 or not noise_std_fraction >= 0:
             raise ValueError(
@@ -130,47 +199,89 @@ class AgeTransform(Transform):
             raise ValueError(
                 f"noisy_age_model must be one of {NOISY_AGE_MODELS}, got {noisy_age_model!r}"
             )
-        self.measurement_key = measurement_key
-        self.delivered_key, self.delivered_measurement_key = (
-            delivered_key,
-            delivered_measurement_key,
-        )
+        check_seed(seed)
+        super().__init__(in_keys=[in_key], out_keys=[out_key])
+        self.delivered_measurement_key = delivered_measurement_key
         self.delivered_stamp_key, self.slot_key = delivered_stamp_key, slot_key
-        self.received_key, self.received_measurement_key = received_key, received_measurement_key
-        self.received_stamp_key, self.age_key = received_stamp_key, age_key
+        self.received_key, self.received_stamp_key = received_key, received_stamp_key
+        self.age_key = age_key
         self.noisy_age_key = noisy_age_key if noisy_age else None
         self.noisy_age_model = noisy_age_model
         per_packet = noisy_age and noisy_age_model == "per_packet"
         self.noisy_age_offset_key = noisy_age_offset_key if per_packet else None
-        in_keys = [measurement_key, delivered_key, delivered_measurement_key]
-        in_keys += [delivered_stamp_key, slot_key]
-        out_keys = [received_key, received_measurement_key, received_stamp_key, age_key]
-        out_keys += [noisy_age_key] if noisy_age else []
-        out_keys += [noisy_age_offset_key] if per_packet else []
-        super().__init__(in_keys=in_keys, out_keys=out_keys)
         self._target_dim = target_dim
         self.known_control = known_control
         self.noise_scale_high, self.noise_std_fraction = noise_scale_high, noise_std_fraction
         self._seed = seed
         self._reset_key = reset_key
         self.generator: torch.Generator | None = None
+        self._discard_noise()
+        # set at reset: the split, the age dtype, the shape of the received flag over y~
+        self._split, self._age_dtype, self._flag_shape = 0, torch.float32, ()
+        self._has_control_part, self._feature_ndim = False, 1
+
+    @property
+    def written_keys(self) -> list[NestedKey]:
+        """Every key written per slot."""
+        written = [self.received_key, self.out_keys[0], self.received_stamp_key, self.age_key]
+        return written + [k for k in (self.noisy_age_key, self.noisy_age_offset_key) if k]
 
     # ------------------------------------------------------------------------- seeding
     def set_seed(self, seed: int | None) -> None:
-        """Seed the noisy-age generator (rebuilt on the measurement's device at reset)."""
+        """Seed the noisy-age generator (built on the measurement's device at reset);
+        ``None`` goes back to re-seeding from torch's global RNG at every full reset."""
+        check_seed(seed)
         self._seed = seed
         self.generator = None
+        self._discard_noise()
 
     @property
     def reset_key(self) -> NestedKey:
         return single_reset_key(self, self._reset_key)
 
+    # ----------------------------------------------------------- state follows the module
+    def clone(self) -> AgeTransform:
+        """A copy with no parent and its own generator (same state) and pending draws."""
+        other = super().clone()
+        other.generator = clone_generator(self.generator)
+        other._noise = None if self._noise is None else self._noise.clone()
+        return other
+
+    def get_extra_state(self) -> dict[str, Any]:
+        gen = self.generator
+        return {
+            "seed": self._seed,
+            "generator": None if gen is None else (gen.device, gen.get_state()),
+            "noise": self._noise,
+            "noise_pos": self._noise_pos,
+        }
+
+    def set_extra_state(self, state: dict[str, Any]) -> None:
+        self._seed, self.generator = state["seed"], None
+        if state["generator"] is not None:
+            device, gen_state = state["generator"]
+            self.generator = torch.Generator(device=device)
+            self.generator.set_state(gen_state)
+        self._noise, self._noise_pos = state["noise"], state["noise_pos"]
+
+    def _apply(self, fn: Callable[[torch.Tensor], torch.Tensor], recurse: bool = True):
+        out = super()._apply(fn, recurse)
+        gen = self.generator
+        if gen is not None and fn(torch.empty(0, device=gen.device)).device != gen.device:
+            device = fn(torch.empty(0, device=gen.device)).device
+            seed = int(torch.randint(0, 2**62, (), generator=gen))
+            self.generator = make_generator(device, seed)  # seeded from the old one
+            self._discard_noise()
+        return out
+
+    # ------------------------------------------------------------------------ target_dim
     def resolve_target_dim(self, measurement_dim: int) -> int:
-        """The split index for a measurement of ``measurement_dim`` entries."""
+        """The split index for a measurement of ``measurement_dim`` entries (last dim)."""
         target_dim = self._target_dim
         if target_dim is None:
-            base = getattr(self.parent, "base_env", None)
-            target_dim = getattr(base, "target_dim", measurement_dim)
+            target_dim = self._base_env_target_dim()
+        if target_dim is None:
+            target_dim = measurement_dim
         if not 0 <= target_dim <= measurement_dim:
             raise ValueError(
                 f"target_dim must lie in [0, {measurement_dim}] (the measurement size), "
@@ -178,89 +289,100 @@ class AgeTransform(Transform):
             )
         return int(target_dim)
 
+    def _base_env_target_dim(self) -> int | None:
+        """The base env's ``target_dim`` class/instance attribute, looked up statically
+        (never through an env's ``__getattr__``, which batched envs forward to workers)."""
+        parent = self.parent
+        env = None if parent is None else parent.base_env
+        while env is not None and inspect.getattr_static(env, "base_env", None) is not None:
+            env = env.base_env  # nested TransformedEnv
+        value = None if env is None else inspect.getattr_static(env, "target_dim", None)
+        return value if isinstance(value, int) and not isinstance(value, bool) else None
+
+    def _set_layout(self, feature_shape: torch.Size, dtype: torch.dtype) -> None:
+        """Split, age dtype and flag shape for a measurement of ``[*B, *feature_shape]``."""
+        measurement_dim = feature_shape[-1] if len(feature_shape) else 1
+        self._split = self.resolve_target_dim(measurement_dim)
+        self._has_control_part = len(feature_shape) > 0 and self._split < measurement_dim
+        self._age_dtype = float_dtype(dtype)
+        self._feature_ndim = len(feature_shape)
+
     # ------------------------------------------------------------------------ reset/step
     def _reset(
         self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
     ) -> TensorDictBase:
-        measurement = tensordict_reset.get(self.measurement_key)
-        slot = tensordict_reset.get(self.slot_key)
-        if self.generator is None or self.generator.device != measurement.device:
-            self.generator = make_generator(measurement.device, self._seed)
-        self._split = self.resolve_target_dim(measurement.shape[-1])
-        fresh_stamp = slot.expand(*slot.shape[:-1], 2)
-        received_measurement, stamp = measurement.clone(), fresh_stamp.clone()
+        hint = f"pass in_keys=[<the measurement key>] ({ORDER_HINT})"
+        measurement = require(tensordict_reset, self.in_keys[0], "AgeTransform", hint)
+        slot = require(tensordict_reset, self.slot_key, "AgeTransform", ORDER_HINT)
+        batch = tensordict_reset.batch_size
+        self._set_layout(measurement.shape[len(batch) :], measurement.dtype)
+        self._flag_shape = (*batch, *[1] * self._feature_ndim)
+        mask = reset_mask(tensordict, self.reset_key)
+        self._prepare_generator(measurement.device, full_reset=mask is None)
+        # read the old state first: under a native auto-reset both tensordicts are one
+        held = None if mask is None else self._held_state(tensordict)
+        received_measurement = measurement.clone()
+        stamp = slot.expand(*slot.shape[:-1], 2).clone()
         offset = None
         if self.noisy_age_offset_key is not None:
-            offset = torch.zeros(
-                stamp.shape, dtype=self._age_dtype(measurement), device=slot.device
+            offset = torch.zeros(stamp.shape, dtype=self._age_dtype, device=slot.device)
+        if held is not None:  # partial reset: the other envs keep their state
+            keep = ~mask.view(*batch, 1)
+            received_measurement = torch.where(
+                ~mask.view(self._flag_shape), held[0], received_measurement
             )
-        mask = reset_mask(tensordict, self.reset_key)
-        old_measurement = tensordict.get(self.received_measurement_key, None)
-        old_stamp = tensordict.get(self.received_stamp_key, None)
-        if mask is not None and old_measurement is not None and old_stamp is not None:
-            keep = ~mask.unsqueeze(-1)  # partial reset: the other envs keep their state
-            received_measurement = torch.where(keep, old_measurement, received_measurement)
-            stamp = torch.where(keep, old_stamp, stamp)
-            old_offset = None if offset is None else tensordict.get(self.noisy_age_offset_key, None)
-            if old_offset is not None:
-                offset = torch.where(keep, old_offset, offset)
+            stamp = torch.where(keep, held[1], stamp)
+            offset = None if offset is None else torch.where(keep, held[2], offset)
         received = torch.zeros(slot.shape, dtype=torch.bool, device=slot.device)
-        return self._write(tensordict_reset, received, received_measurement, stamp, slot, offset)
+        age = (slot - stamp).to(self._age_dtype)
+        noisy = None if offset is None else age + offset
+        if offset is None and self.noisy_age_key is not None:  # per slot
+            noisy = (age * self._next_noise(age.shape)).clamp_min_(0.0)
+        return self._write(
+            tensordict_reset, received, received_measurement, stamp, age, noisy, offset
+        )
+
+    def _held_state(self, tensordict: TensorDictBase) -> list[torch.Tensor] | None:
+        """``[y~, stamps(, offset)]`` of the root tensordict, or None if any is absent."""
+        state = [tensordict.get(key, None) for key in self._state_keys()]
+        return None if any(v is None for v in state) else state
+
+    def _reset_on_native_autoreset(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
+        """A base env that reset some envs itself: restart their age as a reset would."""
+        return self._reset(tensordict, tensordict_reset)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        held = tensordict.get(self.received_measurement_key, None)
-        held_stamp = tensordict.get(self.received_stamp_key, None)
-        if held is None or held_stamp is None:
-            raise KeyError(
-                f"AgeTransform: {self.received_measurement_key!r} / "
-                f"{self.received_stamp_key!r} missing from the root tensordict; step the "
-                "tensordict returned by env.reset() (or step_mdp of the last step)"
-            )
-        delivered = next_tensordict.get(self.delivered_key)
-        stamp_in = next_tensordict.get(self.delivered_stamp_key)
+        held = require(tensordict, self.out_keys[0], "AgeTransform", STATE_HINT)
+        held_stamp = require(tensordict, self.received_stamp_key, "AgeTransform", STATE_HINT)
+        stamp_in = require(next_tensordict, self.delivered_stamp_key, "AgeTransform", ORDER_HINT)
+        payload = next_tensordict.get(self.delivered_measurement_key)
         slot = next_tensordict.get(self.slot_key)
-        received = delivered & (stamp_in > held_stamp[..., :1])  # fresher than what we hold
-        measurement = torch.where(
-            received, next_tensordict.get(self.delivered_measurement_key), held
-        )
+        # fresher than what we hold (a delivered stamp of -1 is "nothing": never fresher)
+        received = stamp_in > held_stamp[..., :1]
+        flag = received if self._feature_ndim == 1 else received.view(self._flag_shape)
+        measurement = torch.where(flag, payload, held)
         if self.known_control:
             state_stamp = torch.where(received, stamp_in, held_stamp[..., :1])
             stamp = torch.cat([state_stamp, slot], -1)
-            control = next_tensordict.get(self.measurement_key)[..., self._split :]
-            measurement = torch.cat([measurement[..., : self._split], control], -1)
+            if self._has_control_part:
+                control = next_tensordict.get(self.in_keys[0])[..., self._split :]
+                measurement = torch.cat([measurement[..., : self._split], control], -1)
         else:
             stamp = torch.where(received, stamp_in, held_stamp)
-        offset = None
+        age = (slot - stamp).to(self._age_dtype)
+        noisy = offset = None
         if self.noisy_age_offset_key is not None:
-            offset = self._packet_offset(tensordict, received, slot - stamp_in, measurement)
-        return self._write(next_tensordict, received, measurement, stamp, slot, offset)
-
-    def _packet_offset(
-        self,
-        tensordict: TensorDictBase,
-        received: torch.Tensor,
-        delay: torch.Tensor,
-        measurement: torch.Tensor,
-    ) -> torch.Tensor:
-        """Per-packet model: the offset ``noisy_age - age`` ``[*B, 2]`` after this slot.
-
-        A received packet of delay ``D`` gets ``D_hat - D`` with ``D_hat = max(0, D (V + f Z))``
-        (one draw shared by both groups); otherwise the held offset is kept. In known-control
-        mode the control group's offset stays 0.
-        """
-        held = tensordict.get(self.noisy_age_offset_key, None)
-        if held is None:
-            raise KeyError(
-                f"AgeTransform: {self.noisy_age_offset_key!r} missing from the root "
-                "tensordict; step the tensordict returned by env.reset() (or step_mdp of the "
-                "last step)"
-            )
-        delay = delay.to(held.dtype)
-        fresh = self._noisy(delay) - delay  # [*B, 1]: one draw per packet
-        offset = torch.where(received, fresh, held)
-        if self.known_control:
-            offset = torch.cat([offset[..., :1], torch.zeros_like(offset[..., 1:])], -1)
-        return offset
+            held_offset = require(tensordict, self.noisy_age_offset_key, "AgeTransform", STATE_HINT)
+            # at a reception age = D (both groups of the packet; 0 for a known control):
+            # offset = max(0, D (V + f Z)) - D, then held; noisy age = age + offset >= 0
+            fresh = (age * self._next_noise(received.shape)).clamp_min_(0.0).sub_(age)
+            offset = torch.where(received, fresh, held_offset)
+            noisy = age + offset
+        elif self.noisy_age_key is not None:  # per slot: a fresh draw per group
+            noisy = (age * self._next_noise(age.shape)).clamp_min_(0.0)
+        return self._write(next_tensordict, received, measurement, stamp, age, noisy, offset)
 
     def _write(
         self,
@@ -268,59 +390,87 @@ class AgeTransform(Transform):
         received: torch.Tensor,
         measurement: torch.Tensor,
         stamp: torch.Tensor,
-        slot: torch.Tensor,
-        offset: torch.Tensor | None = None,
+        age: torch.Tensor,
+        noisy: torch.Tensor | None,
+        offset: torch.Tensor | None,
     ) -> TensorDictBase:
-        age = (slot - stamp).to(self._age_dtype(measurement))
         td.set(self.received_key, received)
-        td.set(self.received_measurement_key, measurement)
+        td.set(self.out_keys[0], measurement)
         td.set(self.received_stamp_key, stamp)
         td.set(self.age_key, age)
+        if noisy is not None:
+            td.set(self.noisy_age_key, noisy)
         if offset is not None:
             td.set(self.noisy_age_offset_key, offset)
-            td.set(self.noisy_age_key, (age + offset).clamp_min_(0.0))
-        elif self.noisy_age_key is not None:
-            td.set(self.noisy_age_key, self._noisy(age))
         return td
 
-    @staticmethod
-    def _age_dtype(measurement: torch.Tensor) -> torch.dtype:
-        return measurement.dtype
+    # -------------------------------------------------------------------------- noise
+    def _state_keys(self) -> list[NestedKey]:
+        state = [self.out_keys[0], self.received_stamp_key]
+        return state + ([self.noisy_age_offset_key] if self.noisy_age_offset_key else [])
 
-    def _noisy(self, age: torch.Tensor) -> torch.Tensor:
-        """``age * U(0, high) + N(0, (fraction * age)^2)`` = ``age * (U + fraction * Z)``."""
+    def _prepare_generator(self, device: torch.device, full_reset: bool) -> None:
         gen = self.generator
-        z = torch.randn(age.shape, generator=gen, dtype=age.dtype, device=age.device)
-        noise = torch.empty_like(age).uniform_(0.0, self.noise_scale_high, generator=gen)
-        return noise.add_(z, alpha=self.noise_std_fraction).mul_(age).clamp_min_(0.0)
+        if gen is None or gen.device != device:
+            self.generator = make_generator(device, self._seed)
+            self._discard_noise()
+        elif full_reset and self._seed is None:  # from torch's global RNG (see _common)
+            self.generator.manual_seed(int(torch.randint(0, 2**62, (), dtype=torch.int64)))
+            self._discard_noise()
+
+    def _discard_noise(self) -> None:
+        self._noise: torch.Tensor | None = None
+        self._noise_pos = 0
+
+    def _next_noise(self, shape: torch.Size) -> torch.Tensor:
+        """``V + f Z`` of this slot, ``shape`` (drawn in blocks of slots)."""
+        noise = self._noise
+        if noise is None or self._noise_pos == noise.shape[0] or noise.shape[1:] != shape:
+            noise = self._noise = self._draw_noise(shape)
+            self._noise_pos = 0
+        self._noise_pos += 1
+        return noise[self._noise_pos - 1]
+
+    def _draw_noise(self, shape: torch.Size) -> torch.Tensor:
+        """``K`` slots of ``V + f Z``: ``V ~ U(0, high)``, ``Z ~ N(0, 1)``, ``[K, *shape]``."""
+        block = (noise_block_slots(shape.numel()), *shape)
+        gen, dtype, device = self.generator, self._age_dtype, self.generator.device
+        uniform = torch.rand(block, generator=gen, dtype=dtype, device=device)
+        normal = torch.randn(block, generator=gen, dtype=dtype, device=device)
+        return uniform.mul_(self.noise_scale_high).add_(normal, alpha=self.noise_std_fraction)
 
     # --------------------------------------------------------------------------- specs
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        measurement_spec = observation_spec[self.measurement_key]
-        self.resolve_target_dim(measurement_spec.shape[-1])  # validate early
+        hint = f"pass in_keys=[<the measurement key>] ({ORDER_HINT})"
+        measurement_spec = require_spec(observation_spec, self.in_keys[0], "AgeTransform", hint)
+        for key in (self.slot_key, self.delivered_stamp_key, self.delivered_measurement_key):
+            require_spec(observation_spec, key, "AgeTransform", ORDER_HINT)
         batch, device = observation_spec.shape, observation_spec.device
-        dtype = measurement_spec.dtype
+        self._set_layout(measurement_spec.shape[len(batch) :], measurement_spec.dtype)
         observation_spec[self.received_key] = Categorical(
             2, shape=(*batch, 1), dtype=torch.bool, device=device
         )
         for key, spec in self._state_specs(observation_spec).items():
             observation_spec[key] = spec
+        high = torch.finfo(self._age_dtype).max
         for key in (self.age_key, self.noisy_age_key):
             if key is not None:  # ages are >= 0, in slots
-                observation_spec[key] = Unbounded(shape=(*batch, 2), dtype=dtype, device=device)
+                observation_spec[key] = Bounded(
+                    0.0, high, shape=(*batch, 2), dtype=self._age_dtype, device=device
+                )
         return observation_spec
 
     def _state_specs(self, observation_spec: Composite) -> dict:
-        measurement_spec = observation_spec[self.measurement_key]
+        measurement_spec = observation_spec[self.in_keys[0]]
         batch, device = observation_spec.shape, observation_spec.device
         stamp = Bounded(0, INT64_MAX, shape=(*batch, 2), dtype=torch.int64, device=device)
         specs = {
-            self.received_measurement_key: measurement_spec.clone(),
+            self.out_keys[0]: measurement_spec.clone(),
             self.received_stamp_key: stamp,
         }
         if self.noisy_age_offset_key is not None:  # noisy_age - age >= -age: unbounded
             specs[self.noisy_age_offset_key] = Unbounded(
-                shape=(*batch, 2), dtype=measurement_spec.dtype, device=device
+                shape=(*batch, 2), dtype=float_dtype(measurement_spec.dtype), device=device
             )
         return specs
 
@@ -330,6 +480,8 @@ class AgeTransform(Transform):
             input_spec["full_state_spec"] = Composite(
                 shape=input_spec.shape, device=input_spec.device
             )
+        hint = f"pass in_keys=[<the measurement key>] ({ORDER_HINT})"
+        require_spec(observation_spec, self.in_keys[0], "AgeTransform", hint)
         for key, spec in self._state_specs(observation_spec).items():
             input_spec["full_state_spec", key] = spec
         return input_spec

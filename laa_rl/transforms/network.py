@@ -7,31 +7,36 @@ usable on any TorchRL env (its keys are arguments), e.g.
 Where the state lives
 ---------------------
 The queue is variable-size storage (a growing ring buffer of packets per env), so it lives
-in the transform (module state), not in the tensordict; the tensordict only receives this
-slot's outputs. Consequences, as for any stateful simulator:
+in the transform (module state), not in the tensordict: carrying it there would put the
+whole buffer into every step of a rollout or replay buffer. The tensordict receives this
+slot's outputs only. The queue behaves like a TorchRL transform's buffers:
 
-* the env must be stepped sequentially (``reset`` then ``step``, ``step``, ...); stepping an
-  old tensordict again does not rewind the queue;
-* partial resets (``"_reset"`` masks, e.g. from ``step_and_maybe_reset``) empty only the
-  queues of the reset envs; the others keep their packets, slot and ``p``, ``q``;
-* the queue is (re)built at a full reset whenever the batch shape, payload shape, dtype or
-  device changes (batch-unlocked envs such as ``PendulumEnv`` get their batch at reset);
-* the queue is not part of ``state_dict()``; under ``SerialEnv``/``ParallelEnv`` every
-  worker holds its own queue;
-* partial steps (a ``"_step"`` mask in the input) advance only the named envs; the others
-  keep their slot and queue and deliver nothing.
+* ``clone()`` gives an independent copy (same packets and generator state);
+* ``.to(device)`` moves it (the generator is rebuilt on the new device, seeded from the
+  old one); ``state_dict()`` / ``load_state_dict()`` save and restore it exactly (through
+  ``nn.Module``'s extra state);
+* under ``SerialEnv``/``ParallelEnv`` every worker holds its own queue.
+
+As for any stateful simulator, the env is stepped sequentially (``reset`` then ``step``,
+``step``, ...): stepping an old tensordict again does not rewind the queue. Partial resets
+(``"_reset"`` masks, e.g. from ``step_and_maybe_reset``, or a base env's native auto-reset)
+empty only the queues of the reset envs; the others keep their packets, slot and ``p``,
+``q``. Partial steps (a ``"_step"`` mask) advance only the named envs. The queue is
+(re)built at a full reset whenever the batch shape, payload shape, dtype or device changes
+(batch-unlocked envs such as ``PendulumEnv`` get their batch at reset).
 
 Seeding
 -------
-The queue draws from its own ``torch.Generator``: ``seed`` here, or :meth:`set_seed` (which
-``laa_rl.envs.make_env`` calls from ``env.set_seed``). TorchRL's ``env.set_seed`` alone does
-not reach transforms. With ``seed=None`` the generator is seeded from torch's global RNG
-when the queue is built, so ``torch.manual_seed`` still makes runs reproducible.
+The queue draws from its own ``torch.Generator``, in blocks of slots (see
+:class:`~laa_rl.network.FCFSQueue`). ``seed=<int>`` or :meth:`NetworkTransform.set_seed`
+pins it; with ``seed=None`` it is re-seeded from torch's global RNG at every full reset,
+which is how TorchRL's ``set_seed`` path reaches it (see :mod:`laa_rl.transforms._common`).
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import torch
 from tensordict import TensorDictBase
@@ -42,48 +47,22 @@ from torchrl.envs.transforms import Transform
 from laa_rl import keys
 from laa_rl.network.queue import MODES, FCFSQueue, check_varying_ranges
 from laa_rl.network.theory import check_probability, check_stable
-
-INT64_MAX = torch.iinfo(torch.int64).max
-FORWARD_ERROR = (
-    "{} is stateful: it runs inside env.reset / env.step only (it cannot be called on "
-    "stored data, e.g. from a replay buffer)."
+from laa_rl.transforms._common import (
+    FORWARD_ERROR,
+    INT64_MAX,
+    check_seed,
+    float_dtype,
+    one_key,
+    require,
+    require_spec,
+    reset_mask,
+    single_reset_key,
 )
 
-
-def reset_mask(tensordict: TensorDictBase, reset_key: NestedKey) -> torch.Tensor | None:
-    """The partial-reset mask ``[*B]`` under ``reset_key``; ``None`` means "reset every env"."""
-    reset = tensordict.get(reset_key, None)
-    if reset is None:
-        return None
-    ndim = tensordict.batch_dims
-    if reset.ndim > ndim:
-        reset = reset.flatten(ndim, -1).any(-1)
-    return reset.to(torch.bool)
-
-
-def single_reset_key(transform: Transform, reset_key: NestedKey | None) -> NestedKey:
-    """``reset_key`` if given, else the one reset key of ``transform``'s parent env."""
-    if reset_key is not None:
-        return reset_key
-    parent = transform.parent
-    if parent is None:
-        return "_reset"
-    reset_keys = parent.reset_keys
-    if len(reset_keys) != 1:
-        raise ValueError(
-            f"{type(transform).__name__} needs one reset key, the env has {reset_keys}; "
-            "pass reset_key explicitly"
-        )
-    return reset_keys[0]
-
-
-def make_generator(device: torch.device, seed: int | None) -> torch.Generator:
-    """A ``torch.Generator`` on ``device``, seeded with ``seed`` (``None``: torch's RNG)."""
-    generator = torch.Generator(device=device)
-    if seed is None:
-        seed = int(torch.randint(0, 2**62, (), dtype=torch.int64))
-    generator.manual_seed(int(seed))
-    return generator
+IN_KEY_HINT = (
+    "pass in_keys=[<the key of the measurement>] (a packet carries one tensor: concatenate "
+    "several keys first, e.g. with CatTensors)"
+)
 
 
 def _check_pq(p, q, mode: str, allow_unstable: bool) -> None:
@@ -115,9 +94,10 @@ class NetworkTransform(Transform):
         p: arrival probability per slot in ``(0, 1]``; float, or a tensor with one entry
             per env (``batch_size.numel()`` entries, or shape ``batch_size``). Fixed mode.
         q: service success probability per slot in ``(0, 1]``, same forms as ``p``.
-        in_keys: the measurement key (exactly one; a packet carries one tensor, so
-            concatenate several keys first, e.g. with ``CatTensors``). Defaults to
-            ``["measurement"]``.
+        in_keys: the measurement key: one key, or a list of one (a packet carries one
+            tensor, of any shape ``[*B, *F]`` and dtype). Defaults to ``"measurement"``.
+        out_keys: the key of the delivered payload (one key). Defaults to
+            ``"delivered_measurement"``.
 
     Keyword Args:
         mode: ``"fixed"`` or ``"varying"`` (per env and per episode, at every reset,
@@ -127,28 +107,40 @@ class NetworkTransform(Transform):
         allow_unstable: accept ``p >= q`` (the queue then grows without bound).
         check_finite: raise ``ValueError`` when a NaN/inf measurement reaches the network
             (one host sync per step; ``False`` for speed).
-        seed: seed of the queue's generator (see the module docstring).
+        diagnostics: also write ``queue_length``, ``network_p`` and ``network_q`` every
+            slot (default ``False``: three keys fewer per step).
+        seed: seed of the queue's generator (``None``: re-seeded from torch's global RNG at
+            every full reset; see the module docstring).
         capacity: initial ring-buffer capacity per env (it doubles when needed).
-        slot_key, delivered_key, delivered_measurement_key, delivered_stamp_key,
-        queue_length_key, network_p_key, network_q_key: output keys (defaults from
-            :mod:`laa_rl.keys`).
+        slot_key, delivered_key, delivered_stamp_key, queue_length_key, network_p_key,
+        network_q_key: the other output keys (defaults from :mod:`laa_rl.keys`).
         reset_key: the partial-reset key; defaults to the parent env's only reset key.
 
     Writes, every slot (shape ``[*B, 1]`` unless said): ``slot`` (int64 ``t``),
-    ``delivered`` (bool), ``delivered_measurement`` (``[*B, *F]``, the delivered payload,
-    zeros if none), ``delivered_stamp`` (int64, its stamp, ``-1`` if none),
-    ``queue_length`` (int64, packets waiting or in service after the slot), ``network_p``
-    and ``network_q`` (this episode's probabilities, the measurement's float dtype).
-    At reset: slot 0, nothing delivered, empty queue.
+    ``delivered`` (bool), ``delivered_measurement`` (``[*B, *F]``, the delivered payload in
+    the measurement's dtype, zeros if none), ``delivered_stamp`` (int64, its stamp, ``-1``
+    if none); with ``diagnostics``: ``queue_length`` (int64, packets waiting or in service
+    after the slot), ``network_p`` and ``network_q`` (this episode's probabilities, in the
+    measurement's float dtype, float32 for integer measurements). At reset: slot 0, nothing
+    delivered, empty queue.
 
     Examples:
+        >>> import torch
         >>> from torchrl.envs import GymEnv, TransformedEnv
+        >>> from laa_rl.transforms import NetworkTransform
         >>> env = TransformedEnv(
-        ...     GymEnv("Pendulum-v1"), NetworkTransform(0.1, 0.3, in_keys=["observation"])
+        ...     GymEnv("Pendulum-v1"),
+        ...     NetworkTransform(0.3, 0.5, in_keys=["observation"], seed=0),
         ... )
-        >>> td = env.rollout(5)
+        >>> td = env.rollout(6)
         >>> td["next", "slot"].squeeze(-1)
-        tensor([1, 2, 3, 4, 5])
+        tensor([1, 2, 3, 4, 5, 6])
+        >>> delivered = td["next", "delivered"].squeeze(-1)
+        >>> stamps = td["next", "delivered_stamp"].squeeze(-1)
+        >>> bool((stamps[~delivered] == -1).all()), bool((stamps[delivered] >= 1).all())
+        (True, True)
+        >>> td["next", "delivered_measurement"].shape  # the payload keeps its shape
+        torch.Size([6, 3])
     """
 
     invertible = False
@@ -157,50 +149,57 @@ class NetworkTransform(Transform):
         self,
         p: float | torch.Tensor = 0.1,
         q: float | torch.Tensor = 0.3,
-        in_keys: Sequence[NestedKey] | None = None,
+        in_keys: NestedKey | Sequence[NestedKey] | None = None,
+        out_keys: NestedKey | Sequence[NestedKey] | None = None,
         *,
         mode: str = "fixed",
         q_range: tuple[float, float] = (1e-2, 1.0),
         p_low: float = 1e-3,
         allow_unstable: bool = False,
         check_finite: bool = True,
+        diagnostics: bool = False,
         seed: int | None = None,
         capacity: int = 64,
         slot_key: NestedKey = keys.SLOT,
         delivered_key: NestedKey = keys.DELIVERED,
-        delivered_measurement_key: NestedKey = keys.DELIVERED_MEASUREMENT,
         delivered_stamp_key: NestedKey = keys.DELIVERED_STAMP,
         queue_length_key: NestedKey = keys.QUEUE_LENGTH,
         network_p_key: NestedKey = keys.NETWORK_P,
         network_q_key: NestedKey = keys.NETWORK_Q,
         reset_key: NestedKey | None = None,
     ) -> None:
-        in_keys = [keys.MEASUREMENT] if in_keys is None else list(in_keys)
-        if len(in_keys) != 1:
-            raise ValueError(f"NetworkTransform takes exactly one in_key, got {in_keys}")
+        in_key = one_key(in_keys, "NetworkTransform in_keys", keys.MEASUREMENT)
+        out_key = one_key(out_keys, "NetworkTransform out_keys", keys.DELIVERED_MEASUREMENT)
         _check_pq(p, q, mode, allow_unstable)
         check_varying_ranges(q_range, p_low)
-        self._key_names = {
-            "slot": slot_key,
-            "delivered": delivered_key,
-            "delivered_measurement": delivered_measurement_key,
-            "delivered_stamp": delivered_stamp_key,
-            "queue_length": queue_length_key,
-            "network_p": network_p_key,
-            "network_q": network_q_key,
-        }
-        super().__init__(in_keys=in_keys, out_keys=list(self._key_names.values()))
+        check_seed(seed)
+        super().__init__(in_keys=[in_key], out_keys=[out_key])
         self.p, self.q, self.mode = p, q, mode
         self.q_range, self.p_low = q_range, p_low
         self.allow_unstable, self.check_finite = allow_unstable, check_finite
+        self.diagnostics = diagnostics
         self.capacity = capacity
+        self.slot_key, self.delivered_key = slot_key, delivered_key
+        self.delivered_stamp_key, self.queue_length_key = delivered_stamp_key, queue_length_key
+        self.network_p_key, self.network_q_key = network_p_key, network_q_key
         self._seed = seed
         self._reset_key = reset_key
         self.queue: FCFSQueue | None = None
+        self._flag_shape: tuple[int, ...] = ()
+
+    @property
+    def written_keys(self) -> list[NestedKey]:
+        """Every key written per slot (``out_keys`` and the bookkeeping keys)."""
+        written = [self.slot_key, self.delivered_key, self.out_keys[0], self.delivered_stamp_key]
+        if self.diagnostics:
+            written += [self.queue_length_key, self.network_p_key, self.network_q_key]
+        return written
 
     # ------------------------------------------------------------------------- seeding
     def set_seed(self, seed: int | None) -> None:
-        """Seed the queue's generator (now if the queue exists, else when it is built)."""
+        """Seed the queue's generator (now if the queue exists, else when it is built);
+        ``None`` goes back to re-seeding from torch's global RNG at every full reset."""
+        check_seed(seed)
         self._seed = seed
         if self.queue is not None:
             self.queue.manual_seed(seed)
@@ -208,6 +207,30 @@ class NetworkTransform(Transform):
     @property
     def reset_key(self) -> NestedKey:
         return single_reset_key(self, self._reset_key)
+
+    # ----------------------------------------------------------- state follows the module
+    def clone(self) -> NetworkTransform:
+        """A copy with no parent and its own queue (same packets and generator state)."""
+        other = super().clone()
+        other.queue = None if self.queue is None else self.queue.clone()
+        return other
+
+    def get_extra_state(self) -> dict[str, Any]:
+        return {
+            "seed": self._seed,
+            "queue": None if self.queue is None else self.queue.state_dict(),
+        }
+
+    def set_extra_state(self, state: dict[str, Any]) -> None:
+        self._seed = state["seed"]
+        queue = state["queue"]
+        self.queue = None if queue is None else FCFSQueue.from_state_dict(queue)
+
+    def _apply(self, fn: Callable[[torch.Tensor], torch.Tensor], recurse: bool = True):
+        out = super()._apply(fn, recurse)
+        if self.queue is not None:
+            self.queue.apply(fn)
+        return out
 
     # --------------------------------------------------------------------------- queue
     def _num_envs_of_pq(self) -> int:
@@ -255,23 +278,33 @@ class NetworkTransform(Transform):
         self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
     ) -> TensorDictBase:
         batch_size = tensordict_reset.batch_size
-        measurement = tensordict_reset.get(self.in_keys[0])
+        measurement = require(tensordict_reset, self.in_keys[0], "NetworkTransform", IN_KEY_HINT)
         mask = reset_mask(tensordict, self.reset_key)
         if not self._queue_matches(measurement, batch_size):
             self.queue = self._build_queue(measurement, batch_size)  # fresh: all reset
+        elif mask is None:
+            self.queue.reset()
+            if self._seed is None:
+                self.queue.manual_seed(None)  # from torch's global RNG (module docstring)
         else:
-            self.queue.reset(None if mask is None else mask.reshape(-1))
+            self.queue.reset(mask.reshape(-1))
+        self._flag_shape = (*batch_size, 1)
         n = batch_size.numel()
-        zeros = torch.zeros(n, dtype=torch.bool, device=measurement.device)
-        nothing = torch.zeros_like(measurement)
+        nothing = torch.zeros(n, dtype=torch.bool, device=measurement.device)
         no_stamp = torch.full((n,), -1, dtype=torch.int64, device=measurement.device)
-        return self._write(tensordict_reset, zeros, nothing, no_stamp)
+        return self._write(tensordict_reset, nothing, torch.zeros_like(measurement), no_stamp)
+
+    def _reset_on_native_autoreset(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
+        """A base env that reset some envs itself: empty their queues as a reset would."""
+        return self._reset(tensordict, tensordict_reset)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        if self.queue is None:
-            raise RuntimeError("NetworkTransform: call env.reset() before env.step()")
-        measurement = next_tensordict.get(self.in_keys[0])
         queue = self.queue
+        if queue is None:
+            raise RuntimeError("NetworkTransform: call env.reset() before env.step()")
+        measurement = require(next_tensordict, self.in_keys[0], "NetworkTransform", IN_KEY_HINT)
         payload = measurement.reshape(queue.num_envs, *queue.payload_shape)
         delivery = queue.step(payload, active=tensordict.get("_step", None))
         payload = delivery.payload.view(measurement.shape)
@@ -284,18 +317,19 @@ class NetworkTransform(Transform):
         payload: torch.Tensor,
         stamp: torch.Tensor,
     ) -> TensorDictBase:
-        queue, names = self.queue, self._key_names
-        shape = (*td.batch_size, 1)
-        dtype = payload.dtype if payload.dtype.is_floating_point else torch.float32
-        td.set(names["slot"], queue.slot.view(shape))
-        td.set(names["delivered"], delivered.view(shape))
-        td.set(names["delivered_measurement"], payload)
-        td.set(names["delivered_stamp"], stamp.view(shape))
-        td.set(names["queue_length"], queue.length.view(shape))
-        # fresh copies (one op for both): TorchRL may write into a tensordict's entries
-        pq = queue.probabilities.to(dtype, copy=True)
-        td.set(names["network_p"], pq[0].view(shape))
-        td.set(names["network_q"], pq[1].view(shape))
+        # queue.slot is a view of the queue's state, which is replaced (never written in
+        # place) every slot, so the tensordict may keep it
+        queue, shape = self.queue, self._flag_shape
+        td.set(self.slot_key, queue.slot.view(shape))
+        td.set(self.delivered_key, delivered.view(shape))
+        td.set(self.out_keys[0], payload)
+        td.set(self.delivered_stamp_key, stamp.view(shape))
+        if self.diagnostics:
+            td.set(self.queue_length_key, queue.length.view(shape))
+            # fresh copies (one op for both): TorchRL may write into a tensordict's entries
+            pq = queue.probabilities.to(float_dtype(payload.dtype), copy=True)
+            td.set(self.network_p_key, pq[0].view(shape))
+            td.set(self.network_q_key, pq[1].view(shape))
         return td
 
     # --------------------------------------------------------------------------- specs
@@ -304,28 +338,25 @@ class NetworkTransform(Transform):
         parent = self.parent
         if parent is not None and parent.batch_locked:
             self._check_batch(batch)
-        in_spec = observation_spec[self.in_keys[0]]
-        names, device = self._key_names, observation_spec.device
-        shape = (*batch, 1)
-        dtype = in_spec.dtype if in_spec.dtype.is_floating_point else torch.float32
+        in_spec = require_spec(observation_spec, self.in_keys[0], "NetworkTransform", IN_KEY_HINT)
+        device, shape = observation_spec.device, (*batch, 1)
 
         def count(low: int) -> Bounded:
             return Bounded(low, INT64_MAX, shape=shape, dtype=torch.int64, device=device)
 
-        def prob() -> Bounded:
-            return Bounded(0.0, 1.0, shape=shape, dtype=dtype, device=device)
-
-        observation_spec[names["slot"]] = count(0)
-        observation_spec[names["delivered"]] = Categorical(
+        observation_spec[self.slot_key] = count(0)
+        observation_spec[self.delivered_key] = Categorical(
             2, shape=shape, dtype=torch.bool, device=device
         )
-        observation_spec[names["delivered_measurement"]] = Unbounded(
+        observation_spec[self.out_keys[0]] = Unbounded(
             shape=in_spec.shape, dtype=in_spec.dtype, device=device
         )
-        observation_spec[names["delivered_stamp"]] = count(-1)
-        observation_spec[names["queue_length"]] = count(0)
-        observation_spec[names["network_p"]] = prob()
-        observation_spec[names["network_q"]] = prob()
+        observation_spec[self.delivered_stamp_key] = count(-1)
+        if self.diagnostics:
+            dtype = float_dtype(in_spec.dtype)
+            observation_spec[self.queue_length_key] = count(0)
+            for key in (self.network_p_key, self.network_q_key):
+                observation_spec[key] = Bounded(0.0, 1.0, shape=shape, dtype=dtype, device=device)
         return observation_spec
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

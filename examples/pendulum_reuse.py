@@ -4,7 +4,7 @@ The transforms take their keys as arguments, so any env works: here the packet i
 Pendulum's ``"observation"`` ``(cos theta, sin theta, theta_dot)`` and the whole
 observation is the "state" group (there is no control part in it).
 
-    python scripts/pendulum_reuse.py [--steps 20] [--p 0.3] [--q 0.5] [--seed 0]
+    python examples/pendulum_reuse.py [--steps 20] [--p 0.3] [--q 0.5] [--seed 0]
 """
 
 from __future__ import annotations
@@ -25,8 +25,8 @@ def make_pendulum(p: float, q: float, seed: int) -> TransformedEnv:
     env = TransformedEnv(
         GymEnv("Pendulum-v1"),
         Compose(
-            NetworkTransform(p, q, in_keys=["observation"], seed=seed),
-            AgeTransform("observation", seed=seed + 1),
+            NetworkTransform(p, q, in_keys=["observation"], diagnostics=True, seed=seed),
+            AgeTransform(in_keys=["observation"], seed=seed + 1),
             InitTracker(),
         ),
     )

@@ -1,0 +1,126 @@
+"""Plumbing shared by :class:`NetworkTransform` and :class:`AgeTransform`.
+
+Keys, reset masks, the errors that name a missing key, and the seeding rule both follow:
+
+* ``seed=<int>`` (or ``set_seed(<int>)``) pins the transform's own ``torch.Generator``: the
+  stream starts from that seed and runs on across resets;
+* ``seed=None`` (the default) re-seeds that generator from torch's global RNG at every full
+  reset. This is how a seed reaches the transforms through TorchRL's own path: TorchRL's
+  ``TransformedEnv.set_seed`` seeds only the base env, but its multiprocess collectors and
+  ``ParallelEnv`` workers call ``torch.manual_seed(worker_seed)`` on ``set_seed`` and then
+  reset, so ``collector.set_seed(0)`` reproduces and every worker draws its own packets; in
+  one process, ``torch.manual_seed`` before the first reset does the same.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.envs.transforms import Transform
+
+FORWARD_ERROR = (
+    "{} is stateful: it runs inside env.reset / env.step only (it cannot be called on "
+    "stored data, e.g. from a replay buffer)."
+)
+INT64_MAX = torch.iinfo(torch.int64).max
+
+
+class MissingKeyError(KeyError):
+    """A key a transform needs is absent; the message says what to do (printed as is)."""
+
+    def __str__(self) -> str:
+        return str(self.args[0])
+
+
+def one_key(keys: NestedKey | Sequence[NestedKey] | None, name: str, default: NestedKey):
+    """The single key of ``keys`` (a key, or a list holding one key; ``None``: ``default``).
+
+    A ``str`` or a ``tuple`` is one (nested) key, as in TorchRL; a ``list`` holds keys.
+    """
+    if keys is None:
+        return default
+    if isinstance(keys, (str, tuple)):
+        keys = [keys]
+    keys = list(keys)
+    if len(keys) != 1 or not isinstance(keys[0], (str, tuple)):
+        raise ValueError(f"{name} takes exactly one key (a str or a nested tuple), got {keys!r}")
+    return keys[0]
+
+
+def require(td: TensorDictBase, key: NestedKey, owner: str, hint: str) -> torch.Tensor:
+    """``td[key]``, or a :class:`MissingKeyError` naming the key, ``owner`` and ``hint``."""
+    value = td.get(key, None)
+    if value is None:
+        present = sorted(str(k) for k in td.keys(True, True))
+        raise MissingKeyError(f"{owner}: no {key!r} in the tensordict (it has {present}); {hint}")
+    return value
+
+
+def require_spec(spec, key: NestedKey, owner: str, hint: str):
+    """``spec[key]``, or a :class:`MissingKeyError` listing the keys the spec does have."""
+    found = spec.get(key, None)
+    if found is None:
+        present = sorted(str(k) for k in spec.keys(True, True))
+        raise MissingKeyError(
+            f"{owner}: {key!r} is not in the env's observation spec (it has {present}); {hint}"
+        )
+    return found
+
+
+def reset_mask(tensordict: TensorDictBase, reset_key: NestedKey) -> torch.Tensor | None:
+    """The partial-reset mask ``[*B]`` under ``reset_key``; ``None`` means "reset every env"."""
+    reset = tensordict.get(reset_key, None)
+    if reset is None:
+        return None
+    ndim = tensordict.batch_dims
+    if reset.ndim > ndim:
+        reset = reset.flatten(ndim, -1).any(-1)
+    return reset.to(torch.bool)
+
+
+def single_reset_key(transform: Transform, reset_key: NestedKey | None) -> NestedKey:
+    """``reset_key`` if given, else the one reset key of ``transform``'s parent env."""
+    if reset_key is not None:
+        return reset_key
+    parent = transform.parent
+    if parent is None:
+        return "_reset"
+    reset_keys = parent.reset_keys
+    if len(reset_keys) != 1:
+        raise ValueError(
+            f"{type(transform).__name__} needs one reset key, the env has {reset_keys}; "
+            "pass reset_key explicitly"
+        )
+    return reset_keys[0]
+
+
+def check_seed(seed: int | None) -> None:
+    """``ValueError`` unless ``seed`` is ``None`` or an int (bools refused)."""
+    if seed is not None and (not isinstance(seed, int) or isinstance(seed, bool)):
+        raise ValueError(f"seed must be an int or None, got {seed!r}")
+
+
+def make_generator(device: torch.device, seed: int | None) -> torch.Generator:
+    """A ``torch.Generator`` on ``device``, seeded with ``seed`` (``None``: torch's RNG)."""
+    generator = torch.Generator(device=device)
+    if seed is None:
+        seed = int(torch.randint(0, 2**62, (), dtype=torch.int64))
+    generator.manual_seed(int(seed))
+    return generator
+
+
+def clone_generator(generator: torch.Generator | None) -> torch.Generator | None:
+    """A new generator on the same device, in the same state (``None`` stays ``None``)."""
+    if generator is None:
+        return None
+    other = torch.Generator(device=generator.device)
+    other.set_state(generator.get_state())
+    return other
+
+
+def float_dtype(dtype: torch.dtype) -> torch.dtype:
+    """``dtype`` if it is a float dtype, else float32 (the dtype of ages of integer data)."""
+    return dtype if dtype.is_floating_point else torch.float32
