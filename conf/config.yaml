@@ -16,6 +16,11 @@ defaults:
 
 seed: 0
 device: cpu
+# Rerunning a run directory resumes its checkpoint; a rerun whose model-defining settings
+# (system, network, age, estimator, train, seed) differ from the checkpoint's is refused,
+# naming them. true: go on training the stored model under the new settings (metrics.json
+# lists the changes). See the README's "Runs".
+allow_config_change: false
 # torch intra-op threads; 1 is fastest for these small batches on a shared CPU (2 threads
 # spin against other processes). null keeps torch's default.
 num_threads: 1
@@ -32,3 +37,9 @@ hydra:
     subdir: ${hydra.job.num}_${hydra.job.override_dirname}
   job:
     chdir: false
+  # .hydra/ is written by the job (laa_rl.rundir.record_config) once it owns the run
+  # directory, so a refused run does not overwrite the record of the run that owns it.
+  output_subdir: null
+  callbacks:
+    sweep_report:  # each job's outcome; a summary of the failures when a multirun ends
+      _target_: laa_rl.sweep.SweepReport

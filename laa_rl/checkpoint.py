@@ -102,7 +102,7 @@ def load_checkpoint(path: str | Path, *, mmap: bool = False) -> dict:
         ckpt = torch.load(path, map_location="cpu", weights_only=False, mmap=mmap)
     except Exception as err:  # torch raises several types for truncated or foreign files
         raise CheckpointError(
-            f"cannot read checkpoint {path} ({type(err).__name__}: {_first_line(err)}): it is "
+            f"cannot read checkpoint {path} ({type(err).__name__}: {_one_line(err)}): it is "
             "truncated (a copy or a write cut short) or not a checkpoint. Use another copy; "
             "in a run directory, delete it (or rerun with train.resume=false) to start afresh"
         ) from err
@@ -122,7 +122,7 @@ def apply_model(ckpt: Mapping, path: str | Path, cfg: DictConfig | Mapping, laa)
         laa.load_state_dict(ckpt["model"])
     except RuntimeError as err:
         raise CheckpointError(
-            f"the weights in {path} do not fit this LAA ({_first_line(err)}); "
+            f"the weights in {path} do not fit this LAA ({_one_line(err)}); "
             "was the checkpoint made by another version of laa-rl?"
         ) from err
 
@@ -205,6 +205,6 @@ def resume_checkpoint(run_dir: str | Path, *, mmap: bool = False, quiet: bool = 
     return None
 
 
-def _first_line(err: BaseException) -> str:
-    text = str(err).strip()
-    return text.splitlines()[0] if text else type(err).__name__
+def _one_line(err: BaseException) -> str:
+    text = " ".join(line.strip() for line in str(err).splitlines() if line.strip())
+    return text or type(err).__name__

@@ -127,6 +127,7 @@ class RunLock:
                 "%s: the run that held it ended without releasing it (%s)", self.path, previous
             )
         os.ftruncate(fd, 0)
+        os.lseek(fd, 0, os.SEEK_SET)
         os.write(fd, (json.dumps(holder_info()) + "\n").encode())
         os.fsync(fd)
         self._fd = fd

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import subprocess
@@ -12,6 +11,8 @@ from pathlib import Path
 import pytest
 from hydra import compose, initialize_config_dir
 
+from laa_rl import jobs
+
 ROOT = Path(__file__).resolve().parents[1]
 CONF = str(ROOT / "conf")
 # the tiny presets, shorter still: one round of 8 episodes x 50 slots, eval 4 x 60
@@ -19,10 +20,6 @@ TINY = ["train=tiny", "eval=tiny", "logger.backend=none", "train.progress=false"
 TINY += ["train.episodes=8", "train.episode_len=50", "train.scaling_warmup=20"]
 TINY += ["eval.num_episodes=4", "eval.episode_len=60"]
 EXPERIMENTS = sorted(p.stem for p in (ROOT / "conf" / "experiment").glob("*.yaml"))
-
-_spec = importlib.util.spec_from_file_location("laa_run_script", ROOT / "scripts" / "run.py")
-run_script = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(run_script)
 
 
 def compose_cfg(*overrides: str, hydra_cfg: bool = False):
@@ -34,7 +31,7 @@ def compose_cfg(*overrides: str, hydra_cfg: bool = False):
 
 def run_tiny(tmp_path: Path, name: str, *overrides: str) -> dict:
     cfg = compose_cfg(f"+experiment={name}", *overrides)
-    return run_script.run(cfg, tmp_path / name)
+    return jobs.run(cfg, tmp_path / name)
 
 
 def estimators(metrics: dict, index: int = 0) -> set[str]:
@@ -169,7 +166,7 @@ def test_evaluate_experiment_loads_a_checkpoint_and_does_not_train(tmp_path):
     stamp = ckpt.stat().st_mtime_ns
     cfg = compose_cfg("+experiment=evaluate", f"checkpoint={ckpt}", "eval.age_keys=[age]")
     assert cfg.train.enabled is False and cfg.eval.checkpoint == str(ckpt)
-    metrics = run_script.run(cfg, tmp_path / "eval")
+    metrics = jobs.run(cfg, tmp_path / "eval")
     # the checkpoint's config (cartpole) wins over the command's default (linear vehicle) and
     # the same held-out episodes give the same numbers as the training run's own evaluation
     assert metrics["system"] == "cartpole" and metrics["run"]["trained_here"] is False
@@ -182,7 +179,7 @@ def test_evaluate_experiment_loads_a_checkpoint_and_does_not_train(tmp_path):
 def test_evaluate_experiment_needs_a_checkpoint():
     with pytest.raises(Exception, match="checkpoint"):
         cfg = compose_cfg("+experiment=evaluate")
-        run_script.run(cfg, Path("unused"))
+        jobs.run(cfg, Path("unused"))
 
 
 def test_multirun_of_an_experiment_restricted_from_the_command_line(tmp_path):
