@@ -1,12 +1,16 @@
 """The committed reference: the pretrained varying-network LAA loads and evaluates with no
-training, and the committed table agrees with the run's own metrics.json."""
+training, the committed table is the runs' own metrics.json, the figures are drawn, and the
+committed Fig. 2 agrees with the exact mean age."""
 
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from _aoi_chain import exact_mean_age
+from _images import assert_png_figure
 
 ROOT = Path(__file__).resolve().parents[1]
 REFERENCE = ROOT / "outputs" / "reference"
@@ -40,18 +44,91 @@ def test_pretrained_varying_laa_evaluates_without_training(tmp_path, system):
     assert scores["laa"]["rmse_total"] < 0.8 * scores["hold"]["rmse_total"]
 
 
-@pytest.mark.parametrize("system", sorted(VARYING))
-def test_reference_table_matches_the_run_metrics(system):
-    metrics = json.loads((VARYING[system] / "metrics.json").read_text())
-    first = metrics["settings"][0]
-    laa = first["estimators"]["laa"]["rmse_total"]
-    table = (REFERENCE / "results.md").read_text()
-    assert f"{laa:.4g}" in table or f"{laa:.3g}" in table, (laa, first["label"])
+def _tables(markdown: str) -> dict[str, dict[str, dict[str, str]]]:
+    """``{section: {p: {series: cell}}}`` of every ``## section`` table of results.md."""
+    tables: dict[str, dict[str, dict[str, str]]] = {}
+    section, header = None, None
+    for line in markdown.splitlines():
+        if line.startswith("## "):
+            section, header = line[3:].strip(), None
+            tables[section] = {}
+        elif section and line.startswith("| ") and not line.startswith("|---"):
+            cells = [c.strip() for c in line.strip().strip("|").split("|")]
+            if header is None:
+                header = cells[1:]
+            else:
+                tables[section][cells[0]] = dict(zip(header, cells[1:], strict=True))
+    return tables
+
+
+def _cell(score: dict) -> str:
+    lo, hi = score["rmse_total_ci95"]
+    return f"{score['rmse_total']:.4g} [{lo:.3g}, {hi:.3g}]"
+
+
+def _stem(figure: str, system: str, q: float) -> str:
+    return f"{figure}_{system}_q{q:g}".replace(".", "p")
+
+
+def _expected_laa_cells() -> dict[tuple[str, str, str], str]:
+    """Every LAA cell of the paper's figures, rebuilt from each committed run's metrics.json
+    by the figures' definitions: Fig. 3 the known-control LAA, Fig. 4 the LAA with / without
+    age, Fig. 5 with the true / noisy age (each on its training network), Figs. 6-7 the
+    time-varying LAA on every tested network and the fixed ones on their own."""
+    cells = {}
+    for path in sorted((REFERENCE / "runs").glob("*/*/metrics.json")):
+        metrics = json.loads(path.read_text())
+        run, system = metrics["run"], metrics["run"]["system"]
+        train_net = run["train_network"]
+        for setting in metrics["settings"]:
+            net, age_key = setting["network"], setting["age_key"]
+            p, q = f"{net['p']:g}", float(net["q"])
+            cell = _cell(setting["estimators"]["laa"])
+            slow = math.isclose(q, 0.007)
+            if train_net["mode"] != "fixed":
+                if age_key == "age":
+                    fig = "fig7_varying_vs_fixed" if slow else "fig6_varying_vs_fixed"
+                    cells[(_stem(fig, system, q), p, "LAA (time-varying)")] = cell
+                continue
+            if (train_net["p"], train_net["q"]) != (net["p"], net["q"]):
+                continue
+            if run["known_control"]:
+                cells[(_stem("fig3_known_control", system, q), p, "LAA (known control)")] = cell
+            elif slow:
+                cells[(_stem("fig7_varying_vs_fixed", system, q), p, "LAA (fixed network)")] = cell
+            elif age_key == "age":
+                series = "LAA" if run["use_age"] else "LAA (no age)"
+                cells[(_stem("fig4_age_vs_noage", system, q), p, series)] = cell
+                if run["use_age"]:
+                    fig6 = _stem("fig6_varying_vs_fixed", system, q)
+                    cells[(fig6, p, "LAA (fixed network)")] = cell
+            if run["use_age"] and not run["known_control"] and not slow:
+                series = f"LAA, {'noisy' if age_key == 'noisy_age' else 'true'} age"
+                cells[(_stem("fig5_noisy_age", system, q), p, series)] = cell
+    return cells
+
+
+def test_reference_table_is_the_runs_metrics():
+    """Every LAA cell of results.md equals the one rebuilt from the runs' metrics.json, and
+    every LAA cell of the table is accounted for (no stale or foreign number)."""
+    tables = _tables((REFERENCE / "results.md").read_text())
+    expected = _expected_laa_cells()
+    assert len(expected) >= 80  # 2 systems x Figs. 3-7
+    found = {
+        (section, p, series): cell
+        for section, rows in tables.items()
+        for p, row in rows.items()
+        for series, cell in row.items()
+        if series.startswith("LAA") and cell != "-"
+    }
+    assert found == expected
 
 
 @pytest.mark.parametrize("png", sorted(REFERENCE.glob("*.png")), ids=lambda p: p.name)
-def test_reference_figures_are_png(png):
-    assert png.read_bytes().startswith(b"\x89PNG")
+def test_reference_figures_are_drawn(png):
+    # 3.8 in high at 150 dpi; every panel has at least LAA, hold and a filter / other LAA
+    pixels = assert_png_figure(png, series_colors=["C0", "C1", "C2"])
+    assert pixels.shape[0] == 570
 
 
 def test_readme_shows_only_figures_that_exist():
@@ -62,3 +139,23 @@ def test_readme_shows_only_figures_that_exist():
     assert len(images) >= 16  # Fig. 2 and Figs. 3-7 for both systems
     missing = [path for path in images if not (ROOT / path).is_file()]
     assert not missing, missing
+
+
+def test_reference_fig2_simulation_matches_the_exact_mean_age():
+    """The committed Fig. 2: its closed-form column is the exact Markov-chain mean age, and
+    its simulated points lie within K standard errors of it up to a load p / q of 0.9 (above,
+    the 2000-slot warm-up is short of the queue's relaxation time; those points are drawn)."""
+    run = REFERENCE / "fig2_age_vs_rate"
+    assert_png_figure(run / "figures" / "fig2_age_vs_rate.png", size=(750, 540))
+    results = json.loads((run / "metrics.json").read_text())["results"]
+    checked = 0
+    for q, row in results.items():
+        for p, simulated, ci95, closed in zip(
+            row["p"], row["mean_age"], row["ci95"], row["closed_form"], strict=True
+        ):
+            exact = exact_mean_age(p, float(q))
+            assert closed == pytest.approx(exact, rel=1e-9)
+            if p / float(q) <= 0.9:
+                checked += 1
+                assert abs(simulated - exact) < 4.5 * ci95 / 1.96, (q, p, simulated, exact)
+    assert checked >= 16
