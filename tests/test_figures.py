@@ -2,18 +2,20 @@
 
 from __future__ import annotations
 
+import csv
 import importlib.util
 import json
+import math
 from pathlib import Path
 
 import pytest
 import yaml
+from _images import assert_png_figure
 from hydra import compose, initialize_config_dir
 
 from laa_rl.report import collect, figure_file_stem, figure_groups, find_runs, markdown_table
 
 ROOT = Path(__file__).resolve().parents[1]
-PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
 def _load(name: str, path: Path):
@@ -30,8 +32,8 @@ def _score(rmse: float) -> dict:
     return {
         "rmse_total": rmse,
         "rmse_total_ci95": [0.9 * rmse, 1.1 * rmse],
-        "rmse_components": {"a": rmse},
-        "rmse_components_ci95": {"a": [0.9 * rmse, 1.1 * rmse]},
+        "rmse_components": {"a": 0.5 * rmse},  # one component, not the total
+        "rmse_components_ci95": {"a": [0.45 * rmse, 0.55 * rmse]},
         "num_episodes": 4,
         "num_slots": 10,
     }
@@ -170,12 +172,64 @@ def test_make_figures_writes_pngs_table_and_csv(fake_runs, tmp_path, capsys):
     assert make_figures.main([str(fake_runs / "*"), "--out", str(out)]) == 0
     pngs = sorted(out.glob("*.png"))
     assert len(pngs) == 5
-    assert all(p.read_bytes()[:8] == PNG_MAGIC for p in pngs)
+    series = {figure_file_stem(f): f.series for f in figure_groups(collect([fake_runs])).figures}
+    for png in pngs:  # every series of the panel is drawn, in its cycle colour
+        colours = [f"C{i}" for i in range(len(series[png.stem]))]
+        assert_png_figure(png, series_colors=colours)
     assert "fig4_age_vs_noage" in (out / "results.md").read_text()
     rows = (out / "records.csv").read_text().splitlines()
     assert rows[0].startswith("run,system,estimator") and len(rows) > 30
     assert make_figures.main([str(tmp_path / "nothing_here"), "--out", str(out)]) == 2
     assert "no run directory" in capsys.readouterr().err
+
+
+def test_records_csv_holds_every_score_of_every_run(fake_runs, tmp_path):
+    """Each row of records.csv against the metrics.json it came from (read here) and what
+    its run was trained on (metrics.json's run entry, else .hydra/config.yaml)."""
+    out = tmp_path / "figs"
+    assert make_figures.main([str(fake_runs / "*"), "--out", str(out)]) == 0
+    with (out / "records.csv").open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    # 2 p x (known 3 + age 3 x 2 age keys + no-age 3) + varying 3 x 3 + fixed q=0.007 3 x 2
+    assert len(rows) == 2 * (3 + 6 + 3) + 9 + 6
+    labels = {
+        ("known", "laa"): "LAA (known control)",
+        ("age", "laa"): "LAA",
+        ("noage", "laa"): "LAA (no age)",
+        ("varying", "laa"): "LAA (time-varying)",
+        ("fixed", "laa"): "LAA",
+    }
+    seen = set()
+    for row in rows:
+        run = Path(row["run"])
+        metrics = json.loads((run / "metrics.json").read_text())
+        setting = next(
+            s
+            for s in metrics["settings"]
+            if math.isclose(s["network"]["p"], float(row["test_p"]))
+            and math.isclose(s["network"]["q"], float(row["test_q"]))
+            and s["age_key"] == row["age_key"]
+        )
+        score = setting["estimators"][row["estimator"]]
+        assert float(row["rmse"]) == score["rmse_total"]
+        assert [float(row["ci_low"]), float(row["ci_high"])] == score["rmse_total_ci95"]
+        assert float(row["rmse_a"]) == score["rmse_components"]["a"]
+        assert int(row["num_episodes"]) == 4 and int(row["num_slots"]) == 10
+        kind = run.name.split("_")[0]
+        assert row["system"] == "linear_vehicle"
+        assert row["use_age"] == str(kind != "noage")  # the no-age run: from config.yaml
+        assert row["known_control"] == str(kind == "known")
+        assert row["train_mode"] == ("varying" if kind == "varying" else "fixed")
+        if kind == "varying":
+            assert row["train_p"] == row["train_q"] == ""
+        else:
+            assert float(row["train_q"]) == (0.007 if kind == "fixed" else 0.3)
+        display = {"hold": "hold", "kalman_held": "TVKF (held control)"}
+        display["kalman_known"] = "TVKF (known control)"
+        expected_label = labels.get((kind, row["estimator"])) or display[row["estimator"]]
+        assert row["label"] == expected_label
+        seen.add((run.name, row["estimator"], row["age_key"], row["test_p"]))
+    assert len(seen) == len(rows)  # one row per (run, estimator, age key, tested p)
 
 
 def test_make_figures_on_tiny_real_runs(tmp_path):
@@ -203,6 +257,8 @@ def test_make_figures_on_tiny_real_runs(tmp_path):
     assert make_figures.main([str(tmp_path / "multirun"), "--out", str(out)]) == 0
     names = {p.stem for p in out.glob("*.png")}
     assert names == {"fig4_age_vs_noage_linear_vehicle_q0p3", "fig5_noisy_age_linear_vehicle_q0p3"}
+    for png in out.glob("*.png"):
+        assert_png_figure(png, series_colors=["C0", "C1", "C2"])
     table = (out / "results.md").read_text()
     metrics = json.loads((tmp_path / "multirun" / "p0.297" / "metrics.json").read_text())
     laa = metrics["settings"][0]["estimators"]["laa"]["rmse_total"]
