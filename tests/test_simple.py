@@ -81,4 +81,5 @@ def test_dead_reckoning_beats_hold_on_the_vehicle():
     driver = RandomPolicy(env.action_spec)
     roll = env.rollout(300, policy=lambda td: driver(dr(hold(td))))
     err = {k: (roll[k] - roll["state"].double()).pow(2).sum(-1).mean() for k in ("hold", "dr")}
-    assert err["dr"] < err["hold"]
+    # measured MSE ratio 0.12 (0.09, 0.11 for two reseeds): dead reckoning uses the velocity
+    assert err["dr"] < 0.3 * err["hold"]
