@@ -646,10 +646,14 @@ def scaling_rollout(cfg: DictConfig) -> TensorDictBase:
     ``train.scaling_warmup`` slots under the random controls, on its own env stack.
 
     Its size is its own, not the training run's (``num_envs`` is 1 in the paper preset), so
-    every preset fits the same scales for a system and network; its seed is derived from the
-    run's seed and kept apart from the training and evaluation streams.
+    every preset fits the same scales for a system and network; its seed (env and controls)
+    is derived from the run's seed and kept apart from the training and evaluation streams.
     """
     envs, slots = int(cfg.train.scaling_envs), int(cfg.train.scaling_warmup)
-    env = make_train_env(cfg, num_envs=envs, seed=int(cfg.seed) + SCALING_SEED_OFFSET)
-    with torch.no_grad():
+    seed = int(cfg.seed) + SCALING_SEED_OFFSET
+    env = make_train_env(cfg, num_envs=envs, seed=seed)
+    # the random controls draw from torch's global RNG: a forked, seeded one keeps the
+    # warm-up a function of the seed alone and leaves the training stream untouched
+    with torch.random.fork_rng(devices=[]), torch.no_grad():
+        torch.manual_seed(seed)
         return env.rollout(max(slots, 2), RandomPolicy(env.action_spec), break_when_any_done=False)
