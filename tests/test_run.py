@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import os
+import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -54,6 +56,18 @@ def test_run_script_end_to_end_writes_config_checkpoint_metrics_logs(tmp_path):
     )
     assert again.returncode == 0, again.stderr[-3000:]
     assert json.loads((run_dir / "metrics.json").read_text())["train"]["resumed"] is True
+    # ... and the same directory with another model is refused, its record kept as it was
+    record = (run_dir / ".hydra" / "config.yaml").read_text()
+    other = run_script(
+        *TINY,
+        "+experiment=ablation_noage",
+        "network.p=0.2",
+        f"hydra.run.dir={run_dir}",
+        cwd=tmp_path,
+    )
+    assert other.returncode != 0
+    assert "network.p: 0.1 (run directory), 0.2 (this command)" in other.stderr
+    assert (run_dir / ".hydra" / "config.yaml").read_text() == record
 
 
 def test_unknown_key_and_unknown_experiment_fail_in_the_script(tmp_path):
@@ -120,3 +134,75 @@ def test_launcher_configs_compose(launcher):
         )
     target = cfg.hydra.launcher._target_
     assert ("Slurm" in target) if launcher == "slurm" else ("Joblib" in target)
+
+
+# --------------------------------------------------------------------------- sweeps
+# one round of 8 episodes x 50 slots, eval 4 x 60; train.lr=1e30 diverges at its 2nd update
+SWEEP = [*TINY, "logger.backend=none", "train.episodes=8", "train.episode_len=50"]
+SWEEP += ["train.scaling_warmup=20", "eval.num_episodes=4", "eval.episode_len=60"]
+
+
+@pytest.mark.parametrize("launcher", ["basic", "joblib"])
+def test_a_failing_sweep_job_fails_alone_and_is_summarised(tmp_path, launcher):
+    sweep = tmp_path / "sweep"
+    args = ["-m", "train.lr=1e30,1e-3", *SWEEP, f"hydra.sweep.dir={sweep}"]
+    if launcher == "joblib":  # side by side: the healthy job must not be killed
+        args.append("hydra/launcher=joblib")
+    proc = run_script(*args, cwd=tmp_path)
+    assert proc.returncode != 0
+    (healthy,) = sweep.glob("1_*/metrics.json")
+    assert json.loads(healthy.read_text())["train"]["updates"] > 0
+    assert not list(sweep.glob("0_*/metrics.json"))
+    summary = proc.stderr[proc.stderr.index("[sweep]") :]
+    assert summary.startswith("[sweep] 2 job(s): 1 completed, 1 failed or unfinished:")
+    assert "#0 train.lr=1e+30: NonFiniteLossError: non-finite loss" in summary
+    assert "#1" not in summary
+
+
+# --------------------------------------------------------------------------- set-up
+def _quickstart() -> list[str]:
+    """The commands of the README's Quickstart section."""
+    readme = (ROOT / "README.md").read_text()
+    section = readme.split("## Quickstart\n", 1)[1].split("\n## ", 1)[0]
+    return re.findall(r"```bash\n(.*?)\n```", section, flags=re.DOTALL)
+
+
+def test_ci_runs_the_readme_test_command_as_written():
+    run_cmd, test_cmd = _quickstart()
+    assert run_cmd == "bash scripts/setup.sh && scripts/python scripts/run.py"
+    assert test_cmd == "bash scripts/setup.sh && scripts/python -m pytest -q"
+    assert test_cmd in (ROOT / ".ci" / "run").read_text().splitlines()
+
+
+def _fake_python(prefix: Path) -> Path:
+    (prefix / "bin").mkdir(parents=True)
+    (prefix / "bin" / "python").symlink_to(sys.executable)
+    return prefix / "bin" / "python"
+
+
+@pytest.mark.parametrize("case", ["venv", "conda", "project", "plain"])
+def test_scripts_python_picks_the_interpreter_setup_installs_into(tmp_path, case):
+    """The active venv, else the active conda env, else the project's .venv/, else python3."""
+    checkout = tmp_path / "checkout"
+    (checkout / "scripts").mkdir(parents=True)
+    shutil.copy2(ROOT / "scripts" / "python", checkout / "scripts" / "python")
+    env = {k: v for k, v in os.environ.items() if k not in ("VIRTUAL_ENV", "CONDA_PREFIX")}
+    env["PYTHON"] = sys.executable
+    expected = {"plain": sys.executable}
+    expected["project"] = str(_fake_python(checkout / ".venv"))
+    if case in ("venv", "conda"):
+        expected["conda"] = str(_fake_python(tmp_path / "conda"))
+        env["CONDA_PREFIX"] = str(tmp_path / "conda")
+    if case == "venv":
+        expected["venv"] = str(_fake_python(tmp_path / "venv"))
+        env["VIRTUAL_ENV"] = str(tmp_path / "venv")
+    if case == "plain":
+        shutil.rmtree(checkout / ".venv")
+    proc = subprocess.run(
+        [str(checkout / "scripts" / "python"), "-c", "import sys; print(sys.executable)"],
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    assert proc.stdout.strip() == expected[case]
