@@ -100,6 +100,7 @@ RESUME_MODES = ("auto", True, False)
 #: the scale warm-up's env seed is ``seed + SCALING_SEED_OFFSET`` (evaluation uses
 #: ``seed + eval.seed_offset``, 1000 by default)
 SCALING_SEED_OFFSET = 7919
+SNAPSHOT_DIR = "snapshots"
 
 
 #: ``(squared_error [..., C], loss_age [..., 1] or None) -> scalar loss``
@@ -579,6 +580,8 @@ def train(cfg: DictConfig, run_dir: str | Path) -> TrainResult:
     learning_starts = max(int(tcfg["learning_starts"]), 1)
     total_updates = int(num_rounds * episode_len * float(tcfg["updates_per_step"]))
     losses: list[float] = []
+    snapshots = sorted(int(u) for u in tcfg.get("snapshot_updates") or ())
+    updates_at_round_start = counters.updates
     start = time.perf_counter()
     for _round in range(counters.round, num_rounds):
         td = env.reset()
@@ -632,6 +635,11 @@ def train(cfg: DictConfig, run_dir: str | Path) -> TrainResult:
             rng, keep = rng_state(env), bool(tcfg["save_buffer"])
             payload = make_payload(cfg, laa, optimizer, buffer, counters, rng, save_buffer=keep)
             save_checkpoint(ckpt_path, payload)
+        for milestone in snapshots:  # weights at planned update counts (learning curves)
+            if updates_at_round_start < milestone <= counters.updates:
+                save_snapshot(run_dir, cfg, laa, optimizer, counters)
+                break
+        updates_at_round_start = counters.updates
     pbar.close()
     seconds = time.perf_counter() - start
     if logger is not None:
@@ -639,6 +647,22 @@ def train(cfg: DictConfig, run_dir: str | Path) -> TrainResult:
     return TrainResult(
         laa, counters, ckpt_path if ckpt_path.is_file() else None, losses, seconds, resumed
     )
+
+
+def snapshot_path(run_dir: str | Path, updates: int) -> Path:
+    """Where :func:`train` keeps the weights after ``updates`` gradient steps."""
+    return Path(run_dir) / SNAPSHOT_DIR / f"updates_{updates:09d}.pt"
+
+
+def save_snapshot(run_dir: Path, cfg: DictConfig, laa: LAA, optimizer, counters) -> Path:
+    """A checkpoint without the replay buffer nor RNG states (loadable by
+    ``+experiment=evaluate checkpoint=...``), at the end of the round in which one of
+    ``train.snapshot_updates`` was passed."""
+    path = snapshot_path(run_dir, counters.updates)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = make_payload(cfg, laa, optimizer, None, counters, {}, save_buffer=False)
+    save_checkpoint(path, payload)
+    return path
 
 
 def scaling_rollout(cfg: DictConfig) -> TensorDictBase:

@@ -40,4 +40,7 @@ checkpoint_every: 1    # rounds between checkpoints
 save_buffer: true      # put the replay buffer in the checkpoint (exact resume)
 resume: auto           # auto | true | false (see laa_rl/train.py)
 init_from: null        # a checkpoint to start the weights from
+# gradient-step counts after which the weights are also kept in snapshots/ (learning curves;
+# each is saved at the end of the round that passes it)
+snapshot_updates: []
 progress: true         # tqdm bar over frames
