@@ -145,8 +145,8 @@ def load_run(run_dir: str | Path) -> list[Record]:
                     use_age=bool(info["use_age"]),
                     known_control=bool(info["known_control"]),
                     rmse=float(s["rmse_total"]),
-                    ci_low=float(lo),
-                    ci_high=float(hi),
+                    ci_low=math.nan if lo is None else float(lo),  # null: one episode
+                    ci_high=math.nan if hi is None else float(hi),
                     components=dict(s.get("rmse_components", {})),
                     num_episodes=int(s.get("num_episodes", 0)),
                     num_slots=int(s.get("num_slots", 0)),

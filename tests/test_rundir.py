@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import subprocess
 import sys
@@ -19,6 +20,7 @@ from omegaconf import OmegaConf
 
 import laa_rl.train as train_mod
 from laa_rl import jobs
+from laa_rl.report import load_run
 from laa_rl.rundir import (
     LOCK_NAME,
     ConfigChangedError,
@@ -223,3 +225,5 @@ def test_metrics_json_is_strict_with_one_episode(tmp_path):
     metrics = json.loads((tmp_path / "metrics.json").read_text(), parse_constant=refuse)
     assert metrics["settings"][0]["estimators"]["laa"]["rmse_total_ci95"] == [None, None]
     assert metrics["train"]["updates"] > 0
+    (laa,) = [r for r in load_run(tmp_path) if r.estimator == "laa"]  # the figures read it
+    assert math.isnan(laa.ci_low) and math.isnan(laa.ci_high) and laa.rmse > 0
