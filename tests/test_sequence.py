@@ -112,7 +112,7 @@ def test_column_step_equals_the_per_row_step():
     cov = a @ a.mT + 1e-3 * torch.eye(3, dtype=torch.float64)
     force = torch.randn(k, generator=gen, dtype=torch.float64) * 10
     ref_m, ref_p = est.predict(mean, cov, force)
-    got_m, got_p = est._unscented_columns(mean.T.contiguous(), cov.permute(1, 2, 0), force)
+    got_m, got_p = est.column_predict(mean.T.contiguous(), cov.permute(1, 2, 0), force)
     torch.testing.assert_close(got_m.T, ref_m, rtol=0, atol=1e-12)
     torch.testing.assert_close(got_p.permute(2, 0, 1), ref_p, rtol=0, atol=1e-12)
 

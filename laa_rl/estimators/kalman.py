@@ -2,12 +2,11 @@
 
 The paper's TVKF baseline for the linear vehicle (eq. 7; Schenato 2008): the filter keeps
 the posterior at the stamp of the newest measurement it has used (the *anchor*, stamp ``a``)
-and its estimate at slot ``t`` is that posterior propagated ``t - a`` slots with the model.
-When a packet of stamp ``s > a`` arrives at ``t``, the filter forms the prior at ``s`` from
-the anchor, updates it with the packet's state part and makes it the new anchor; the
-estimate at ``t`` is then propagated from ``s``. This is the infinite-buffer TVKF:
-re-processing from the stamp with every control the filter knows, and predicting between
-packets.
+and its estimate at slot ``t`` is that posterior predicted ``t - a`` slots with the model.
+When a packet of stamp ``s > a`` arrives at ``t``, the filter predicts the anchor to ``s``,
+updates it with the packet's state part and makes it the new anchor; the estimate at ``t``
+is then predicted from ``s``. This is the infinite-buffer TVKF: re-processing from the
+stamp with every control the filter knows, and predicting between packets.
 
 Model (eq. 7): ``x(k+1) = F x(k) + B u(k) + w(k)``, ``w ~ N(0, Q)``, ``Q = process_noise_cov
 (noise_var)``; measurement ``z = H x + v`` with ``H = I_4`` on the state part of y~ and
@@ -15,59 +14,55 @@ Model (eq. 7): ``x(k+1) = F x(k) + B u(k) + w(k)``, ``w ~ N(0, Q)``, ``Q = proce
 measurement is exact; a tiny ``R`` keeps ``S = H P H^T + R`` invertible when ``P`` is tiny (at
 reset, or with the noise switched off) and changes the posterior by ~1e-9 (relative).
 
-Cost. ``F`` is time invariant, so the module keeps tables of ``F^k``,
-``Qsum_k = sum_{j<k} F^j Q F^{jT}`` and ``Gsum_k = sum_{j<k} F^j B`` (grown by doubling when a
-gap needs more). Between packets the estimate is propagated one slot at a time
-(``m <- F m + B u``: one ``addmm``, as filterpy's ``predict``); a packet is processed only on
-the rows that received one, with the tables: prior at the stamp, update, estimate at ``t``
-in O(1) batched ops whatever the gap -- no loop over slots or envs. The per-slot cost is a
-handful of torch ops plus, on slots where some env receives, ~50 small ops on those rows.
+The equations are :func:`~laa_rl.estimators.filtering.kalman_equations.predict` and
+:func:`~laa_rl.estimators.filtering.kalman_equations.update` (filterpy's, batched). A
+prediction over ``k`` slots is one ``predict`` with the ``k``-step matrices ``F^k``,
+``Qsum_k``, ``Gsum_k`` (:class:`~laa_rl.estimators.filtering.power_tables.PowerTables`,
+grown by doubling), so a packet costs the same ~25 batched ops on the rows that received
+one, whatever its age -- no loop over slots or envs.
 
-Control models (``control_model``):
+Control models (``control_model``), all in one place (the "control model" section below):
 
 ``"known"``
     every applied control is known: under the age layer's ``known_control`` mode the control
-    part of y~(t) is u(t-1) with age 0. The module keeps, per env, the open-loop control
-    response ``c(t) = F c(t-1) + B u(t-1)``, ``c(0) = 0``, in a ring buffer covering slots
-    ``a..t`` (grown when needed), so the control sum from ``a`` to ``k`` is
-    ``c(k) - F^{k-a} c(a)`` in closed form. This history is module-side (not in the
-    tensordict): one module instance serves one batch of envs, called once per slot in
-    order, and ``is_init`` restarts an env's history. A non-zero control age raises
-    ``ValueError``.
+    part of y~(t) is u(t-1) with age 0 (a non-zero control age raises ``ValueError``). The
+    known controls enter through the open-loop response ``c(t) = F c(t-1) + B u(t-1)``,
+    ``c = 0`` at ``is_init``: the filter runs on the *base* ``x - c``, which the controls do
+    not move, measures it as ``z - c(s)`` and estimates ``x(t) = base(t) + c(t)``. The
+    per-slot module keeps ``c`` in a ring buffer covering slots ``a..t`` (module-side, not in
+    the tensordict: one module instance serves one batch of envs, called once per slot in
+    order; ``is_init`` restarts an env's response).
 ``"held"``
     the paper's network-control baseline: the control part of the last processed packet,
-    u(s-1), is applied at every slot after the anchor until a newer packet arrives.
+    u(s-1), is applied at every slot after the anchor until a newer packet arrives
+    (``B u`` summed over ``k`` slots: ``Gsum_k u``).
 ``"noise"``
-    unknown controls are zero-mean noise of covariance ``control_var * I`` (U[-3, 3] per
-    axis: 3 (m/s^2)^2), ``Q_eff = Q + B Sigma_u B^T``: the best linear estimator when the
-    controls are unknown.
+    unknown controls are zero-mean noise of covariance ``control_var * I`` (by default the
+    variance of ``U[-accel_max, accel_max]``: 3 (m/s^2)^2), ``Q_eff = Q + B Sigma_u B^T``:
+    the best linear estimator when the controls are unknown.
 
-Age and stale packets. The stamp is inferred as ``s = t - round(age[..., 0])`` from the age
-key the filter is given; with ``"noisy_age"`` the measurement is thus placed at a wrong slot,
-exactly as in practice. FCFS delivers in stamp order, so with the true age ``s > a``
-always; a packet with ``s <= a`` (possible with a noisy age, or an out-of-order network)
-is ignored (``stale="ignore"``) or moved to ``a + 1`` (``stale="clamp"``, using that FCFS
-packets are newer than the last one).
-
-Reset (``is_init``): the filter restarts from y~(0) (age 0), ``P = R``.
+Age and stale packets (:mod:`laa_rl.estimators.filtering.packets`): the stamp is inferred as
+``s = t - round(age[..., 0])`` from the age key the filter is given (with ``"noisy_age"``
+the measurement is thus placed at a wrong slot, exactly as in practice); a packet with ``s
+<= a`` is ignored (``stale="ignore"``) or moved to ``a + 1`` (``stale="clamp"``). A negative
+age raises ``ValueError``. Reset (``is_init``): the filter restarts from y~(0) (age 0),
+``P = R``.
 
 The filter ignores the environment's position/velocity walls (a nonlinearity); the paper's
 TVKF does too. Everything is float64; the estimate and, with ``return_cov=True``, the
 current covariance (``f"{out_key}_cov"``, [*B, 4, 4]) are float64.
 
-Tensordict state (``f"{out_key}_<name>"``): ``mean`` [n] (the estimate at ``t``),
-``anchor`` [n + n*n + c] (the anchor packed as ``[m_a - c(a) (known) or m_a, P_a (row-major),
-held control]``) and ``since_anchor`` [1] int64 (``t - a``, slots since the stamp of the newest
-packet used). Module side (known mode): a ring of ``c(k)`` indexed by the module's own call
-counter, so lookups go by lag (``t - s``) and need no per-env slot.
+Tensordict state (``f"{out_key}_<name>"``): ``anchor`` [n + n*n + c] (the anchor packed as
+``[base (x(a) - c(a) known, else x(a)), P_a (row-major), held control]``) and
+``since_anchor`` [1] int64 (``t - a``). The estimate at ``t`` is the anchor predicted
+``since_anchor`` slots (one table gather and one ``bmm`` a slot for every env).
 
 Whole sequences (:meth:`~laa_rl.estimators.base.EstimatorBase.filter_sequence`, what the
 evaluation uses; ``stale="ignore"``): the same filter reordered
-(:mod:`laa_rl.estimators.sequence`). The chain of posteriors runs once per event rank
-(batched over envs; ~15 ops whatever the gaps, thanks to the tables) and every slot's
-estimate ``F^L post + control term`` (``L`` the age of the anchor) is then one batched
-gather-and-multiply over ``[N, T]``; the per-slot work left is the open-loop control
-response of the ``known`` model (one ``addmm`` a slot).
+(:mod:`laa_rl.estimators.sequence`): the chain of posteriors runs once per event rank
+(batched over envs), then every slot's estimate is its anchor predicted to it, one batched
+gather-and-multiply over ``[N, T]``; the per-slot work left is the open-loop response of
+the ``known`` model (one ``addmm`` a slot).
 """
 
 from __future__ import annotations
@@ -75,67 +70,31 @@ from __future__ import annotations
 import torch
 
 from laa_rl import keys
-from laa_rl.estimators.base import (
-    EstimatorBase,
-    StepInputs,
-    check_choice,
-    where_rows,
+from laa_rl.estimators.base import EstimatorBase, StepInputs, check_choice, where_rows
+from laa_rl.estimators.filtering.kalman_equations import (
+    predict,
+    predict_mean,
+    predict_mean_rows,
+    update,
 )
+from laa_rl.estimators.filtering.packets import STALE_POLICIES, check_ages, packet_lag, usable
+from laa_rl.estimators.filtering.power_tables import PowerTables
 from laa_rl.estimators.sequence import PacketEvents, packet_events
+from laa_rl.ring_buffer import LagBound, grow_ring, grown_capacity
+from laa_rl.systems.params import LinearVehicleParams, with_overrides
 
 State = dict[str, torch.Tensor]
+Matrices = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
 CONTROL_MODELS = ("known", "held", "noise")
-STALE_POLICIES = ("ignore", "clamp")
 _F64 = torch.float64
 
 
-def _default_matrices(dt: float, noise_var: float) -> tuple[torch.Tensor, ...]:
+def vehicle_matrices(params: LinearVehicleParams) -> Matrices:
+    """``(F, B, Q)`` of eq. 7 for ``params`` (float64)."""
     from laa_rl.systems.linear_vehicle import process_noise_cov, transition_matrices
 
-    f, b = transition_matrices(dt, dtype=_F64)
-    return f, b, process_noise_cov(noise_var, dtype=_F64)
-
-
-class PowerTables:
-    """``F^k``, ``sum_{j<k} F^j Q F^jT`` and ``sum_{j<k} F^j B`` for ``k = 0..size-1``.
-
-    Grown by doubling: ``F^{m+j} = F^m F^j``, ``Qsum_{m+j} = Qsum_m + F^m Qsum_j F^mT``,
-    ``Gsum_{m+j} = Gsum_m + F^m Gsum_j``.
-    """
-
-    def __init__(self, f: torch.Tensor, b: torch.Tensor, q: torch.Tensor) -> None:
-        n = f.shape[0]
-        eye = torch.eye(n, dtype=f.dtype, device=f.device)
-        self.fpow = torch.stack([eye, f])
-        self.qsum = torch.stack([torch.zeros_like(q), q])
-        self.gsum = torch.stack([torch.zeros_like(b), b])
-
-    @property
-    def size(self) -> int:
-        """Number of powers held (``k < size`` can be looked up)."""
-        return self.fpow.shape[0]
-
-    def ensure(self, k_max: int) -> None:
-        """Grow the tables until ``k_max`` can be looked up."""
-        while self.size <= k_max:
-            last = self.fpow[-1]  # F^(m-1), with m = size
-            fm = last @ self.fpow[1]  # F^m
-            qm = self.qsum[-1] + last @ self.qsum[1] @ last.mT  # Qsum_m
-            gm = self.gsum[-1] + last @ self.gsum[1]  # Gsum_m
-            self.fpow = torch.cat([self.fpow, fm @ self.fpow])
-            self.qsum = torch.cat([self.qsum, qm + fm @ self.qsum @ fm.mT])
-            self.gsum = torch.cat([self.gsum, gm + fm @ self.gsum])
-        self._packed = None
-
-    @property
-    def packed(self) -> torch.Tensor:
-        """``[size, n*n + n*n + n*c]``: ``F^k``, ``Qsum_k``, ``Gsum_k`` flattened (one gather)."""
-        if getattr(self, "_packed", None) is None or self._packed.shape[0] != self.size:
-            k = self.size
-            self._packed = torch.cat(
-                [self.fpow.reshape(k, -1), self.qsum.reshape(k, -1), self.gsum.reshape(k, -1)], 1
-            )
-        return self._packed
+    f, b = transition_matrices(params.dt, dtype=_F64)
+    return f, b, process_noise_cov(params.noise_var, dtype=_F64)
 
 
 class KalmanFilterEstimator(EstimatorBase):
@@ -143,46 +102,50 @@ class KalmanFilterEstimator(EstimatorBase):
 
     Args:
         control_model: ``"known"``, ``"held"`` or ``"noise"``.
-        dt: slot length in seconds (eq. 7; 0.1).
-        noise_var: process-noise variance per state component (0.2).
-        control_var: control variance per axis for ``"noise"`` ((m/s^2)^2; 3 = U[-3, 3]).
+        params: the vehicle (:class:`~laa_rl.systems.params.LinearVehicleParams`; default:
+            the paper's); the filter uses ``dt``, ``noise_var`` and ``accel_max``.
+        control_var: control variance per axis for ``"noise"``, (m/s^2)^2 (default
+            ``params.control_var``, the variance of ``U[-accel_max, accel_max]``).
         meas_var: measurement-noise variance ``R = meas_var * I`` (> 0; default 1e-9).
         age_key: ``"age"`` or ``"noisy_age"``.
         out_key: key of the estimate; state under ``f"{out_key}_<name>"``.
         stale: ``"ignore"`` or ``"clamp"`` for packets not newer than the anchor.
         matrices: optional ``(F [n, n], B [n, c], Q [n, n])`` for another linear system
-            (measurement ``[x, u]`` of size ``n + c``); default: eq. 7 from
-            :mod:`laa_rl.systems.linear_vehicle`.
-        return_cov: also write the covariance at slot t to ``f"{out_key}_cov"`` (a table
-            gather and two batched matmuls per slot; off by default).
+            (measurement ``[x, u]`` of size ``n + c``); default: eq. 7 for ``params``.
+        return_cov: also write the covariance at slot t to ``f"{out_key}_cov"`` (one more
+            table gather and two batched matmuls per slot; off by default).
+        **overrides: fields of ``params`` to replace, e.g. ``dt=0.2`` (so a system config's
+            ``env`` block can be passed as is).
     """
 
     extra_outputs = ("cov",)
     fast_sequence = True
-    #: slots the module-side control history holds at first (doubled when a gap needs more)
+    #: slots the module-side control response holds at first (doubled when a gap needs more)
     initial_capacity = 16
 
     def __init__(
         self,
         control_model: str = "known",
         *,
-        dt: float = 0.1,
-        noise_var: float = 0.2,
-        control_var: float = 3.0,
+        params: LinearVehicleParams | None = None,
+        control_var: float | None = None,
         meas_var: float = 1e-9,
         age_key: str = keys.AGE,
         out_key: str = keys.ESTIMATE,
         stale: str = "ignore",
-        matrices: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
+        matrices: Matrices | None = None,
         return_cov: bool = False,
+        **overrides: float | None,
     ) -> None:
         check_choice("control_model", control_model, CONTROL_MODELS)
         check_choice("stale", stale, STALE_POLICIES)
+        self.params = with_overrides(LinearVehicleParams, params, overrides)
+        control_var = self.params.control_var if control_var is None else control_var
         if not meas_var > 0:
             raise ValueError(f"meas_var={meas_var} must be > 0")
         if not control_var >= 0:
             raise ValueError(f"control_var={control_var} must be >= 0")
-        f, b, q = matrices if matrices is not None else _default_matrices(dt, noise_var)
+        f, b, q = vehicle_matrices(self.params) if matrices is None else matrices
         f, b, q = (torch.as_tensor(m, dtype=_F64) for m in (f, b, q))
         n, c = b.shape
         if f.shape != (n, n) or q.shape != (n, n):
@@ -206,282 +169,255 @@ class KalmanFilterEstimator(EstimatorBase):
         self.meas_var = float(meas_var)
         self.R = meas_var * torch.eye(n, dtype=_F64)
         self.tables = PowerTables(f, b, q)
-        self._ft, self._bt = f.mT.contiguous(), b.mT.contiguous()
-        self._eye = torch.eye(n, dtype=_F64)
-        self._ring: torch.Tensor | None = None  # known mode: c(k) at [call k % C, env]
-        self._calls = 0  # module call counter (the ring's clock)
-        self._since_bound = 0  # python upper bound of max(since_anchor)
+        self._response: torch.Tensor | None = None  # known: c(k) at [call k % C, env]
+        self._calls = 0  # module call counter (the response ring's clock)
+        self._lag_bound = LagBound()  # of max(since_anchor)
 
-    # --- module-side control history (known mode) ---------------------------------------
-    def _advance_ring(
-        self, inp: StepInputs, ub: torch.Tensor, since: torch.Tensor, any_init: bool
-    ) -> torch.Tensor:
-        """c(t) = F c(t-1) + B u(t-1) (0 at ``is_init``), written at the ring's current slot."""
-        if bool(inp.age[:, 1].any()):  # any non-zero control age
-            raise ValueError(
-                "control_model='known' needs control age 0 (the age layer's known_control "
-                f"mode); got control ages up to {float(inp.age[:, 1].abs().max())}"
-            )
-        n_env = ub.shape[0]
-        if self._ring is None or self._ring.shape[1] != n_env:
-            if not bool(inp.is_init.all()):
-                raise ValueError("batch size changed outside a full reset (is_init everywhere)")
-            self._ring = torch.zeros(self.initial_capacity, n_env, self.n, dtype=_F64)
-        if self._since_bound >= self._ring.shape[0]:  # the bound is advanced by _step
-            self._since_bound = int(since.max())
-            self._grow_ring(self._since_bound + 1)
-        g = self._calls
-        cap = self._ring.shape[0]
-        c_t = torch.addmm(ub, self._ring[(g - 1) % cap], self._ft, out=self._ring[g % cap])
-        if any_init:
-            c_t.masked_fill_(inp.is_init[:, None], 0.0)
-        return c_t
+    # --- the control model (the one place that knows it) --------------------------------
+    def _slot_control(self, inp: StepInputs, held: torch.Tensor) -> torch.Tensor | None:
+        """The control moving every env from ``t - 1`` to ``t`` [N, c]: u(t-1) (known), the
+        held control (held), none (noise: it is in ``Q``)."""
+        if self.control_model == "known":
+            return inp.measurement[:, self.n :]
+        return held if self.control_model == "held" else None
 
-    def _grow_ring(self, need: int) -> None:
-        """Make the ring hold ``need`` calls, keeping the last ``C`` ones."""
-        old = self._ring
-        cap = old.shape[0]
-        if need <= cap:
-            return
-        new_cap = cap
-        while new_cap < need:
-            new_cap *= 2
-        new = old.new_zeros(new_cap, *old.shape[1:])
-        back = self._calls - 1 - torch.arange(cap)  # calls held: g-1, g-2, ..., g-C
-        new[back % new_cap] = old[back % cap]
-        self._ring = new
-
-    def _ring_at_lag(self, lag: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
-        """c(t - lag) of envs ``rows`` [K]."""
-        return self._ring[(self._calls - lag) % self._ring.shape[0], rows]
-
-    # --- filter algebra -----------------------------------------------------------------
-    def _update(
-        self, mean: torch.Tensor, cov: torch.Tensor, z: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Kalman update with H = I (Joseph form, symmetrised); means as columns [K, n, 1]."""
-        s = cov + self.R
-        gain = torch.linalg.solve_ex(s, cov)[0].mT  # K = P S^-1 (P, S symmetric)
-        m = torch.baddbmm(mean, gain, z - mean)
-        i_kh = self._eye - gain
-        jcj = torch.bmm(torch.bmm(i_kh, cov), i_kh.mT)  # bmm: matmul's reshapes cost more
-        p = torch.baddbmm(jcj, gain, gain.mT, alpha=self.meas_var)
-        return m, torch.add(p, p.mT).mul_(0.5)
-
-    def _split(self, anchor: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        n = self.n
-        off = anchor[:, :n]
-        cov = anchor[:, n : n + n * n].reshape(-1, n, n)
-        return off, cov, anchor[:, n + n * n :]
-
-    def _packets(
+    def _predict(
         self,
-        inp: StepInputs,
-        since: torch.Tensor,
-        anchor: torch.Tensor,
-        mean: torch.Tensor,
-        c_t: torch.Tensor | None,
-        cand: torch.Tensor,
+        base: torch.Tensor,
+        cov: torch.Tensor | None,
+        held: torch.Tensor,
+        k: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Anchors (``base [K, n, 1]``, ``cov [K, n, n]``, held control ``[K, c, 1]``)
+        predicted ``k`` slots (int64 [K]) with the ``k``-step matrices; ``cov=None``: the
+        mean only. The held control drives the base through ``Gsum_k``; known controls are
+        in the response (:meth:`_measured_base`, :meth:`_estimate_of`), unknown ones in
+        ``Q``."""
+        held_model = self.control_model == "held"
+        if cov is None:
+            if held_model:
+                f_k, gsum_k = self.tables.mean_at(k)
+                return predict_mean(base, f_k, held, gsum_k), None
+            return predict_mean(base, self.tables.fpow.index_select(0, k)), None
+        f_k, qsum_k, gsum_k = self.tables.at(k)
+        if held_model:
+            return predict(base, cov, f_k, qsum_k, held, gsum_k)
+        return predict(base, cov, f_k, qsum_k)
+
+    def _measured_base(
+        self, z: torch.Tensor, response_at_stamp: torch.Tensor | None
     ) -> torch.Tensor:
-        """Process the packets of envs ``cand``: ``since`` and ``mean`` (fresh tensors) are
-        updated in place; returns the new ``anchor`` (the input is left untouched).
+        """The measurement of the base: ``z - c(s)`` (known), else ``z``."""
+        return z if response_at_stamp is None else z - response_at_stamp
 
-        Written for few, tiny ops (their fixed cost dominates): one gather per input, one
-        table gather for the powers at the gap (stamp - anchor) and at the lag (t - stamp).
-        """
-        rows = cand.nonzero()[:, 0]
-        k = rows.numel()
-        if k == 0:
-            return anchor
-        n, c = self.n, self.c
-        lag = inp.age.index_select(0, rows)[:, 0].round().clamp_min_(0).to(torch.int64)
-        d = since.index_select(0, rows)
-        if self.stale == "clamp":  # stamp >= anchor + 1 (but <= t)
-            lag = torch.minimum(lag, (d - 1).clamp_min(0))
-        ok = lag < d  # stamp newer than the anchor
-        if not bool(ok.all()):
-            rows, lag, d = rows[ok], lag[ok], d[ok]
-            k = rows.numel()
-            if k == 0:
-                return anchor
-        if self._since_bound >= self.tables.size:  # d <= since.max() <= the bound
-            self._since_bound = int(since.max())
-            self.tables.ensure(self._since_bound)
-        tab = self.tables.packed.index_select(0, torch.cat([d - lag, lag]))  # [2K, 2n^2 + nc]
-        f_gap, q_gap = tab[:k, : n * n].view(k, n, n), tab[:k, n * n : 2 * n * n].view(k, n, n)
-        f_lag = tab[k:, : n * n].view(k, n, n)
-        a_r, meas = anchor.index_select(0, rows), inp.measurement.index_select(0, rows)
-        off, cov = a_r[:, :n, None], a_r[:, n : n + n * n].view(k, n, n)
-        z, u_new = meas[:, :n, None], meas[:, n:]
-        prior_m = torch.bmm(f_gap, off)  # [K, n, 1]
-        if self.control_model == "known":
-            c_s = self._ring_at_lag(lag, rows)[:, :, None]
-            prior_m = prior_m + c_s
-        elif self.control_model == "held":
-            g_gap = tab[:k, 2 * n * n :].view(k, n, c)
-            prior_m = torch.baddbmm(prior_m, g_gap, a_r[:, n + n * n :, None])
-        prior_p = torch.baddbmm(q_gap, torch.bmm(f_gap, cov), f_gap.mT)
-        post_m, post_p = self._update(prior_m, prior_p, z)
-        if self.control_model == "known":
-            post_m = post_m - c_s  # the anchor keeps m_a - c(a)
-            est = torch.baddbmm(c_t.index_select(0, rows)[:, :, None], f_lag, post_m)
-        elif self.control_model == "held":
-            g_lag = tab[k:, 2 * n * n :].view(k, n, c)
-            est = torch.baddbmm(torch.bmm(g_lag, u_new[:, :, None]), f_lag, post_m)
-        else:
-            est = torch.bmm(f_lag, post_m)
-        mean.index_copy_(0, rows, est[:, :, 0])
-        since.index_copy_(0, rows, lag)
-        new_anchor = torch.cat([post_m[:, :, 0], post_p.flatten(1), u_new], 1)
-        return anchor.index_copy(0, rows, new_anchor)
+    def _estimate_of(self, base: torch.Tensor, response_now: torch.Tensor | None) -> torch.Tensor:
+        """The state estimate from the base: ``base + c(t)`` (known), else ``base``."""
+        return base if response_now is None else base + response_now
 
-    def _restart(self, inp: StepInputs, st: State) -> State:
-        """Envs at ``is_init`` restart from y~(0): age 0, covariance R."""
-        init = inp.is_init
-        z = inp.measurement[:, : self.n]
-        start = torch.cat(
-            [z, self.R.reshape(1, -1).expand(z.shape[0], -1), inp.measurement[:, self.n :]], 1
+    def _control_response(self, inputs: StepInputs) -> torch.Tensor:
+        """The open-loop response ``c(t) = F c(t-1) + B u(t-1)``, 0 at ``is_init``, of a
+        sequence ([N, T, n]); ``u(t-1)`` is the control part of y~(t) (known mode)."""
+        bu = inputs.measurement[..., self.n :] @ self.B.mT  # [N, T, n]
+        out = torch.empty_like(bu)
+        out[:, 0] = 0.0
+        inits = inputs.is_init[:, 1:].any(0).tolist()
+        for t in range(1, bu.shape[1]):
+            torch.addmm(bu[:, t], out[:, t - 1], self.F.mT, out=out[:, t])
+            if inits[t - 1]:
+                out[:, t].masked_fill_(inputs.is_init[:, t, None], 0.0)
+        return out
+
+    def _advance_response(self, inp: StepInputs, any_init: bool) -> torch.Tensor:
+        """``c(t)`` [N, n] written into the ring's current cell (the per-slot form of
+        :meth:`_control_response`)."""
+        ring, call = self._response, self._calls
+        cap = ring.shape[0]
+        u_prev = self._slot_control(inp, None)
+        c_now = predict_mean_rows(
+            ring[(call - 1) % cap], self.F, u_prev, self.B, out=ring[call % cap]
         )
-        return {
-            "mean": where_rows(init, z, st["mean"]),
-            "anchor": where_rows(init, start, st["anchor"]),
-            "since_anchor": st["since_anchor"].masked_fill(init[:, None], -1),
-        }
+        if any_init:
+            c_now.masked_fill_(inp.is_init[:, None], 0.0)
+        return c_now
 
+    # --- the filter: anchors predicted and updated --------------------------------------
+    def _posterior(
+        self,
+        base: torch.Tensor,
+        cov: torch.Tensor,
+        held: torch.Tensor,
+        gap: torch.Tensor,
+        z_base: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The anchors predicted ``gap`` slots to the packets' stamps, then updated with
+        the measured base ``z_base`` [K, n, 1]: the new anchors' ``(base, cov)``."""
+        prior_base, prior_cov = self._predict(base, cov, held, gap)
+        return update(prior_base, prior_cov, z_base, self.meas_var)
+
+    def _unpack(self, anchor: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Views of the packed anchors [K, n + n*n + c]: base, covariance, held control."""
+        n = self.n
+        base = anchor[:, :n, None]
+        cov = anchor[:, n : n + n * n].view(-1, n, n)
+        return base, cov, anchor[:, n + n * n :, None]
+
+    def _pack(self, base: torch.Tensor, cov: torch.Tensor, held: torch.Tensor) -> torch.Tensor:
+        return torch.cat([base.flatten(1), cov.flatten(1), held.flatten(1)], 1)
+
+    # --- one slot ---------------------------------------------------------------------
     def _step(self, inp: StepInputs, st: State) -> tuple[torch.Tensor, State, State]:
+        check_ages(inp.age, self.age_key, self.control_model == "known")
         init = inp.is_init
         any_init = bool(init.any())
-        if any_init:
-            st = self._restart(inp, st)
+        anchor, since, mean = st["anchor"], st["since_anchor"][:, 0] + 1, st["mean"]
+        held = anchor[:, self.n + self.n * self.n :]
+        # the estimate predicted one slot: x = F x + B u
+        mean = predict_mean_rows(mean, self.F, self._slot_control(inp, held), self.B)
+        if any_init:  # restart from y~(0): base z (c = 0), covariance R, age 0
+            z, u = inp.measurement[:, : self.n], inp.measurement[:, self.n :]
+            restart = self._pack(z, self.R.expand(z.shape[0], -1, -1), u)
+            anchor, since = where_rows(init, restart, anchor), since.masked_fill(init, 0)
+            mean = where_rows(init, z, mean)
         self._calls += 1
-        since = st["since_anchor"][:, 0] + 1  # a fresh tensor: updated in place below
-        self._since_bound += 1  # upper bound of since.max(): exact max only when needed
-        anchor = st["anchor"]
-        u_in = inp.measurement[:, self.n :]
-        mean = st["mean"]
-        c_t = None
-        if self.control_model == "known":
-            ub = torch.mm(u_in, self._bt)
-            c_t = self._advance_ring(inp, ub, since, any_init)
-            mean = torch.addmm(ub, mean, self._ft)
-        elif self.control_model == "held":
-            mean = torch.addmm(
-                torch.mm(anchor[:, self.n + self.n * self.n :], self._bt), mean, self._ft
-            )
-        else:
-            mean = torch.mm(mean, self._ft)
-        if any_init:
-            mean = where_rows(init, inp.measurement[:, : self.n], mean)
-        cand = inp.received & ~init if any_init else inp.received
-        anchor = self._packets(inp, since, anchor, mean, c_t, cand)
+        self._lag_bound.advance()
+        self._ensure_capacity(since, init)
+        response = self._advance_response(inp, any_init) if self.control_model == "known" else None
+        packets = inp.received & ~init if any_init else inp.received
+        anchor, since, mean = self._use_packets(inp, packets, anchor, since, mean, response)
         extras = {}
         if self.return_cov:
-            self.tables.ensure(int(since.max()))
-            fk = self.tables.fpow[since]
-            cov = self._split(anchor)[1]
-            extras["cov"] = fk @ cov @ fk.mT + self.tables.qsum[since]
+            base, cov, held = self._unpack(anchor)
+            extras["cov"] = self._predict(base, cov, held, since)[1]
         state = {"mean": mean, "anchor": anchor, "since_anchor": since[:, None]}
         return mean, state, extras
+
+    def _use_packets(
+        self,
+        inp: StepInputs,
+        packets: torch.Tensor,
+        anchor: torch.Tensor,
+        since: torch.Tensor,
+        mean: torch.Tensor,
+        response: torch.Tensor | None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Re-anchor the envs whose packet is newer than their anchor and re-estimate them
+        from it: ``(anchor, since, mean)`` with those rows replaced. ``since`` and ``mean``
+        (fresh tensors of this slot) are updated in place; ``anchor`` (the input state) is
+        not."""
+        rows = packets.nonzero()[:, 0]
+        if rows.numel() == 0:
+            return anchor, since, mean
+        lag = packet_lag(inp.age.index_select(0, rows)[:, 0])
+        since_rows = since.index_select(0, rows)
+        lag, ok = usable(lag, since_rows, self.stale)
+        if not bool(ok.all()):
+            rows, lag, since_rows = rows[ok], lag[ok], since_rows[ok]
+            if rows.numel() == 0:
+                return anchor, since, mean
+        measured = inp.measurement.index_select(0, rows)
+        z, packet_control = measured[:, : self.n, None], measured[:, self.n :, None]
+        c_stamp = c_now = None
+        if response is not None:
+            c_stamp = self._response_at_lag(lag, rows)[:, :, None]
+            c_now = response.index_select(0, rows)[:, :, None]
+        base, cov, held = self._unpack(anchor.index_select(0, rows))
+        gap = since_rows - lag  # slots from the anchor to the stamp
+        post_base, post_cov = self._posterior(base, cov, held, gap, self._measured_base(z, c_stamp))
+        base_now, _ = self._predict(post_base, None, packet_control, lag)
+        estimate = self._estimate_of(base_now, c_now)[:, :, 0]
+        new_anchor = self._pack(post_base, post_cov, packet_control)
+        since.index_copy_(0, rows, lag)
+        mean.index_copy_(0, rows, estimate)
+        return anchor.index_copy(0, rows, new_anchor), since, mean
+
+    # --- module-side history (the known response) ---------------------------------------
+    def _ensure_capacity(self, since: torch.Tensor, init: torch.Tensor) -> None:
+        """Tables and response ring that cover ``max(since)`` (one sync only when grown)."""
+        if not self._lag_bound.below(self.tables.size, since):
+            self.tables.ensure(self._lag_bound.value)
+        if self.control_model != "known":
+            return
+        n_env = since.shape[0]
+        if self._response is None or self._response.shape[1] != n_env:
+            if not bool(init.all()):
+                raise ValueError("batch size changed outside a full reset (is_init everywhere)")
+            self._response = torch.zeros(self.initial_capacity, n_env, self.n, dtype=_F64)
+        cap = self._response.shape[0]
+        if not self._lag_bound.below(cap, since):
+            new_cap = grown_capacity(cap, self._lag_bound.value + 1)
+            self._response = grow_ring(self._response, new_cap, first=self._calls - cap)
+
+    def _response_at_lag(self, lag: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+        """``c(t - lag)`` of envs ``rows`` [K]."""
+        return self._response[(self._calls - lag) % self._response.shape[0], rows]
 
     # --- a whole sequence -------------------------------------------------------------
     def _filter_sequence(self, inputs: StepInputs) -> torch.Tensor:
         """Estimates [N, T, n] of a sequence (see the module docstring)."""
         if self.stale != "ignore":
             return super()._filter_sequence(inputs)
-        if self.control_model == "known" and bool(inputs.age[..., 1].any()):
-            raise ValueError(
-                "control_model='known' needs control age 0 (the age layer's known_control "
-                f"mode); got control ages up to {float(inputs.age[..., 1].abs().max())}"
-            )
+        check_ages(inputs.age, self.age_key, self.control_model == "known")
         ev = packet_events(inputs.received, inputs.is_init, inputs.age[..., 0])
-        n = self.n
         at_event = inputs.measurement[ev.env, ev.slot]
-        z, u_event = at_event[:, :n], at_event[:, n:]
+        z, event_control = at_event[:, : self.n], at_event[:, self.n :]
         response = self._control_response(inputs) if self.control_model == "known" else None
         self.tables.ensure(int((ev.next_slot - 1 - ev.stamp).max()))
-        offset, cov = self._posteriors(ev, z, u_event, response)
-        return self._propagate_to_slots(ev, offset, cov, u_event, response)
+        base, cov = self._posterior_chain(ev, z, event_control, response)
+        return self._estimates(ev, base, event_control, response)
 
-    def _control_response(self, inputs: StepInputs) -> torch.Tensor:
-        """Open-loop control response ``c(t) = F c(t-1) + B u(t-1)``, 0 at ``is_init``
-        (the ``known`` model; [N, T, n]); ``u(t-1)`` is the control part of y~(t)."""
-        n_env, t_len = inputs.is_init.shape
-        ub = inputs.measurement[..., self.n :] @ self._bt  # [N, T, n]
-        out = torch.empty_like(ub)
-        out[:, 0] = 0.0
-        inits = inputs.is_init[:, 1:].any(0).tolist()
-        for t in range(1, t_len):
-            torch.addmm(ub[:, t], out[:, t - 1], self._ft, out=out[:, t])
-            if inits[t - 1]:
-                out[:, t].masked_fill_(inputs.is_init[:, t, None], 0.0)
-        return out
-
-    def _posteriors(
+    def _posterior_chain(
         self,
         ev: PacketEvents,
         z: torch.Tensor,
-        u_event: torch.Tensor,
+        event_control: torch.Tensor,
         response: torch.Tensor | None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """The chain of posteriors at the events' stamps, one event rank at a time.
-
-        Returns the anchors as the per-slot filter keeps them: ``m_a - c(a)`` (``known``)
-        or ``m_a`` [M, n], and ``P_a`` [M, n, n].
-        """
-        n, c, m = self.n, self.c, ev.env.numel()
-        c_stamp = response[ev.env, ev.stamp] if response is not None else None
-        gap = ev.stamp - ev.stamp.roll(1)  # to the previous event (same env where used)
-        offset = z.new_empty(m, n)
-        cov = z.new_empty(m, n, n)
-        start_cov = self.R.expand(m, n, n)
-        for r, ids in enumerate(ev.by_rank()):
-            if r == 0:  # every env's first slot: a restart, c = 0
-                offset[ids], cov[ids] = z[ids], self.R
+        """The anchors of the events, one event rank at a time: ``base`` [M, n] and ``cov``
+        [M, n, n] (each event's predecessor is the previous id)."""
+        base, cov = torch.empty_like(z), z.new_empty(z.shape[0], self.n, self.n)
+        at_stamp = None if response is None else response[ev.env, ev.stamp]
+        for rank, ids in enumerate(ev.by_rank()):
+            if rank == 0:  # every env's first slot: a restart (c = 0)
+                base[ids], cov[ids] = z[ids], self.R
                 continue
-            k = ids.numel()
             prev = ids - 1
-            tab = self.tables.packed.index_select(0, gap.index_select(0, ids))
-            f_gap = tab[:, : n * n].view(k, n, n)
-            q_gap = tab[:, n * n : 2 * n * n].view(k, n, n)
-            prior_m = torch.bmm(f_gap, offset.index_select(0, prev)[:, :, None])
-            if c_stamp is not None:
-                c_s = c_stamp.index_select(0, ids)[:, :, None]
-                prior_m = prior_m + c_s
-            elif self.control_model == "held":
-                g_gap = tab[:, 2 * n * n :].view(k, n, c)
-                prior_m = torch.baddbmm(prior_m, g_gap, u_event.index_select(0, prev)[:, :, None])
-            prior_p = torch.baddbmm(q_gap, torch.bmm(f_gap, cov.index_select(0, prev)), f_gap.mT)
-            post_m, post_p = self._update(prior_m, prior_p, z.index_select(0, ids)[:, :, None])
-            if c_stamp is not None:
-                post_m = post_m - c_s
-            restart = ev.is_init.index_select(0, ids)
-            offset[ids] = where_rows(restart, z.index_select(0, ids), post_m[:, :, 0])
-            cov[ids] = where_rows(restart, start_cov[:k], post_p)
-        return offset, cov
+            gap = ev.stamp.index_select(0, ids) - ev.stamp.index_select(0, prev)
+            z_ids = z.index_select(0, ids)
+            c_ids = None if at_stamp is None else at_stamp.index_select(0, ids)[:, :, None]
+            post_base, post_cov = self._posterior(
+                base.index_select(0, prev)[:, :, None],
+                cov.index_select(0, prev),
+                event_control.index_select(0, prev)[:, :, None],
+                gap,
+                self._measured_base(z_ids[:, :, None], c_ids),
+            )
+            restart = ev.is_init.index_select(0, ids)  # a mid-sequence is_init
+            base[ids] = where_rows(restart, z_ids, post_base[:, :, 0])
+            cov[ids] = where_rows(restart, self.R.expand(ids.numel(), -1, -1), post_cov)
+        return base, cov
 
-    def _propagate_to_slots(
+    def _estimates(
         self,
         ev: PacketEvents,
-        offset: torch.Tensor,
-        cov: torch.Tensor,
-        u_event: torch.Tensor,
+        base: torch.Tensor,
+        event_control: torch.Tensor,
         response: torch.Tensor | None,
         chunk: int = 2048,
     ) -> torch.Tensor:
-        """Every slot's estimate from its newest event: ``F^L offset + term``, [N, T, n]."""
-        n = self.n
+        """Every slot's estimate, its anchor (the newest event) predicted to it: [N, T, n]."""
         n_env, t_len = ev.latest.shape
-        out = offset.new_empty(n_env, t_len, n)
-        fpow, gsum = self.tables.fpow, self.tables.gsum
+        out = base.new_empty(n_env, t_len, self.n)
         slots = torch.arange(t_len)
         for lo in range(0, t_len, chunk):
             hi = min(lo + chunk, t_len)
-            k = ev.latest[:, lo:hi]
-            lag = slots[lo:hi] - ev.stamp[k]  # [N, Tc]: slots since the anchor's stamp
-            est = (fpow[lag] @ offset[k][..., None])[..., 0]
-            if response is not None:
-                est += response[:, lo:hi]
-            elif self.control_model == "held":
-                est += (gsum[lag] @ u_event[k][..., None])[..., 0]
-            out[:, lo:hi] = est
+            ids = ev.latest[:, lo:hi].reshape(-1)  # [N * Tc] the anchor of each slot
+            lag = slots[lo:hi].expand(n_env, -1).reshape(-1) - ev.stamp.index_select(0, ids)
+            base_now, _ = self._predict(
+                base.index_select(0, ids)[:, :, None],
+                None,
+                event_control.index_select(0, ids)[:, :, None],
+                lag,
+            )
+            now = None if response is None else response[:, lo:hi]
+            out[:, lo:hi] = self._estimate_of(base_now.view(n_env, hi - lo, self.n), now)
         return out

@@ -1,0 +1,46 @@
+"""The filter math, each piece written once, in pure batched torch (no TensorDict).
+
+Where the equations are:
+
+* :mod:`~laa_rl.estimators.filtering.kalman_equations` -- ``predict`` / ``update`` of the
+  Kalman filter (filterpy's names and equations), used by the KF and by the UKF's update;
+* :mod:`~laa_rl.estimators.filtering.power_tables` -- ``F^k``, ``sum F^j Q F^jT``,
+  ``sum F^j B``: a ``k``-slot prediction as one ``predict``;
+* :mod:`~laa_rl.estimators.filtering.sigma_points` -- Van der Merwe's scaled sigma points;
+* :mod:`~laa_rl.estimators.filtering.unscented` -- the unscented transform and the readable
+  reference UKF steps;
+* :mod:`~laa_rl.estimators.filtering.cartpole_unscented` -- the cartpole UKF's fast
+  predictions (tested against the reference);
+* :mod:`~laa_rl.estimators.filtering.packets` -- a packet's lag, the stale policy, the age
+  checks, shared by both filters.
+
+The estimators built on them: :mod:`laa_rl.estimators.kalman`, :mod:`laa_rl.estimators.ukf`
+(with :mod:`~laa_rl.estimators.ukf_history` and :mod:`~laa_rl.estimators.ukf_sequence`).
+"""
+
+from laa_rl.estimators.filtering.kalman_equations import (
+    predict,
+    predict_mean,
+    predict_mean_rows,
+    update,
+)
+from laa_rl.estimators.filtering.power_tables import PowerTables
+from laa_rl.estimators.filtering.sigma_points import MerweScaledSigmaPoints, merwe_weights
+from laa_rl.estimators.filtering.unscented import (
+    unscented_predict,
+    unscented_transform,
+    unscented_update,
+)
+
+__all__ = [
+    "MerweScaledSigmaPoints",
+    "PowerTables",
+    "merwe_weights",
+    "predict",
+    "predict_mean",
+    "predict_mean_rows",
+    "unscented_predict",
+    "unscented_transform",
+    "unscented_update",
+    "update",
+]
