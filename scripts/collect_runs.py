@@ -1,14 +1,21 @@
-"""Copy a multirun's small files into ``outputs/reference/runs/<experiment>/<setting>/``.
+"""Copy a multirun's small files into ``outputs/reference/runs/<experiment>/<setting>/`` and
+index the models they hold in ``models.json`` beside ``runs/``.
 
     python scripts/collect_runs.py [multirun/reference] [outputs/reference/runs]
 
 Each run keeps ``metrics.json``, ``checkpoint.pt`` (weights + optimizer; train with
 ``train.save_buffer=false`` so it carries no replay buffer) and ``.hydra/``; the folder name
 is the run's sweep overrides (network, pq, estimator), without the budget ones.
+
+``models.json`` lists every checkpoint under ``runs/`` (all systems, whatever multirun made
+it): ``{"name", "system", "network": {"mode": "fixed", "p", "q"} | {"mode": "varying"},
+"use_age", "known_control", "checkpoint"`` (relative to the repository root), ``"command"``
+(the line that evaluates it)``}``, read from each run's ``.hydra/config.yaml``.
 """
 
 from __future__ import annotations
 
+import json
 import shutil
 import sys
 from pathlib import Path
@@ -35,8 +42,37 @@ def collect(src: Path, dst: Path) -> list[Path]:
     return written
 
 
+def model_entry(run: Path, root: Path) -> dict:
+    """The ``models.json`` entry of one collected run directory."""
+    cfg = yaml.safe_load((run / ".hydra" / "config.yaml").read_text())
+    network = cfg["network"]
+    if network["mode"] == "fixed":
+        network = {"mode": "fixed", "p": float(network["p"]), "q": float(network["q"])}
+    else:
+        network = {"mode": "varying"}
+    checkpoint = (run / "checkpoint.pt").resolve().relative_to(root.resolve()).as_posix()
+    return {
+        "name": f"{run.parent.name}/{run.name}",
+        "system": cfg["system"]["name"],
+        "network": network,
+        "use_age": bool(cfg["estimator"]["use_age"]),
+        "known_control": bool(cfg["age"]["known_control"]),
+        "checkpoint": checkpoint,
+        "command": f"python3 scripts/run.py +experiment=evaluate checkpoint={checkpoint}",
+    }
+
+
+def write_index(runs: Path, root: Path) -> Path:
+    """``models.json`` beside ``runs/``: every ``runs/*/*/checkpoint.pt``, sorted by name."""
+    entries = [model_entry(ckpt.parent, root) for ckpt in sorted(runs.glob("*/*/checkpoint.pt"))]
+    path = runs.parent / "models.json"
+    path.write_text(json.dumps(entries, indent=2) + "\n")
+    return path
+
+
 if __name__ == "__main__":
     src = Path(sys.argv[1] if len(sys.argv) > 1 else "multirun/reference")
     dst = Path(sys.argv[2] if len(sys.argv) > 2 else "outputs/reference/runs")
     for path in collect(src, dst):
         print(path)
+    print(write_index(dst, Path(__file__).resolve().parents[1]))
