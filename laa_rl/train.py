@@ -478,6 +478,34 @@ def _positive_finite(name: str, value: Any) -> float:
 
 
 # --------------------------------------------------------------------------- the loop
+def episode_plan(tcfg: Mapping, network: Mapping) -> tuple[int, int]:
+    """``(episode_len, rounds)`` of a run: ``train.episode_len`` and
+    ``ceil(train.episodes / train.num_envs)`` rounds, unless episodes must be longer.
+
+    A fixed network whose stationary mean age (:func:`laa_rl.network.average_age`) times
+    ``train.episode_len_mean_ages`` exceeds ``episode_len`` (heavy load, p close to q: 233
+    slots at p = 0.297, q = 0.3; 500-9900 at q = 0.007) would train only on the transient
+    from the reset, never on the ages it is tested on. Its episodes are then made longer
+    and fewer, keeping the batched slots (``rounds * episode_len``), hence the frames and the
+    gradient updates, as planned: ``rounds`` becomes the largest count whose episodes are
+    long enough (at least 1, so episodes reach at most ``rounds * episode_len`` slots).
+    ``null`` keeps the plan as configured; a varying network keeps it too.
+    """
+    episode_len = int(tcfg["episode_len"])
+    rounds = math.ceil(int(tcfg["episodes"]) / int(tcfg["num_envs"]))
+    factor = tcfg.get("episode_len_mean_ages")
+    if factor is None or network.get("mode", "fixed") != "fixed":
+        return episode_len, rounds
+    from laa_rl.network import average_age
+
+    needed = math.ceil(float(factor) * float(average_age(network["p"], network["q"])))
+    if needed <= episode_len:
+        return episode_len, rounds
+    batched_slots = rounds * episode_len
+    rounds = max(1, batched_slots // needed)
+    return batched_slots // rounds, rounds
+
+
 def _chunks(episode_len: int, chunk_len: int) -> Iterator[int]:
     done = 0
     while done < episode_len:
@@ -491,6 +519,9 @@ def _validate_train_cfg(t: Mapping) -> None:
     for name in names:
         if int(t[name]) < 1:
             raise ValueError(f"train.{name}={t[name]} must be >= 1")
+    factor = t.get("episode_len_mean_ages")
+    if factor is not None and not (math.isfinite(float(factor)) and float(factor) > 0):
+        raise ValueError(f"train.episode_len_mean_ages={factor} must be > 0 (or null: off)")
     if int(t["scaling_warmup"]) < 2:
         raise ValueError(f"train.scaling_warmup={t['scaling_warmup']} must be >= 2 (slots)")
     if float(t["updates_per_step"]) < 0:
@@ -518,8 +549,8 @@ def train(cfg: DictConfig, run_dir: str | Path) -> TrainResult:
     run_dir.mkdir(parents=True, exist_ok=True)
     ckpt_path = run_dir / CHECKPOINT_NAME
     seed_everything(int(cfg.seed))
-    n_envs, episode_len = int(tcfg["num_envs"]), int(tcfg["episode_len"])
-    num_rounds = math.ceil(int(tcfg["episodes"]) / n_envs)
+    n_envs = int(tcfg["num_envs"])
+    episode_len, num_rounds = episode_plan(tcfg, _cfg_dict(cfg.network))
 
     # Create environment
     env = make_train_env(cfg, num_envs=n_envs, seed=int(cfg.seed))

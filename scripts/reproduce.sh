@@ -6,7 +6,8 @@
 #   JOBS=1 bash scripts/reproduce.sh          # sequentially
 #
 # Budget: train=quick (512 episodes x 1000 slots, ~16k updates per model) and eval=reduced
-# (200 episodes x 4000 slots per tested setting). Runs: fig3 6, fig4 24 (its with-age runs
+# (200 episodes x 4000 slots per tested setting); the with-age fixed models and the varying
+# model are also evaluated on LONG_EPISODES (50) episodes of the paper's 40000 slots. Runs: fig3 6, fig4 24 (its with-age runs
 # also give Fig. 5 and the fixed models of Fig. 6), fig67_varying 2, fig7_fixed 6 = 38
 # models. About 20 min per system with 2 jobs on the project's 2-core CPU.
 # Seed 0 everywhere, so every run scores its baselines on the same held-out episodes.
@@ -15,10 +16,8 @@ cd "$(dirname "$0")/.."
 JOBS="${JOBS:-2}"
 SWEEP="multirun/reference"
 LAUNCH=(hydra/launcher=local "hydra.launcher.n_jobs=${JOBS}")
-# train.loss_units=measurement: the paper's loss, what outputs/reference/ was made with (the
-# presets now default to increment units; see conf/train/quick.yaml and the README)
-BUDGET=(train=quick eval=reduced train.progress=false train.save_buffer=false
-  train.loss_units=measurement)
+# the presets' defaults (age-balanced loss, increment units, per-packet noisy age)
+BUDGET=(train=quick eval=reduced train.progress=false train.save_buffer=false)
 # SYSTEM=linear_vehicle restricts every sweep to one system (outputs/reference/ was made so).
 if [ -n "${SYSTEM:-}" ]; then BUDGET+=("system=${SYSTEM}"); fi
 
@@ -27,7 +26,20 @@ for exp in fig3_known_control fig4_age_vs_noage fig67_varying fig7_fixed; do
     "hydra.sweep.dir=${SWEEP}/${exp}"
 done
 
+# the paper's episode length: the six fixed with-age models and the varying one, evaluated on
+# LONG_EPISODES held-out episodes of 40000 slots (the paper: 200)
+LONG_EPISODES="${LONG_EPISODES:-50}"
+for run in "${SWEEP}"/fig4_age_vs_noage/*/ "${SWEEP}"/fig67_varying/*/; do
+  grep -q "use_age: false" "${run}.hydra/config.yaml" && continue
+  if [ -n "${SYSTEM:-}" ] && ! grep -q "name: ${SYSTEM}" "${run}.hydra/config.yaml"; then continue; fi
+  out="${SWEEP}_40000/$(basename "$(dirname "${run}")")/$(basename "${run}")"
+  [ -f "${out}/metrics.json" ] && continue
+  python scripts/run.py +experiment=evaluate "checkpoint=${run}checkpoint.pt" \
+    "eval.num_episodes=${LONG_EPISODES}" eval.episode_len=40000 "hydra.run.dir=${out}"
+done
+
 python scripts/make_figures.py "${SWEEP}" --out outputs/reference
+python scripts/make_figures.py "${SWEEP}_40000" --out outputs/reference/episodes_40000
 python scripts/collect_runs.py "${SWEEP}" outputs/reference/runs
 python scripts/age_vs_rate.py --out outputs/reference/fig2_age_vs_rate
 echo "figures and table in outputs/reference/ (runs in ${SWEEP}/)"

@@ -11,7 +11,13 @@ from hydra import compose, initialize_config_dir
 from tensordict import TensorDict
 
 from laa_rl.estimators.laa import AGE_GRID_SIZE, AGE_GRID_STEP, LAA, fit_hold_error
-from laa_rl.train import make_laa, make_loss_fn, make_loss_reduction, scaling_rollout
+from laa_rl.train import (
+    episode_plan,
+    make_laa,
+    make_loss_fn,
+    make_loss_reduction,
+    scaling_rollout,
+)
 
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
 
@@ -173,3 +179,20 @@ def test_scales_do_not_depend_on_the_preset_and_little_on_the_seed(network, max_
     curve_spread = curves.max(0).values / curves.min(0).values
     assert bool((delta_spread <= max_spread).all()), delta_spread
     assert bool((curve_spread <= 1.10).all()), curve_spread
+
+
+@pytest.mark.parametrize(
+    ("p", "q", "plan"),
+    [
+        (0.1, 0.3, (1000, 4)),  # mean age 11.7 slots: 8x fits in 1000
+        (0.297, 0.3, (2000, 2)),  # 233.4 -> 1868 slots needed: 2 rounds of 2000
+        (0.499, 0.5, (4000, 1)),  # 500 -> 4000 needed: one round of all 4000
+        (0.0069, 0.007, (4000, 1)),  # 9934 -> capped by the planned 4 x 1000 batched slots
+    ],
+)
+def test_episodes_grow_with_the_mean_age_at_constant_frames(p, q, plan):
+    tcfg = {"episode_len": 1000, "episodes": 512, "num_envs": 128, "episode_len_mean_ages": 8}
+    network = {"mode": "fixed", "p": p, "q": q}
+    assert episode_plan(tcfg, network) == plan
+    assert episode_plan({**tcfg, "episode_len_mean_ages": None}, network) == (1000, 4)
+    assert episode_plan(tcfg, {"mode": "varying"}) == (1000, 4)

@@ -17,3 +17,4 @@ lr_schedule: constant
 weight_decay: 1.0e-3
 learning_starts: 256
 checkpoint_every: 1
+episode_len_mean_ages: null  # the paper's 40000-slot episodes at every setting
