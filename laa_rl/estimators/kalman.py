@@ -361,7 +361,12 @@ class KalmanFilterEstimator(EstimatorBase):
         at_event = inputs.measurement[ev.env, ev.slot]
         z, event_control = at_event[:, : self.n], at_event[:, self.n :]
         response = self._control_response(inputs) if self.control_model == "known" else None
-        self.tables.ensure(int((ev.next_slot - 1 - ev.stamp).max()))
+        # the chain looks the tables up at each gap to the previous event of the env, the
+        # estimates at each lag to the slots served; a packet whose stamp is its arrival slot
+        # makes a gap one longer than every lag
+        same_env = ev.env == ev.env.roll(1)
+        gaps = torch.where(same_env, ev.stamp - ev.stamp.roll(1), 0)
+        self.tables.ensure(max(int((ev.next_slot - 1 - ev.stamp).max()), int(gaps.max())))
         base, cov = self._posterior_chain(ev, z, event_control, response)
         return self._estimates(ev, base, event_control, response)
 
