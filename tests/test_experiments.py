@@ -88,6 +88,7 @@ CASES = [
     ("varying", ["system=cartpole"], {"laa", "hold", "ukf_held"}, 6, ["age"]),
     ("known_control", [], {"laa", "hold", "kalman_known"}, 1, ["age"]),
     ("ablation_noage", [], {"laa", "hold", "kalman_noise"}, 1, ["age"]),
+    ("learning_curve", [], {"laa", "hold", "kalman_noise"}, 1, ["age"]),
 ]
 
 
