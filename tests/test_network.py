@@ -65,6 +65,8 @@ def test_average_age_accepts_tensors_and_broadcasts():
         (float("nan"), 0.5, "p must lie in"),
         (0.5, 0.5, "unstable"),
         (0.6, 0.5, "unstable"),
+        (True, 0.5, "p must be a number in .* got the bool True"),
+        (0.1, torch.tensor([True]), "q must be a number in .* got the bool"),
     ],
 )
 def test_average_age_rejects_bad_input(p, q, match):
@@ -278,6 +280,7 @@ def test_varying_mode_custom_ranges():
         ({"mode": "varying", "q_range": (0.5, 0.2)}, "low < high"),
         ({"mode": "varying", "p_low": 0.5}, "p_low must be <"),
         ({"capacity": 0}, "capacity must be"),
+        ({"p": True, "q": 0.5}, "p must be a number in .* got the bool True"),
     ],
 )
 def test_bad_construction_raises(kwargs, match):

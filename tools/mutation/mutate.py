@@ -1,0 +1,505 @@
+"""Mutation testing of laa-rl's core: plant one small bug at a time, run the tests that
+should catch it, count what survives.
+
+    python tools/mutation/mutate.py --list                       # the targets of targets.toml
+    nice -n 10 python tools/mutation/mutate.py network.queue network.theory
+    python tools/mutation/mutate.py train.loss --max-mutants 5   # a smoke run
+
+What it does, per target of ``tools/mutation/targets.toml`` (a file, the functions to mutate
+in it, and the test stages that should catch a bug there):
+
+1. **Snapshot**: the committed tree (``git archive HEAD``; ``--worktree`` copies the working
+   tree instead) is unpacked into a scratch directory. The repository itself is never
+   touched, so others can keep working and testing in it.
+2. **Mutants**: the AST of each named function is walked and every site of these operators
+   gives one mutant each (strings, f-strings, ``raise`` statements, docstrings and type
+   annotations are left alone):
+
+   - arithmetic ``+ -``, ``* /``, ``// -> /``, ``** -> *``, ``% -> //``, ``& |``, ``<< >>``,
+     augmented assignments the same way;
+   - comparisons ``< -> <=, >=``, ``<= -> <, >``, ``== !=``, ``is / is not``, ``in / not in``;
+   - ``and or``; unary minus / ``not`` / ``~`` dropped;
+   - numbers ``n -> n + 1`` (ints), ``x -> 2 x`` (floats, ``0.0 -> 1.0``); ``True False``;
+   - calls: ``min max``, ``minimum maximum``, ``amin amax``, ``sum mean``, ``floor ceil``,
+     ``any all``, ``argmin argmax``, ``clamp_min clamp_max``, ``logical_and logical_or``,
+     and ``where(c, a, b) -> where(c, b, a)``;
+   - an expression statement (a call for its side effect: ``x.index_copy_(...)``,
+     ``torch.minimum(..., out=...)``) replaced by ``pass``.
+
+   The mutated text replaces the node's source span only (the rest of the file is kept
+   byte for byte) and must compile.
+3. **Runs**: a clean run of the target's tests first (it must pass; its time sets the
+   timeout, ``timeout_factor`` x clean + 10 s). Then each mutant is written into the
+   snapshot and the stages run in a forked child of a parent that has already imported
+   torch, torchrl, tensordict, hydra, numpy and pytest, so a mutant costs its tests, not
+   the imports. ``laa_rl`` itself is imported fresh in every child (and no bytecode is
+   cached), so the child sees the mutant. A stage that fails kills the mutant (later
+   stages are skipped); a child past the timeout is killed and counts as killed too.
+4. **Report**: ``<out>/results.jsonl`` (one line per mutant: id, status, seconds, the
+   mutated line) and ``<out>/summary.md``: per target the mutants, killed, survived, the
+   ones listed as equivalent in ``tools/mutation/equivalent.toml`` (with the reason), and
+   the kill rate of the non-equivalent ones, with every survivor shown.
+
+Mutant ids are ``<file>::<function>::<operator>::<original> -> <mutated>#<k>`` (k counts
+equal ids within the function), so they survive edits elsewhere in the file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import copy
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parents[1]
+
+BINOP_SWAPS = {
+    ast.Add: [ast.Sub],
+    ast.Sub: [ast.Add],
+    ast.Mult: [ast.Div],
+    ast.Div: [ast.Mult],
+    ast.FloorDiv: [ast.Div],
+    ast.Pow: [ast.Mult],
+    ast.Mod: [ast.FloorDiv],
+    ast.BitAnd: [ast.BitOr],
+    ast.BitOr: [ast.BitAnd],
+    ast.LShift: [ast.RShift],
+    ast.RShift: [ast.LShift],
+}
+COMPARE_SWAPS = {
+    ast.Lt: [ast.LtE, ast.GtE],
+    ast.LtE: [ast.Lt, ast.Gt],
+    ast.Gt: [ast.GtE, ast.LtE],
+    ast.GtE: [ast.Gt, ast.Lt],
+    ast.Eq: [ast.NotEq],
+    ast.NotEq: [ast.Eq],
+    ast.Is: [ast.IsNot],
+    ast.IsNot: [ast.Is],
+    ast.In: [ast.NotIn],
+    ast.NotIn: [ast.In],
+}
+CALL_SWAPS = {
+    "min": "max",
+    "max": "min",
+    "minimum": "maximum",
+    "maximum": "minimum",
+    "amin": "amax",
+    "amax": "amin",
+    "sum": "mean",
+    "mean": "sum",
+    "floor": "ceil",
+    "ceil": "floor",
+    "any": "all",
+    "all": "any",
+    "argmin": "argmax",
+    "argmax": "argmin",
+    "clamp_min": "clamp_max",
+    "clamp_max": "clamp_min",
+    "logical_and": "logical_or",
+    "logical_or": "logical_and",
+}
+#: third-party modules the fork server imports once (never laa_rl)
+PRELOAD = ("numpy", "torch", "tensordict", "torchrl", "omegaconf", "hydra", "pytest", "tqdm")
+
+
+# --------------------------------------------------------------------------- mutants
+@dataclass
+class Mutant:
+    """One planted bug: a source span of one function replaced by a mutated text."""
+
+    id: str
+    file: str
+    function: str
+    operator: str
+    line: int
+    start: int  # character offsets into the file's source
+    end: int
+    replacement: str
+    before: str  # the mutated line, before and after (for the report)
+    after: str
+
+
+def _functions(tree: ast.Module, names: list[str]) -> Iterator[tuple[str, ast.AST]]:
+    """``(qualified name, node)`` of the functions named ``f`` or ``Class.f`` (``*``: all)."""
+    for node in tree.body:
+        if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+            if "*" in names or node.name in names:
+                yield node.name, node
+        elif isinstance(node, ast.ClassDef):
+            for item in node.body:
+                qual = f"{node.name}.{item.name}" if hasattr(item, "name") else ""
+                is_def = isinstance(item, ast.FunctionDef | ast.AsyncFunctionDef)
+                if is_def and ("*" in names or qual in names or f"{node.name}.*" in names):
+                    yield qual, item
+
+
+def _skipped_nodes(func: ast.AST) -> set[int]:
+    """ids of nodes not to mutate: annotations, docstrings, f-strings, raise statements."""
+    skip: set[int] = set()
+
+    def mark(node: ast.AST | None) -> None:
+        if node is not None:
+            skip.update(id(n) for n in ast.walk(node))
+
+    for node in ast.walk(func):
+        if isinstance(node, ast.arguments):
+            for arg in [*node.posonlyargs, *node.args, *node.kwonlyargs]:
+                mark(arg.annotation)
+            for arg in (node.vararg, node.kwarg):
+                if arg is not None:
+                    mark(arg.annotation)
+        elif isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+            mark(node.returns)
+            body = node.body
+            if body and isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant):
+                mark(body[0])  # docstring
+        elif isinstance(node, ast.AnnAssign):
+            mark(node.annotation)
+        elif isinstance(node, ast.JoinedStr | ast.Raise):
+            mark(node)
+    return skip
+
+
+def _variants(node: ast.AST) -> Iterator[tuple[str, ast.AST | str]]:
+    """``(operator name, mutated node or replacement text)`` for one AST node."""
+    if isinstance(node, ast.BinOp):
+        for new in BINOP_SWAPS.get(type(node.op), []):
+            yield "binop", ast.BinOp(copy.deepcopy(node.left), new(), copy.deepcopy(node.right))
+    elif isinstance(node, ast.AugAssign):
+        for new in BINOP_SWAPS.get(type(node.op), []):
+            yield "augassign", ast.AugAssign(copy.deepcopy(node.target), new(), node.value)
+    elif isinstance(node, ast.Compare):
+        for i, op in enumerate(node.ops):
+            for new in COMPARE_SWAPS.get(type(op), []):
+                mutated = copy.deepcopy(node)
+                mutated.ops[i] = new()
+                yield "compare", mutated
+    elif isinstance(node, ast.BoolOp):
+        other = ast.Or() if isinstance(node.op, ast.And) else ast.And()
+        yield "boolop", ast.BoolOp(other, copy.deepcopy(node.values))
+    elif isinstance(node, ast.UnaryOp) and isinstance(node.op, ast.USub | ast.Not | ast.Invert):
+        yield "unary-drop", copy.deepcopy(node.operand)
+    elif isinstance(node, ast.Constant):
+        value = node.value
+        if isinstance(value, bool):
+            yield "bool", ast.Constant(not value)
+        elif isinstance(value, int):
+            yield "number", ast.Constant(value + 1)
+        elif isinstance(value, float):
+            yield "number", ast.Constant(2 * value if value != 0 else 1.0)
+    elif isinstance(node, ast.Call):
+        func = node.func
+        name = func.attr if isinstance(func, ast.Attribute) else getattr(func, "id", None)
+        if name in CALL_SWAPS:
+            mutated = copy.deepcopy(node)
+            if isinstance(mutated.func, ast.Attribute):
+                mutated.func.attr = CALL_SWAPS[name]
+            else:
+                mutated.func.id = CALL_SWAPS[name]
+            yield "call-swap", mutated
+        if name == "where" and len(node.args) == 3:
+            mutated = copy.deepcopy(node)
+            mutated.args[1], mutated.args[2] = mutated.args[2], mutated.args[1]
+            yield "where-swap", mutated
+    elif isinstance(node, ast.Expr) and isinstance(node.value, ast.Call):
+        yield "statement-drop", "pass"
+
+
+def _offsets(source: str) -> list[int]:
+    """Character offset of the start of every line (1-based lines: index line - 1)."""
+    starts, total = [], 0
+    for line in source.splitlines(keepends=True):
+        starts.append(total)
+        total += len(line)
+    return starts
+
+
+def make_mutants(file: str, source: str, functions: list[str]) -> list[Mutant]:
+    """Every mutant of the named functions of ``source`` (see the module doc)."""
+    tree = ast.parse(source)
+    starts = _offsets(source)
+    lines = source.splitlines()
+    mutants: list[Mutant] = []
+    for qual, func in _functions(tree, functions):
+        skip = _skipped_nodes(func)
+        seen: dict[str, int] = {}
+        nodes = [n for stmt in func.body for n in ast.walk(stmt)]
+        for node in nodes:
+            if id(node) in skip or not hasattr(node, "end_col_offset"):
+                continue
+            original = ast.get_source_segment(source, node)
+            if original is None:
+                continue
+            for operator, variant in _variants(node):
+                if isinstance(variant, str):
+                    text = variant
+                elif isinstance(node, ast.stmt):
+                    text = ast.unparse(variant)
+                else:
+                    text = f"({ast.unparse(variant)})"
+                start = starts[node.lineno - 1] + _col(lines[node.lineno - 1], node.col_offset)
+                end_line = lines[node.end_lineno - 1]
+                end = starts[node.end_lineno - 1] + _col(end_line, node.end_col_offset)
+                mutated_source = source[:start] + text + source[end:]
+                try:
+                    compile(mutated_source, file, "exec")
+                except SyntaxError:
+                    continue
+                short = " ".join(original.split())
+                short = short if len(short) <= 60 else short[:57] + "..."
+                key = f"{file}::{qual}::{operator}::{short} -> {' '.join(text.split())[:60]}"
+                seen[key] = seen.get(key, -1) + 1
+                after_lines = mutated_source.splitlines()
+                mutants.append(
+                    Mutant(
+                        id=f"{key}#{seen[key]}",
+                        file=file,
+                        function=qual,
+                        operator=operator,
+                        line=node.lineno,
+                        start=start,
+                        end=end,
+                        replacement=text,
+                        before=lines[node.lineno - 1].strip(),
+                        after=after_lines[node.lineno - 1].strip(),
+                    )
+                )
+    return mutants
+
+
+def _col(line: str, byte_col: int) -> int:
+    """AST columns count UTF-8 bytes; the text offsets count characters."""
+    return len(line.encode()[:byte_col].decode(errors="ignore"))
+
+
+# --------------------------------------------------------------------------- runner
+class ForkRunner:
+    """Runs pytest in forked children of a process that imported the heavy modules once."""
+
+    def __init__(self, snapshot: Path, pytest_args: list[str]) -> None:
+        self.snapshot = snapshot
+        self.pytest_args = pytest_args
+        sys.dont_write_bytecode = True  # a mutant must never be served from a stale .pyc
+        os.environ["PYTHONDONTWRITEBYTECODE"] = "1"
+        os.environ["MPLBACKEND"] = "Agg"
+        for name in PRELOAD:
+            __import__(name)
+        import torch
+
+        torch.set_num_threads(1)
+
+    def run(self, stage: list[str], timeout: float) -> tuple[str, float]:
+        """``("pass" | "fail" | "timeout" | "error", seconds)`` of one pytest stage."""
+        start = time.perf_counter()
+        pid = os.fork()
+        if pid == 0:  # child: a fresh laa_rl from the snapshot, then pytest
+            os.setpgid(0, 0)
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, 1)
+            os.dup2(devnull, 2)
+            os.chdir(self.snapshot)
+            sys.path.insert(0, str(self.snapshot))
+            for name in [m for m in sys.modules if m == "laa_rl" or m.startswith("laa_rl.")]:
+                del sys.modules[name]
+            import pytest
+
+            try:
+                code = int(pytest.main([*self.pytest_args, *stage]))
+            except BaseException:  # noqa: BLE001 (anything raised is a dead mutant)
+                code = 3
+            os._exit(code)
+        deadline = start + timeout
+        while True:
+            done, status = os.waitpid(pid, os.WNOHANG)
+            if done:
+                break
+            if time.perf_counter() > deadline:
+                os.killpg(pid, signal.SIGKILL)
+                os.waitpid(pid, 0)
+                return "timeout", time.perf_counter() - start
+            time.sleep(0.02)
+        seconds = time.perf_counter() - start
+        if os.WIFSIGNALED(status):
+            return "error", seconds
+        code = os.WEXITSTATUS(status)
+        if code == 0:
+            return "pass", seconds
+        if code == 5:
+            raise RuntimeError(f"no test collected by stage {stage}: fix targets.toml")
+        return ("fail" if code == 1 else "error"), seconds
+
+
+def snapshot_tree(dest: Path, worktree: bool) -> None:
+    """The repository's committed tree (or working tree) unpacked into ``dest``."""
+    if worktree:
+        files = subprocess.run(
+            ["git", "ls-files", "-co", "--exclude-standard"],
+            cwd=ROOT,
+            check=True,
+            capture_output=True,
+            text=True,
+        ).stdout.split()
+        for name in files:
+            src = ROOT / name
+            if src.is_file():
+                (dest / name).parent.mkdir(parents=True, exist_ok=True)
+                shutil.copy2(src, dest / name)
+        return
+    archive = subprocess.run(["git", "archive", "HEAD"], cwd=ROOT, check=True, capture_output=True)
+    subprocess.run(["tar", "-x", "-C", str(dest)], input=archive.stdout, check=True)
+
+
+def _source(file: str, worktree: bool) -> str:
+    """The text of ``file`` as the run will see it: committed (HEAD) or working tree."""
+    if worktree:
+        return (ROOT / file).read_text()
+    return subprocess.run(
+        ["git", "show", f"HEAD:{file}"], cwd=ROOT, check=True, capture_output=True, text=True
+    ).stdout
+
+
+def load_equivalent(path: Path) -> dict[str, str]:
+    """``{mutant id: reason}`` from equivalent.toml (``[[equivalent]] id = ..., reason = ...``)."""
+    if not path.is_file():
+        return {}
+    return {e["id"]: e["reason"] for e in tomllib.loads(path.read_text()).get("equivalent", [])}
+
+
+def run_target(runner: ForkRunner, snapshot: Path, target: dict, args, log) -> list[dict]:
+    """Clean run, then every mutant of one target; one result dict per mutant."""
+    file = snapshot / target["file"]
+    original = file.read_text()
+    mutants = make_mutants(target["file"], original, list(target["functions"]))
+    if args.max_mutants:
+        mutants = mutants[: args.max_mutants]
+    stages = [stage.split() if isinstance(stage, str) else stage for stage in target["tests"]]
+    clean = 0.0
+    for stage in stages:
+        outcome, seconds = runner.run(stage, timeout=1800)
+        if outcome != "pass":
+            raise RuntimeError(f"{target['name']}: the clean tests do not pass ({stage})")
+        clean += seconds
+    timeout = args.timeout_factor * clean + 10.0
+    log(f"{target['name']}: {len(mutants)} mutants, clean run {clean:.1f} s")
+    results = []
+    try:
+        for i, mutant in enumerate(mutants, 1):
+            file.write_text(original[: mutant.start] + mutant.replacement + original[mutant.end :])
+            status, total = "survived", 0.0
+            for stage in stages:
+                outcome, seconds = runner.run(stage, timeout=timeout)
+                total += seconds
+                if outcome != "pass":
+                    status = {"fail": "killed", "timeout": "timeout", "error": "killed"}[outcome]
+                    break
+            results.append({**asdict(mutant), "status": status, "seconds": round(total, 2)})
+            mark = "." if status != "survived" else "S"
+            log(f"  [{i}/{len(mutants)}] {mark} {total:5.1f}s {mutant.function}: {mutant.after}")
+    finally:
+        file.write_text(original)
+    return results
+
+
+def summarise(results: list[dict], equivalent: dict[str, str], targets: list[str]) -> str:
+    """The markdown summary: counts and kill rate per target, and every survivor."""
+    lines = [
+        "# Mutation run",
+        "",
+        "| target | mutants | killed | survived | equivalent | kill rate |",
+    ]
+    lines.append("|---|---|---|---|---|---|")
+    survivors = []
+    grand = [0, 0, 0, 0]
+    for name in targets:
+        rows = [r for r in results if r["target"] == name]
+        equiv = [r for r in rows if r["status"] == "survived" and r["id"] in equivalent]
+        survived = [r for r in rows if r["status"] == "survived" and r["id"] not in equivalent]
+        killed = [r for r in rows if r["status"] in ("killed", "timeout")]
+        rate = len(killed) / max(len(killed) + len(survived), 1)
+        counts = (len(rows), len(killed), len(survived), len(equiv))
+        grand = [a + b for a, b in zip(grand, counts, strict=True)]
+        lines.append(
+            f"| {name} | {counts[0]} | {counts[1]} | {counts[2]} | {counts[3]} | {rate:.1%} |"
+        )
+        survivors += survived
+    rate = grand[1] / max(grand[1] + grand[2], 1)
+    lines.append(
+        f"| **all** | {grand[0]} | {grand[1]} | {grand[2]} | {grand[3]} | **{rate:.1%}** |"
+    )
+    lines += ["", "Kill rate = killed / (killed + survived), equivalent mutants left out.", ""]
+    if survivors:
+        lines += ["## Survivors", ""]
+        lines += [f"- `{r['id']}` (line {r['line']}): `{r['after']}`" for r in survivors]
+    equiv_rows = [r for r in results if r["status"] == "survived" and r["id"] in equivalent]
+    if equiv_rows:
+        lines += ["", "## Equivalent (not counted)", ""]
+        lines += [f"- `{r['id']}`: {equivalent[r['id']]}" for r in equiv_rows]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("targets", nargs="*", help="target names of the config (default: all)")
+    parser.add_argument("--config", type=Path, default=HERE / "targets.toml")
+    parser.add_argument("--equivalent", type=Path, default=HERE / "equivalent.toml")
+    parser.add_argument("--out", type=Path, default=ROOT / "outputs" / "mutation")
+    parser.add_argument("--worktree", action="store_true", help="mutate the working tree copy")
+    parser.add_argument("--max-mutants", type=int, default=0, help="per target (0: all)")
+    parser.add_argument("--timeout-factor", type=float, default=3.0)
+    parser.add_argument("--list", action="store_true", help="list targets and mutant counts")
+    args = parser.parse_args(argv)
+
+    config = tomllib.loads(args.config.read_text())
+    targets = {t["name"]: t for t in config["target"]}
+    chosen = args.targets or list(targets)
+    unknown = [t for t in chosen if t not in targets]
+    if unknown:
+        parser.error(f"unknown target(s) {unknown}; known: {sorted(targets)}")
+    if args.list:
+        for name in chosen:
+            target = targets[name]
+            source = _source(target["file"], args.worktree)
+            count = len(make_mutants(target["file"], source, list(target["functions"])))
+            print(f"{name:22} {count:4d} mutants  {target['file']}")
+        return 0
+    pytest_args = list(config.get("pytest_args", ["-x", "-q", "-p", "no:cacheprovider"]))
+    equivalent = load_equivalent(args.equivalent)
+    args.out.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix="laa_mutation_") as tmp:
+        snapshot = Path(tmp)
+        snapshot_tree(snapshot, args.worktree)
+        runner = ForkRunner(snapshot, pytest_args)
+        results: list[dict] = []
+        start = time.perf_counter()
+        with (args.out / "results.jsonl").open("w") as out:
+            for name in chosen:
+                for row in run_target(runner, snapshot, targets[name], args, print):
+                    row["target"] = name
+                    out.write(json.dumps(row) + "\n")
+                    out.flush()
+                    results.append(row)
+        summary = summarise(results, equivalent, chosen)
+        summary += f"\nWall time {time.perf_counter() - start:.0f} s.\n"
+        (args.out / "summary.md").write_text(summary)
+        print(summary)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
