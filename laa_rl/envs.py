@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from torchrl.envs import Compose, EnvBase, InitTracker, StepCounter, TransformedEnv
+from torchrl.envs import Compose, EnvBase, InitTracker, StepCounter, Transform, TransformedEnv
 
 from laa_rl import keys
 from laa_rl.transforms import AgeTransform, NetworkTransform
@@ -56,12 +56,16 @@ def derive_seeds(seed: int, n: int = 3) -> list[int]:
 
 
 class NetworkedEnv(TransformedEnv):
-    """``TransformedEnv`` whose ``set_seed(seed)`` seeds the system and every transform.
+    """``TransformedEnv`` whose ``set_seed(seed)`` seeds the base env and laa-rl's transforms.
 
-    The system gets the first seed derived from ``seed`` (:func:`derive_seeds`), the
-    ``NetworkTransform`` the second and the ``AgeTransform`` the third, exactly as
-    :func:`make_env` does, so ``env.set_seed(s)`` then ``env.reset()`` replays the episodes
-    of ``make_env(..., seed=s)``.
+    TorchRL's ``TransformedEnv.set_seed`` seeds the base env only. Here the base env gets
+    the first seed derived from ``seed`` (:func:`derive_seeds`), every ``NetworkTransform``
+    (at any depth of ``Compose``) the second and every ``AgeTransform`` the third, exactly
+    as :func:`make_env` does, so ``env.set_seed(s)`` then ``env.reset()`` replays the
+    episodes of ``make_env(..., seed=s)``. Use it for any stack, e.g.
+    ``NetworkedEnv(GymEnv("Pendulum-v1"), Compose(NetworkTransform(...), AgeTransform(...)))``:
+    collectors call ``env.set_seed`` in each worker with that worker's seed, so fixed seeds
+    in an env factory still give every worker its own packets.
     """
 
     def set_seed(self, seed: int | None = None, static_seed: bool = False) -> int | None:
@@ -69,12 +73,22 @@ class NetworkedEnv(TransformedEnv):
             return self.base_env.set_seed(None, static_seed=static_seed)
         system_seed, network_seed, age_seed = derive_seeds(seed)
         self.base_env.set_seed(system_seed, static_seed=True)
-        for transform in self.transform:
+        for transform in _laa_transforms(self.transform):
             if isinstance(transform, NetworkTransform):
                 transform.set_seed(network_seed)
-            elif isinstance(transform, AgeTransform):
+            else:
                 transform.set_seed(age_seed)
-        return seed if static_seed else derive_seeds(seed, 4)[3]
+        # the next seed, < 2**32 as TorchRL's (collector workers pass it to numpy)
+        return seed if static_seed else derive_seeds(seed, 4)[3] % 2**32
+
+
+def _laa_transforms(transform: Transform) -> list[NetworkTransform | AgeTransform]:
+    """laa-rl's transforms in ``transform``, looking into nested ``Compose``."""
+    if isinstance(transform, (NetworkTransform, AgeTransform)):
+        return [transform]
+    if isinstance(transform, Compose):
+        return [t for inner in transform.transforms for t in _laa_transforms(inner)]
+    return []
 
 
 def make_system(
@@ -165,7 +179,7 @@ def make_env(
     age_options.setdefault("target_dim", getattr(base, "target_dim", None))
     transforms = [
         make_network(network, seed=network_seed),
-        AgeTransform(keys.MEASUREMENT, seed=age_seed, **age_options),
+        AgeTransform(in_keys=[keys.MEASUREMENT], seed=age_seed, **age_options),
         InitTracker(keys.IS_INIT),
     ]
     if max_steps is not None:

@@ -65,7 +65,7 @@ def test_bad_inputs():
     with pytest.raises(ValueError, match="dt"):
         DeadReckoningEstimator(dt=0.0)
     with pytest.raises(ValueError, match="age_key"):
-        HoldEstimator(4, age_key="aoi")
+        HoldEstimator(4, age_key="")  # any (nested) key is accepted; an empty one is not
     with pytest.raises(ValueError, match="measurement_dim=6"):
         DeadReckoningEstimator()(slot_td(torch.zeros(1, 4), torch.zeros(1, 2)))
     with pytest.raises(ValueError, match="expected 2"):

@@ -2,11 +2,18 @@
 
 Every estimator is a :class:`tensordict.nn.TensorDictModuleBase` that, for slot ``t``,
 reads at the root ``received_measurement`` (y~(t)), an age key (``"age"`` or
-``"noisy_age"``, [*B, 2]: state group, control group), ``received`` and ``is_init``, and
-writes its estimate y^(t) [*B, target_dim] to ``out_key``. Its recurrent state lives in
-the tensordict under ``f"{out_key}_<name>"``: read at the root, written to
+``"noisy_age"``, or any key an :class:`~laa_rl.transforms.AgeTransform` was told to write,
+nested keys included; [*B, 2]: state group, control group), ``received`` and ``is_init``
+(each key configurable), and writes its estimate y^(t) [*B, target_dim] to ``out_key``.
+Its recurrent state lives in the tensordict under ``f"{out_key}_<name>"`` (for a nested
+``out_key``, the last element gets the suffix): read at the root, written to
 ``("next", key)``, primed at reset by :meth:`EstimatorBase.make_tensordict_primer` (as
 TorchRL's ``LSTMModule``).
+
+Recurrent mode, as TorchRL's ``LSTMModule``: inside ``torchrl.modules.set_recurrent_mode
+(True)`` (or with ``default_recurrent_mode=True``) calling the module runs the whole-sequence
+path, :meth:`EstimatorBase.filter_sequence`, on a time-stacked ``[*B, T]`` tensordict; by
+default (sequential mode) a call is one slot.
 
 This module keeps the pieces every estimator needs small and in one place:
 
@@ -38,17 +45,37 @@ from dataclasses import dataclass
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
 from torchrl.data import Unbounded
 from torchrl.envs import TensorDictPrimer
+from torchrl.modules import recurrent_mode as torchrl_recurrent_mode
 
 from laa_rl import keys
 
+#: the age layer's default age keys (an estimator accepts any key)
 AGE_KEYS = (keys.AGE, keys.NOISY_AGE)
 
 
-def state_key(out_key: str, name: str) -> str:
-    """Tensordict key of the state entry ``name`` of the estimator writing ``out_key``."""
+def state_key(out_key: NestedKey, name: str) -> NestedKey:
+    """Tensordict key of the state entry ``name`` of the estimator writing ``out_key``
+    (``f"{out_key}_{name}"``; for a nested key, its last element gets the suffix)."""
+    if isinstance(out_key, tuple):
+        return (*out_key[:-1], f"{out_key[-1]}_{name}")
     return f"{out_key}_{name}"
+
+
+def check_key(name: str, key: object) -> NestedKey:
+    """``key`` if it is a tensordict key (a non-empty str, or a tuple of them), else
+    ``ValueError`` naming it."""
+    parts = key if isinstance(key, tuple) else (key,)
+    if not parts or not all(isinstance(p, str) and p for p in parts):
+        raise ValueError(f"{name}={key!r} must be a non-empty str or a tuple of them")
+    return key
+
+
+def next_key(key: NestedKey) -> tuple[str, ...]:
+    """``("next", *key)``: where a state key of the next slot is written."""
+    return ("next", *key) if isinstance(key, tuple) else ("next", key)
 
 
 def check_choice(name: str, value: object, allowed: Iterable[object]) -> None:
@@ -87,10 +114,11 @@ def inferred_stamp(slot: torch.Tensor, age: torch.Tensor) -> torch.Tensor:
 
     With ``noisy_age`` the age is rounded to the nearest slot and clamped to ``>= 0``, so the
     measurement is placed at the wrong slot exactly as an estimator with a bad clock would
-    place it; ``s`` never exceeds ``t``.
+    place it; ``0 <= s <= t``: a noisy age larger than the time since the reset (a
+    delay over-estimated early in an episode) places the measurement at the reset slot.
     """
     lag = torch.round(age[:, 0]).clamp_min(0).to(torch.int64)
-    return slot - lag
+    return slot - torch.minimum(lag, slot)
 
 
 class EstimatorBase(TensorDictModuleBase):
@@ -99,8 +127,16 @@ class EstimatorBase(TensorDictModuleBase):
     Args:
         measurement_dim: size of y (state part + control part); ``None``: not checked.
         target_dim: size of the estimate (the state part of y).
-        age_key: ``"age"`` (true age) or ``"noisy_age"``.
+        age_key: the age key: ``"age"`` (true age), ``"noisy_age"``, or any (nested) key
+            holding an age ``[*B, 2]``.
         out_key: key of the estimate; state keys are ``f"{out_key}_<name>"``.
+
+    Keyword Args:
+        measurement_key, received_key, is_init_key: the other inputs (defaults
+            ``"received_measurement"``, ``"received"``, ``"is_init"``), for an age layer or
+            an ``InitTracker`` with custom keys.
+        default_recurrent_mode: the mode outside a ``torchrl.modules.set_recurrent_mode``
+            context: ``True`` makes a call run :meth:`filter_sequence` (default False).
     """
 
     #: state entries: name -> (shape per env, dtype); set by subclasses.
@@ -112,25 +148,39 @@ class EstimatorBase(TensorDictModuleBase):
         self,
         measurement_dim: int | None,
         target_dim: int,
-        age_key: str = keys.AGE,
-        out_key: str = keys.ESTIMATE,
+        age_key: NestedKey = keys.AGE,
+        out_key: NestedKey = keys.ESTIMATE,
+        *,
+        measurement_key: NestedKey = keys.RECEIVED_MEASUREMENT,
+        received_key: NestedKey = keys.RECEIVED,
+        is_init_key: NestedKey = keys.IS_INIT,
+        default_recurrent_mode: bool = False,
     ) -> None:
         super().__init__()
-        check_choice("age_key", age_key, AGE_KEYS)
-        if not isinstance(out_key, str) or not out_key:
-            raise ValueError(f"out_key={out_key!r} must be a non-empty string")
+        self.age_key = check_key("age_key", age_key)
+        self.out_key = check_key("out_key", out_key)
+        self.measurement_key = check_key("measurement_key", measurement_key)
+        self.received_key = check_key("received_key", received_key)
+        self.is_init_key = check_key("is_init_key", is_init_key)
         self.measurement_dim = None if measurement_dim is None else int(measurement_dim)
         self.target_dim = int(target_dim)
-        self.age_key = age_key
-        self.out_key = out_key
+        self._recurrent_mode = bool(default_recurrent_mode)
         state = [self.key(n) for n in self.state_specs]
-        self.in_keys = [keys.RECEIVED_MEASUREMENT, age_key, keys.RECEIVED, keys.IS_INIT, *state]
+        inputs = [measurement_key, age_key, received_key, is_init_key]
+        self.in_keys = [*inputs, *state]
         extras = [self.key(n) for n in self.extra_outputs]
-        self.out_keys = [out_key, *extras, *[("next", k) for k in state]]
+        self.out_keys = [out_key, *extras, *[next_key(k) for k in state]]
 
-    def key(self, name: str) -> str:
+    def key(self, name: str) -> NestedKey:
         """State/extra key ``f"{out_key}_{name}"``."""
         return state_key(self.out_key, name)
+
+    @property
+    def recurrent_mode(self) -> bool:
+        """True: a call runs :meth:`filter_sequence` (``torchrl.modules.set_recurrent_mode``
+        decides, else ``default_recurrent_mode``), as TorchRL's ``LSTMModule``."""
+        mode = torchrl_recurrent_mode()
+        return self._recurrent_mode if mode is None else bool(mode)
 
     def make_tensordict_primer(self) -> TensorDictPrimer:
         """The :class:`~torchrl.envs.TensorDictPrimer` that zero-fills the state at reset."""
@@ -144,26 +194,26 @@ class EstimatorBase(TensorDictModuleBase):
     def read_inputs(self, td: TensorDictBase, time_dim: bool = False) -> StepInputs:
         """Read and check the inputs of one slot (float64, flat ``[N, ...]``); with
         ``time_dim=True`` the last batch dim of ``td`` is time: ``[N, T, ...]``."""
-        meas = td.get(keys.RECEIVED_MEASUREMENT)
-        age = td.get(self.age_key)
+        meas = self._require(td, self.measurement_key)
+        age = self._require(td, self.age_key)
         if self.measurement_dim is not None and meas.shape[-1] != self.measurement_dim:
             raise ValueError(
-                f"{keys.RECEIVED_MEASUREMENT} has last dim {meas.shape[-1]}; "
+                f"{self.measurement_key} has last dim {meas.shape[-1]}; "
                 f"this estimator needs measurement_dim={self.measurement_dim}"
             )
         if age.shape[-1] != 2:
             raise ValueError(f"{self.age_key} has last dim {age.shape[-1]}; expected 2")
         if meas.shape[-1] < self.target_dim:
             raise ValueError(
-                f"{keys.RECEIVED_MEASUREMENT} has last dim {meas.shape[-1]} < "
+                f"{self.measurement_key} has last dim {meas.shape[-1]} < "
                 f"target_dim={self.target_dim}"
             )
         lead = (td.batch_size.numel(),)
         if time_dim:
-            if td.batch_dims < 1:
-                raise ValueError("a sequence needs a time dim: batch_size [*B, T]")
+            check_time_dim(td)
             lead = (td.batch_size[:-1].numel(), td.batch_size[-1])
-        received, is_init = td.get(keys.RECEIVED), td.get(keys.IS_INIT)
+        received = self._require(td, self.received_key)
+        is_init = self._require(td, self.is_init_key)
         if td.batch_dims != len(lead):  # flatten (views where possible); [N] batches skip this
             meas, age = meas.reshape(*lead, -1), age.reshape(*lead, 2)
         return StepInputs(
@@ -191,9 +241,22 @@ class EstimatorBase(TensorDictModuleBase):
             out[name] = _as(val, dtype)
         return out
 
+    def _require(self, td: TensorDictBase, key: NestedKey) -> torch.Tensor:
+        value = td.get(key, None)
+        if value is None:
+            raise KeyError(
+                f"{type(self).__name__} reads {key!r}, absent from the tensordict; pass the "
+                "keys the age layer writes (measurement_key, age_key, received_key, is_init_key)"
+            )
+        return value
+
     # --- one slot ----------------------------------------------------------------------
     def forward(self, td: TensorDictBase) -> TensorDictBase:
-        """Read the slot's inputs and state, run :meth:`_step`, write estimate and state."""
+        """Read the slot's inputs and state, run :meth:`_step`, write estimate and state.
+
+        In recurrent mode (:attr:`recurrent_mode`), :meth:`filter_sequence` instead."""
+        if self.recurrent_mode:
+            return self.filter_sequence(td)
         inputs = self.read_inputs(td)
         state = self.read_state(td, inputs)
         estimate, new_state, extras = self._step(inputs, state)
@@ -207,7 +270,7 @@ class EstimatorBase(TensorDictModuleBase):
         for name, val in extras.items():
             td.set(self.key(name), shaped(val))
         for name, val in new_state.items():
-            td.set(("next", self.key(name)), shaped(val))
+            td.set(next_key(self.key(name)), shaped(val))
         return td
 
     def _step(
@@ -230,7 +293,7 @@ class EstimatorBase(TensorDictModuleBase):
         """
         inputs = self.read_inputs(td, time_dim=True)
         if not bool(inputs.is_init[:, 0].all()):
-            raise ValueError(f"filter_sequence needs {keys.IS_INIT} at slot 0 of every env")
+            raise ValueError(f"filter_sequence needs {self.is_init_key} at slot 0 of every env")
         estimate = self._filter_sequence(inputs)
         td.set(self.out_key, estimate.reshape(*td.batch_size, -1))
         return td
@@ -247,6 +310,21 @@ class EstimatorBase(TensorDictModuleBase):
         for t in range(t_len):
             out[:, t], state, _ = self._step(inputs.at(t), state)
         return out
+
+
+def check_time_dim(td: TensorDictBase) -> None:
+    """``ValueError`` unless ``td`` has a time dim: batch ``[*B, T]`` with ``B`` non-empty,
+    or a single ``[T]`` whose dim is named ``"time"`` (as ``env.rollout`` names it)."""
+    if td.batch_dims >= 2:
+        return
+    names = td.names if td.batch_dims == 1 else []
+    if td.batch_dims == 1 and names[-1] == "time":
+        return
+    raise ValueError(
+        f"a whole sequence needs a time dim, got batch_size {list(td.batch_size)} "
+        f"(names {names}): pass a [*B, T] tensordict (time last, as env.rollout returns it); "
+        "a single env's [T] rollout must have its dim named 'time' (td.refine_names('time'))"
+    )
 
 
 def _as(val: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:

@@ -8,7 +8,10 @@ whole-sequence path is one vectorised expression. Estimates are float64.
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
+from tensordict.utils import NestedKey
 
 from laa_rl import keys
 from laa_rl.estimators.base import EstimatorBase, StepInputs
@@ -22,8 +25,11 @@ class HoldEstimator(EstimatorBase):
     Args:
         target_dim: size of the estimate (4 for the linear vehicle, 3 for the cartpole).
         measurement_dim: size of y, checked when given (6 / 4).
-        age_key: read only to keep the interface uniform (``"age"`` or ``"noisy_age"``).
+        age_key: read only to keep the interface uniform (``"age"``, ``"noisy_age"`` or any
+            age key).
         out_key: key of the estimate.
+        **keys_and_mode: ``measurement_key``, ``received_key``, ``is_init_key``,
+            ``default_recurrent_mode`` (see :class:`~laa_rl.estimators.base.EstimatorBase`).
     """
 
     def __init__(
@@ -31,12 +37,13 @@ class HoldEstimator(EstimatorBase):
         target_dim: int = 4,
         measurement_dim: int | None = None,
         *,
-        age_key: str = keys.AGE,
-        out_key: str = keys.ESTIMATE,
+        age_key: NestedKey = keys.AGE,
+        out_key: NestedKey = keys.ESTIMATE,
+        **keys_and_mode: Any,
     ) -> None:
         if target_dim < 1:
             raise ValueError(f"target_dim={target_dim} must be >= 1")
-        super().__init__(measurement_dim, target_dim, age_key, out_key)
+        super().__init__(measurement_dim, target_dim, age_key, out_key, **keys_and_mode)
 
     fast_sequence = True
 
@@ -56,16 +63,23 @@ class DeadReckoningEstimator(EstimatorBase):
 
     Args:
         dt: slot length in seconds (0.1 for the paper's vehicle).
-        age_key: ``"age"`` or ``"noisy_age"``.
+        age_key: ``"age"``, ``"noisy_age"`` or any age key.
         out_key: key of the estimate.
+        **keys_and_mode: ``measurement_key``, ``received_key``, ``is_init_key``,
+            ``default_recurrent_mode`` (see :class:`~laa_rl.estimators.base.EstimatorBase`).
     """
 
     def __init__(
-        self, dt: float = 0.1, *, age_key: str = keys.AGE, out_key: str = keys.ESTIMATE
+        self,
+        dt: float = 0.1,
+        *,
+        age_key: NestedKey = keys.AGE,
+        out_key: NestedKey = keys.ESTIMATE,
+        **keys_and_mode: Any,
     ) -> None:
         if not dt > 0:
             raise ValueError(f"dt={dt} must be > 0 (seconds)")
-        super().__init__(6, 4, age_key, out_key)
+        super().__init__(6, 4, age_key, out_key, **keys_and_mode)
         self.dt = float(dt)
 
     fast_sequence = True

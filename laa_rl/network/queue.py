@@ -348,7 +348,7 @@ class FCFSQueue:
         expected = (self.num_envs, *self.payload_shape)
         if payload.shape != expected:
             raise ValueError(f"payload must have shape {expected}, got {tuple(payload.shape)}")
-        if self.check_finite and not _all_finite(payload):
+        if self.check_finite and not all_finite(payload):
             raise ValueError(
                 "a non-finite (NaN/inf) measurement reached the network; check the system, "
                 "or pass check_finite=False to skip this check"
@@ -450,7 +450,7 @@ def _clone_generator(generator: torch.Generator) -> torch.Generator:
     return other
 
 
-def _all_finite(x: torch.Tensor) -> bool:
+def all_finite(x: torch.Tensor) -> bool:
     """True iff no entry is NaN or +-inf. One host sync.
 
     The sum of finite entries is finite unless it overflows, so the common case costs one

@@ -78,6 +78,8 @@ NOISY_AGE_MODELS = ("per_packet", "per_slot")
 NOISE_BLOCK_NUMBERS = 16384
 #: the most slots one block of noise draws serves
 MAX_NOISE_BLOCK_SLOTS = 256
+#: the measurement layout found at reset (see ``AgeTransform._set_layout``)
+LAYOUT = ("_split", "_age_dtype", "_flag_shape", "_has_control_part", "_feature_ndim")
 ORDER_HINT = (
     "AgeTransform reads what NetworkTransform writes: put NetworkTransform before "
     "AgeTransform in the Compose, and give both the same key names"
@@ -254,6 +256,7 @@ class AgeTransform(Transform):
             "generator": None if gen is None else (gen.device, gen.get_state()),
             "noise": self._noise,
             "noise_pos": self._noise_pos,
+            "layout": {name: getattr(self, name) for name in LAYOUT},
         }
 
     def set_extra_state(self, state: dict[str, Any]) -> None:
@@ -263,6 +266,8 @@ class AgeTransform(Transform):
             self.generator = torch.Generator(device=device)
             self.generator.set_state(gen_state)
         self._noise, self._noise_pos = state["noise"], state["noise_pos"]
+        for name, value in state["layout"].items():
+            setattr(self, name, value)
 
     def _apply(self, fn: Callable[[torch.Tensor], torch.Tensor], recurse: bool = True):
         out = super()._apply(fn, recurse)

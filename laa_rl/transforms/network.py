@@ -45,7 +45,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from laa_rl import keys
-from laa_rl.network.queue import MODES, FCFSQueue, check_varying_ranges
+from laa_rl.network.queue import MODES, FCFSQueue, all_finite, check_varying_ranges
 from laa_rl.network.theory import check_probability, check_stable
 from laa_rl.transforms._common import (
     FORWARD_ERROR,
@@ -105,8 +105,9 @@ class NetworkTransform(Transform):
             ``[p_low, q)``; ``p``/``q`` are then ignored). Defaults to ``"fixed"``.
         q_range, p_low: the varying-mode ranges; default the paper's ``(1e-2, 1)``, ``1e-3``.
         allow_unstable: accept ``p >= q`` (the queue then grows without bound).
-        check_finite: raise ``ValueError`` when a NaN/inf measurement reaches the network
-            (one host sync per step; ``False`` for speed).
+        check_finite: raise ``ValueError`` when a NaN/inf measurement reaches the network,
+            or comes out of a reset as ``y(0)`` (one host sync per step; ``False`` for
+            speed).
         diagnostics: also write ``queue_length``, ``network_p`` and ``network_q`` every
             slot (default ``False``: three keys fewer per step).
         seed: seed of the queue's generator (``None``: re-seeded from torch's global RNG at
@@ -185,7 +186,6 @@ class NetworkTransform(Transform):
         self._seed = seed
         self._reset_key = reset_key
         self.queue: FCFSQueue | None = None
-        self._flag_shape: tuple[int, ...] = ()
 
     @property
     def written_keys(self) -> list[NestedKey]:
@@ -279,6 +279,12 @@ class NetworkTransform(Transform):
     ) -> TensorDictBase:
         batch_size = tensordict_reset.batch_size
         measurement = require(tensordict_reset, self.in_keys[0], "NetworkTransform", IN_KEY_HINT)
+        if self.check_finite and not all_finite(measurement):
+            raise ValueError(
+                "a non-finite (NaN/inf) measurement y(0) came out of the reset (the age layer "
+                "would hold it as y~(0)); check the system, or pass check_finite=False to "
+                "skip this check"
+            )
         mask = reset_mask(tensordict, self.reset_key)
         if not self._queue_matches(measurement, batch_size):
             self.queue = self._build_queue(measurement, batch_size)  # fresh: all reset
@@ -288,7 +294,6 @@ class NetworkTransform(Transform):
                 self.queue.manual_seed(None)  # from torch's global RNG (module docstring)
         else:
             self.queue.reset(mask.reshape(-1))
-        self._flag_shape = (*batch_size, 1)
         n = batch_size.numel()
         nothing = torch.zeros(n, dtype=torch.bool, device=measurement.device)
         no_stamp = torch.full((n,), -1, dtype=torch.int64, device=measurement.device)
@@ -319,7 +324,7 @@ class NetworkTransform(Transform):
     ) -> TensorDictBase:
         # queue.slot is a view of the queue's state, which is replaced (never written in
         # place) every slot, so the tensordict may keep it
-        queue, shape = self.queue, self._flag_shape
+        queue, shape = self.queue, (*td.batch_size, 1)
         td.set(self.slot_key, queue.slot.view(shape))
         td.set(self.delivered_key, delivered.view(shape))
         td.set(self.out_keys[0], payload)

@@ -1,0 +1,327 @@
+"""The transforms as a TorchRL user meets them: foreign envs, batched envs, clones, state
+dicts, odd payloads, wrong stacks, seeding through collectors (issue 10, failures 1-7)."""
+
+from __future__ import annotations
+
+import doctest
+import io
+
+import pytest
+import torch
+from tensordict import TensorDictBase
+from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.envs import (
+    Compose,
+    GymEnv,
+    ParallelEnv,
+    SerialEnv,
+    TransformedEnv,
+    UnsqueezeTransform,
+)
+from torchrl.envs.custom import PendulumEnv
+from torchrl.envs.utils import RandomPolicy, check_env_specs, step_mdp
+
+import laa_rl.transforms.age
+import laa_rl.transforms.network
+from laa_rl.envs import NetworkedEnv
+from laa_rl.systems import LinearVehicleEnv
+from laa_rl.transforms import AgeTransform, NetworkTransform
+from laa_rl.transforms._common import MissingKeyError
+
+
+def pair(key="observation", p=0.3, q=0.5, seed: int | None = 0, **age) -> Compose:
+    """NetworkTransform + AgeTransform on ``key`` (seeds ``seed``, ``seed + 1``)."""
+    return Compose(
+        NetworkTransform(p, q, in_keys=[key], seed=seed),
+        AgeTransform(in_keys=[key], seed=None if seed is None else seed + 1, **age),
+    )
+
+
+def unsqueezed_pendulum() -> TransformedEnv:
+    """TorchRL's PendulumEnv with ``th`` as a ``[*B, 1]`` vector behind the pair."""
+    unsqueeze = UnsqueezeTransform(-1, in_keys=["th"], out_keys=["th_vec"])
+    return TransformedEnv(PendulumEnv(), Compose(unsqueeze, *pair("th_vec", p=0.3, q=0.4)))
+
+
+def check_received_is_generated_at_stamp(rollout: TensorDictBase, key: str) -> None:
+    """y~ after step t equals the system's own measurement ``age`` slots earlier, read off
+    the recorded trajectory (the independent truth for any env): ``next[key]`` of step t for
+    age 0, else ``root[key]`` of step ``t + 1 - age`` (auto-resets included: an age never
+    reaches back past its episode's reset). The time dim is the last batch dim."""
+    time_dim, steps = rollout.batch_dims - 1, rollout.batch_size[-1]
+    nxt = rollout["next"]
+    age = nxt["age"][..., 0].long()
+    index = (torch.arange(steps) + 1 - age).clamp_max(steps - 1)
+    root = rollout[key]
+    index = index.reshape(*index.shape, *[1] * (root.ndim - index.ndim))
+    earlier = root.gather(time_dim, index.expand(*age.shape, *root.shape[age.ndim :]))
+    fresh = (age == 0).reshape(index.shape)
+    assert torch.equal(nxt["received_measurement"], torch.where(fresh, nxt[key], earlier))
+    stamp = nxt["received_stamp"][..., 0]
+    assert torch.equal(nxt["age"][..., 0], (nxt["slot"][..., 0] - stamp).to(nxt["age"].dtype))
+
+
+# ------------------------------------------------------- 1. outside a batched env
+def test_pair_outside_a_serial_env_of_gym_cartpole():
+    env = TransformedEnv(SerialEnv(2, lambda: GymEnv("CartPole-v1")), pair())
+    assert env.observation_spec["age"].shape == (2, 2)  # was a RecursionError
+    check_env_specs(env)
+    rollout = env.rollout(40, break_when_any_done=False)
+    assert rollout["next", "received_measurement"].shape == (2, 40, 4)
+    # no target_dim behind a batched env: the whole observation is the state group
+    assert torch.equal(rollout["next", "age"][..., 0], rollout["next", "age"][..., 1])
+    env.close()
+
+
+def test_pair_outside_a_started_serial_env_of_the_projects_system():
+    """The project's env behind SerialEnv: target_dim is never asked of the workers (it was
+    a TypeError); passed explicitly, it splits the measurement as the system does."""
+    env = TransformedEnv(
+        SerialEnv(2, lambda: LinearVehicleEnv(batch_size=(3,))),
+        Compose(
+            NetworkTransform(0.3, 0.5, seed=0),
+            AgeTransform(target_dim=4, known_control=True, seed=1),
+        ),
+    )
+    env.reset()  # started
+    check_env_specs(env)
+    nxt = env.rollout(30)["next"]
+    assert nxt["age"].shape == (2, 3, 30, 2) and (nxt["age"][..., 1] == 0).all()
+    assert torch.equal(nxt["received_measurement"][..., 4:], nxt["measurement"][..., 4:])
+    env.close()
+    default = TransformedEnv(
+        SerialEnv(2, lambda: LinearVehicleEnv(batch_size=(3,))),
+        Compose(NetworkTransform(0.3, 0.5, seed=0), AgeTransform(seed=1)),
+    )
+    default.reset()  # started: the default target_dim does not reach into the workers
+    nxt = default.rollout(10)["next"]
+    assert torch.equal(nxt["age"][..., 0], nxt["age"][..., 1])  # one (whole) state group
+    default.close()
+
+
+def test_target_dim_of_the_base_env_without_a_batched_env():
+    env = TransformedEnv(LinearVehicleEnv(batch_size=(2,)), pair("measurement", known_control=True))
+    nxt = env.rollout(20)["next"]  # target_dim 4 from the class: controls fresh, age 0
+    assert torch.equal(nxt["received_measurement"][..., 4:], nxt["measurement"][..., 4:])
+    assert (nxt["age"][..., 1] == 0).all() and (nxt["age"][..., 0] > 0).any()
+
+
+def test_pair_outside_a_parallel_env():
+    env = TransformedEnv(
+        ParallelEnv(2, lambda: GymEnv("Pendulum-v1"), mp_start_method="fork"), pair()
+    )
+    try:
+        assert env.observation_spec["received_measurement"].shape == (2, 3)  # not started
+        rollout = env.rollout(25)
+    finally:
+        env.close()
+    check_received_is_generated_at_stamp(rollout, "observation")
+    assert rollout["next", "delivered"].any()
+
+
+# ---------------------------------------------------------- 2. clone, to, state_dict
+def test_clone_gives_an_independent_queue_and_generator():
+    env = TransformedEnv(GymEnv("CartPole-v1"), pair())
+    td = env.rollout(5, break_when_any_done=False)
+    network, age = env.transform[0], env.transform[1]
+    slot_before = network.queue.slot.clone()
+    other = TransformedEnv(GymEnv("CartPole-v1"), Compose(network.clone(), age.clone()))
+    assert torch.equal(other.transform[0].queue.slot, slot_before)  # the state was copied
+    other.reset()
+    other.rollout(7)
+    assert torch.equal(network.queue.slot, slot_before)  # the original did not move
+    assert other.transform[0].queue is not network.queue
+    assert other.transform[1].generator is not age.generator
+    assert td["next", "slot"][-1].item() == 5
+
+
+def test_state_dict_restores_the_queue_and_the_noise_exactly():
+    """Save mid-episode (through torch.save), restore into fresh transforms: the next
+    slots deliver the same packets with the same noisy ages as the original's."""
+    env = unsqueezed_pendulum()
+    td = env.reset(PendulumEnv.gen_params(batch_size=[16]))
+    td = step_mdp(env.rollout(20, tensordict=td, auto_reset=False)[..., -1])
+    buffer = io.BytesIO()
+    torch.save(env.transform.state_dict(), buffer)
+    buffer.seek(0)
+    restored = unsqueezed_pendulum()
+    restored.transform.load_state_dict(torch.load(buffer, weights_only=False))
+    action = torch.zeros(16, 1)
+    a = env.rollout(
+        15, lambda td: td.set("action", action), tensordict=td.clone(), auto_reset=False
+    )
+    b = restored.rollout(
+        15, lambda td: td.set("action", action), tensordict=td.clone(), auto_reset=False
+    )
+    for key in ("slot", "delivered", "delivered_stamp", "noisy_age", "received_measurement"):
+        assert torch.equal(a["next", key], b["next", key]), key
+
+
+def test_to_keeps_the_queue():
+    env = TransformedEnv(GymEnv("CartPole-v1"), pair())
+    env.rollout(5, break_when_any_done=False)
+    queue = env.transform[0].queue
+    env.transform.to("cpu")
+    assert env.transform[0].queue is queue and int(queue.slot[0]) == 5
+
+
+# --------------------------------------------------------- 3. multi-dim payloads
+def test_multi_dimensional_payload_keeps_its_shape_in_a_batched_env():
+    env = TransformedEnv(
+        SerialEnv(2, lambda: GymEnv("CartPole-v1")),
+        Compose(UnsqueezeTransform(-2, in_keys=["observation"]), *pair()),
+    )
+    td = env.reset()
+    assert td["received_measurement"].shape == (2, 1, 4)
+    rollout = env.rollout(30, break_when_any_done=False)
+    assert rollout["next", "received_measurement"].shape == (2, 30, 1, 4)  # was (2, 2, 4)
+    assert rollout["next", "delivered_measurement"].shape == (2, 30, 1, 4)
+    check_received_is_generated_at_stamp(rollout, "observation")
+    env.close()
+
+
+# ------------------------------------------------------ 4. integer observations
+def test_integer_observations_keep_their_dtype_and_get_a_float_age():
+    env = TransformedEnv(GymEnv("FrozenLake-v1"), pair(p=0.5, q=0.6))
+    check_env_specs(env)
+    rollout = env.rollout(30, break_when_any_done=False)
+    nxt = rollout["next"]
+    assert nxt["received_measurement"].dtype == torch.int64
+    assert nxt["age"].dtype == torch.float32 and nxt["noisy_age"].dtype == torch.float32
+    assert nxt["delivered"].any()
+    check_received_is_generated_at_stamp(rollout.unsqueeze(0), "observation")
+
+
+# ---------------------------------------------------- 5. scalar observation keys
+def test_scalar_observation_key_of_torchrl_pendulum():
+    env = TransformedEnv(PendulumEnv(), pair("th"))
+    td = env.reset(PendulumEnv.gen_params(batch_size=[4]))
+    assert td["received_measurement"].shape == (4,) and td["age"].shape == (4, 2)
+    rollout = env.rollout(40, tensordict=td, auto_reset=False)
+    assert rollout["next", "received_measurement"].shape == (4, 40)
+    check_received_is_generated_at_stamp(rollout, "th")
+
+
+def test_scalar_key_in_known_control_mode_has_an_empty_control_part():
+    env = TransformedEnv(PendulumEnv(), pair("th", known_control=True))
+    td = env.reset(PendulumEnv.gen_params(batch_size=[3]))
+    nxt = env.rollout(20, tensordict=td, auto_reset=False)["next"]
+    assert (nxt["age"][..., 1] == 0).all() and nxt["received_measurement"].shape == (3, 20)
+
+
+# ------------------------------------------------------------- 6. wrong stacks
+@pytest.mark.parametrize(
+    ("transforms", "missing", "advice"),
+    [
+        (
+            lambda: [AgeTransform(in_keys="observation"), NetworkTransform(in_keys="observation")],
+            "'slot'",
+            "put NetworkTransform before AgeTransform",
+        ),
+        (
+            lambda: [NetworkTransform(in_keys="observaton"), AgeTransform(in_keys="observation")],
+            "'observaton'",
+            "pass in_keys=",
+        ),
+        (lambda: [AgeTransform(in_keys="observation")], "'slot'", "NetworkTransform before"),
+        (
+            lambda: [NetworkTransform(in_keys="observation"), AgeTransform()],
+            "'measurement'",
+            "pass in_keys=",
+        ),
+    ],
+    ids=["wrong order", "misspelt key", "no network", "absent key"],
+)
+def test_wrong_stacks_say_what_is_missing_and_what_to_do(transforms, missing, advice):
+    env = TransformedEnv(GymEnv("Pendulum-v1"), Compose(*transforms()))
+    with pytest.raises(MissingKeyError) as error:
+        env.rollout(3)
+    assert missing in str(error.value) and advice in str(error.value)
+    with pytest.raises(MissingKeyError) as error:  # the specs say it too
+        _ = TransformedEnv(GymEnv("Pendulum-v1"), Compose(*transforms())).observation_spec
+    assert missing in str(error.value) and advice in str(error.value)
+
+
+def test_stepping_a_tensordict_without_the_age_state_says_so():
+    env = TransformedEnv(GymEnv("Pendulum-v1"), pair())
+    td = env.reset().exclude("received_stamp")
+    with pytest.raises(MissingKeyError, match="step the tensordict returned by env.reset"):
+        env.rand_step(td)
+
+
+# ---------------------------------------------------------------------- 7. seeding
+def _collect(env, frames=60) -> TensorDictBase:
+    collector = Collector(
+        env, RandomPolicy(env.action_spec), frames_per_batch=frames, total_frames=frames
+    )
+    collector.set_seed(0)
+    data = next(iter(collector))
+    collector.shutdown()
+    return data
+
+
+def test_manual_seed_and_collector_set_seed_reproduce_a_used_env():
+    env = TransformedEnv(GymEnv("Pendulum-v1"), pair(seed=None))
+    runs = []
+    for warmup in (3, 11):  # the env was used before, by different amounts
+        env.rollout(warmup)
+        torch.manual_seed(0)
+        runs.append(_collect(env))
+    for key in ("delivered", "delivered_stamp", "noisy_age"):
+        assert torch.equal(runs[0]["next", key], runs[1]["next", key]), key
+    assert runs[0]["next", "delivered"].any()
+
+
+def _unseeded_pendulum() -> TransformedEnv:
+    return TransformedEnv(GymEnv("Pendulum-v1"), pair(seed=None))
+
+
+def test_parallel_env_workers_seeded_by_set_seed_draw_their_own_packets():
+    """seed=None: TorchRL's workers call torch.manual_seed(worker seed) on set_seed, and
+    the transforms re-seed from it at the next full reset."""
+
+    def run() -> TensorDictBase:
+        env = ParallelEnv(2, _unseeded_pendulum, mp_start_method="fork")
+        try:
+            env.set_seed(0)
+            return env.rollout(60)
+        finally:
+            env.close()
+
+    first = run()
+    delivered = first["next", "delivered"]
+    assert not torch.equal(delivered[0], delivered[1])
+    assert not torch.equal(first["next", "noisy_age"][0], first["next", "noisy_age"][1])
+    assert torch.equal(run()["next", "delivered"], delivered)
+
+
+def _seeded_networked_pendulum() -> NetworkedEnv:
+    return NetworkedEnv(GymEnv("Pendulum-v1"), pair(seed=0))  # the same seeds in each worker
+
+
+def test_multi_sync_collector_reseeds_networked_envs_per_worker():
+    """Fixed seeds in the factory: NetworkedEnv.set_seed (what the collector calls in each
+    worker, with that worker's seed) reaches the transforms, so the workers differ."""
+    env = _seeded_networked_pendulum()
+    collector = MultiSyncCollector(
+        [_seeded_networked_pendulum, _seeded_networked_pendulum],
+        RandomPolicy(env.action_spec),
+        frames_per_batch=120,
+        total_frames=120,
+        cat_results="stack",
+    )
+    try:
+        collector.set_seed(0)
+        data = next(iter(collector))
+    finally:
+        collector.shutdown()
+    delivered = data["next", "delivered"]
+    assert delivered.shape[0] == 2 and delivered.any()
+    assert not torch.equal(delivered[0], delivered[1])
+
+
+# ---------------------------------------------------------------------- doctests
+@pytest.mark.parametrize("module", [laa_rl.transforms.network, laa_rl.transforms.age])
+def test_docstring_examples_run(module):
+    result = doctest.testmod(module, optionflags=doctest.ELLIPSIS, raise_on_error=False)
+    assert result.attempted > 0 and result.failed == 0
