@@ -1,6 +1,7 @@
-"""The whole-sequence path of the filters: the events it derives, and equality with the
-slot-by-slot modules (noisy ages, stale packets, restarts mid-sequence), and the deferred
-evaluation that uses it."""
+"""The whole-sequence path of the filters: the events it derives, equality with the
+slot-by-slot modules on the real stack's inputs (noisy ages, stale packets, restarts
+mid-sequence), and the deferred evaluation that uses it. Both paths are also checked
+against filterpy, stale policies included, in ``test_kalman.py`` and ``test_ukf.py``."""
 
 from __future__ import annotations
 
@@ -83,14 +84,6 @@ def test_sequence_equals_slot_by_slot(cls, system, model, age_key):
     assert float((whole - stepped).abs().max()) < 1e-9 * scale
 
 
-def test_clamp_policy_falls_back_to_stepping():
-    data = _inputs("linear_vehicle", known_control=False, n_env=3, n_slots=150)
-    args = (data["meas"], data["noisy_age"], data["received"], data["is_init"])
-    stepped = drive(KalmanFilterEstimator("held", stale="clamp"), *args)
-    whole = drive_sequence(KalmanFilterEstimator("held", stale="clamp"), *args)
-    torch.testing.assert_close(whole, stepped, rtol=0, atol=1e-9)
-
-
 def test_sequence_needs_a_restart_at_slot_zero():
     rng = np.random.default_rng(0)
     received, stamp = simulate_network(rng, 2, 20, 0.3, 0.5)
@@ -99,22 +92,6 @@ def test_sequence_needs_a_restart_at_slot_zero():
     is_init = np.zeros_like(received)
     with pytest.raises(ValueError, match="is_init at slot 0"):
         drive_sequence(UKFEstimator("held"), meas, age, received, is_init)
-
-
-def test_column_step_equals_the_per_row_step():
-    """The large-batch unscented step (closed-form Cholesky, component-major) against the
-    per-row one (LAPACK Cholesky, matmuls with the sigma-point maps)."""
-    est = UKFEstimator("held", alpha=0.5, kappa=1.0)  # a negative Wc[0] too
-    gen = torch.Generator().manual_seed(0)
-    k = 64
-    mean = torch.randn(k, 3, generator=gen, dtype=torch.float64)
-    a = torch.randn(k, 3, 3, generator=gen, dtype=torch.float64) * 0.1
-    cov = a @ a.mT + 1e-3 * torch.eye(3, dtype=torch.float64)
-    force = torch.randn(k, generator=gen, dtype=torch.float64) * 10
-    ref_m, ref_p = est.predict(mean, cov, force)
-    got_m, got_p = est.column_predict(mean.T.contiguous(), cov.permute(1, 2, 0), force)
-    torch.testing.assert_close(got_m.T, ref_m, rtol=0, atol=1e-12)
-    torch.testing.assert_close(got_p.permute(2, 0, 1), ref_p, rtol=0, atol=1e-12)
 
 
 @pytest.mark.parametrize(
