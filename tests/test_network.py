@@ -54,6 +54,10 @@ def test_average_age_accepts_tensors_and_broadcasts():
     assert isinstance(ages, torch.Tensor) and ages.shape == (3,)
     for i in range(3):
         assert float(ages[i]) == pytest.approx(average_age(float(p[i]), 0.3), rel=1e-5)
+    # the ends of (0, 1] are allowed in tensors too: q = 1 (and p = 1, unstable on request)
+    at_one = average_age(torch.tensor([0.5, 0.25]), torch.tensor([1.0, 1.0]))
+    assert at_one.tolist() == pytest.approx([1.0, 3.0])
+    FCFSQueue(2, (1,), torch.tensor([1.0, 1.0]), torch.tensor([1.0, 1.0]), allow_unstable=True)
 
 
 @pytest.mark.parametrize(
@@ -281,6 +285,9 @@ def test_varying_mode_custom_ranges():
         ({"mode": "varying", "p_low": 0.5}, "p_low must be <"),
         ({"capacity": 0}, "capacity must be"),
         ({"p": True, "q": 0.5}, "p must be a number in .* got the bool True"),
+        ({"p": torch.tensor([0.1, 0.0, 0.1]), "q": 0.5}, r"p must lie in \(0, 1\], got 0.0"),
+        ({"p": 0.1, "q": torch.tensor([0.5, 1.5, 0.5])}, r"q must lie in \(0, 1\], got 1.5"),
+        ({"p": torch.tensor([0.1, 0.6, 0.1]), "q": 0.5}, "unstable"),  # one env of three
     ],
 )
 def test_bad_construction_raises(kwargs, match):

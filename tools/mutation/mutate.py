@@ -4,6 +4,7 @@ should catch it, count what survives.
     python tools/mutation/mutate.py --list                       # the targets of targets.toml
     nice -n 10 python tools/mutation/mutate.py network.queue network.theory
     python tools/mutation/mutate.py train.loss --max-mutants 5   # a smoke run
+    python tools/mutation/mutate.py network.queue --rerun outputs/mutation/results.jsonl
 
 What it does, per target of ``tools/mutation/targets.toml`` (a file, the functions to mutate
 in it, and the test stages that should catch a bug there):
@@ -386,8 +387,12 @@ def run_target(runner: ForkRunner, snapshot: Path, target: dict, args, log) -> l
     file = snapshot / target["file"]
     original = file.read_text()
     mutants = make_mutants(target["file"], original, list(target["functions"]))
+    if args.rerun_ids is not None:  # only the survivors of an earlier run
+        mutants = [m for m in mutants if m.id in args.rerun_ids]
     if args.max_mutants:
         mutants = mutants[: args.max_mutants]
+    if not mutants:
+        return []
     stages = [stage.split() if isinstance(stage, str) else stage for stage in target["tests"]]
     clean = 0.0
     for stage in stages:
@@ -463,6 +468,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-mutants", type=int, default=0, help="per target (0: all)")
     parser.add_argument("--timeout-factor", type=float, default=3.0)
     parser.add_argument("--list", action="store_true", help="list targets and mutant counts")
+    parser.add_argument(
+        "--rerun", type=Path, default=None, help="a results.jsonl: rerun only its survivors"
+    )
     args = parser.parse_args(argv)
 
     config = tomllib.loads(args.config.read_text())
@@ -480,6 +488,10 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     pytest_args = list(config.get("pytest_args", ["-x", "-q", "-p", "no:cacheprovider"]))
     equivalent = load_equivalent(args.equivalent)
+    args.rerun_ids = None
+    if args.rerun is not None:  # read before the output (maybe the same file) is rewritten
+        previous = [json.loads(line) for line in args.rerun.read_text().splitlines()]
+        args.rerun_ids = {r["id"] for r in previous if r["status"] == "survived"}
     args.out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="laa_mutation_") as tmp:
         snapshot = Path(tmp)
