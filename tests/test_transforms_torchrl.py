@@ -8,10 +8,12 @@ import io
 
 import pytest
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.data import Composite, Unbounded
 from torchrl.envs import (
     Compose,
+    EnvBase,
     GymEnv,
     ParallelEnv,
     SerialEnv,
@@ -325,3 +327,55 @@ def test_multi_sync_collector_reseeds_networked_envs_per_worker():
 def test_docstring_examples_run(module):
     result = doctest.testmod(module, optionflags=doctest.ELLIPSIS, raise_on_error=False)
     assert result.attempted > 0 and result.failed == 0
+
+
+# ------------------------------------------------------------ native auto-reset
+class AutoResetClock(EnvBase):
+    """Resets itself inside ``step`` when an episode ends (TorchRL's native auto-reset):
+    ``y = [t, -t]`` with ``t`` the slots since the env's reset, episodes of ``horizon``."""
+
+    batch_locked = True
+
+    def __init__(self, horizon: torch.Tensor) -> None:
+        super().__init__(batch_size=horizon.shape)
+        self._torchrl_native_autoreset = True
+        shape = self.batch_size
+        self.observation_spec = Composite(measurement=Unbounded((*shape, 2)), shape=shape)
+        self.action_spec = Unbounded((*shape, 1))
+        self.reward_spec = Unbounded((*shape, 1))
+        self.horizon, self.t = horizon, torch.zeros(shape)
+
+    def _out(self, done: torch.Tensor) -> TensorDict:
+        out = {"measurement": torch.stack([self.t, -self.t], -1), "done": done.unsqueeze(-1)}
+        out["terminated"] = done.unsqueeze(-1).clone()
+        out["reward"] = torch.zeros(*self.batch_size, 1)
+        return TensorDict(out, batch_size=self.batch_size)
+
+    def _reset(self, tensordict=None, **kwargs) -> TensorDict:
+        self.t = torch.zeros(self.batch_size)
+        return self._out(torch.zeros(self.batch_size, dtype=torch.bool)).exclude("reward")
+
+    def _step(self, tensordict) -> TensorDict:
+        done = self.t + 1 >= self.horizon
+        self.t = torch.where(done, 0.0, self.t + 1)  # the next episode's y(0) comes out
+        return self._out(done)
+
+    def _set_seed(self, seed) -> None:
+        pass
+
+
+def test_native_auto_reset_restarts_the_queue_and_the_age_of_the_reset_envs():
+    env = TransformedEnv(AutoResetClock(torch.tensor([4.0, 7.0, 1000.0])), pair("measurement"))
+    td, roots = env.reset(), []
+    for _ in range(30):
+        _, td = env.step_and_maybe_reset(td.set("action", torch.zeros(3, 1)))
+        roots.append(td.clone())
+    roots = torch.stack(roots, -1)
+    slot = roots["slot"][..., 0]
+    assert torch.equal(slot[0], torch.arange(1, 31) % 4)  # restarts at 0 after each episode
+    assert torch.equal(slot[2], torch.arange(1, 31))
+    assert (roots["age"][slot == 0] == 0).all()
+    # every y~ is the measurement of its own stamp's slot, in its own episode
+    stamp = roots["received_stamp"][..., 0].float()
+    assert torch.equal(roots["received_measurement"][..., 0], stamp)
+    assert (roots["received"] & (roots["slot"] > 0)).any()

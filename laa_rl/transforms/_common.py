@@ -97,6 +97,24 @@ def single_reset_key(transform: Transform, reset_key: NestedKey | None) -> Neste
     return reset_keys[0]
 
 
+def native_autoreset(transform, tensordict: TensorDictBase, tensordict_reset: TensorDictBase):
+    """``transform._reset`` for the envs a base env reset natively (inside ``step``).
+
+    TorchRL hands over one tensordict (the next slot's root, with the ``"_reset"`` mask)
+    and keeps what the hook writes for every env, so the reset's outputs are written only
+    where the mask is set; the other envs keep this slot's values.
+    """
+    mask = reset_mask(tensordict, transform.reset_key)
+    reset = transform._reset(tensordict, tensordict_reset.copy())
+    for key in transform.written_keys:
+        new, old = reset.get(key), tensordict_reset.get(key, None)
+        if mask is not None and old is not None:
+            batch = tensordict_reset.batch_size
+            new = torch.where(mask.view(*batch, *[1] * (new.ndim - len(batch))), new, old)
+        tensordict_reset.set(key, new)
+    return tensordict_reset
+
+
 def check_seed(seed: int | None) -> None:
     """``ValueError`` unless ``seed`` is ``None`` or an int (bools refused)."""
     if seed is not None and (not isinstance(seed, int) or isinstance(seed, bool)):

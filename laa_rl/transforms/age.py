@@ -66,6 +66,7 @@ from laa_rl.transforms._common import (
     clone_generator,
     float_dtype,
     make_generator,
+    native_autoreset,
     one_key,
     require,
     require_spec,
@@ -356,7 +357,7 @@ class AgeTransform(Transform):
         self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
     ) -> TensorDictBase:
         """A base env that reset some envs itself: restart their age as a reset would."""
-        return self._reset(tensordict, tensordict_reset)
+        return native_autoreset(self, tensordict, tensordict_reset)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         held = require(tensordict, self.out_keys[0], "AgeTransform", STATE_HINT)

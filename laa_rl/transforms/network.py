@@ -52,6 +52,7 @@ from laa_rl.transforms._common import (
     INT64_MAX,
     check_seed,
     float_dtype,
+    native_autoreset,
     one_key,
     require,
     require_spec,
@@ -303,7 +304,7 @@ class NetworkTransform(Transform):
         self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
     ) -> TensorDictBase:
         """A base env that reset some envs itself: empty their queues as a reset would."""
-        return self._reset(tensordict, tensordict_reset)
+        return native_autoreset(self, tensordict, tensordict_reset)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         queue = self.queue
