@@ -214,7 +214,8 @@ def test_noise_free_known_controls_are_exact():
 
 
 @pytest.mark.slow
-def test_long_outage_covariance_matches_filterpy():
+@pytest.mark.parametrize("control_model", ["held", "noise"])
+def test_long_outage_covariance_matches_filterpy(control_model):
     """Outages of thousands of slots: the covariance the filter reports at every slot
     (``return_cov``, from the k-step tables) is filterpy's, and stays symmetric PSD."""
     rng = np.random.default_rng(4)
@@ -225,12 +226,12 @@ def test_long_outage_covariance_matches_filterpy():
     assert age[:, :, 0].max() > 2000
     mats = vehicle_matrices()
     out = {}
-    est = KalmanFilterEstimator("held", matrices=mats, return_cov=True)
+    est = KalmanFilterEstimator(control_model, matrices=mats, return_cov=True)
     got = run(est, meas, age, received, out=out).numpy()
     cov = out["cov"]
     for env in range(n_env):
         ref_x, ref_p, _ = filterpy_reference(
-            meas[:, env], age[:, env], received[:, env], "held", mats, 1e-9, None
+            meas[:, env], age[:, env], received[:, env], control_model, mats, 1e-9, None
         )
         scale = np.abs(ref_p).max(axis=(1, 2), keepdims=True)  # P grows ~k^3: relative
         assert (np.abs(cov[:, env].numpy() - ref_p) <= 1e-9 * scale).all()
@@ -453,3 +454,18 @@ def test_power_tables_equal_repeated_prediction():
             x, p = f.numpy() @ x + b.numpy() @ u.numpy(), f.numpy() @ p @ f.numpy().T + q.numpy()
         np.testing.assert_allclose(got_x[row].numpy(), x, rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(got_p[row].numpy(), p, rtol=1e-11, atol=1e-12)
+
+
+def test_a_system_configs_env_block_builds_the_filter():
+    """``conf/system/linear_vehicle.yaml``'s ``env`` block passed as is (what the evaluation
+    does): the paper's model, and the noise model's control variance from accel_max."""
+    from pathlib import Path
+
+    from omegaconf import OmegaConf
+
+    conf = OmegaConf.load(Path(__file__).parents[1] / "conf/system/linear_vehicle.yaml")
+    est = KalmanFilterEstimator("noise", **OmegaConf.to_container(conf.env))
+    f, b, q = vehicle_matrices()
+    assert est.params == LinearVehicleParams()
+    torch.testing.assert_close(est.Q, q + 3.0 * b @ b.T)
+    torch.testing.assert_close(est.F, f)

@@ -339,3 +339,13 @@ def test_bad_inputs():
     for driver in (run, drive_sequence):
         with pytest.raises(ValueError, match=r"age must be >= 0 slots; got -2\.0"):
             driver(UKFEstimator("held"), meas, age, received)
+
+
+def test_a_system_configs_env_block_builds_the_filter():
+    from pathlib import Path
+
+    from omegaconf import OmegaConf
+
+    conf = OmegaConf.load(Path(__file__).parents[1] / "conf/system/cartpole.yaml")
+    est = UKFEstimator("held", **OmegaConf.to_container(conf.env))
+    assert est.params == CartpoleParams()
