@@ -1,7 +1,7 @@
 """Filter-steps/s of the batched KF / UKF vs a Python loop over filterpy filters.
 
 ``python scripts/bench.py filters [--batch 200 --slots 2000 --ps 0.01,0.1,0.297 --q 0.3
---models known --eval-slots 40000]``
+--models known --eval-slots 40000 --cholesky]``
 
 Inputs are recorded once from the real stack (``make_env``, known controls, float64), then
 fed to (a) the batched estimator slot by slot (``stepped``: the module as ``env.rollout``
@@ -14,6 +14,10 @@ numpy. Torch runs with ``--threads`` intra-op threads (1: the ops are tiny). ``-
 times the batched filters under each control model (``held``/``noise`` do the same work as
 ``known``, so they are compared with the same filterpy loop; a model a filter lacks is
 skipped).
+
+``--cholesky`` also times the UKF sequence path's closed-form 3 x 3 Cholesky against
+``torch.linalg.cholesky_ex`` at the batch, 2048 and ``UKFEstimator.block_rows`` rows (the
+reason the closed form is kept).
 
 Evaluation time. ``eval_sequence_min`` is measured: the sequence path over ``--batch`` envs x
 ``--eval-slots`` slots (40000: one paper episode) of a FCFS Geo/Geo/1 simulation (numpy; the
@@ -42,6 +46,8 @@ from torchrl.envs.utils import RandomPolicy
 
 from laa_rl.envs import make_env
 from laa_rl.estimators import KalmanFilterEstimator, UKFEstimator
+from laa_rl.estimators.filtering.cartpole_unscented import cholesky_3x3
+from laa_rl.systems import CartpoleParams
 
 IN_KEYS = ("received_measurement", "age", "received", "is_init")
 CONTROL_MODELS = {"kf": ("known", "held", "noise"), "ukf": ("known", "held")}
@@ -163,12 +169,17 @@ def eval_hours(per_slot: list[float], data: dict, p: float, q: float, seed: int)
     return episode_s * (200 / n) / 3600
 
 
-def np_cartpole(s: np.ndarray, force: float, dt: float = 0.01) -> np.ndarray:
+def np_cartpole(s: np.ndarray, force: float, params: CartpoleParams) -> np.ndarray:
+    """One Euler step of the cartpole on (theta, theta_dot, x_dot), in numpy (filterpy's)."""
     th, thd, xd = s[0], s[1], s[2]
-    temp = (force + thd * thd * np.sin(th)) / 6.0
-    thacc = (9.8 * np.sin(th) - np.cos(th) * temp) / (4 / 3 - np.cos(th) ** 2 / 6.0)
-    xacc = temp - thacc * np.cos(th) / 6.0
-    return np.array([th + dt * thd, thd + dt * thacc, min(max(xd + dt * xacc, -10), 10)])
+    m, ml, l, dt = params.total_mass, params.polemass_length, params.half_length, params.dt
+    temp = (force + ml * thd * thd * np.sin(th)) / m
+    thacc = (params.gravity * np.sin(th) - np.cos(th) * temp) / (
+        l * (4 / 3 - params.mass_pole * np.cos(th) ** 2 / m)
+    )
+    xacc = temp - ml * thacc * np.cos(th) / m
+    limit = params.vel_limit or np.inf
+    return np.array([th + dt * thd, thd + dt * thacc, min(max(xd + dt * xacc, -limit), limit)])
 
 
 def make_kf(est: KalmanFilterEstimator):
@@ -180,8 +191,9 @@ def make_kf(est: KalmanFilterEstimator):
 
 def make_ukf(est: UKFEstimator):
     pts = MerweScaledSigmaPoints(3, alpha=1.0, beta=2.0, kappa=0.0)
+    params = est.params
     ukf = UnscentedKalmanFilter(
-        3, 3, 0.01, hx=lambda s: s, fx=lambda s, dt, u: np_cartpole(s, u), points=pts
+        3, 3, params.dt, hx=lambda s: s, fx=lambda s, dt, u: np_cartpole(s, u, params), points=pts
     )
     ukf.Q, ukf.R = est.Q.numpy(), est.R.numpy()
 
@@ -221,6 +233,28 @@ def time_filterpy(factory, est, data: dict, n_ref: int) -> float:
     return n_ref * t_len / (time.perf_counter() - start)
 
 
+def time_cholesky(rows: int, repeats: int = 20) -> tuple[float, float]:
+    """Seconds per call of the UKF sequence path's closed-form 3 x 3 Cholesky
+    (:func:`cholesky_3x3`, component-major ``[3, 3, rows]``) and of
+    ``torch.linalg.cholesky_ex`` on the same matrices (LAPACK, ``[rows, 3, 3]`` views)."""
+    gen = torch.Generator().manual_seed(0)
+    a = torch.randn(rows, 3, 3, generator=gen, dtype=torch.float64)
+    cov = (a @ a.mT + torch.eye(3, dtype=torch.float64)).permute(1, 2, 0).contiguous()
+    calls = {
+        "closed form": lambda: cholesky_3x3(cov),
+        "lapack": lambda: torch.linalg.cholesky_ex(cov.permute(2, 0, 1)),
+    }
+    best = dict.fromkeys(calls, float("inf"))
+    for _ in range(5):  # rounds visiting both in turn; the best round of each (shared CPU)
+        for name, call in calls.items():
+            call()
+            start = time.perf_counter()
+            for _ in range(repeats):
+                call()
+            best[name] = min(best[name], (time.perf_counter() - start) / repeats)
+    return best["closed form"], best["lapack"]
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch", type=int, default=200)
@@ -234,8 +268,21 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--eval-slots", type=int, default=40000, help="0: skip")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", default=None, help="write the results here")
+    parser.add_argument(
+        "--cholesky",
+        action="store_true",
+        help="also time the closed-form 3x3 Cholesky against LAPACK (block sizes)",
+    )
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
+    if args.cholesky:
+        for rows in (args.batch, 2048, UKFEstimator.block_rows):
+            closed, lapack = time_cholesky(rows)
+            print(
+                f"cholesky {rows:6d} rows: closed form {closed * 1e6:8.1f} us | "
+                f"torch.linalg.cholesky_ex {lapack * 1e6:8.1f} us | x{lapack / closed:5.1f}",
+                flush=True,
+            )
     systems = {
         "kf": ("linear_vehicle", KalmanFilterEstimator, make_kf),
         "ukf": ("cartpole", UKFEstimator, make_ukf),

@@ -13,8 +13,9 @@ rearranged for the two shapes of work the UKF has, and tested equal to the refer
   constant maps, ``P = Y Y^T + Q`` as one ``baddbmm``).
 * :class:`ColumnUnscentedPredict` -- many rows, component-major ``[3, K]`` (the sequence
   path's propagation): elementwise ops over contiguous rows, the 3 x 3 Cholesky factor in
-  closed form (:func:`cholesky_3x3`; batched LAPACK costs ~13x more at 16384 rows), and
-  the accelerations on the 5 distinct ``(theta, theta_dot)`` of the 7 points.
+  closed form (:func:`cholesky_3x3`: batched LAPACK on 3 x 3 matrices costs several times
+  more at these sizes; ``python scripts/bench.py filters --cholesky`` times both), and the
+  accelerations on the 5 distinct ``(theta, theta_dot)`` of the 7 points.
 """
 
 from __future__ import annotations

@@ -50,8 +50,8 @@ def predict_mean_rows(
     tensordict's layout): ``x [N, n]``, ``F [n, n]``, ``u [N, c]``, ``B [n, c]``; written
     into ``out`` [N, n] if given.
 
-    ``x = F x + B u`` is ``x F^T + u B^T``: one ``addmm``, half the cost of a ``bmm`` over
-    ``N`` copies of ``F`` (the per-slot path of a filter pays it every slot).
+    ``x = F x + B u`` is ``x F^T + u B^T``: one ``addmm``, cheaper than a ``bmm`` over ``N``
+    copies of ``F`` (the per-slot path of a filter pays it every slot).
     """
     if u is None:
         return torch.mm(x, F.mT, out=out)
