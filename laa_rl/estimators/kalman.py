@@ -18,7 +18,7 @@ The equations are :func:`~laa_rl.estimators.filtering.kalman_equations.predict` 
 :func:`~laa_rl.estimators.filtering.kalman_equations.update` (filterpy's, batched). A
 prediction over ``k`` slots is one ``predict`` with the ``k``-step matrices ``F^k``,
 ``Qsum_k``, ``Gsum_k`` (:class:`~laa_rl.estimators.filtering.power_tables.PowerTables`,
-grown by doubling), so a packet costs the same ~25 batched ops on the rows that received
+grown by doubling), so a packet costs the same few batched ops on the rows that received
 one, whatever its age -- no loop over slots or envs.
 
 Control models (``control_model``), all in one place (the "control model" section below):
@@ -26,12 +26,11 @@ Control models (``control_model``), all in one place (the "control model" sectio
 ``"known"``
     every applied control is known: under the age layer's ``known_control`` mode the control
     part of y~(t) is u(t-1) with age 0 (a non-zero control age raises ``ValueError``). The
-    known controls enter through the open-loop response ``c(t) = F c(t-1) + B u(t-1)``,
-    ``c = 0`` at ``is_init``: the filter runs on the *base* ``x - c``, which the controls do
-    not move, measures it as ``z - c(s)`` and estimates ``x(t) = base(t) + c(t)``. The
-    per-slot module keeps ``c`` in a ring buffer covering slots ``a..t`` (module-side, not in
-    the tensordict: one module instance serves one batch of envs, called once per slot in
-    order; ``is_init`` restarts an env's response).
+    known controls enter through the open-loop response ``c(t) = F c(t-1) + B u(t-1)``
+    (:mod:`~laa_rl.estimators.filtering.control_response`): the filter runs on the *base*
+    ``x - c``, which the controls do not move, measures it as ``z - c(s)`` and estimates
+    ``x(t) = base(t) + c(t)``. The per-slot module keeps ``c`` in a module-side ring (one
+    module instance serves one batch of envs, called once per slot in order).
 ``"held"``
     the paper's network-control baseline: the control part of the last processed packet,
     u(s-1), is applied at every slot after the anchor until a newer packet arrives
@@ -52,17 +51,16 @@ The filter ignores the environment's position/velocity walls (a nonlinearity); t
 TVKF does too. Everything is float64; the estimate and, with ``return_cov=True``, the
 current covariance (``f"{out_key}_cov"``, [*B, 4, 4]) are float64.
 
-Tensordict state (``f"{out_key}_<name>"``): ``anchor`` [n + n*n + c] (the anchor packed as
-``[base (x(a) - c(a) known, else x(a)), P_a (row-major), held control]``) and
-``since_anchor`` [1] int64 (``t - a``). The estimate at ``t`` is the anchor predicted
-``since_anchor`` slots (one table gather and one ``bmm`` a slot for every env).
+Tensordict state (``f"{out_key}_<name>"``): ``mean`` [n] (the estimate at ``t``: predicted
+one slot each call, re-estimated from the new anchor where a packet is used), ``anchor``
+[n + n*n + c] (``[base (x(a) - c(a) known, else x(a)), P_a (row-major), held control]``) and
+``since_anchor`` [1] int64 (``t - a``).
 
 Whole sequences (:meth:`~laa_rl.estimators.base.EstimatorBase.filter_sequence`, what the
 evaluation uses; ``stale="ignore"``): the same filter reordered
-(:mod:`laa_rl.estimators.sequence`): the chain of posteriors runs once per event rank
-(batched over envs), then every slot's estimate is its anchor predicted to it, one batched
-gather-and-multiply over ``[N, T]``; the per-slot work left is the open-loop response of
-the ``known`` model (one ``addmm`` a slot).
+(:mod:`laa_rl.estimators.sequence`): the chain of posteriors once per event rank (batched
+over envs), then every slot's estimate is its anchor predicted to it, one batched
+gather-and-multiply over ``[N, T]``.
 """
 
 from __future__ import annotations
@@ -71,6 +69,7 @@ import torch
 
 from laa_rl import keys
 from laa_rl.estimators.base import EstimatorBase, StepInputs, check_choice, where_rows
+from laa_rl.estimators.filtering.control_response import ControlResponse
 from laa_rl.estimators.filtering.kalman_equations import (
     predict,
     predict_mean,
@@ -80,7 +79,7 @@ from laa_rl.estimators.filtering.kalman_equations import (
 from laa_rl.estimators.filtering.packets import STALE_POLICIES, check_ages, packet_lag, usable
 from laa_rl.estimators.filtering.power_tables import PowerTables
 from laa_rl.estimators.sequence import PacketEvents, packet_events
-from laa_rl.ring_buffer import LagBound, grow_ring, grown_capacity
+from laa_rl.ring_buffer import LagBound
 from laa_rl.systems.params import LinearVehicleParams, with_overrides
 
 State = dict[str, torch.Tensor]
@@ -169,8 +168,7 @@ class KalmanFilterEstimator(EstimatorBase):
         self.meas_var = float(meas_var)
         self.R = meas_var * torch.eye(n, dtype=_F64)
         self.tables = PowerTables(f, b, q)
-        self._response: torch.Tensor | None = None  # known: c(k) at [call k % C, env]
-        self._calls = 0  # module call counter (the response ring's clock)
+        self._response = ControlResponse(f, b, self.initial_capacity)  # the known model's c
         self._lag_bound = LagBound()  # of max(since_anchor)
 
     # --- the control model (the one place that knows it) --------------------------------
@@ -214,32 +212,6 @@ class KalmanFilterEstimator(EstimatorBase):
         """The state estimate from the base: ``base + c(t)`` (known), else ``base``."""
         return base if response_now is None else base + response_now
 
-    def _control_response(self, inputs: StepInputs) -> torch.Tensor:
-        """The open-loop response ``c(t) = F c(t-1) + B u(t-1)``, 0 at ``is_init``, of a
-        sequence ([N, T, n]); ``u(t-1)`` is the control part of y~(t) (known mode)."""
-        bu = inputs.measurement[..., self.n :] @ self.B.mT  # [N, T, n]
-        out = torch.empty_like(bu)
-        out[:, 0] = 0.0
-        inits = inputs.is_init[:, 1:].any(0).tolist()
-        for t in range(1, bu.shape[1]):
-            torch.addmm(bu[:, t], out[:, t - 1], self.F.mT, out=out[:, t])
-            if inits[t - 1]:
-                out[:, t].masked_fill_(inputs.is_init[:, t, None], 0.0)
-        return out
-
-    def _advance_response(self, inp: StepInputs, any_init: bool) -> torch.Tensor:
-        """``c(t)`` [N, n] written into the ring's current cell (the per-slot form of
-        :meth:`_control_response`)."""
-        ring, call = self._response, self._calls
-        cap = ring.shape[0]
-        u_prev = self._slot_control(inp, None)
-        c_now = predict_mean_rows(
-            ring[(call - 1) % cap], self.F, u_prev, self.B, out=ring[call % cap]
-        )
-        if any_init:
-            c_now.masked_fill_(inp.is_init[:, None], 0.0)
-        return c_now
-
     # --- the filter: anchors predicted and updated --------------------------------------
     def _posterior(
         self,
@@ -278,10 +250,12 @@ class KalmanFilterEstimator(EstimatorBase):
             restart = self._pack(z, self.R.expand(z.shape[0], -1, -1), u)
             anchor, since = where_rows(init, restart, anchor), since.masked_fill(init, 0)
             mean = where_rows(init, z, mean)
-        self._calls += 1
         self._lag_bound.advance()
-        self._ensure_capacity(since, init)
-        response = self._advance_response(inp, any_init) if self.control_model == "known" else None
+        self._ensure_tables(since)
+        response = None
+        if self.control_model == "known":  # c(t), and the ring of c back to every anchor
+            u_prev = inp.measurement[:, self.n :]
+            response = self._response.next_call(u_prev, init, any_init, since, self._lag_bound)
         packets = inp.received & ~init if any_init else inp.received
         anchor, since, mean = self._use_packets(inp, packets, anchor, since, mean, response)
         extras = {}
@@ -318,7 +292,7 @@ class KalmanFilterEstimator(EstimatorBase):
         z, packet_control = measured[:, : self.n, None], measured[:, self.n :, None]
         c_stamp = c_now = None
         if response is not None:
-            c_stamp = self._response_at_lag(lag, rows)[:, :, None]
+            c_stamp = self._response.at_lag(lag, rows)[:, :, None]
             c_now = response.index_select(0, rows)[:, :, None]
         base, cov, held = self._unpack(anchor.index_select(0, rows))
         gap = since_rows - lag  # slots from the anchor to the stamp
@@ -330,26 +304,10 @@ class KalmanFilterEstimator(EstimatorBase):
         mean.index_copy_(0, rows, estimate)
         return anchor.index_copy(0, rows, new_anchor), since, mean
 
-    # --- module-side history (the known response) ---------------------------------------
-    def _ensure_capacity(self, since: torch.Tensor, init: torch.Tensor) -> None:
-        """Tables and response ring that cover ``max(since)`` (one sync only when grown)."""
+    def _ensure_tables(self, since: torch.Tensor) -> None:
+        """Tables that cover ``max(since)`` (one sync only when they grow)."""
         if not self._lag_bound.below(self.tables.size, since):
             self.tables.ensure(self._lag_bound.value)
-        if self.control_model != "known":
-            return
-        n_env = since.shape[0]
-        if self._response is None or self._response.shape[1] != n_env:
-            if not bool(init.all()):
-                raise ValueError("batch size changed outside a full reset (is_init everywhere)")
-            self._response = torch.zeros(self.initial_capacity, n_env, self.n, dtype=_F64)
-        cap = self._response.shape[0]
-        if not self._lag_bound.below(cap, since):
-            new_cap = grown_capacity(cap, self._lag_bound.value + 1)
-            self._response = grow_ring(self._response, new_cap, first=self._calls - cap)
-
-    def _response_at_lag(self, lag: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
-        """``c(t - lag)`` of envs ``rows`` [K]."""
-        return self._response[(self._calls - lag) % self._response.shape[0], rows]
 
     # --- a whole sequence -------------------------------------------------------------
     def _filter_sequence(self, inputs: StepInputs) -> torch.Tensor:
@@ -360,7 +318,9 @@ class KalmanFilterEstimator(EstimatorBase):
         ev = packet_events(inputs.received, inputs.is_init, inputs.age[..., 0])
         at_event = inputs.measurement[ev.env, ev.slot]
         z, event_control = at_event[:, : self.n], at_event[:, self.n :]
-        response = self._control_response(inputs) if self.control_model == "known" else None
+        response = None
+        if self.control_model == "known":
+            response = self._response.of_sequence(inputs.measurement[..., self.n :], inputs.is_init)
         # the chain looks the tables up at each gap to the previous event of the env, the
         # estimates at each lag to the slots served; a packet whose stamp is its arrival slot
         # makes a gap one longer than every lag

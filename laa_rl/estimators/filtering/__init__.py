@@ -6,6 +6,8 @@ Where the equations are:
   Kalman filter (filterpy's names and equations), used by the KF and by the UKF's update;
 * :mod:`~laa_rl.estimators.filtering.power_tables` -- ``F^k``, ``sum F^j Q F^jT``,
   ``sum F^j B``: a ``k``-slot prediction as one ``predict``;
+* :mod:`~laa_rl.estimators.filtering.control_response` -- the open-loop response of known
+  controls (the KF's ``known`` model);
 * :mod:`~laa_rl.estimators.filtering.sigma_points` -- Van der Merwe's scaled sigma points;
 * :mod:`~laa_rl.estimators.filtering.unscented` -- the unscented transform and the readable
   reference UKF steps;
