@@ -45,6 +45,7 @@ def validate_config(cfg: DictConfig) -> None:
     laa = _named("estimator", None, lambda: _make_laa(cfg, dims))
     if cfg.train.enabled:
         _check_training_parts(cfg, laa)
+        _check_updates(cfg)
     _check_eval_parts(cfg, dims)
 
 
@@ -100,25 +101,34 @@ def _check_run(cfg: DictConfig) -> None:
 
 
 def _check_train_budget(cfg: DictConfig) -> None:
-    """The sizes of the training run, and that it makes at least one gradient update."""
+    """The sizes and rates of the training run."""
     t = cfg.train
-    n = integer("train.num_envs", t.num_envs, 1)
-    episodes = integer("train.episodes", t.episodes, 1)
-    episode_len = integer("train.episode_len", t.episode_len, 1)
-    for name in ("chunk_len", "batch_size", "buffer_size", "scaling_envs"):
+    for name in ("num_envs", "episodes", "episode_len", "chunk_len", "batch_size"):
         integer(f"train.{name}", t[name], 1)
+    integer("train.buffer_size", t.buffer_size, 1)
+    integer("train.scaling_envs", t.scaling_envs, 1)
     integer("train.scaling_warmup", t.scaling_warmup, 2)
-    starts = integer("train.learning_starts", t.learning_starts, 0)
+    integer("train.learning_starts", t.learning_starts, 0)
     integer("train.checkpoint_every", t.checkpoint_every, 0)
-    ups = number("train.updates_per_step", t.updates_per_step)
+    number("train.updates_per_step", t.updates_per_step)
     number("train.lr", t.lr, strict=True)
     number("train.weight_decay", t.weight_decay)
     number("train.lr_min", t.get("lr_min", 0.0))
-    rounds = math.ceil(episodes / n)
-    frames, size = rounds * n * episode_len, integer("train.buffer_size", t.buffer_size, 1)
+
+
+def _check_updates(cfg: DictConfig) -> None:
+    """That the run makes at least one gradient update (its episodes as planned by
+    :func:`laa_rl.train.episode_plan`)."""
+    from laa_rl.train import episode_plan
+
+    t = cfg.train
+    ups, starts, size = float(t.updates_per_step), int(t.learning_starts), int(t.buffer_size)
     if ups == 0:
         log.warning("train.updates_per_step=0: no gradient update; the LAA stays untrained")
         return
+    tcfg = OmegaConf.to_container(t, resolve=True)
+    episode_len, rounds = episode_plan(tcfg, OmegaConf.to_container(cfg.network, resolve=True))
+    frames = rounds * int(t.num_envs) * episode_len
     no_update = "no gradient update would be made"
     if size < starts:
         raise ValueError(
@@ -127,14 +137,14 @@ def _check_train_budget(cfg: DictConfig) -> None:
         )
     if frames < max(starts, 1):
         raise ValueError(
-            f"train.num_envs={n} x train.episodes={episodes} ({rounds} round(s)) x "
-            f"train.episode_len={episode_len} = {frames} frames < "
+            f"train.num_envs={t.num_envs} x train.episodes={t.episodes} x "
+            f"train.episode_len={t.episode_len} = {frames} frames < "
             f"train.learning_starts={starts}: {no_update}. "
             "Raise train.episodes or train.episode_len, or lower train.learning_starts"
         )
     if ups * rounds * episode_len < 1:
         raise ValueError(
-            f"train.updates_per_step={ups} x {rounds * episode_len} slots < 1: {no_update}"
+            f"train.updates_per_step={ups:g} x {rounds * episode_len} slots < 1: {no_update}"
         )
 
 

@@ -25,7 +25,7 @@ from laa_rl.train import make_laa, train
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
 # two rounds of 8 episodes x 50 slots: a checkpoint after each, so checkpoint.prev.pt exists
 TINY = ["train=tiny", "eval=tiny", "logger.backend=none", "train.progress=false"]
-TINY += ["train.episode_len=50", "train.scaling_warmup=20"]
+TINY += ["train.episode_len=50", "train.episode_len_mean_ages=null", "train.scaling_warmup=20"]
 
 
 def cfg_of(*overrides: str):

@@ -34,7 +34,8 @@ ROOT = Path(__file__).resolve().parents[1]
 CONF = str(ROOT / "conf")
 # one round of 8 episodes x 50 slots (3 rounds where a test needs a resume), eval 4 x 60
 TINY = ["train=tiny", "eval=tiny", "train.progress=false", "train.episodes=8"]
-TINY += ["train.episode_len=50", "train.scaling_warmup=20", "eval.num_episodes=4"]
+TINY += ["train.episode_len=50", "train.episode_len_mean_ages=null", "train.scaling_warmup=20"]
+TINY += ["eval.num_episodes=4"]
 TINY += ["eval.episode_len=60", "eval.baselines=[hold]"]
 
 

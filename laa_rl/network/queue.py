@@ -295,6 +295,9 @@ class FCFSQueue:
         if mask is None:
             self._state = torch.zeros_like(self._state)
             self._max_length_bound = 0
+            # pending draws go: after a full reset the stream depends on the generator's
+            # state alone, which is what a checkpoint saves (exact resume at a round start)
+            self._discard_block()
             if self.mode == "varying":
                 self._pq = self._draw_pq()
         else:
