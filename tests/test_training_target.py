@@ -57,6 +57,9 @@ def test_experiences_line_up_with_their_slot(replay_state):
     assert not torch.equal(exp["target"][:, :-1], measurement[:, 1:, :4])
     assert torch.equal(exp["y_tilde"], rollout[keys.RECEIVED_MEASUREMENT])
     assert torch.equal(exp["age"], rollout[keys.AGE])
+    loss_age = exp.get("loss_age", None)  # what an age-weighted loss weighs by
+    if loss_age is not None:  # the true state-group age, whatever age the LAA reads
+        assert torch.equal(loss_age, rollout[keys.AGE][..., :1])
     # y^(t-1): the online estimate of the previous slot; y~(0)[:4] on the first slot
     assert torch.equal(exp["prev"][:, 1:], rollout["estimate"][:, :-1])
     assert torch.equal(exp["prev"][:, 0], rollout[keys.RECEIVED_MEASUREMENT][:, 0, :4])
