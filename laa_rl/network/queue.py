@@ -59,6 +59,49 @@ class Delivery(NamedTuple):
     stamp: torch.Tensor
 
 
+class _Plan(NamedTuple):
+    """The next ``R`` slots of every queue, simulated at once from their coins.
+
+    Attributes (``[R, ...]``, row ``k`` for the ``k``-th slot of the plan):
+        state: int64 ``[R, 3, N]``, ``[slot; arrivals; deliveries]`` after the slot.
+        rows: int64 ``[R, 2, N]``, the storage row the slot's payload goes to (the tail
+            cell) and the row it delivers from (the head cell, or the empty row).
+        served: bool ``[R, N]``, a packet is delivered in the slot.
+        stamp: int64 ``[R, N]``, its stamp (``-1`` where nothing is delivered).
+    """
+
+    state: torch.Tensor
+    rows: torch.Tensor
+    served: torch.Tensor
+    stamp: torch.Tensor
+
+
+def _plan_slots(queue: FCFSQueue, coins: torch.Tensor) -> _Plan:
+    """Simulate ``R`` slots of ``queue`` from its state and the bool coins ``[R, 2, N]``.
+
+    With ``A_k`` the arrivals and ``S_k`` the service successes counted up to slot ``k``,
+    the deliveries ``d_k = min(d_{k-1} + s_k, A_k)`` (service, but never more than arrived)
+    unroll to ``d_k = S_k + min(d_0, min_{j <= k} (A_j - S_j))``: one ``cummin``. The stamps
+    of the plan's arrivals are written to the ring now; the room the plan needs (the longest
+    queue plus ``R`` cells) is ensured by the caller, so no cell is written twice.
+    """
+    slot, arrived, delivered = queue._state
+    coins = coins.to(torch.int64)
+    arrivals = arrived + coins[:, 0].cumsum(0)  # [R, N]
+    successes = coins[:, 1].cumsum(0)
+    deliveries = successes + torch.minimum(delivered, (arrivals - successes).cummin(0).values)
+    before = torch.stack([arrivals, deliveries], 1).roll(1, 0)  # [R, 2, N], counts before
+    before[0, 0], before[0, 1] = arrived, delivered
+    served = deliveries > before[:, 1]
+    rows = queue._rows(before)  # [tail; head]
+    slots = slot + torch.arange(1, len(coins) + 1, device=slot.device).unsqueeze(1)
+    arriving = coins[:, 0].bool()
+    queue._stamps[rows[:, 0][arriving]] = slots[arriving]
+    rows[:, 1] = torch.where(served, rows[:, 1], queue._empty_row)
+    stamp = queue._stamps[rows[:, 1]]
+    return _Plan(torch.stack([slots, arrivals, deliveries], 1), rows, served, stamp)
+
+
 def _per_env(name: str, value: float | torch.Tensor, n: int, dtype, device) -> torch.Tensor:
     """``value`` (float, 0-d or ``n``-element tensor) as a ``[n]`` tensor, else ValueError."""
     check_probability(name, value)
@@ -116,11 +159,16 @@ class FCFSQueue:
     in service), ``p``, ``q`` (float32), ``arrivals`` and ``deliveries`` (int64, counted since
     the env's last reset).
 
-    Random numbers are drawn in blocks: one ``torch.rand(K, 2, N)`` serves the arrival and
-    service coins of the next ``K`` slots (``K * 2N`` about :data:`BLOCK_NUMBERS`, at most
-    :data:`MAX_BLOCK_SLOTS`). On the CPU a block holds exactly the numbers that ``K`` calls of
-    ``torch.rand(2, N)`` would draw, so fixed-mode runs equal one draw per slot; in varying
-    mode the ``p``, ``q`` draws of a reset come after the pending block.
+    Random numbers are drawn in blocks, and the slots of a block are simulated at once:
+    one ``torch.rand(K, 2, N)`` holds the arrival and service coins of the next ``K`` slots
+    (``K * 2N`` about :data:`BLOCK_NUMBERS`, at most :data:`MAX_BLOCK_SLOTS`), and the
+    counters, storage rows and delivered stamps of those slots follow from a few scans over
+    ``[K, N]`` (:func:`_plan_slots`); a slot then costs two indexing ops (store the payload,
+    read the delivered one). A reset, a partial step or overridden coins plan the rest of
+    the block again from the new state with the same draws, so the results equal one
+    ``torch.rand(2, N)`` per slot (on the CPU a block holds exactly those numbers), except
+    that a full reset discards the rest of the block, and in varying mode a reset's ``p``,
+    ``q`` draws come after the pending block.
     """
 
     def __init__(
@@ -173,7 +221,6 @@ class FCFSQueue:
         self._state = torch.zeros(3, n, dtype=torch.int64, device=dev)
         self._env_index = torch.arange(n, dtype=torch.int64, device=dev)
         self._allocate(_next_power_of_two(capacity))
-        self._max_length_bound = 0
         self.reset()
 
     # The state tensors are replaced, never updated in place, so a caller may keep them.
@@ -251,12 +298,13 @@ class FCFSQueue:
             if isinstance(value, torch.Tensor):
                 setattr(other, name, value.clone())
         other.generator = _clone_generator(self.generator)
+        other._plan = None  # planned again from the same state and draws
         return other
 
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to rebuild the queue (tensors cloned, the generator's state)."""
         state = {k: v.clone() if isinstance(v, torch.Tensor) else v for k, v in vars(self).items()}
-        state["generator"] = self.generator.get_state()
+        state["generator"], state["_plan"] = self.generator.get_state(), None
         return state
 
     @classmethod
@@ -275,6 +323,7 @@ class FCFSQueue:
         then differ from those the old device would have made); a new float dtype becomes
         the payload storage dtype.
         """
+        self._plan = None  # planned again, on the new device
         for name, value in list(vars(self).items()):
             if isinstance(value, torch.Tensor):
                 setattr(self, name, fn(value))
@@ -294,7 +343,6 @@ class FCFSQueue:
         """
         if mask is None:
             self._state = torch.zeros_like(self._state)
-            self._max_length_bound = 0
             # pending draws go: after a full reset the stream depends on the generator's
             # state alone, which is what a checkpoint saves (exact resume at a round start)
             self._discard_block()
@@ -305,9 +353,7 @@ class FCFSQueue:
             self._state = self._state.masked_fill(mask, 0)
             if self.mode == "varying":
                 self._pq = torch.where(mask, self._draw_pq(), self._pq)
-        if self.mode == "varying" and self._block_pos < self._block_slots:
-            pending = slice(self._block_pos, None)  # the coins still to come use the new p, q
-            self._increments[pending, 1:] = self._uniforms[pending] < self._pq
+        self._plan = None  # the slots still to come are planned again from the new state
 
     def _draw_pq(self) -> torch.Tensor:
         """``[p; q]``, ``[2, N]``: log-uniform ``q``, then ``p`` (see the module docstring)."""
@@ -356,7 +402,44 @@ class FCFSQueue:
                 "a non-finite (NaN/inf) measurement reached the network; check the system, "
                 "or pass check_finite=False to skip this check"
             )
-        self._ensure_capacity()
+        if (
+            arrive is not None
+            or succeed is not None
+            or active is not None
+            or self._block_slots == 1
+        ):
+            return self._step_one(payload, arrive, succeed, active)
+        plan = self._plan
+        if plan is None or self._pos == self._plan_end:
+            plan = self._make_plan()
+        k = self._pos - self._plan_start
+        self._pos += 1
+        rows = plan.rows[k]  # [tail; head or empty]
+        # Arrival. The tail cell is always free (length < capacity), so writing it for
+        # every env is harmless where nothing arrives: it stays outside the queue.
+        self._payloads.index_copy_(0, rows[0], payload.to(self.dtype))
+        self._state = plan.state[k]
+        delivered = self._payloads.index_select(0, rows[1])
+        return Delivery(plan.served[k], delivered, plan.stamp[k])
+
+    def _make_plan(self) -> _Plan:
+        """Simulate the slots left in the block of draws at once (see :class:`_Plan`)."""
+        if self._pos == self._block_slots:
+            self._draw_block()
+        self._ensure_room(self._block_slots - self._pos)
+        plan = self._plan = _plan_slots(self, self._uniforms[self._pos :] < self._pq)
+        self._plan_start, self._plan_end = self._pos, self._block_slots
+        return plan
+
+    def _step_one(
+        self,
+        payload: torch.Tensor,
+        arrive: torch.Tensor | None,
+        succeed: torch.Tensor | None,
+        active: torch.Tensor | None,
+    ) -> Delivery:
+        """One slot with overridden coins or a partial step (the plan is then redone)."""
+        self._ensure_room(1)
         increment = self._increments_of_slot(arrive, succeed)  # [1; arrive; succeed]
         if active is not None:
             active = active.reshape(self.num_envs).to(device=self.device, dtype=torch.int64)
@@ -368,8 +451,6 @@ class FCFSQueue:
         torch.minimum(new[2], new[1], out=new[2])
         served = new[2] > state[2]
         rows = self._rows(state[1:])  # [tail; head] before the slot
-        # Arrival. The tail cell is always free (length < capacity), so writing it for
-        # every env is harmless where nothing arrives: it stays outside the queue.
         self._payloads.index_copy_(0, rows[0], payload.to(self.dtype))
         self._stamps.index_copy_(0, rows[0], new[0])
         self._state = new
@@ -381,43 +462,36 @@ class FCFSQueue:
     def _increments_of_slot(
         self, arrive: torch.Tensor | None, succeed: torch.Tensor | None
     ) -> torch.Tensor:
-        """Int64 ``[3, N]``: ``[1; arrival; service success]`` of this slot."""
-        if arrive is not None and succeed is not None:  # trace-driven: no draw
-            ones = torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
-            coins = [ones, arrive.reshape(self.num_envs), succeed.reshape(self.num_envs)]
-            return torch.stack([c.to(self.device, torch.int64) for c in coins])
-        if self._block_pos == self._block_slots:
-            self._draw_block()
-        increment = self._increments[self._block_pos]
-        self._block_pos += 1
-        if arrive is None and succeed is None:
-            return increment
-        increment = increment.clone()
-        for row, override in ((1, arrive), (2, succeed)):
-            if override is not None:
-                increment[row] = override.reshape(self.num_envs).to(self.device, torch.int64)
-        return increment
+        """Int64 ``[3, N]``: ``[1; arrival; service success]`` of this slot (one row of the
+        block of draws is used up unless both coins are given)."""
+        n, device = self.num_envs, self.device
+        coins = [torch.ones(n, dtype=torch.bool, device=device), arrive, succeed]
+        if arrive is None or succeed is None:
+            if self._pos == self._block_slots:
+                self._draw_block()
+            drawn = self._uniforms[self._pos] < self._pq
+            self._pos += 1
+            coins = [coins[0]] + [drawn[i] if c is None else c for i, c in enumerate(coins[1:])]
+        self._plan = None  # the state moved off the plan
+        return torch.stack([c.reshape(n).to(device, torch.int64) for c in coins])
 
     def _draw_block(self) -> None:
-        """The coins of the next ``K`` slots: uniforms ``[K, 2, N]`` and increments."""
+        """The uniforms of the coins of the next ``K`` slots, ``[K, 2, N]``."""
         k, n = self._block_slots, self.num_envs
         self._uniforms = torch.rand(k, 2, n, generator=self.generator, device=self.device)
-        self._increments = torch.ones(k, 3, n, dtype=torch.int64, device=self.device)
-        self._increments[:, 1:] = self._uniforms < self._pq
-        self._block_pos = 0
+        self._pos, self._plan = 0, None
 
     def _discard_block(self) -> None:
-        self._uniforms = self._increments = None
-        self._block_pos = self._block_slots
+        self._uniforms, self._plan = None, None
+        self._pos = self._plan_start = self._plan_end = self._block_slots
 
-    def _ensure_capacity(self) -> None:
-        """Grow the buffer before a slot in which some queue could overflow (rare sync)."""
-        if self._max_length_bound >= self.capacity:
-            longest = int(self.length.max())
-            self._max_length_bound = longest
-            if 4 * longest >= 3 * self.capacity:
-                self.grow(2 * self.capacity)
-        self._max_length_bound += 1
+    def _ensure_room(self, slots: int) -> None:
+        """Grow the buffer unless it holds the longest queue plus ``slots`` arrivals with a
+        quarter to spare (one host sync per plan)."""
+        longest = int(self.length.max())
+        need = longest + slots + 1
+        if 4 * need > 3 * self.capacity:
+            self.grow(_next_power_of_two(2 * need))
 
     def grow(self, capacity: int) -> None:
         """Re-allocate every ring buffer with ``capacity`` cells (a power of two).

@@ -91,6 +91,16 @@ STATE_HINT = (
 )
 
 
+class _Draws:
+    """A block of pending noise factors and the next one's index (a plain object, so the
+    per-slot update skips ``nn.Module.__setattr__``, a few microseconds a slot)."""
+
+    __slots__ = ("block", "pos")
+
+    def __init__(self, block: torch.Tensor | None = None, pos: int = 0) -> None:
+        self.block, self.pos = block, pos
+
+
 def noise_block_slots(draws_per_slot: int) -> int:
     """Slots served by one block of noise draws, for ``draws_per_slot`` draws a slot."""
     return max(1, min(MAX_NOISE_BLOCK_SLOTS, NOISE_BLOCK_NUMBERS // max(1, draws_per_slot)))
@@ -218,7 +228,7 @@ class AgeTransform(Transform):
         self._seed = seed
         self._reset_key = reset_key
         self.generator: torch.Generator | None = None
-        self._discard_noise()
+        self._draws = _Draws()
         # set at reset: the split, the age dtype, the shape of the received flag over y~
         self._split, self._age_dtype, self._flag_shape = 0, torch.float32, ()
         self._has_control_part, self._feature_ndim = False, 1
@@ -247,7 +257,8 @@ class AgeTransform(Transform):
         """A copy with no parent and its own generator (same state) and pending draws."""
         other = super().clone()
         other.generator = clone_generator(self.generator)
-        other._noise = None if self._noise is None else self._noise.clone()
+        block = self._draws.block
+        other._draws = _Draws(None if block is None else block.clone(), self._draws.pos)
         return other
 
     def get_extra_state(self) -> dict[str, Any]:
@@ -255,8 +266,8 @@ class AgeTransform(Transform):
         return {
             "seed": self._seed,
             "generator": None if gen is None else (gen.device, gen.get_state()),
-            "noise": self._noise,
-            "noise_pos": self._noise_pos,
+            "noise": self._draws.block,
+            "noise_pos": self._draws.pos,
             "layout": {name: getattr(self, name) for name in LAYOUT},
         }
 
@@ -266,7 +277,7 @@ class AgeTransform(Transform):
             device, gen_state = state["generator"]
             self.generator = torch.Generator(device=device)
             self.generator.set_state(gen_state)
-        self._noise, self._noise_pos = state["noise"], state["noise_pos"]
+        self._draws = _Draws(state["noise"], state["noise_pos"])
         for name, value in state["layout"].items():
             setattr(self, name, value)
 
@@ -343,7 +354,7 @@ class AgeTransform(Transform):
         age = (slot - stamp).to(self._age_dtype)
         noisy = None if offset is None else age + offset
         if offset is None and self.noisy_age_key is not None:  # per slot
-            noisy = (age * self._next_noise(age.shape)).clamp_min_(0.0)
+            noisy = age * self._next_noise(age.shape)
         return self._write(
             tensordict_reset, received, received_measurement, stamp, age, noisy, offset
         )
@@ -360,9 +371,14 @@ class AgeTransform(Transform):
         return native_autoreset(self, tensordict, tensordict_reset)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        held = require(tensordict, self.out_keys[0], "AgeTransform", STATE_HINT)
-        held_stamp = require(tensordict, self.received_stamp_key, "AgeTransform", STATE_HINT)
-        stamp_in = require(next_tensordict, self.delivered_stamp_key, "AgeTransform", ORDER_HINT)
+        held = tensordict.get(self.out_keys[0], None)
+        held_stamp = tensordict.get(self.received_stamp_key, None)
+        if held is None or held_stamp is None:  # (the error paths name the missing key)
+            require(tensordict, self.out_keys[0], "AgeTransform", STATE_HINT)
+            require(tensordict, self.received_stamp_key, "AgeTransform", STATE_HINT)
+        stamp_in = next_tensordict.get(self.delivered_stamp_key, None)
+        if stamp_in is None:
+            require(next_tensordict, self.delivered_stamp_key, "AgeTransform", ORDER_HINT)
         payload = next_tensordict.get(self.delivered_measurement_key)
         slot = next_tensordict.get(self.slot_key)
         # fresher than what we hold (a delivered stamp of -1 is "nothing": never fresher)
@@ -380,14 +396,17 @@ class AgeTransform(Transform):
         age = (slot - stamp).to(self._age_dtype)
         noisy = offset = None
         if self.noisy_age_offset_key is not None:
-            held_offset = require(tensordict, self.noisy_age_offset_key, "AgeTransform", STATE_HINT)
+            held_offset = tensordict.get(self.noisy_age_offset_key, None)
+            if held_offset is None:
+                require(tensordict, self.noisy_age_offset_key, "AgeTransform", STATE_HINT)
             # at a reception age = D (both groups of the packet; 0 for a known control):
-            # offset = max(0, D (V + f Z)) - D, then held; noisy age = age + offset >= 0
-            fresh = (age * self._next_noise(received.shape)).clamp_min_(0.0).sub_(age)
+            # offset = max(0, D (V + f Z)) - D = D (max(0, V + f Z) - 1), then held;
+            # noisy age = age + offset >= 0. The block holds max(0, V + f Z) - 1.
+            fresh = age * self._next_noise(received.shape)
             offset = torch.where(received, fresh, held_offset)
             noisy = age + offset
-        elif self.noisy_age_key is not None:  # per slot: a fresh draw per group
-            noisy = (age * self._next_noise(age.shape)).clamp_min_(0.0)
+        elif self.noisy_age_key is not None:  # per slot: age * max(0, V + f Z), per group
+            noisy = age * self._next_noise(age.shape)
         return self._write(next_tensordict, received, measurement, stamp, age, noisy, offset)
 
     def _write(
@@ -425,25 +444,29 @@ class AgeTransform(Transform):
             self._discard_noise()
 
     def _discard_noise(self) -> None:
-        self._noise: torch.Tensor | None = None
-        self._noise_pos = 0
+        self._draws.block, self._draws.pos = None, 0
 
     def _next_noise(self, shape: torch.Size) -> torch.Tensor:
-        """``V + f Z`` of this slot, ``shape`` (drawn in blocks of slots)."""
-        noise = self._noise
-        if noise is None or self._noise_pos == noise.shape[0] or noise.shape[1:] != shape:
-            noise = self._noise = self._draw_noise(shape)
-            self._noise_pos = 0
-        self._noise_pos += 1
-        return noise[self._noise_pos - 1]
+        """This slot's factor, ``shape`` (drawn in blocks of slots): ``max(0, V + f Z)`` per
+        slot, ``max(0, V + f Z) - 1`` per packet (the offset's factor)."""
+        draws = self._draws
+        block = draws.block
+        if block is None or draws.pos == block.shape[0] or block.shape[1:] != shape:
+            block = draws.block = self._draw_noise(shape)
+            draws.pos = 0
+        draws.pos += 1
+        return block[draws.pos - 1]
 
     def _draw_noise(self, shape: torch.Size) -> torch.Tensor:
-        """``K`` slots of ``V + f Z``: ``V ~ U(0, high)``, ``Z ~ N(0, 1)``, ``[K, *shape]``."""
+        """``K`` slots of factors ``[K, *shape]`` from ``V ~ U(0, high)``, ``Z ~ N(0, 1)``
+        (``K`` uniforms, then ``K`` normals)."""
         block = (noise_block_slots(shape.numel()), *shape)
         gen, dtype, device = self.generator, self._age_dtype, self.generator.device
         uniform = torch.rand(block, generator=gen, dtype=dtype, device=device)
         normal = torch.randn(block, generator=gen, dtype=dtype, device=device)
-        return uniform.mul_(self.noise_scale_high).add_(normal, alpha=self.noise_std_fraction)
+        factor = uniform.mul_(self.noise_scale_high).add_(normal, alpha=self.noise_std_fraction)
+        factor.clamp_min_(0.0)
+        return factor.sub_(1.0) if self.noisy_age_offset_key is not None else factor
 
     # --------------------------------------------------------------------------- specs
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:

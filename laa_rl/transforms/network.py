@@ -310,7 +310,9 @@ class NetworkTransform(Transform):
         queue = self.queue
         if queue is None:
             raise RuntimeError("NetworkTransform: call env.reset() before env.step()")
-        measurement = require(next_tensordict, self.in_keys[0], "NetworkTransform", IN_KEY_HINT)
+        measurement = next_tensordict.get(self.in_keys[0], None)
+        if measurement is None:
+            require(next_tensordict, self.in_keys[0], "NetworkTransform", IN_KEY_HINT)
         payload = measurement.reshape(queue.num_envs, *queue.payload_shape)
         delivery = queue.step(payload, active=tensordict.get("_step", None))
         payload = delivery.payload.view(measurement.shape)

@@ -1,0 +1,151 @@
+"""Cost of laa-rl's transforms on a foreign env, as ratios of the bare env's rate.
+
+TorchRL's :class:`~torchrl.envs.custom.PendulumEnv` with ``th`` and ``thdot`` stacked into
+one ``"observation"`` vector (a thin subclass, :class:`StackedPendulumEnv`) is the foreign
+env. In one run, at each batch size, it measures env-steps/s of:
+
+* ``bare``: the env alone;
+* ``StepCounter + InitTracker``: TorchRL's own pair of stateful transforms (the yardstick);
+* ``Network + Age``: ``NetworkTransform(0.1, 0.3)`` + ``AgeTransform`` on ``"observation"``;
+* ``full linear stack``: ``laa_rl.envs.make_env`` on the linear vehicle (system, network,
+  age, ``InitTracker``), the project's own stack;
+
+each as ``random action from the spec`` + ``env.step_and_maybe_reset`` (the collectors'
+step). Every config is timed in CPU time (``time.process_time``, one torch thread), in
+rounds that visit the configs in turn, keeping each config's best round, so a shared
+machine's load affects every config alike. Read the ratios, not the absolute rates.
+
+    python benchmarks/transforms.py [--batch 1024 1] [--seconds 0.5] [--rounds 5]
+        [--profile CONFIG]
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import pstats
+import time
+from collections.abc import Callable
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import Unbounded
+from torchrl.envs import Compose, EnvBase, InitTracker, StepCounter, TransformedEnv
+from torchrl.envs.custom import PendulumEnv
+
+from laa_rl.envs import make_env
+from laa_rl.transforms import AgeTransform, NetworkTransform
+
+NETWORK = {"mode": "fixed", "p": 0.1, "q": 0.3}
+
+
+class StackedPendulumEnv(PendulumEnv):
+    """``PendulumEnv`` that also writes ``"observation" = [th, thdot]`` (float ``[*B, 2]``)."""
+
+    def _make_spec(self, td_params: TensorDictBase) -> None:
+        super()._make_spec(td_params)
+        self.observation_spec["observation"] = Unbounded(shape=(2,), dtype=torch.float32)
+
+    def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
+        return self._stack(super()._reset(tensordict, **kwargs))
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self._stack(PendulumEnv._step(tensordict))
+
+    @staticmethod
+    def _stack(td: TensorDictBase) -> TensorDictBase:
+        return td.set("observation", torch.stack([td.get("th"), td.get("thdot")], -1))
+
+
+def pendulum(*transforms) -> EnvBase:
+    env = StackedPendulumEnv(seed=0)
+    return TransformedEnv(env, Compose(*transforms)) if transforms else env
+
+
+CONFIGS: dict[str, Callable[[], EnvBase]] = {
+    "bare": pendulum,
+    "StepCounter + InitTracker": lambda: pendulum(StepCounter(), InitTracker()),
+    "Network + Age": lambda: pendulum(
+        NetworkTransform(0.1, 0.3, in_keys=["observation"], seed=0),
+        AgeTransform(in_keys=["observation"], seed=1),
+    ),
+    "full linear stack": None,  # built per batch: make_env is batch-locked
+}
+
+
+def stepper(name: str, batch: int) -> Callable[[], None]:
+    """One ``step_and_maybe_reset`` with a random action, on a warm env of ``batch`` envs."""
+    if name == "full linear stack":
+        env = make_env({"name": "linear_vehicle"}, NETWORK, num_envs=batch, seed=0)
+        td, rand_shape = env.reset(), ()
+    else:
+        env = CONFIGS[name]()  # batch-unlocked: the batch comes with the reset's params
+        td, rand_shape = env.reset(PendulumEnv.gen_params(batch_size=[batch])), (batch,)
+    spec = env.full_action_spec
+    state = {"td": td}
+
+    def step() -> None:
+        td = state["td"]
+        td.update(spec.rand(rand_shape))
+        _, state["td"] = env.step_and_maybe_reset(td)
+
+    for _ in range(20):
+        step()
+    return step
+
+
+def cpu_rate(step: Callable[[], None], batch: int, seconds: float) -> float:
+    """Env-steps/s (slots x envs per CPU second) of ``step`` over about ``seconds``."""
+    n_steps, start = 0, time.process_time()
+    while (elapsed := time.process_time() - start) < seconds:
+        for _ in range(10):
+            step()
+        n_steps += 10
+    return n_steps * batch / elapsed
+
+
+def measure(batch: int, seconds: float, rounds: int) -> dict[str, float]:
+    """Best rate of each config over ``rounds`` interleaved rounds."""
+    steppers = {name: stepper(name, batch) for name in CONFIGS}
+    best = dict.fromkeys(CONFIGS, 0.0)
+    for _ in range(rounds):
+        for name, step in steppers.items():
+            best[name] = max(best[name], cpu_rate(step, batch, seconds))
+    return best
+
+
+def profile(name: str, batch: int, steps: int = 300, top: int = 25) -> None:
+    """cProfile of ``steps`` steps of one config, sorted by own time."""
+    step = stepper(name, batch)
+    prof = cProfile.Profile()
+    prof.enable()
+    for _ in range(steps):
+        step()
+    prof.disable()
+    pstats.Stats(prof).sort_stats("tottime").print_stats(top)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--batch", type=int, nargs="+", default=[1024, 1])
+    parser.add_argument("--seconds", type=float, default=0.5, help="CPU seconds per round")
+    parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument("--profile", choices=list(CONFIGS), help="cProfile one config")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    if args.profile:
+        for batch in args.batch:
+            profile(args.profile, batch)
+        return
+    print(f"torch {torch.__version__}, 1 thread; env-steps/s (ratio to the bare env)")
+    print("| batch | " + " | ".join(CONFIGS) + " |")
+    print("|---" * (len(CONFIGS) + 1) + "|")
+    for batch in args.batch:
+        rates = measure(batch, args.seconds, args.rounds)
+        bare = rates["bare"]
+        cells = " | ".join(f"{rate:,.0f} ({rate / bare:.2f}x)" for rate in rates.values())
+        print(f"| {batch} | {cells} |")
+
+
+if __name__ == "__main__":
+    main()
