@@ -267,14 +267,8 @@ def _kalman(control_model: str):
             raise ValueError(
                 f"kalman_{control_model} needs system linear_vehicle, got {system['name']!r}"
             )
-        env = system.get("env", {})
         return KalmanFilterEstimator(
-            control_model,
-            dt=float(env.get("dt", 0.1)),
-            noise_var=float(env.get("noise_var", 0.2)),
-            control_var=float(env.get("accel_max", 3.0)) ** 2 / 3.0,
-            age_key=age_key,
-            out_key=out_key,
+            control_model, age_key=age_key, out_key=out_key, **dict(system.get("env", {}))
         )
 
     return make
