@@ -10,3 +10,4 @@ updates_per_step: 1.0
 buffer_size: 10000
 scaling_warmup: 50
 progress: false
+episode_len_mean_ages: null  # smoke budget: the episodes as configured
