@@ -9,7 +9,8 @@ Every ``snapshots/updates_*.pt`` of the run (``train.snapshot_updates``) is eval
 estimator and the noise-control Kalman filter as bars), into ``<out>/<run name>/<snapshot>/``;
 already evaluated snapshots are skipped, so the script can be rerun while training goes on.
 Writes ``<out>/<run name>.csv`` (one row per snapshot and setting) and
-``<out>/<run name>.png`` (RMSE vs updates, log axis, the baselines as lines).
+``<out>/<run name>.png`` (the LAA's RMSE over the noise-control Kalman filter's against
+updates, log axis).
 """
 
 from __future__ import annotations
@@ -56,7 +57,8 @@ def curve_rows(metrics: dict, snapshot: Path) -> list[dict]:
 
 
 def plot_curve(rows: list[dict], path: Path, title: str) -> None:
-    """RMSE against updates per setting (log x axis); the baselines as horizontal lines."""
+    """The LAA's RMSE relative to the noise-control Kalman filter's on the same episodes,
+    against updates (log axis), one line per setting; 1 is the filter."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -65,28 +67,16 @@ def plot_curve(rows: list[dict], path: Path, title: str) -> None:
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     for i, setting in enumerate(dict.fromkeys(r["setting"] for r in rows)):
         mine = sorted((r for r in rows if r["setting"] == setting), key=lambda r: r["updates"])
-        color = f"C{i}"
-        ax.plot(
-            [r["updates"] for r in mine],
-            [r["laa"] for r in mine],
-            "o-",
-            color=color,
-            label=f"LAA, {setting}",
-        )
-        for name, style in zip(BASELINES, (":", "--"), strict=True):
-            if name in mine[0]:
-                ax.axhline(
-                    mine[0][name],
-                    color=color,
-                    linestyle=style,
-                    linewidth=1,
-                    label=f"{name}, {setting}",
-                )
+        ratio = [r["laa"] / r["kalman_noise"] for r in mine]
+        hold = mine[0]["hold"] / mine[0]["kalman_noise"]
+        label = f"{setting} (hold: {hold:.2f})"
+        ax.plot([r["updates"] for r in mine], ratio, "o-", color=f"C{i}", label=label)
+    ax.axhline(1.0, color="k", linestyle="--", linewidth=1, label="noise-control KF")
     ax.set_xscale("log")
     ax.set_xlabel("gradient updates")
-    ax.set_ylabel("RMSE (held-out episodes)")
+    ax.set_ylabel("LAA RMSE / KF RMSE (held-out episodes)")
     ax.set_title(title)
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
