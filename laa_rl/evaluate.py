@@ -41,7 +41,7 @@ seed, wall seconds) and ``run`` (what the LAA is: system, training network, age,
 which :mod:`laa_rl.report` reads to draw the paper's figures.
 
 Cost (measured on the shared 2-core CPU, one torch thread, 200 episodes x 40000 slots, one
-network setting, true age; ``scripts/bench.py eval``): 1.84 min for the linear vehicle with
+network setting, true age; ``benchmarks/bench.py eval``): 1.84 min for the linear vehicle with
 LAA + hold + the KF with ``noise``, ``held`` and ``known`` controls; 2.68 min for the
 cartpole with LAA + hold + the UKF with ``held`` and ``known`` controls at p = 0.1, q = 0.3.
 The UKF's work grows with the age (each packet is propagated from its stamp), so heavy load

@@ -12,7 +12,7 @@
 #
 # Without -m it is one run at p = 0.1 (the sweep below is Hydra's multirun sweep).
 # At p = 0.297 the cartpole UKF costs most (its work grows with the ~230-slot age): ~2.5 min
-# of an eval=paper pass (scripts/bench.py filters).
+# of an eval=paper pass (benchmarks/bench.py filters).
 defaults:
   - override /network: fixed
 age:

@@ -14,7 +14,7 @@ rearranged for the two shapes of work the UKF has, and tested equal to the refer
 * :class:`ColumnUnscentedPredict` -- many rows, component-major ``[3, K]`` (the sequence
   path's propagation): elementwise ops over contiguous rows, the 3 x 3 Cholesky factor in
   closed form (:func:`cholesky_3x3`: batched LAPACK on 3 x 3 matrices costs several times
-  more at these sizes; ``python scripts/bench.py filters --cholesky`` times both), and the
+  more at these sizes; ``python benchmarks/bench.py filters --cholesky`` times both), and the
   accelerations on the 5 distinct ``(theta, theta_dot)`` of the 7 points.
 """
 

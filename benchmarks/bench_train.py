@@ -1,7 +1,7 @@
 """Benchmark: the TorchRL training pipeline against a plain PyTorch loop doing the same work.
 
-    python scripts/bench_train.py                  # or: python scripts/bench.py train
-    python scripts/bench_train.py --profile cprofile --json out.json
+    python benchmarks/bench_train.py                  # or: python benchmarks/bench.py train
+    python benchmarks/bench_train.py --profile cprofile --json out.json
 
 Measured side by side in one process, same model (one LAA), same batch (256), one thread:
 
@@ -29,24 +29,18 @@ import cProfile
 import io
 import json
 import pstats
-import sys
 import time
 from pathlib import Path
 
 import torch
+from tensordict.nn import TensorDictSequential
+from torchrl.envs.utils import RandomPolicy, step_mdp
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
-
-from tensordict.nn import TensorDictSequential  # noqa: E402
-from torchrl.envs.utils import RandomPolicy, step_mdp  # noqa: E402
-
-from laa_rl.envs import make_env  # noqa: E402
-from laa_rl.estimators.laa import LAA  # noqa: E402
-from laa_rl.network.queue import FCFSQueue  # noqa: E402
-from laa_rl.systems.linear_vehicle import linear_vehicle_step  # noqa: E402
-from laa_rl.train import (  # noqa: E402
+from laa_rl.envs import make_env
+from laa_rl.estimators.laa import LAA
+from laa_rl.network.queue import FCFSQueue
+from laa_rl.systems.linear_vehicle import linear_vehicle_step
+from laa_rl.train import (
     experiences,
     make_replay_buffer,
     sequence_loss,

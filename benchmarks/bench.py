@@ -1,4 +1,4 @@
-"""laa-rl benchmarks: ``python scripts/bench.py {env,filters,train} [options]``.
+"""laa-rl benchmarks: ``python benchmarks/bench.py {env,filters,eval,train} [options]``.
 
 Each benchmark prints its table with a reference measured in the same run, so the numbers
 read as ratios on whatever machine runs them (never as timed assertions in the tests):
@@ -10,20 +10,37 @@ read as ratios on whatever machine runs them (never as timed assertions in the t
   slot-by-slot path of the same evaluation;
 * ``train``:   gradient updates/s and env-steps/s of the TorchRL training pipeline vs a
   plain PyTorch loop doing the same work.
+
+Each name runs the ``main(argv)`` of its script (``benchmarks/bench_<name>.py``; the env
+benchmark's script is ``scripts/bench_env.py`` until it moves here). The figures measured on
+this project's machine are in ``benchmarks/README.md``.
 """
 
 from __future__ import annotations
 
-import importlib
+import importlib.util
 import sys
 from pathlib import Path
+from types import ModuleType
 
+HERE = Path(__file__).resolve().parent
 BENCHMARKS = {
-    "env": "bench_env",
-    "filters": "bench_filters",
-    "eval": "bench_eval",
-    "train": "bench_train",
+    "env": "bench_env.py",
+    "filters": "bench_filters.py",
+    "eval": "bench_eval.py",
+    "train": "bench_train.py",
 }
+
+
+def load_benchmark(name: str) -> ModuleType:
+    """The benchmark script ``name`` (a key of :data:`BENCHMARKS`) loaded as a module."""
+    file = HERE / BENCHMARKS[name]
+    if not file.exists():  # not moved to benchmarks/ yet
+        file = HERE.parent / "scripts" / BENCHMARKS[name]
+    spec = importlib.util.spec_from_file_location(f"bench_{name}", file)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -31,9 +48,7 @@ def main(argv: list[str] | None = None) -> None:
     if not argv or argv[0] not in BENCHMARKS:
         names = ", ".join(BENCHMARKS)
         raise SystemExit(f"usage: bench.py {{{names}}} [options]  (got {argv[:1]})")
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    module = importlib.import_module(BENCHMARKS[argv[0]])
-    module.main(argv[1:])
+    load_benchmark(argv[0]).main(argv[1:])
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """Wall time of one evaluation pass (``laa_rl.evaluate.evaluate_network``) at a budget.
 
-``python scripts/bench.py eval [--system linear_vehicle] [--p 0.1 --q 0.3] [--episodes 200]
+``python benchmarks/bench.py eval [--system linear_vehicle] [--p 0.1 --q 0.3] [--episodes 200]
 [--slots 40000] [--reference-slots 2000]``
 
 One network setting, every estimator of the paper's figures side by side in one pass with the

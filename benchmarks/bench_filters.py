@@ -1,6 +1,6 @@
 """Filter-steps/s of the batched KF / UKF vs a Python loop over filterpy filters.
 
-``python scripts/bench.py filters [--batch 200 --slots 2000 --ps 0.01,0.1,0.297 --q 0.3
+``python benchmarks/bench.py filters [--batch 200 --slots 2000 --ps 0.01,0.1,0.297 --q 0.3
 --models known --eval-slots 40000 --cholesky]``
 
 Inputs are recorded once from the real stack (``make_env``, known controls, float64), then
