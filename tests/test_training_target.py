@@ -98,9 +98,10 @@ def test_replayed_slices_reproduce_the_online_estimates():
     exp["target"] = rollout["estimate"]
     seq_len, burn_in = 12, 3
     flat = exp.reshape(-1)  # env-major: env 1 starts at slot t, right after env 0 ends
-    across = flat[t - seq_len // 2 : t + seq_len // 2]
-    assert int(across["is_init"].sum()) == 1 and bool(across["is_init"][seq_len // 2])
-    batch = torch.cat([exp[:, 7 : 7 + seq_len].reshape(-1), across])
+    # slices with that episode start at each position 1 .. seq_len - 1
+    across = [flat[t - k : t - k + seq_len] for k in range(1, seq_len)]
+    assert all(bool(a["is_init"][k]) for k, a in enumerate(across, 1))
+    batch = torch.cat([exp[:, 7 : 7 + seq_len].reshape(-1), *across])
     tcfg = {
         **cfg.train,
         **PAPER_LOSS,
@@ -151,3 +152,55 @@ def test_an_lAA_trained_on_a_noise_free_vehicle_estimates_y_t_not_y_t_plus_1(tmp
     # and it has learnt the motion: better than holding y~ (0.72 / 0.76 / 0.57 vs 1.40; trained
     # on y(t+1): 1.16 / 1.23 / 1.18)
     assert rmse(est - now) < 0.75 * rmse(hold - now)
+
+
+def _sequence_cfg(cfg, seq_len: int, burn_in: int) -> dict:
+    return {
+        **cfg.train,
+        **PAPER_LOSS,
+        "replay": "sequence",
+        "seq_len": seq_len,
+        "burn_in": burn_in,
+        "replay_state": "stored",
+    }
+
+
+def test_sequence_loss_by_hand():
+    """FC2 with zero weights and bias b: y^ = y~[:4] + delta_scale * b at every slot, so the
+    loss of a slice is a hand sum over its slots after the burn-in (mean over slots and
+    slices of the squared error summed over components)."""
+    cfg, laa, rollout = online_rollout("stored", slots=8, num_envs=2)
+    with torch.no_grad():
+        laa.fc2.weight.zero_()
+        laa.fc2.bias.copy_(torch.tensor([1.0, 0.0, 0.0, 0.0]))  # delta_scale 1 on p_x
+    exp = experiences(laa, rollout, 0).reshape(2, 8)[:, :4].clone()
+    exp["y_tilde"][..., :4] = 0.0
+    exp["target"].zero_()
+    exp["target"][..., 0] = torch.arange(4.0) + torch.arange(2.0)[:, None]  # t + slice index
+    # slots 1..3 (burn-in 1): errors 1 - t - s: slice 0: 0, -1, -2; slice 1: -1, -2, -3
+    with torch.no_grad():
+        loss = make_loss_fn(laa, _sequence_cfg(cfg, 4, 1))(exp.reshape(-1))
+    torch.testing.assert_close(loss, torch.tensor((0 + 1 + 4 + 1 + 4 + 9) / 6.0))
+
+
+def test_sequence_gradient_stops_at_the_burn_in():
+    """The burn-in only refreshes the state: the gradient of a slice whose last slot alone
+    carries the loss is the gradient of that one step from the burned-in state."""
+    cfg, laa, rollout = online_rollout("stored", slots=12, num_envs=3)
+    seq_len, burn_in = 6, 5
+    slices = experiences(laa, rollout, 0).reshape(3, 12)[:, 3 : 3 + seq_len].clone()
+    slices["target"] = rollout[keys.MEASUREMENT][:, 3 : 3 + seq_len, :4]
+    laa.zero_grad()
+    make_loss_fn(laa, _sequence_cfg(cfg, seq_len, burn_in))(slices.reshape(-1)).backward()
+    got = [p.grad.clone() for p in laa.parameters()]
+    # the reference: burn in without a graph, then one differentiable step
+    with torch.no_grad():
+        prev, h, c = slices["prev"][:, 0], slices["h"][:, 0], slices["c"][:, 0]
+        for t in range(burn_in):
+            prev, h, c = laa.step(prev, slices["y_tilde"][:, t], slices["age"][:, t], h, c)
+    laa.zero_grad()
+    last = slices[:, burn_in]
+    est, _, _ = laa.step(prev, last["y_tilde"], last["age"], h, c)
+    (est - last["target"]).pow(2).sum(-1).mean().backward()
+    for mine, ref in zip(got, [p.grad for p in laa.parameters()], strict=True):
+        torch.testing.assert_close(mine, ref, rtol=1e-4, atol=1e-6)
