@@ -4,8 +4,10 @@ index the models they hold in ``models.json`` beside ``runs/``.
     python scripts/collect_runs.py [multirun/reference] [outputs/reference/runs]
 
 Each run keeps ``metrics.json``, ``checkpoint.pt`` (weights + optimizer; train with
-``train.save_buffer=false`` so it carries no replay buffer) and ``.hydra/``; the folder name
-is the run's sweep overrides (network, pq, estimator), without the budget ones.
+``train.save_buffer=false`` so it carries no replay buffer) and ``.hydra/config.yaml`` and
+``overrides.yaml`` (not ``hydra.yaml``: machine paths), with the run's directory rewritten
+as the collected one, relative to the repository; the folder name is the run's sweep
+overrides (network, pq, estimator), without the budget ones.
 
 ``models.json`` lists every checkpoint under ``runs/`` (all systems, whatever multirun made
 it): ``{"name", "system", "network": {"mode": "fixed", "p", "q"} | {"mode": "varying"},
@@ -35,11 +37,21 @@ def collect(src: Path, dst: Path) -> list[Path]:
         name = "_".join(o.replace("=", "-").lstrip("+").replace("/", "-") for o in keep)
         out = dst / run.parent.name / "_".join(filter(None, [system, name or "default"]))
         out.mkdir(parents=True, exist_ok=True)
-        for file in ("metrics.json", "checkpoint.pt"):
-            shutil.copy2(run / file, out / file)
-        shutil.copytree(run / ".hydra", out / ".hydra", dirs_exist_ok=True)
+        (out / ".hydra").mkdir(exist_ok=True)
+        shutil.copy2(run / "checkpoint.pt", out / "checkpoint.pt")
+        for file in ("metrics.json", ".hydra/config.yaml", ".hydra/overrides.yaml"):
+            (out / file).write_text(relative_paths((run / file).read_text(), run, out))
+        (out / ".hydra" / "hydra.yaml").unlink(missing_ok=True)  # machine paths only
         written.append(out)
     return written
+
+
+def relative_paths(text: str, run: Path, out: Path) -> str:
+    """``text`` with the run's absolute directory replaced by the collected one, relative to
+    the repository root (the reference names no machine path)."""
+    root = Path(__file__).resolve().parents[1]
+    collected = out.resolve().relative_to(root).as_posix()
+    return text.replace(str(run.resolve()), collected)
 
 
 def model_entry(run: Path, root: Path) -> dict:
