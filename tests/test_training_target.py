@@ -165,11 +165,15 @@ def _sequence_cfg(cfg, seq_len: int, burn_in: int) -> dict:
     }
 
 
-def test_sequence_loss_by_hand():
+@pytest.mark.parametrize("weighting", ["none", "hold"])
+def test_sequence_loss_by_hand(weighting):
     """FC2 with zero weights and bias b: y^ = y~[:4] + delta_scale * b at every slot, so the
     loss of a slice is a hand sum over its slots after the burn-in (mean over slots and
-    slices of the squared error summed over components)."""
+    slices of the squared error summed over components); ``hold`` weighting with a flat
+    hold-error curve of 2 divides every term by 4."""
     cfg, laa, rollout = online_rollout("stored", slots=8, num_envs=2)
+    if weighting == "hold":
+        laa.hold_error.fill_(2.0)
     with torch.no_grad():
         laa.fc2.weight.zero_()
         laa.fc2.bias.copy_(torch.tensor([1.0, 0.0, 0.0, 0.0]))  # delta_scale 1 on p_x
@@ -178,9 +182,11 @@ def test_sequence_loss_by_hand():
     exp["target"].zero_()
     exp["target"][..., 0] = torch.arange(4.0) + torch.arange(2.0)[:, None]  # t + slice index
     # slots 1..3 (burn-in 1): errors 1 - t - s: slice 0: 0, -1, -2; slice 1: -1, -2, -3
+    tcfg = {**_sequence_cfg(cfg, 4, 1), "loss_weighting": weighting}
     with torch.no_grad():
-        loss = make_loss_fn(laa, _sequence_cfg(cfg, 4, 1))(exp.reshape(-1))
-    torch.testing.assert_close(loss, torch.tensor((0 + 1 + 4 + 1 + 4 + 9) / 6.0))
+        loss = make_loss_fn(laa, tcfg)(exp.reshape(-1))
+    expected = (0 + 1 + 4 + 1 + 4 + 9) / 6.0 / (4.0 if weighting == "hold" else 1.0)
+    torch.testing.assert_close(loss, torch.tensor(expected))
 
 
 def test_sequence_gradient_stops_at_the_burn_in():
