@@ -5,6 +5,8 @@ one ``"observation"`` vector (a thin subclass, :class:`StackedPendulumEnv`) is t
 env. In one run, at each batch size, it measures env-steps/s of:
 
 * ``bare``: the env alone;
+* ``TransformedEnv, no transform``: TorchRL's wrapper around it with an empty ``Compose``
+  (the floor of any transform);
 * ``StepCounter + InitTracker``: TorchRL's own pair of stateful transforms (the yardstick);
 * ``Network + Age``: ``NetworkTransform(0.1, 0.3)`` + ``AgeTransform`` on ``"observation"``;
 * ``full linear stack``: ``laa_rl.envs.make_env`` on the linear vehicle (system, network,
@@ -16,7 +18,10 @@ rounds that visit the configs in turn, keeping each config's best round, so a sh
 machine's load affects every config alike. Read the ratios, not the absolute rates.
 
     python benchmarks/transforms.py [--batch 1024 1] [--seconds 0.5] [--rounds 5]
-        [--profile CONFIG]
+        [--variants] [--profile CONFIG]
+
+``--variants`` adds the pair with one option changed (diagnostics keys, the per-slot noisy
+age, no noisy age, no finiteness check), to show what each costs.
 """
 
 from __future__ import annotations
@@ -57,19 +62,39 @@ class StackedPendulumEnv(PendulumEnv):
         return td.set("observation", torch.stack([td.get("th"), td.get("thdot")], -1))
 
 
-def pendulum(*transforms) -> EnvBase:
+def pendulum(*transforms, wrap: bool = True) -> EnvBase:
     env = StackedPendulumEnv(seed=0)
-    return TransformedEnv(env, Compose(*transforms)) if transforms else env
+    return TransformedEnv(env, Compose(*transforms)) if wrap else env
 
 
 CONFIGS: dict[str, Callable[[], EnvBase]] = {
-    "bare": pendulum,
+    "bare": lambda: pendulum(wrap=False),
+    "TransformedEnv, no transform": pendulum,
     "StepCounter + InitTracker": lambda: pendulum(StepCounter(), InitTracker()),
     "Network + Age": lambda: pendulum(
         NetworkTransform(0.1, 0.3, in_keys=["observation"], seed=0),
         AgeTransform(in_keys=["observation"], seed=1),
     ),
     "full linear stack": None,  # built per batch: make_env is batch-locked
+}
+#: what single options cost (``--variants``): the pair with one option changed
+VARIANTS: dict[str, Callable[[], EnvBase]] = {
+    "pair, diagnostics on (+3 keys)": lambda: pendulum(
+        NetworkTransform(0.1, 0.3, in_keys=["observation"], diagnostics=True, seed=0),
+        AgeTransform(in_keys=["observation"], seed=1),
+    ),
+    "pair, noisy age per slot": lambda: pendulum(
+        NetworkTransform(0.1, 0.3, in_keys=["observation"], seed=0),
+        AgeTransform(in_keys=["observation"], noisy_age_model="per_slot", seed=1),
+    ),
+    "pair, no noisy age": lambda: pendulum(
+        NetworkTransform(0.1, 0.3, in_keys=["observation"], seed=0),
+        AgeTransform(in_keys=["observation"], noisy_age=False, seed=1),
+    ),
+    "pair, check_finite off": lambda: pendulum(
+        NetworkTransform(0.1, 0.3, in_keys=["observation"], check_finite=False, seed=0),
+        AgeTransform(in_keys=["observation"], seed=1),
+    ),
 }
 
 
@@ -79,7 +104,7 @@ def stepper(name: str, batch: int) -> Callable[[], None]:
         env = make_env({"name": "linear_vehicle"}, NETWORK, num_envs=batch, seed=0)
         td, rand_shape = env.reset(), ()
     else:
-        env = CONFIGS[name]()  # batch-unlocked: the batch comes with the reset's params
+        env = {**CONFIGS, **VARIANTS}[name]()  # batch-unlocked: batch from the reset's params
         td, rand_shape = env.reset(PendulumEnv.gen_params(batch_size=[batch])), (batch,)
     spec = env.full_action_spec
     state = {"td": td}
@@ -104,10 +129,10 @@ def cpu_rate(step: Callable[[], None], batch: int, seconds: float) -> float:
     return n_steps * batch / elapsed
 
 
-def measure(batch: int, seconds: float, rounds: int) -> dict[str, float]:
+def measure(batch: int, seconds: float, rounds: int, names: list[str]) -> dict[str, float]:
     """Best rate of each config over ``rounds`` interleaved rounds."""
-    steppers = {name: stepper(name, batch) for name in CONFIGS}
-    best = dict.fromkeys(CONFIGS, 0.0)
+    steppers = {name: stepper(name, batch) for name in names}
+    best = dict.fromkeys(names, 0.0)
     for _ in range(rounds):
         for name, step in steppers.items():
             best[name] = max(best[name], cpu_rate(step, batch, seconds))
@@ -130,7 +155,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--batch", type=int, nargs="+", default=[1024, 1])
     parser.add_argument("--seconds", type=float, default=0.5, help="CPU seconds per round")
     parser.add_argument("--rounds", type=int, default=5)
-    parser.add_argument("--profile", choices=list(CONFIGS), help="cProfile one config")
+    parser.add_argument("--variants", action="store_true", help="also time single options")
+    parser.add_argument("--profile", choices=[*CONFIGS, *VARIANTS], help="cProfile one config")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     if args.profile:
@@ -138,10 +164,11 @@ def main(argv: list[str] | None = None) -> None:
             profile(args.profile, batch)
         return
     print(f"torch {torch.__version__}, 1 thread; env-steps/s (ratio to the bare env)")
-    print("| batch | " + " | ".join(CONFIGS) + " |")
-    print("|---" * (len(CONFIGS) + 1) + "|")
+    names = [*CONFIGS, *(VARIANTS if args.variants else [])]
+    print("| batch | " + " | ".join(names) + " |")
+    print("|---" * (len(names) + 1) + "|")
     for batch in args.batch:
-        rates = measure(batch, args.seconds, args.rounds)
+        rates = measure(batch, args.seconds, args.rounds, names)
         bare = rates["bare"]
         cells = " | ".join(f"{rate:,.0f} ({rate / bare:.2f}x)" for rate in rates.values())
         print(f"| {batch} | {cells} |")
