@@ -4,7 +4,7 @@ Every env runs the same loop: random controls from the action spec, then
 ``env.step_and_maybe_reset`` (the step path TorchRL's collectors use). The reference envs
 are measured in the same run, so read the ratios, not the absolute numbers.
 
-    python scripts/bench.py env [--batch 1 64 1024 16384] [--seconds 1.5] [--threads 1]
+    python benchmarks/bench.py env [--batch 1 64 1024 16384] [--seconds 1.5] [--threads 1]
 """
 
 from __future__ import annotations
