@@ -89,6 +89,7 @@ from laa_rl.checkpoint import (
     resume_checkpoint,
     save_checkpoint,
 )
+from laa_rl.checks import check_choice
 from laa_rl.estimators.laa import LAA
 from laa_rl.rundir import trim_csv_logs
 
@@ -233,9 +234,9 @@ def make_laa(cfg: DictConfig, measurement_dim: int, target_dim: int) -> LAA:
     """The LAA of ``cfg.estimator`` for a system with these dims."""
     est = cfg.estimator
     replay_state = cfg.train.get("replay_state", "stored")
-    _check("train.replay_state", replay_state, REPLAY_STATES)
+    check_choice("train.replay_state", replay_state, REPLAY_STATES)
     replay = cfg.train.get("replay", "transition")
-    _check("train.replay", replay, REPLAY_MODES)
+    check_choice("train.replay", replay, REPLAY_MODES)
     return LAA(
         measurement_dim,
         target_dim,
@@ -256,11 +257,6 @@ def make_laa(cfg: DictConfig, measurement_dim: int, target_dim: int) -> LAA:
 
 def _opt_list(value: Any) -> list[float] | None:
     return None if value is None else [float(v) for v in value]
-
-
-def _check(name: str, value: Any, allowed: tuple) -> None:
-    if value not in allowed:
-        raise ValueError(f"{name}={value!r} is not one of {allowed}")
 
 
 def make_replay_buffer(tcfg: DictConfig | Mapping) -> TensorDictReplayBuffer:
@@ -434,9 +430,9 @@ def make_loss_reduction(laa: LAA, tcfg: DictConfig | Mapping) -> LossReduction:
     is O(1) for every system.
     """
     units = tcfg.get("loss_units", "increment")
-    _check("train.loss_units", units, LOSS_UNITS)
+    check_choice("train.loss_units", units, LOSS_UNITS)
     weighting = tcfg.get("loss_weighting", "none")
-    _check("train.loss_weighting", weighting, LOSS_WEIGHTINGS)
+    check_choice("train.loss_weighting", weighting, LOSS_WEIGHTINGS)
     if weighting == "hold":
         return lambda sq, age: (sq / laa.hold_error_at(_need(age)).pow(2)).sum(-1).mean()
     if weighting == "age_power":

@@ -68,7 +68,8 @@ from __future__ import annotations
 import torch
 
 from laa_rl import keys
-from laa_rl.estimators.base import EstimatorBase, StepInputs, check_choice, where_rows
+from laa_rl.checks import check_choice, check_positive
+from laa_rl.estimators.base import EstimatorBase, StepInputs, where_rows
 from laa_rl.estimators.filtering.control_response import ControlResponse
 from laa_rl.estimators.filtering.kalman_equations import (
     predict,
@@ -140,10 +141,8 @@ class KalmanFilterEstimator(EstimatorBase):
         check_choice("stale", stale, STALE_POLICIES)
         self.params = with_overrides(LinearVehicleParams, params, overrides)
         control_var = self.params.control_var if control_var is None else control_var
-        if not meas_var > 0:
-            raise ValueError(f"meas_var={meas_var} must be > 0")
-        if not control_var >= 0:
-            raise ValueError(f"control_var={control_var} must be >= 0")
+        check_positive("meas_var", meas_var)
+        check_positive("control_var", control_var, allow_zero=True)
         f, b, q = vehicle_matrices(self.params) if matrices is None else matrices
         f, b, q = (torch.as_tensor(m, dtype=_F64) for m in (f, b, q))
         n, c = b.shape

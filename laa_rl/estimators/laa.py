@@ -84,6 +84,7 @@ from torchrl.data import Unbounded
 from torchrl.envs import TensorDictPrimer
 
 from laa_rl import keys
+from laa_rl.checks import check_choice, check_positive
 
 PARAMETERISATIONS = ("relative", "raw")
 AGE_TRANSFORMS = ("log1p", "scale", "none")
@@ -113,11 +114,6 @@ def wrap_angle(x: torch.Tensor) -> torch.Tensor:
 def _as_dtype(x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
     """``x.to(dtype)``, skipping the call when it would be a no-op."""
     return x if x.dtype == dtype else x.to(dtype)
-
-
-def _check_choice(name: str, value: str, allowed: Sequence[str]) -> None:
-    if value not in allowed:
-        raise ValueError(f"{name}={value!r} is not one of {tuple(allowed)}")
 
 
 def _as_buffer(values: Sequence[float] | None, size: int, name: str) -> torch.Tensor:
@@ -185,11 +181,10 @@ class LAA(TensorDictModuleBase):
             )
         if hidden_size < 1:
             raise ValueError(f"hidden_size={hidden_size} must be >= 1")
-        _check_choice("parameterisation", parameterisation, PARAMETERISATIONS)
-        _check_choice("age_transform", age_transform, AGE_TRANSFORMS)
-        if age_scale <= 0:
-            raise ValueError(f"age_scale={age_scale} must be > 0")
-        _check_choice("increment_scale", increment_scale, INCREMENT_SCALES)
+        check_choice("parameterisation", parameterisation, PARAMETERISATIONS)
+        check_choice("age_transform", age_transform, AGE_TRANSFORMS)
+        check_positive("age_scale", age_scale)
+        check_choice("increment_scale", increment_scale, INCREMENT_SCALES)
         if increment_scale == "age" and (not use_age or parameterisation != "relative"):
             raise ValueError(
                 "increment_scale='age' needs use_age=True and parameterisation='relative' "

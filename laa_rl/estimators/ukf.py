@@ -51,7 +51,8 @@ from __future__ import annotations
 import torch
 
 from laa_rl import keys
-from laa_rl.estimators.base import EstimatorBase, StepInputs, check_choice, where_rows
+from laa_rl.checks import check_choice, check_positive
+from laa_rl.estimators.base import EstimatorBase, StepInputs, where_rows
 from laa_rl.estimators.filtering.cartpole_unscented import (
     N_STATE,
     ColumnUnscentedPredict,
@@ -121,10 +122,8 @@ class UKFEstimator(EstimatorBase):
         check_choice("control_model", control_model, CONTROL_MODELS)
         check_choice("stale", stale, STALE_POLICIES)
         self.params = with_overrides(CartpoleParams, params, overrides)
-        if not meas_var > 0:
-            raise ValueError(f"meas_var={meas_var} must be > 0")
-        if not process_var >= 0:
-            raise ValueError(f"process_var={process_var} must be >= 0")
+        check_positive("meas_var", meas_var)
+        check_positive("process_var", process_var, allow_zero=True)
         super().__init__(N_STATE + 1, N_STATE, age_key, out_key)
         self.control_model, self.stale = control_model, stale
         self.points = MerweScaledSigmaPoints(N_STATE, alpha, beta, kappa)

@@ -9,7 +9,6 @@ puts the state found in ``td["state"]`` into the env instead of drawing a fresh 
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import torch
@@ -18,25 +17,6 @@ from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from laa_rl import keys
-
-
-def check_positive(name: str, value: float, *, allow_zero: bool = False) -> float:
-    """Returns ``float(value)`` or raises a ``ValueError`` naming it and its allowed range."""
-    value = float(value)
-    ok = value >= 0.0 if allow_zero else value > 0.0
-    if math.isnan(value) or not ok:
-        allowed = "[0, inf]" if allow_zero else "(0, inf]"
-        raise ValueError(f"{name} must be in {allowed}, got {value!r}")
-    return value
-
-
-def check_finite_positive(name: str, value: float, *, allow_zero: bool = False) -> float:
-    """As :func:`check_positive` but also rejects ``inf``."""
-    value = check_positive(name, value, allow_zero=allow_zero)
-    if math.isinf(value):
-        allowed = "[0, inf)" if allow_zero else "(0, inf)"
-        raise ValueError(f"{name} must be in {allowed}, got {value!r}")
-    return value
 
 
 def _check_batch_size(batch_size: Sequence[int] | int | torch.Size) -> torch.Size:

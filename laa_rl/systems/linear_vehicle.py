@@ -14,7 +14,8 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Composite
 
 from laa_rl import keys
-from laa_rl.systems._base import BatchedSystemEnv, check_finite_positive
+from laa_rl.checks import check_finite_positive
+from laa_rl.systems._base import BatchedSystemEnv
 from laa_rl.systems.params import LinearVehicleParams, with_overrides
 
 __all__ = [

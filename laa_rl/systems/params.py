@@ -23,7 +23,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
-from laa_rl.systems._base import check_finite_positive, check_positive
+from laa_rl.checks import check_choice, check_finite_positive, check_positive
 
 __all__ = ["INTEGRATORS", "CartpoleParams", "LinearVehicleParams", "with_overrides"]
 
@@ -73,8 +73,7 @@ class CartpoleParams:
         if self.vel_limit is not None:
             limit = check_positive("vel_limit", self.vel_limit)
             _set(self, "vel_limit", None if math.isinf(limit) else limit)
-        if self.integrator not in INTEGRATORS:
-            raise ValueError(f"integrator must be one of {INTEGRATORS}, got {self.integrator!r}")
+        check_choice("integrator", self.integrator, INTEGRATORS)
 
     @property
     def total_mass(self) -> float:

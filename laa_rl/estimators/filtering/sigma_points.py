@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import torch
 
+from laa_rl.checks import check_positive
+
 __all__ = ["MerweScaledSigmaPoints", "merwe_weights"]
 
 
@@ -52,8 +54,7 @@ class MerweScaledSigmaPoints:
         kappa: float = 0.0,
         dtype: torch.dtype = torch.float64,
     ) -> None:
-        if not alpha > 0:
-            raise ValueError(f"alpha={alpha} must be > 0")
+        check_positive("alpha", alpha)
         self.n, self.alpha, self.beta, self.kappa = n, alpha, beta, kappa
         self.Wm, self.Wc, self.spread = merwe_weights(n, alpha, beta, kappa, dtype)
 

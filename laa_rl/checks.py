@@ -1,0 +1,49 @@
+"""Argument checks shared by every layer: a ``ValueError`` that names the value and its range.
+
+The bottom of the package with :mod:`laa_rl.keys` (it imports nothing from ``laa_rl``), so
+systems, estimators, filters and the training code all check their arguments with the same
+three functions and the same messages::
+
+    check_positive("dt", 0.0)            ->  dt must be in (0, inf], got 0.0
+    check_finite_positive("dt", inf)     ->  dt must be in (0, inf), got inf
+    check_choice("stale", "drop", ("ignore", "restart"))
+                                         ->  stale='drop' is not one of ('ignore', 'restart')
+
+The config-level checks, which name a setting as written (``eval.num_episodes=-3 must be an
+integer >= 1``), are in :mod:`laa_rl.validate`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+
+__all__ = ["check_choice", "check_finite_positive", "check_positive"]
+
+
+def check_positive(name: str, value: float, *, allow_zero: bool = False) -> float:
+    """``float(value)`` if it is ``> 0`` (``>= 0`` with ``allow_zero``; ``inf`` allowed, NaN
+    never), else a ``ValueError`` naming ``name``, the value and the allowed range."""
+    value = float(value)
+    ok = value >= 0.0 if allow_zero else value > 0.0
+    if math.isnan(value) or not ok:
+        allowed = "[0, inf]" if allow_zero else "(0, inf]"
+        raise ValueError(f"{name} must be in {allowed}, got {value!r}")
+    return value
+
+
+def check_finite_positive(name: str, value: float, *, allow_zero: bool = False) -> float:
+    """As :func:`check_positive`, but ``inf`` is refused too."""
+    value = check_positive(name, value, allow_zero=allow_zero)
+    if math.isinf(value):
+        allowed = "[0, inf)" if allow_zero else "(0, inf)"
+        raise ValueError(f"{name} must be in {allowed}, got {value!r}")
+    return value
+
+
+def check_choice(name: str, value: object, allowed: Iterable[object]) -> None:
+    """A ``ValueError`` naming ``name``, ``value`` and the allowed options when ``value`` is
+    not one of them."""
+    allowed = tuple(allowed)
+    if value not in allowed:
+        raise ValueError(f"{name}={value!r} is not one of {allowed}")
