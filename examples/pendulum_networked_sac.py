@@ -13,7 +13,7 @@ The torque is applied at once (only the observation travels). Each agent is eval
 with its deterministic policy over a few episodes, and the returns are printed (higher is
 better; a random policy scores about -1200, a good swing-up about -150 to -200).
 
-    python examples/pendulum_networked_sac.py [--frames 6000] [--p 0.3] [--q 0.4] [--seed 0]
+    python examples/pendulum_networked_sac.py [--frames 6000] [--p 0.5] [--q 0.7] [--seed 0]
     python examples/pendulum_networked_sac.py --tiny   # a smoke run of a few seconds
 
 The default budget takes a few minutes on a 2-core CPU (``nice`` it on a shared machine).
@@ -185,8 +185,8 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     """Train and evaluate the three agents; print and return their mean returns."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=Budget.frames, help="frames per agent")
-    parser.add_argument("--p", type=float, default=0.3, help="packet generation probability")
-    parser.add_argument("--q", type=float, default=0.4, help="service success probability")
+    parser.add_argument("--p", type=float, default=0.5, help="packet generation probability")
+    parser.add_argument("--q", type=float, default=0.7, help="service success probability")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--tiny", action="store_true", help="a few seconds' smoke run")
     args = parser.parse_args(argv)

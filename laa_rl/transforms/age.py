@@ -284,8 +284,8 @@ class AgeTransform(Transform):
     def _apply(self, fn: Callable[[torch.Tensor], torch.Tensor], recurse: bool = True):
         out = super()._apply(fn, recurse)
         gen = self.generator
-        if gen is not None and fn(torch.empty(0, device=gen.device)).device != gen.device:
-            device = fn(torch.empty(0, device=gen.device)).device
+        device = None if gen is None else fn(torch.empty(0, device=gen.device)).device
+        if device is not None and device != gen.device:
             seed = int(torch.randint(0, 2**62, (), generator=gen))
             self.generator = make_generator(device, seed)  # seeded from the old one
             self._discard_noise()
