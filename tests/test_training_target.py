@@ -165,12 +165,13 @@ def _sequence_cfg(cfg, seq_len: int, burn_in: int) -> dict:
     }
 
 
-@pytest.mark.parametrize("weighting", ["none", "hold"])
+@pytest.mark.parametrize("weighting", ["none", "hold", "age_power"])
 def test_sequence_loss_by_hand(weighting):
     """FC2 with zero weights and bias b: y^ = y~[:4] + delta_scale * b at every slot, so the
     loss of a slice is a hand sum over its slots after the burn-in (mean over slots and
     slices of the squared error summed over components); ``hold`` weighting with a flat
-    hold-error curve of 2 divides every term by 4."""
+    hold-error curve of 2 divides every term by 4; ``age_power`` (scale 10, power 1) weighs
+    slice 1 (age 10) by 1/2 against slice 0 (age 0)."""
     cfg, laa, rollout = online_rollout("stored", slots=8, num_envs=2)
     if weighting == "hold":
         laa.hold_error.fill_(2.0)
@@ -182,10 +183,16 @@ def test_sequence_loss_by_hand(weighting):
     exp["target"].zero_()
     exp["target"][..., 0] = torch.arange(4.0) + torch.arange(2.0)[:, None]  # t + slice index
     # slots 1..3 (burn-in 1): errors 1 - t - s: slice 0: 0, -1, -2; slice 1: -1, -2, -3
+    exp["loss_age"] = torch.tensor([0.0, 10.0])[:, None, None].expand(2, 4, 1).clone()
     tcfg = {**_sequence_cfg(cfg, 4, 1), "loss_weighting": weighting}
+    tcfg.update(loss_age_scale=10.0, loss_age_power=1.0)
     with torch.no_grad():
         loss = make_loss_fn(laa, tcfg)(exp.reshape(-1))
-    expected = (0 + 1 + 4 + 1 + 4 + 9) / 6.0 / (4.0 if weighting == "hold" else 1.0)
+    expected = {
+        "none": (0 + 1 + 4 + 1 + 4 + 9) / 6.0,
+        "hold": (0 + 1 + 4 + 1 + 4 + 9) / 6.0 / 4.0,
+        "age_power": (1.0 * (0 + 1 + 4) + 0.5 * (1 + 4 + 9)) / (3 * 1.0 + 3 * 0.5),
+    }[weighting]
     torch.testing.assert_close(loss, torch.tensor(expected))
 
 

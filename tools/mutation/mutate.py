@@ -382,17 +382,26 @@ def load_equivalent(path: Path) -> dict[str, str]:
     return {e["id"]: e["reason"] for e in tomllib.loads(path.read_text()).get("equivalent", [])}
 
 
-def run_target(runner: ForkRunner, snapshot: Path, target: dict, args, log) -> list[dict]:
-    """Clean run, then every mutant of one target; one result dict per mutant."""
-    file = snapshot / target["file"]
-    original = file.read_text()
-    mutants = make_mutants(target["file"], original, list(target["functions"]))
+def _files(target: dict) -> list[str]:
+    """A target's ``file``: one path or a list of paths."""
+    files = target["file"]
+    return [files] if isinstance(files, str) else list(files)
+
+
+def run_target(runner: ForkRunner, snapshot: Path, target: dict, args, log, emit) -> None:
+    """Clean run, then every mutant of one target; ``emit(result)`` after each mutant."""
+    originals = {name: (snapshot / name).read_text() for name in _files(target)}
+    mutants = [
+        m
+        for name, text in originals.items()
+        for m in make_mutants(name, text, list(target["functions"]))
+    ]
     if args.rerun_ids is not None:  # only the survivors of an earlier run
         mutants = [m for m in mutants if m.id in args.rerun_ids]
     if args.max_mutants:
         mutants = mutants[: args.max_mutants]
     if not mutants:
-        return []
+        return
     stages = [stage.split() if isinstance(stage, str) else stage for stage in target["tests"]]
     clean = 0.0
     for stage in stages:
@@ -402,23 +411,23 @@ def run_target(runner: ForkRunner, snapshot: Path, target: dict, args, log) -> l
         clean += seconds
     timeout = args.timeout_factor * clean + 10.0
     log(f"{target['name']}: {len(mutants)} mutants, clean run {clean:.1f} s")
-    results = []
-    try:
-        for i, mutant in enumerate(mutants, 1):
-            file.write_text(original[: mutant.start] + mutant.replacement + original[mutant.end :])
-            status, total = "survived", 0.0
+    for i, mutant in enumerate(mutants, 1):
+        path, original = snapshot / mutant.file, originals[mutant.file]
+        path.write_text(original[: mutant.start] + mutant.replacement + original[mutant.end :])
+        status, total = "survived", 0.0
+        try:
             for stage in stages:
                 outcome, seconds = runner.run(stage, timeout=timeout)
                 total += seconds
                 if outcome != "pass":
                     status = {"fail": "killed", "timeout": "timeout", "error": "killed"}[outcome]
                     break
-            results.append({**asdict(mutant), "status": status, "seconds": round(total, 2)})
-            mark = "." if status != "survived" else "S"
-            log(f"  [{i}/{len(mutants)}] {mark} {total:5.1f}s {mutant.function}: {mutant.after}")
-    finally:
-        file.write_text(original)
-    return results
+        finally:
+            path.write_text(original)
+        row = {**asdict(mutant), "target": target["name"], "status": status}
+        emit({**row, "seconds": round(total, 2)})
+        mark = "." if status != "survived" else "S"
+        log(f"  [{i}/{len(mutants)}] {mark} {total:5.1f}s {mutant.function}: {mutant.after}")
 
 
 def summarise(results: list[dict], equivalent: dict[str, str], targets: list[str]) -> str:
@@ -471,6 +480,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--rerun", type=Path, default=None, help="a results.jsonl: rerun only its survivors"
     )
+    parser.add_argument(
+        "--summarise",
+        type=Path,
+        nargs="+",
+        default=None,
+        help="only write summary.md from these results.jsonl (later files override earlier)",
+    )
     args = parser.parse_args(argv)
 
     config = tomllib.loads(args.config.read_text())
@@ -482,12 +498,26 @@ def main(argv: list[str] | None = None) -> int:
     if args.list:
         for name in chosen:
             target = targets[name]
-            source = _source(target["file"], args.worktree)
-            count = len(make_mutants(target["file"], source, list(target["functions"])))
-            print(f"{name:22} {count:4d} mutants  {target['file']}")
+            count = 0
+            for file in _files(target):
+                source = _source(file, args.worktree)
+                count += len(make_mutants(file, source, list(target["functions"])))
+            print(f"{name:22} {count:4d} mutants  {', '.join(_files(target))}")
         return 0
     pytest_args = list(config.get("pytest_args", ["-x", "-q", "-p", "no:cacheprovider"]))
     equivalent = load_equivalent(args.equivalent)
+    if args.summarise:  # merge runs: a rerun's verdict replaces the first one
+        merged: dict[str, dict] = {}
+        for path in args.summarise:
+            for line in path.read_text().splitlines():
+                row = json.loads(line)
+                merged[row["id"]] = row
+        rows = list(merged.values())
+        names = [n for n in chosen if any(r["target"] == n for r in rows)]
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "summary.md").write_text(summarise(rows, equivalent, names))
+        print((args.out / "summary.md").read_text())
+        return 0
     args.rerun_ids = None
     if args.rerun is not None:  # read before the output (maybe the same file) is rewritten
         previous = [json.loads(line) for line in args.rerun.read_text().splitlines()]
@@ -500,12 +530,14 @@ def main(argv: list[str] | None = None) -> int:
         results: list[dict] = []
         start = time.perf_counter()
         with (args.out / "results.jsonl").open("w") as out:
+
+            def emit(row: dict) -> None:
+                out.write(json.dumps(row) + "\n")
+                out.flush()
+                results.append(row)
+
             for name in chosen:
-                for row in run_target(runner, snapshot, targets[name], args, print):
-                    row["target"] = name
-                    out.write(json.dumps(row) + "\n")
-                    out.flush()
-                    results.append(row)
+                run_target(runner, snapshot, targets[name], args, print, emit)
         summary = summarise(results, equivalent, chosen)
         summary += f"\nWall time {time.perf_counter() - start:.0f} s.\n"
         (args.out / "summary.md").write_text(summary)
