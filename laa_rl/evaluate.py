@@ -510,11 +510,16 @@ def table_from_metrics(metrics: Mapping) -> str:
 #: sections of a checkpoint's config that define its model and its training network
 CHECKPOINT_SECTIONS = ("system", "network", "age", "estimator", "train", "seed")
 
+#: settings added after the first checkpoints were written, each with the value that rebuilds
+#: the models written before it; a stored config that lacks one gets it from here
+CHECKPOINT_BACKFILL = {"estimator": {"increment_scale": "constant"}}
+
 
 def config_for_checkpoint(cfg, stored: Mapping | None):
     """The config to evaluate a checkpoint with: ``stored`` (the config saved in the
     checkpoint) for :data:`CHECKPOINT_SECTIONS`, this command's ``cfg`` for the rest
-    (``eval`` above all); ``train.enabled`` stays false. ``stored=None``: ``cfg`` unchanged.
+    (``eval`` above all), with :data:`CHECKPOINT_BACKFILL` for what an older checkpoint
+    lacks; ``train.enabled`` stays false. ``stored=None``: ``cfg`` unchanged.
     """
     from omegaconf import OmegaConf
 
@@ -524,5 +529,7 @@ def config_for_checkpoint(cfg, stored: Mapping | None):
     for section in CHECKPOINT_SECTIONS:
         if section in stored:
             merged[section] = stored[section]
+    for section, settings in CHECKPOINT_BACKFILL.items():
+        merged[section] = {**settings, **merged[section]}
     merged["train"] = {**dict(merged["train"]), "enabled": False}
     return OmegaConf.create(merged)

@@ -231,11 +231,17 @@ def system_dims(env: EnvBase) -> tuple[int, int]:
 
 
 def make_laa(cfg: DictConfig, measurement_dim: int, target_dim: int) -> LAA:
-    """The LAA of ``cfg.estimator`` for a system with these dims."""
+    """The LAA of ``cfg.estimator`` for a system with these dims.
+
+    Every setting is read from the config as composed (``conf/estimator/*.yaml``,
+    ``conf/system/*.yaml``, ``conf/train/*.yaml``: the defaults live there only); a missing
+    key is an error. A checkpoint's stored config gets the settings added after it was
+    written from :data:`laa_rl.evaluate.CHECKPOINT_BACKFILL`.
+    """
     est = cfg.estimator
-    replay_state = cfg.train.get("replay_state", "stored")
+    replay_state = cfg.train["replay_state"]
     check_choice("train.replay_state", replay_state, REPLAY_STATES)
-    replay = cfg.train.get("replay", "transition")
+    replay = cfg.train["replay"]
     check_choice("train.replay", replay, REPLAY_MODES)
     return LAA(
         measurement_dim,
@@ -244,14 +250,14 @@ def make_laa(cfg: DictConfig, measurement_dim: int, target_dim: int) -> LAA:
         age_key=str(est.age_key),
         hidden_size=int(est.hidden_size),
         parameterisation=str(est.parameterisation),
-        feature_scale=_opt_list(est.get("feature_scale")),
-        delta_scale=_opt_list(est.get("delta_scale")),
-        angle_components=list(cfg.system.get("angle_components", [])),
-        invariant_components=list(cfg.system.get("invariant_components", [])),
+        feature_scale=_opt_list(est["feature_scale"]),
+        delta_scale=_opt_list(est["delta_scale"]),
+        angle_components=list(cfg.system["angle_components"]),
+        invariant_components=list(cfg.system["invariant_components"]),
         age_transform=str(est.age_transform),
         age_scale=float(est.age_scale),
         carry_lstm_state=not (replay == "transition" and replay_state == "zero"),
-        increment_scale=str(est.get("increment_scale", "constant")),
+        increment_scale=str(est["increment_scale"]),
     )
 
 
@@ -429,15 +435,15 @@ def make_loss_reduction(laa: LAA, tcfg: DictConfig | Mapping) -> LossReduction:
     estimator; in increment units (and with ``hold``, which is unitless) the loss gradient
     is O(1) for every system.
     """
-    units = tcfg.get("loss_units", "increment")
+    units = tcfg["loss_units"]
     check_choice("train.loss_units", units, LOSS_UNITS)
-    weighting = tcfg.get("loss_weighting", "none")
+    weighting = tcfg["loss_weighting"]
     check_choice("train.loss_weighting", weighting, LOSS_WEIGHTINGS)
     if weighting == "hold":
         return lambda sq, age: (sq / laa.hold_error_at(_need(age)).pow(2)).sum(-1).mean()
     if weighting == "age_power":
-        age_scale = _positive_finite("train.loss_age_scale", tcfg.get("loss_age_scale", 10.0))
-        power = _positive_finite("train.loss_age_power", tcfg.get("loss_age_power", 3.0))
+        age_scale = _positive_finite("train.loss_age_scale", tcfg["loss_age_scale"])
+        power = _positive_finite("train.loss_age_power", tcfg["loss_age_power"])
 
         def reduction(sq, age):
             weight = (1.0 + _need(age) / age_scale).pow(-power)
@@ -489,7 +495,7 @@ def episode_plan(tcfg: Mapping, network: Mapping) -> tuple[int, int]:
     """
     episode_len = int(tcfg["episode_len"])
     rounds = math.ceil(int(tcfg["episodes"]) / int(tcfg["num_envs"]))
-    factor = tcfg.get("episode_len_mean_ages")
+    factor = tcfg["episode_len_mean_ages"]
     if factor is None or network.get("mode", "fixed") != "fixed":
         return episode_len, rounds
     from laa_rl.network import average_age
@@ -601,7 +607,7 @@ def train(cfg: DictConfig, run_dir: str | Path) -> TrainResult:
         total=total_frames,
         initial=counters.frames,
         unit="frame",
-        disable=not tcfg.get("progress", True),
+        disable=not tcfg["progress"],
         desc="train LAA",
     )
     learning_starts = max(int(tcfg["learning_starts"]), 1)

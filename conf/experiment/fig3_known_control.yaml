@@ -14,6 +14,7 @@
 # At p = 0.297 the cartpole UKF costs most (its work grows with the ~230-slot age): ~2.5 min
 # of an eval=paper pass (benchmarks/bench.py filters).
 defaults:
+  - /baselines: known_control  # eval.baselines (conf/baselines)
   - override /network: fixed
 age:
   known_control: true
@@ -22,9 +23,6 @@ network:
   q: 0.3
 eval:
   age_keys: [age]
-  baselines:
-    linear_vehicle: [hold, kalman_noise, kalman_known]
-    cartpole: [hold, ukf_known]
 hydra:
   sweeper:
     params:

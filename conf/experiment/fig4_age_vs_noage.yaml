@@ -15,14 +15,12 @@
 # Without -m: one run at p = 0.1, q = 0.3 with age.
 defaults:
   - /pq: q03_p01          # the swept setting (conf/pq, package network)
+  - /baselines: network_control  # eval.baselines (conf/baselines)
   - override /network: fixed
 age:
   known_control: false
 eval:
   age_keys: [age, noisy_age]
-  baselines:
-    linear_vehicle: [hold, kalman_noise, kalman_held]
-    cartpole: [hold, ukf_held]
 hydra:
   sweeper:
     params:

@@ -12,6 +12,7 @@
 # The with-age runs of +experiment=fig4_age_vs_noage at q = 0.3 are the same runs (same
 # config): make_figures draws Figure 5 from either. Without -m: one run at p = 0.1.
 defaults:
+  - /baselines: network_control  # eval.baselines (conf/baselines)
   - override /network: fixed
 age:
   known_control: false
@@ -23,9 +24,6 @@ network:
   q: 0.3
 eval:
   age_keys: [age, noisy_age]
-  baselines:
-    linear_vehicle: [hold, kalman_noise, kalman_held]
-    cartpole: [hold, ukf_held]
 hydra:
   sweeper:
     params:

@@ -15,6 +15,7 @@
 # At q = 0.007 the mean age is ~500-10000 slots: episodes of 1000 slots (eval=quick) see few
 # packets; use eval=reduced (4000 slots) or eval=paper (40000).
 defaults:
+  - /baselines: network_control  # eval.baselines (conf/baselines)
   - override /network: varying
 age:
   known_control: false
@@ -22,9 +23,6 @@ estimator:
   use_age: true
 eval:
   age_keys: [age]
-  baselines:
-    linear_vehicle: [hold, kalman_noise, kalman_held]
-    cartpole: [hold, ukf_held]
   networks:
     - {mode: fixed, p: 0.01, q: 0.3}
     - {mode: fixed, p: 0.1, q: 0.3}

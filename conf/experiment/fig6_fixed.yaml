@@ -12,6 +12,7 @@
 # serves. Without -m: one run at p = 0.1, q = 0.3.
 defaults:
   - /pq: q03_p01          # the swept setting (conf/pq, package network)
+  - /baselines: network_control  # eval.baselines (conf/baselines)
   - override /network: fixed
 age:
   known_control: false
@@ -19,9 +20,6 @@ estimator:
   use_age: true
 eval:
   age_keys: [age]
-  baselines:
-    linear_vehicle: [hold, kalman_noise, kalman_held]
-    cartpole: [hold, ukf_held]
 hydra:
   sweeper:
     params:

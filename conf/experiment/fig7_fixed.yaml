@@ -11,6 +11,7 @@
 # a handful of packets; use longer ones (train.episode_len, train=paper) and eval=reduced.
 # Without -m: one run at p = 0.0035.
 defaults:
+  - /baselines: network_control  # eval.baselines (conf/baselines)
   - override /network: fixed
 age:
   known_control: false
@@ -21,9 +22,6 @@ network:
   q: 0.007
 eval:
   age_keys: [age]
-  baselines:
-    linear_vehicle: [hold, kalman_noise, kalman_held]
-    cartpole: [hold, ukf_held]
 hydra:
   sweeper:
     params:
