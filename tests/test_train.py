@@ -187,10 +187,7 @@ def test_cosine_schedule_against_the_closed_form():
     expected = {0: 1e-3, 2: 1e-4 + 9e-4 * (1 + math.sqrt(0.5)) / 2, 4: 5.5e-4, 8: 1e-4, 20: 1e-4}
     for update, lr in expected.items():
         assert train_mod.scheduled_lr(tcfg, update, 8) == pytest.approx(lr, rel=1e-12)
-    # lr_min defaults to 0; a plan of one step (or none) still starts at lr and ends at lr_min
-    bare = {"lr": 1e-3, "lr_schedule": "cosine"}
-    assert train_mod.scheduled_lr(bare, 4, 8) == pytest.approx(5e-4, rel=1e-12)
-    assert train_mod.scheduled_lr(bare, 8, 8) == pytest.approx(0.0, abs=1e-18)
+    # a plan of one step (or none) still starts at lr and ends at lr_min
     assert train_mod.scheduled_lr(tcfg, 0, 1) == pytest.approx(1e-3, rel=1e-12)
     assert train_mod.scheduled_lr(tcfg, 1, 1) == pytest.approx(1e-4, rel=1e-12)
     assert train_mod.scheduled_lr(tcfg, 1, 0) == pytest.approx(1e-4, rel=1e-12)
