@@ -79,7 +79,6 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
-from torch.nn import functional as F
 from torchrl.data import Unbounded
 from torchrl.envs import TensorDictPrimer
 
@@ -366,17 +365,11 @@ class LAA(TensorDictModuleBase):
         """One slot, differentiable: returns ``(y^(t), h(t), c(t))``; ``h, c`` are [*B, hidden]."""
         x = self.features(prev, y_tilde, age)
         lead = x.shape[:-1]
-        lstm, fc1, fc2 = self.lstm, self.fc1, self.fc2
-        # the ops of LSTMCell / Linear.forward, without the per-call module overhead
-        h, c = torch._VF.lstm_cell(
+        h, c = self.lstm(
             x.reshape(-1, x.shape[-1]),
             (h.reshape(-1, self.hidden_size), c.reshape(-1, self.hidden_size)),
-            lstm.weight_ih,
-            lstm.weight_hh,
-            lstm.bias_ih,
-            lstm.bias_hh,
         )
-        out = F.linear(torch.relu(F.linear(h, fc1.weight, fc1.bias)), fc2.weight, fc2.bias)
+        out = self.fc2(torch.relu(self.fc1(h)))
         h = h.reshape(*lead, self.hidden_size)
         c = c.reshape(*lead, self.hidden_size)
         return self.decode(out.reshape(*lead, self.target_dim), y_tilde, age), h, c
