@@ -81,24 +81,28 @@ def _plan_slots(queue: FCFSQueue, coins: torch.Tensor) -> _Plan:
 
     With ``A_k`` the arrivals and ``S_k`` the service successes counted up to slot ``k``,
     the deliveries ``d_k = min(d_{k-1} + s_k, A_k)`` (service, but never more than arrived)
-    unroll to ``d_k = S_k + min(d_0, min_{j <= k} (A_j - S_j))``: one ``cummin``. The stamps
-    of the plan's arrivals are written to the ring now; the room the plan needs (the longest
-    queue plus ``R`` cells) is ensured by the caller, so no cell is written twice.
+    unroll to ``d_k = S_k + min(d_0, min_{j <= k} (A_j - S_j))``: one ``cummin`` (the scans
+    run along a contiguous last dim, ``[N, R]``, where torch's CPU scans are fast). The
+    stamps of the plan's arrivals are written to the ring now: every slot writes its slot
+    to its tail cell, and a cell's arrival is the last (largest) write to it, so one
+    ``scatter_reduce(amax)`` stores them; the room the plan needs (the longest queue plus
+    ``R`` cells) is ensured by the caller, so no cell of a queued packet is written.
     """
     slot, arrived, delivered = queue._state
-    coins = coins.to(torch.int64)
-    arrivals = arrived + coins[:, 0].cumsum(0)  # [R, N]
-    successes = coins[:, 1].cumsum(0)
-    deliveries = successes + torch.minimum(delivered, (arrivals - successes).cummin(0).values)
-    before = torch.stack([arrivals, deliveries], 1).roll(1, 0)  # [R, 2, N], counts before
-    before[0, 0], before[0, 1] = arrived, delivered
-    served = deliveries > before[:, 1]
+    per_env = coins.to(torch.int64).permute(1, 2, 0).contiguous()  # [2, N, R]
+    arrivals = (arrived.unsqueeze(1) + per_env[0].cumsum(1)).T  # [R, N]
+    successes = per_env[1].cumsum(1)
+    lowest = (arrivals.T - successes).cummin(1).values
+    deliveries = (successes + torch.minimum(delivered.unsqueeze(1), lowest)).T
+    delivered_before = torch.cat([delivered.unsqueeze(0), deliveries[:-1]])
+    before = torch.stack([arrivals - per_env[0].T, delivered_before], 1)  # [R, 2, N]
+    served = deliveries > delivered_before
     rows = queue._rows(before)  # [tail; head]
     slots = slot + torch.arange(1, len(coins) + 1, device=slot.device).unsqueeze(1)
-    arriving = coins[:, 0].bool()
-    queue._stamps[rows[:, 0][arriving]] = slots[arriving]
+    tail = rows[:, 0].flatten()
+    queue._stamps.scatter_reduce_(0, tail, slots.flatten(), "amax", include_self=False)
     rows[:, 1] = torch.where(served, rows[:, 1], queue._empty_row)
-    stamp = queue._stamps[rows[:, 1]]
+    stamp = queue._stamps.index_select(0, rows[:, 1].flatten()).view(served.shape)
     return _Plan(torch.stack([slots, arrivals, deliveries], 1), rows, served, stamp)
 
 
