@@ -40,14 +40,10 @@ the true age). All of them thus see the same trajectories, packets and controls.
 seed, wall seconds) and ``run`` (what the LAA is: system, training network, age, control),
 which :mod:`laa_rl.report` reads to draw the paper's figures.
 
-Cost (measured on the shared 2-core CPU, one torch thread, 200 episodes x 40000 slots, one
-network setting, true age; ``benchmarks/bench.py eval``): 1.84 min for the linear vehicle with
-LAA + hold + the KF with ``noise``, ``held`` and ``known`` controls; 2.68 min for the
-cartpole with LAA + hold + the UKF with ``held`` and ``known`` controls at p = 0.1, q = 0.3.
-The UKF's work grows with the age (each packet is propagated from its stamp), so heavy load
-costs more: at p = 0.297, q = 0.3, 3.69 min with the held-control UKF, 6.28 min with both.
-Memory: the recorded inputs, about 110
-bytes per episode-slot (0.9 GB at 200 x 40000 for the vehicle with two age keys).
+Cost: the UKF's work grows with the age (each packet is propagated from its stamp), so heavy
+load costs more; memory is the recorded inputs, about 110 bytes per episode-slot. The wall
+times of an ``eval=paper`` pass (``python benchmarks/bench.py eval``) are in
+``benchmarks/README.md``.
 
 Evaluating a checkpoint (``train.enabled=false``, ``+experiment=evaluate``):
 :func:`config_for_checkpoint` rebuilds the run's model-defining sections (system, network,

@@ -11,8 +11,8 @@
 #   python scripts/make_figures.py 'multirun/*/*' --out figures/          # then the figure
 #
 # Without -m it is one run at p = 0.1 (the sweep below is Hydra's multirun sweep).
-# At p = 0.297 the cartpole UKF costs most (its work grows with the ~230-slot age): ~2.5 min
-# of an eval=paper pass (benchmarks/bench.py filters).
+# At p = 0.297 the cartpole UKF costs most (its work grows with the ~230-slot age; timings in
+# benchmarks/README.md).
 defaults:
   - /baselines: known_control  # eval.baselines (conf/baselines)
   - override /network: fixed

@@ -1,6 +1,6 @@
-# Medium preset: 8x the quick budget (4096 episodes x 1000 slots, 4M frames, ~128k updates;
-# ~10 min on a 2-core CPU for the linear vehicle). Used to check whether a gap seen at the
-# quick budget closes with more training (README, Results).
+# Medium preset: 8x the quick budget (4096 episodes x 1000 slots, 4M frames, ~128k updates).
+# Used to check whether a gap seen at the quick budget closes with more training
+# (outputs/reference/README.md).
 defaults:
   - quick
   - _self_

@@ -30,7 +30,7 @@ loss_age_power: 3.0
 replay: transition     # transition (Algorithm 1) | sequence (slices with burn-in)
 # zero: a replayed transition starts its LSTM cell from zeros (a literal Algorithm 1, which
 # stores only I(t)) and the test zeroes (h, c) every slot too; stored: R2D2-style (h, c) saved
-# with each sample, state carried at test. zero measured better (README).
+# with each sample, state carried at test. zero measured better (docs/training.md).
 replay_state: zero
 seq_len: 32            # sequence replay: slots per slice ...
 burn_in: 8             # ... of which the first burn_in only refresh the state

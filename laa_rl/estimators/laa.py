@@ -27,8 +27,8 @@ re-expresses them around the last received measurement ``s~(t) = y~(t)[:target_d
   wrapped to [-pi, pi), each component divided by its physical range; components listed in
   ``invariant_components`` (the vehicle's positions) are zeroed here and enter only through
   the increment. The dynamics do not depend on them (away from the walls), and an absolute
-  position lets the net recognise, and memorise, individual training episodes (see the
-  README for the measured effect);
+  position lets the net recognise, and memorise, individual training episodes (see
+  ``docs/training.md`` for the measured effect);
 * ``Delta / age_scale`` (``age_transform="scale"``, default, ``age_scale`` = 100 slots), or
   ``sign(Delta) log1p(|Delta|)`` (``"log1p"``), or the raw age (``"none"``);
 * the output is an increment: ``y^(t) = s~(t) + delta_scale * o(t)``. FC2 starts near zero, so
