@@ -11,9 +11,8 @@ read as ratios on whatever machine runs them (never as timed assertions in the t
 * ``train``:   gradient updates/s and env-steps/s of the TorchRL training pipeline vs a
   plain PyTorch loop doing the same work.
 
-Each name runs the ``main(argv)`` of its script (``benchmarks/bench_<name>.py``; the env
-benchmark's script is ``scripts/bench_env.py`` until it moves here). The figures measured on
-this project's machine are in ``benchmarks/README.md``.
+Each name runs the ``main(argv)`` of its script, ``benchmarks/bench_<name>.py``. The figures
+measured on this project's machine are in ``benchmarks/README.md``.
 """
 
 from __future__ import annotations
@@ -34,10 +33,7 @@ BENCHMARKS = {
 
 def load_benchmark(name: str) -> ModuleType:
     """The benchmark script ``name`` (a key of :data:`BENCHMARKS`) loaded as a module."""
-    file = HERE / BENCHMARKS[name]
-    if not file.exists():  # not moved to benchmarks/ yet
-        file = HERE.parent / "scripts" / BENCHMARKS[name]
-    spec = importlib.util.spec_from_file_location(f"bench_{name}", file)
+    spec = importlib.util.spec_from_file_location(f"bench_{name}", HERE / BENCHMARKS[name])
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
