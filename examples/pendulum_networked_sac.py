@@ -16,11 +16,10 @@ better; a random policy scores about -1200, a good swing-up about -150 to -200).
     python examples/pendulum_networked_sac.py [--frames 6000] [--p 0.5] [--q 0.7] [--seed 0]
     python examples/pendulum_networked_sac.py --tiny   # a smoke run of a few seconds
 
-The default budget (6000 frames and 5000 updates per agent) takes about 5 minutes on a
-shared 2-core CPU (``nice`` it). Measured there (seed 0, p = 0.5, q = 0.7): undelayed
--201, delayed -1105, delayed + age -1027; at p = 0.3, q = 0.4 (mean age 7.2 slots): -201,
--1360, -1254. At this budget only the undelayed agent learns the swing-up; the delayed
-ones, whose observation is no longer Markov, need more frames (``--frames``).
+The default budget is 6000 frames and 5000 updates per agent (``nice`` it on a shared
+machine); the returns it measured are in ``benchmarks/README.md``. At that budget only the
+undelayed agent learns the swing-up: the delayed ones, whose observation is no longer
+Markov, need more frames (``--frames``).
 """
 
 from __future__ import annotations
