@@ -78,12 +78,15 @@ from collections.abc import Sequence
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.data import Unbounded
 from torchrl.envs import TensorDictPrimer
+from torchrl.modules import recurrent_mode as torchrl_recurrent_mode
 
 from laa_rl import keys
 from laa_rl.checks import check_choice, check_positive
+from laa_rl.estimators.base import check_key, check_time_dim, next_key, state_key
 
 PARAMETERISATIONS = ("relative", "raw")
 AGE_TRANSFORMS = ("log1p", "scale", "none")
@@ -151,6 +154,11 @@ class LAA(TensorDictModuleBase):
         increment_scale: ``"constant"`` (``delta_scale``) or ``"age"`` (the fitted hold
             error at the state-group age, see the module doc; needs ``use_age`` and the
             ``relative`` form).
+        measurement_key, is_init_key: the age layer's ``y~(t)`` and the episode-start flag
+            (any nested key, as :class:`~laa_rl.estimators.base.EstimatorBase` takes them).
+        default_recurrent_mode: the mode outside ``torchrl.modules.set_recurrent_mode``:
+            ``True`` makes a call run :meth:`filter_sequence` on a ``[*B, T]`` tensordict,
+            as TorchRL's ``LSTMModule`` does in recurrent mode.
     """
 
     def __init__(
@@ -159,8 +167,8 @@ class LAA(TensorDictModuleBase):
         target_dim: int,
         *,
         use_age: bool = True,
-        age_key: str = keys.AGE,
-        out_key: str = keys.ESTIMATE,
+        age_key: NestedKey = keys.AGE,
+        out_key: NestedKey = keys.ESTIMATE,
         hidden_size: int = 64,
         parameterisation: str = "relative",
         feature_scale: Sequence[float] | None = None,
@@ -171,6 +179,9 @@ class LAA(TensorDictModuleBase):
         age_scale: float = 100.0,
         carry_lstm_state: bool = True,
         increment_scale: str = "constant",
+        measurement_key: NestedKey = keys.RECEIVED_MEASUREMENT,
+        is_init_key: NestedKey = keys.IS_INIT,
+        default_recurrent_mode: bool = False,
     ) -> None:
         super().__init__()
         self.init_kwargs = {k: v for k, v in locals().items() if k not in ("self", "__class__")}
@@ -235,12 +246,15 @@ class LAA(TensorDictModuleBase):
         self._has_angles = bool(self.angle_components)  # skip the wrap when there are none
         self._has_invariant = bool(self.invariant_components)
 
-        self.prev_key = f"{out_key}_prev"
-        self.h_key = f"{out_key}_h"
-        self.c_key = f"{out_key}_c"
-        self.in_keys = [keys.RECEIVED_MEASUREMENT, keys.IS_INIT, self.prev_key, self.h_key]
+        self.measurement_key = check_key("measurement_key", measurement_key)
+        self.is_init_key = check_key("is_init_key", is_init_key)
+        self._recurrent_mode = bool(default_recurrent_mode)
+        self.prev_key = state_key(out_key, "prev")
+        self.h_key = state_key(out_key, "h")
+        self.c_key = state_key(out_key, "c")
+        self.in_keys = [measurement_key, is_init_key, self.prev_key, self.h_key]
         self.in_keys += [self.c_key] + ([age_key] if use_age else [])
-        self.out_keys = [out_key] + [("next", k) for k in self.state_keys]
+        self.out_keys = [out_key] + [next_key(k) for k in self.state_keys]
 
     def clone(self, **overrides) -> LAA:
         """A new LAA with the same weights and scales; ``overrides`` replace constructor
@@ -280,8 +294,8 @@ class LAA(TensorDictModuleBase):
 
         ``h, c`` are ``[*B, hidden]``. Works on any batch shape, e.g. a ``[N, T]`` rollout.
         """
-        y_tilde = _as_dtype(td.get(keys.RECEIVED_MEASUREMENT), self.feature_scale.dtype)
-        is_init = td.get(keys.IS_INIT)
+        y_tilde = _as_dtype(td.get(self.measurement_key), self.feature_scale.dtype)
+        is_init = td.get(self.is_init_key)
         anchor = y_tilde[..., : self.target_dim]
         prev = td.get(self.prev_key, None)
         h = td.get(self.h_key, None)
@@ -374,15 +388,25 @@ class LAA(TensorDictModuleBase):
         c = c.reshape(*lead, self.hidden_size)
         return self.decode(out.reshape(*lead, self.target_dim), y_tilde, age), h, c
 
+    @property
+    def recurrent_mode(self) -> bool:
+        """True: a call runs :meth:`filter_sequence` (``torchrl.modules.set_recurrent_mode``
+        decides, else ``default_recurrent_mode``), as TorchRL's ``LSTMModule``."""
+        mode = torchrl_recurrent_mode()
+        return self._recurrent_mode if mode is None else bool(mode)
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Write ``y^(t)`` to ``out_key`` and the next recurrent state to ``("next", ...)``."""
+        """Write ``y^(t)`` to ``out_key`` and the next recurrent state to ``("next", ...)``;
+        in recurrent mode, every slot of a ``[*B, T]`` tensordict (:meth:`filter_sequence`)."""
+        if self.recurrent_mode:
+            return self.filter_sequence(tensordict)
         prev, h, c = self.effective_state(tensordict)
-        y_tilde = _as_dtype(tensordict.get(keys.RECEIVED_MEASUREMENT), prev.dtype)
+        y_tilde = _as_dtype(tensordict.get(self.measurement_key), prev.dtype)
         estimate, h, c = self.step(prev, y_tilde, self.age_input(tensordict), h, c)
         tensordict.set(self.out_key, estimate)
-        tensordict.set(("next", self.prev_key), estimate)
-        tensordict.set(("next", self.h_key), h.unsqueeze(-2))
-        tensordict.set(("next", self.c_key), c.unsqueeze(-2))
+        tensordict.set(next_key(self.prev_key), estimate)
+        tensordict.set(next_key(self.h_key), h.unsqueeze(-2))
+        tensordict.set(next_key(self.c_key), c.unsqueeze(-2))
         return tensordict
 
     # --- a whole sequence ------------------------------------------------------------------
@@ -402,13 +426,14 @@ class LAA(TensorDictModuleBase):
         n_t = tensordict.batch_size[-1]
         lead = tensordict.batch_size[:-1]
         dtype = self.feature_scale.dtype
-        y_seq = _as_dtype(tensordict.get(keys.RECEIVED_MEASUREMENT), dtype)
+        check_time_dim(tensordict)
+        y_seq = _as_dtype(tensordict.get(self.measurement_key), dtype)
         y_seq = y_seq.reshape(-1, n_t, self.measurement_dim)
-        is_init = tensordict.get(keys.IS_INIT).reshape(-1, n_t)
+        is_init = tensordict.get(self.is_init_key).reshape(-1, n_t)
         age = self.age_input(tensordict)
         age = None if age is None else age.reshape(-1, n_t, NUM_AGE_GROUPS)
         if not bool(is_init[:, 0].all()):
-            raise ValueError(f"filter_sequence needs {keys.IS_INIT} at slot 0 of every env")
+            raise ValueError(f"filter_sequence needs {self.is_init_key} at slot 0 of every env")
         restarts = is_init.any(0).tolist()
         out = y_seq.new_empty(y_seq.shape[0], n_t, self.target_dim)
         zeros = y_seq.new_zeros(y_seq.shape[0], self.hidden_size)
@@ -437,7 +462,7 @@ class LAA(TensorDictModuleBase):
         ``feature_scale`` the RMS of the wrapped ``y~``; all floored at ``min_scale``. The
         hold-error curve is fitted for the ``raw`` form too (the balanced loss reads it).
         """
-        y_tilde = data.get(keys.RECEIVED_MEASUREMENT).reshape(-1, self.measurement_dim).float()
+        y_tilde = data.get(self.measurement_key).reshape(-1, self.measurement_dim).float()
         truth = data.get(keys.MEASUREMENT).reshape(-1, self.measurement_dim).float()
         hold_delta = (truth - y_tilde)[:, : self.target_dim]
         age = data.get(keys.AGE, None)

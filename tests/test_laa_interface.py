@@ -1,0 +1,71 @@
+"""The LAA takes the estimators' interface: any (nested) input/output keys, TorchRL's
+recurrent mode routes a call to the whole-sequence path, a sequence needs a time dim."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import RandomPolicy
+from torchrl.modules import set_recurrent_mode
+
+from laa_rl.envs import make_env
+from laa_rl.estimators import LAA
+
+
+@pytest.fixture(scope="module")
+def rollout():
+    env = make_env(
+        {"name": "linear_vehicle"}, {"mode": "fixed", "p": 0.3, "q": 0.5}, {}, num_envs=3, seed=0
+    )
+    torch.manual_seed(0)
+    return env.rollout(40, RandomPolicy(env.action_spec), break_when_any_done=False)
+
+
+@pytest.fixture(scope="module")
+def laa(rollout):
+    torch.manual_seed(1)
+    model = LAA(6, 4, carry_lstm_state=True)
+    model.fit_scaling(rollout)
+    with torch.no_grad():  # a net far from the hold start, so the keys matter
+        model.fc2.weight.normal_(0.0, 0.5)
+    return model
+
+
+def test_nested_keys_give_the_same_estimates(rollout, laa):
+    moved = TensorDict(
+        {
+            ("net", "y"): rollout["received_measurement"],
+            ("net", "first"): rollout["is_init"],
+            ("net", "delta"): rollout["age"],
+        },
+        rollout.batch_size,
+    )
+    custom = laa.clone(
+        measurement_key=("net", "y"),
+        is_init_key=("net", "first"),
+        age_key=("net", "delta"),
+        out_key=("est", "y_hat"),
+    )
+    expected = laa.filter_sequence(rollout.clone())["estimate"]
+    got = custom.filter_sequence(moved)[("est", "y_hat")]
+    torch.testing.assert_close(got, expected)
+    assert custom.prev_key == ("est", "y_hat_prev")
+    step = custom(moved[:, 0].clone())  # one slot: the state goes to ("next", "est", ...)
+    assert ("next", "est", "y_hat_h") in step.keys(include_nested=True)
+
+
+def test_recurrent_mode_runs_the_whole_sequence(rollout, laa):
+    expected = laa.filter_sequence(rollout.clone())["estimate"]
+    with set_recurrent_mode(True):
+        got = laa(rollout.clone())["estimate"]
+    torch.testing.assert_close(got, expected)
+    by_default = laa.clone(default_recurrent_mode=True)
+    torch.testing.assert_close(by_default(rollout.clone())["estimate"], expected)
+    # outside recurrent mode a call is one slot: [N] in, [N, 4] out
+    assert laa(rollout[:, 0].clone())["estimate"].shape == (3, 4)
+
+
+def test_a_sequence_without_a_time_dim_is_refused(rollout, laa):
+    with pytest.raises(ValueError, match="needs a time dim"):
+        laa.filter_sequence(rollout[:, 0].clone())
