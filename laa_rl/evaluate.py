@@ -33,9 +33,10 @@ From a config (:func:`evaluate_config`, what ``scripts/run.py`` calls)
 Per network setting of ``eval.networks`` (default: the training network) there is ONE rollout
 pass of ``eval.num_episodes x eval.episode_len`` slots in which every estimator of the run
 (the LAA and ``eval.baselines``) runs once per age key of ``eval.age_keys``: ``age`` (true
-age) and/or ``noisy_age`` (the age layer's ``Delta x U(0, 2) + N(0, (0.1 Delta)^2)``, a key
-of its own: it reaches only the estimators built with it, never the ground truth ``y(t)`` or
-the true age). All of them thus see the same trajectories, packets and controls.
+age) and/or ``noisy_age`` (the age layer's: by default each received packet's delay D is
+estimated once as ``D x U(0, 2) + N(0, (0.1 D)^2)``, then grows by one a slot, see
+``age.noisy_age_model``; a key of its own: it reaches only the estimators built with it,
+never the ground truth ``y(t)`` or the true age). All of them thus see the same trajectories, packets and controls.
 ``metrics.json`` holds one ``settings`` entry per (network, age key), ``eval`` (budget,
 seed, wall seconds) and ``run`` (what the LAA is: system, training network, age, control),
 which :mod:`laa_rl.report` reads to draw the paper's figures.
