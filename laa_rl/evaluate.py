@@ -36,7 +36,8 @@ pass of ``eval.num_episodes x eval.episode_len`` slots in which every estimator 
 age) and/or ``noisy_age`` (the age layer's: by default each received packet's delay D is
 estimated once as ``D x U(0, 2) + N(0, (0.1 D)^2)``, then grows by one a slot, see
 ``age.noisy_age_model``; a key of its own: it reaches only the estimators built with it,
-never the ground truth ``y(t)`` or the true age). All of them thus see the same trajectories, packets and controls.
+never the ground truth ``y(t)`` or the true age). All of them thus see the same
+trajectories, packets and controls.
 ``metrics.json`` holds one ``settings`` entry per (network, age key), ``eval`` (budget,
 seed, wall seconds) and ``run`` (what the LAA is: system, training network, age, control),
 which :mod:`laa_rl.report` reads to draw the paper's figures.
