@@ -1,4 +1,4 @@
-"""Shared plumbing for laa-rl estimators (the interface of ``docs/TEAM.md``).
+"""Shared plumbing for laa-rl estimators (the interface of ``docs/architecture.md``).
 
 Every estimator is a :class:`tensordict.nn.TensorDictModuleBase` that, for slot ``t``,
 reads at the root ``received_measurement`` (y~(t)), an age key (``"age"`` or
@@ -24,7 +24,6 @@ This module keeps the pieces every estimator needs small and in one place:
   env is at ``is_init`` (so a bare ``module(env.reset())`` works without a primer);
 * :func:`inferred_stamp` -- the stamp ``s = t - round(age)`` an estimator infers from the
   state-group age;
-* :func:`check_choice` -- the ``ValueError`` for an option outside its allowed set;
 * :meth:`EstimatorBase.filter_sequence` -- the whole-sequence path: run over a time-stacked
   tensordict ``[*B, T]`` (what ``env.rollout`` returns, time last) and write the estimate of
   every slot. The default steps :meth:`_step` slot by slot on raw tensors; the filters
@@ -39,7 +38,7 @@ throughout; cast downstream if needed).
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import torch
@@ -76,13 +75,6 @@ def check_key(name: str, key: object) -> NestedKey:
 def next_key(key: NestedKey) -> tuple[str, ...]:
     """``("next", *key)``: where a state key of the next slot is written."""
     return ("next", *key) if isinstance(key, tuple) else ("next", key)
-
-
-def check_choice(name: str, value: object, allowed: Iterable[object]) -> None:
-    """Raise ``ValueError`` naming ``value`` and the allowed set when it is not allowed."""
-    allowed = tuple(allowed)
-    if value not in allowed:
-        raise ValueError(f"{name}={value!r} is not supported; allowed: {allowed}")
 
 
 @dataclass
