@@ -254,6 +254,9 @@ def test_varying_mode_draws_in_ranges_and_redraws_per_episode():
     for sample in (u, frac):
         assert float(sample.mean()) == pytest.approx(0.5, abs=K_SE * mean_se)
         assert float(sample.std()) == pytest.approx(sd, abs=K_SE * sd_se)
+    # and independent: their sample correlation has standard error ~1 / sqrt(n)
+    corr = float(torch.corrcoef(torch.stack([u, frac]))[0, 1])
+    assert abs(corr) < K_SE / math.sqrt(n)
     mask = torch.zeros(20000, dtype=torch.bool)
     mask[:10] = True
     queue.reset(mask)
@@ -264,9 +267,14 @@ def test_varying_mode_draws_in_ranges_and_redraws_per_episode():
 
 
 def test_varying_mode_custom_ranges():
-    queue = FCFSQueue(1000, (1,), mode="varying", q_range=(0.3, 0.5), p_low=0.01, seed=1)
+    n = 1000
+    queue = FCFSQueue(n, (1,), mode="varying", q_range=(0.3, 0.5), p_low=0.01, seed=1)
     assert (queue.q >= 0.3).all() and (queue.q < 0.5).all()
     assert (queue.p >= 0.01).all() and (queue.p < queue.q).all()
+    # the whole range is drawn: (log10 q - log10 0.3) / (log10 0.5 - log10 0.3) ~ U[0, 1)
+    u = (queue.q.double().log10() - math.log10(0.3)) / (math.log10(0.5) - math.log10(0.3))
+    assert float(u.mean()) == pytest.approx(0.5, abs=K_SE * math.sqrt(1 / 12 / n))
+    assert float(u.max()) > 1 - 10 / n  # P(max < 1 - 10 / n) = (1 - 10 / n)^n ~ 5e-5
 
 
 # --------------------------------------------------------------------------- errors
@@ -336,6 +344,32 @@ def test_stale_cells_never_leak_into_an_empty_delivery():
 def test_wrong_payload_shape_is_refused():
     with pytest.raises(ValueError, match="payload must have shape"):
         FCFSQueue(2, (3,), 0.2, 0.3).step(torch.zeros(2, 4))
+
+
+def test_partial_steps_keep_the_rates_of_the_active_envs():
+    """Random partial steps over many blocks of draws: each env advances on its active slots
+    only, and arrives and is served at rates p and q there (K_SE binomial sds)."""
+    n, slots, p, q = 64, 600, 0.2, 0.6
+    gen = torch.Generator().manual_seed(11)
+    queue = FCFSQueue(n, (1,), p, q, seed=4)
+    active_slots = torch.zeros(n, dtype=torch.int64)
+    busy_slots = torch.zeros(n, dtype=torch.int64)  # active slots with a non-empty queue
+    served = torch.zeros(n, dtype=torch.int64)
+    for _ in range(slots):
+        active = torch.rand(n, generator=gen) < 0.5
+        before = queue.arrivals.clone()
+        waiting = queue.length.clone()
+        out = queue.step(torch.zeros(n, 1), active=active)
+        assert not bool(out.delivered[~active].any())
+        busy = active & ((waiting > 0) | (queue.arrivals > before))
+        active_slots += active
+        busy_slots += busy
+        served += out.delivered
+    assert torch.equal(queue.slot, active_slots)
+    trials, hits = int(active_slots.sum()), int(queue.arrivals.sum())
+    assert abs(hits - trials * p) < K_SE * math.sqrt(trials * p * (1 - p))
+    trials, hits = int(busy_slots.sum()), int(served.sum())
+    assert abs(hits - trials * q) < K_SE * math.sqrt(trials * q * (1 - q))
 
 
 def test_inactive_envs_do_not_advance():

@@ -521,7 +521,8 @@ def main(argv: list[str] | None = None) -> int:
     args.rerun_ids = None
     if args.rerun is not None:  # read before the output (maybe the same file) is rewritten
         previous = [json.loads(line) for line in args.rerun.read_text().splitlines()]
-        args.rerun_ids = {r["id"] for r in previous if r["status"] == "survived"}
+        survived = {r["id"] for r in previous if r["status"] == "survived"}
+        args.rerun_ids = survived - set(equivalent)  # known equivalents stay survivors
     args.out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="laa_mutation_") as tmp:
         snapshot = Path(tmp)
