@@ -131,13 +131,13 @@ def test_reference_figures_are_drawn(png):
     assert pixels.shape[0] == 570
 
 
-def test_readme_shows_only_figures_that_exist():
+def test_reference_readme_shows_only_figures_that_exist():
     import re
 
-    readme = (ROOT / "README.md").read_text()
+    readme = (REFERENCE / "README.md").read_text()
     images = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", readme)
     assert len(images) >= 16  # Fig. 2 and Figs. 3-7 for both systems
-    missing = [path for path in images if not (ROOT / path).is_file()]
+    missing = [path for path in images if not (REFERENCE / path).is_file()]
     assert not missing, missing
 
 
