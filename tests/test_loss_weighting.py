@@ -11,13 +11,8 @@ from hydra import compose, initialize_config_dir
 from tensordict import TensorDict
 
 from laa_rl.estimators.laa import AGE_GRID_SIZE, AGE_GRID_STEP, LAA, fit_hold_error
-from laa_rl.train import (
-    episode_plan,
-    make_laa,
-    make_loss_fn,
-    make_loss_reduction,
-    scaling_rollout,
-)
+from laa_rl.losses import make_loss_fn, make_loss_reduction
+from laa_rl.train import episode_plan, make_laa, scaling_rollout
 
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
 

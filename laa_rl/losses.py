@@ -1,0 +1,153 @@
+"""The training losses of Algorithm 1 (:mod:`laa_rl.train`), on replayed experiences.
+
+A replayed batch holds the experiences :func:`laa_rl.train.experiences` stores: ``prev``
+(y^(t-1)), ``y_tilde`` (y~(t)), ``age`` (what the LAA reads), ``target`` (y(t), the target
+components), ``loss_age`` (the true state-group age, which the age-balanced loss weights by)
+and, for stored-state or sequence replay, ``h``, ``c`` and ``is_init``.
+
+* :func:`transition_loss`: one cell step per experience (Algorithm 1);
+* :func:`sequence_loss`: slices with burn-in, the estimate fed back inside the slice;
+* :func:`make_loss_reduction`: what each squared error counts for (``train.loss_weighting``,
+  ``train.loss_units``), see ``docs/training.md`` for the measured choice;
+* :func:`make_loss_fn`: the configured one, ``batch -> scalar``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import torch
+from omegaconf import DictConfig
+from tensordict import TensorDictBase
+
+from laa_rl.checks import check_choice
+from laa_rl.estimators.laa import LAA
+
+LOSS_UNITS = ("measurement", "increment")
+LOSS_WEIGHTINGS = ("none", "hold", "age_power")
+
+#: ``(squared_error [..., C], loss_age [..., 1] or None) -> scalar loss``
+LossReduction = Callable[[torch.Tensor, "torch.Tensor | None"], torch.Tensor]
+
+
+def _age(laa: LAA, batch: TensorDictBase) -> torch.Tensor | None:
+    return batch.get("age") if laa.use_age else None
+
+
+def paper_reduction(squared_error: torch.Tensor, loss_age: torch.Tensor) -> torch.Tensor:
+    """Algorithm 1's loss: ``||y(t) - y^(t)||^2`` summed over components, mean over samples."""
+    return squared_error.sum(-1).mean()
+
+
+def transition_loss(
+    laa: LAA, batch: TensorDictBase, reduction: LossReduction = paper_reduction
+) -> torch.Tensor:
+    """Algorithm 1: one cell step per replayed experience from its stored (or zero) state."""
+    if laa.carry_lstm_state:
+        h, c = batch["h"], batch["c"]
+    else:
+        h = c = batch["prev"].new_zeros(*batch.batch_size, laa.hidden_size)
+    est, _, _ = laa.step(batch["prev"], batch["y_tilde"], _age(laa, batch), h, c)
+    return reduction((est - batch["target"]).pow(2), batch.get("loss_age", None))
+
+
+def sequence_loss(
+    laa: LAA,
+    batch: TensorDictBase,
+    seq_len: int,
+    burn_in: int,
+    zero_state: bool,
+    reduction: LossReduction = paper_reduction,
+) -> torch.Tensor:
+    """Slices ``[S, seq_len]``: burn-in, then the loss with the estimate fed back."""
+    batch = batch.reshape(-1, seq_len)
+    prev, h, c = batch["prev"][:, 0], batch["h"][:, 0], batch["c"][:, 0]
+    if zero_state:
+        h, c = torch.zeros_like(h), torch.zeros_like(c)
+    squared_errors = []
+    for t in range(seq_len):
+        step = batch[:, t]
+        if t > 0:  # an episode start inside the slice restarts as online (stored values)
+            init = step["is_init"]
+            prev = torch.where(init, step["prev"], prev)
+            h, c = torch.where(init, step["h"], h), torch.where(init, step["c"], c)
+        with torch.set_grad_enabled(t >= burn_in and torch.is_grad_enabled()):
+            est, h, c = laa.step(prev, step["y_tilde"], _age(laa, step), h, c)
+        if t >= burn_in:
+            squared_errors.append((est - step["target"]).pow(2))
+        prev = est
+    loss_age = batch.get("loss_age", None)
+    loss_age = None if loss_age is None else loss_age[:, burn_in:]
+    return reduction(torch.stack(squared_errors, 1), loss_age)
+
+
+def make_loss_reduction(laa: LAA, tcfg: DictConfig | Mapping) -> LossReduction:
+    """``(squared_error [..., C], loss_age [..., 1]) -> scalar`` of the configured loss.
+
+    ``train.loss_weighting`` (what each sample counts for):
+
+    * ``"none"``: Algorithm 1's unweighted mean;
+    * ``"hold"``: each component's squared error divided by ``sigma_c(Delta)^2``, the hold
+      estimator's mean squared error at that sample's state-group age (the LAA's fitted
+      curve, :meth:`~laa_rl.estimators.laa.LAA.hold_error_at`): every age counts by how much
+      better than holding the estimate is, so the rare long outages, whose errors are
+      orders of magnitude larger, no longer drown the frequent fresh slots. The weight
+      depends on the input alone, so the minimiser for each input is unchanged;
+    * ``"age_power"``: a weighted mean with weights ``(1 + Delta / loss_age_scale) **
+      -loss_age_power``.
+
+    ``train.loss_units`` applies to ``none`` and ``age_power``: ``"measurement"`` (the
+    paper's) keeps the units of ``y``; ``"increment"`` divides by ``mean(delta_scale^2)``, a
+    constant (same minimiser). With Adam's coupled L2 weight decay the balance between the
+    loss gradient and the decay depends on the units: where the errors are small (cartpole,
+    p = 0.3, q = 0.5) the decay wins, every weight goes to 0 and the LAA ends as the hold
+    estimator; in increment units (and with ``hold``, which is unitless) the loss gradient
+    is O(1) for every system.
+    """
+    units = tcfg["loss_units"]
+    check_choice("train.loss_units", units, LOSS_UNITS)
+    weighting = tcfg["loss_weighting"]
+    check_choice("train.loss_weighting", weighting, LOSS_WEIGHTINGS)
+    if weighting == "hold":
+        return lambda sq, age: (sq / laa.hold_error_at(_need(age)).pow(2)).sum(-1).mean()
+    if weighting == "age_power":
+        age_scale = _positive_finite("train.loss_age_scale", tcfg["loss_age_scale"])
+        power = _positive_finite("train.loss_age_power", tcfg["loss_age_power"])
+
+        def reduction(sq, age):
+            weight = (1.0 + _need(age) / age_scale).pow(-power)
+            return (sq.sum(-1, keepdim=True) * weight).sum() / weight.sum()
+    else:
+        reduction = paper_reduction
+    if units == "measurement":
+        return reduction
+    return lambda sq, age: reduction(sq, age) / laa.delta_scale.pow(2).mean()
+
+
+def make_loss_fn(laa: LAA, tcfg: DictConfig | Mapping):
+    """The loss of the configured replay mode and weighting, ``batch -> scalar``
+    (see :func:`make_loss_reduction`)."""
+    reduction = make_loss_reduction(laa, tcfg)
+    if tcfg["replay"] == "sequence":
+        seq_len, burn_in = int(tcfg["seq_len"]), int(tcfg["burn_in"])
+        zero = tcfg["replay_state"] == "zero"
+        return lambda batch: sequence_loss(laa, batch, seq_len, burn_in, zero, reduction)
+    return lambda batch: transition_loss(laa, batch, reduction)
+
+
+def _need(loss_age: torch.Tensor | None) -> torch.Tensor:
+    if loss_age is None:
+        raise KeyError("an age-weighted loss needs 'loss_age' in the batch (see experiences())")
+    return loss_age
+
+
+def _positive_finite(name: str, value: Any) -> float:
+    value = float(value)
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"{name}={value} must be a finite number > 0")
+    return value
+
+
+# --------------------------------------------------------------------------- the loop
