@@ -34,8 +34,9 @@ for run in "${SWEEP}"/fig4_age_vs_noage/*/ "${SWEEP}"/fig67_varying/*/; do
   if [ -n "${SYSTEM:-}" ] && ! grep -q "name: ${SYSTEM}" "${run}.hydra/config.yaml"; then continue; fi
   out="${SWEEP}_40000/$(basename "$(dirname "${run}")")/$(basename "${run}")"
   [ -f "${out}/metrics.json" ] && continue
-  python scripts/run.py +experiment=evaluate "checkpoint=${run}checkpoint.pt" \
-    "eval.num_episodes=${LONG_EPISODES}" eval.episode_len=40000 "hydra.run.dir=${out}"
+  # the paths are quoted for Hydra's override parser: sweep directory names hold = and ,
+  python scripts/run.py +experiment=evaluate "checkpoint='${run}checkpoint.pt'" \
+    "eval.num_episodes=${LONG_EPISODES}" eval.episode_len=40000 "hydra.run.dir='${out}'"
 done
 
 python scripts/make_figures.py "${SWEEP}" --out outputs/reference
