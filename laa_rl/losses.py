@@ -14,15 +14,13 @@ and, for stored-state or sequence replay, ``h``, ``c`` and ``is_init``.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Mapping
-from typing import Any
 
 import torch
 from omegaconf import DictConfig
 from tensordict import TensorDictBase
 
-from laa_rl.checks import check_choice
+from laa_rl.checks import check_choice, check_finite_positive
 from laa_rl.estimators.laa import LAA
 
 LOSS_UNITS = ("measurement", "increment")
@@ -113,8 +111,8 @@ def make_loss_reduction(laa: LAA, tcfg: DictConfig | Mapping) -> LossReduction:
     if weighting == "hold":
         return lambda sq, age: (sq / laa.hold_error_at(_need(age)).pow(2)).sum(-1).mean()
     if weighting == "age_power":
-        age_scale = _positive_finite("train.loss_age_scale", tcfg["loss_age_scale"])
-        power = _positive_finite("train.loss_age_power", tcfg["loss_age_power"])
+        age_scale = check_finite_positive("train.loss_age_scale", tcfg["loss_age_scale"])
+        power = check_finite_positive("train.loss_age_power", tcfg["loss_age_power"])
 
         def reduction(sq, age):
             weight = (1.0 + _need(age) / age_scale).pow(-power)
@@ -141,13 +139,3 @@ def _need(loss_age: torch.Tensor | None) -> torch.Tensor:
     if loss_age is None:
         raise KeyError("an age-weighted loss needs 'loss_age' in the batch (see experiences())")
     return loss_age
-
-
-def _positive_finite(name: str, value: Any) -> float:
-    value = float(value)
-    if not (math.isfinite(value) and value > 0):
-        raise ValueError(f"{name}={value} must be a finite number > 0")
-    return value
-
-
-# --------------------------------------------------------------------------- the loop

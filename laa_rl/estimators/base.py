@@ -171,8 +171,7 @@ class EstimatorBase(TensorDictModuleBase):
     def recurrent_mode(self) -> bool:
         """True: a call runs :meth:`filter_sequence` (``torchrl.modules.set_recurrent_mode``
         decides, else ``default_recurrent_mode``), as TorchRL's ``LSTMModule``."""
-        mode = torchrl_recurrent_mode()
-        return self._recurrent_mode if mode is None else bool(mode)
+        return resolve_recurrent_mode(self._recurrent_mode)
 
     def make_tensordict_primer(self) -> TensorDictPrimer:
         """The :class:`~torchrl.envs.TensorDictPrimer` that zero-fills the state at reset."""
@@ -302,6 +301,13 @@ class EstimatorBase(TensorDictModuleBase):
         for t in range(t_len):
             out[:, t], state, _ = self._step(inputs.at(t), state)
         return out
+
+
+def resolve_recurrent_mode(default: bool) -> bool:
+    """The mode of a call: ``torchrl.modules.set_recurrent_mode`` when one is active, else
+    the module's ``default`` (as TorchRL's ``LSTMModule`` decides it)."""
+    mode = torchrl_recurrent_mode()
+    return default if mode is None else bool(mode)
 
 
 def check_time_dim(td: TensorDictBase) -> None:

@@ -82,11 +82,16 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.data import Unbounded
 from torchrl.envs import TensorDictPrimer
-from torchrl.modules import recurrent_mode as torchrl_recurrent_mode
 
 from laa_rl import keys
 from laa_rl.checks import check_choice, check_positive
-from laa_rl.estimators.base import check_key, check_time_dim, next_key, state_key
+from laa_rl.estimators.base import (
+    check_key,
+    check_time_dim,
+    next_key,
+    resolve_recurrent_mode,
+    state_key,
+)
 
 PARAMETERISATIONS = ("relative", "raw")
 AGE_TRANSFORMS = ("log1p", "scale", "none")
@@ -347,7 +352,7 @@ class LAA(TensorDictModuleBase):
     def hold_error_at(self, age: torch.Tensor) -> torch.Tensor:
         """``sigma(Delta)`` [*B, target_dim]: the fitted hold error at the state-group age
         ``age[..., 0]`` (slots), log-linear between grid points, flat past the grid."""
-        position = torch.log1p(age[..., 0].clamp_min(0.0)) / AGE_GRID_STEP
+        position = _grid_position(age[..., 0])
         position = position.clamp(max=AGE_GRID_SIZE - 1.0)
         low = position.floor().long().clamp(max=AGE_GRID_SIZE - 2)
         frac = (position - low).unsqueeze(-1)
@@ -392,8 +397,7 @@ class LAA(TensorDictModuleBase):
     def recurrent_mode(self) -> bool:
         """True: a call runs :meth:`filter_sequence` (``torchrl.modules.set_recurrent_mode``
         decides, else ``default_recurrent_mode``), as TorchRL's ``LSTMModule``."""
-        mode = torchrl_recurrent_mode()
-        return self._recurrent_mode if mode is None else bool(mode)
+        return resolve_recurrent_mode(self._recurrent_mode)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Write ``y^(t)`` to ``out_key`` and the next recurrent state to ``("next", ...)``;
@@ -493,6 +497,11 @@ class LAA(TensorDictModuleBase):
         )
 
 
+def _grid_position(age: torch.Tensor) -> torch.Tensor:
+    """Where an age (slots) lies on the hold-error grid, in grid steps of ``log1p(age)``."""
+    return torch.log1p(age.clamp_min(0.0)) / AGE_GRID_STEP
+
+
 def _default_hold_error(state_dict, prefix, *args, **kwargs) -> None:
     """Checkpoints made before the hold-error curve load with a flat one (unused by them)."""
     key = prefix + "hold_error"
@@ -513,7 +522,7 @@ def fit_hold_error(
     one; the curve is then made non-decreasing in age and floored at ``min_scale``, and age
     0 (hold's error is 0 there) takes the value of the next point (about one slot).
     """
-    point = torch.round(torch.log1p(age.clamp_min(0.0)) / AGE_GRID_STEP).long()
+    point = torch.round(_grid_position(age)).long()
     point = point.clamp(max=AGE_GRID_SIZE - 1)
     channels = hold_delta.shape[-1]
     sums = hold_delta.new_zeros(AGE_GRID_SIZE, channels).index_add_(0, point, hold_delta.pow(2))
