@@ -393,6 +393,7 @@ def evaluate_network(
     system = OmegaConf.to_container(cfg.system, resolve=True)
     sub = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
     sub.network = dict(network)  # replaced, not merged: a varying training network has other keys
+    sub.age.noisy_age_model = noisy_age_model(cfg)
     eval_seed = int(cfg.seed) + int(ecfg.seed_offset)
     env = make_train_env(sub, num_envs=int(ecfg.num_episodes), seed=eval_seed)
     ests = eval_estimators(laa, names, system, system_dims(env), age_keys)
@@ -412,6 +413,15 @@ def evaluate_network(
     for (name, age_key), _ in ests.items():
         by_age[age_key][name] = scores[f"{name}@{age_key}"]
     return by_age, seconds
+
+
+def noisy_age_model(cfg) -> str:
+    """The noisy-age model the evaluation draws ``noisy_age`` with: ``eval.noisy_age_model``,
+    or (null, the default) the run's own ``age.noisy_age_model``, i.e. the model it was
+    trained with. The age model is a property of the test, not of the LAA, so a checkpoint
+    trained with one can be tested with the other."""
+    model = cfg.eval.get("noisy_age_model")
+    return str(model if model is not None else cfg.age.get("noisy_age_model", "per_packet"))
 
 
 def run_info(cfg) -> dict:
@@ -467,6 +477,7 @@ def evaluate_config(cfg, laa) -> dict:
                     "label": f"{network_label(network)} {age_key}",
                     "network": network,
                     "age_key": age_key,
+                    "noisy_age_model": noisy_age_model(cfg) if age_key == "noisy_age" else None,
                     "seconds": seconds,
                     "estimators": {k: v.as_dict() for k, v in scores.items()},
                 }

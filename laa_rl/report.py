@@ -15,7 +15,8 @@ vehicle, the noise-control KF, next to the estimators of the paper's figure:
 * ``fig4_age_vs_noage``: LAA, LAA without age, TVKF / UKF holding the last control
   (controls over the network; fixed-network runs on their training network).
 * ``fig5_noisy_age``: the with-age runs of Fig. 4, every estimator with the true and the
-  noisy age (drawn where a run was tested with ``noisy_age``).
+  noisy age (drawn where a run was tested with ``noisy_age``), one series per noisy-age
+  model (``per packet``, ``per slot``: ``eval.noisy_age_model``) found among the runs.
 * ``fig6_varying_vs_fixed`` (q = 0.3, 0.5) and ``fig7_varying_vs_fixed`` (q = 0.007): the
   LAA trained on the time-varying network vs the LAAs trained on each fixed setting (drawn
   where a time-varying run exists).
@@ -69,6 +70,7 @@ class Record:
     components: Mapping[str, float] = field(default_factory=dict)
     num_episodes: int = 0
     num_slots: int = 0
+    noisy_age_model: str | None = None  # per_packet | per_slot where age_key is noisy_age
 
     @property
     def on_training_network(self) -> bool:
@@ -114,6 +116,22 @@ def _run_info(run_dir: Path, metrics: Mapping) -> dict:
     }
 
 
+def _noisy_age_model(run_dir: Path, setting: Mapping) -> str | None:
+    """How a setting's ``noisy_age`` was drawn: its ``noisy_age_model`` entry; for runs
+    written before the entry existed, the run's ``age.noisy_age_model``, and ``per_slot``
+    (the only model then) where the config has none."""
+    if setting.get("age_key", "age") != "noisy_age":
+        return None
+    if setting.get("noisy_age_model"):
+        return str(setting["noisy_age_model"])
+    cfg_path = run_dir / ".hydra" / "config.yaml"
+    if cfg_path.is_file():
+        from omegaconf import OmegaConf
+
+        return str(OmegaConf.load(cfg_path).age.get("noisy_age_model", "per_slot"))
+    return "per_slot"
+
+
 def load_run(run_dir: str | Path) -> list[Record]:
     """The records of one run directory (``ValueError`` if it has no ``metrics.json``)."""
     run_dir = Path(run_dir)
@@ -150,6 +168,7 @@ def load_run(run_dir: str | Path) -> list[Record]:
                     components=dict(s.get("rmse_components", {})),
                     num_episodes=int(s.get("num_episodes", 0)),
                     num_slots=int(s.get("num_slots", 0)),
+                    noisy_age_model=_noisy_age_model(run_dir, setting),
                 )
             )
     return records
@@ -212,7 +231,9 @@ def _fig5(r: Record) -> str | None:
         return None
     if math.isclose(r.test_q, FIG7_Q):
         return None
-    return f"{r.label}, {'noisy' if r.age_key == 'noisy_age' else 'true'} age"
+    if r.age_key != "noisy_age":
+        return f"{r.label}, true age"
+    return f"{r.label}, noisy age ({str(r.noisy_age_model).replace('_', ' ')})"
 
 
 def _fig67(r: Record) -> str | None:

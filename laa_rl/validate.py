@@ -166,6 +166,12 @@ def _check_eval_budget(e: DictConfig) -> None:
             f"eval.age_keys={_container(age_keys)}: {unknown} not among {AGE_KEYS} "
             "(the true age and the noisy age)"
         )
+    model = e.get("noisy_age_model")
+    if model is not None:
+        from laa_rl.checks import check_choice
+        from laa_rl.transforms.age import NOISY_AGE_MODELS
+
+        check_choice("eval.noisy_age_model", model, (*NOISY_AGE_MODELS, None))
     networks = e.networks
     if networks is not None and (not OmegaConf.is_list(networks) or len(networks) == 0):
         raise ValueError(

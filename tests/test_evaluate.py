@@ -11,6 +11,7 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 from tensordict import TensorDict
 
+import laa_rl.episodes as episodes_mod
 import laa_rl.train as train_mod
 from laa_rl import keys
 from laa_rl.envs import make_env
@@ -187,7 +188,8 @@ def test_evaluation_episodes_are_not_training_episodes(monkeypatch, tmp_path):
         env.reset = recording_reset
         return env
 
-    monkeypatch.setattr(train_mod, "make_train_env", recording_make_train_env)
+    for module in (train_mod, episodes_mod):  # the training rounds, the scale warm-up
+        monkeypatch.setattr(module, "make_train_env", recording_make_train_env)
     cfg = cfg_of("eval.baselines=[hold]")
     assert cfg.train.num_envs == cfg.eval.num_episodes  # the same batch: no help from shapes
     result = train_mod.train(cfg, tmp_path)
@@ -286,3 +288,34 @@ def test_checkpoint_config_defines_the_model_and_the_command_the_eval():
     assert merged.network.p == 0.1  # the checkpoint's training network
     assert merged.eval.episode_len == 7 and merged.train.enabled is False
     assert config_for_checkpoint(command, None) is command
+
+
+def test_eval_noisy_age_model_sets_the_test_age_not_the_checkpoints():
+    """``eval.noisy_age_model`` draws the test's noisy age with that model whatever the
+    checkpoint was trained with: a per-packet checkpoint tested ``per_slot`` scores exactly
+    as a per-slot run on the same episodes, and differently from its own model."""
+    base = ("eval.baselines=[kalman_noise]", "eval.age_keys=[noisy_age]")
+
+    def kf_noisy(*overrides: str) -> tuple[float, str]:
+        setting = evaluate_config(cfg_of(*base, *overrides), None)["settings"][0]
+        return setting["estimators"]["kalman_noise"]["rmse_total"], setting["noisy_age_model"]
+
+    stored = OmegaConf.to_container(cfg_of("age.noisy_age_model=per_packet"))
+    command = cfg_of(*base, "train.enabled=false", "eval.noisy_age_model=per_slot")
+    merged = config_for_checkpoint(command, stored)
+    assert merged.age.noisy_age_model == "per_packet"  # the checkpoint's own
+    tested = evaluate_config(merged, None)["settings"][0]
+    per_slot, model = kf_noisy("age.noisy_age_model=per_slot")
+    assert model == tested["noisy_age_model"] == "per_slot"
+    assert tested["estimators"]["kalman_noise"]["rmse_total"] == per_slot
+    per_packet, model = kf_noisy("age.noisy_age_model=per_packet")
+    assert model == "per_packet" and per_packet != per_slot
+    # null (the default): as trained
+    assert kf_noisy("age.noisy_age_model=per_packet", "eval.noisy_age_model=null")[0] == per_packet
+
+
+def test_eval_noisy_age_model_refuses_an_unknown_model():
+    from laa_rl.validate import validate_config
+
+    with pytest.raises(ValueError, match=r"eval.noisy_age_model='per_hour' is not one of"):
+        validate_config(cfg_of("eval.noisy_age_model=per_hour"))

@@ -51,6 +51,7 @@ def fake_run(
     scores: dict[str, float],
     age_keys: tuple[str, ...] = ("age",),
     noisy_factor: float = 2.0,
+    noisy_age_model: str | None = "per_packet",
     with_run_entry: bool = True,
 ) -> Path:
     """A run directory with a hand-written metrics.json (and .hydra/config.yaml)."""
@@ -62,13 +63,10 @@ def fake_run(
         for age_key in age_keys:
             factor = noisy_factor if age_key == "noisy_age" else 1.0
             est = {k: _score(v * (factor if k != "hold" else 1.0)) for k, v in scores.items()}
-            settings.append(
-                {
-                    "network": {"mode": "fixed", "p": p, "q": q},
-                    "age_key": age_key,
-                    "estimators": est,
-                }
-            )
+            setting = {"network": {"mode": "fixed", "p": p, "q": q}, "age_key": age_key}
+            if age_key == "noisy_age" and noisy_age_model is not None:
+                setting["noisy_age_model"] = noisy_age_model
+            settings.append({**setting, "estimators": est})
     metrics = {"system": system, "settings": settings}
     if with_run_entry:
         metrics["run"] = {
@@ -105,6 +103,16 @@ def fake_runs(tmp_path) -> Path:
             train={"mode": "fixed", "p": p, "q": 0.3},
             scores={"laa": r, "hold": 10 * r, "kalman_held": 2 * r},
             age_keys=("age", "noisy_age"),
+        )
+        # the same model tested with the per-slot noisy age only (+experiment=evaluate)
+        fake_run(
+            root,
+            f"age_{p}_per_slot",
+            train={"mode": "fixed", "p": p, "q": 0.3},
+            scores={"laa": r, "hold": 10 * r, "kalman_held": 2 * r},
+            age_keys=("noisy_age",),
+            noisy_factor=3.0,
+            noisy_age_model="per_slot",
         )
         # the no-age run: read back from .hydra/config.yaml only (no "run" entry)
         fake_run(
@@ -151,8 +159,10 @@ def test_runs_become_the_paper_figures_with_the_right_series(fake_runs):
     assert fig4.groups[0.1]["LAA (no age)"].rmse == 3.0
     assert fig4.counts[(0.1, "hold")] == 2  # from the age and the no-age run, equal values
     fig5 = figs["fig5_noisy_age_linear_vehicle_q0p3"]
-    assert fig5.groups[0.01]["LAA, noisy age"].rmse == 6.0
+    assert fig5.groups[0.01]["LAA, noisy age (per packet)"].rmse == 6.0
+    assert fig5.groups[0.01]["LAA, noisy age (per slot)"].rmse == 9.0
     assert fig5.groups[0.01]["LAA, true age"].rmse == 3.0
+    assert fig5.counts[(0.01, "LAA, true age")] == 1  # the per-slot run adds no true-age bar
     assert not any("no age" in s for s in fig5.series)
     fig6 = figs["fig6_varying_vs_fixed_linear_vehicle_q0p3"]
     assert fig6.groups[0.1]["LAA (time-varying)"].rmse == 2.5
@@ -190,8 +200,9 @@ def test_records_csv_holds_every_score_of_every_run(fake_runs, tmp_path):
     assert make_figures.main([str(fake_runs / "*"), "--out", str(out)]) == 0
     with (out / "records.csv").open(newline="") as f:
         rows = list(csv.DictReader(f))
-    # 2 p x (known 3 + age 3 x 2 age keys + no-age 3) + varying 3 x 3 + fixed q=0.007 3 x 2
-    assert len(rows) == 2 * (3 + 6 + 3) + 9 + 6
+    # 2 p x (known 3 + age 3 x 2 age keys + per-slot 3 + no-age 3) + varying 3 x 3
+    # + fixed q=0.007 3 x 2
+    assert len(rows) == 2 * (3 + 6 + 3 + 3) + 9 + 6
     labels = {
         ("known", "laa"): "LAA (known control)",
         ("age", "laa"): "LAA",
@@ -228,6 +239,8 @@ def test_records_csv_holds_every_score_of_every_run(fake_runs, tmp_path):
         display["kalman_known"] = "TVKF (known control)"
         expected_label = labels.get((kind, row["estimator"])) or display[row["estimator"]]
         assert row["label"] == expected_label
+        expected_model = {"age": "", "noisy_age": setting.get("noisy_age_model", "per_slot")}
+        assert row["noisy_age_model"] == expected_model[row["age_key"]]
         seen.add((run.name, row["estimator"], row["age_key"], row["test_p"]))
     assert len(seen) == len(rows)  # one row per (run, estimator, age key, tested p)
 

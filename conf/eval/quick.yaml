@@ -8,5 +8,6 @@ seed_offset: 1000        # eval env seed = seed + seed_offset (held-out episodes
 # (system.baselines_known_control with age.known_control=true)
 baselines: null
 age_keys: [age]          # evaluate with the true age and/or noisy_age (each estimator per key)
+noisy_age_model: null    # per_packet | per_slot: how noisy_age is drawn; null: as trained (age.noisy_age_model)
 networks: null           # list of network configs to test on; null: the training network
 checkpoint: null         # with train.enabled=false: evaluate this checkpoint (+experiment=evaluate)
