@@ -1,4 +1,4 @@
-"""laa-rl benchmarks: ``python benchmarks/bench.py {env,filters,eval,train} [options]``.
+"""laa-rl benchmarks: ``python benchmarks/bench.py {env,filters,eval,train,profile} [options]``.
 
 Each benchmark prints its table with a reference measured in the same run, so the numbers
 read as ratios on whatever machine runs them (never as timed assertions in the tests):
@@ -9,9 +9,12 @@ read as ratios on whatever machine runs them (never as timed assertions in the t
 * ``eval``:    wall time of one 200 x 40000 evaluation pass (LAA, hold, filters) vs the
   slot-by-slot path of the same evaluation;
 * ``train``:   gradient updates/s and env-steps/s of the TorchRL training pipeline vs a
-  plain PyTorch loop doing the same work.
+  plain PyTorch loop doing the same work;
+* ``profile``: where one env step of the stack spends its time, layer by layer, next to
+  ``PendulumEnv``'s whole step (a diagnostic, ``benchmarks/profile_env.py``).
 
-Each name runs the ``main(argv)`` of its script, ``benchmarks/bench_<name>.py``. The figures
+Each name runs the ``main(argv)`` of its script, ``benchmarks/bench_<name>.py`` (``profile``:
+``benchmarks/profile_env.py``). The figures
 measured on this project's machine are in ``benchmarks/README.md``.
 """
 
@@ -28,6 +31,7 @@ BENCHMARKS = {
     "filters": "bench_filters.py",
     "eval": "bench_eval.py",
     "train": "bench_train.py",
+    "profile": "profile_env.py",
 }
 
 

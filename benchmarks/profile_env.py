@@ -10,7 +10,7 @@ microseconds per step, next to TorchRL's ``PendulumEnv`` measured in the same ru
   ``_complete_done``, ``_step_proc_data``);
 * ``step_mdp + maybe_reset``: the rest of ``step_and_maybe_reset``.
 
-    python scripts/profile_env.py [--batch 1024 16384] [--system linear_vehicle]
+    python benchmarks/bench.py profile [--batch 1024 16384] [--system linear_vehicle]
         [--steps 200] [--threads 1] [--cprofile]
 """
 
