@@ -118,8 +118,8 @@ def _check_train_budget(cfg: DictConfig) -> None:
 
 def _check_updates(cfg: DictConfig) -> None:
     """That the run makes at least one gradient update (its episodes as planned by
-    :func:`laa_rl.train.episode_plan`)."""
-    from laa_rl.train import episode_plan
+    :func:`laa_rl.episodes.episode_plan`)."""
+    from laa_rl.episodes import episode_plan
 
     t = cfg.train
     ups, starts, size = float(t.updates_per_step), int(t.learning_starts), int(t.buffer_size)
@@ -183,7 +183,7 @@ def _check_eval_budget(e: DictConfig) -> None:
 def _check_env(cfg: DictConfig) -> tuple[int, int]:
     """Build the system, the training network and the whole stack (one env each)."""
     from laa_rl.envs import make_network, make_system
-    from laa_rl.train import make_train_env, system_dims
+    from laa_rl.factories import make_train_env, system_dims
 
     system = {"name": cfg.system.name, **OmegaConf.to_container(cfg.system.env, resolve=True)}
     where = f"system={cfg.system.name}, system.env"
@@ -195,21 +195,22 @@ def _check_env(cfg: DictConfig) -> tuple[int, int]:
 
 
 def _make_laa(cfg: DictConfig, dims: tuple[int, int]):
-    from laa_rl.train import make_laa
+    from laa_rl.factories import make_laa
 
     return make_laa(cfg, *dims)
 
 
 def _check_training_parts(cfg: DictConfig, laa: torch.nn.Module) -> None:
     """train's own checks, then the buffer, optimizer, schedule and loss it would build."""
-    from laa_rl import train
+    from laa_rl import factories
+    from laa_rl.losses import make_loss_fn
 
     tcfg = OmegaConf.to_container(cfg.train, resolve=True)
-    train._validate_train_cfg(tcfg)  # train's own checks, run early
-    train.make_replay_buffer(tcfg)
-    train.make_optimizer(laa, tcfg)
-    train.scheduled_lr(tcfg, 0, 1)
-    train.make_loss_fn(laa, tcfg)
+    factories.validate_train_cfg(tcfg)  # train's own checks, run early
+    factories.make_replay_buffer(tcfg)
+    factories.make_optimizer(laa, tcfg)
+    factories.scheduled_lr(tcfg, 0, 1)
+    make_loss_fn(laa, tcfg)
 
 
 def _check_eval_parts(cfg: DictConfig, dims: tuple[int, int]) -> None:

@@ -1,0 +1,75 @@
+"""How a training run lays out its slots: the episode plan, the chunks of a round, and the
+warm-up rollout that fits the LAA's scales.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator, Mapping
+
+import torch
+from omegaconf import DictConfig
+from tensordict import TensorDictBase
+from torchrl.envs.utils import RandomPolicy
+
+from laa_rl.factories import make_train_env
+
+#: the scale warm-up's env seed is ``seed + SCALING_SEED_OFFSET`` (evaluation uses
+#: ``seed + eval.seed_offset``, 1000 by default)
+SCALING_SEED_OFFSET = 7919
+
+
+def episode_plan(tcfg: Mapping, network: Mapping) -> tuple[int, int]:
+    """``(episode_len, rounds)`` of a run: ``train.episode_len`` and
+    ``ceil(train.episodes / train.num_envs)`` rounds, unless episodes must be longer.
+
+    A fixed network whose stationary mean age (:func:`laa_rl.network.average_age`) times
+    ``train.episode_len_mean_ages`` exceeds ``episode_len`` (heavy load, p close to q: 233
+    slots at p = 0.297, q = 0.3; 500-9900 at q = 0.007) would train only on the transient
+    from the reset, never on the ages it is tested on. Its episodes are then made longer
+    and fewer, keeping the batched slots (``rounds * episode_len``), hence the frames and the
+    gradient updates, as planned: ``rounds`` becomes the largest count whose episodes are
+    long enough (at least 1, so episodes reach at most ``rounds * episode_len`` slots).
+    ``null`` keeps the plan as configured; a varying network keeps it too.
+    """
+    episode_len = int(tcfg["episode_len"])
+    rounds = math.ceil(int(tcfg["episodes"]) / int(tcfg["num_envs"]))
+    factor = tcfg["episode_len_mean_ages"]
+    if factor is None or network.get("mode", "fixed") != "fixed":
+        return episode_len, rounds
+    from laa_rl.network import average_age
+
+    needed = math.ceil(float(factor) * float(average_age(network["p"], network["q"])))
+    if needed <= episode_len:
+        return episode_len, rounds
+    batched_slots = rounds * episode_len
+    rounds = max(1, batched_slots // needed)
+    return batched_slots // rounds, rounds
+
+
+def chunk_lengths(episode_len: int, chunk_len: int) -> Iterator[int]:
+    """The lengths of the chunks a round of ``episode_len`` slots is collected in:
+    ``chunk_len`` each, the last one shorter if ``chunk_len`` does not divide it."""
+    done = 0
+    while done < episode_len:
+        step = min(chunk_len, episode_len - done)
+        yield step
+        done += step
+
+
+def scaling_rollout(cfg: DictConfig) -> TensorDictBase:
+    """The warm-up that fits the LAA's scales: ``train.scaling_envs`` episodes of
+    ``train.scaling_warmup`` slots under the random controls, on its own env stack.
+
+    Its size is its own, not the training run's (``num_envs`` is 1 in the paper preset), so
+    every preset fits the same scales for a system and network; its seed (env and controls)
+    is derived from the run's seed and kept apart from the training and evaluation streams.
+    """
+    envs, slots = int(cfg.train.scaling_envs), int(cfg.train.scaling_warmup)
+    seed = int(cfg.seed) + SCALING_SEED_OFFSET
+    env = make_train_env(cfg, num_envs=envs, seed=seed)
+    # the random controls draw from torch's global RNG: a forked, seeded one keeps the
+    # warm-up a function of the seed alone and leaves the training stream untouched
+    with torch.random.fork_rng(devices=[]), torch.no_grad():
+        torch.manual_seed(seed)
+        return env.rollout(max(slots, 2), RandomPolicy(env.action_spec), break_when_any_done=False)

@@ -1,0 +1,185 @@
+"""Where a run's config becomes objects: the env stack, the LAA, the replay buffer, the
+optimizer and its schedule, the logger.
+
+Training (:mod:`laa_rl.train`), evaluation (:mod:`laa_rl.evaluate`), the config checks
+(:mod:`laa_rl.validate`) and the jobs build them from here, so one config gives the same
+objects everywhere. Every setting is read from the config as composed (``conf/``: the
+defaults live there only); a missing key is an error.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data.replay_buffers import RandomSampler, SliceSampler
+from torchrl.envs import EnvBase, TransformedEnv
+
+from laa_rl.checks import check_choice
+from laa_rl.estimators.laa import LAA
+
+REPLAY_MODES = ("transition", "sequence")
+REPLAY_STATES = ("stored", "zero")
+RESUME_MODES = ("auto", True, False)
+
+
+def config_dict(cfg: Any) -> dict:
+    """A config section as a plain, resolved ``dict`` (``{}`` for ``None``)."""
+    if isinstance(cfg, DictConfig):
+        return OmegaConf.to_container(cfg, resolve=True)  # type: ignore[return-value]
+    return dict(cfg) if cfg is not None else {}
+
+
+def validate_train_cfg(tcfg: Mapping) -> None:
+    """``ValueError`` naming the first ``train.*`` setting out of its range (the sizes, the
+    episode plan, the warm-up, the update rate, ``resume``, ``max_grad_norm``)."""
+    names = ("num_envs", "episodes", "episode_len", "chunk_len", "batch_size", "scaling_envs")
+    for name in names:
+        if int(tcfg[name]) < 1:
+            raise ValueError(f"train.{name}={tcfg[name]} must be >= 1")
+    factor = tcfg.get("episode_len_mean_ages")
+    if factor is not None and not (math.isfinite(float(factor)) and float(factor) > 0):
+        raise ValueError(f"train.episode_len_mean_ages={factor} must be > 0 (or null: off)")
+    if int(tcfg["scaling_warmup"]) < 2:
+        raise ValueError(f"train.scaling_warmup={tcfg['scaling_warmup']} must be >= 2 (slots)")
+    if float(tcfg["updates_per_step"]) < 0:
+        raise ValueError(f"train.updates_per_step={tcfg['updates_per_step']} must be >= 0")
+    if tcfg["resume"] not in RESUME_MODES:
+        raise ValueError(f"train.resume={tcfg['resume']!r} is not one of {RESUME_MODES}")
+    norm = tcfg.get("max_grad_norm")
+    if norm is not None and not float(norm) > 0:
+        raise ValueError(f"train.max_grad_norm={norm} must be > 0 (or null: no clipping)")
+
+
+# --------------------------------------------------------------------------- env and model
+def make_train_env(cfg: DictConfig, *, num_envs: int, seed: int) -> EnvBase:
+    """The env stack of the config (``laa_rl.envs.make_env``), batched over ``num_envs``."""
+    from laa_rl.envs import make_env
+
+    system = {"name": cfg.system.name, **config_dict(cfg.system.env)}
+    return make_env(
+        system,
+        config_dict(cfg.network),
+        config_dict(cfg.age),
+        num_envs=num_envs,
+        seed=seed,
+        device=cfg.device,
+    )
+
+
+def system_dims(env: EnvBase) -> tuple[int, int]:
+    """``(measurement_dim, target_dim)`` of the system under an env stack."""
+    base = env.base_env if isinstance(env, TransformedEnv) else env
+    while isinstance(base, TransformedEnv):
+        base = base.base_env
+    return int(base.measurement_dim), int(base.target_dim)
+
+
+def make_laa(cfg: DictConfig, measurement_dim: int, target_dim: int) -> LAA:
+    """The LAA of ``cfg.estimator`` for a system with these dims.
+
+    Every setting is read from the config as composed (``conf/estimator/*.yaml``,
+    ``conf/system/*.yaml``, ``conf/train/*.yaml``: the defaults live there only); a missing
+    key is an error. A checkpoint's stored config gets the settings added after it was
+    written from :data:`laa_rl.evaluate.CHECKPOINT_BACKFILL`.
+    """
+    est = cfg.estimator
+    replay_state = cfg.train["replay_state"]
+    check_choice("train.replay_state", replay_state, REPLAY_STATES)
+    replay = cfg.train["replay"]
+    check_choice("train.replay", replay, REPLAY_MODES)
+    return LAA(
+        measurement_dim,
+        target_dim,
+        use_age=bool(est.use_age),
+        age_key=str(est.age_key),
+        hidden_size=int(est.hidden_size),
+        parameterisation=str(est.parameterisation),
+        feature_scale=_opt_list(est["feature_scale"]),
+        delta_scale=_opt_list(est["delta_scale"]),
+        angle_components=list(cfg.system["angle_components"]),
+        invariant_components=list(cfg.system["invariant_components"]),
+        age_transform=str(est.age_transform),
+        age_scale=float(est.age_scale),
+        carry_lstm_state=not (replay == "transition" and replay_state == "zero"),
+        increment_scale=str(est["increment_scale"]),
+    )
+
+
+def _opt_list(value: Any) -> list[float] | None:
+    return None if value is None else [float(v) for v in value]
+
+
+# --------------------------------------------------------------------------- replay and updates
+def make_replay_buffer(tcfg: DictConfig | Mapping) -> TensorDictReplayBuffer:
+    """``TensorDictReplayBuffer`` over ``LazyTensorStorage(buffer_size)``.
+
+    Transition replay samples ``batch_size`` experiences uniformly; sequence replay samples
+    ``batch_size // (seq_len - burn_in)`` slices of ``seq_len`` slots within one segment.
+    """
+    size = int(tcfg["buffer_size"])
+    if size < 1:
+        raise ValueError(f"train.buffer_size={size} must be >= 1")
+    if tcfg["replay"] == "sequence":
+        seq_len, burn_in = int(tcfg["seq_len"]), int(tcfg["burn_in"])
+        if not 0 <= burn_in < seq_len <= int(tcfg["chunk_len"]):
+            raise ValueError(
+                f"need 0 <= train.burn_in ({burn_in}) < train.seq_len ({seq_len}) "
+                f"<= train.chunk_len ({tcfg['chunk_len']})"
+            )
+        num_slices = max(1, int(tcfg["batch_size"]) // (seq_len - burn_in))
+        sampler = SliceSampler(slice_len=seq_len, traj_key="traj", strict_length=True)
+        batch = num_slices * seq_len
+    else:
+        sampler = RandomSampler()
+        batch = int(tcfg["batch_size"])
+    return TensorDictReplayBuffer(
+        storage=LazyTensorStorage(size), sampler=sampler, batch_size=batch
+    )
+
+
+def make_optimizer(model: torch.nn.Module, tcfg: DictConfig | Mapping) -> torch.optim.Adam:
+    """Adam with the paper's L2 weight decay (``torch.optim.Adam(weight_decay=...)``)."""
+    return torch.optim.Adam(
+        model.parameters(), lr=float(tcfg["lr"]), weight_decay=float(tcfg["weight_decay"])
+    )
+
+
+def scheduled_lr(tcfg: Mapping, update: int, total_updates: int) -> float:
+    """Learning rate of gradient step ``update`` (0-based): ``constant`` (the paper) or
+    ``cosine`` from ``lr`` down to ``lr_min`` over the planned ``total_updates``.
+
+    A pure function of the step counter, so a resumed run follows the same schedule.
+    """
+    lr, schedule = float(tcfg["lr"]), tcfg.get("lr_schedule", "constant")
+    if schedule == "constant":
+        return lr
+    if schedule != "cosine":
+        raise ValueError(f"train.lr_schedule={schedule!r} is not one of ('constant', 'cosine')")
+    lr_min = float(tcfg.get("lr_min", 0.0))
+    frac = min(update / max(total_updates, 1), 1.0)
+    return lr_min + (lr - lr_min) * 0.5 * (1.0 + math.cos(math.pi * frac))
+
+
+def set_lr(optimizer: torch.optim.Optimizer, lr: float) -> None:
+    """Set the learning rate of every parameter group."""
+    for group in optimizer.param_groups:
+        group["lr"] = lr
+
+
+def make_logger(cfg: DictConfig, run_dir: Path):
+    """A ``torchrl.record.loggers`` logger (``logger.backend``: csv, tensorboard, wandb, none)."""
+    from torchrl.record.loggers import get_logger
+
+    backend = cfg.logger.backend
+    if backend in (None, "", "none"):
+        return None
+    kwargs = {}
+    if backend == "wandb":
+        kwargs["wandb_kwargs"] = {"project": cfg.logger.project, "dir": str(run_dir)}
+    return get_logger(backend, logger_name=str(run_dir / "logs"), experiment_name="laa", **kwargs)
