@@ -4,6 +4,7 @@ should catch it, count what survives.
     python tools/mutation/mutate.py --list                       # the targets of targets.toml
     nice -n 10 python tools/mutation/mutate.py network.queue network.theory
     python tools/mutation/mutate.py train.loss --max-mutants 5   # a smoke run
+    nice -n 15 python tools/mutation/mutate.py estimators.filters --sample 60   # an estimate
     python tools/mutation/mutate.py network.queue --rerun outputs/mutation/results.jsonl
 
 What it does, per target of ``tools/mutation/targets.toml`` (a file, the functions to mutate
@@ -36,10 +37,16 @@ in it, and the test stages that should catch a bug there):
    the imports. ``laa_rl`` itself is imported fresh in every child (and no bytecode is
    cached), so the child sees the mutant. A stage that fails kills the mutant (later
    stages are skipped); a child past the timeout is killed and counts as killed too.
+   With ``--sample N`` (``--sample-seed``, default 0) only a seeded random sample of ``N``
+   mutants per target runs (see :func:`sample_mutants`: every mutant has the same chance
+   ``N / total``, and each function gets its share of the sample, +-1), so the kill rate
+   estimates the whole target's; ``--max-mutants N`` takes the first ``N`` instead (a smoke
+   run, biased to the first functions).
 4. **Report**: ``<out>/results.jsonl`` (one line per mutant: id, status, seconds, the
    mutated line) and ``<out>/summary.md``: per target the mutants, killed, survived, the
    ones listed as equivalent in ``tools/mutation/equivalent.toml`` (with the reason), and
-   the kill rate of the non-equivalent ones, with every survivor shown.
+   the kill rate of the non-equivalent ones, with every survivor shown. A target run in
+   part (a sample) says so (``40 of 192``), with a 95% Wilson interval for its kill rate.
 
 Mutant ids are ``<file>::<function>::<operator>::<original> -> <mutated>#<k>`` (k counts
 equal ids within the function), so they survive edits elsewhere in the file.
@@ -51,7 +58,9 @@ import argparse
 import ast
 import copy
 import json
+import math
 import os
+import random
 import shutil
 import signal
 import subprocess
@@ -289,6 +298,50 @@ def _col(line: str, byte_col: int) -> int:
     return len(line.encode()[:byte_col].decode(errors="ignore"))
 
 
+def sample_mutants(mutants: list[Mutant], n: int, seed: int, name: str) -> list[Mutant]:
+    """A seeded random sample of ``n`` of ``mutants``, stratified over their functions.
+
+    The mutants are shuffled within each function (``file::function``), the functions are
+    laid end to end in their order, and every ``total / n``-th mutant is taken from a random
+    start (systematic sampling): each mutant is taken with probability ``n / total``, each
+    function gets ``n`` x its share of the mutants, rounded up or down, and no mutant twice.
+    The generator is seeded by ``seed`` and the target's ``name``, so a seed gives the same
+    sample on every run and machine, and targets get independent samples. The sample keeps
+    the mutants' order in the file.
+    """
+    if n >= len(mutants):
+        return list(mutants)
+    if n < 1:
+        raise ValueError(f"sample size must be >= 1, got {n}")
+    rng = random.Random(f"{seed}:{name}")
+    strata: dict[tuple[str, str], list[int]] = {}
+    for index, mutant in enumerate(mutants):
+        strata.setdefault((mutant.file, mutant.function), []).append(index)
+    order: list[int] = []
+    for indices in strata.values():
+        rng.shuffle(indices)
+        order += indices
+    step = len(mutants) / n
+    start = rng.random() * step
+    chosen = {order[math.floor(start + k * step)] for k in range(n)}
+    return [mutants[i] for i in sorted(chosen)]
+
+
+def wilson_interval(killed: int, total: int, z: float = 1.96) -> tuple[float, float]:
+    """The Wilson score interval of a proportion ``killed / total`` (95% for ``z = 1.96``).
+
+    No finite-population correction: for a sample of a target's mutants it is a little
+    wider than it need be. ``(0, 1)`` when ``total`` is 0.
+    """
+    if total == 0:
+        return 0.0, 1.0
+    p = killed / total
+    denominator = 1 + z * z / total
+    centre = (p + z * z / (2 * total)) / denominator
+    half = z * math.sqrt(p * (1 - p) / total + z * z / (4 * total * total)) / denominator
+    return max(centre - half, 0.0), min(centre + half, 1.0)
+
+
 # --------------------------------------------------------------------------- runner
 class ForkRunner:
     """Runs pytest in forked children of a process that imported the heavy modules once."""
@@ -396,6 +449,9 @@ def run_target(runner: ForkRunner, snapshot: Path, target: dict, args, log, emit
         for name, text in originals.items()
         for m in make_mutants(name, text, list(target["functions"]))
     ]
+    population = len(mutants)
+    if args.sample:
+        mutants = sample_mutants(mutants, args.sample, args.sample_seed, target["name"])
     if args.rerun_ids is not None:  # only the survivors of an earlier run
         mutants = [m for m in mutants if m.id in args.rerun_ids]
     if args.max_mutants:
@@ -410,7 +466,7 @@ def run_target(runner: ForkRunner, snapshot: Path, target: dict, args, log, emit
             raise RuntimeError(f"{target['name']}: the clean tests do not pass ({stage})")
         clean += seconds
     timeout = args.timeout_factor * clean + 10.0
-    log(f"{target['name']}: {len(mutants)} mutants, clean run {clean:.1f} s")
+    log(f"{target['name']}: {len(mutants)} of {population} mutants, clean run {clean:.1f} s")
     for i, mutant in enumerate(mutants, 1):
         path, original = snapshot / mutant.file, originals[mutant.file]
         path.write_text(original[: mutant.start] + mutant.replacement + original[mutant.end :])
@@ -425,38 +481,75 @@ def run_target(runner: ForkRunner, snapshot: Path, target: dict, args, log, emit
         finally:
             path.write_text(original)
         row = {**asdict(mutant), "target": target["name"], "status": status}
+        row["population"] = population  # the target's mutant count (a sample runs fewer)
         emit({**row, "seconds": round(total, 2)})
         mark = "." if status != "survived" else "S"
         log(f"  [{i}/{len(mutants)}] {mark} {total:5.1f}s {mutant.function}: {mutant.after}")
 
 
+def _rate(killed: int, survived: int) -> str:
+    """``killed / (killed + survived)`` as a percentage (``-`` when there are none)."""
+    total = killed + survived
+    return f"{killed / total:.1%}" if total else "-"
+
+
+def _interval(killed: int, survived: int) -> str:
+    """The 95% Wilson interval of the kill rate, ``[lo, hi]`` in percent."""
+    lo, hi = wilson_interval(killed, killed + survived)
+    return f"[{lo:.1%}, {hi:.1%}]"
+
+
 def summarise(results: list[dict], equivalent: dict[str, str], targets: list[str]) -> str:
-    """The markdown summary: counts and kill rate per target, and every survivor."""
+    """The markdown summary: counts and kill rate per target, and every survivor.
+
+    A target whose rows are fewer than its mutants (``population``: a ``--sample`` or
+    ``--max-mutants`` run) shows ``run of total`` and the 95% Wilson interval of its kill
+    rate; the **all** row then also gives the estimate over all the targets' mutants (each
+    target's counts scaled by total / run).
+    """
     lines = [
         "# Mutation run",
         "",
-        "| target | mutants | killed | survived | equivalent | kill rate |",
+        "| target | mutants run | of | killed | survived | equivalent | kill rate | 95% interval |",
+        "|---|---|---|---|---|---|---|---|",
     ]
-    lines.append("|---|---|---|---|---|---|")
     survivors = []
     grand = [0, 0, 0, 0]
+    scaled = [0.0, 0.0]  # killed and survived, each target's scaled to all its mutants
+    partial = False
     for name in targets:
         rows = [r for r in results if r["target"] == name]
         equiv = [r for r in rows if r["status"] == "survived" and r["id"] in equivalent]
         survived = [r for r in rows if r["status"] == "survived" and r["id"] not in equivalent]
         killed = [r for r in rows if r["status"] in ("killed", "timeout")]
-        rate = len(killed) / max(len(killed) + len(survived), 1)
         counts = (len(rows), len(killed), len(survived), len(equiv))
         grand = [a + b for a, b in zip(grand, counts, strict=True)]
+        population = max((r.get("population", 0) for r in rows), default=0) or len(rows)
+        complete = population <= len(rows)
+        partial |= not complete
+        scale = population / max(len(rows), 1)
+        scaled = [scaled[0] + scale * len(killed), scaled[1] + scale * len(survived)]
+        interval = "complete" if complete else _interval(len(killed), len(survived))
         lines.append(
-            f"| {name} | {counts[0]} | {counts[1]} | {counts[2]} | {counts[3]} | {rate:.1%} |"
+            f"| {name} | {counts[0]} | {population} | {counts[1]} | {counts[2]} | {counts[3]} "
+            f"| {_rate(len(killed), len(survived))} | {interval} |"
         )
         survivors += survived
-    rate = grand[1] / max(grand[1] + grand[2], 1)
+    interval = _interval(grand[1], grand[2]) if partial else "complete"
     lines.append(
-        f"| **all** | {grand[0]} | {grand[1]} | {grand[2]} | {grand[3]} | **{rate:.1%}** |"
+        f"| **all** | {grand[0]} | | {grand[1]} | {grand[2]} | {grand[3]} "
+        f"| **{_rate(grand[1], grand[2])}** | {interval} |"
     )
-    lines += ["", "Kill rate = killed / (killed + survived), equivalent mutants left out.", ""]
+    lines += ["", "Kill rate = killed / (killed + survived), equivalent mutants left out."]
+    if partial:
+        estimate = scaled[0] / max(scaled[0] + scaled[1], 1e-12)
+        lines += [
+            "Targets with fewer mutants run than they have were sampled: their kill rate",
+            "estimates the target's, with its 95% Wilson interval. Over all the mutants of",
+            f"these targets (each target's counts scaled by total / run) the estimate is "
+            f"**{estimate:.1%}**.",
+        ]
+    lines.append("")
     if survivors:
         lines += ["## Survivors", ""]
         lines += [f"- `{r['id']}` (line {r['line']}): `{r['after']}`" for r in survivors]
@@ -474,7 +567,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--equivalent", type=Path, default=HERE / "equivalent.toml")
     parser.add_argument("--out", type=Path, default=ROOT / "outputs" / "mutation")
     parser.add_argument("--worktree", action="store_true", help="mutate the working tree copy")
-    parser.add_argument("--max-mutants", type=int, default=0, help="per target (0: all)")
+    parser.add_argument(
+        "--max-mutants", type=int, default=0, help="the first N per target (0: all; a smoke run)"
+    )
+    parser.add_argument(
+        "--sample", type=int, default=0, help="a seeded random sample of N per target (0: all)"
+    )
+    parser.add_argument("--sample-seed", type=int, default=0, help="the seed of --sample")
     parser.add_argument("--timeout-factor", type=float, default=3.0)
     parser.add_argument("--list", action="store_true", help="list targets and mutant counts")
     parser.add_argument(
@@ -488,6 +587,8 @@ def main(argv: list[str] | None = None) -> int:
         help="only write summary.md from these results.jsonl (later files override earlier)",
     )
     args = parser.parse_args(argv)
+    if args.sample < 0:
+        parser.error(f"--sample must be >= 0 (0: all mutants), got {args.sample}")
 
     config = tomllib.loads(args.config.read_text())
     targets = {t["name"]: t for t in config["target"]}
@@ -540,6 +641,10 @@ def main(argv: list[str] | None = None) -> int:
             for name in chosen:
                 run_target(runner, snapshot, targets[name], args, print, emit)
         summary = summarise(results, equivalent, chosen)
+        if args.sample:
+            summary += (
+                f"\nSampled: {args.sample} mutants per target, --sample-seed {args.sample_seed}.\n"
+            )
         summary += f"\nWall time {time.perf_counter() - start:.0f} s.\n"
         (args.out / "summary.md").write_text(summary)
         print(summary)
