@@ -1,11 +1,12 @@
 """Argument checks shared by every layer: a ``ValueError`` that names the value and its range.
 
 The bottom of the package with :mod:`laa_rl.keys` (it imports nothing from ``laa_rl``), so
-systems, estimators, filters and the training code all check their arguments with the same
-three functions and the same messages::
+the network, systems, estimators, filters and the training code all check their arguments
+with the same functions and the same messages::
 
     check_positive("dt", 0.0)            ->  dt must be in (0, inf], got 0.0
     check_finite_positive("dt", inf)     ->  dt must be in (0, inf), got inf
+    check_probability("p", 1.5)          ->  p must lie in (0, 1], got 1.5
     check_choice("stale", "drop", ("ignore", "restart"))
                                          ->  stale='drop' is not one of ('ignore', 'restart')
 
@@ -18,7 +19,9 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable
 
-__all__ = ["check_choice", "check_finite_positive", "check_positive"]
+import torch
+
+__all__ = ["check_choice", "check_finite_positive", "check_positive", "check_probability"]
 
 
 def check_positive(name: str, value: float, *, allow_zero: bool = False) -> float:
@@ -39,6 +42,24 @@ def check_finite_positive(name: str, value: float, *, allow_zero: bool = False) 
         allowed = "[0, inf)" if allow_zero else "(0, inf)"
         raise ValueError(f"{name} must be in {allowed}, got {value!r}")
     return value
+
+
+def check_probability(name: str, value: float | int | torch.Tensor) -> None:
+    """Raise ``ValueError`` unless every entry of ``value`` lies in ``(0, 1]``.
+
+    NaN is rejected too (it lies in no range), and so are bools (``True`` is no probability,
+    even though Python reads it as 1).
+    """
+    if isinstance(value, bool) or (isinstance(value, torch.Tensor) and value.dtype == torch.bool):
+        raise ValueError(f"{name} must be a number in (0, 1], got the bool {value!r}")
+    if isinstance(value, torch.Tensor):
+        bad = ~((value > 0) & (value <= 1))
+        if bool(bad.any()):
+            first = value[bad].flatten()[0].item()
+            raise ValueError(f"{name} must lie in (0, 1], got {first!r} (in {name}={value!r})")
+        return
+    if not (isinstance(value, float | int) and 0 < value <= 1) or math.isnan(value):
+        raise ValueError(f"{name} must lie in (0, 1], got {value!r}")
 
 
 def check_choice(name: str, value: object, allowed: Iterable[object]) -> None:

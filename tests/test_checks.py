@@ -3,8 +3,14 @@
 import math
 
 import pytest
+import torch
 
-from laa_rl.checks import check_choice, check_finite_positive, check_positive
+from laa_rl.checks import (
+    check_choice,
+    check_finite_positive,
+    check_positive,
+    check_probability,
+)
 
 
 @pytest.mark.parametrize(
@@ -46,3 +52,25 @@ def test_check_choice():
         check_choice("stale", "drop", ["ignore", "restart"])
     with pytest.raises(ValueError, match=r"mode=None is not one of \('a',\)"):
         check_choice("mode", None, ("a",))
+
+
+@pytest.mark.parametrize("value", [1e-12, 0.5, 1, 1.0, torch.tensor([0.1, 1.0])])
+def test_check_probability_accepts_the_half_open_unit_interval(value):
+    check_probability("p", value)
+
+
+@pytest.mark.parametrize(
+    ("value", "message"),
+    [
+        (0.0, r"p must lie in \(0, 1\], got 0\.0"),
+        (1.5, r"p must lie in \(0, 1\], got 1\.5"),
+        (math.nan, r"p must lie in \(0, 1\], got nan"),
+        ("0.5", r"p must lie in \(0, 1\], got '0\.5'"),
+        (True, r"p must be a number in \(0, 1\], got the bool True"),
+        (torch.tensor([0.5, 0.0, 2.0]), r"p must lie in \(0, 1\], got 0\.0 \(in p=tensor"),
+        (torch.tensor([True]), r"p must be a number in \(0, 1\], got the bool"),
+    ],
+)
+def test_check_probability_refuses_and_names_the_first_bad_entry(value, message):
+    with pytest.raises(ValueError, match=message):
+        check_probability("p", value)

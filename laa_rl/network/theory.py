@@ -1,34 +1,19 @@
 """Closed-form mean age of information of the discrete-time FCFS Geo/Geo/1 queue.
 
 The timing convention is the one of :mod:`laa_rl.keys` (arrival, then service, then age
-update, all inside the same slot). Pure Python / torch, no TorchRL.
+update, all inside the same slot). Pure Python / torch, no TorchRL. The range check of a
+probability is :func:`laa_rl.checks.check_probability` (importable from here too).
 """
 
 from __future__ import annotations
 
-import math
-
 import torch
 
+from laa_rl.checks import check_probability
+
+__all__ = ["average_age", "check_probability", "check_stable"]
+
 Number = float | int
-
-
-def check_probability(name: str, value: Number | torch.Tensor) -> None:
-    """Raise ``ValueError`` unless every entry of ``value`` lies in ``(0, 1]``.
-
-    NaN is rejected too (it lies in no range), and so are bools (``True`` is no probability,
-    even though Python reads it as 1).
-    """
-    if isinstance(value, bool) or (isinstance(value, torch.Tensor) and value.dtype == torch.bool):
-        raise ValueError(f"{name} must be a number in (0, 1], got the bool {value!r}")
-    if isinstance(value, torch.Tensor):
-        bad = ~((value > 0) & (value <= 1))
-        if bool(bad.any()):
-            first = value[bad].flatten()[0].item()
-            raise ValueError(f"{name} must lie in (0, 1], got {first!r} (in {name}={value!r})")
-        return
-    if not (isinstance(value, Number) and 0 < value <= 1) or math.isnan(value):
-        raise ValueError(f"{name} must lie in (0, 1], got {value!r}")
 
 
 def check_stable(p: Number | torch.Tensor, q: Number | torch.Tensor) -> None:
