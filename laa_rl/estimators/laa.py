@@ -41,19 +41,12 @@ the ``state_dict``.
 
 The hold error by age
 ---------------------
-:meth:`LAA.fit_scaling` also fits ``sigma_c(Delta)``, the root-mean-square error of the hold
-estimator ``y(t)[c] - s~(t)[c]`` as a function of the state-group age, on a grid uniform in
-``log1p(Delta)`` (:data:`AGE_GRID_STEP`; ages 0, 0.65, 1.7, 3.5, ... slots), interpolated
-log-linearly between grid points and held flat beyond the last populated one; sparse points
-are interpolated from their neighbours, the curve is made non-decreasing, and age 0 (where
-hold is exact) takes the one-slot value. It serves two purposes:
-
-* ``increment_scale="age"``: the output increment is scaled by it,
-  ``y^(t) = s~(t) + sigma(Delta(t)) * o(t)``, so one unit of FC2's output is "the hold
-  estimator's typical error at this age", from an age-0 increment of ~0 to the hundreds of
-  metres of an outage; ``"constant"`` (the default before) uses ``delta_scale``;
-* the age-balanced training loss (``train.loss_weighting=hold``, :mod:`laa_rl.train`), which
-  divides each squared error by ``sigma_c(Delta)^2``.
+:meth:`LAA.fit_scaling` also fits ``sigma_c(Delta)``, the hold estimator's root-mean-square
+error at each state-group age (:mod:`laa_rl.estimators.laa_scaling`). With
+``increment_scale="age"`` the output increment is scaled by it,
+``y^(t) = s~(t) + sigma(Delta(t)) * o(t)`` (``"constant"``: by ``delta_scale``); the
+age-balanced training loss (``train.loss_weighting=hold``, :mod:`laa_rl.losses`) divides each
+squared error by ``sigma_c(Delta)^2``.
 
 Recurrent state and resets
 --------------------------
@@ -72,7 +65,6 @@ any stored state (``train.replay_state=zero``).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import torch
@@ -92,17 +84,36 @@ from laa_rl.estimators.base import (
     resolve_recurrent_mode,
     state_key,
 )
+from laa_rl.estimators.laa_scaling import (
+    AGE_GRID_SIZE,
+    AGE_GRID_STEP,
+    MIN_GRID_SAMPLES,
+    component_mask,
+    default_hold_error,
+    fit_hold_error,
+    hold_error_at,
+    scale_buffer,
+    wrap_angle,
+)
+
+__all__ = [
+    "AGE_GRID_SIZE",
+    "AGE_GRID_STEP",
+    "AGE_TRANSFORMS",
+    "INCREMENT_SCALES",
+    "LAA",
+    "MIN_GRID_SAMPLES",
+    "NUM_AGE_GROUPS",
+    "PARAMETERISATIONS",
+    "fit_hold_error",
+    "laa_parameter_count",
+    "wrap_angle",
+]
 
 PARAMETERISATIONS = ("relative", "raw")
 AGE_TRANSFORMS = ("log1p", "scale", "none")
 INCREMENT_SCALES = ("constant", "age")
 NUM_AGE_GROUPS = 2  # (state, control), see laa_rl.keys
-#: spacing of the hold-error grid in log1p(age): points at expm1(k * step) slots
-AGE_GRID_STEP = 0.5
-#: grid points: the last is expm1(31 * 0.5) ~ 5.4e6 slots, beyond any episode
-AGE_GRID_SIZE = 32
-#: fewer warm-up samples than this at a grid point: interpolated from its neighbours
-MIN_GRID_SAMPLES = 32
 
 
 def laa_parameter_count(input_size: int, output_size: int, hidden_size: int = 64) -> int:
@@ -113,25 +124,9 @@ def laa_parameter_count(input_size: int, output_size: int, hidden_size: int = 64
     return lstm + fc1 + fc2
 
 
-def wrap_angle(x: torch.Tensor) -> torch.Tensor:
-    """Wrap angles in radians to [-pi, pi)."""
-    return torch.remainder(x + math.pi, 2 * math.pi) - math.pi
-
-
 def _as_dtype(x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
     """``x.to(dtype)``, skipping the call when it would be a no-op."""
     return x if x.dtype == dtype else x.to(dtype)
-
-
-def _as_buffer(values: Sequence[float] | None, size: int, name: str) -> torch.Tensor:
-    if values is None:
-        return torch.ones(size)
-    out = torch.as_tensor(list(values), dtype=torch.float32)
-    if out.shape != (size,):
-        raise ValueError(f"{name} must have {size} entries, got {list(values)}")
-    if not bool((out > 0).all()):
-        raise ValueError(f"{name} entries must be > 0, got {list(values)}")
-    return out
 
 
 class LAA(TensorDictModuleBase):
@@ -205,13 +200,8 @@ class LAA(TensorDictModuleBase):
                 "increment_scale='age' needs use_age=True and parameterisation='relative' "
                 f"(got use_age={use_age}, parameterisation={parameterisation!r})"
             )
-        for name, idx in (
-            ("angle_components", angle_components),
-            ("invariant_components", invariant_components),
-        ):
-            bad = [i for i in idx if not 0 <= i < measurement_dim]
-            if bad:
-                raise ValueError(f"{name} {bad} outside [0, {measurement_dim})")
+        angle_mask = component_mask("angle_components", angle_components, measurement_dim)
+        invariant = component_mask("invariant_components", invariant_components, measurement_dim)
         self.measurement_dim = int(measurement_dim)
         self.target_dim = int(target_dim)
         self.use_age = bool(use_age)
@@ -233,20 +223,17 @@ class LAA(TensorDictModuleBase):
                 self.fc2.weight.mul_(1e-2)
                 self.fc2.bias.zero_()
         self.register_buffer(
-            "feature_scale", _as_buffer(feature_scale, measurement_dim, "feature_scale")
+            "feature_scale", scale_buffer(feature_scale, measurement_dim, "feature_scale")
         )
-        self.register_buffer("delta_scale", _as_buffer(delta_scale, target_dim, "delta_scale"))
+        self.register_buffer("delta_scale", scale_buffer(delta_scale, target_dim, "delta_scale"))
         # sigma_c(Delta) on the age grid, [AGE_GRID_SIZE, target_dim]; fitted with the scales
         self.register_buffer("hold_error", torch.ones(AGE_GRID_SIZE, target_dim))
-        self._register_load_state_dict_pre_hook(_default_hold_error)
+        self._register_load_state_dict_pre_hook(default_hold_error)
         given = torch.tensor([feature_scale is not None, delta_scale is not None])
         self.register_buffer("scale_given", given)
-        angle_mask = torch.zeros(measurement_dim, dtype=torch.bool)
-        angle_mask[list(self.angle_components)] = True
         self.register_buffer("angle_mask", angle_mask, persistent=False)
         self.invariant_components = tuple(int(i) for i in invariant_components)
-        absolute_mask = torch.ones(measurement_dim)
-        absolute_mask[list(self.invariant_components)] = 0.0
+        absolute_mask = invariant.logical_not().to(torch.get_default_dtype())  # 0 at invariant
         self.register_buffer("absolute_mask", absolute_mask, persistent=False)
         self._has_angles = bool(self.angle_components)  # skip the wrap when there are none
         self._has_invariant = bool(self.invariant_components)
@@ -352,12 +339,7 @@ class LAA(TensorDictModuleBase):
     def hold_error_at(self, age: torch.Tensor) -> torch.Tensor:
         """``sigma(Delta)`` [*B, target_dim]: the fitted hold error at the state-group age
         ``age[..., 0]`` (slots), log-linear between grid points, flat past the grid."""
-        position = _grid_position(age[..., 0])
-        position = position.clamp(max=AGE_GRID_SIZE - 1.0)
-        low = position.floor().long().clamp(max=AGE_GRID_SIZE - 2)
-        frac = (position - low).unsqueeze(-1)
-        log_error = self.hold_error.log()
-        return torch.exp(torch.lerp(log_error[low], log_error[low + 1], frac))
+        return hold_error_at(self.hold_error, age)
 
     def output_scale(self, age: torch.Tensor | None) -> torch.Tensor:
         """What one unit of FC2's output is worth, per target component (units of y)."""
@@ -495,58 +477,3 @@ class LAA(TensorDictModuleBase):
             f"parameterisation={self.parameterisation!r}, "
             f"carry_lstm_state={self.carry_lstm_state}, increment_scale={self.increment_scale!r}"
         )
-
-
-def _grid_position(age: torch.Tensor) -> torch.Tensor:
-    """Where an age (slots) lies on the hold-error grid, in grid steps of ``log1p(age)``."""
-    return torch.log1p(age.clamp_min(0.0)) / AGE_GRID_STEP
-
-
-def _default_hold_error(state_dict, prefix, *args, **kwargs) -> None:
-    """Checkpoints made before the hold-error curve load with a flat one (unused by them)."""
-    key = prefix + "hold_error"
-    if key not in state_dict and prefix + "delta_scale" in state_dict:
-        delta = state_dict[prefix + "delta_scale"]
-        state_dict[key] = delta.expand(AGE_GRID_SIZE, delta.shape[-1]).clone()
-
-
-def fit_hold_error(
-    hold_delta: torch.Tensor, age: torch.Tensor, *, min_scale: float = 1e-3
-) -> torch.Tensor:
-    """``sigma_c`` on the age grid [AGE_GRID_SIZE, C] from samples of ``y - y~`` [S, C] and
-    their state-group ages [S] (slots).
-
-    Each sample goes to its nearest grid point in ``log1p(age)``; a point with at least
-    :data:`MIN_GRID_SAMPLES` samples gets their root-mean-square; the others are
-    interpolated (log-linearly) between populated neighbours and held flat past the last
-    one; the curve is then made non-decreasing in age and floored at ``min_scale``, and age
-    0 (hold's error is 0 there) takes the value of the next point (about one slot).
-    """
-    point = torch.round(_grid_position(age)).long()
-    point = point.clamp(max=AGE_GRID_SIZE - 1)
-    channels = hold_delta.shape[-1]
-    sums = hold_delta.new_zeros(AGE_GRID_SIZE, channels).index_add_(0, point, hold_delta.pow(2))
-    counts = torch.bincount(point, minlength=AGE_GRID_SIZE).to(hold_delta.dtype)
-    populated = counts >= MIN_GRID_SAMPLES
-    if not bool(populated.any()):  # too little data: one RMS for every age
-        rms = hold_delta.pow(2).mean(0).sqrt().clamp_min(min_scale)
-        return rms.expand(AGE_GRID_SIZE, channels).clone()
-    log_rms = (sums / counts.clamp_min(1.0).unsqueeze(-1)).sqrt().clamp_min(min_scale).log()
-    grid = torch.arange(AGE_GRID_SIZE, dtype=hold_delta.dtype)
-    known = grid[populated]
-    filled = torch.stack([_interp(grid, known, log_rms[populated, c]) for c in range(channels)], -1)
-    filled = filled.exp().cummax(0).values.clamp_min(min_scale)
-    # age 0 is a fresh measurement, which hold gets exactly right: give it the one-slot
-    # error, so a fresh slot weighs like a one-slot-old one and not 1 / min_scale^2
-    filled[0] = filled[1]
-    return filled
-
-
-def _interp(x: torch.Tensor, xp: torch.Tensor, fp: torch.Tensor) -> torch.Tensor:
-    """``numpy.interp`` in torch: linear between ``(xp, fp)``, flat outside (xp ascending)."""
-    right = torch.searchsorted(xp, x).clamp(1, max(len(xp) - 1, 1))
-    left = right - 1
-    if len(xp) == 1:
-        return fp.expand_as(x).clone()
-    frac = ((x - xp[left]) / (xp[right] - xp[left])).clamp(0.0, 1.0)
-    return fp[left] + frac * (fp[right] - fp[left])
