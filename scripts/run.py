@@ -1,6 +1,6 @@
 """Hydra entry point: train LAA by Algorithm 1, evaluate it against baselines, write results.
 
-    python scripts/run.py                                   # quick preset (a few minutes)
+    python scripts/run.py                                   # the quick preset
     python scripts/run.py system=cartpole network.p=0.3 network.q=0.5
     python scripts/run.py +experiment=ablation_noage
     python scripts/run.py -m network.p=0.01,0.1,0.297        # sweep (multirun)

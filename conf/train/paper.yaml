@@ -1,6 +1,6 @@
 # The paper's Algorithm 1 exactly: one env, M = 200 episodes x T = 40000 slots, one gradient
 # step per slot on a mini-batch of 256, replay memory 2e6, Adam 1e-4, L2 weight decay 1e-3.
-# Replay ratio = 1 * 256 / 1 = 256. (~8e6 updates: days on a CPU.) Replayed transitions start
+# Replay ratio = 1 * 256 / 1 = 256. (~8e6 updates.) Replayed transitions start
 # from zero LSTM state (train.replay_state=zero, inherited): Algorithm 1 stores only {I(t), y(t)}.
 defaults:
   - quick

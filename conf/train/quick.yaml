@@ -1,4 +1,4 @@
-# Quick preset: the default job, a few minutes on a 2-core CPU.
+# Quick preset: the default job, sized for a small CPU.
 # Replay ratio = updates_per_step * batch_size / num_envs samples drawn per stored experience.
 enabled: true
 num_envs: 128          # episodes run side by side (one batched env)

@@ -1,4 +1,4 @@
-# Smoke-test budget (tests, CI): seconds.
+# Smoke-test budget (tests, CI).
 defaults:
   - quick
   - _self_
