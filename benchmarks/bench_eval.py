@@ -25,7 +25,7 @@ import torch
 from hydra import compose, initialize_config_dir
 
 from laa_rl.evaluate import evaluate_network
-from laa_rl.train import make_laa, make_train_env, system_dims
+from laa_rl.factories import make_laa, make_train_env, system_dims
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
 BASELINES = {

@@ -38,10 +38,11 @@ from torchrl.envs.utils import RandomPolicy, step_mdp
 
 from laa_rl.envs import make_env
 from laa_rl.estimators.laa import LAA
+from laa_rl.factories import make_replay_buffer
 from laa_rl.losses import sequence_loss, transition_loss
 from laa_rl.network.queue import FCFSQueue
 from laa_rl.systems.linear_vehicle import linear_vehicle_step
-from laa_rl.train import experiences, make_replay_buffer
+from laa_rl.train import experiences
 
 FIELDS = {"prev": 4, "y_tilde": 6, "age": 2, "h": 64, "c": 64, "target": 4}
 

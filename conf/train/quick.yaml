@@ -5,7 +5,7 @@ num_envs: 128          # episodes run side by side (one batched env)
 episodes: 512          # -> ceil(512 / 128) = 4 rounds, 512k frames
 episode_len: 1000      # slots per episode (paper: 40000)
 # on a fixed network whose mean age x this exceeds episode_len, episodes become longer and
-# fewer, same frames and updates (laa_rl.train.episode_plan); null: as configured
+# fewer, same frames and updates (laa_rl.episodes.episode_plan); null: as configured
 episode_len_mean_ages: 8.0
 chunk_len: 50          # slots collected between update bursts (paper: 1)
 updates_per_step: 4.0  # gradient steps per batched slot -> replay ratio 4*256/128 = 8
