@@ -10,8 +10,9 @@ should catch it, count what survives.
 What it does, per target of ``tools/mutation/targets.toml`` (a file, the functions to mutate
 in it, and the test stages that should catch a bug there):
 
-1. **Snapshot**: the committed tree (``git archive HEAD``; ``--worktree`` copies the working
-   tree instead) is unpacked into a scratch directory. The repository itself is never
+1. **Snapshot**: the committed tree (``git archive HEAD``, or ``--rev REV``: runs split
+   over several calls then mutate the same commit; ``--worktree`` copies the working tree
+   instead) is unpacked into a scratch directory. The repository itself is never
    touched, so others can keep working and testing in it.
 2. **Mutants**: the AST of each named function is walked and every site of these operators
    gives one mutant each (strings, f-strings, ``raise`` statements, docstrings and type
@@ -399,8 +400,8 @@ class ForkRunner:
         return ("fail" if code == 1 else "error"), seconds
 
 
-def snapshot_tree(dest: Path, worktree: bool) -> None:
-    """The repository's committed tree (or working tree) unpacked into ``dest``."""
+def snapshot_tree(dest: Path, worktree: bool, rev: str = "HEAD") -> None:
+    """The repository's tree at ``rev`` (or its working tree) unpacked into ``dest``."""
     if worktree:
         files = subprocess.run(
             ["git", "ls-files", "-co", "--exclude-standard"],
@@ -415,17 +416,27 @@ def snapshot_tree(dest: Path, worktree: bool) -> None:
                 (dest / name).parent.mkdir(parents=True, exist_ok=True)
                 shutil.copy2(src, dest / name)
         return
-    archive = subprocess.run(["git", "archive", "HEAD"], cwd=ROOT, check=True, capture_output=True)
+    archive = subprocess.run(["git", "archive", rev], cwd=ROOT, check=True, capture_output=True)
     subprocess.run(["tar", "-x", "-C", str(dest)], input=archive.stdout, check=True)
 
 
-def _source(file: str, worktree: bool) -> str:
-    """The text of ``file`` as the run will see it: committed (HEAD) or working tree."""
+def _source(file: str, worktree: bool, rev: str = "HEAD") -> str:
+    """The text of ``file`` as the run will see it: at ``rev`` or in the working tree."""
     if worktree:
         return (ROOT / file).read_text()
     return subprocess.run(
-        ["git", "show", f"HEAD:{file}"], cwd=ROOT, check=True, capture_output=True, text=True
+        ["git", "show", f"{rev}:{file}"], cwd=ROOT, check=True, capture_output=True, text=True
     ).stdout
+
+
+def _describe(args: argparse.Namespace) -> str:
+    """Which tree a run mutated: the working tree or a commit (its short hash)."""
+    if args.worktree:
+        return "the working tree"
+    commit = subprocess.run(
+        ["git", "rev-parse", "--short", args.rev], cwd=ROOT, check=True, capture_output=True
+    )
+    return f"commit {commit.stdout.decode().strip()}"
 
 
 def load_equivalent(path: Path) -> dict[str, str]:
@@ -567,6 +578,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--equivalent", type=Path, default=HERE / "equivalent.toml")
     parser.add_argument("--out", type=Path, default=ROOT / "outputs" / "mutation")
     parser.add_argument("--worktree", action="store_true", help="mutate the working tree copy")
+    parser.add_argument("--rev", default="HEAD", help="the commit to mutate (default HEAD)")
     parser.add_argument(
         "--max-mutants", type=int, default=0, help="the first N per target (0: all; a smoke run)"
     )
@@ -601,7 +613,7 @@ def main(argv: list[str] | None = None) -> int:
             target = targets[name]
             count = 0
             for file in _files(target):
-                source = _source(file, args.worktree)
+                source = _source(file, args.worktree, args.rev)
                 count += len(make_mutants(file, source, list(target["functions"])))
             print(f"{name:22} {count:4d} mutants  {', '.join(_files(target))}")
         return 0
@@ -627,7 +639,7 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="laa_mutation_") as tmp:
         snapshot = Path(tmp)
-        snapshot_tree(snapshot, args.worktree)
+        snapshot_tree(snapshot, args.worktree, args.rev)
         runner = ForkRunner(snapshot, pytest_args)
         results: list[dict] = []
         start = time.perf_counter()
@@ -641,6 +653,7 @@ def main(argv: list[str] | None = None) -> int:
             for name in chosen:
                 run_target(runner, snapshot, targets[name], args, print, emit)
         summary = summarise(results, equivalent, chosen)
+        summary += f"\nMutated: {_describe(args)}.\n"
         if args.sample:
             summary += (
                 f"\nSampled: {args.sample} mutants per target, --sample-seed {args.sample_seed}.\n"
