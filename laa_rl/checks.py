@@ -21,7 +21,14 @@ from collections.abc import Iterable
 
 import torch
 
-__all__ = ["check_choice", "check_finite_positive", "check_positive", "check_probability"]
+__all__ = [
+    "check_choice",
+    "check_finite_positive",
+    "check_int",
+    "check_positive",
+    "check_probability",
+    "check_seed",
+]
 
 
 def check_positive(name: str, value: float, *, allow_zero: bool = False) -> float:
@@ -68,3 +75,17 @@ def check_choice(name: str, value: object, allowed: Iterable[object]) -> None:
     allowed = tuple(allowed)
     if value not in allowed:
         raise ValueError(f"{name}={value!r} is not one of {allowed}")
+
+
+def check_int(name: str, value: object, low: int) -> int:
+    """``value`` if it is an int ``>= low`` (bools refused), else a ``ValueError`` naming
+    ``name``, the value and the bound."""
+    if not isinstance(value, int) or isinstance(value, bool) or value < low:
+        raise ValueError(f"{name} must be an int >= {low}, got {value!r}")
+    return value
+
+
+def check_seed(seed: object) -> None:
+    """A ``ValueError`` unless ``seed`` is ``None`` or an int (bools refused)."""
+    if seed is not None and (not isinstance(seed, int) or isinstance(seed, bool)):
+        raise ValueError(f"seed must be an int or None, got {seed!r}")

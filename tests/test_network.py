@@ -288,7 +288,7 @@ def test_varying_mode_custom_ranges():
         ({"p": 0.3, "q": 0.3}, "unstable"),
         ({"p": torch.tensor([0.1, 0.2]), "q": 0.5}, "per-env p has 2 entries but the batch has 3"),
         ({"p": 0.1, "q": torch.rand(4) * 0.5 + 0.5}, "per-env q has 4 entries"),
-        ({"mode": "bursty"}, "mode must be one of"),
+        ({"mode": "bursty"}, r"mode=.bursty. is not one of \(.fixed., .varying.\)"),
         ({"mode": "varying", "q_range": (0.5, 0.2)}, "low < high"),
         ({"mode": "varying", "p_low": 0.5}, "p_low must be <"),
         ({"capacity": 0}, "capacity must be"),

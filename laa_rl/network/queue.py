@@ -19,12 +19,9 @@ queue (it grows by at most one per slot) and reads the true maximum from the dev
 when that bound reaches the capacity; it then doubles the capacity if any queue is at least
 3/4 full, so reads stay rare.
 
-Time-varying mode (``mode="varying"``): at every reset, each reset env draws
-``q = 10**U`` with ``U ~ Uniform[log10 q_low, log10 q_high)`` and then
-``p = 10**V`` with ``V ~ Uniform[log10 p_low, log10 q)``: both log-uniform, lower ends
-closed, upper ends open (``torch.rand`` is on ``[0, 1)``), so ``p < q`` strictly and every
-drawn queue is stable. Defaults follow the paper: ``q`` in ``[1e-2, 1)``, ``p`` in
-``[1e-3, q)``.
+Time-varying mode (``mode="varying"``): every reset env draws its ``p < q`` log-uniformly
+(:mod:`laa_rl.network.rates`). The slots are simulated a block at a time
+(:mod:`laa_rl.network.block`).
 """
 
 from __future__ import annotations
@@ -36,13 +33,14 @@ from typing import Any, NamedTuple
 
 import torch
 
-from laa_rl.network.theory import check_probability, check_stable
+from laa_rl.checks import check_choice, check_int
+from laa_rl.network.block import SlotPlan, block_slots, plan_slots
+from laa_rl.network.rates import check_varying_ranges, draw_varying_rates, per_env_rate
+from laa_rl.network.seeding import clone_generator, seed_from_global_rng
+from laa_rl.network.theory import check_stable
+from laa_rl.ring_buffer import grow_ring
 
 MODES = ("fixed", "varying")
-#: about how many uniforms one block draw makes (see :class:`FCFSQueue`)
-BLOCK_NUMBERS = 32768
-#: the most slots one block of draws serves
-MAX_BLOCK_SLOTS = 256
 
 
 class Delivery(NamedTuple):
@@ -57,85 +55,6 @@ class Delivery(NamedTuple):
     delivered: torch.Tensor
     payload: torch.Tensor
     stamp: torch.Tensor
-
-
-class _Plan(NamedTuple):
-    """The next ``R`` slots of every queue, simulated at once from their coins.
-
-    Attributes (``[R, ...]``, row ``k`` for the ``k``-th slot of the plan):
-        state: int64 ``[R, 3, N]``, ``[slot; arrivals; deliveries]`` after the slot.
-        rows: int64 ``[R, 2, N]``, the storage row the slot's payload goes to (the tail
-            cell) and the row it delivers from (the head cell, or the empty row).
-        served: bool ``[R, N]``, a packet is delivered in the slot.
-        stamp: int64 ``[R, N]``, its stamp (``-1`` where nothing is delivered).
-    """
-
-    state: torch.Tensor
-    rows: torch.Tensor
-    served: torch.Tensor
-    stamp: torch.Tensor
-
-
-def _plan_slots(queue: FCFSQueue, coins: torch.Tensor) -> _Plan:
-    """Simulate ``R`` slots of ``queue`` from its state and the bool coins ``[R, 2, N]``.
-
-    With ``A_k`` the arrivals and ``S_k`` the service successes counted up to slot ``k``,
-    the deliveries ``d_k = min(d_{k-1} + s_k, A_k)`` (service, but never more than arrived)
-    unroll to ``d_k = S_k + min(d_0, min_{j <= k} (A_j - S_j))``: one ``cummin`` (the scans
-    run along a contiguous last dim, ``[N, R]``, where torch's CPU scans are fast). The
-    stamps of the plan's arrivals are written to the ring now: every slot writes its slot
-    to its tail cell, and a cell's arrival is the last (largest) write to it, so one
-    ``scatter_reduce(amax)`` stores them; the room the plan needs (the longest queue plus
-    ``R`` cells) is ensured by the caller, so no cell of a queued packet is written.
-    """
-    slot, arrived, delivered = queue._state
-    per_env = coins.to(torch.int64).permute(1, 2, 0).contiguous()  # [2, N, R]
-    arrivals = (arrived.unsqueeze(1) + per_env[0].cumsum(1)).T  # [R, N]
-    successes = per_env[1].cumsum(1)
-    lowest = (arrivals.T - successes).cummin(1).values
-    deliveries = (successes + torch.minimum(delivered.unsqueeze(1), lowest)).T
-    delivered_before = torch.cat([delivered.unsqueeze(0), deliveries[:-1]])
-    before = torch.stack([arrivals - per_env[0].T, delivered_before], 1)  # [R, 2, N]
-    served = deliveries > delivered_before
-    rows = queue._rows(before)  # [tail; head]
-    slots = slot + torch.arange(1, len(coins) + 1, device=slot.device).unsqueeze(1)
-    tail = rows[:, 0].flatten()
-    queue._stamps.scatter_reduce_(0, tail, slots.flatten(), "amax", include_self=False)
-    rows[:, 1] = torch.where(served, rows[:, 1], queue._empty_row)
-    stamp = queue._stamps.index_select(0, rows[:, 1].flatten()).view(served.shape)
-    return _Plan(torch.stack([slots, arrivals, deliveries], 1), rows, served, stamp)
-
-
-def _per_env(name: str, value: float | torch.Tensor, n: int, dtype, device) -> torch.Tensor:
-    """``value`` (float, 0-d or ``n``-element tensor) as a ``[n]`` tensor, else ValueError."""
-    check_probability(name, value)
-    t = torch.as_tensor(value, dtype=dtype, device=device).flatten()
-    if t.numel() == 1:
-        return t.expand(n).clone()
-    if t.numel() != n:
-        raise ValueError(
-            f"per-env {name} has {t.numel()} entries but the batch has {n} envs; "
-            f"pass a float or a tensor with {n} entries"
-        )
-    return t.clone()
-
-
-def check_varying_ranges(
-    q_range: tuple[float, float], p_low: float
-) -> tuple[tuple[float, float], float]:
-    """Validate the varying-mode ranges; return ``(log10 q_low, log10 q_high), log10 p_low``.
-
-    Raises ``ValueError`` unless ``0 < p_low < q_low < q_high <= 1``.
-    """
-    q_low, q_high = q_range
-    check_probability("q_range[0]", q_low)
-    check_probability("q_range[1]", q_high)
-    check_probability("p_low", p_low)
-    if not q_low < q_high:
-        raise ValueError(f"q_range must satisfy low < high, got {q_range!r}")
-    if not p_low < q_low:
-        raise ValueError(f"p_low must be < q_range[0]={q_low!r}, got {p_low!r}")
-    return (math.log10(q_low), math.log10(q_high)), math.log10(p_low)
 
 
 class FCFSQueue:
@@ -165,12 +84,12 @@ class FCFSQueue:
 
     Random numbers are drawn in blocks, and the slots of a block are simulated at once:
     one ``torch.rand(K, 2, N)`` holds the arrival and service coins of the next ``K`` slots
-    (``K * 2N`` about :data:`BLOCK_NUMBERS`, at most :data:`MAX_BLOCK_SLOTS`), and the
-    counters, storage rows and delivered stamps of those slots follow from a few scans over
-    ``[K, N]`` (:func:`_plan_slots`); a slot then costs two indexing ops (store the payload,
-    read the delivered one). A reset, a partial step or overridden coins plan the rest of
-    the block again from the new state with the same draws, so the results equal one
-    ``torch.rand(2, N)`` per slot (on the CPU a block holds exactly those numbers), except
+    (:func:`~laa_rl.network.block.block_slots`), and the counters, storage rows and
+    delivered stamps of those slots follow from a few scans over ``[K, N]``
+    (:func:`~laa_rl.network.block.plan_slots`); a slot then costs two indexing ops (store
+    the payload, read the delivered one). A reset, a partial step or overridden coins plan
+    the rest of the block again from the new state with the same draws, so the results
+    equal one ``torch.rand(2, N)`` per slot (on the CPU a block holds exactly those numbers), except
     that a full reset discards the rest of the block, and in varying mode a reset's ``p``,
     ``q`` draws come after the pending block.
     """
@@ -192,12 +111,9 @@ class FCFSQueue:
         device: torch.device | str | None = None,
         seed: int | None = None,
     ) -> None:
-        if not isinstance(num_envs, int) or isinstance(num_envs, bool) or num_envs < 1:
-            raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
-        if mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
-        if not isinstance(capacity, int) or isinstance(capacity, bool) or capacity < 1:
-            raise ValueError(f"capacity must be an int >= 1, got {capacity!r}")
+        check_int("num_envs", num_envs, 1)
+        check_choice("mode", mode, MODES)
+        check_int("capacity", capacity, 1)
         self.num_envs = num_envs
         self.payload_shape = torch.Size(payload_shape)
         self.mode = mode
@@ -206,24 +122,23 @@ class FCFSQueue:
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self._log_q_range, self._log_p_low = check_varying_ranges(q_range, p_low)
         self.generator = torch.Generator(device=self.device)
-        self._block_slots = max(1, min(MAX_BLOCK_SLOTS, BLOCK_NUMBERS // (2 * num_envs)))
+        self._block_slots = block_slots(num_envs)
         self._discard_block()
         self.manual_seed(seed)
 
-        n, dev = num_envs, self.device
         if mode == "fixed":
-            p_t = _per_env("p", p, n, torch.float32, dev)
-            q_t = _per_env("q", q, n, torch.float32, dev)
+            p = per_env_rate("p", p, num_envs, self.device)
+            q = per_env_rate("q", q, num_envs, self.device)
             if not allow_unstable:
-                check_stable(p_t, q_t)
-            self._pq = torch.stack([p_t, q_t])
+                check_stable(p, q)
+            self._pq = torch.stack([p, q])
         else:
-            self._pq = torch.empty(2, n, dtype=torch.float32, device=dev)
+            self._pq = torch.empty(2, num_envs, dtype=torch.float32, device=self.device)
         # [slot; arrivals; deliveries] per env: one add advances all three. The per-episode
         # counters double as the ring pointers (tail, head): packet number k of env i lives
         # in cell k mod capacity.
-        self._state = torch.zeros(3, n, dtype=torch.int64, device=dev)
-        self._env_index = torch.arange(n, dtype=torch.int64, device=dev)
+        self._state = torch.zeros(3, num_envs, dtype=torch.int64, device=self.device)
+        self._env_index = torch.arange(num_envs, dtype=torch.int64, device=self.device)
         self._allocate(_next_power_of_two(capacity))
         self.reset()
 
@@ -289,9 +204,7 @@ class FCFSQueue:
 
         Draws still pending in the current block are discarded, so the stream restarts.
         """
-        if seed is None:
-            seed = int(torch.randint(0, 2**62, (), dtype=torch.int64))
-        self.generator.manual_seed(int(seed))
+        self.generator.manual_seed(seed_from_global_rng() if seed is None else int(seed))
         self._discard_block()
 
     # ---------------------------------------------------------------- state management
@@ -301,7 +214,7 @@ class FCFSQueue:
         for name, value in vars(self).items():
             if isinstance(value, torch.Tensor):
                 setattr(other, name, value.clone())
-        other.generator = _clone_generator(self.generator)
+        other.generator = clone_generator(self.generator)
         other._plan = None  # planned again from the same state and draws
         return other
 
@@ -333,7 +246,7 @@ class FCFSQueue:
                 setattr(self, name, fn(value))
         device, self.dtype = self._state.device, self._payloads.dtype
         if device != self.device:
-            seed = int(torch.randint(0, 2**62, (), generator=self.generator))
+            seed = seed_from_global_rng(self.generator)
             self.device, self.generator = device, torch.Generator(device=device)
             self.generator.manual_seed(seed)
             self._discard_block()
@@ -351,28 +264,19 @@ class FCFSQueue:
             # state alone, which is what a checkpoint saves (exact resume at a round start)
             self._discard_block()
             if self.mode == "varying":
-                self._pq = self._draw_pq()
+                self._pq = self._draw_rates()
         else:
             mask = mask.reshape(self.num_envs).to(device=self.device, dtype=torch.bool)
             self._state = self._state.masked_fill(mask, 0)
             if self.mode == "varying":
-                self._pq = torch.where(mask, self._draw_pq(), self._pq)
+                self._pq = torch.where(mask, self._draw_rates(), self._pq)
         self._plan = None  # the slots still to come are planned again from the new state
 
-    def _draw_pq(self) -> torch.Tensor:
-        """``[p; q]``, ``[2, N]``: log-uniform ``q``, then ``p`` (see the module docstring)."""
-        u = torch.rand(2, self.num_envs, generator=self.generator, device=self.device)
-        u = u.to(torch.float64)
-        (lq_low, lq_high), lp_low = self._log_q_range, self._log_p_low
-        log_q = lq_low + (lq_high - lq_low) * u[0]
-        log_p = lp_low + (log_q - lp_low) * u[1]
-        q = torch.pow(10.0, log_q).to(torch.float32)
-        p = torch.pow(10.0, log_p).to(torch.float32)
-        # keep the upper ends open after rounding to float32
-        q_high = torch.tensor(10.0**lq_high, dtype=torch.float32, device=self.device)
-        q = torch.minimum(q, torch.nextafter(q_high, torch.zeros_like(q_high)))
-        p = torch.minimum(p, torch.nextafter(q, torch.zeros_like(q)))
-        return torch.stack([p, q])
+    def _draw_rates(self) -> torch.Tensor:
+        """``[p; q]``, ``[2, N]``: this episode's probabilities (varying mode)."""
+        return draw_varying_rates(
+            self.num_envs, self._log_q_range, self._log_p_low, self.generator, self.device
+        )
 
     # ------------------------------------------------------------------------------ step
     def step(
@@ -416,24 +320,30 @@ class FCFSQueue:
         plan = self._plan
         if plan is None or self._pos == self._plan_end:
             plan = self._make_plan()
-        k = self._pos - self._plan_start
+        slot_in_plan = self._pos - self._plan_start
         self._pos += 1
-        rows = plan.rows[k]  # [tail; head or empty]
         # Arrival. The tail cell is always free (length < capacity), so writing it for
         # every env is harmless where nothing arrives: it stays outside the queue.
-        self._payloads.index_copy_(0, rows[0], payload.to(self.dtype))
-        self._state = plan.state[k]
-        delivered = self._payloads.index_select(0, rows[1])
-        return Delivery(plan.served[k], delivered, plan.stamp[k])
+        self._payloads.index_copy_(0, plan.tails[slot_in_plan], payload.to(self.dtype))
+        self._state = plan.states[slot_in_plan]
+        delivered = self._payloads.index_select(0, plan.heads[slot_in_plan])
+        return Delivery(plan.served[slot_in_plan], delivered, plan.stamps[slot_in_plan])
 
-    def _make_plan(self) -> _Plan:
-        """Simulate the slots left in the block of draws at once (see :class:`_Plan`)."""
+    def _make_plan(self) -> SlotPlan:
+        """Simulate the slots left in the block of draws at once (:class:`SlotPlan`)."""
         if self._pos == self._block_slots:
             self._draw_block()
         self._ensure_room(self._block_slots - self._pos)
-        plan = self._plan = _plan_slots(self, self._uniforms[self._pos :] < self._pq)
+        self._plan = plan_slots(
+            self._uniforms[self._pos :],
+            self._pq,
+            self._state,
+            self._stamps,
+            self.capacity,
+            self._env_index,
+        )
         self._plan_start, self._plan_end = self._pos, self._block_slots
-        return plan
+        return self._plan
 
     def _step_one(
         self,
@@ -504,16 +414,15 @@ class FCFSQueue:
         """
         if capacity < self.capacity or capacity & (capacity - 1):
             raise ValueError(f"capacity must be a power of two >= {self.capacity}, got {capacity}")
-        old_cap, deliveries = self.capacity, self._state[2]
-        cells = torch.arange(old_cap, device=self.device)[:, None]  # [old_cap, 1]
-        # sequence number of the packet (live or stale) held in each old cell
-        seq = deliveries + ((cells - deliveries) & (old_cap - 1))  # [old_cap, N]
-        old_rows = (cells * self.num_envs + self._env_index).flatten()
-        payloads, stamps = self._payloads[old_rows], self._stamps[old_rows]
+        # the rings as [cells, N, ...], the oldest packet of env i at counter deliveries[i]
+        cells, oldest = self.capacity * self.num_envs, self._state[2]
+        ring_shape = (self.capacity, self.num_envs)
+        payloads = self._payloads[:cells].view(*ring_shape, *self.payload_shape)
+        payloads = grow_ring(payloads, capacity, oldest)
+        stamps = grow_ring(self._stamps[:cells].view(ring_shape), capacity, oldest)
         self._allocate(capacity)  # (a new empty row, at the new end)
-        new_rows = self._rows(seq).flatten()
-        self._payloads[new_rows] = payloads
-        self._stamps[new_rows] = stamps
+        self._payloads[:-1] = payloads.flatten(0, 1)
+        self._stamps[:-1] = stamps.flatten()
 
     # -------------------------------------------------------------------------- helpers
     def queued_stamps(self, env: int) -> torch.Tensor:
@@ -522,13 +431,6 @@ class FCFSQueue:
         seq = torch.arange(first, last, device=self.device)
         rows = env + (seq & (self.capacity - 1)) * self.num_envs
         return self._stamps[rows]
-
-
-def _clone_generator(generator: torch.Generator) -> torch.Generator:
-    """A new generator on the same device, in the same state."""
-    other = torch.Generator(device=generator.device)
-    other.set_state(generator.get_state())
-    return other
 
 
 def all_finite(x: torch.Tensor) -> bool:

@@ -1,0 +1,135 @@
+"""The FCFS queue's slots simulated a block at a time, from the coins drawn for the block.
+
+:class:`~laa_rl.network.FCFSQueue` draws the arrival and service coins of the next ``R``
+slots at once (:func:`block_slots`), and :func:`plan_slots` turns them, with the queue's
+counters, into everything each of those slots does: the storage row its payload goes to,
+the row it delivers from, whether it delivers and the delivered stamp. A slot then costs
+two indexing ops on the payload storage (store, read). Pure torch.
+
+The closed form: with ``A_k`` the arrivals and ``S_k`` the service successes counted in
+the block up to and including slot ``k``, and ``L`` the queue length before the block, the
+deliveries ``d_k = min(d_{k-1} + s_k, L + A_k)`` (service, never more than have arrived)
+unroll to ``d_k = S_k + min(0, min_{j <= k} (L + A_j - S_j))``: one running sum (a
+matrix product with a lower-triangular matrix of ones) and one running minimum, both
+along the block's slots.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import torch
+
+#: about how many uniforms one block draw makes (see :func:`block_slots`)
+BLOCK_NUMBERS = 32768
+#: the most slots one block of draws serves
+MAX_BLOCK_SLOTS = 256
+#: below this many envs, torch's ``cummin`` over the slots beats the doubling scan
+_CUMMIN_MAX_ENVS = 32
+
+
+def block_slots(num_envs: int) -> int:
+    """Slots served by one block of draws: ``2 * num_envs`` coins a slot, about
+    :data:`BLOCK_NUMBERS` a block, at most :data:`MAX_BLOCK_SLOTS` slots."""
+    return max(1, min(MAX_BLOCK_SLOTS, BLOCK_NUMBERS // (2 * num_envs)))
+
+
+class SlotPlan(NamedTuple):
+    """The slots of a block, one entry per slot (each an ``[N]`` or ``[3, N]`` tensor).
+
+    Attributes:
+        states: int64 ``[3, N]`` per slot, ``[slot; arrivals; deliveries]`` after it.
+        tails: int64 ``[N]``, the storage row the slot's payload is written to (the cell
+            after the last queued packet; it joins the queue only if it arrives).
+        heads: int64 ``[N]``, the row the slot delivers from (the empty row if nothing).
+        served: bool ``[N]``, a packet is delivered in the slot.
+        stamps: int64 ``[N]``, the delivered packet's stamp (``-1`` if nothing).
+    """
+
+    states: tuple[torch.Tensor, ...]
+    tails: tuple[torch.Tensor, ...]
+    heads: tuple[torch.Tensor, ...]
+    served: tuple[torch.Tensor, ...]
+    stamps: tuple[torch.Tensor, ...]
+
+
+@functools.lru_cache(maxsize=16)
+def _ones_lower(slots: int, device: torch.device) -> torch.Tensor:
+    """``[slots, slots]`` float32 lower-triangular ones: ``ones_lower @ x`` sums along dim 0."""
+    return torch.ones(slots, slots, device=device).tril_()
+
+
+def running_min(values: torch.Tensor) -> torch.Tensor:
+    """``values.cummin(0).values`` of a ``[R, N]`` tensor.
+
+    For many envs, ``log2 R`` elementwise minimums over shifted rows (Hillis-Steele) beat
+    torch's CPU scan along a non-contiguous dim.
+    """
+    if values.shape[1] < _CUMMIN_MAX_ENVS:
+        return values.cummin(0).values
+    shift = 1
+    while shift < len(values):
+        values = torch.cat([values[:shift], torch.minimum(values[shift:], values[:-shift])])
+        shift *= 2
+    return values
+
+
+def plan_slots(
+    uniforms: torch.Tensor,
+    probabilities: torch.Tensor,
+    state: torch.Tensor,
+    stamps: torch.Tensor,
+    capacity: int,
+    env_index: torch.Tensor,
+) -> SlotPlan:
+    """Simulate ``R`` slots of ``N`` queues from their uniforms and counters.
+
+    Args:
+        uniforms: float32 ``[R, 2, N]``, the arrival and service uniforms of each slot
+            (a coin is heads where its uniform is below ``[p; q]``).
+        probabilities: float32 ``[2, N]``, ``[p; q]``.
+        state: int64 ``[3, N]``, ``[slot; arrivals; deliveries]`` before the block; the
+            counters double as the ring pointers (packet ``k`` of env ``i`` lives in row
+            ``(k mod capacity) * N + i``).
+        stamps: int64 ``[capacity * N + 1]``, the stamp ring (last row: the empty packet,
+            stamp ``-1``). The stamps of the block's arrivals are written into it now:
+            every slot writes its slot to its tail cell, and a cell's arrival is the last
+            (largest) write to it, so one ``scatter_reduce(amax)`` stores them. The caller
+            ensures room for the longest queue plus ``R`` cells, so no queued packet's cell
+            is written.
+        capacity: ring cells per env, a power of two.
+        env_index: int64 ``[N]``, ``0 .. N - 1``.
+    """
+    num_slots, num_envs = uniforms.shape[0], uniforms.shape[2]
+    coins = torch.lt(uniforms, probabilities, out=torch.empty_like(uniforms))  # 0./1.
+    coins = coins.view(num_slots, 2 * num_envs)
+    counts = _ones_lower(num_slots, uniforms.device) @ coins  # [R, 2N], up to each slot
+    arrivals, successes = counts[:, :num_envs], counts[:, num_envs:]
+    slot, arrived, delivered = state
+    # a queue of R or more packets never empties in the block: R stands for any such length
+    # (so the float32 counts stay exact)
+    length = (arrived - delivered).clamp_max(num_slots).to(counts.dtype)
+    deliveries = running_min(arrivals - successes + length).clamp_max_(0).add_(successes)
+    # the block's counters relative to `state`, converted to int64 at once:
+    # [slot; arrivals; deliveries] after each slot, [arrivals; deliveries] before it
+    relative = counts.new_empty(num_slots, 5, num_envs)
+    relative[:, 0] = torch.arange(1, num_slots + 1, device=counts.device).unsqueeze(1)
+    relative[:, 1], relative[:, 2] = arrivals, deliveries
+    torch.sub(arrivals, coins[:, :num_envs], out=relative[:, 3])
+    relative[0, 4], relative[1:, 4] = 0, deliveries[:-1]
+    served = deliveries > relative[:, 4]
+    counters = relative.to(torch.int64).add_(torch.cat([state, state[1:]]))
+    rows = counters[:, 3:].bitwise_and_(capacity - 1).mul_(num_envs).add_(env_index)
+    tail_rows, head_rows = rows[:, 0], rows[:, 1]
+    slots = counters[:, 0]
+    stamps.scatter_reduce_(0, tail_rows.flatten(), slots.flatten(), "amax", include_self=False)
+    head_rows.masked_fill_(~served, len(stamps) - 1)  # nothing delivered: the empty row
+    delivered_stamps = stamps.index_select(0, head_rows.flatten()).view(num_slots, num_envs)
+    return SlotPlan(
+        counters[:, :3].unbind(0),
+        tail_rows.unbind(0),
+        head_rows.unbind(0),
+        served.unbind(0),
+        delivered_stamps.unbind(0),
+    )
