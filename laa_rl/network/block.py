@@ -36,22 +36,25 @@ def block_slots(num_envs: int) -> int:
 
 
 class SlotPlan(NamedTuple):
-    """The slots of a block, one entry per slot (each an ``[N]`` or ``[3, N]`` tensor).
+    """The ``R`` slots of a block (row ``k`` of each tensor: the block's ``k``-th slot).
+
+    A few stacked tensors rather than ``R`` views each: thousands of long-lived tensor
+    objects per block would set off Python's full garbage collections.
 
     Attributes:
-        states: int64 ``[3, N]`` per slot, ``[slot; arrivals; deliveries]`` after it.
-        tails: int64 ``[N]``, the storage row the slot's payload is written to (the cell
+        states: int64 ``[R, 3, N]``, ``[slot; arrivals; deliveries]`` after the slot.
+        tails: int64 ``[R, N]``, the storage row the slot's payload is written to (the cell
             after the last queued packet; it joins the queue only if it arrives).
-        heads: int64 ``[N]``, the row the slot delivers from (the empty row if nothing).
-        served: bool ``[N]``, a packet is delivered in the slot.
-        stamps: int64 ``[N]``, the delivered packet's stamp (``-1`` if nothing).
+        heads: int64 ``[R, N]``, the row the slot delivers from (the empty row if nothing).
+        served: bool ``[R, N]``, a packet is delivered in the slot.
+        stamps: int64 ``[R, N]``, the delivered packet's stamp (``-1`` if nothing).
     """
 
-    states: tuple[torch.Tensor, ...]
-    tails: tuple[torch.Tensor, ...]
-    heads: tuple[torch.Tensor, ...]
-    served: tuple[torch.Tensor, ...]
-    stamps: tuple[torch.Tensor, ...]
+    states: torch.Tensor
+    tails: torch.Tensor
+    heads: torch.Tensor
+    served: torch.Tensor
+    stamps: torch.Tensor
 
 
 @functools.lru_cache(maxsize=16)
@@ -126,10 +129,4 @@ def plan_slots(
     stamps.scatter_reduce_(0, tail_rows.flatten(), slots.flatten(), "amax", include_self=False)
     head_rows.masked_fill_(~served, len(stamps) - 1)  # nothing delivered: the empty row
     delivered_stamps = stamps.index_select(0, head_rows.flatten()).view(num_slots, num_envs)
-    return SlotPlan(
-        counters[:, :3].unbind(0),
-        tail_rows.unbind(0),
-        head_rows.unbind(0),
-        served.unbind(0),
-        delivered_stamps.unbind(0),
-    )
+    return SlotPlan(counters[:, :3], tail_rows, head_rows, served, delivered_stamps)
