@@ -83,3 +83,13 @@ def test_dead_reckoning_beats_hold_on_the_vehicle():
     err = {k: (roll[k] - roll["state"].double()).pow(2).sum(-1).mean() for k in ("hold", "dr")}
     # measured MSE ratio 0.12 (0.09, 0.11 for two reseeds): dead reckoning uses the velocity
     assert err["dr"] < 0.3 * err["hold"]
+
+
+def test_dead_reckoning_reads_the_state_groups_age_only():
+    # age [state group, control group] = [4, 7]: only the state group's 4 slots count
+    y = torch.tensor([[1.0, -2.0, 0.5, -1.0, 3.0, 3.0]], dtype=torch.float64)
+    estimator = DeadReckoningEstimator(dt=0.1)
+    out = estimator(slot_td(y, torch.tensor([[4.0, 7.0]])))["estimate"]
+    assert torch.allclose(out, torch.tensor([[1.2, -2.4, 0.5, -1.0]], dtype=torch.float64))
+    # target_dim says the estimate's size: [px, py, vx, vy]
+    assert estimator.target_dim == out.shape[-1] == 4
