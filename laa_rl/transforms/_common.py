@@ -17,7 +17,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.envs.transforms import Transform
 
@@ -48,6 +48,27 @@ def one_key(keys: NestedKey | Sequence[NestedKey] | None, name: str, default: Ne
     if len(keys) != 1 or not isinstance(keys[0], (str, tuple)):
         raise ValueError(f"{name} takes exactly one key (a str or a nested tuple), got {keys!r}")
     return keys[0]
+
+
+def write(td: TensorDictBase, key: NestedKey, value: torch.Tensor) -> None:
+    """``td.set(key, value)`` for a value of the right shape, without the shape check.
+
+    A string key of a plain ``TensorDict`` goes through ``_set_str(..., validated=True)``,
+    as TorchRL writes in its own step loop (``step_mdp``): the transforms build every value
+    on the tensordict's device from its batch shape, so the check (a few microseconds a
+    key) is skipped; other keys and tensordict types take ``set``.
+    """
+    if type(key) is str and type(td) is TensorDict:
+        td._set_str(key, value, validated=True, inplace=False)
+    else:
+        td.set(key, value)
+
+
+def read(td: TensorDictBase, key: NestedKey) -> torch.Tensor | None:
+    """``td.get(key, None)``; a string key of a plain ``TensorDict`` through ``_get_str``."""
+    if type(key) is str and type(td) is TensorDict:
+        return td._get_str(key, None)
+    return td.get(key, None)
 
 
 def require(td: TensorDictBase, key: NestedKey, owner: str, hint: str) -> torch.Tensor:

@@ -68,10 +68,12 @@ from laa_rl.transforms._common import (
     make_generator,
     native_autoreset,
     one_key,
+    read,
     require,
     require_spec,
     reset_mask,
     single_reset_key,
+    write,
 )
 
 NOISY_AGE_MODELS = ("per_packet", "per_slot")
@@ -371,16 +373,16 @@ class AgeTransform(Transform):
         return native_autoreset(self, tensordict, tensordict_reset)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        held = tensordict.get(self.out_keys[0], None)
-        held_stamp = tensordict.get(self.received_stamp_key, None)
+        held = read(tensordict, self.out_keys[0])
+        held_stamp = read(tensordict, self.received_stamp_key)
         if held is None or held_stamp is None:  # (the error paths name the missing key)
             require(tensordict, self.out_keys[0], "AgeTransform", STATE_HINT)
             require(tensordict, self.received_stamp_key, "AgeTransform", STATE_HINT)
-        stamp_in = next_tensordict.get(self.delivered_stamp_key, None)
+        stamp_in = read(next_tensordict, self.delivered_stamp_key)
         if stamp_in is None:
             require(next_tensordict, self.delivered_stamp_key, "AgeTransform", ORDER_HINT)
-        payload = next_tensordict.get(self.delivered_measurement_key)
-        slot = next_tensordict.get(self.slot_key)
+        payload = read(next_tensordict, self.delivered_measurement_key)
+        slot = read(next_tensordict, self.slot_key)
         # fresher than what we hold (a delivered stamp of -1 is "nothing": never fresher)
         received = stamp_in > held_stamp[..., :1]
         flag = received if self._feature_ndim == 1 else received.view(self._flag_shape)
@@ -396,7 +398,7 @@ class AgeTransform(Transform):
         age = (slot - stamp).to(self._age_dtype)
         noisy = offset = None
         if self.noisy_age_offset_key is not None:
-            held_offset = tensordict.get(self.noisy_age_offset_key, None)
+            held_offset = read(tensordict, self.noisy_age_offset_key)
             if held_offset is None:
                 require(tensordict, self.noisy_age_offset_key, "AgeTransform", STATE_HINT)
             # at a reception age = D (both groups of the packet; 0 for a known control):
@@ -419,14 +421,14 @@ class AgeTransform(Transform):
         noisy: torch.Tensor | None,
         offset: torch.Tensor | None,
     ) -> TensorDictBase:
-        td.set(self.received_key, received)
-        td.set(self.out_keys[0], measurement)
-        td.set(self.received_stamp_key, stamp)
-        td.set(self.age_key, age)
+        write(td, self.received_key, received)
+        write(td, self.out_keys[0], measurement)
+        write(td, self.received_stamp_key, stamp)
+        write(td, self.age_key, age)
         if noisy is not None:
-            td.set(self.noisy_age_key, noisy)
+            write(td, self.noisy_age_key, noisy)
         if offset is not None:
-            td.set(self.noisy_age_offset_key, offset)
+            write(td, self.noisy_age_offset_key, offset)
         return td
 
     # -------------------------------------------------------------------------- noise

@@ -54,10 +54,12 @@ from laa_rl.transforms._common import (
     float_dtype,
     native_autoreset,
     one_key,
+    read,
     require,
     require_spec,
     reset_mask,
     single_reset_key,
+    write,
 )
 
 IN_KEY_HINT = (
@@ -310,11 +312,11 @@ class NetworkTransform(Transform):
         queue = self.queue
         if queue is None:
             raise RuntimeError("NetworkTransform: call env.reset() before env.step()")
-        measurement = next_tensordict.get(self.in_keys[0], None)
+        measurement = read(next_tensordict, self.in_keys[0])
         if measurement is None:
             require(next_tensordict, self.in_keys[0], "NetworkTransform", IN_KEY_HINT)
         payload = measurement.reshape(queue.num_envs, *queue.payload_shape)
-        delivery = queue.step(payload, active=tensordict.get("_step", None))
+        delivery = queue.step(payload, active=read(tensordict, "_step"))
         payload = delivery.payload.view(measurement.shape)
         return self._write(next_tensordict, delivery.delivered, payload, delivery.stamp)
 
@@ -328,16 +330,16 @@ class NetworkTransform(Transform):
         # queue.slot is a view of the queue's state, which is replaced (never written in
         # place) every slot, so the tensordict may keep it
         queue, shape = self.queue, (*td.batch_size, 1)
-        td.set(self.slot_key, queue.slot.view(shape))
-        td.set(self.delivered_key, delivered.view(shape))
-        td.set(self.out_keys[0], payload)
-        td.set(self.delivered_stamp_key, stamp.view(shape))
+        write(td, self.slot_key, queue.slot.view(shape))
+        write(td, self.delivered_key, delivered.view(shape))
+        write(td, self.out_keys[0], payload)
+        write(td, self.delivered_stamp_key, stamp.view(shape))
         if self.diagnostics:
-            td.set(self.queue_length_key, queue.length.view(shape))
+            write(td, self.queue_length_key, queue.length.view(shape))
             # fresh copies (one op for both): TorchRL may write into a tensordict's entries
             pq = queue.probabilities.to(float_dtype(payload.dtype), copy=True)
-            td.set(self.network_p_key, pq[0].view(shape))
-            td.set(self.network_q_key, pq[1].view(shape))
+            write(td, self.network_p_key, pq[0].view(shape))
+            write(td, self.network_q_key, pq[1].view(shape))
         return td
 
     # --------------------------------------------------------------------------- specs
