@@ -39,10 +39,13 @@ class SlotPlan(NamedTuple):
     """The ``R`` slots of a block (row ``k`` of each tensor: the block's ``k``-th slot).
 
     A few stacked tensors rather than ``R`` views each: thousands of long-lived tensor
-    objects per block would set off Python's full garbage collections.
+    objects per block would slow Python's memory management down.
 
     Attributes:
-        states: int64 ``[R, 3, N]``, ``[slot; arrivals; deliveries]`` after the slot.
+        start: int64 ``[3, N]``, ``[slot; arrivals; deliveries]`` before the block.
+        slots: int64 ``[R, N]``, the slot counter after each slot.
+        arrivals, deliveries: float32 ``[R, N]``, the packets arrived and delivered in the
+            block up to and including the slot (see :meth:`state`).
         tails: int64 ``[R, N]``, the storage row the slot's payload is written to (the cell
             after the last queued packet; it joins the queue only if it arrives).
         heads: int64 ``[R, N]``, the row the slot delivers from (the empty row if nothing).
@@ -50,11 +53,20 @@ class SlotPlan(NamedTuple):
         stamps: int64 ``[R, N]``, the delivered packet's stamp (``-1`` if nothing).
     """
 
-    states: torch.Tensor
+    start: torch.Tensor
+    slots: torch.Tensor
+    arrivals: torch.Tensor
+    deliveries: torch.Tensor
     tails: torch.Tensor
     heads: torch.Tensor
     served: torch.Tensor
     stamps: torch.Tensor
+
+    def state(self, slot: int) -> torch.Tensor:
+        """int64 ``[3, N]``, ``[slot; arrivals; deliveries]`` after the block's ``slot``-th
+        slot (built on demand: most slots need only the slot counter)."""
+        counted = torch.stack([self.arrivals[slot], self.deliveries[slot]]).to(torch.int64)
+        return torch.cat([self.slots[slot].unsqueeze(0), counted.add_(self.start[1:])])
 
 
 @functools.lru_cache(maxsize=16)
@@ -95,18 +107,19 @@ def plan_slots(
         state: int64 ``[3, N]``, ``[slot; arrivals; deliveries]`` before the block; the
             counters double as the ring pointers (packet ``k`` of env ``i`` lives in row
             ``(k mod capacity) * N + i``).
-        stamps: int64 ``[capacity * N + 1]``, the stamp ring (last row: the empty packet,
-            stamp ``-1``). The stamps of the block's arrivals are written into it now:
-            every slot writes its slot to its tail cell, and a cell's arrival is the last
-            (largest) write to it, so one ``scatter_reduce(amax)`` stores them. The caller
-            ensures room for the longest queue plus ``R`` cells, so no queued packet's cell
-            is written.
+        stamps: int64 ``[capacity * N + 2]``, the stamp ring, then the empty packet's row
+            (stamp ``-1``), then a scratch row. The stamps of the block's arrivals are
+            written into it now (the slots without arrival write the scratch row); the
+            caller ensures room for the longest queue plus ``R`` cells, so no queued
+            packet's cell is written.
         capacity: ring cells per env, a power of two.
         env_index: int64 ``[N]``, ``0 .. N - 1``.
     """
     num_slots, num_envs = uniforms.shape[0], uniforms.shape[2]
+    empty_row, scratch_row = len(stamps) - 2, len(stamps) - 1
     coins = torch.lt(uniforms, probabilities, out=torch.empty_like(uniforms))  # 0./1.
     coins = coins.view(num_slots, 2 * num_envs)
+    arrived_now = coins[:, :num_envs]
     counts = _ones_lower(num_slots, uniforms.device) @ coins  # [R, 2N], up to each slot
     arrivals, successes = counts[:, :num_envs], counts[:, num_envs:]
     slot, arrived, delivered = state
@@ -114,19 +127,19 @@ def plan_slots(
     # (so the float32 counts stay exact)
     length = (arrived - delivered).clamp_max(num_slots).to(counts.dtype)
     deliveries = running_min(arrivals - successes + length).clamp_max_(0).add_(successes)
-    # the block's counters relative to `state`, converted to int64 at once:
-    # [slot; arrivals; deliveries] after each slot, [arrivals; deliveries] before it
-    relative = counts.new_empty(num_slots, 5, num_envs)
-    relative[:, 0] = torch.arange(1, num_slots + 1, device=counts.device).unsqueeze(1)
-    relative[:, 1], relative[:, 2] = arrivals, deliveries
-    torch.sub(arrivals, coins[:, :num_envs], out=relative[:, 3])
-    relative[0, 4], relative[1:, 4] = 0, deliveries[:-1]
-    served = deliveries > relative[:, 4]
-    counters = relative.to(torch.int64).add_(torch.cat([state, state[1:]]))
-    rows = counters[:, 3:].bitwise_and_(capacity - 1).mul_(num_envs).add_(env_index)
+    # the packet numbers at the tail and the head before each slot, relative to `state`
+    before = counts.new_empty(num_slots, 2, num_envs)
+    torch.sub(arrivals, arrived_now, out=before[:, 0])
+    before[0, 1], before[1:, 1] = 0, deliveries[:-1]
+    served = deliveries > before[:, 1]
+    rows = before.to(torch.int64).add_(state[1:])  # packet numbers
+    rows.bitwise_and_(capacity - 1).mul_(num_envs).add_(env_index)  # their storage rows
     tail_rows, head_rows = rows[:, 0], rows[:, 1]
-    slots = counters[:, 0]
-    stamps.scatter_reduce_(0, tail_rows.flatten(), slots.flatten(), "amax", include_self=False)
-    head_rows.masked_fill_(~served, len(stamps) - 1)  # nothing delivered: the empty row
+    slots = torch.arange(1, num_slots + 1, device=slot.device).unsqueeze(1) + slot
+    arrival_rows = tail_rows.masked_fill(arrived_now == 0, scratch_row)
+    stamps.scatter_(0, arrival_rows.flatten(), slots.flatten())
+    head_rows.masked_fill_(~served, empty_row)  # nothing delivered: the empty row
     delivered_stamps = stamps.index_select(0, head_rows.flatten()).view(num_slots, num_envs)
-    return SlotPlan(counters[:, :3], tail_rows, head_rows, served, delivered_stamps)
+    return SlotPlan(
+        state, slots, arrivals, deliveries, tail_rows, head_rows, served, delivered_stamps
+    )

@@ -143,10 +143,23 @@ class FCFSQueue:
         self.reset()
 
     # The state tensors are replaced, never updated in place, so a caller may keep them.
+    # In a planned block, the state after a slot is built only when asked for (the slot
+    # counter alone comes from the plan).
+    @property
+    def _state(self) -> torch.Tensor:
+        """int64 ``[3, N]``: ``[slot; arrivals; deliveries]``."""
+        return self._settle_state()
+
+    @_state.setter
+    def _state(self, state: torch.Tensor) -> None:
+        self._state_now = state
+
     @property
     def slot(self) -> torch.Tensor:
         """int64 ``[N]``: the current slot ``t`` (0 at reset)."""
-        return self._state[0]
+        if self._state_now is None:
+            return self._plan.slots[self._plan_slot]
+        return self._state_now[0]
 
     @property
     def p(self) -> torch.Tensor:
@@ -182,16 +195,17 @@ class FCFSQueue:
     def _allocate(self, capacity: int) -> None:
         """Fresh storage, cell-major: cell ``c`` of env ``i`` is flat row ``c * N + i``.
 
-        One extra last row holds the "nothing delivered" packet (zero payload, stamp -1):
-        a slot without delivery reads that row, so masking happens on the ``[N]`` row
-        indices instead of on the ``[N, *payload_shape]`` payloads.
+        One extra row holds the "nothing delivered" packet (zero payload, stamp -1): a slot
+        without delivery reads that row, so masking happens on the ``[N]`` row indices
+        instead of on the ``[N, *payload_shape]`` payloads. The stamps have one more, a
+        scratch row (written by the planned slots without arrival).
         """
         self.capacity = capacity
         rows = capacity * self.num_envs
         self._payloads = torch.zeros(
             rows + 1, *self.payload_shape, dtype=self.dtype, device=self.device
         )
-        self._stamps = torch.zeros(rows + 1, dtype=torch.int64, device=self.device)
+        self._stamps = torch.zeros(rows + 2, dtype=torch.int64, device=self.device)
         self._stamps[rows] = -1
         self._empty_row = torch.full((), rows, dtype=torch.int64, device=self.device)
 
@@ -210,6 +224,7 @@ class FCFSQueue:
     # ---------------------------------------------------------------- state management
     def clone(self) -> FCFSQueue:
         """An independent copy: same packets, slots, counters and generator state."""
+        self._settle_state()  # (the copy gets no plan)
         other = copy.copy(self)
         for name, value in vars(self).items():
             if isinstance(value, torch.Tensor):
@@ -220,6 +235,7 @@ class FCFSQueue:
 
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to rebuild the queue (tensors cloned, the generator's state)."""
+        self._settle_state()  # (the plan is not saved)
         state = {k: v.clone() if isinstance(v, torch.Tensor) else v for k, v in vars(self).items()}
         state["generator"], state["_plan"] = self.generator.get_state(), None
         return state
@@ -240,6 +256,7 @@ class FCFSQueue:
         then differ from those the old device would have made); a new float dtype becomes
         the payload storage dtype.
         """
+        self._settle_state()  # (the plan is dropped)
         self._plan = None  # planned again, on the new device
         for name, value in list(vars(self).items()):
             if isinstance(value, torch.Tensor):
@@ -325,7 +342,7 @@ class FCFSQueue:
         # Arrival. The tail cell is always free (length < capacity), so writing it for
         # every env is harmless where nothing arrives: it stays outside the queue.
         self._payloads.index_copy_(0, plan.tails[slot_in_plan], payload.to(self.dtype))
-        self._state = plan.states[slot_in_plan]
+        self._state_now, self._plan_slot = None, slot_in_plan
         delivered = self._payloads.index_select(0, plan.heads[slot_in_plan])
         return Delivery(plan.served[slot_in_plan], delivered, plan.stamps[slot_in_plan])
 
@@ -386,17 +403,31 @@ class FCFSQueue:
             drawn = self._uniforms[self._pos] < self._pq
             self._pos += 1
             coins = [coins[0]] + [drawn[i] if c is None else c for i, c in enumerate(coins[1:])]
-        self._plan = None  # the state moved off the plan
+        self._drop_plan()  # the state moves off the plan
         return torch.stack([c.reshape(n).to(device, torch.int64) for c in coins])
 
     def _draw_block(self) -> None:
         """The uniforms of the coins of the next ``K`` slots, ``[K, 2, N]``."""
         k, n = self._block_slots, self.num_envs
         self._uniforms = torch.rand(k, 2, n, generator=self.generator, device=self.device)
-        self._pos, self._plan = 0, None
+        self._drop_plan()
+        self._pos = 0
+
+    def _settle_state(self) -> torch.Tensor:
+        """The state, built now from the plan if the last planned slot left it pending."""
+        if self._state_now is None:
+            self._state_now = self._plan.state(self._plan_slot)
+        return self._state_now
+
+    def _drop_plan(self) -> None:
+        """Forget the planned slots (the state after the last one is kept)."""
+        if getattr(self, "_plan", None) is not None:
+            self._settle_state()
+        self._plan = None
 
     def _discard_block(self) -> None:
-        self._uniforms, self._plan = None, None
+        self._drop_plan()
+        self._uniforms = None
         self._pos = self._plan_start = self._plan_end = self._block_slots
 
     def _ensure_room(self, slots: int) -> None:
@@ -421,8 +452,9 @@ class FCFSQueue:
         payloads = grow_ring(payloads, capacity, oldest)
         stamps = grow_ring(self._stamps[:cells].view(ring_shape), capacity, oldest)
         self._allocate(capacity)  # (a new empty row, at the new end)
-        self._payloads[:-1] = payloads.flatten(0, 1)
-        self._stamps[:-1] = stamps.flatten()
+        cells = capacity * self.num_envs
+        self._payloads[:cells] = payloads.flatten(0, 1)
+        self._stamps[:cells] = stamps.flatten()
 
     # -------------------------------------------------------------------------- helpers
     def queued_stamps(self, env: int) -> torch.Tensor:
