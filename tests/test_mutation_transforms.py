@@ -6,7 +6,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.data import Composite, Unbounded
-from torchrl.envs import EnvBase, TransformedEnv
+from torchrl.envs import Compose, EnvBase, TransformedEnv, UnsqueezeTransform
+from torchrl.envs.custom import PendulumEnv
 
 from laa_rl.transforms import NetworkTransform
 from laa_rl.transforms._common import MissingKeyError
@@ -75,6 +76,27 @@ def test_reset_writes_no_delivery_and_the_no_stamp_value():
     assert torch.equal(td["delivered_measurement"], torch.zeros(2, 1))
 
 
+def test_observation_spec_bounds_hold_the_reset_and_the_steps():
+    network = NetworkTransform(0.3, 0.5, in_keys=["measurement"], seed=0, diagnostics=True)
+    env = TransformedEnv(AutoResetCounter(torch.tensor([5.0, 7.0])), network)
+    spec = env.observation_spec
+    # slot and queue length count from 0, the stamp from -1 (none), p and q are in [0, 1]
+    lows = {"slot": 0, "queue_length": 0, "delivered_stamp": -1}
+    for key, low in lows.items():
+        assert (spec[key].space.low == low).all(), key
+    for key in ("network_p", "network_q"):
+        assert (spec[key].space.low == 0).all() and (spec[key].space.high == 1).all(), key
+    td = env.reset()
+    keys = [*lows, "network_p", "network_q", "delivered"]
+    assert all(spec[key].is_in(td[key]) for key in keys)
+    rollout = env.rollout(12, tensordict=td, auto_reset=False, break_when_any_done=False)
+    # the roots: each slot as the next step sees it (TorchRL leaves NaN in the float
+    # entries of "next" where an env auto-reset; its root holds the reset's outputs)
+    steps = [rollout[:, t] for t in range(rollout.shape[1])]
+    assert len(steps) == 12 and (rollout["slot"] == 0).sum() > 2
+    assert all(spec[key].is_in(step[key]) for key in keys for step in steps)
+
+
 def test_a_step_without_the_measurement_says_which_key_is_missing():
     env = TransformedEnv(AutoResetCounter(torch.tensor([5.0]), measure_in_step=False), _network())
     td = env.reset()
@@ -84,3 +106,21 @@ def test_a_step_without_the_measurement_says_which_key_is_missing():
 
 def _network() -> NetworkTransform:
     return NetworkTransform(0.3, 0.5, in_keys=["measurement"], seed=0)
+
+
+def test_per_env_p_q_on_a_batch_unlocked_env_are_checked_at_reset():
+    # PendulumEnv's spec has no batch: per-env p, q meet their batch only at reset
+    def env() -> TransformedEnv:
+        p, q = torch.tensor([0.1, 0.2]), torch.tensor([0.3, 0.4])
+        unsqueeze = UnsqueezeTransform(-1, in_keys=["th"], out_keys=["th1"])
+        return TransformedEnv(
+            PendulumEnv(), Compose(unsqueeze, NetworkTransform(p, q, in_keys=["th1"], seed=0))
+        )
+
+    two = env()
+    assert two.observation_spec["delivered_stamp"].shape == (1,)
+    td = two.reset(two.base_env.gen_params(batch_size=[2]))
+    assert td["slot"].shape == (2, 1)
+    three = env()
+    with pytest.raises(ValueError, match=r"per-env p/q have 2 entries but the env batch \(3,\)"):
+        three.reset(three.base_env.gen_params(batch_size=[3]))
