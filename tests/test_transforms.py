@@ -312,7 +312,7 @@ def test_per_packet_draws_have_the_papers_distribution():
 
 
 def test_noisy_age_model_refuses_unknown_values():
-    with pytest.raises(ValueError, match=r"noisy_age_model must be one of \('per_packet'"):
+    with pytest.raises(ValueError, match=r"noisy_age_model='.*' is not one of \('per_packet'"):
         AgeTransform(noisy_age_model="per_step")
 
 
@@ -422,7 +422,7 @@ def test_bad_arguments_raise():
         NetworkTransform(1.5, 0.3)
     with pytest.raises(ValueError, match="unstable"):
         NetworkTransform(0.3, 0.3)
-    with pytest.raises(ValueError, match="mode must be one of"):
+    with pytest.raises(ValueError, match=r"mode=.other. is not one of"):
         NetworkTransform(0.1, 0.3, mode="other")
     with pytest.raises(ValueError, match="same number of entries"):
         NetworkTransform(torch.full((3,), 0.1), torch.full((2,), 0.3))

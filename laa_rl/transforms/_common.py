@@ -136,30 +136,6 @@ def native_autoreset(transform, tensordict: TensorDictBase, tensordict_reset: Te
     return tensordict_reset
 
 
-def check_seed(seed: int | None) -> None:
-    """``ValueError`` unless ``seed`` is ``None`` or an int (bools refused)."""
-    if seed is not None and (not isinstance(seed, int) or isinstance(seed, bool)):
-        raise ValueError(f"seed must be an int or None, got {seed!r}")
-
-
-def make_generator(device: torch.device, seed: int | None) -> torch.Generator:
-    """A ``torch.Generator`` on ``device``, seeded with ``seed`` (``None``: torch's RNG)."""
-    generator = torch.Generator(device=device)
-    if seed is None:
-        seed = int(torch.randint(0, 2**62, (), dtype=torch.int64))
-    generator.manual_seed(int(seed))
-    return generator
-
-
-def clone_generator(generator: torch.Generator | None) -> torch.Generator | None:
-    """A new generator on the same device, in the same state (``None`` stays ``None``)."""
-    if generator is None:
-        return None
-    other = torch.Generator(device=generator.device)
-    other.set_state(generator.get_state())
-    return other
-
-
 def float_dtype(dtype: torch.dtype) -> torch.dtype:
     """``dtype`` if it is a float dtype, else float32 (the dtype of ages of integer data)."""
     return dtype if dtype.is_floating_point else torch.float32

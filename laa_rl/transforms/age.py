@@ -15,29 +15,14 @@ so batched envs (``SerialEnv``/``ParallelEnv``) send them to their workers. Part
 (and a base env's native auto-reset) touch only the reset envs. The module holds only the
 generator of the noisy age (it follows ``clone()``, ``.to()`` and ``state_dict()``).
 
-Noisy age (the paper's imperfect time synchronisation)
-------------------------------------------------------
-The paper motivates the noisy age by delay estimates (round-trip-time based time
-synchronisation), so by default (``noisy_age_model="per_packet"``) the error belongs to a
-packet: when a fresher packet is received in slot ``t`` with true delay ``D = t - U_t``,
-its delay is estimated once as ``D_hat = max(0, D * V + N(0, (0.1 D)^2))``,
-``V ~ Uniform(0, 2)``; from then on the estimated age grows by one per slot like the true
-one, ``noisy_age(t') = D_hat + (t' - t) = age(t') + (D_hat - D)``, until the next
-reception. One packet carries both groups, so both groups of one packet share one draw; in
-known-control mode the control group has age 0 and noisy age 0. At reset the noisy age is 0.
-The offset ``D_hat - D`` (per group, float) is the noisy age's state; it lives in the
-tensordict with ``y~`` and the stamps. ``noisy_age_model="per_slot"`` is the paper's literal
-model: ``noisy_age = Delta * V + N(0, (0.1 Delta)^2)`` redrawn independently per env, per
-group and per slot from the current age (no state). Either way the estimate is ``>= 0`` (a
-negative age carries no meaning) and is a separate key: the true age and the ground truth
-are never altered, so an estimator can be fed either (``"age"`` or ``"noisy_age"``); the
-No-Age ablation is an estimator that reads neither. ``noisy_age=False`` omits the key (and
-its random draws) for speed.
-
-The draws ``V + 0.1 Z`` are made in blocks of slots (:func:`noise_block_slots`): one
-``torch.rand`` and one ``torch.randn`` serve the next ``K`` slots. Seeding follows
-:mod:`laa_rl.transforms._common` (``seed=None``: re-seeded from torch's global RNG at every
-full reset).
+Noisy age
+---------
+The paper's imperfect time synchronisation, in two models (:mod:`laa_rl.transforms.noisy_age`):
+by default one delay-estimate error per received packet, held until the next reception
+(its offset ``noisy_age - age`` is state, in the tensordict), or the paper's literal fresh
+draw every slot. ``noisy_age=False`` omits the key (and its random draws) for speed. Seeding
+follows :mod:`laa_rl.transforms._common` (``seed=None``: re-seeded from torch's global RNG at
+every full reset).
 
 Dtypes
 ------
@@ -48,7 +33,6 @@ integer and bool measurements (e.g. FrozenLake's state index).
 
 from __future__ import annotations
 
-import inspect
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -59,13 +43,12 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from laa_rl import keys
+from laa_rl.checks import check_choice, check_finite_positive, check_int, check_seed
+from laa_rl.network.seeding import clone_generator, seed_from_global_rng, seeded_generator
 from laa_rl.transforms._common import (
     FORWARD_ERROR,
     INT64_MAX,
-    check_seed,
-    clone_generator,
     float_dtype,
-    make_generator,
     native_autoreset,
     one_key,
     read,
@@ -75,14 +58,16 @@ from laa_rl.transforms._common import (
     single_reset_key,
     write,
 )
+from laa_rl.transforms.layout import (
+    Layout,
+    base_env_target_dim,
+    measurement_layout,
+    split_index,
+)
+from laa_rl.transforms.noisy_age import NOISY_AGE_MODELS, NoiseFactors, noise_block_slots
 
-NOISY_AGE_MODELS = ("per_packet", "per_slot")
-#: about how many noise draws one block makes (see :func:`noise_block_slots`)
-NOISE_BLOCK_NUMBERS = 16384
-#: the most slots one block of noise draws serves
-MAX_NOISE_BLOCK_SLOTS = 256
-#: the measurement layout found at reset (see ``AgeTransform._set_layout``)
-LAYOUT = ("_split", "_age_dtype", "_flag_shape", "_has_control_part", "_feature_ndim")
+__all__ = ["NOISY_AGE_MODELS", "AgeTransform", "noise_block_slots"]
+
 ORDER_HINT = (
     "AgeTransform reads what NetworkTransform writes: put NetworkTransform before "
     "AgeTransform in the Compose, and give both the same key names"
@@ -91,21 +76,6 @@ STATE_HINT = (
     "step the tensordict returned by env.reset() (or step_mdp of the last step), which "
     "carries the age layer's state"
 )
-
-
-class _Draws:
-    """A block of pending noise factors and the next one's index (a plain object, so the
-    per-slot update skips ``nn.Module.__setattr__``, a few microseconds a slot)."""
-
-    __slots__ = ("block", "pos")
-
-    def __init__(self, block: torch.Tensor | None = None, pos: int = 0) -> None:
-        self.block, self.pos = block, pos
-
-
-def noise_block_slots(draws_per_slot: int) -> int:
-    """Slots served by one block of noise draws, for ``draws_per_slot`` draws a slot."""
-    return max(1, min(MAX_NOISE_BLOCK_SLOTS, NOISE_BLOCK_NUMBERS // max(1, draws_per_slot)))
 
 
 class AgeTransform(Transform):
@@ -201,19 +171,11 @@ class AgeTransform(Transform):
     ) -> None:
         in_key = one_key(in_keys, "AgeTransform in_keys", keys.MEASUREMENT)
         out_key = one_key(out_keys, "AgeTransform out_keys", keys.RECEIVED_MEASUREMENT)
-        if target_dim is not None and (
-            not isinstance(target_dim, int) or isinstance(target_dim, bool) or target_dim < 0
-        ):
-            raise ValueError(f"target_dim must be an int >= 0 or None, got {target_dim!r}")
-        if not noise_scale_high >= 0 or not noise_std_fraction >= 0:
-            raise ValueError(
-                "noise_scale_high and noise_std_fraction must be >= 0, got "
-                f"{noise_scale_high!r} and {noise_std_fraction!r}"
-            )
-        if noisy_age_model not in NOISY_AGE_MODELS:
-            raise ValueError(
-                f"noisy_age_model must be one of {NOISY_AGE_MODELS}, got {noisy_age_model!r}"
-            )
+        if target_dim is not None:
+            check_int("target_dim", target_dim, 0)
+        check_finite_positive("noise_scale_high", noise_scale_high, allow_zero=True)
+        check_finite_positive("noise_std_fraction", noise_std_fraction, allow_zero=True)
+        check_choice("noisy_age_model", noisy_age_model, NOISY_AGE_MODELS)
         check_seed(seed)
         super().__init__(in_keys=[in_key], out_keys=[out_key])
         self.delivered_measurement_key = delivered_measurement_key
@@ -230,10 +192,10 @@ class AgeTransform(Transform):
         self._seed = seed
         self._reset_key = reset_key
         self.generator: torch.Generator | None = None
-        self._draws = _Draws()
-        # set at reset: the split, the age dtype, the shape of the received flag over y~
-        self._split, self._age_dtype, self._flag_shape = 0, torch.float32, ()
-        self._has_control_part, self._feature_ndim = False, 1
+        self._noise = NoiseFactors(noise_scale_high, noise_std_fraction, minus_one=per_packet)
+        # set at reset: the measurement's groups and dtypes, the shape of the received flag
+        # over y~
+        self._layout, self._flag_shape = Layout(0, False, torch.float32, 1), ()
 
     @property
     def written_keys(self) -> list[NestedKey]:
@@ -248,7 +210,7 @@ class AgeTransform(Transform):
         check_seed(seed)
         self._seed = seed
         self.generator = None
-        self._discard_noise()
+        self._noise.discard()
 
     @property
     def reset_key(self) -> NestedKey:
@@ -259,8 +221,7 @@ class AgeTransform(Transform):
         """A copy with no parent and its own generator (same state) and pending draws."""
         other = super().clone()
         other.generator = clone_generator(self.generator)
-        block = self._draws.block
-        other._draws = _Draws(None if block is None else block.clone(), self._draws.pos)
+        other._noise = self._noise.copy()
         return other
 
     def get_extra_state(self) -> dict[str, Any]:
@@ -268,9 +229,9 @@ class AgeTransform(Transform):
         return {
             "seed": self._seed,
             "generator": None if gen is None else (gen.device, gen.get_state()),
-            "noise": self._draws.block,
-            "noise_pos": self._draws.pos,
-            "layout": {name: getattr(self, name) for name in LAYOUT},
+            "noise": self._noise.block,
+            "noise_pos": self._noise.pos,
+            "layout": (self._layout, self._flag_shape),
         }
 
     def set_extra_state(self, state: dict[str, Any]) -> None:
@@ -279,18 +240,16 @@ class AgeTransform(Transform):
             device, gen_state = state["generator"]
             self.generator = torch.Generator(device=device)
             self.generator.set_state(gen_state)
-        self._draws = _Draws(state["noise"], state["noise_pos"])
-        for name, value in state["layout"].items():
-            setattr(self, name, value)
+        self._noise.block, self._noise.pos = state["noise"], state["noise_pos"]
+        self._layout, self._flag_shape = state["layout"]
 
     def _apply(self, fn: Callable[[torch.Tensor], torch.Tensor], recurse: bool = True):
         out = super()._apply(fn, recurse)
         gen = self.generator
         device = None if gen is None else fn(torch.empty(0, device=gen.device)).device
         if device is not None and device != gen.device:
-            seed = int(torch.randint(0, 2**62, (), generator=gen))
-            self.generator = make_generator(device, seed)  # seeded from the old one
-            self._discard_noise()
+            self.generator = seeded_generator(device, seed_from_global_rng(gen))  # from the old
+            self._noise.discard()
         return out
 
     # ------------------------------------------------------------------------ target_dim
@@ -298,33 +257,17 @@ class AgeTransform(Transform):
         """The split index for a measurement of ``measurement_dim`` entries (last dim)."""
         target_dim = self._target_dim
         if target_dim is None:
-            target_dim = self._base_env_target_dim()
+            target_dim = base_env_target_dim(self.parent)
+        return split_index(target_dim, measurement_dim)
+
+    def _set_layout(self, feature_shape: torch.Size, dtype: torch.dtype) -> Layout:
+        """The :class:`~laa_rl.transforms.layout.Layout` of a measurement
+        ``[*B, *feature_shape]`` (kept for the steps)."""
+        target_dim = self._target_dim
         if target_dim is None:
-            target_dim = measurement_dim
-        if not 0 <= target_dim <= measurement_dim:
-            raise ValueError(
-                f"target_dim must lie in [0, {measurement_dim}] (the measurement size), "
-                f"got {target_dim}"
-            )
-        return int(target_dim)
-
-    def _base_env_target_dim(self) -> int | None:
-        """The base env's ``target_dim`` class/instance attribute, looked up statically
-        (never through an env's ``__getattr__``, which batched envs forward to workers)."""
-        parent = self.parent
-        env = None if parent is None else parent.base_env
-        while env is not None and inspect.getattr_static(env, "base_env", None) is not None:
-            env = env.base_env  # nested TransformedEnv
-        value = None if env is None else inspect.getattr_static(env, "target_dim", None)
-        return value if isinstance(value, int) and not isinstance(value, bool) else None
-
-    def _set_layout(self, feature_shape: torch.Size, dtype: torch.dtype) -> None:
-        """Split, age dtype and flag shape for a measurement of ``[*B, *feature_shape]``."""
-        measurement_dim = feature_shape[-1] if len(feature_shape) else 1
-        self._split = self.resolve_target_dim(measurement_dim)
-        self._has_control_part = len(feature_shape) > 0 and self._split < measurement_dim
-        self._age_dtype = float_dtype(dtype)
-        self._feature_ndim = len(feature_shape)
+            target_dim = base_env_target_dim(self.parent)
+        self._layout = measurement_layout(feature_shape, dtype, target_dim)
+        return self._layout
 
     # ------------------------------------------------------------------------ reset/step
     def _reset(
@@ -334,8 +277,8 @@ class AgeTransform(Transform):
         measurement = require(tensordict_reset, self.in_keys[0], "AgeTransform", hint)
         slot = require(tensordict_reset, self.slot_key, "AgeTransform", ORDER_HINT)
         batch = tensordict_reset.batch_size
-        self._set_layout(measurement.shape[len(batch) :], measurement.dtype)
-        self._flag_shape = (*batch, *[1] * self._feature_ndim)
+        layout = self._set_layout(measurement.shape[len(batch) :], measurement.dtype)
+        self._flag_shape = (*batch, *[1] * layout.feature_ndim)
         mask = reset_mask(tensordict, self.reset_key)
         self._prepare_generator(measurement.device, full_reset=mask is None)
         # read the old state first: under a native auto-reset both tensordicts are one
@@ -344,7 +287,7 @@ class AgeTransform(Transform):
         stamp = slot.expand(*slot.shape[:-1], 2).clone()
         offset = None
         if self.noisy_age_offset_key is not None:
-            offset = torch.zeros(stamp.shape, dtype=self._age_dtype, device=slot.device)
+            offset = torch.zeros(stamp.shape, dtype=layout.age_dtype, device=slot.device)
         if held is not None:  # partial reset: the other envs keep their state
             keep = ~mask.view(*batch, 1)
             received_measurement = torch.where(
@@ -353,10 +296,10 @@ class AgeTransform(Transform):
             stamp = torch.where(keep, held[1], stamp)
             offset = None if offset is None else torch.where(keep, held[2], offset)
         received = torch.zeros(slot.shape, dtype=torch.bool, device=slot.device)
-        age = (slot - stamp).to(self._age_dtype)
+        age = (slot - stamp).to(layout.age_dtype)
         noisy = None if offset is None else age + offset
         if offset is None and self.noisy_age_key is not None:  # per slot
-            noisy = age * self._next_noise(age.shape)
+            noisy = self._noise.slot_noisy_age(age, self.generator)
         return self._write(
             tensordict_reset, received, received_measurement, stamp, age, noisy, offset
         )
@@ -378,37 +321,37 @@ class AgeTransform(Transform):
         if held is None or held_stamp is None:  # (the error paths name the missing key)
             require(tensordict, self.out_keys[0], "AgeTransform", STATE_HINT)
             require(tensordict, self.received_stamp_key, "AgeTransform", STATE_HINT)
-        stamp_in = read(next_tensordict, self.delivered_stamp_key)
-        if stamp_in is None:
-            require(next_tensordict, self.delivered_stamp_key, "AgeTransform", ORDER_HINT)
+        delivered_stamp = read(next_tensordict, self.delivered_stamp_key)
         payload = read(next_tensordict, self.delivered_measurement_key)
         slot = read(next_tensordict, self.slot_key)
+        if delivered_stamp is None or payload is None or slot is None:
+            for key in (self.delivered_stamp_key, self.delivered_measurement_key, self.slot_key):
+                require(next_tensordict, key, "AgeTransform", ORDER_HINT)
+        layout = self._layout
         # fresher than what we hold (a delivered stamp of -1 is "nothing": never fresher)
-        received = stamp_in > held_stamp[..., :1]
-        flag = received if self._feature_ndim == 1 else received.view(self._flag_shape)
+        received = delivered_stamp > held_stamp[..., :1]
+        flag = received if layout.feature_ndim == 1 else received.view(self._flag_shape)
         measurement = torch.where(flag, payload, held)
         if self.known_control:
-            state_stamp = torch.where(received, stamp_in, held_stamp[..., :1])
+            state_stamp = torch.where(received, delivered_stamp, held_stamp[..., :1])
             stamp = torch.cat([state_stamp, slot], -1)
-            if self._has_control_part:
-                control = next_tensordict.get(self.in_keys[0])[..., self._split :]
-                measurement = torch.cat([measurement[..., : self._split], control], -1)
+            if layout.has_control_part:
+                control = next_tensordict.get(self.in_keys[0])[..., layout.split :]
+                measurement = torch.cat([measurement[..., : layout.split], control], -1)
         else:
-            stamp = torch.where(received, stamp_in, held_stamp)
-        age = (slot - stamp).to(self._age_dtype)
+            stamp = torch.where(received, delivered_stamp, held_stamp)
+        # the age in its float dtype in one op (int64 difference, cast on write)
+        age = torch.empty(stamp.shape, dtype=layout.age_dtype, device=stamp.device)
+        torch.sub(slot, stamp, out=age)
         noisy = offset = None
         if self.noisy_age_offset_key is not None:
             held_offset = read(tensordict, self.noisy_age_offset_key)
             if held_offset is None:
                 require(tensordict, self.noisy_age_offset_key, "AgeTransform", STATE_HINT)
-            # at a reception age = D (both groups of the packet; 0 for a known control):
-            # offset = max(0, D (V + f Z)) - D = D (max(0, V + f Z) - 1), then held;
-            # noisy age = age + offset >= 0. The block holds max(0, V + f Z) - 1.
-            fresh = age * self._next_noise(received.shape)
-            offset = torch.where(received, fresh, held_offset)
+            offset = self._noise.packet_offset(age, received, held_offset, self.generator)
             noisy = age + offset
-        elif self.noisy_age_key is not None:  # per slot: age * max(0, V + f Z), per group
-            noisy = age * self._next_noise(age.shape)
+        elif self.noisy_age_key is not None:
+            noisy = self._noise.slot_noisy_age(age, self.generator)
         return self._write(next_tensordict, received, measurement, stamp, age, noisy, offset)
 
     def _write(
@@ -431,44 +374,20 @@ class AgeTransform(Transform):
             write(td, self.noisy_age_offset_key, offset)
         return td
 
-    # -------------------------------------------------------------------------- noise
     def _state_keys(self) -> list[NestedKey]:
         state = [self.out_keys[0], self.received_stamp_key]
         return state + ([self.noisy_age_offset_key] if self.noisy_age_offset_key else [])
 
     def _prepare_generator(self, device: torch.device, full_reset: bool) -> None:
+        """A generator on ``device``; at a full reset with ``seed=None``, re-seeded from
+        torch's global RNG (see :mod:`laa_rl.transforms._common`)."""
         gen = self.generator
         if gen is None or gen.device != device:
-            self.generator = make_generator(device, self._seed)
-            self._discard_noise()
-        elif full_reset and self._seed is None:  # from torch's global RNG (see _common)
-            self.generator.manual_seed(int(torch.randint(0, 2**62, (), dtype=torch.int64)))
-            self._discard_noise()
-
-    def _discard_noise(self) -> None:
-        self._draws.block, self._draws.pos = None, 0
-
-    def _next_noise(self, shape: torch.Size) -> torch.Tensor:
-        """This slot's factor, ``shape`` (drawn in blocks of slots): ``max(0, V + f Z)`` per
-        slot, ``max(0, V + f Z) - 1`` per packet (the offset's factor)."""
-        draws = self._draws
-        block = draws.block
-        if block is None or draws.pos == block.shape[0] or block.shape[1:] != shape:
-            block = draws.block = self._draw_noise(shape)
-            draws.pos = 0
-        draws.pos += 1
-        return block[draws.pos - 1]
-
-    def _draw_noise(self, shape: torch.Size) -> torch.Tensor:
-        """``K`` slots of factors ``[K, *shape]`` from ``V ~ U(0, high)``, ``Z ~ N(0, 1)``
-        (``K`` uniforms, then ``K`` normals)."""
-        block = (noise_block_slots(shape.numel()), *shape)
-        gen, dtype, device = self.generator, self._age_dtype, self.generator.device
-        uniform = torch.rand(block, generator=gen, dtype=dtype, device=device)
-        normal = torch.randn(block, generator=gen, dtype=dtype, device=device)
-        factor = uniform.mul_(self.noise_scale_high).add_(normal, alpha=self.noise_std_fraction)
-        factor.clamp_min_(0.0)
-        return factor.sub_(1.0) if self.noisy_age_offset_key is not None else factor
+            self.generator = seeded_generator(device, self._seed)
+            self._noise.discard()
+        elif full_reset and self._seed is None:
+            gen.manual_seed(seed_from_global_rng())
+            self._noise.discard()
 
     # --------------------------------------------------------------------------- specs
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
@@ -483,11 +402,12 @@ class AgeTransform(Transform):
         )
         for key, spec in self._state_specs(observation_spec).items():
             observation_spec[key] = spec
-        high = torch.finfo(self._age_dtype).max
+        age_dtype = self._layout.age_dtype
+        high = torch.finfo(age_dtype).max
         for key in (self.age_key, self.noisy_age_key):
             if key is not None:  # ages are >= 0, in slots
                 observation_spec[key] = Bounded(
-                    0.0, high, shape=(*batch, 2), dtype=self._age_dtype, device=device
+                    0.0, high, shape=(*batch, 2), dtype=age_dtype, device=device
                 )
         return observation_spec
 

@@ -45,12 +45,12 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from laa_rl import keys
-from laa_rl.network.queue import MODES, FCFSQueue, all_finite, check_varying_ranges
-from laa_rl.network.theory import check_probability, check_stable
+from laa_rl.checks import check_choice, check_seed
+from laa_rl.network.queue import MODES, FCFSQueue, all_finite
+from laa_rl.network.rates import check_fixed_rates, check_varying_ranges
 from laa_rl.transforms._common import (
     FORWARD_ERROR,
     INT64_MAX,
-    check_seed,
     float_dtype,
     native_autoreset,
     one_key,
@@ -66,22 +66,6 @@ IN_KEY_HINT = (
     "pass in_keys=[<the key of the measurement>] (a packet carries one tensor: concatenate "
     "several keys first, e.g. with CatTensors)"
 )
-
-
-def _check_pq(p, q, mode: str, allow_unstable: bool) -> None:
-    if mode not in MODES:
-        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
-    if mode == "varying":
-        return
-    check_probability("p", p)
-    check_probability("q", q)
-    sizes = {v.numel() for v in (p, q) if isinstance(v, torch.Tensor) and v.numel() > 1}
-    if len(sizes) > 1:
-        raise ValueError(
-            f"per-env p and q must have the same number of entries, got {sorted(sizes)}"
-        )
-    if not allow_unstable:
-        check_stable(torch.as_tensor(p).flatten(), torch.as_tensor(q).flatten())
 
 
 class NetworkTransform(Transform):
@@ -174,7 +158,9 @@ class NetworkTransform(Transform):
     ) -> None:
         in_key = one_key(in_keys, "NetworkTransform in_keys", keys.MEASUREMENT)
         out_key = one_key(out_keys, "NetworkTransform out_keys", keys.DELIVERED_MEASUREMENT)
-        _check_pq(p, q, mode, allow_unstable)
+        check_choice("mode", mode, MODES)
+        if mode == "fixed":
+            check_fixed_rates(p, q, allow_unstable)
         check_varying_ranges(q_range, p_low)
         check_seed(seed)
         super().__init__(in_keys=[in_key], out_keys=[out_key])
