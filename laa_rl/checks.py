@@ -22,6 +22,7 @@ from collections.abc import Iterable
 import torch
 
 __all__ = [
+    "all_finite",
     "check_choice",
     "check_finite_positive",
     "check_int",
@@ -89,3 +90,16 @@ def check_seed(seed: object) -> None:
     """A ``ValueError`` unless ``seed`` is ``None`` or an int (bools refused)."""
     if seed is not None and (not isinstance(seed, int) or isinstance(seed, bool)):
         raise ValueError(f"seed must be an int or None, got {seed!r}")
+
+
+def all_finite(x: torch.Tensor) -> bool:
+    """True iff no entry of ``x`` is NaN or +-inf (always True for integer dtypes). One host
+    sync.
+
+    The sum of finite entries is finite unless it overflows, so the common case costs one
+    reduction; only a non-finite sum (a NaN/inf entry, or an overflow) pays for the exact
+    ``isfinite(x).all()``.
+    """
+    if not x.dtype.is_floating_point:
+        return True
+    return math.isfinite(x.sum().item()) or bool(torch.isfinite(x).all())

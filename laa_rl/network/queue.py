@@ -10,35 +10,28 @@ Pure torch (no TorchRL). ``N`` independent queues advance together, one slot per
    (so a packet arriving to an empty queue may leave in its own slot, system time 0, and at
    most one packet leaves per slot).
 
-Storage is a per-env ring buffer of payloads and stamps, ``[N, capacity, *payload_shape]``.
-The buffer is infinite in effect: it doubles its capacity (for every env, keeping order)
-whenever a queue could overflow, so no packet is ever dropped and the invariant
-``arrivals == deliveries + length`` holds per env and per episode. The host-side check for
-growth is sync-free in the common case: the queue keeps a Python upper bound on the longest
-queue (it grows by at most one per slot) and reads the true maximum from the device only
-when that bound reaches the capacity; it then doubles the capacity if any queue is at least
-3/4 full, so reads stay rare.
-
-Time-varying mode (``mode="varying"``): every reset env draws its ``p < q`` log-uniformly
+Storage is a per-env ring buffer of payloads and stamps (:mod:`laa_rl.network.storage`),
+infinite in effect: it doubles its capacity (for every env, keeping order) whenever a queue
+could overflow, so no packet is ever dropped and ``arrivals == deliveries + length`` holds
+per env and per episode. Varying mode: every reset env draws its ``p < q`` log-uniformly
 (:mod:`laa_rl.network.rates`). The slots are simulated a block at a time
-(:mod:`laa_rl.network.block`).
+(:mod:`laa_rl.network.slots`).
 """
 
 from __future__ import annotations
 
-import copy
-import math
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, NamedTuple
 
 import torch
 
-from laa_rl.checks import check_choice, check_int
-from laa_rl.network.block import SlotPlan, block_slots, plan_slots
+from laa_rl.checks import all_finite, check_choice, check_int
 from laa_rl.network.rates import check_varying_ranges, draw_varying_rates, per_env_rate
-from laa_rl.network.seeding import clone_generator, seed_from_global_rng
+from laa_rl.network.seeding import seed_from_global_rng
+from laa_rl.network.slots import SlotPlan, block_slots, plan_slots, step_slot
+from laa_rl.network.storage import allocate_rings, grow_rings, queued_rows
 from laa_rl.network.theory import check_stable
-from laa_rl.ring_buffer import grow_ring
+from laa_rl.ring_buffer import grown_capacity
 
 MODES = ("fixed", "varying")
 
@@ -82,16 +75,8 @@ class FCFSQueue:
     in service), ``p``, ``q`` (float32), ``arrivals`` and ``deliveries`` (int64, counted since
     the env's last reset).
 
-    Random numbers are drawn in blocks, and the slots of a block are simulated at once:
-    one ``torch.rand(K, 2, N)`` holds the arrival and service coins of the next ``K`` slots
-    (:func:`~laa_rl.network.block.block_slots`), and the counters, storage rows and
-    delivered stamps of those slots follow from a few scans over ``[K, N]``
-    (:func:`~laa_rl.network.block.plan_slots`); a slot then costs two indexing ops (store
-    the payload, read the delivered one). A reset, a partial step or overridden coins plan
-    the rest of the block again from the new state with the same draws, so the results
-    equal one ``torch.rand(2, N)`` per slot (on the CPU a block holds exactly those numbers), except
-    that a full reset discards the rest of the block, and in varying mode a reset's ``p``,
-    ``q`` draws come after the pending block.
+    Random numbers are drawn in blocks of slots, and a block's slots are simulated at once
+    (:mod:`laa_rl.network.slots`, which says what that changes in the streams).
     """
 
     def __init__(
@@ -139,7 +124,8 @@ class FCFSQueue:
         # in cell k mod capacity.
         self._state = torch.zeros(3, num_envs, dtype=torch.int64, device=self.device)
         self._env_index = torch.arange(num_envs, dtype=torch.int64, device=self.device)
-        self._allocate(_next_power_of_two(capacity))
+        self._allocate(grown_capacity(1, capacity))
+        self._longest_bound = 0
         self.reset()
 
     # The state tensors are replaced, never updated in place, so a caller may keep them.
@@ -193,25 +179,11 @@ class FCFSQueue:
 
     # ----------------------------------------------------------------------------- setup
     def _allocate(self, capacity: int) -> None:
-        """Fresh storage, cell-major: cell ``c`` of env ``i`` is flat row ``c * N + i``.
-
-        One extra row holds the "nothing delivered" packet (zero payload, stamp -1): a slot
-        without delivery reads that row, so masking happens on the ``[N]`` row indices
-        instead of on the ``[N, *payload_shape]`` payloads. The stamps have one more, a
-        scratch row (written by the planned slots without arrival).
-        """
+        """Fresh, empty storage (:mod:`laa_rl.network.storage`)."""
         self.capacity = capacity
-        rows = capacity * self.num_envs
-        self._payloads = torch.zeros(
-            rows + 1, *self.payload_shape, dtype=self.dtype, device=self.device
+        self._payloads, self._stamps = allocate_rings(
+            self.num_envs, self.payload_shape, capacity, self.dtype, self.device
         )
-        self._stamps = torch.zeros(rows + 2, dtype=torch.int64, device=self.device)
-        self._stamps[rows] = -1
-        self._empty_row = torch.full((), rows, dtype=torch.int64, device=self.device)
-
-    def _rows(self, count: torch.Tensor) -> torch.Tensor:
-        """Flat storage rows of the packets with per-env sequence numbers ``count``."""
-        return torch.add(self._env_index, count & (self.capacity - 1), alpha=self.num_envs)
 
     def manual_seed(self, seed: int | None) -> None:
         """Re-seed the queue's generator (``None``: a seed from torch's global RNG).
@@ -223,15 +195,9 @@ class FCFSQueue:
 
     # ---------------------------------------------------------------- state management
     def clone(self) -> FCFSQueue:
-        """An independent copy: same packets, slots, counters and generator state."""
-        self._settle_state()  # (the copy gets no plan)
-        other = copy.copy(self)
-        for name, value in vars(self).items():
-            if isinstance(value, torch.Tensor):
-                setattr(other, name, value.clone())
-        other.generator = clone_generator(self.generator)
-        other._plan = None  # planned again from the same state and draws
-        return other
+        """An independent copy: same packets, slots, counters and generator state (its
+        slots are planned again, from the same state and draws)."""
+        return FCFSQueue.from_state_dict(self.state_dict())
 
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to rebuild the queue (tensors cloned, the generator's state)."""
@@ -375,20 +341,17 @@ class FCFSQueue:
         if active is not None:
             active = active.reshape(self.num_envs).to(device=self.device, dtype=torch.int64)
             increment = increment * active
-        state = self._state
-        new = state + increment
-        # a success moves the head on unless the queue is empty: deliveries never overtake
-        # arrivals (the packet that just arrived to an empty queue can leave at once)
-        torch.minimum(new[2], new[1], out=new[2])
-        served = new[2] > state[2]
-        rows = self._rows(state[1:])  # [tail; head] before the slot
-        self._payloads.index_copy_(0, rows[0], payload.to(self.dtype))
-        self._stamps.index_copy_(0, rows[0], new[0])
-        self._state = new
-        # envs that deliver nothing read the empty row (zeros, stamp -1)
-        head = torch.where(served, rows[1], self._empty_row)
-        payload = self._payloads.index_select(0, head)
-        return Delivery(served, payload, self._stamps.index_select(0, head))
+        self._state, served, head_row = step_slot(
+            self._state,
+            increment,
+            payload.to(self.dtype),
+            self._payloads,
+            self._stamps,
+            self.capacity,
+            self._env_index,
+        )
+        delivered = self._payloads.index_select(0, head_row)
+        return Delivery(served, delivered, self._stamps.index_select(0, head_row))
 
     def _increments_of_slot(
         self, arrive: torch.Tensor | None, succeed: torch.Tensor | None
@@ -432,11 +395,19 @@ class FCFSQueue:
 
     def _ensure_room(self, slots: int) -> None:
         """Grow the buffer unless it holds the longest queue plus ``slots`` arrivals with a
-        quarter to spare (one host sync per plan)."""
-        longest = int(self.length.max())
-        need = longest + slots + 1
-        if 4 * need > 3 * self.capacity:
-            self.grow(_next_power_of_two(2 * need))
+        quarter to spare.
+
+        ``_longest_bound`` is a host-side upper bound of the longest queue after the slots
+        asked for so far (a queue grows by at most one a slot; resets only shorten them),
+        so the true maximum is read from the device (one sync) only when the bound comes
+        within a quarter of the capacity.
+        """
+        self._longest_bound += slots
+        if 4 * (self._longest_bound + 1) > 3 * self.capacity:
+            self._longest_bound = int(self.length.max()) + slots
+            need = self._longest_bound + 1
+            if 4 * need > 3 * self.capacity:
+                self.grow(grown_capacity(self.capacity, 2 * need))
 
     def grow(self, capacity: int) -> None:
         """Re-allocate every ring buffer with ``capacity`` cells (a power of two).
@@ -445,37 +416,12 @@ class FCFSQueue:
         """
         if capacity < self.capacity or capacity & (capacity - 1):
             raise ValueError(f"capacity must be a power of two >= {self.capacity}, got {capacity}")
-        # the rings as [cells, N, ...], the oldest packet of env i at counter deliveries[i]
-        cells, oldest = self.capacity * self.num_envs, self._state[2]
-        ring_shape = (self.capacity, self.num_envs)
-        payloads = self._payloads[:cells].view(*ring_shape, *self.payload_shape)
-        payloads = grow_ring(payloads, capacity, oldest)
-        stamps = grow_ring(self._stamps[:cells].view(ring_shape), capacity, oldest)
-        self._allocate(capacity)  # (a new empty row, at the new end)
-        cells = capacity * self.num_envs
-        self._payloads[:cells] = payloads.flatten(0, 1)
-        self._stamps[:cells] = stamps.flatten()
+        oldest = self._state[2]  # the oldest packet of env i: number deliveries[i]
+        self._payloads, self._stamps = grow_rings(self._payloads, self._stamps, capacity, oldest)
+        self.capacity = capacity
 
-    # -------------------------------------------------------------------------- helpers
     def queued_stamps(self, env: int) -> torch.Tensor:
         """Stamps of env ``env``'s queued packets, head first (for inspection and tests)."""
         first, last = int(self._state[2, env]), int(self._state[1, env])
-        seq = torch.arange(first, last, device=self.device)
-        rows = env + (seq & (self.capacity - 1)) * self.num_envs
-        return self._stamps[rows]
-
-
-def all_finite(x: torch.Tensor) -> bool:
-    """True iff no entry is NaN or +-inf. One host sync.
-
-    The sum of finite entries is finite unless it overflows, so the common case costs one
-    reduction; only a non-finite sum (a NaN/inf entry, or an overflow) pays for the exact
-    ``isfinite(x).all()``.
-    """
-    if not x.dtype.is_floating_point:
-        return True
-    return math.isfinite(x.sum().item()) or bool(torch.isfinite(x).all())
-
-
-def _next_power_of_two(n: int) -> int:
-    return 1 << max(0, (n - 1).bit_length())
+        rows = queued_rows(env, first, last, self.capacity, self.num_envs)
+        return self._stamps[rows.to(self.device)]

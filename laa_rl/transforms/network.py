@@ -45,8 +45,8 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from laa_rl import keys
-from laa_rl.checks import check_choice, check_seed
-from laa_rl.network.queue import MODES, FCFSQueue, all_finite
+from laa_rl.checks import all_finite, check_choice, check_seed
+from laa_rl.network.queue import MODES, FCFSQueue
 from laa_rl.network.rates import check_fixed_rates, check_varying_ranges
 from laa_rl.transforms._common import (
     FORWARD_ERROR,

@@ -1,10 +1,20 @@
-"""The FCFS queue's slots simulated a block at a time, from the coins drawn for the block.
+"""The FCFS queue's slots: one at a time (the recursion), or a block at once (its closed form).
 
-:class:`~laa_rl.network.FCFSQueue` draws the arrival and service coins of the next ``R``
-slots at once (:func:`block_slots`), and :func:`plan_slots` turns them, with the queue's
-counters, into everything each of those slots does: the storage row its payload goes to,
-the row it delivers from, whether it delivers and the delivered stamp. A slot then costs
-two indexing ops on the payload storage (store, read). Pure torch.
+:func:`step_slot` is one slot of the recursion, from its coins (partial steps and
+overridden coins take it). For the common step, :class:`~laa_rl.network.FCFSQueue` draws
+the arrival and service coins of the next ``R`` slots at once (:func:`block_slots`), and
+:func:`plan_slots` turns them, with the queue's counters, into everything each of those
+slots does: the storage row its payload goes to, the row it delivers from, whether it
+delivers and the delivered stamp. A slot then costs two indexing ops on the payload
+storage (store, read). The two agree slot by slot (``tests/test_transforms_queue.py``).
+Pure torch.
+
+Streams: a block is one ``torch.rand(R, 2, N)``; on the CPU it holds exactly the numbers
+of ``R`` calls of ``torch.rand(2, N)``, one per slot. A reset, a partial step or overridden
+coins plan the rest of the block again from the new state with the same draws, so the
+results equal those of one ``torch.rand(2, N)`` per slot, except that a full reset
+discards the rest of the block, and in varying mode a reset's ``p``, ``q`` draws come after
+the pending block.
 
 The closed form: with ``A_k`` the arrivals and ``S_k`` the service successes counted in
 the block up to and including slot ``k``, and ``L`` the queue length before the block, the
@@ -73,6 +83,43 @@ class SlotPlan(NamedTuple):
 def _ones_lower(slots: int, device: torch.device) -> torch.Tensor:
     """``[slots, slots]`` float32 lower-triangular ones: ``ones_lower @ x`` sums along dim 0."""
     return torch.ones(slots, slots, device=device).tril_()
+
+
+def step_slot(
+    state: torch.Tensor,
+    increment: torch.Tensor,
+    payload: torch.Tensor,
+    payloads: torch.Tensor,
+    stamps: torch.Tensor,
+    capacity: int,
+    env_index: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One slot of ``N`` queues: the state after it, and its delivery's rows.
+
+    Args:
+        state: int64 ``[3, N]``, ``[slot; arrivals; deliveries]`` before the slot (the
+            counters are the ring pointers, as in :func:`plan_slots`).
+        increment: int64 ``[3, N]``, ``[1; arrival coin; service coin]`` (zeros for an env
+            that does not step).
+        payload: ``[N, *F]``, written to the tail cell (it joins the queue if it arrives).
+        payloads, stamps: the storage rings (``[capacity * N + 1, *F]``,
+            ``[capacity * N + 2]``; row ``capacity * N`` is the empty packet).
+        capacity: ring cells per env; env_index: int64 ``[N]``.
+
+    Returns:
+        ``(state after the slot, served bool [N], the row delivered from [N])``.
+    """
+    after = state + increment
+    # a success moves the head on unless the queue is empty: deliveries never overtake
+    # arrivals (the packet that just arrived to an empty queue can leave at once)
+    torch.minimum(after[2], after[1], out=after[2])
+    served = after[2] > state[2]
+    num_envs = len(env_index)
+    tail_row, head_row = torch.add(env_index, state[1:] & (capacity - 1), alpha=num_envs)
+    payloads.index_copy_(0, tail_row, payload)
+    stamps.index_copy_(0, tail_row, after[0])
+    # envs that deliver nothing read the empty row (zeros, stamp -1)
+    return after, served, head_row.masked_fill(~served, capacity * num_envs)
 
 
 def running_min(values: torch.Tensor) -> torch.Tensor:
