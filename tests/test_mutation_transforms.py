@@ -9,7 +9,7 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs import Compose, EnvBase, TransformedEnv, UnsqueezeTransform
 from torchrl.envs.custom import PendulumEnv
 
-from laa_rl.transforms import NetworkTransform
+from laa_rl.transforms import AgeTransform, NetworkTransform
 from laa_rl.transforms._common import MissingKeyError
 
 
@@ -124,3 +124,13 @@ def test_per_env_p_q_on_a_batch_unlocked_env_are_checked_at_reset():
     three = env()
     with pytest.raises(ValueError, match=r"per-env p/q have 2 entries but the env batch \(3,\)"):
         three.reset(three.base_env.gen_params(batch_size=[3]))
+
+
+@pytest.mark.parametrize("seed", [True, 1.5, "0"])
+def test_a_seed_that_is_no_int_is_refused_by_the_constructor_and_set_seed(seed):
+    for make in (lambda: NetworkTransform(0.3, 0.5, seed=seed), lambda: AgeTransform(seed=seed)):
+        with pytest.raises(ValueError, match="seed must be an int or None, got"):
+            make()
+    for transform in (NetworkTransform(0.3, 0.5, seed=0), AgeTransform(seed=0)):
+        with pytest.raises(ValueError, match="seed must be an int or None, got"):
+            transform.set_seed(seed)
