@@ -358,21 +358,22 @@ class FCFSQueue:
     ) -> torch.Tensor:
         """Int64 ``[3, N]``: ``[1; arrival; service success]`` of this slot (one row of the
         block of draws is used up unless both coins are given)."""
-        n, device = self.num_envs, self.device
-        coins = [torch.ones(n, dtype=torch.bool, device=device), arrive, succeed]
         if arrive is None or succeed is None:
             if self._pos == self._block_slots:
                 self._draw_block()
-            drawn = self._uniforms[self._pos] < self._pq
+            drawn_arrive, drawn_succeed = self._uniforms[self._pos] < self._pq
             self._pos += 1
-            coins = [coins[0]] + [drawn[i] if c is None else c for i, c in enumerate(coins[1:])]
+            arrive = drawn_arrive if arrive is None else arrive
+            succeed = drawn_succeed if succeed is None else succeed
         self._drop_plan()  # the state moves off the plan
-        return torch.stack([c.reshape(n).to(device, torch.int64) for c in coins])
+        slot_tick = torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
+        coins = (slot_tick, arrive, succeed)
+        return torch.stack([c.reshape(self.num_envs).to(self.device, torch.int64) for c in coins])
 
     def _draw_block(self) -> None:
         """The uniforms of the coins of the next ``K`` slots, ``[K, 2, N]``."""
-        k, n = self._block_slots, self.num_envs
-        self._uniforms = torch.rand(k, 2, n, generator=self.generator, device=self.device)
+        shape = (self._block_slots, 2, self.num_envs)
+        self._uniforms = torch.rand(shape, generator=self.generator, device=self.device)
         self._drop_plan()
         self._pos = 0
 

@@ -15,20 +15,11 @@ so batched envs (``SerialEnv``/``ParallelEnv``) send them to their workers. Part
 (and a base env's native auto-reset) touch only the reset envs. The module holds only the
 generator of the noisy age (it follows ``clone()``, ``.to()`` and ``state_dict()``).
 
-Noisy age
----------
-The paper's imperfect time synchronisation, in two models (:mod:`laa_rl.transforms.noisy_age`):
-by default one delay-estimate error per received packet, held until the next reception
-(its offset ``noisy_age - age`` is state, in the tensordict), or the paper's literal fresh
-draw every slot. ``noisy_age=False`` omits the key (and its random draws) for speed. Seeding
-follows :mod:`laa_rl.transforms._common` (``seed=None``: re-seeded from torch's global RNG at
-every full reset).
-
-Dtypes
-------
-``received_measurement`` keeps the measurement's dtype (and shape ``[*B, *F]``, any
-``F``, also a scalar ``F = ()``); ages are in the measurement's float dtype, or float32 for
-integer and bool measurements (e.g. FrozenLake's state index).
+The noisy age (the paper's imperfect time synchronisation) and its two models are in
+:mod:`laa_rl.transforms.noisy_age`; seeding follows :mod:`laa_rl.transforms._common`.
+``received_measurement`` keeps the measurement's dtype and shape ``[*B, *F]`` (any ``F``,
+also a scalar ``F = ()``); ages are in its float dtype, or float32 for integer and bool
+measurements (e.g. FrozenLake's state index).
 """
 
 from __future__ import annotations
@@ -39,7 +30,7 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
-from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.data import Categorical, Composite
 from torchrl.envs.transforms import Transform
 
 from laa_rl import keys
@@ -47,7 +38,6 @@ from laa_rl.checks import check_choice, check_finite_positive, check_int, check_
 from laa_rl.network.seeding import clone_generator, seed_from_global_rng, seeded_generator
 from laa_rl.transforms._common import (
     FORWARD_ERROR,
-    INT64_MAX,
     float_dtype,
     native_autoreset,
     one_key,
@@ -61,6 +51,7 @@ from laa_rl.transforms._common import (
 from laa_rl.transforms.layout import (
     Layout,
     base_env_target_dim,
+    group_specs,
     measurement_layout,
     split_index,
 )
@@ -225,10 +216,10 @@ class AgeTransform(Transform):
         return other
 
     def get_extra_state(self) -> dict[str, Any]:
-        gen = self.generator
+        generator = self.generator
         return {
             "seed": self._seed,
-            "generator": None if gen is None else (gen.device, gen.get_state()),
+            "generator": None if generator is None else (generator.device, generator.get_state()),
             "noise": self._noise.block,
             "noise_pos": self._noise.pos,
             "layout": (self._layout, self._flag_shape),
@@ -237,18 +228,18 @@ class AgeTransform(Transform):
     def set_extra_state(self, state: dict[str, Any]) -> None:
         self._seed, self.generator = state["seed"], None
         if state["generator"] is not None:
-            device, gen_state = state["generator"]
+            device, generator_state = state["generator"]
             self.generator = torch.Generator(device=device)
-            self.generator.set_state(gen_state)
+            self.generator.set_state(generator_state)
         self._noise.block, self._noise.pos = state["noise"], state["noise_pos"]
         self._layout, self._flag_shape = state["layout"]
 
     def _apply(self, fn: Callable[[torch.Tensor], torch.Tensor], recurse: bool = True):
         out = super()._apply(fn, recurse)
-        gen = self.generator
-        device = None if gen is None else fn(torch.empty(0, device=gen.device)).device
-        if device is not None and device != gen.device:
-            self.generator = seeded_generator(device, seed_from_global_rng(gen))  # from the old
+        old = self.generator
+        device = None if old is None else fn(torch.empty(0, device=old.device)).device
+        if device is not None and device != old.device:  # seeded from the old generator
+            self.generator = seeded_generator(device, seed_from_global_rng(old))
             self._noise.discard()
         return out
 
@@ -381,12 +372,12 @@ class AgeTransform(Transform):
     def _prepare_generator(self, device: torch.device, full_reset: bool) -> None:
         """A generator on ``device``; at a full reset with ``seed=None``, re-seeded from
         torch's global RNG (see :mod:`laa_rl.transforms._common`)."""
-        gen = self.generator
-        if gen is None or gen.device != device:
+        generator = self.generator
+        if generator is None or generator.device != device:
             self.generator = seeded_generator(device, self._seed)
             self._noise.discard()
         elif full_reset and self._seed is None:
-            gen.manual_seed(seed_from_global_rng())
+            generator.manual_seed(seed_from_global_rng())
             self._noise.discard()
 
     # --------------------------------------------------------------------------- specs
@@ -396,34 +387,27 @@ class AgeTransform(Transform):
         for key in (self.slot_key, self.delivered_stamp_key, self.delivered_measurement_key):
             require_spec(observation_spec, key, "AgeTransform", ORDER_HINT)
         batch, device = observation_spec.shape, observation_spec.device
-        self._set_layout(measurement_spec.shape[len(batch) :], measurement_spec.dtype)
+        layout = self._set_layout(measurement_spec.shape[len(batch) :], measurement_spec.dtype)
         observation_spec[self.received_key] = Categorical(
             2, shape=(*batch, 1), dtype=torch.bool, device=device
         )
         for key, spec in self._state_specs(observation_spec).items():
             observation_spec[key] = spec
-        age_dtype = self._layout.age_dtype
-        high = torch.finfo(age_dtype).max
+        age_spec = group_specs(batch, device, layout.age_dtype)["age"]
         for key in (self.age_key, self.noisy_age_key):
-            if key is not None:  # ages are >= 0, in slots
-                observation_spec[key] = Bounded(
-                    0.0, high, shape=(*batch, 2), dtype=age_dtype, device=device
-                )
+            if key is not None:
+                observation_spec[key] = age_spec.clone()
         return observation_spec
 
     def _state_specs(self, observation_spec: Composite) -> dict:
         measurement_spec = observation_spec[self.in_keys[0]]
         batch, device = observation_spec.shape, observation_spec.device
-        stamp = Bounded(0, INT64_MAX, shape=(*batch, 2), dtype=torch.int64, device=device)
-        specs = {
-            self.out_keys[0]: measurement_spec.clone(),
-            self.received_stamp_key: stamp,
-        }
-        if self.noisy_age_offset_key is not None:  # noisy_age - age >= -age: unbounded
-            specs[self.noisy_age_offset_key] = Unbounded(
-                shape=(*batch, 2), dtype=float_dtype(measurement_spec.dtype), device=device
-            )
-        return specs
+        specs = group_specs(batch, device, float_dtype(measurement_spec.dtype))
+        state = {self.out_keys[0]: measurement_spec.clone()}
+        state[self.received_stamp_key] = specs["stamp"]
+        if self.noisy_age_offset_key is not None:
+            state[self.noisy_age_offset_key] = specs["offset"]
+        return state
 
     def transform_input_spec(self, input_spec: Composite) -> Composite:
         observation_spec = self.parent.output_spec["full_observation_spec"]

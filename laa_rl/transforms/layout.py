@@ -1,4 +1,7 @@
-"""How :class:`~laa_rl.transforms.AgeTransform` reads a measurement: its groups and dtypes.
+"""How :class:`~laa_rl.transforms.AgeTransform` reads a measurement, and what it writes.
+
+The measurement's groups and dtypes (:class:`Layout`), and the specs of the age layer's
+outputs (:func:`group_specs`).
 
 A measurement ``[*B, *F]`` splits along its last dim into the state group,
 ``measurement[..., :target_dim]``, and the control group, the rest; each group has its own
@@ -13,9 +16,10 @@ import inspect
 from typing import NamedTuple
 
 import torch
+from torchrl.data import Bounded, Unbounded
 from torchrl.envs import EnvBase
 
-from laa_rl.transforms._common import float_dtype
+from laa_rl.transforms._common import INT64_MAX, float_dtype
 
 
 class Layout(NamedTuple):
@@ -64,3 +68,15 @@ def measurement_layout(
     split = split_index(target_dim, measurement_dim)
     has_control_part = len(feature_shape) > 0 and split < measurement_dim
     return Layout(split, has_control_part, float_dtype(dtype), len(feature_shape))
+
+
+def group_specs(batch: torch.Size, device, age_dtype: torch.dtype) -> dict[str, object]:
+    """Specs ``[*batch, 2]`` (one entry per group) of the stamps (int64, ``>= 0``), the ages
+    (``age_dtype``, ``>= 0``, in slots) and the noisy age's offset (``noisy_age - age >=
+    -age``: unbounded)."""
+    shape, high = (*batch, 2), torch.finfo(age_dtype).max
+    return {
+        "stamp": Bounded(0, INT64_MAX, shape=shape, dtype=torch.int64, device=device),
+        "age": Bounded(0.0, high, shape=shape, dtype=age_dtype, device=device),
+        "offset": Unbounded(shape=shape, dtype=age_dtype, device=device),
+    }

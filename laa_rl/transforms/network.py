@@ -283,9 +283,9 @@ class NetworkTransform(Transform):
                 self.queue.manual_seed(None)  # from torch's global RNG (module docstring)
         else:
             self.queue.reset(mask.reshape(-1))
-        n = batch_size.numel()
-        nothing = torch.zeros(n, dtype=torch.bool, device=measurement.device)
-        no_stamp = torch.full((n,), -1, dtype=torch.int64, device=measurement.device)
+        num_envs, device = batch_size.numel(), measurement.device
+        nothing = torch.zeros(num_envs, dtype=torch.bool, device=device)
+        no_stamp = torch.full((num_envs,), -1, dtype=torch.int64, device=device)
         return self._write(tensordict_reset, nothing, torch.zeros_like(measurement), no_stamp)
 
     def _reset_on_native_autoreset(
