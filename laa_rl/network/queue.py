@@ -101,6 +101,7 @@ class FCFSQueue:
         check_int("capacity", capacity, 1)
         self.num_envs = num_envs
         self.payload_shape = torch.Size(payload_shape)
+        self._batch_payload_shape = torch.Size((num_envs, *payload_shape))
         self.mode = mode
         self.check_finite = check_finite
         self.dtype = dtype
@@ -285,8 +286,8 @@ class FCFSQueue:
         Raises:
             ValueError: ``payload`` of the wrong shape, or (``check_finite``) non-finite.
         """
-        expected = (self.num_envs, *self.payload_shape)
-        if payload.shape != expected:
+        if payload.shape != self._batch_payload_shape:
+            expected = tuple(self._batch_payload_shape)
             raise ValueError(f"payload must have shape {expected}, got {tuple(payload.shape)}")
         if self.check_finite and not all_finite(payload):
             raise ValueError(
@@ -307,7 +308,9 @@ class FCFSQueue:
         self._pos += 1
         # Arrival. The tail cell is always free (length < capacity), so writing it for
         # every env is harmless where nothing arrives: it stays outside the queue.
-        self._payloads.index_copy_(0, plan.tails[slot_in_plan], payload.to(self.dtype))
+        if payload.dtype != self.dtype:
+            payload = payload.to(self.dtype)
+        self._payloads.index_copy_(0, plan.tails[slot_in_plan], payload)
         self._state_now, self._plan_slot = None, slot_in_plan
         delivered = self._payloads.index_select(0, plan.heads[slot_in_plan])
         return Delivery(plan.served[slot_in_plan], delivered, plan.stamps[slot_in_plan])

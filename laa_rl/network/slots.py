@@ -169,20 +169,22 @@ def plan_slots(
     arrived_now = coins[:, :num_envs]
     counts = _ones_lower(num_slots, uniforms.device) @ coins  # [R, 2N], up to each slot
     arrivals, successes = counts[:, :num_envs], counts[:, num_envs:]
-    slot, arrived, delivered = state
+    arrived, delivered = state[1], state[2]
     # a queue of R or more packets never empties in the block: R stands for any such length
     # (so the float32 counts stay exact)
     length = (arrived - delivered).clamp_max(num_slots).to(counts.dtype)
     deliveries = running_min(arrivals - successes + length).clamp_max_(0).add_(successes)
-    # the packet numbers at the tail and the head before each slot, relative to `state`
-    before = counts.new_empty(num_slots, 2, num_envs)
-    torch.sub(arrivals, arrived_now, out=before[:, 0])
-    before[0, 1], before[1:, 1] = 0, deliveries[:-1]
-    served = deliveries > before[:, 1]
-    rows = before.to(torch.int64).add_(state[1:])  # packet numbers
+    # relative to `state`, converted to int64 at once: the slot counter after each slot,
+    # and the packet numbers at the tail and at the head before it
+    relative = counts.new_empty(num_slots, 3, num_envs)
+    relative[:, 0] = torch.arange(1, num_slots + 1, device=counts.device).unsqueeze(1)
+    torch.sub(arrivals, arrived_now, out=relative[:, 1])
+    relative[0, 2], relative[1:, 2] = 0, deliveries[:-1]
+    served = deliveries > relative[:, 2]
+    counters = relative.to(torch.int64).add_(state)
+    slots, rows = counters[:, 0], counters[:, 1:]
     rows.bitwise_and_(capacity - 1).mul_(num_envs).add_(env_index)  # their storage rows
     tail_rows, head_rows = rows[:, 0], rows[:, 1]
-    slots = torch.arange(1, num_slots + 1, device=slot.device).unsqueeze(1) + slot
     arrival_rows = tail_rows.masked_fill(arrived_now == 0, scratch_row)
     stamps.scatter_(0, arrival_rows.flatten(), slots.flatten())
     head_rows.masked_fill_(~served, empty_row)  # nothing delivered: the empty row

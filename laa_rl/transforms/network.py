@@ -303,7 +303,9 @@ class NetworkTransform(Transform):
             require(next_tensordict, self.in_keys[0], "NetworkTransform", IN_KEY_HINT)
         payload = measurement.reshape(queue.num_envs, *queue.payload_shape)
         delivery = queue.step(payload, active=read(tensordict, "_step"))
-        payload = delivery.payload.view(measurement.shape)
+        payload = delivery.payload
+        if payload.shape != measurement.shape:
+            payload = payload.view(measurement.shape)
         return self._write(next_tensordict, delivery.delivered, payload, delivery.stamp)
 
     def _write(
