@@ -8,6 +8,7 @@ from tensordict import TensorDict
 from torchrl.data import Composite, Unbounded
 from torchrl.envs import Compose, EnvBase, TransformedEnv, UnsqueezeTransform
 from torchrl.envs.custom import PendulumEnv
+from torchrl.envs.utils import step_mdp
 
 from laa_rl.transforms import AgeTransform, NetworkTransform
 from laa_rl.transforms._common import MissingKeyError
@@ -36,7 +37,10 @@ class AutoResetCounter(EnvBase):
         return TensorDict(out, batch_size=self.batch_size)
 
     def _reset(self, tensordict=None, **kwargs) -> TensorDict:
-        self.t = torch.zeros(self.batch_size)
+        mask = None if tensordict is None else tensordict.get("_reset", None)
+        self.t = (
+            torch.zeros(self.batch_size) if mask is None else self.t.masked_fill(mask[..., 0], 0)
+        )
         return self._out(torch.zeros(self.batch_size, dtype=torch.bool)).exclude("reward")
 
     def _step(self, tensordict) -> TensorDict:
@@ -134,3 +138,112 @@ def test_a_seed_that_is_no_int_is_refused_by_the_constructor_and_set_seed(seed):
     for transform in (NetworkTransform(0.3, 0.5, seed=0), AgeTransform(seed=0)):
         with pytest.raises(ValueError, match="seed must be an int or None, got"):
             transform.set_seed(seed)
+
+
+def test_partial_reset_keeps_the_other_envs_stamps_and_noisy_age_offsets():
+    # per-packet noisy ages (the default): the state is y~, the stamps and the offsets
+    pair = Compose(
+        NetworkTransform(0.5, 0.6, in_keys=["measurement"], seed=0),
+        AgeTransform(in_keys=["measurement"], seed=1),
+    )
+    env = TransformedEnv(AutoResetCounter(torch.tensor([1000.0, 1000.0])), pair)
+    td = env.reset()
+    for _ in range(200):  # until env 1 holds a delayed packet (a nonzero offset)
+        td = step_mdp(env.step(td.set("action", torch.zeros(2, 1))))
+        if (td["noisy_age_offset"][1] != 0).all():
+            break
+    before = td.clone()
+    assert (before["received_stamp"][1] > 0).all() and (before["noisy_age_offset"][1] != 0).all()
+    out = env.reset(td.set("_reset", torch.tensor([[True], [False]])))
+    # (TorchRL itself restores the kept envs' entries from the input: only dtypes show)
+    for key in ("received_measurement", "received_stamp", "age", "noisy_age", "noisy_age_offset"):
+        assert torch.equal(out[key][1], before[key][1]) and out[key].dtype == before[key].dtype
+    assert out["received_stamp"].dtype == torch.int64
+    assert (out["age"][0] == 0).all() and (out["noisy_age_offset"][0] == 0).all()
+    assert torch.equal(out["received_stamp"][0], torch.zeros(2, dtype=torch.int64))
+
+
+def test_target_dim_of_the_age_layer_lies_in_zero_to_the_measurement_size():
+    assert AgeTransform(target_dim=0).resolve_target_dim(4) == 0  # all control
+    assert AgeTransform(target_dim=4).resolve_target_dim(4) == 4
+    with pytest.raises(ValueError, match=r"target_dim must lie in \[0, 4\] .* got 5"):
+        AgeTransform(target_dim=5).resolve_target_dim(4)
+
+    def scalar_env(target_dim: int) -> TransformedEnv:  # a scalar key has one entry
+        network = NetworkTransform(0.3, 0.5, in_keys=["th"], seed=0)
+        return TransformedEnv(
+            PendulumEnv(), Compose(network, AgeTransform(in_keys=["th"], target_dim=target_dim))
+        )
+
+    assert scalar_env(1).reset(PendulumEnv.gen_params(batch_size=[2]))["age"].shape == (2, 2)
+    with pytest.raises(ValueError, match=r"target_dim must lie in \[0, 1\]"):
+        scalar_env(2).reset(PendulumEnv.gen_params(batch_size=[2]))
+
+
+class TwoEntryCounter(AutoResetCounter):
+    """``y = [t, -t]``; ``target_dim`` set by each subclass (the AgeTransform reads it)."""
+
+    def __init__(self, horizon: torch.Tensor) -> None:
+        super().__init__(horizon)
+        self.observation_spec = Composite(
+            measurement=Unbounded((*self.batch_size, 2)), shape=self.batch_size
+        )
+
+    def _out(self, done: torch.Tensor) -> TensorDict:
+        out = super()._out(done)
+        return out.set("measurement", torch.stack([self.t, -self.t], -1))
+
+
+class SplitCounter(TwoEntryCounter):
+    target_dim = 1
+
+
+class BoolTargetDimCounter(TwoEntryCounter):
+    target_dim = True  # not an int: ignored
+
+
+def test_the_base_envs_int_target_dim_splits_the_known_control_and_a_bool_is_ignored():
+    # known control: the entries past target_dim are the current control, the rest is held
+    def rollout(base) -> TensorDict:
+        pair = Compose(
+            NetworkTransform(0.3, 0.5, in_keys=["measurement"], seed=0),
+            AgeTransform(in_keys=["measurement"], known_control=True, seed=1),
+        )
+        env = TransformedEnv(base(torch.tensor([1000.0])), pair)
+        return env.rollout(20, break_when_any_done=False)["next"]
+
+    split, whole = rollout(SplitCounter), rollout(BoolTargetDimCounter)
+    received, current = split["received_measurement"], split["measurement"]
+    assert torch.equal(received[..., 1], current[..., 1])  # the control part is current
+    assert (received[..., 0] != current[..., 0]).any()  # the state part is held
+    assert torch.equal(
+        whole["received_measurement"][..., 0], -whole["received_measurement"][..., 1]
+    )
+    assert (whole["received_measurement"][..., 1] != whole["measurement"][..., 1]).any()
+
+
+def test_a_step_without_the_held_measurement_says_which_key_is_missing():
+    env = TransformedEnv(AutoResetCounter(torch.tensor([50.0])), _pair())
+    td = env.reset().exclude("received_measurement")
+    with pytest.raises(MissingKeyError, match="no 'received_measurement'"):
+        env.step(td.set("action", torch.zeros(1, 1)))
+
+
+def test_a_seeded_age_layer_draws_fresh_noise_in_every_episode():
+    # the network re-seeds from torch's RNG at each full reset (seed None): both episodes
+    # get the same packets; the age layer's seeded stream runs on, so the noise differs
+    env = TransformedEnv(AutoResetCounter(torch.tensor([1000.0, 1000.0])), _pair(network_seed=None))
+    episodes = []
+    for _ in range(2):
+        torch.manual_seed(0)
+        episodes.append(env.rollout(40, break_when_any_done=False)["next"])
+    first, second = episodes
+    assert torch.equal(first["age"], second["age"]) and (first["age"] > 0).any()
+    assert not torch.equal(first["noisy_age"], second["noisy_age"])
+
+
+def _pair(network_seed: int | None = 0) -> Compose:
+    return Compose(
+        NetworkTransform(0.3, 0.5, in_keys=["measurement"], seed=network_seed),
+        AgeTransform(in_keys=["measurement"], seed=1),
+    )
