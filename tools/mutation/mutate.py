@@ -12,8 +12,9 @@ in it, and the test stages that should catch a bug there):
 
 1. **Snapshot**: the committed tree (``git archive HEAD``, or ``--rev REV``: runs split
    over several calls then mutate the same commit; ``--worktree`` copies the working tree
-   instead) is unpacked into a scratch directory. The repository itself is never
-   touched, so others can keep working and testing in it.
+   instead) is unpacked into a scratch directory; ``--take REV:PATH`` puts a file of another
+   commit over it (a rerun of the survivors with tests written after the run's commit).
+   The repository itself is never touched, so others can keep working and testing in it.
 2. **Mutants**: the AST of each named function is walked and every site of these operators
    gives one mutant each (strings, f-strings, ``raise`` statements, docstrings and type
    annotations are left alone):
@@ -420,6 +421,18 @@ def snapshot_tree(dest: Path, worktree: bool, rev: str = "HEAD") -> None:
     subprocess.run(["tar", "-x", "-C", str(dest)], input=archive.stdout, check=True)
 
 
+def take_file(dest: Path, spec: str) -> None:
+    """``REV:PATH`` (git's notation): the file ``PATH`` at commit ``REV`` written into ``dest``."""
+    rev, sep, path = spec.partition(":")
+    if not sep or not path:
+        raise ValueError(f"--take needs REV:PATH, got {spec!r}")
+    text = subprocess.run(
+        ["git", "show", f"{rev}:{path}"], cwd=ROOT, check=True, capture_output=True
+    ).stdout
+    (dest / path).parent.mkdir(parents=True, exist_ok=True)
+    (dest / path).write_bytes(text)
+
+
 def _source(file: str, worktree: bool, rev: str = "HEAD") -> str:
     """The text of ``file`` as the run will see it: at ``rev`` or in the working tree."""
     if worktree:
@@ -436,7 +449,8 @@ def _describe(args: argparse.Namespace) -> str:
     commit = subprocess.run(
         ["git", "rev-parse", "--short", args.rev], cwd=ROOT, check=True, capture_output=True
     )
-    return f"commit {commit.stdout.decode().strip()}"
+    taken = f", with {', '.join(args.take)}" if args.take else ""
+    return f"commit {commit.stdout.decode().strip()}{taken}"
 
 
 def load_equivalent(path: Path) -> dict[str, str]:
@@ -580,6 +594,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--worktree", action="store_true", help="mutate the working tree copy")
     parser.add_argument("--rev", default="HEAD", help="the commit to mutate (default HEAD)")
     parser.add_argument(
+        "--take",
+        action="append",
+        default=[],
+        metavar="REV:PATH",
+        help="a file of another commit put over the snapshot (e.g. HEAD:tests/test_x.py)",
+    )
+    parser.add_argument(
         "--max-mutants", type=int, default=0, help="the first N per target (0: all; a smoke run)"
     )
     parser.add_argument(
@@ -640,6 +661,8 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="laa_mutation_") as tmp:
         snapshot = Path(tmp)
         snapshot_tree(snapshot, args.worktree, args.rev)
+        for spec in args.take:
+            take_file(snapshot, spec)
         runner = ForkRunner(snapshot, pytest_args)
         results: list[dict] = []
         start = time.perf_counter()
