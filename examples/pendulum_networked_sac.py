@@ -1,32 +1,37 @@
 """SAC on Pendulum-v1 when the observations arrive over a network (laa-rl's transforms).
 
-Three agents learn the swing-up with TorchRL's ``SACLoss``, a ``Collector`` and a replay
-buffer, and differ only in what their actor and critics see:
+Three agents learn the swing-up with TorchRL's ``SACLoss``, a ``Collector`` and a
+``TensorDictReplayBuffer`` (as in TorchRL's ``sota-implementations/sac``), and differ only
+in what their actor (the policy) sees:
 
 * ``undelayed``: the observation ``(cos theta, sin theta, theta_dot)`` of this slot;
 * ``delayed``: the last observation received through a FCFS Geo/Geo/1 network
   (``NetworkTransform``: a packet per slot w.p. ``p``, served w.p. ``q``), held between
-  packets (``AgeTransform``'s ``received_measurement``);
-* ``delayed + age``: the same, plus its age (``log1p(age)``, in slots) as an extra input.
+  packets (``AgeTransform``'s ``received_measurement``), and the last ``history`` actions
+  taken (``LastAction`` + ``CatFrames``);
+* ``delayed + age``: the same, plus the age of the received observation (in slots).
 
-The torque is applied at once (only the observation travels). Each agent is evaluated
-with its deterministic policy over a few episodes, and the returns are printed (higher is
-better; a random policy scores about -1200, a good swing-up about -150 to -200).
+The torque is applied at once; only the observation travels. A delayed observation alone
+is not a state: what the pendulum does now depends on the torques applied since that
+observation was taken, so the delayed agents see the last actions, and the age says how
+many of them came after the observation (``past_actions[..., -age:]``).
+The critics are only used in training, in simulation, so they also read the true
+observation (an asymmetric actor-critic); the actor, the policy a networked controller
+runs, reads only what arrived. Each agent is evaluated with its deterministic policy on
+its own evaluation env (other seeds), and the mean returns are printed (higher is better;
+a random policy scores about -1200, a good swing-up about -150).
 
-    python examples/pendulum_networked_sac.py [--frames 6000] [--p 0.5] [--q 0.7] [--seed 0]
+    python examples/pendulum_networked_sac.py [--frames 6000] [--p 0.5] [--q 0.7] [--seeds 0 1]
     python examples/pendulum_networked_sac.py --tiny   # a smoke run of a few seconds
 
-The default budget is 6000 frames and 5000 updates per agent (``nice`` it on a shared
-machine); the returns it measured are in ``benchmarks/README.md``. At that budget only the
-undelayed agent learns the swing-up: the delayed ones, whose observation is no longer
-Markov, need more frames (``--frames``).
+(results: to be measured)
 """
 
 from __future__ import annotations
 
 import argparse
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 import tqdm
@@ -34,7 +39,7 @@ from tensordict.nn import InteractionType, NormalParamExtractor, TensorDictModul
 from torch import nn
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.envs import Compose, EnvBase, GymEnv, InitTracker, RewardSum
+from torchrl.envs import CatFrames, Compose, EnvBase, GymEnv, InitTracker, LastAction, RewardSum
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import SACLoss, SoftUpdate, group_optimizers
@@ -43,40 +48,44 @@ from laa_rl.envs import NetworkedEnv
 from laa_rl.network import average_age
 from laa_rl.transforms import AgeTransform, NetworkTransform
 
-#: agent name -> the keys its actor and critics read
+#: agent name -> the keys its actor reads (the critics also read the true "observation")
 AGENT_INPUTS = {
     "undelayed": ["observation"],
-    "delayed": ["received_measurement"],
-    "delayed + age": ["received_measurement", "age"],
+    "delayed": ["received_measurement", "past_actions"],
+    "delayed + age": ["received_measurement", "past_actions", "age"],
 }
 
 
 @dataclass
 class Budget:
-    """How much each agent trains, and how it is evaluated."""
+    """How much each agent trains, how, and how it is evaluated."""
 
     frames: int = 6_000
     init_random_frames: int = 1_000
     frames_per_batch: int = 200
-    updates_per_batch: int = 200
+    utd_ratio: float = 1.0  # gradient updates per frame collected
     batch_size: int = 128
     hidden: int = 64
-    eval_episodes: int = 3
-    eval_steps: int = 200
+    lr: float = 1e-3
+    history: int = 8  # actions the delayed agents see (the age exceeds 8 in ~1% of slots)
+    eval_episodes: int = 5
+    eval_steps: int = 200  # a whole Pendulum-v1 episode
 
 
-TINY = Budget(400, 200, 100, 4, 32, 16, 1, 20)
+TINY = Budget(400, 200, 100, 0.04, 32, 16, history=4, eval_episodes=1, eval_steps=20)
 
 
 # ----------------------------------------------------------------------------- factories
-def make_env(p: float, q: float) -> NetworkedEnv:
-    """``Pendulum-v1`` behind the network and the age layer (``NetworkedEnv``: its
-    ``set_seed`` reaches the transforms too)."""
+def make_env(p: float, q: float, history: int) -> NetworkedEnv:
+    """``Pendulum-v1`` behind the network and the age layer, plus the last ``history``
+    actions taken (``"past_actions"``, the newest last, zeros before the episode)."""
     return NetworkedEnv(
         GymEnv("Pendulum-v1"),
         Compose(
             NetworkTransform(p, q, in_keys=["observation"]),
             AgeTransform(in_keys=["observation"], noisy_age=False),
+            LastAction(),
+            CatFrames(history, -1, in_keys=["last_action"], out_keys=["past_actions"]),
             InitTracker(),
             RewardSum(),
         ),
@@ -101,7 +110,8 @@ class AgentNet(nn.Module):
 
 
 def make_agent(env: EnvBase, in_keys: list[str], hidden: int) -> tuple[nn.Module, nn.Module]:
-    """A tanh-Gaussian actor and a Q-value network reading ``in_keys``."""
+    """A tanh-Gaussian actor reading ``in_keys`` and a Q-value network reading the action,
+    the true observation and ``in_keys``."""
     action_spec = env.action_spec_unbatched
     with_age = "age" in in_keys
     actor_net = AgentNet(with_age, hidden, 2 * action_spec.shape[-1], NormalParamExtractor())
@@ -113,8 +123,9 @@ def make_agent(env: EnvBase, in_keys: list[str], hidden: int) -> tuple[nn.Module
         distribution_kwargs={"low": action_spec.space.low, "high": action_spec.space.high},
         default_interaction_type=InteractionType.RANDOM,
     )
+    critic_keys = ["observation", *(key for key in in_keys if key != "observation")]
     qvalue = ValueOperator(
-        AgentNet(with_age, hidden, 1, nn.Identity()), in_keys=["action", *in_keys]
+        AgentNet(with_age, hidden, 1, nn.Identity()), in_keys=["action", *critic_keys]
     )
     with torch.no_grad():  # initialise the lazy layers
         td = env.fake_tensordict()
@@ -125,10 +136,11 @@ def make_agent(env: EnvBase, in_keys: list[str], hidden: int) -> tuple[nn.Module
 
 # -------------------------------------------------------------------------- train / eval
 def train(name: str, p: float, q: float, seed: int, budget: Budget) -> float:
-    """Train one agent; return its mean evaluation return."""
+    """Train one agent; return the mean return of its deterministic policy."""
     torch.manual_seed(seed)
-    env = make_env(p, q)
+    env, eval_env = make_env(p, q, budget.history), make_env(p, q, budget.history)
     env.set_seed(seed)
+    eval_env.set_seed(seed + 1_000)
     actor, qvalue = make_agent(env, AGENT_INPUTS[name], budget.hidden)
 
     # Create the loss, the target updater and the optimizer
@@ -136,9 +148,9 @@ def train(name: str, p: float, q: float, seed: int, budget: Budget) -> float:
     loss_module.make_value_estimator(gamma=0.99)
     target_updater = SoftUpdate(loss_module, eps=0.995)
     optimizer = group_optimizers(
-        torch.optim.Adam(loss_module.actor_network_params.flatten_keys().values(), lr=1e-3),
-        torch.optim.Adam(loss_module.qvalue_network_params.flatten_keys().values(), lr=1e-3),
-        torch.optim.Adam([loss_module.log_alpha], lr=1e-3),
+        torch.optim.Adam(loss_module.actor_network_params.flatten_keys().values(), lr=budget.lr),
+        torch.optim.Adam(loss_module.qvalue_network_params.flatten_keys().values(), lr=budget.lr),
+        torch.optim.Adam([loss_module.log_alpha], lr=budget.lr),
     )
 
     # Create the collector and the replay buffer
@@ -155,6 +167,7 @@ def train(name: str, p: float, q: float, seed: int, budget: Budget) -> float:
     )
 
     collected = 0
+    updates_per_batch = max(1, round(budget.utd_ratio * budget.frames_per_batch))
     bar = tqdm.tqdm(total=budget.frames, desc=name, leave=False)
     for data in collector:
         buffer.extend(data.reshape(-1))
@@ -162,7 +175,7 @@ def train(name: str, p: float, q: float, seed: int, budget: Budget) -> float:
         bar.update(data.numel())
         if collected < budget.init_random_frames:
             continue
-        for _ in range(budget.updates_per_batch):
+        for _ in range(updates_per_batch):
             losses = loss_module(buffer.sample())
             loss = losses["loss_actor"] + losses["loss_qvalue"] + losses["loss_alpha"]
             loss.backward()
@@ -171,7 +184,7 @@ def train(name: str, p: float, q: float, seed: int, budget: Budget) -> float:
             target_updater.step()
     bar.close()
     collector.shutdown()
-    return evaluate(env, actor, budget)
+    return evaluate(eval_env, actor, budget)
 
 
 def evaluate(env: EnvBase, actor: nn.Module, budget: Budget) -> float:
@@ -184,28 +197,31 @@ def evaluate(env: EnvBase, actor: nn.Module, budget: Budget) -> float:
     return sum(returns) / len(returns)
 
 
-def main(argv: list[str] | None = None) -> dict[str, float]:
-    """Train and evaluate the three agents; print and return their mean returns."""
+def main(argv: list[str] | None = None) -> dict[str, list[float]]:
+    """Train and evaluate the three agents per seed; print and return their returns."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=Budget.frames, help="frames per agent")
     parser.add_argument("--p", type=float, default=0.5, help="packet generation probability")
     parser.add_argument("--q", type=float, default=0.7, help="service success probability")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0])
     parser.add_argument("--tiny", action="store_true", help="a few seconds' smoke run")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    budget = TINY if args.tiny else Budget(frames=args.frames)
+    budget = TINY if args.tiny else replace(Budget(), frames=args.frames)
 
     print(
         f"Pendulum-v1, observations over a FCFS Geo/Geo/1 network p={args.p}, q={args.q} "
-        f"(mean age {average_age(args.p, args.q):.1f} slots); {budget.frames} frames per agent"
+        f"(mean age {average_age(args.p, args.q):.2f} slots); {budget.frames} frames per "
+        f"agent, seeds {args.seeds}"
     )
     results = {}
     for name in AGENT_INPUTS:
         start = time.perf_counter()
-        results[name] = train(name, args.p, args.q, args.seed, budget)
+        results[name] = [train(name, args.p, args.q, seed, budget) for seed in args.seeds]
+        returns = " ".join(f"{r:7.1f}" for r in results[name])
+        mean = sum(results[name]) / len(results[name])
         seconds = time.perf_counter() - start
-        print(f"  {name:<14} mean return {results[name]:8.1f}   ({seconds:.0f} s)")
+        print(f"  {name:<14} mean return {mean:8.1f}   (per seed: {returns}; {seconds:.0f} s)")
     return results
 
 

@@ -7,6 +7,8 @@ import math
 import sys
 from pathlib import Path
 
+import torch
+
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
 
@@ -20,19 +22,44 @@ def load(name: str):
 
 def test_networked_sac_example_trains_and_evaluates_three_agents(capsys):
     module = load("pendulum_networked_sac")
-    results = module.main(["--tiny", "--p", "0.3", "--q", "0.4"])
-    assert set(results) == {"undelayed", "delayed", "delayed + age"}
-    # a tiny evaluation: 20 slots of Pendulum cost between 0 and 20 * 16.3 per slot
-    assert all(math.isfinite(r) and -20 * 16.3 <= r <= 0 for r in results.values())
+    results = module.main(["--tiny", "--p", "0.3", "--q", "0.4", "--seeds", "0", "1"])
+    assert list(results) == ["undelayed", "delayed", "delayed + age"]
+    # one return per seed; 20 slots of Pendulum cost between 0 and 20 * 16.27 per slot
+    bound = 20 * (math.pi**2 + 0.1 * 8**2 + 0.001 * 2**2)
+    for returns in results.values():
+        assert len(returns) == 2
+        assert all(math.isfinite(r) and -bound <= r <= 0 for r in returns)
     out = capsys.readouterr().out
-    assert "mean age 7.2 slots" in out and "delayed + age" in out
+    assert "mean age 7.21 slots" in out  # 1/p + 1/q - 2 + p^2 (1 - q) / (q^2 (q - p))
+    assert out.count("mean return") == 3
 
 
-def test_sac_agent_with_age_reads_the_age_layer():
+def test_networked_sac_example_is_reproducible():
     module = load("pendulum_networked_sac")
-    env = module.make_env(0.3, 0.4)
+    first, again = (module.train("delayed + age", 0.5, 0.9, 3, module.TINY) for _ in range(2))
+    assert first == again
+
+
+def test_delayed_agent_sees_the_held_observation_its_age_and_the_actions_since():
+    module = load("pendulum_networked_sac")
+    history = 4
+    env = module.make_env(0.3, 0.4, history)
+    env.set_seed(0)
     actor, qvalue = module.make_agent(env, module.AGENT_INPUTS["delayed + age"], hidden=8)
-    assert set(actor.in_keys) == {"received_measurement", "age"}
-    td = env.rollout(5, actor)
-    assert td["action"].shape == (5, 1) and (td["action"].abs() <= 2).all()
+    assert set(actor.in_keys) == {"received_measurement", "past_actions", "age"}
+    assert set(qvalue.in_keys) == {"action", "observation", *actor.in_keys}
+
+    td = env.rollout(250, actor, break_when_any_done=False)  # crosses the reset at 200
+    slot, age = td["slot"][:, 0], td["age"][:, 0].long()
+    action = td["action"][:, 0]
+    assert td["action"].shape == (250, 1) and (action.abs() <= 2).all()
+    assert age.max() > history  # the network holds observations for long enough
+    for t in range(250):
+        start = t - int(slot[t])  # the index of this episode's first slot
+        # the held observation is the one taken age slots ago, in this episode
+        assert torch.equal(td["received_measurement"][t], td["observation"][t - age[t]])
+        # past_actions: the newest last; zeros before the episode began
+        taken = action[max(start, t - history) : t]
+        padding = torch.zeros(history - len(taken))
+        assert torch.equal(td["past_actions"][t], torch.cat([padding, taken]))
     assert "state_action_value" in qvalue(td)
