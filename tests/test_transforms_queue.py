@@ -44,7 +44,8 @@ def test_block_simulation_equals_the_slot_by_slot_recursion(n, p, q, mode):
         assert torch.equal(a.delivered, b.delivered), t
         assert torch.equal(a.stamp, b.stamp), t
         assert torch.equal(a.payload, b.payload), t
-        for name in ("slot", "arrivals", "deliveries"):
+        # length and slot first: inside a block they come from the plan, not the counters
+        for name in ("length", "slot", "arrivals", "deliveries"):
             assert torch.equal(getattr(planned, name), getattr(stepped, name)), (t, name)
     assert planned.deliveries.sum() > 0 and planned.capacity > 2  # it grew
 

@@ -176,7 +176,11 @@ class FCFSQueue:
     @property
     def length(self) -> torch.Tensor:
         """int64 ``[N]``: packets waiting or in service (``arrivals - deliveries``)."""
-        return self._state[1] - self._state[2]
+        if self._state_now is None:  # in a planned block: the block's lengths, once
+            if self._plan_lengths is None:
+                self._plan_lengths = self._plan.lengths()
+            return self._plan_lengths[self._plan_slot]
+        return self._state_now[1] - self._state_now[2]
 
     # ----------------------------------------------------------------------------- setup
     def _allocate(self, capacity: int) -> None:
@@ -320,6 +324,7 @@ class FCFSQueue:
         if self._pos == self._block_slots:
             self._draw_block()
         self._ensure_room(self._block_slots - self._pos)
+        self._plan_lengths = None
         self._plan = plan_slots(
             self._uniforms[self._pos :],
             self._pq,
@@ -390,7 +395,7 @@ class FCFSQueue:
         """Forget the planned slots (the state after the last one is kept)."""
         if getattr(self, "_plan", None) is not None:
             self._settle_state()
-        self._plan = None
+        self._plan = self._plan_lengths = None
 
     def _discard_block(self) -> None:
         self._drop_plan()

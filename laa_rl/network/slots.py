@@ -78,6 +78,11 @@ class SlotPlan(NamedTuple):
         counted = torch.stack([self.arrivals[slot], self.deliveries[slot]]).to(torch.int64)
         return torch.cat([self.slots[slot].unsqueeze(0), counted.add_(self.start[1:])])
 
+    def lengths(self) -> torch.Tensor:
+        """int64 ``[R, N]``: the queue lengths after each slot."""
+        added = (self.arrivals - self.deliveries).to(torch.int64)
+        return added.add_(self.start[1] - self.start[2])
+
 
 @functools.lru_cache(maxsize=16)
 def _ones_lower(slots: int, device: torch.device) -> torch.Tensor:
