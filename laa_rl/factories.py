@@ -1,5 +1,5 @@
 """Where a run's config becomes objects: the env stack, the LAA, the replay buffer, the
-optimizer and its schedule, the logger.
+optimizer and its schedule, the logger, and the evaluation's baselines.
 
 Training (:mod:`laa_rl.train`), evaluation (:mod:`laa_rl.evaluate`), the config checks
 (:mod:`laa_rl.validate`) and the jobs build them from here, so one config gives the same
@@ -10,16 +10,18 @@ defaults live there only); a missing key is an error.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import torch
 from omegaconf import DictConfig, OmegaConf
+from tensordict.nn import TensorDictModuleBase
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler, SliceSampler
 from torchrl.envs import EnvBase, TransformedEnv
 
+from laa_rl import keys
 from laa_rl.checks import check_choice
 from laa_rl.estimators.laa import LAA
 
@@ -183,3 +185,114 @@ def make_logger(cfg: DictConfig, run_dir: Path):
     if backend == "wandb":
         kwargs["wandb_kwargs"] = {"project": cfg.logger.project, "dir": str(run_dir)}
     return get_logger(backend, logger_name=str(run_dir / "logs"), experiment_name="laa", **kwargs)
+
+
+# --------------------------------------------------------------------------- baselines
+def _hold(system: Mapping, dims: tuple[int, int], age_key: str, out_key: str):
+    from laa_rl.estimators.simple import HoldEstimator
+
+    return HoldEstimator(dims[1], dims[0], age_key=age_key, out_key=out_key)
+
+
+def _kalman(control_model: str):
+    def make(system: Mapping, dims: tuple[int, int], age_key: str, out_key: str):
+        from laa_rl.estimators.kalman import KalmanFilterEstimator
+
+        if system["name"] != "linear_vehicle":
+            raise ValueError(
+                f"kalman_{control_model} needs system linear_vehicle, got {system['name']!r}"
+            )
+        return KalmanFilterEstimator(
+            control_model, age_key=age_key, out_key=out_key, **dict(system.get("env", {}))
+        )
+
+    return make
+
+
+def _ukf(control_model: str):
+    def make(system: Mapping, dims: tuple[int, int], age_key: str, out_key: str):
+        from laa_rl.estimators import ukf
+
+        if system["name"] != "cartpole":
+            raise ValueError(f"ukf_{control_model} needs system cartpole, got {system['name']!r}")
+        return ukf.UKFEstimator(
+            control_model, age_key=age_key, out_key=out_key, **dict(system.get("env", {}))
+        )
+
+    return make
+
+
+#: baseline name -> factory(system_cfg, (measurement_dim, target_dim), age_key, out_key)
+BASELINES: dict[str, Callable] = {
+    "hold": _hold,
+    "kalman_noise": _kalman("noise"),
+    "kalman_held": _kalman("held"),
+    "kalman_known": _kalman("known"),
+    "ukf_held": _ukf("held"),
+    "ukf_known": _ukf("known"),
+}
+
+
+def make_baseline(
+    name: str,
+    system: Mapping,
+    dims: tuple[int, int],
+    age_key: str,
+    out_key: str | None = None,
+):
+    """Build the baseline ``name`` reading ``age_key``, writing ``out_key``
+    (default ``f"estimate_{name}"``)."""
+    if name not in BASELINES:
+        raise ValueError(f"unknown baseline {name!r}; known: {sorted(BASELINES)}")
+    out_key = f"{keys.ESTIMATE}_{name}" if out_key is None else out_key
+    return BASELINES[name](system, dims, age_key, out_key)
+
+
+def baseline_names(cfg) -> list[str]:
+    """The baselines of a run: ``eval.baselines`` (a list, or a mapping from system name to a
+    list), else ``system.baselines`` (``system.baselines_known_control`` with known control).
+    """
+    chosen = cfg.eval.baselines
+    if chosen is not None:
+        if OmegaConf.is_config(chosen):
+            chosen = OmegaConf.to_container(chosen, resolve=True)
+        if isinstance(chosen, Mapping):
+            if cfg.system.name not in chosen:
+                raise ValueError(
+                    f"eval.baselines has no entry for system {cfg.system.name!r}; "
+                    f"it has {sorted(chosen)}"
+                )
+            chosen = chosen[cfg.system.name]
+        names = [str(n) for n in chosen]
+    else:
+        default = "baselines_known_control" if cfg.age.get("known_control") else "baselines"
+        names = [str(n) for n in cfg.system[default]]
+    unknown = [n for n in names if n not in BASELINES]
+    if unknown:
+        raise ValueError(f"unknown baseline(s) {unknown}; known: {sorted(BASELINES)}")
+    return names
+
+
+def eval_estimators(
+    laa: TensorDictModuleBase | None,
+    names: Sequence[str],
+    system: Mapping,
+    dims: tuple[int, int],
+    age_keys: Sequence[str],
+) -> dict[tuple[str, str], TensorDictModuleBase]:
+    """One instance of every estimator per age key, ``{(name, age_key): module}``.
+
+    Each writes ``f"estimate_{name}_{age_key}"`` (so all coexist in one rollout) and keeps its
+    own recurrent state; ``laa`` (if given) is cloned with the age key as ``"laa"``.
+    """
+    estimators: dict[tuple[str, str], TensorDictModuleBase] = {}
+    for age_key in age_keys:
+        if age_key not in (keys.AGE, keys.NOISY_AGE):
+            raise ValueError(f"eval.age_keys entry {age_key!r} is not one of ('age', 'noisy_age')")
+        if laa is not None:
+            out_key = f"{keys.ESTIMATE}_laa_{age_key}"
+            estimators[("laa", age_key)] = laa.clone(out_key=out_key, age_key=age_key).eval()
+        for name in names:
+            out_key = f"{keys.ESTIMATE}_{name}_{age_key}"
+            estimators[(name, age_key)] = make_baseline(name, system, dims, age_key, out_key)
+    return estimators

@@ -216,7 +216,7 @@ def _check_training_parts(cfg: DictConfig, laa: torch.nn.Module) -> None:
 def _check_eval_parts(cfg: DictConfig, dims: tuple[int, int]) -> None:
     """Every baseline of every age key on this system, the env of every test network."""
     from laa_rl.envs import make_env
-    from laa_rl.evaluate import baseline_names, eval_estimators
+    from laa_rl.factories import baseline_names, eval_estimators
 
     e = cfg.eval
     names = _named("eval.baselines", e.baselines, lambda: baseline_names(cfg))

@@ -28,8 +28,8 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-from laa_rl.evaluate import table_from_metrics
 from laa_rl.jobs import run
+from laa_rl.metrics_table import table_from_metrics
 
 
 @hydra.main(config_path="../conf", config_name="config", version_base="1.3")

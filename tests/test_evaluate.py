@@ -12,6 +12,7 @@ from omegaconf import OmegaConf
 from tensordict import TensorDict
 
 import laa_rl.episodes as episodes_mod
+import laa_rl.evaluate as evaluate_mod
 import laa_rl.train as train_mod
 from laa_rl import keys
 from laa_rl.envs import make_env
@@ -188,7 +189,8 @@ def test_evaluation_episodes_are_not_training_episodes(monkeypatch, tmp_path):
         env.reset = recording_reset
         return env
 
-    for module in (train_mod, episodes_mod):  # the training rounds, the scale warm-up
+    # the training rounds, the scale warm-up, the evaluation
+    for module in (train_mod, episodes_mod, evaluate_mod):
         monkeypatch.setattr(module, "make_train_env", recording_make_train_env)
     cfg = cfg_of("eval.baselines=[hold]")
     assert cfg.train.num_envs == cfg.eval.num_episodes  # the same batch: no help from shapes

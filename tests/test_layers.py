@@ -22,7 +22,7 @@ LAYERS = [
     {"systems"},
     {"envs"},
     {"estimators"},
-    {"factories", "rng", "losses"},
+    {"factories", "rng", "losses", "scoring", "metrics_table"},
     {"episodes"},
     {"train", "evaluate"},
     {"validate", "jobs", "sweep"},

@@ -12,5 +12,5 @@ env:
 components: [theta, theta_dot, x_dot]   # rad (unwrapped), rad/s, m/s
 angle_components: [0]
 invariant_components: []
-baselines: [hold, ukf_held]         # compared in the eval (laa_rl.evaluate.BASELINES)
+baselines: [hold, ukf_held]         # compared in the eval (laa_rl.factories.BASELINES)
 baselines_known_control: [hold, ukf_known]  # ... with age.known_control=true

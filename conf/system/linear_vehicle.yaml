@@ -9,5 +9,5 @@ env:
 components: [p_x, p_y, v_x, v_y]   # the estimated part of y, units m, m, m/s, m/s
 angle_components: []               # measurement indices that are angles (wrapped by LAA)
 invariant_components: [0, 1]       # positions: fed to LAA only relative to y~ (translation-invariant)
-baselines: [hold, kalman_noise]    # compared in the eval (laa_rl.evaluate.BASELINES)
+baselines: [hold, kalman_noise]    # compared in the eval (laa_rl.factories.BASELINES)
 baselines_known_control: [hold, kalman_known]  # ... with age.known_control=true
