@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 
+from laa_rl.estimators import KalmanFilterEstimator
 from laa_rl.estimators.laa import AGE_GRID_SIZE, AGE_GRID_STEP, LAA, fit_hold_error
 
 
@@ -32,3 +34,13 @@ def test_a_checkpoint_from_before_the_hold_error_loads_a_flat_curve():
     new.load_state_dict(state)
     expected = torch.tensor([1.0, 2.0, 3.0, 4.0]).expand(AGE_GRID_SIZE, 4)
     assert torch.equal(new.hold_error, expected)
+
+
+def test_kalman_noise_model_accepts_a_zero_control_variance_and_refuses_a_negative_one():
+    # control_var = 0: the control adds no covariance, Q is the process noise alone
+    zero = KalmanFilterEstimator("noise", control_var=0.0)
+    torch.testing.assert_close(zero.Q, KalmanFilterEstimator("known").Q, rtol=0, atol=0)
+    one = KalmanFilterEstimator("noise", control_var=1.0)
+    torch.testing.assert_close(one.Q, zero.Q + one.B @ one.B.mT, rtol=1e-12, atol=0)
+    with pytest.raises(ValueError, match="control_var"):
+        KalmanFilterEstimator("noise", control_var=-1.0)
