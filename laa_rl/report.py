@@ -231,6 +231,8 @@ def _fig5(r: Record) -> str | None:
         return None
     if math.isclose(r.test_q, FIG7_Q):
         return None
+    if r.estimator == "hold":  # reads no age: one bar
+        return r.label if r.age_key == "age" else None
     if r.age_key != "noisy_age":
         return f"{r.label}, true age"
     return f"{r.label}, noisy age ({str(r.noisy_age_model).replace('_', ' ')})"
@@ -280,11 +282,16 @@ class Figure:
 
     @property
     def series(self) -> list[str]:
-        """Series names in order of first appearance (LAA first)."""
+        """Series names in order of first appearance (LAA first), the variants of one
+        estimator (``"<estimator>, <age>"``) side by side."""
         names: list[str] = []
         for group in self.groups.values():
             names += [s for s in group if s not in names]
-        return sorted(names, key=lambda s: (not s.startswith("LAA"), names.index(s)))
+        bases = [s.split(", ")[0] for s in names]
+        return sorted(
+            names,
+            key=lambda s: (not s.startswith("LAA"), bases.index(s.split(", ")[0]), names.index(s)),
+        )
 
 
 @dataclass

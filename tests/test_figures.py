@@ -164,6 +164,15 @@ def test_runs_become_the_paper_figures_with_the_right_series(fake_runs):
     assert fig5.groups[0.01]["LAA, true age"].rmse == 3.0
     assert fig5.counts[(0.01, "LAA, true age")] == 1  # the per-slot run adds no true-age bar
     assert not any("no age" in s for s in fig5.series)
+    assert fig5.series == [  # LAA first; each estimator's variants side by side
+        "LAA, true age",
+        "LAA, noisy age (per packet)",
+        "LAA, noisy age (per slot)",
+        "hold",  # it reads no age: one bar
+        "TVKF (held control), true age",
+        "TVKF (held control), noisy age (per packet)",
+        "TVKF (held control), noisy age (per slot)",
+    ]
     fig6 = figs["fig6_varying_vs_fixed_linear_vehicle_q0p3"]
     assert fig6.groups[0.1]["LAA (time-varying)"].rmse == 2.5
     assert fig6.groups[0.1]["LAA (fixed network)"].rmse == 2.0
