@@ -72,7 +72,7 @@ class Budget:
     eval_steps: int = 200  # a whole Pendulum-v1 episode
 
 
-TINY = Budget(400, 200, 100, 0.04, 32, 16, history=4, eval_episodes=1, eval_steps=20)
+TINY = Budget(200, 100, 100, 0.04, 32, 16, history=4, eval_episodes=1, eval_steps=20)
 
 
 # ----------------------------------------------------------------------------- factories

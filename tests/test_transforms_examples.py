@@ -22,22 +22,17 @@ def load(name: str):
 
 def test_networked_sac_example_trains_and_evaluates_three_agents(capsys):
     module = load("pendulum_networked_sac")
-    results = module.main(["--tiny", "--p", "0.3", "--q", "0.4", "--seeds", "0", "1"])
+    results = module.main(["--tiny", "--p", "0.3", "--q", "0.4", "--seeds", "0", "0"])
     assert list(results) == ["undelayed", "delayed", "delayed + age"]
-    # one return per seed; 20 slots of Pendulum cost between 0 and 20 * 16.27 per slot
-    bound = 20 * (math.pi**2 + 0.1 * 8**2 + 0.001 * 2**2)
-    for returns in results.values():
-        assert len(returns) == 2
-        assert all(math.isfinite(r) and -bound <= r <= 0 for r in returns)
+    # Pendulum's cost per slot is at most pi^2 + 0.1 * 8^2 + 0.001 * 2^2 (about 16.27)
+    bound = module.TINY.eval_steps * (math.pi**2 + 0.1 * 8**2 + 0.001 * 2**2)
+    for first, again in results.values():
+        assert math.isfinite(first) and -bound <= first <= 0
+        assert first == again  # the same seed twice: the same training and evaluation
+    assert len({returns[0] for returns in results.values()}) == 3  # three different agents
     out = capsys.readouterr().out
     assert "mean age 7.21 slots" in out  # 1/p + 1/q - 2 + p^2 (1 - q) / (q^2 (q - p))
     assert out.count("mean return") == 3
-
-
-def test_networked_sac_example_is_reproducible():
-    module = load("pendulum_networked_sac")
-    first, again = (module.train("delayed + age", 0.5, 0.9, 3, module.TINY) for _ in range(2))
-    assert first == again
 
 
 def test_delayed_agent_sees_the_held_observation_its_age_and_the_actions_since():
