@@ -7,9 +7,10 @@
 #
 # Budget: train=quick (512 episodes x 1000 slots, ~16k updates per model) and eval=reduced
 # (200 episodes x 4000 slots per tested setting); the with-age fixed models and the varying
-# model are also evaluated on LONG_EPISODES (50) episodes of the paper's 40000 slots. Runs: fig3 6, fig4 24 (its with-age runs
+# model are also evaluated on LONG_EPISODES (50) episodes of the paper's 40000 slots, and the
+# with-age fixed models with the per-slot noisy age (Fig. 5). Runs: fig3 6, fig4 24 (its with-age runs
 # also give Fig. 5 and the fixed models of Fig. 6), fig67_varying 2, fig7_fixed 6 = 38
-# models. About 20 min per system with 2 jobs on the project's 2-core CPU.
+# models (the cartpole's, with the UKF baselines, cost the most).
 # Seed 0 everywhere, so every run scores its baselines on the same held-out episodes.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -39,7 +40,19 @@ for run in "${SWEEP}"/fig4_age_vs_noage/*/ "${SWEEP}"/fig67_varying/*/; do
     "eval.num_episodes=${LONG_EPISODES}" eval.episode_len=40000 "hydra.run.dir='${out}'"
 done
 
-python scripts/make_figures.py "${SWEEP}" --out outputs/reference
+# Fig. 5's second noisy-age model: each with-age fixed model of Fig. 4 tested with the per-slot
+# noisy age too (the sweeps test the default, per packet)
+for run in "${SWEEP}"/fig4_age_vs_noage/*/; do
+  grep -q "use_age: false" "${run}.hydra/config.yaml" && continue
+  if [ -n "${SYSTEM:-}" ] && ! grep -q "name: ${SYSTEM}" "${run}.hydra/config.yaml"; then continue; fi
+  out="${SWEEP}_per_slot/$(basename "${run}")"
+  [ -f "${out}/metrics.json" ] && continue
+  python scripts/run.py +experiment=evaluate +baselines=network_control \
+    "checkpoint='${run}checkpoint.pt'" eval=reduced 'eval.age_keys=[noisy_age]' \
+    eval.noisy_age_model=per_slot "hydra.run.dir='${out}'"
+done
+
+python scripts/make_figures.py "${SWEEP}" "${SWEEP}_per_slot" --out outputs/reference
 python scripts/make_figures.py "${SWEEP}_40000" --out outputs/reference/episodes_40000
 python scripts/collect_runs.py "${SWEEP}" outputs/reference/runs
 python scripts/age_vs_rate.py --out outputs/reference/fig2_age_vs_rate
