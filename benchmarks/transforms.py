@@ -21,7 +21,9 @@ machine's load affects every config alike. Read the ratios, not the absolute rat
         [--variants] [--profile CONFIG]
 
 ``--variants`` adds the pair with one option changed (diagnostics keys, the per-slot noisy
-age, no noisy age, no finiteness check), to show what each costs.
+age, no noisy age, no finiteness check), to show what each costs, and a stand-in that
+writes the pair's ten keys with one trivial op each (the floor of any transform pair
+writing that many keys).
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ from collections.abc import Callable
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Unbounded
-from torchrl.envs import Compose, EnvBase, InitTracker, StepCounter, TransformedEnv
+from torchrl.envs import Compose, EnvBase, InitTracker, StepCounter, Transform, TransformedEnv
 from torchrl.envs.custom import PendulumEnv
 
 from laa_rl.envs import make_env
@@ -60,6 +62,28 @@ class StackedPendulumEnv(PendulumEnv):
     @staticmethod
     def _stack(td: TensorDictBase) -> TensorDictBase:
         return td.set("observation", torch.stack([td.get("th"), td.get("thdot")], -1))
+
+
+class KeysOnly(Transform):
+    """Writes ``names`` (float ``[*B, 2]``, ``observation + 1`` each) at reset and step: a
+    transform's cost of its keys alone."""
+
+    def __init__(self, names: list[str]) -> None:
+        super().__init__(in_keys=["observation"], out_keys=names)
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase):
+        return self._step(tensordict, tensordict_reset)
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase):
+        observation = next_tensordict.get("observation")
+        for name in self.out_keys:
+            next_tensordict.set(name, observation + 1)
+        return next_tensordict
+
+    def transform_observation_spec(self, observation_spec):
+        for name in self.out_keys:
+            observation_spec[name] = Unbounded(shape=(*observation_spec.shape, 2))
+        return observation_spec
 
 
 def pendulum(*transforms, wrap: bool = True) -> EnvBase:
@@ -94,6 +118,9 @@ VARIANTS: dict[str, Callable[[], EnvBase]] = {
     "pair, check_finite off": lambda: pendulum(
         NetworkTransform(0.1, 0.3, in_keys=["observation"], check_finite=False, seed=0),
         AgeTransform(in_keys=["observation"], seed=1),
+    ),
+    "ten keys, no work": lambda: pendulum(
+        KeysOnly([f"network_{i}" for i in range(4)]), KeysOnly([f"age_{i}" for i in range(6)])
     ),
 }
 
