@@ -6,8 +6,10 @@ import math
 
 import pytest
 import torch
+from filterpy.kalman import MerweScaledSigmaPoints as FilterpyPoints
+from filterpy.kalman import unscented_transform as filterpy_transform
 
-from laa_rl.estimators import KalmanFilterEstimator
+from laa_rl.estimators import KalmanFilterEstimator, UKFEstimator
 from laa_rl.estimators.laa import AGE_GRID_SIZE, AGE_GRID_STEP, LAA, fit_hold_error
 
 
@@ -44,3 +46,24 @@ def test_kalman_noise_model_accepts_a_zero_control_variance_and_refuses_a_negati
     torch.testing.assert_close(one.Q, zero.Q + one.B @ one.B.mT, rtol=1e-12, atol=0)
     with pytest.raises(ValueError, match="control_var"):
         KalmanFilterEstimator("noise", control_var=-1.0)
+
+
+def test_ukf_prediction_with_a_zero_centre_weight_matches_filterpy():
+    # alpha = 1, beta = 0, kappa = 0: lambda = 0 and Wc[0] = 0 (the centre point leaves the
+    # covariance); the fast prediction against filterpy's unscented transform, row by row
+    est = UKFEstimator("held", alpha=1.0, beta=0.0, kappa=0.0)
+    points = FilterpyPoints(3, alpha=1.0, beta=0.0, kappa=0.0)
+    assert points.Wc[0] == 0.0
+    gen = torch.Generator().manual_seed(0)
+    k = 8
+    mean = torch.randn(k, 3, generator=gen, dtype=torch.float64)
+    a = torch.randn(k, 3, 3, generator=gen, dtype=torch.float64) * 0.1
+    cov = a @ a.mT + 1e-3 * torch.eye(3, dtype=torch.float64)
+    force = torch.randn(k, generator=gen, dtype=torch.float64) * 10
+    got_m, got_p = est.predict(mean, cov, force)
+    for i in range(k):
+        sigmas = torch.as_tensor(points.sigma_points(mean[i].numpy(), cov[i].numpy()))
+        moved = est.fx(sigmas[None], force[i].view(1, 1))[0].numpy()
+        want_m, want_p = filterpy_transform(moved, points.Wm, points.Wc, est.Q.numpy())
+        torch.testing.assert_close(got_m[i], torch.as_tensor(want_m), rtol=0, atol=1e-12)
+        torch.testing.assert_close(got_p[i], torch.as_tensor(want_p), rtol=0, atol=1e-12)
