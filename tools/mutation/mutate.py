@@ -6,6 +6,10 @@ should catch it, count what survives.
     python tools/mutation/mutate.py train.loss --max-mutants 5   # a smoke run
     nice -n 15 python tools/mutation/mutate.py estimators.filters --sample 60   # an estimate
     python tools/mutation/mutate.py network.queue --rerun outputs/mutation/results.jsonl
+    python tools/mutation/mutate.py network.queue --summarise first.jsonl rerun.jsonl
+
+(a rerun's own summary counts only the survivors it reran: ``--summarise`` merges it with
+the first run, the rerun's verdicts replacing the first ones)
 
 What it does, per target of ``tools/mutation/targets.toml`` (a file, the functions to mutate
 in it, and the test stages that should catch a bug there):
