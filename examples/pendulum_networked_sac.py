@@ -13,18 +13,29 @@ in what their actor (the policy) sees:
 
 The torque is applied at once; only the observation travels. A delayed observation alone
 is not a state: what the pendulum does now depends on the torques applied since that
-observation was taken, so the delayed agents see the last actions, and the age says how
-many of them came after the observation (``past_actions[..., -age:]``).
-The critics are only used in training, in simulation, so they also read the true
-observation (an asymmetric actor-critic); the actor, the policy a networked controller
-runs, reads only what arrived. Each agent is evaluated with its deterministic policy on
-its own evaluation env (other seeds), and the mean returns are printed (higher is better;
-a random policy scores about -1200, a good swing-up about -150).
+observation was taken, so the delayed agents see the last actions (the last ``age``
+entries of ``past_actions`` came after the observation). The critics are used only in
+training, in simulation, so they also read the true observation (an asymmetric
+actor-critic): without it, the value of a stale observation was what the delayed agents
+could not learn, and neither learned the swing-up at this budget. The actor, the policy
+a networked controller runs, reads only what arrived. Each agent is evaluated with its
+deterministic policy on its own evaluation env (other seeds); the mean returns are printed
+(higher is better; a random policy scores about -1200, a good swing-up about -150).
 
     python examples/pendulum_networked_sac.py [--frames 6000] [--p 0.5] [--q 0.7] [--seeds 0 1]
     python examples/pendulum_networked_sac.py --tiny   # a smoke run of a few seconds
 
-(results: to be measured)
+Measured with ``--seeds 0 1`` at the default budget (p = 0.5, q = 0.7: mean age 2.19
+slots; 6000 frames and 5000 updates per agent; mean return over 5 evaluation episodes):
+
+    agent           seed 0   seed 1    mean
+    undelayed       -120.7   -164.4  -142.6
+    delayed         -237.8   -306.2  -272.0
+    delayed + age   -151.6   -320.6  -236.1
+
+Both delayed agents learn the swing-up; the age helped on seed 0 and not on seed 1, so at
+this budget and this light network its gain lies within the spread between seeds.
+``examples/README.md`` lists what each choice gave.
 """
 
 from __future__ import annotations
