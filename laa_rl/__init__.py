@@ -11,9 +11,15 @@ Layers (imports point one way; the picture, the data flow and where each thing l
     laa_rl.envs        make_env: system + network + age from a config
     laa_rl.estimators  LAA, KalmanFilterEstimator, UKFEstimator, HoldEstimator, ...
                        (the filter equations: laa_rl.estimators.filtering)
+    laa_rl.factories   a run's config -> env, LAA, baselines, replay buffer, optimizer
+    laa_rl.rng         seeding and the RNG states a checkpoint keeps
+    laa_rl.losses      the training losses (transition / sequence, age-balanced weights)
+    laa_rl.episodes    the training episodes' plan and the LAA's scale warm-up
     laa_rl.train       the paper's Algorithm 1
     laa_rl.checkpoint  checkpoint files: contents, atomic writes, loading
-    laa_rl.evaluate    episodes -> RMSE -> metrics.json
+    laa_rl.scoring     episodes -> RMSE per estimator (no config)
+    laa_rl.evaluate    a run's config -> scores on held-out episodes -> metrics.json
+    laa_rl.metrics_table  the printed table of a metrics.json
     laa_rl.validate    the whole config checked before any work
     laa_rl.rundir      run directories: lock, rerun checks, config record
     laa_rl.jobs        one job of scripts/run.py (check, own, train, evaluate, write)

@@ -26,6 +26,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from laa_rl.checkpoint import apply_model, checkpoint_file, load_checkpoint, resume_checkpoint
 from laa_rl.evaluate import config_for_checkpoint, evaluate_config
+from laa_rl.factories import make_laa, make_train_env, system_dims
 from laa_rl.rundir import (
     MODEL_SECTIONS,
     ConfigChangedError,
@@ -35,7 +36,7 @@ from laa_rl.rundir import (
     record_config,
     write_json,
 )
-from laa_rl.train import TrainResult, make_laa, make_train_env, system_dims, train
+from laa_rl.train import TrainResult, train
 from laa_rl.validate import validate_config
 
 log = logging.getLogger(__name__)
