@@ -247,3 +247,53 @@ def _pair(network_seed: int | None = 0) -> Compose:
         NetworkTransform(0.3, 0.5, in_keys=["measurement"], seed=network_seed),
         AgeTransform(in_keys=["measurement"], seed=1),
     )
+
+
+def test_a_step_without_the_noisy_age_offset_says_which_key_is_missing():
+    env = TransformedEnv(AutoResetCounter(torch.tensor([50.0])), _pair())
+    td = env.reset().exclude("noisy_age_offset")
+    with pytest.raises(MissingKeyError, match="no 'noisy_age_offset'"):
+        env.step(td.set("action", torch.zeros(1, 1)))
+
+
+def test_a_zero_noise_std_fraction_is_the_uniform_noise_alone():
+    # per slot: noisy age = age * max(0, V + 0 Z) = age * V, V ~ U(0, 2): in [0, 2 age]
+    age_layer = AgeTransform(
+        in_keys=["measurement"], noisy_age_model="per_slot", noise_std_fraction=0.0, seed=1
+    )
+    network = NetworkTransform(0.3, 0.5, in_keys=["measurement"], seed=0)
+    env = TransformedEnv(AutoResetCounter(torch.tensor([1000.0])), Compose(network, age_layer))
+    nxt = env.rollout(200, break_when_any_done=False)["next"]
+    age, noisy = nxt["age"], nxt["noisy_age"]
+    assert (age > 0).sum() > 100
+    assert (noisy >= 0).all() and (noisy <= 2 * age).all()
+    with pytest.raises(ValueError, match="noise_std_fraction"):
+        AgeTransform(noise_std_fraction=-0.1)
+
+
+def test_an_unseeded_age_layer_replays_after_torch_manual_seed_whatever_came_before():
+    # seed=None: each full reset re-seeds from torch's RNG and drops the pending noise, so
+    # the episode after torch.manual_seed(0) is the same after 3 or 11 slots of use
+    pair = Compose(
+        NetworkTransform(0.3, 0.5, in_keys=["measurement"], seed=None),
+        AgeTransform(in_keys=["measurement"], seed=None),
+    )
+    env = TransformedEnv(AutoResetCounter(torch.tensor([1000.0, 1000.0])), pair)
+    runs = []
+    for warmup in (3, 11):
+        env.rollout(warmup, break_when_any_done=False)
+        torch.manual_seed(0)
+        runs.append(env.rollout(40, break_when_any_done=False)["next"])
+    assert torch.equal(runs[0]["age"], runs[1]["age"]) and (runs[0]["age"] > 0).any()
+    assert torch.equal(runs[0]["noisy_age"], runs[1]["noisy_age"])
+
+
+def test_the_state_spec_keeps_the_base_envs_entries_and_adds_the_age_state():
+    # TorchRL's PendulumEnv has state entries of its own (th, thdot, params)
+    unsqueeze = UnsqueezeTransform(-1, in_keys=["th"], out_keys=["th1"])
+    network = NetworkTransform(0.3, 0.5, in_keys=["th1"], seed=0)
+    env = TransformedEnv(PendulumEnv(), Compose(unsqueeze, network, AgeTransform(in_keys=["th1"])))
+    base = set(PendulumEnv().state_spec.keys(True, True))
+    state = set(env.state_spec.keys(True, True))
+    assert base and base <= state
+    assert {"received_measurement", "received_stamp", "noisy_age_offset"} <= state
