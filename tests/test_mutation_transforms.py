@@ -297,3 +297,11 @@ def test_the_state_spec_keeps_the_base_envs_entries_and_adds_the_age_state():
     state = set(env.state_spec.keys(True, True))
     assert base and base <= state
     assert {"received_measurement", "received_stamp", "noisy_age_offset"} <= state
+
+
+def test_per_env_p_with_a_zero_dim_tensor_q_is_checked_against_the_batch():
+    # p has 3 entries, q is a one-entry tensor: the per-env count is p's, not q's
+    network = NetworkTransform(torch.full((3,), 0.1), torch.tensor(0.3), in_keys=["measurement"])
+    env = TransformedEnv(AutoResetCounter(torch.full((4,), 50.0)), network)
+    with pytest.raises(ValueError, match=r"per-env p/q have 3 entries but the env batch \(4,\)"):
+        env.reset()
