@@ -28,6 +28,7 @@ network:
   q: 0.5
 age:
   known_control: false
+  noisy_age_model: per_packet
 estimator:
   name: laa
   hidden_size: 64
@@ -38,11 +39,13 @@ estimator:
   age_scale: 100.0
   feature_scale: null
   delta_scale: null
+  increment_scale: constant
 train:
   enabled: true
   num_envs: 128
   episodes: 512
   episode_len: 1000
+  episode_len_mean_ages: 8.0
   chunk_len: 50
   updates_per_step: 4.0
   batch_size: 256
@@ -51,16 +54,23 @@ train:
   lr_schedule: cosine
   lr_min: 0.0
   weight_decay: 0.001
+  max_grad_norm: null
+  loss_units: increment
+  loss_weighting: hold
+  loss_age_scale: 10.0
+  loss_age_power: 3.0
   replay: transition
   replay_state: zero
   seq_len: 32
   burn_in: 8
   learning_starts: 256
-  scaling_warmup: 200
+  scaling_envs: 256
+  scaling_warmup: 1000
   checkpoint_every: 1
   save_buffer: false
   resume: auto
   init_from: null
+  snapshot_updates: []
   progress: false
 eval:
   num_episodes: 200
@@ -81,6 +91,7 @@ eval:
   checkpoint: null
 seed: 0
 device: cpu
+allow_config_change: false
 num_threads: 1
 logger:
   backend: csv

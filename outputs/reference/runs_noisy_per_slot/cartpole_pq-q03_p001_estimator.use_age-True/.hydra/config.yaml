@@ -24,11 +24,13 @@ system:
   - ukf_known
 network:
   mode: fixed
-  p: 0.3
-  q: 0.5
+  p: 0.01
+  q: 0.3
 age:
   known_control: false
+  noisy_age_model: per_packet
 estimator:
+  increment_scale: constant
   name: laa
   hidden_size: 64
   use_age: true
@@ -39,10 +41,11 @@ estimator:
   feature_scale: null
   delta_scale: null
 train:
-  enabled: true
+  enabled: false
   num_envs: 128
   episodes: 512
   episode_len: 1000
+  episode_len_mean_ages: 8.0
   chunk_len: 50
   updates_per_step: 4.0
   batch_size: 256
@@ -53,16 +56,21 @@ train:
   weight_decay: 0.001
   max_grad_norm: null
   loss_units: increment
+  loss_weighting: hold
+  loss_age_scale: 10.0
+  loss_age_power: 3.0
   replay: transition
   replay_state: zero
   seq_len: 32
   burn_in: 8
   learning_starts: 256
-  scaling_warmup: 200
+  scaling_envs: 256
+  scaling_warmup: 1000
   checkpoint_every: 1
   save_buffer: false
   resume: auto
   init_from: null
+  snapshot_updates: []
   progress: false
 eval:
   num_episodes: 200
@@ -77,13 +85,15 @@ eval:
     - hold
     - ukf_held
   age_keys:
-  - age
   - noisy_age
+  noisy_age_model: per_slot
   networks: null
-  checkpoint: null
+  checkpoint: outputs/reference/runs/fig4_age_vs_noage/cartpole_pq-q03_p001_estimator.use_age-True/checkpoint.pt
 seed: 0
 device: cpu
+allow_config_change: false
 num_threads: 1
 logger:
   backend: csv
   project: laa-rl
+checkpoint: outputs/reference/runs/fig4_age_vs_noage/cartpole_pq-q03_p001_estimator.use_age-True/checkpoint.pt

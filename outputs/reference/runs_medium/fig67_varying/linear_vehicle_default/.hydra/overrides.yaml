@@ -1,6 +1,0 @@
-- system=linear_vehicle
-- +experiment=fig67_varying
-- train=medium
-- eval=reduced
-- train.progress=False
-- train.save_buffer=False

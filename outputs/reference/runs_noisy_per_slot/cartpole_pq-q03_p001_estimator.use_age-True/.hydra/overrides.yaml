@@ -1,0 +1,6 @@
+- +experiment=evaluate
+- +baselines=network_control
+- checkpoint='outputs/reference/runs/fig4_age_vs_noage/cartpole_pq-q03_p001_estimator.use_age-True/checkpoint.pt'
+- eval=reduced
+- eval.age_keys=[noisy_age]
+- eval.noisy_age_model=per_slot
