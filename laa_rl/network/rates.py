@@ -14,7 +14,8 @@ import math
 
 import torch
 
-from laa_rl.network.theory import check_probability, check_stable
+from laa_rl.checks import check_probability
+from laa_rl.network.theory import check_stable
 
 __all__ = ["check_fixed_rates", "check_varying_ranges", "draw_varying_rates", "per_env_rate"]
 

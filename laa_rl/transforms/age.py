@@ -244,20 +244,20 @@ class AgeTransform(Transform):
         return out
 
     # ------------------------------------------------------------------------ target_dim
+    def _configured_target_dim(self) -> int | None:
+        """``target_dim`` as given, else the base env's (``None``: the whole measurement)."""
+        if self._target_dim is not None:
+            return self._target_dim
+        return base_env_target_dim(self.parent)
+
     def resolve_target_dim(self, measurement_dim: int) -> int:
         """The split index for a measurement of ``measurement_dim`` entries (last dim)."""
-        target_dim = self._target_dim
-        if target_dim is None:
-            target_dim = base_env_target_dim(self.parent)
-        return split_index(target_dim, measurement_dim)
+        return split_index(self._configured_target_dim(), measurement_dim)
 
     def _set_layout(self, feature_shape: torch.Size, dtype: torch.dtype) -> Layout:
         """The :class:`~laa_rl.transforms.layout.Layout` of a measurement
         ``[*B, *feature_shape]`` (kept for the steps)."""
-        target_dim = self._target_dim
-        if target_dim is None:
-            target_dim = base_env_target_dim(self.parent)
-        self._layout = measurement_layout(feature_shape, dtype, target_dim)
+        self._layout = measurement_layout(feature_shape, dtype, self._configured_target_dim())
         return self._layout
 
     # ------------------------------------------------------------------------ reset/step
