@@ -147,6 +147,7 @@ def load_run(run_dir: str | Path) -> list[Record]:
         net = setting["network"]
         if net.get("mode", "fixed") != "fixed":
             continue  # a varying test network has no single p to plot against
+        noisy_age_model = _noisy_age_model(run_dir, setting)
         for name, s in setting["estimators"].items():
             lo, hi = s["rmse_total_ci95"]
             records.append(
@@ -168,7 +169,7 @@ def load_run(run_dir: str | Path) -> list[Record]:
                     components=dict(s.get("rmse_components", {})),
                     num_episodes=int(s.get("num_episodes", 0)),
                     num_slots=int(s.get("num_slots", 0)),
-                    noisy_age_model=_noisy_age_model(run_dir, setting),
+                    noisy_age_model=noisy_age_model,
                 )
             )
     return records
