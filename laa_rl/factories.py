@@ -194,32 +194,38 @@ def _hold(system: Mapping, dims: tuple[int, int], age_key: str, out_key: str):
     return HoldEstimator(dims[1], dims[0], age_key=age_key, out_key=out_key)
 
 
-def _kalman(control_model: str):
-    def make(system: Mapping, dims: tuple[int, int], age_key: str, out_key: str):
-        from laa_rl.estimators.kalman import KalmanFilterEstimator
+def _kalman_cls():
+    from laa_rl.estimators.kalman import KalmanFilterEstimator
 
-        if system["name"] != "linear_vehicle":
-            raise ValueError(
-                f"kalman_{control_model} needs system linear_vehicle, got {system['name']!r}"
-            )
-        return KalmanFilterEstimator(
+    return KalmanFilterEstimator
+
+
+def _ukf_cls():
+    from laa_rl.estimators.ukf import UKFEstimator
+
+    return UKFEstimator
+
+
+def _model_filter(name: str, system_name: str, estimator_cls: Callable, control_model: str):
+    """The factory of a model-based filter of ``system_name``, built with that system's
+    ``env`` block (its physical parameters) and ``control_model``."""
+
+    def make(system: Mapping, dims: tuple[int, int], age_key: str, out_key: str):
+        if system["name"] != system_name:
+            raise ValueError(f"{name} needs system {system_name}, got {system['name']!r}")
+        return estimator_cls()(
             control_model, age_key=age_key, out_key=out_key, **dict(system.get("env", {}))
         )
 
     return make
+
+
+def _kalman(control_model: str):
+    return _model_filter(f"kalman_{control_model}", "linear_vehicle", _kalman_cls, control_model)
 
 
 def _ukf(control_model: str):
-    def make(system: Mapping, dims: tuple[int, int], age_key: str, out_key: str):
-        from laa_rl.estimators import ukf
-
-        if system["name"] != "cartpole":
-            raise ValueError(f"ukf_{control_model} needs system cartpole, got {system['name']!r}")
-        return ukf.UKFEstimator(
-            control_model, age_key=age_key, out_key=out_key, **dict(system.get("env", {}))
-        )
-
-    return make
+    return _model_filter(f"ukf_{control_model}", "cartpole", _ukf_cls, control_model)
 
 
 #: baseline name -> factory(system_cfg, (measurement_dim, target_dim), age_key, out_key)
