@@ -23,28 +23,42 @@ def episode_plan(tcfg: Mapping, network: Mapping) -> tuple[int, int]:
     """``(episode_len, rounds)`` of a run: ``train.episode_len`` and
     ``ceil(train.episodes / train.num_envs)`` rounds, unless episodes must be longer.
 
-    A fixed network whose stationary mean age (:func:`laa_rl.network.average_age`) times
-    ``train.episode_len_mean_ages`` exceeds ``episode_len`` (heavy load, p close to q: 233
-    slots at p = 0.297, q = 0.3; 500-9900 at q = 0.007) would train only on the transient
-    from the reset, never on the ages it is tested on. Its episodes are then made longer
-    and fewer, keeping the batched slots (``rounds * episode_len``), hence the frames and the
+    Episodes must be at least :func:`needed_episode_len` slots: a minimum of the system's
+    (``train.episode_len_min``) or of the network's mean age. They are then made longer and
+    fewer, keeping the batched slots (``rounds * episode_len``), hence the frames and the
     gradient updates, as planned: ``rounds`` becomes the largest count whose episodes are
     long enough (at least 1, so episodes reach at most ``rounds * episode_len`` slots).
-    ``null`` keeps the plan as configured; a varying network keeps it too.
     """
     episode_len = int(tcfg["episode_len"])
     rounds = math.ceil(int(tcfg["episodes"]) / int(tcfg["num_envs"]))
-    factor = tcfg["episode_len_mean_ages"]
-    if factor is None or network.get("mode", "fixed") != "fixed":
-        return episode_len, rounds
-    from laa_rl.network import average_age
-
-    needed = math.ceil(float(factor) * float(average_age(network["p"], network["q"])))
+    needed = needed_episode_len(tcfg, network)
     if needed <= episode_len:
         return episode_len, rounds
     batched_slots = rounds * episode_len
     rounds = max(1, batched_slots // needed)
     return batched_slots // rounds, rounds
+
+
+def needed_episode_len(tcfg: Mapping, network: Mapping) -> int:
+    """The shortest training episode a run needs, in slots (0: no minimum): the larger of
+
+    - ``train.episode_len_min`` (by default ``system.min_train_episode_len``: the cartpole's
+      explicit Euler adds energy, so its test's late slots reach states that short episodes
+      never show; null: none), and
+    - on a fixed network, its stationary mean age (:func:`laa_rl.network.average_age`) times
+      ``train.episode_len_mean_ages`` (heavy load, p close to q: 233 slots at p = 0.297,
+      q = 0.3; 500-9900 at q = 0.007: short episodes would train only on the transient
+      from the reset, never on the ages they are tested on; null: off; a varying network
+      has no single mean age).
+    """
+    needed = int(tcfg.get("episode_len_min") or 0)
+    factor = tcfg["episode_len_mean_ages"]
+    if factor is not None and network.get("mode", "fixed") == "fixed":
+        from laa_rl.network import average_age
+
+        mean_age = float(average_age(network["p"], network["q"]))
+        needed = max(needed, math.ceil(float(factor) * mean_age))
+    return needed
 
 
 def chunk_lengths(episode_len: int, chunk_len: int) -> Iterator[int]:

@@ -47,6 +47,12 @@ def validate_train_cfg(tcfg: Mapping) -> None:
     factor = tcfg.get("episode_len_mean_ages")
     if factor is not None and not (math.isfinite(float(factor)) and float(factor) > 0):
         raise ValueError(f"train.episode_len_mean_ages={factor} must be > 0 (or null: off)")
+    min_len = tcfg.get("episode_len_min")
+    integral = isinstance(min_len, (int, float)) and float(min_len).is_integer()
+    if min_len is not None and (isinstance(min_len, bool) or not integral or min_len < 1):
+        raise ValueError(
+            f"train.episode_len_min={min_len} must be an integer >= 1 (slots; or null: none)"
+        )
     if int(tcfg["scaling_warmup"]) < 2:
         raise ValueError(f"train.scaling_warmup={tcfg['scaling_warmup']} must be >= 2 (slots)")
     if float(tcfg["updates_per_step"]) < 0:

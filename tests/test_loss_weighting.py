@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
 from tensordict import TensorDict
 
 from laa_rl.estimators.laa import AGE_GRID_SIZE, AGE_GRID_STEP, LAA, fit_hold_error
@@ -191,3 +192,39 @@ def test_episodes_grow_with_the_mean_age_at_constant_frames(p, q, plan):
     assert episode_plan(tcfg, network) == plan
     assert episode_plan({**tcfg, "episode_len_mean_ages": None}, network) == (1000, 4)
     assert episode_plan(tcfg, {"mode": "varying"}) == (1000, 4)
+
+
+@pytest.mark.parametrize(
+    ("network", "min_len", "plan"),
+    [
+        ({"mode": "varying"}, 4000, (4000, 1)),  # the minimum holds on a varying network too
+        ({"mode": "fixed", "p": 0.1, "q": 0.3}, 4000, (4000, 1)),  # 8 x 11.7 slots < 4000
+        ({"mode": "fixed", "p": 0.1, "q": 0.3}, 2000, (2000, 2)),
+        ({"mode": "fixed", "p": 0.1, "q": 0.3}, 1000, (1000, 4)),  # met as configured
+        ({"mode": "fixed", "p": 0.499, "q": 0.5}, 2000, (4000, 1)),  # the mean age needs more
+        ({"mode": "fixed", "p": 0.1, "q": 0.3}, None, (1000, 4)),
+    ],
+)
+def test_a_minimum_episode_length_lengthens_episodes_at_constant_frames(network, min_len, plan):
+    tcfg = {"episode_len": 1000, "episodes": 512, "num_envs": 128, "episode_len_mean_ages": 8}
+    assert episode_plan({**tcfg, "episode_len_min": min_len}, network) == plan
+
+
+@pytest.mark.parametrize(
+    ("overrides", "min_len", "plan"),
+    [
+        (["system=cartpole"], 4000, (4000, 1)),  # the cartpole's own minimum
+        (["system=cartpole", "network=varying"], 4000, (4000, 1)),
+        (["system=cartpole", "train.episode_len_min=null"], None, (1000, 4)),
+        (["system=cartpole", "train=tiny"], None, (100, 2)),  # smoke budget: as configured
+        ([], None, (1000, 4)),  # the linear vehicle has none
+        (["train.episode_len_min=2000"], 2000, (2000, 2)),
+    ],
+)
+def test_the_cartpole_trains_on_episodes_as_long_as_the_reference_test(overrides, min_len, plan):
+    conf = str(Path(__file__).resolve().parents[1] / "conf")
+    with initialize_config_dir(config_dir=conf, version_base="1.3"):
+        cfg = compose(config_name="config", overrides=overrides)
+    tcfg = OmegaConf.to_container(cfg.train, resolve=True)
+    assert tcfg["episode_len_min"] == min_len
+    assert episode_plan(tcfg, OmegaConf.to_container(cfg.network, resolve=True)) == plan

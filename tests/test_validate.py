@@ -48,6 +48,8 @@ BAD = [
     ("eval.networks=[]", "eval.networks=[] must be a non-empty list"),
     ("eval.seed_offset=-1", "eval.seed_offset=-1 must be an integer >= 0"),
     ("train.episodes=2.5", "train.episodes=2.5 must be an integer >= 1"),
+    ("train.episode_len_min=0", "train.episode_len_min=0 must be an integer >= 1"),
+    ("train.episode_len_min=2.5", "train.episode_len_min=2.5 must be an integer >= 1"),
     ("train.lr=-1", "train.lr=-1 must be a finite number > 0"),
     ("train.lr_schedule=steps", "train.lr_schedule='steps' is not one of"),
     ("train.buffer_size=100", "train.buffer_size=100 < train.learning_starts=256"),

@@ -14,3 +14,7 @@ angle_components: [0]
 invariant_components: []
 baselines: [hold, ukf_held]         # compared in the eval (laa_rl.factories.BASELINES)
 baselines_known_control: [hold, ukf_known]  # ... with age.known_control=true
+# slots: the shortest training episode (train.episode_len_min's default). The explicit Euler
+# integration adds energy, so the pole spins up over an episode and a test's late slots reach
+# states a shorter episode never shows (docs/training.md: half the error at 4000 vs 1000).
+min_train_episode_len: 4000

@@ -7,6 +7,10 @@ episode_len: 1000      # slots per episode (paper: 40000)
 # on a fixed network whose mean age x this exceeds episode_len, episodes become longer and
 # fewer, same frames and updates (laa_rl.episodes.episode_plan); null: as configured
 episode_len_mean_ages: 8.0
+# slots: episodes at least this long, made fewer to keep the frames and updates (the same
+# plan); by default the system's own minimum (system.min_train_episode_len: the cartpole's
+# 4000); null: none
+episode_len_min: ${oc.select:system.min_train_episode_len,null}
 chunk_len: 50          # slots collected between update bursts (paper: 1)
 updates_per_step: 4.0  # gradient steps per batched slot -> replay ratio 4*256/128 = 8
 batch_size: 256

@@ -11,3 +11,4 @@ buffer_size: 10000
 scaling_warmup: 50
 progress: false
 episode_len_mean_ages: null  # smoke budget: the episodes as configured
+episode_len_min: null
