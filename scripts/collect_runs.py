@@ -10,9 +10,10 @@ as the collected one, relative to the repository; the folder name is the run's s
 overrides (network, pq, estimator), without the budget ones.
 
 ``models.json`` lists every checkpoint under ``runs/`` (all systems, whatever multirun made
-it): ``{"name", "system", "network": {"mode": "fixed", "p", "q"} | {"mode": "varying"},
-"use_age", "known_control", "checkpoint"`` (relative to the repository root), ``"command"``
-(the line that evaluates it)``}``, read from each run's ``.hydra/config.yaml``.
+it) and the learning curves' long runs (``learning_curve/<run>/``): ``{"name", "system",
+"network": {"mode": "fixed", "p", "q"} | {"mode": "varying"}, "use_age", "known_control",
+"checkpoint"`` (relative to the repository root), ``"command"`` (the line that evaluates
+it)``}``, read from each run's ``.hydra/config.yaml``.
 """
 
 from __future__ import annotations
@@ -74,9 +75,16 @@ def model_entry(run: Path, root: Path) -> dict:
     }
 
 
+#: the checkpoints ``models.json`` lists, relative to the folder that holds ``runs/``: the
+#: figures' runs, then the learning curves' long runs (``learning_curve/varying_512k``)
+INDEXED = ("runs/*/*/checkpoint.pt", "learning_curve/*/checkpoint.pt")
+
+
 def write_index(runs: Path, root: Path) -> Path:
-    """``models.json`` beside ``runs/``: every ``runs/*/*/checkpoint.pt``, sorted by name."""
-    entries = [model_entry(ckpt.parent, root) for ckpt in sorted(runs.glob("*/*/checkpoint.pt"))]
+    """``models.json`` beside ``runs/``: every checkpoint of :data:`INDEXED`, in that order,
+    each pattern's sorted by name."""
+    ckpts = [ckpt for pattern in INDEXED for ckpt in sorted(runs.parent.glob(pattern))]
+    entries = [model_entry(ckpt.parent, root) for ckpt in ckpts]
     path = runs.parent / "models.json"
     path.write_text(json.dumps(entries, indent=2) + "\n")
     return path

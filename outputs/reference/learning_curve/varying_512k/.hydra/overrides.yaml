@@ -1,0 +1,5 @@
+- +experiment=evaluate
+- checkpoint=outputs/reference/learning_curve/varying_512k/checkpoint.pt
+- eval=reduced
+- eval.age_keys=[age,noisy_age]
+- eval.networks=[{mode:fixed,p:0.01,q:0.3},{mode:fixed,p:0.1,q:0.3},{mode:fixed,p:0.297,q:0.3},{mode:fixed,p:0.01,q:0.5},{mode:fixed,p:0.3,q:0.5},{mode:fixed,p:0.499,q:0.5}]
