@@ -106,6 +106,15 @@ eval:
   - mode: fixed
     p: 0.499
     q: 0.5
+  - mode: fixed
+    p: 0.0007
+    q: 0.007
+  - mode: fixed
+    p: 0.0035
+    q: 0.007
+  - mode: fixed
+    p: 0.0069
+    q: 0.007
   checkpoint: outputs/reference/learning_curve/varying_512k/checkpoint.pt
 seed: 0
 device: cpu

@@ -2,4 +2,4 @@
 - checkpoint=outputs/reference/learning_curve/varying_512k/checkpoint.pt
 - eval=reduced
 - eval.age_keys=[age,noisy_age]
-- eval.networks=[{mode:fixed,p:0.01,q:0.3},{mode:fixed,p:0.1,q:0.3},{mode:fixed,p:0.297,q:0.3},{mode:fixed,p:0.01,q:0.5},{mode:fixed,p:0.3,q:0.5},{mode:fixed,p:0.499,q:0.5}]
+- eval.networks=[{mode:fixed,p:0.01,q:0.3},{mode:fixed,p:0.1,q:0.3},{mode:fixed,p:0.297,q:0.3},{mode:fixed,p:0.01,q:0.5},{mode:fixed,p:0.3,q:0.5},{mode:fixed,p:0.499,q:0.5},{mode:fixed,p:0.0007,q:0.007},{mode:fixed,p:0.0035,q:0.007},{mode:fixed,p:0.0069,q:0.007}]
