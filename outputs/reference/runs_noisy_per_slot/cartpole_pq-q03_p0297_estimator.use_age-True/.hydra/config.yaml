@@ -22,6 +22,7 @@ system:
   baselines_known_control:
   - hold
   - ukf_known
+  min_train_episode_len: 4000
 network:
   mode: fixed
   p: 0.297
@@ -46,6 +47,7 @@ train:
   episodes: 512
   episode_len: 1000
   episode_len_mean_ages: 8.0
+  episode_len_min: 4000
   chunk_len: 50
   updates_per_step: 4.0
   batch_size: 256
@@ -88,7 +90,7 @@ eval:
   - noisy_age
   noisy_age_model: per_slot
   networks: null
-  checkpoint: outputs/reference/runs/fig4_age_vs_noage/cartpole_pq-q03_p0297_estimator.use_age-True/checkpoint.pt
+  checkpoint: multirun/reference/fig4_age/2_+experiment=fig4_age_vs_noage,estimator.use_age=True,eval=reduced,pq=q03_p0297,system=cartpole,train.progress=False,train.save_buffer=False,train=quick/checkpoint.pt
 seed: 0
 device: cpu
 allow_config_change: false
@@ -96,4 +98,4 @@ num_threads: 1
 logger:
   backend: csv
   project: laa-rl
-checkpoint: outputs/reference/runs/fig4_age_vs_noage/cartpole_pq-q03_p0297_estimator.use_age-True/checkpoint.pt
+checkpoint: multirun/reference/fig4_age/2_+experiment=fig4_age_vs_noage,estimator.use_age=True,eval=reduced,pq=q03_p0297,system=cartpole,train.progress=False,train.save_buffer=False,train=quick/checkpoint.pt

@@ -1,6 +1,6 @@
 - +experiment=evaluate
 - +baselines=network_control
-- checkpoint='outputs/reference/runs/fig4_age_vs_noage/cartpole_pq-q05_p001_estimator.use_age-True/checkpoint.pt'
+- checkpoint='multirun/reference/fig4_age/3_+experiment=fig4_age_vs_noage,estimator.use_age=True,eval=reduced,pq=q05_p001,system=cartpole,train.progress=False,train.save_buffer=False,train=quick/checkpoint.pt'
 - eval=reduced
 - eval.age_keys=[noisy_age]
 - eval.noisy_age_model=per_slot

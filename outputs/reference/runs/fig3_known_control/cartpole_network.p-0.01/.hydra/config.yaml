@@ -22,6 +22,7 @@ system:
   baselines_known_control:
   - hold
   - ukf_known
+  min_train_episode_len: 4000
 network:
   mode: fixed
   p: 0.01
@@ -46,6 +47,7 @@ train:
   episodes: 512
   episode_len: 1000
   episode_len_mean_ages: 8.0
+  episode_len_min: ${oc.select:system.min_train_episode_len,null}
   chunk_len: 50
   updates_per_step: 4.0
   batch_size: 256
@@ -86,6 +88,7 @@ eval:
     - ukf_known
   age_keys:
   - age
+  noisy_age_model: null
   networks: null
   checkpoint: null
 seed: 0
