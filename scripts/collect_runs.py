@@ -2,6 +2,8 @@
 index the models they hold in ``models.json`` beside ``runs/``.
 
     python scripts/collect_runs.py [multirun/reference] [outputs/reference/runs]
+    python scripts/collect_runs.py multirun/unweighted outputs/reference/runs_unweighted \
+        --metrics-only
 
 Each run keeps ``metrics.json``, ``checkpoint.pt`` (weights + optimizer; train with
 ``train.save_buffer=false`` so it carries no replay buffer) and ``.hydra/config.yaml`` and
@@ -18,9 +20,9 @@ it)``}``, read from each run's ``.hydra/config.yaml``.
 
 from __future__ import annotations
 
+import argparse
 import json
 import shutil
-import sys
 from pathlib import Path
 
 import yaml
@@ -28,7 +30,9 @@ import yaml
 BUDGET_PREFIXES = ("+experiment", "train", "eval", "hydra", "system")
 
 
-def collect(src: Path, dst: Path) -> list[Path]:
+def collect(src: Path, dst: Path, *, checkpoints: bool = True) -> list[Path]:
+    """Copy every run of ``src/<experiment>/<job>/`` to ``dst/<experiment>/<setting>/``
+    (``checkpoints=False``: its metrics and config only, for runs no user loads)."""
     written = []
     for metrics in sorted(src.glob("*/*/metrics.json")):
         run = metrics.parent
@@ -39,7 +43,8 @@ def collect(src: Path, dst: Path) -> list[Path]:
         out = dst / run.parent.name / "_".join(filter(None, [system, name or "default"]))
         out.mkdir(parents=True, exist_ok=True)
         (out / ".hydra").mkdir(exist_ok=True)
-        shutil.copy2(run / "checkpoint.pt", out / "checkpoint.pt")
+        if checkpoints:
+            shutil.copy2(run / "checkpoint.pt", out / "checkpoint.pt")
         for file in ("metrics.json", ".hydra/config.yaml", ".hydra/overrides.yaml"):
             (out / file).write_text(relative_paths((run / file).read_text(), run, out))
         (out / ".hydra" / "hydra.yaml").unlink(missing_ok=True)  # machine paths only
@@ -90,9 +95,21 @@ def write_index(runs: Path, root: Path) -> Path:
     return path
 
 
-if __name__ == "__main__":
-    src = Path(sys.argv[1] if len(sys.argv) > 1 else "multirun/reference")
-    dst = Path(sys.argv[2] if len(sys.argv) > 2 else "outputs/reference/runs")
-    for path in collect(src, dst):
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("src", nargs="?", default="multirun/reference", type=Path)
+    parser.add_argument("dst", nargs="?", default="outputs/reference/runs", type=Path)
+    parser.add_argument(
+        "--metrics-only",
+        action="store_true",
+        help="copy no checkpoint and write no models.json (an ablation's runs, not shipped)",
+    )
+    args = parser.parse_args(argv)
+    for path in collect(args.src, args.dst, checkpoints=not args.metrics_only):
         print(path)
-    print(write_index(dst, Path(__file__).resolve().parents[1]))
+    if not args.metrics_only:
+        print(write_index(args.dst, Path(__file__).resolve().parents[1]))
+
+
+if __name__ == "__main__":
+    main()

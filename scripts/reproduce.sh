@@ -5,10 +5,12 @@
 #   bash scripts/reproduce.sh                 # all runs, 2 jobs in parallel (joblib)
 #   JOBS=1 bash scripts/reproduce.sh          # sequentially
 #
-# Budget: train=quick (512 episodes x 1000 slots, ~16k updates per model) and eval=reduced
+# Budget: train=quick (512 episodes x 1000 slots, ~16k updates per model; the cartpole's as
+# 128 x 4000, its system's minimum episode length) and eval=reduced
 # (200 episodes x 4000 slots per tested setting); the with-age fixed models and the varying
 # model are also evaluated on LONG_EPISODES (50) episodes of the paper's 40000 slots, and the
-# with-age fixed models with the per-slot noisy age (Fig. 5). Runs: fig3 6, fig4 24 (its with-age runs
+# with-age fixed models with the per-slot noisy age (Fig. 5), and the unweighted-loss ablation
+# (the varying and six fixed with-age models, 14 more). Runs: fig3 6, fig4 24 (its with-age runs
 # also give Fig. 5 and the fixed models of Fig. 6), fig67_varying 2, fig7_fixed 6 = 38
 # models (the cartpole's, with the UKF baselines, cost the most).
 # Seed 0 everywhere, so every run scores its baselines on the same held-out episodes.
@@ -51,6 +53,14 @@ for run in "${SWEEP}"/fig4_age_vs_noage/*/; do
     "checkpoint='${run}checkpoint.pt'" eval=reduced 'eval.age_keys=[noisy_age]' \
     eval.noisy_age_model=per_slot "hydra.run.dir='${out}'"
 done
+
+# the ablation of the loss: Algorithm 1's unweighted mean (train.loss_weighting=none) for the
+# varying model and the six with-age fixed models; their metrics only (no model shipped)
+for exp in fig67_varying fig4_age_vs_noage; do
+  python scripts/run.py -m "+experiment=${exp}" estimator.use_age=true train.loss_weighting=none \
+    "${BUDGET[@]}" "${LAUNCH[@]}" "hydra.sweep.dir=${SWEEP}_unweighted/${exp}"
+done
+python scripts/collect_runs.py "${SWEEP}_unweighted" outputs/reference/runs_unweighted --metrics-only
 
 python scripts/make_figures.py "${SWEEP}" "${SWEEP}_per_slot" --out outputs/reference
 python scripts/make_figures.py "${SWEEP}_40000" --out outputs/reference/episodes_40000
