@@ -136,6 +136,61 @@ def test_reference_table_is_the_runs_metrics():
     assert found == expected
 
 
+ABLATION = "## Ablation: Algorithm 1's unweighted loss"
+FILTER = {"linear_vehicle": "kalman_noise", "cartpole": "ukf_held"}
+
+
+def _paper_setting_scores(runs: Path) -> dict[tuple[str, str, float], dict[float, dict]]:
+    """``{(system, train mode, q): {p: estimators}}`` of the with-age, network-control runs
+    under ``runs``, true age, q = 0.3 and 0.5; a fixed model on its own setting only."""
+    out: dict[tuple[str, str, float], dict[float, dict]] = {}
+    for path in sorted(runs.glob("*/*/metrics.json")):
+        metrics = json.loads(path.read_text())
+        run = metrics["run"]
+        train_net = run["train_network"]
+        if not run["use_age"] or run["known_control"]:
+            continue
+        for setting in metrics["settings"]:
+            net = setting["network"]
+            if setting["age_key"] != "age" or net["q"] not in (0.3, 0.5):
+                continue
+            if train_net["mode"] == "fixed" and (train_net["p"], train_net["q"]) != (
+                net["p"],
+                net["q"],
+            ):
+                continue
+            key = (run["system"], train_net["mode"], net["q"])
+            out.setdefault(key, {})[net["p"]] = setting["estimators"]
+    return out
+
+
+def test_reference_readme_ablation_table_is_the_runs_metrics():
+    """The reference README's unweighted-loss table: one row per (system, model, q) of
+    ``runs_unweighted/``, each triple (p ascending) the runs' own RMSEs, the default-loss
+    column the committed reference runs'."""
+    section = (REFERENCE / "README.md").read_text().split(ABLATION, 1)[1].split("\n## ", 1)[0]
+    lines = [line for line in section.splitlines() if line.startswith("| ")]
+    rows = [[c.strip() for c in line.strip().strip("|").split("|")] for line in lines[1:]]
+    unweighted = _paper_setting_scores(REFERENCE / "runs_unweighted")
+    balanced = _paper_setting_scores(REFERENCE / "runs")
+    assert len(unweighted) >= 4  # the linear vehicle's varying and fixed models, q = 0.3, 0.5
+    assert {(r[0], r[1], float(r[2])) for r in rows} == set(unweighted)
+
+    def triple(scores: dict[float, dict], estimator: str) -> str:
+        assert len(scores) == 3, scores
+        return " / ".join(f"{scores[p][estimator]['rmse_total']:.4g}" for p in sorted(scores))
+
+    for system, mode, q, *cells in rows:
+        key = (system, mode, float(q))
+        want = [
+            triple(unweighted[key], "laa"),
+            triple(balanced[key], "laa"),
+            triple(balanced[key], FILTER[system]),
+            triple(balanced[key], "hold"),
+        ]
+        assert cells == want, key
+
+
 @pytest.mark.parametrize("png", sorted(REFERENCE.glob("*.png")), ids=lambda p: p.name)
 def test_reference_figures_are_drawn(png):
     # 3.8 in high at 150 dpi; every panel has at least LAA, hold and a filter / other LAA
