@@ -1,0 +1,9 @@
+- system=cartpole
+- pq=q03_p001
+- estimator.use_age=True
+- +experiment=fig4_age_vs_noage
+- train=quick
+- eval=reduced
+- train.progress=False
+- train.save_buffer=False
+- train.loss_weighting=none

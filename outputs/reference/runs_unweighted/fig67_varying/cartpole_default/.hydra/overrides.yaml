@@ -1,0 +1,7 @@
+- system=cartpole
+- +experiment=fig67_varying
+- train=quick
+- eval=reduced
+- train.progress=False
+- train.save_buffer=False
+- train.loss_weighting=none
