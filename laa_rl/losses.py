@@ -92,7 +92,10 @@ def make_loss_reduction(laa: LAA, tcfg: DictConfig | Mapping) -> LossReduction:
       curve, :meth:`~laa_rl.estimators.laa.LAA.hold_error_at`): every age counts by how much
       better than holding the estimate is, so the rare long outages, whose errors are
       orders of magnitude larger, no longer drown the frequent fresh slots. The weight
-      depends on the input alone, so the minimiser for each input is unchanged;
+      depends on the input alone, so the minimiser for each input is unchanged.
+      ``train.loss_hold_power`` alpha in (0, 1] tempers it: the squared error over
+      ``sigma_c(Delta)^(2 alpha) * mean(delta_scale^2)^(1 - alpha)`` (1, or null: the full
+      balance; towards 0, the unweighted mean in increment units);
     * ``"age_power"``: a weighted mean with weights ``(1 + Delta / loss_age_scale) **
       -loss_age_power``.
 
@@ -109,7 +112,7 @@ def make_loss_reduction(laa: LAA, tcfg: DictConfig | Mapping) -> LossReduction:
     weighting = tcfg["loss_weighting"]
     check_choice("train.loss_weighting", weighting, LOSS_WEIGHTINGS)
     if weighting == "hold":
-        return lambda sq, age: (sq / laa.hold_error_at(_need(age)).pow(2)).sum(-1).mean()
+        return _hold_reduction(laa, tcfg.get("loss_hold_power"))
     if weighting == "age_power":
         age_scale = check_finite_positive("train.loss_age_scale", tcfg["loss_age_scale"])
         power = check_finite_positive("train.loss_age_power", tcfg["loss_age_power"])
@@ -122,6 +125,23 @@ def make_loss_reduction(laa: LAA, tcfg: DictConfig | Mapping) -> LossReduction:
     if units == "measurement":
         return reduction
     return lambda sq, age: reduction(sq, age) / laa.delta_scale.pow(2).mean()
+
+
+def _hold_reduction(laa: LAA, power: float | None) -> LossReduction:
+    """The age-balanced loss, tempered by ``power`` (``train.loss_hold_power``)."""
+    if power is None or power == 1:
+        return lambda sq, age: (sq / laa.hold_error_at(_need(age)).pow(2)).sum(-1).mean()
+    numeric = isinstance(power, (int, float)) and not isinstance(power, bool)
+    if not (numeric and 0 < power <= 1):  # NaN fails both comparisons
+        raise ValueError(f"train.loss_hold_power={power!r} must be in (0, 1] (or null: 1)")
+    power = float(power)
+
+    def reduction(sq: torch.Tensor, age: torch.Tensor | None) -> torch.Tensor:
+        hold_mse = laa.hold_error_at(_need(age)).pow(2)
+        scale = hold_mse.pow(power) * laa.delta_scale.pow(2).mean().pow(1.0 - power)
+        return (sq / scale).sum(-1).mean()
+
+    return reduction
 
 
 def make_loss_fn(laa: LAA, tcfg: DictConfig | Mapping):

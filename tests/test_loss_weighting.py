@@ -101,6 +101,35 @@ def test_hold_weighting_divides_each_component_by_the_hold_mse_at_its_age():
     torch.testing.assert_close(loss, expected)
 
 
+def _hold_setup(power):
+    overrides = ["train.loss_weighting=hold", f"train.loss_hold_power={power}"]
+    cfg = cfg_of(*overrides)
+    laa = make_laa(cfg, 6, 4)
+    laa.delta_scale.copy_(torch.tensor([2.0, 2.0, 0.5, 0.5]))  # mean square 2.125
+    k = torch.arange(AGE_GRID_SIZE, dtype=torch.float32).unsqueeze(-1)
+    laa.hold_error.copy_(torch.exp(0.2 * k) * torch.tensor([3.0, 3.0, 1.0, 1.0]))
+    return cfg, laa
+
+
+def test_a_tempered_hold_weighting_interpolates_the_full_balance_and_the_plain_mean():
+    batch = _batch(torch.Generator().manual_seed(4))
+    position = torch.log1p(batch["loss_age"][:, 0]) / AGE_GRID_STEP
+    sigma = torch.exp(0.2 * position).unsqueeze(-1) * torch.tensor([3.0, 3.0, 1.0, 1.0])
+    for power in (0.5, 0.25):
+        cfg, laa = _hold_setup(power)
+        sq = (_estimate(laa, batch) - batch["target"]).pow(2)
+        # by hand: sigma^(2 alpha) per component, the increment unit 2.125^(1 - alpha)
+        expected = (sq / (sigma ** (2 * power) * 2.125 ** (1 - power))).sum(-1).mean()
+        torch.testing.assert_close(make_loss_fn(laa, cfg.train)(batch), expected)
+    cfg, laa = _hold_setup(1.0)  # alpha = 1: the full balance, as null
+    full = make_loss_fn(laa, cfg.train)(batch)
+    torch.testing.assert_close(
+        full, make_loss_fn(laa, {**cfg.train, "loss_hold_power": None})(batch)
+    )
+    sq = (_estimate(laa, batch) - batch["target"]).pow(2)
+    torch.testing.assert_close(full, (sq / sigma.pow(2)).sum(-1).mean())
+
+
 def test_age_power_weighting_is_a_weighted_mean():
     cfg = cfg_of("train.loss_weighting=age_power", "train.loss_units=measurement")
     cfg.train.loss_age_scale, cfg.train.loss_age_power = 5.0, 2.0
@@ -121,6 +150,12 @@ def test_age_power_weighting_is_a_weighted_mean():
         ({"loss_weighting": "age_power", "loss_age_scale": 0.0}, "loss_age_scale"),
         ({"loss_weighting": "age_power", "loss_age_power": -1.0}, "loss_age_power"),
         ({"loss_weighting": "age_power", "loss_age_power": float("nan")}, "loss_age_power"),
+        (
+            {"loss_weighting": "hold", "loss_hold_power": 0.0},
+            r"loss_hold_power=0.0 must be in \(0, 1\]",
+        ),
+        ({"loss_weighting": "hold", "loss_hold_power": 1.5}, "train.loss_hold_power=1.5 must be"),
+        ({"loss_weighting": "hold", "loss_hold_power": float("nan")}, "loss_hold_power=nan"),
     ],
 )
 def test_bad_loss_weightings_are_refused(override, message):

@@ -50,6 +50,7 @@ BAD = [
     ("train.episodes=2.5", "train.episodes=2.5 must be an integer >= 1"),
     ("train.episode_len_min=0", "train.episode_len_min=0 must be an integer >= 1"),
     ("train.episode_len_min=2.5", "train.episode_len_min=2.5 must be an integer >= 1"),
+    ("train.loss_hold_power=2", "train.loss_hold_power=2 must be in (0, 1] (or null: 1)"),
     ("train.lr=-1", "train.lr=-1 must be a finite number > 0"),
     ("train.lr_schedule=steps", "train.lr_schedule='steps' is not one of"),
     ("train.buffer_size=100", "train.buffer_size=100 < train.learning_starts=256"),

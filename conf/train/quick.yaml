@@ -29,6 +29,9 @@ loss_units: increment
 # hold estimator's mean squared error at that age: long outages no longer drown fresh slots)
 # | age_power (weights (1 + age / loss_age_scale) ** -loss_age_power)
 loss_weighting: hold
+# the hold weighting's exponent alpha in (0, 1]: each squared error over the hold MSE at its
+# age to the power alpha (docs/training.md); null: 1, the full balance
+loss_hold_power: null
 loss_age_scale: 10.0   # slots, for loss_weighting=age_power
 loss_age_power: 3.0
 replay: transition     # transition (Algorithm 1) | sequence (slices with burn-in)
