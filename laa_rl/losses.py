@@ -129,11 +129,12 @@ def make_loss_reduction(laa: LAA, tcfg: DictConfig | Mapping) -> LossReduction:
 
 def _hold_reduction(laa: LAA, power: float | None) -> LossReduction:
     """The age-balanced loss, tempered by ``power`` (``train.loss_hold_power``)."""
+    if power is not None:
+        numeric = isinstance(power, (int, float)) and not isinstance(power, bool)
+        if not (numeric and 0 < power <= 1):  # NaN fails both comparisons
+            raise ValueError(f"train.loss_hold_power={power!r} must be in (0, 1] (or null: 1)")
     if power is None or power == 1:
         return lambda sq, age: (sq / laa.hold_error_at(_need(age)).pow(2)).sum(-1).mean()
-    numeric = isinstance(power, (int, float)) and not isinstance(power, bool)
-    if not (numeric and 0 < power <= 1):  # NaN fails both comparisons
-        raise ValueError(f"train.loss_hold_power={power!r} must be in (0, 1] (or null: 1)")
     power = float(power)
 
     def reduction(sq: torch.Tensor, age: torch.Tensor | None) -> torch.Tensor:

@@ -155,6 +155,7 @@ def test_age_power_weighting_is_a_weighted_mean():
             r"loss_hold_power=0.0 must be in \(0, 1\]",
         ),
         ({"loss_weighting": "hold", "loss_hold_power": 1.5}, "train.loss_hold_power=1.5 must be"),
+        ({"loss_weighting": "hold", "loss_hold_power": True}, "loss_hold_power=True must be"),
         ({"loss_weighting": "hold", "loss_hold_power": float("nan")}, "loss_hold_power=nan"),
     ],
 )
