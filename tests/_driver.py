@@ -175,3 +175,15 @@ def infinite_buffer_reference(
         xs.append(x)
         ps.append(p)
     return np.stack(xs), np.stack(ps), n_stale
+
+
+def random_ukf_inputs(k: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``k`` random cartpole beliefs for a UKF prediction, float64: means ``[k, 3]``,
+    covariances ``[k, 3, 3]`` (``A A^T + 1e-3 I``, A ~ 0.1 N(0, 1)) and forces ``[k]``
+    (~ 10 N(0, 1) N)."""
+    gen = torch.Generator().manual_seed(seed)
+    mean = torch.randn(k, 3, generator=gen, dtype=torch.float64)
+    a = torch.randn(k, 3, 3, generator=gen, dtype=torch.float64) * 0.1
+    cov = a @ a.mT + 1e-3 * torch.eye(3, dtype=torch.float64)
+    force = torch.randn(k, generator=gen, dtype=torch.float64) * 10
+    return mean, cov, force

@@ -6,6 +6,7 @@ import math
 
 import pytest
 import torch
+from _driver import random_ukf_inputs
 from filterpy.kalman import MerweScaledSigmaPoints as FilterpyPoints
 from filterpy.kalman import unscented_transform as filterpy_transform
 
@@ -54,12 +55,8 @@ def test_ukf_prediction_with_a_zero_centre_weight_matches_filterpy():
     est = UKFEstimator("held", alpha=1.0, beta=0.0, kappa=0.0)
     points = FilterpyPoints(3, alpha=1.0, beta=0.0, kappa=0.0)
     assert points.Wc[0] == 0.0
-    gen = torch.Generator().manual_seed(0)
     k = 8
-    mean = torch.randn(k, 3, generator=gen, dtype=torch.float64)
-    a = torch.randn(k, 3, 3, generator=gen, dtype=torch.float64) * 0.1
-    cov = a @ a.mT + 1e-3 * torch.eye(3, dtype=torch.float64)
-    force = torch.randn(k, generator=gen, dtype=torch.float64) * 10
+    mean, cov, force = random_ukf_inputs(k)
     got_m, got_p = est.predict(mean, cov, force)
     for i in range(k):
         sigmas = torch.as_tensor(points.sigma_points(mean[i].numpy(), cov[i].numpy()))

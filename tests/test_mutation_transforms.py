@@ -4,53 +4,14 @@ from __future__ import annotations
 
 import pytest
 import torch
+from _counter_env import AutoResetCounter
 from tensordict import TensorDict
-from torchrl.data import Composite, Unbounded
-from torchrl.envs import Compose, EnvBase, TransformedEnv, UnsqueezeTransform
+from torchrl.envs import Compose, TransformedEnv, UnsqueezeTransform
 from torchrl.envs.custom import PendulumEnv
 from torchrl.envs.utils import step_mdp
 
 from laa_rl.transforms import AgeTransform, NetworkTransform
 from laa_rl.transforms._common import MissingKeyError
-
-
-class AutoResetCounter(EnvBase):
-    """Resets itself inside ``step`` when an episode of ``horizon`` slots ends (TorchRL's
-    native auto-reset); ``y = [t]`` with ``t`` the slots since the env's reset."""
-
-    batch_locked = True
-
-    def __init__(self, horizon: torch.Tensor, measure_in_step: bool = True) -> None:
-        super().__init__(batch_size=horizon.shape)
-        self.measure_in_step = measure_in_step
-        self._torchrl_native_autoreset = True
-        shape = self.batch_size
-        self.observation_spec = Composite(measurement=Unbounded((*shape, 1)), shape=shape)
-        self.action_spec = Unbounded((*shape, 1))
-        self.reward_spec = Unbounded((*shape, 1))
-        self.horizon, self.t = horizon, torch.zeros(shape)
-
-    def _out(self, done: torch.Tensor) -> TensorDict:
-        out = {"measurement": self.t.unsqueeze(-1), "done": done.unsqueeze(-1)}
-        out["terminated"] = done.unsqueeze(-1).clone()
-        out["reward"] = torch.zeros(*self.batch_size, 1)
-        return TensorDict(out, batch_size=self.batch_size)
-
-    def _reset(self, tensordict=None, **kwargs) -> TensorDict:
-        mask = None if tensordict is None else tensordict.get("_reset", None)
-        self.t = (
-            torch.zeros(self.batch_size) if mask is None else self.t.masked_fill(mask[..., 0], 0)
-        )
-        return self._out(torch.zeros(self.batch_size, dtype=torch.bool)).exclude("reward")
-
-    def _step(self, tensordict) -> TensorDict:
-        done = self.t + 1 >= self.horizon
-        self.t = torch.where(done, 0.0, self.t + 1)
-        out = self._out(done)
-        return out if self.measure_in_step else out.exclude("measurement")
-
-    def _set_seed(self, seed) -> None:
-        pass
 
 
 def test_native_auto_reset_writes_the_diagnostics_of_a_fresh_episode():
@@ -184,14 +145,7 @@ class TwoEntryCounter(AutoResetCounter):
     """``y = [t, -t]``; ``target_dim`` set by each subclass (the AgeTransform reads it)."""
 
     def __init__(self, horizon: torch.Tensor) -> None:
-        super().__init__(horizon)
-        self.observation_spec = Composite(
-            measurement=Unbounded((*self.batch_size, 2)), shape=self.batch_size
-        )
-
-    def _out(self, done: torch.Tensor) -> TensorDict:
-        out = super()._out(done)
-        return out.set("measurement", torch.stack([self.t, -self.t], -1))
+        super().__init__(horizon, entries=2)
 
 
 class SplitCounter(TwoEntryCounter):
@@ -222,13 +176,6 @@ def test_the_base_envs_int_target_dim_splits_the_known_control_and_a_bool_is_ign
     assert (whole["received_measurement"][..., 1] != whole["measurement"][..., 1]).any()
 
 
-def test_a_step_without_the_held_measurement_says_which_key_is_missing():
-    env = TransformedEnv(AutoResetCounter(torch.tensor([50.0])), _pair())
-    td = env.reset().exclude("received_measurement")
-    with pytest.raises(MissingKeyError, match="no 'received_measurement'"):
-        env.step(td.set("action", torch.zeros(1, 1)))
-
-
 def test_a_seeded_age_layer_draws_fresh_noise_in_every_episode():
     # the network re-seeds from torch's RNG at each full reset (seed None): both episodes
     # get the same packets; the age layer's seeded stream runs on, so the noise differs
@@ -249,10 +196,12 @@ def _pair(network_seed: int | None = 0) -> Compose:
     )
 
 
-def test_a_step_without_the_noisy_age_offset_says_which_key_is_missing():
+@pytest.mark.parametrize("key", ["received_measurement", "noisy_age_offset"])
+def test_a_step_without_a_carried_key_says_which_key_is_missing(key):
+    # the held measurement (network layer) and the packet's noisy-age offset (age layer)
     env = TransformedEnv(AutoResetCounter(torch.tensor([50.0])), _pair())
-    td = env.reset().exclude("noisy_age_offset")
-    with pytest.raises(MissingKeyError, match="no 'noisy_age_offset'"):
+    td = env.reset().exclude(key)
+    with pytest.raises(MissingKeyError, match=f"no '{key}'"):
         env.step(td.set("action", torch.zeros(1, 1)))
 
 

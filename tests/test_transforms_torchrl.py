@@ -8,12 +8,11 @@ import io
 
 import pytest
 import torch
-from tensordict import TensorDict, TensorDictBase
+from _counter_env import AutoResetCounter
+from tensordict import TensorDictBase
 from torchrl.collectors import Collector, MultiSyncCollector
-from torchrl.data import Composite, Unbounded
 from torchrl.envs import (
     Compose,
-    EnvBase,
     GymEnv,
     ParallelEnv,
     SerialEnv,
@@ -330,42 +329,10 @@ def test_docstring_examples_run(module):
 
 
 # ------------------------------------------------------------ native auto-reset
-class AutoResetClock(EnvBase):
-    """Resets itself inside ``step`` when an episode ends (TorchRL's native auto-reset):
-    ``y = [t, -t]`` with ``t`` the slots since the env's reset, episodes of ``horizon``."""
-
-    batch_locked = True
-
-    def __init__(self, horizon: torch.Tensor) -> None:
-        super().__init__(batch_size=horizon.shape)
-        self._torchrl_native_autoreset = True
-        shape = self.batch_size
-        self.observation_spec = Composite(measurement=Unbounded((*shape, 2)), shape=shape)
-        self.action_spec = Unbounded((*shape, 1))
-        self.reward_spec = Unbounded((*shape, 1))
-        self.horizon, self.t = horizon, torch.zeros(shape)
-
-    def _out(self, done: torch.Tensor) -> TensorDict:
-        out = {"measurement": torch.stack([self.t, -self.t], -1), "done": done.unsqueeze(-1)}
-        out["terminated"] = done.unsqueeze(-1).clone()
-        out["reward"] = torch.zeros(*self.batch_size, 1)
-        return TensorDict(out, batch_size=self.batch_size)
-
-    def _reset(self, tensordict=None, **kwargs) -> TensorDict:
-        self.t = torch.zeros(self.batch_size)
-        return self._out(torch.zeros(self.batch_size, dtype=torch.bool)).exclude("reward")
-
-    def _step(self, tensordict) -> TensorDict:
-        done = self.t + 1 >= self.horizon
-        self.t = torch.where(done, 0.0, self.t + 1)  # the next episode's y(0) comes out
-        return self._out(done)
-
-    def _set_seed(self, seed) -> None:
-        pass
-
-
 def test_native_auto_reset_restarts_the_queue_and_the_age_of_the_reset_envs():
-    env = TransformedEnv(AutoResetClock(torch.tensor([4.0, 7.0, 1000.0])), pair("measurement"))
+    env = TransformedEnv(
+        AutoResetCounter(torch.tensor([4.0, 7.0, 1000.0]), entries=2), pair("measurement")
+    )
     td, roots = env.reset(), []
     for _ in range(30):
         _, td = env.step_and_maybe_reset(td.set("action", torch.zeros(3, 1)))

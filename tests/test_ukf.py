@@ -21,6 +21,7 @@ from _driver import (
     drive_sequence,
     infinite_buffer_reference,
     noisy_ages,
+    random_ukf_inputs,
     simulate_network,
 )
 from filterpy.kalman import MerweScaledSigmaPoints as FilterpyPoints
@@ -166,12 +167,8 @@ def test_fast_predictions_equal_the_reference(integrator, alpha, kappa):
     closed-form Cholesky, 5 distinct points) against the readable one (sigma points, the
     model, the unscented transform)."""
     est = UKFEstimator("held", alpha=alpha, kappa=kappa, integrator=integrator)
-    gen = torch.Generator().manual_seed(0)
     k = 64
-    mean = torch.randn(k, 3, generator=gen, dtype=torch.float64)
-    a = torch.randn(k, 3, 3, generator=gen, dtype=torch.float64) * 0.1
-    cov = a @ a.mT + 1e-3 * torch.eye(3, dtype=torch.float64)
-    force = torch.randn(k, generator=gen, dtype=torch.float64) * 10
+    mean, cov, force = random_ukf_inputs(k)
     want_m, want_p = unscented_predict(
         mean, cov, lambda s: est.fx(s, force[:, None]), est.points, est.Q
     )
