@@ -133,7 +133,7 @@ def _hold_reduction(laa: LAA, power: float | None) -> LossReduction:
         numeric = isinstance(power, (int, float)) and not isinstance(power, bool)
         if not (numeric and 0 < power <= 1):  # NaN fails both comparisons
             raise ValueError(f"train.loss_hold_power={power!r} must be in (0, 1] (or null: 1)")
-    if power is None or power == 1:
+    if power is None or power == 1:  # the default: no powers in the train step
         return lambda sq, age: (sq / laa.hold_error_at(_need(age)).pow(2)).sum(-1).mean()
     power = float(power)
 

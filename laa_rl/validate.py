@@ -110,8 +110,6 @@ def _check_train_budget(cfg: DictConfig) -> None:
     integer("train.scaling_warmup", t.scaling_warmup, 2)
     integer("train.learning_starts", t.learning_starts, 0)
     integer("train.checkpoint_every", t.checkpoint_every, 0)
-    if t.get("episode_len_min") is not None:
-        integer("train.episode_len_min", t.episode_len_min, 1)
     number("train.updates_per_step", t.updates_per_step)
     number("train.lr", t.lr, strict=True)
     number("train.weight_decay", t.weight_decay)
