@@ -25,17 +25,8 @@ deterministic policy on its own evaluation env (other seeds); the mean returns a
     python examples/pendulum_networked_sac.py [--frames 6000] [--p 0.5] [--q 0.7] [--seeds 0 1]
     python examples/pendulum_networked_sac.py --tiny   # a smoke run of a few seconds
 
-Measured with ``--seeds 0 1`` at the default budget (p = 0.5, q = 0.7: mean age 2.19
-slots; 6000 frames and 5000 updates per agent; mean return over 5 evaluation episodes):
-
-    agent           seed 0   seed 1    mean
-    undelayed       -120.7   -164.4  -142.6
-    delayed         -237.8   -306.2  -272.0
-    delayed + age   -151.6   -320.6  -236.1
-
-Both delayed agents learn the swing-up; the age helped on seed 0 and not on seed 1, so at
-this budget and this light network its gain lies within the spread between seeds.
-``examples/README.md`` lists what each choice gave.
+The returns measured at the default budget, per seed, and what each design choice gave are
+in ``examples/README.md``.
 """
 
 from __future__ import annotations

@@ -216,14 +216,12 @@ class CartpoleEnv(BatchedSystemEnv):
     **Integrator.** ``integrator="euler"`` (default) is gymnasium's default explicit Euler
     and, as far as the paper says ("as implemented by OpenAI gym"), the paper's. It is not
     energy-preserving: it adds energy to the undamped pole every step, so under the random
-    pushes the pole falls, swings ever higher and spins faster and faster. Measured over
-    256 envs from gym's initial states (float64): after 10000 steps the median
-    ``|theta|`` is ~620 rad and ``|theta_dot|`` ~8.6 rad/s; after 40000 steps (one paper
-    episode) ~4500 rad and ~16 rad/s. ``integrator="semi-implicit"`` is gymnasium's other
-    option (velocities first): its own energy drift is ~20x smaller, so only the work of
-    the random pushes changes the energy (median ``|theta_dot|`` ~3 rad/s at 10000 and
-    ~2.4 rad/s at 40000 steps; the pole starts upright, at the separatrix, so it still
-    goes over the top now and then). ``theta`` is never wrapped in either mode.
+    pushes the pole falls, swings ever higher and spins faster and faster.
+    ``integrator="semi-implicit"`` is gymnasium's other option (velocities first): its own
+    energy drift is much smaller, so mostly the work of the random pushes changes the
+    energy (the pole starts upright, at the separatrix, so it still goes over the top now
+    and then). ``theta`` is never wrapped in either mode. How far each integrator drifts
+    over an episode is measured in ``docs/training.md``.
 
     ## Action Space
 
