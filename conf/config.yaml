@@ -41,5 +41,7 @@ hydra:
   # directory, so a refused run does not overwrite the record of the run that owns it.
   output_subdir: null
   callbacks:
+    output_dir_check:  # an empty or read-only run directory is refused before Hydra makes it
+      _target_: laa_rl.validate.OutputDirCheck
     sweep_report:  # each job's outcome; a summary of the failures when a multirun ends
       _target_: laa_rl.sweep.SweepReport

@@ -9,6 +9,10 @@ with the same functions and the same messages::
     check_probability("p", 1.5)          ->  p must lie in (0, 1], got 1.5
     check_choice("stale", "drop", ("ignore", "restart"))
                                          ->  stale='drop' is not one of ('ignore', 'restart')
+    check_flag("age.known_control", "maybe")
+                                         ->  age.known_control='maybe' must be true or false ...
+    check_integer("estimator.hidden_size", 1.5, 1)
+                                         ->  estimator.hidden_size=1.5 must be an integer >= 1
 
 The config-level checks, which name a setting as written (``eval.num_episodes=-3 must be an
 integer >= 1``), are in :mod:`laa_rl.validate`.
@@ -16,35 +20,66 @@ integer >= 1``), are in :mod:`laa_rl.validate`.
 
 from __future__ import annotations
 
+import difflib
 import math
 from collections.abc import Iterable
+from typing import Any
 
 import torch
 
 __all__ = [
+    "FLAG_FALSE",
+    "FLAG_TRUE",
     "all_finite",
     "check_choice",
     "check_finite_positive",
+    "check_flag",
     "check_int",
+    "check_integer",
+    "check_number",
     "check_positive",
     "check_probability",
     "check_seed",
+    "closest",
 ]
+
+#: the strings YAML 1.1 reads as booleans (PyYAML's resolver, which OmegaConf's loader keeps):
+#: ``known_control: no`` in a YAML file is ``False``, so ``age.known_control=no`` on the
+#: command line (a string there: Hydra's grammar knows only true/false) must be too
+FLAG_TRUE = ("true", "True", "TRUE", "yes", "Yes", "YES", "on", "On", "ON")
+FLAG_FALSE = ("false", "False", "FALSE", "no", "No", "NO", "off", "Off", "OFF")
 
 
 def check_positive(name: str, value: float, *, allow_zero: bool = False) -> float:
     """``float(value)`` if it is ``> 0`` (``>= 0`` with ``allow_zero``; ``inf`` allowed, NaN
-    never), else a ``ValueError`` naming ``name``, the value and the allowed range."""
-    value = float(value)
-    ok = value >= 0.0 if allow_zero else value > 0.0
-    if math.isnan(value) or not ok:
-        allowed = "[0, inf]" if allow_zero else "(0, inf]"
-        raise ValueError(f"{name} must be in {allowed}, got {value!r}")
-    return value
+    never), else a ``ValueError`` naming ``name``, the value and the allowed range. A string
+    or a bool is no number (``"0.1"``, ``True`` refused)."""
+    allowed = "[0, inf]" if allow_zero else "(0, inf]"
+    number = _as_float(value)
+    if number is None:
+        raise ValueError(f"{name} must be a number in {allowed}, got {value!r}")
+    ok = number >= 0.0 if allow_zero else number > 0.0
+    if math.isnan(number) or not ok:
+        raise ValueError(f"{name} must be in {allowed}, got {number!r}")
+    return number
+
+
+def _as_float(value: object) -> float | None:
+    """``float(value)`` for a number (a 0-d tensor, a numpy scalar too); ``None`` for a
+    string, a bool or anything ``float`` refuses."""
+    if isinstance(value, (str, bytes, bool)):
+        return None
+    try:
+        return float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError, RuntimeError):
+        return None
 
 
 def check_finite_positive(name: str, value: float, *, allow_zero: bool = False) -> float:
     """As :func:`check_positive`, but ``inf`` is refused too."""
+    if _as_float(value) is None:
+        allowed = "[0, inf)" if allow_zero else "(0, inf)"
+        raise ValueError(f"{name} must be a number in {allowed}, got {value!r}")
     value = check_positive(name, value, allow_zero=allow_zero)
     if math.isinf(value):
         allowed = "[0, inf)" if allow_zero else "(0, inf)"
@@ -84,6 +119,62 @@ def check_int(name: str, value: object, low: int) -> int:
     if not isinstance(value, int) or isinstance(value, bool) or value < low:
         raise ValueError(f"{name} must be an int >= {low}, got {value!r}")
     return value
+
+
+def check_flag(name: str, value: object) -> bool:
+    """``value`` as a bool: a Python bool, or a string YAML 1.1 reads as one
+    (:data:`FLAG_TRUE`, :data:`FLAG_FALSE`: ``yes``/``no``, ``on``/``off``, ``true``/``false``
+    in YAML's three spellings); anything else (``"maybe"``, ``0``, ``1``, ``None``) is a
+    ``ValueError`` naming ``name`` and the value."""
+    if isinstance(value, bool):
+        return value
+    if isinstance(value, str) and value in FLAG_TRUE + FLAG_FALSE:
+        return value in FLAG_TRUE
+    raise ValueError(
+        f"{name}={value!r} must be true or false (yes/no and on/off are read as YAML reads them)"
+    )
+
+
+def check_integer(name: str, value: Any, minimum: int | None = None) -> int:
+    """``value`` as an int (``8``, ``8.0``; not ``True`` or ``"8"``), else a ``ValueError``
+    that names the setting: ``eval.num_episodes=-3 must be an integer >= 1``."""
+    ok = not isinstance(value, bool) and (
+        isinstance(value, int) or (isinstance(value, float) and value.is_integer())
+    )
+    if not ok or (minimum is not None and value < minimum):
+        bound = f" >= {minimum}" if minimum is not None else ""
+        raise ValueError(f"{name}={value!r} must be an integer{bound}")
+    return int(value)
+
+
+def check_number(
+    name: str,
+    value: Any,
+    *,
+    minimum: float = 0.0,
+    strict: bool = False,
+    maximum: float | None = None,
+    hint: str = "",
+) -> float:
+    """``value`` as a finite float ``>= minimum`` (``> minimum`` with ``strict``; ``<=
+    maximum`` if given), else a ``ValueError`` naming the setting, the value and the range,
+    followed by ``hint`` (e.g. ``" (or null: no clipping)"``)."""
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+    ok = ok and math.isfinite(value) and (value > minimum if strict else value >= minimum)
+    ok = ok and (maximum is None or value <= maximum)
+    if not ok:
+        bound = f"> {minimum:g}" if strict else f">= {minimum:g}"
+        if maximum is not None:
+            bound += f" and <= {maximum:g}"
+        raise ValueError(f"{name}={value!r} must be a finite number {bound}{hint}")
+    return float(value)
+
+
+def closest(name: str, known: Iterable[str]) -> str:
+    """``"; did you mean 'x'?"`` with the known name closest to ``name`` (``difflib``), or
+    ``""`` when none is close: the tail of an unknown-name error."""
+    match = difflib.get_close_matches(name, list(known), n=1)
+    return f"; did you mean {match[0]!r}?" if match else ""
 
 
 def check_seed(seed: object) -> None:

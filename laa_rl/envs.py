@@ -19,6 +19,7 @@ import torch
 from torchrl.envs import Compose, EnvBase, InitTracker, StepCounter, Transform, TransformedEnv
 
 from laa_rl import keys
+from laa_rl.checks import check_flag, closest
 from laa_rl.transforms import AgeTransform, NetworkTransform
 
 SYSTEMS = ("linear_vehicle", "cartpole")
@@ -35,6 +36,9 @@ NETWORK_OPTIONS = frozenset(
         "capacity",
     }
 )
+#: the options of each mapping that are flags: a bool, or a string YAML 1.1 reads as one
+NETWORK_FLAGS = ("allow_unstable", "check_finite", "diagnostics")
+AGE_FLAGS = ("known_control", "noisy_age")
 AGE_OPTIONS = frozenset(
     {
         "known_control",
@@ -111,17 +115,27 @@ def make_system(
     return env_class(batch_size=(num_envs,), device=device, dtype=dtype, seed=seed, **options)
 
 
-def _options(kind: str, config: Mapping[str, Any] | None, allowed: frozenset) -> dict:
+def _options(
+    kind: str, config: Mapping[str, Any] | None, allowed: frozenset, flags: tuple[str, ...]
+) -> dict:
+    """The options of ``config`` (its ``"name"`` label dropped), each known, the flags as
+    bools (:func:`laa_rl.checks.check_flag`: ``"no"`` is ``False``, ``"maybe"`` an error)."""
     options = {k: v for k, v in dict(config or {}).items() if k != "name"}
     unknown = sorted(set(options) - allowed)
     if unknown:
-        raise ValueError(f"unknown {kind} option(s) {unknown}; allowed: {sorted(allowed)}")
+        raise ValueError(
+            f"unknown {kind} option(s) {unknown}; allowed: {sorted(allowed)}"
+            f"{closest(unknown[0], allowed)}"
+        )
+    for flag in flags:
+        if flag in options:
+            options[flag] = check_flag(f"{kind}.{flag}", options[flag])
     return options
 
 
 def make_network(network: Mapping[str, Any], *, seed: int | None = None) -> NetworkTransform:
     """``NetworkTransform`` from a config ``{"mode": ..., "p": ..., "q": ..., ...}``."""
-    options = _options("network", network, NETWORK_OPTIONS)
+    options = _options("network", network, NETWORK_OPTIONS, NETWORK_FLAGS)
     mode = options.setdefault("mode", "fixed")
     if mode == "fixed" and ("p" not in options or "q" not in options):
         raise ValueError(f"a fixed network needs p and q, got {dict(network)}")
@@ -157,7 +171,9 @@ def make_env(
             options}`` (``p``/``q`` floats or per-env lists; ignored when varying).
             A ``"name"`` entry is ignored (a config label).
         age: ``{"known_control": bool, "noisy_age": bool, "noisy_age_model": "per_packet" |
-            "per_slot", ...}`` (AgeTransform options).
+            "per_slot", ...}`` (AgeTransform options). The flags of both mappings
+            (:data:`NETWORK_FLAGS`, :data:`AGE_FLAGS`) take a bool or a string YAML reads as
+            one (``"no"``: ``False``); anything else is refused.
         num_envs: batch size; the env has ``batch_size=[num_envs]`` (also for 1).
         seed: one seed for everything (system, queue, noisy age), split with
             :func:`derive_seeds`; ``None`` draws it from torch's global RNG. A policy such as
@@ -167,7 +183,8 @@ def make_env(
             ``step_and_maybe_reset`` starts new ones, resetting only the finished envs).
 
     Raises:
-        ValueError: unknown system name or option, bad probabilities, bad seed.
+        ValueError: unknown system name or option (naming the closest known one), a flag
+            that is no boolean, bad probabilities, bad seed.
     """
     if not isinstance(num_envs, int) or num_envs < 1:
         raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
@@ -175,7 +192,7 @@ def make_env(
         seed = int(torch.randint(0, 2**62, (), dtype=torch.int64))
     system_seed, network_seed, age_seed = derive_seeds(seed)
     base = make_system(system, num_envs=num_envs, seed=system_seed, device=device, dtype=dtype)
-    age_options = _options("age", age, AGE_OPTIONS)
+    age_options = _options("age", age, AGE_OPTIONS, AGE_FLAGS)
     age_options.setdefault("target_dim", getattr(base, "target_dim", None))
     transforms = [
         make_network(network, seed=network_seed),

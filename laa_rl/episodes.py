@@ -49,14 +49,16 @@ def needed_episode_len(tcfg: Mapping, network: Mapping) -> int:
       ``train.episode_len_mean_ages`` (heavy load, p close to q: 233 slots at p = 0.297,
       q = 0.3; 500-9900 at q = 0.007: short episodes would train only on the transient
       from the reset, never on the ages they are tested on; null: off; a varying network
-      has no single mean age).
+      has no single mean age; per-env p, q lists: the largest of their mean ages).
     """
     needed = int(tcfg.get("episode_len_min") or 0)
     factor = tcfg["episode_len_mean_ages"]
     if factor is not None and network.get("mode", "fixed") == "fixed":
         from laa_rl.network import average_age
 
-        mean_age = float(average_age(network["p"], network["q"]))
+        # per-env lists: the longest mean age decides (one episode length for the batch)
+        p, q = (torch.as_tensor(network[k], dtype=torch.float64) for k in ("p", "q"))
+        mean_age = float(torch.as_tensor(average_age(p, q)).max())
         needed = max(needed, math.ceil(float(factor) * mean_age))
     return needed
 

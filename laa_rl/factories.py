@@ -10,7 +10,7 @@ defaults live there only); a missing key is an error.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping, MutableMapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +22,7 @@ from torchrl.data.replay_buffers import RandomSampler, SliceSampler
 from torchrl.envs import EnvBase, TransformedEnv
 
 from laa_rl import keys
-from laa_rl.checks import check_choice
+from laa_rl.checks import check_choice, check_flag, check_integer, check_number
 from laa_rl.estimators.laa import LAA
 
 REPLAY_MODES = ("transition", "sequence")
@@ -37,31 +37,77 @@ def config_dict(cfg: Any) -> dict:
     return dict(cfg) if cfg is not None else {}
 
 
-def validate_train_cfg(tcfg: Mapping) -> None:
+#: the train settings that are flags (true/false)
+TRAIN_FLAGS = ("enabled", "save_buffer", "progress")
+
+
+def validate_train_cfg(tcfg: MutableMapping) -> None:
     """``ValueError`` naming the first ``train.*`` setting out of its range (the sizes, the
-    episode plan, the warm-up, the update rate, ``resume``, ``max_grad_norm``)."""
-    names = ("num_envs", "episodes", "episode_len", "chunk_len", "batch_size", "scaling_envs")
-    for name in names:
-        if int(tcfg[name]) < 1:
-            raise ValueError(f"train.{name}={tcfg[name]} must be >= 1")
+    episode plan, the warm-up, the update rate and the optimizer's, ``resume``,
+    ``max_grad_norm``, ``snapshot_updates``).
+
+    The flags (:data:`TRAIN_FLAGS`, and ``resume``'s true/false) are normalised in place to
+    bools: ``progress: no`` (YAML 1.1's false, a string on the command line) becomes
+    ``False``, where Python's truth would read it as true.
+    """
+    for name in ("num_envs", "episodes", "episode_len", "chunk_len", "batch_size", "buffer_size"):
+        check_integer(f"train.{name}", tcfg[name], 1)
+    check_integer("train.scaling_envs", tcfg["scaling_envs"], 1)
+    check_integer("train.scaling_warmup", tcfg["scaling_warmup"], 2)
+    check_integer("train.learning_starts", tcfg["learning_starts"], 0)
+    check_integer("train.checkpoint_every", tcfg["checkpoint_every"], 0)
+    if "seq_len" in tcfg:
+        check_integer("train.seq_len", tcfg["seq_len"], 1)
+        check_integer("train.burn_in", tcfg["burn_in"], 0)
     factor = tcfg.get("episode_len_mean_ages")
-    if factor is not None and not (math.isfinite(float(factor)) and float(factor) > 0):
-        raise ValueError(f"train.episode_len_mean_ages={factor} must be > 0 (or null: off)")
+    if factor is not None:
+        check_number("train.episode_len_mean_ages", factor, strict=True, hint=" (or null: off)")
     min_len = tcfg.get("episode_len_min")
     integral = isinstance(min_len, (int, float)) and float(min_len).is_integer()
     if min_len is not None and (isinstance(min_len, bool) or not integral or min_len < 1):
         raise ValueError(
             f"train.episode_len_min={min_len} must be an integer >= 1 (slots; or null: none)"
         )
-    if int(tcfg["scaling_warmup"]) < 2:
-        raise ValueError(f"train.scaling_warmup={tcfg['scaling_warmup']} must be >= 2 (slots)")
-    if float(tcfg["updates_per_step"]) < 0:
-        raise ValueError(f"train.updates_per_step={tcfg['updates_per_step']} must be >= 0")
-    if tcfg["resume"] not in RESUME_MODES:
-        raise ValueError(f"train.resume={tcfg['resume']!r} is not one of {RESUME_MODES}")
+    check_number("train.updates_per_step", tcfg["updates_per_step"])
+    lr = check_number("train.lr", tcfg["lr"], strict=True)
+    check_number("train.weight_decay", tcfg["weight_decay"])
+    lr_min = tcfg.get("lr_min", 0.0)
+    hint = f" (train.lr={lr:g}: the cosine schedule falls from train.lr to train.lr_min)"
+    check_number("train.lr_min", lr_min, maximum=lr, hint=hint)
+    for name in TRAIN_FLAGS:
+        if name in tcfg:
+            tcfg[name] = check_flag(f"train.{name}", tcfg[name])
+    resume = tcfg["resume"]
+    if resume != "auto":
+        try:
+            tcfg["resume"] = check_flag("train.resume", resume)
+        except ValueError:
+            raise ValueError(f"train.resume={resume!r} is not one of {RESUME_MODES}") from None
     norm = tcfg.get("max_grad_norm")
-    if norm is not None and not float(norm) > 0:
-        raise ValueError(f"train.max_grad_norm={norm} must be > 0 (or null: no clipping)")
+    if norm is not None:
+        check_number("train.max_grad_norm", norm, strict=True, hint=" (or null: no clipping)")
+    snapshot_updates(tcfg.get("snapshot_updates"))
+
+
+def snapshot_updates(milestones: Any) -> list[int]:
+    """``train.snapshot_updates`` as a list of gradient-step counts, each an integer >= 1,
+    strictly increasing (``null`` or ``[]``: none), else a ``ValueError`` naming it."""
+    if milestones is None:
+        return []
+    if OmegaConf.is_config(milestones):
+        milestones = OmegaConf.to_container(milestones, resolve=True)
+    example = "e.g. [16000, 32000]"
+    if not isinstance(milestones, (list, tuple)):
+        raise ValueError(
+            f"train.snapshot_updates={milestones!r} must be a list of gradient-step counts, "
+            f"{example} ([] or null: no snapshots)"
+        )
+    counts = [check_integer(f"train.snapshot_updates[{i}]", u, 1) for i, u in enumerate(milestones)]
+    if any(a >= b for a, b in zip(counts, counts[1:], strict=False)):
+        raise ValueError(
+            f"train.snapshot_updates={list(milestones)} must be strictly increasing, {example}"
+        )
+    return counts
 
 
 # --------------------------------------------------------------------------- env and model
@@ -104,9 +150,9 @@ def make_laa(cfg: DictConfig, measurement_dim: int, target_dim: int) -> LAA:
     return LAA(
         measurement_dim,
         target_dim,
-        use_age=bool(est.use_age),
+        use_age=check_flag("estimator.use_age", est.use_age),
         age_key=str(est.age_key),
-        hidden_size=int(est.hidden_size),
+        hidden_size=check_integer("estimator.hidden_size", est.hidden_size, 1),
         parameterisation=str(est.parameterisation),
         feature_scale=_opt_list(est["feature_scale"]),
         delta_scale=_opt_list(est["delta_scale"]),
@@ -261,9 +307,9 @@ def make_baseline(
 
 
 def baseline_names(cfg) -> list[str]:
-    """The baselines of a run: ``eval.baselines`` (a list, or a mapping from system name to a
-    list), else ``system.baselines`` (``system.baselines_known_control`` with known control).
-    """
+    """The baselines of a run: ``eval.baselines`` (a list, one name, or a mapping from system
+    name to either), else ``system.baselines`` (``system.baselines_known_control`` with known
+    control)."""
     chosen = cfg.eval.baselines
     if chosen is not None:
         if OmegaConf.is_config(chosen):
@@ -275,9 +321,10 @@ def baseline_names(cfg) -> list[str]:
                     f"it has {sorted(chosen)}"
                 )
             chosen = chosen[cfg.system.name]
-        names = [str(n) for n in chosen]
+        names = [chosen] if isinstance(chosen, str) else [str(n) for n in chosen]
     else:
-        default = "baselines_known_control" if cfg.age.get("known_control") else "baselines"
+        known = check_flag("age.known_control", cfg.age.get("known_control", False))
+        default = "baselines_known_control" if known else "baselines"
         names = [str(n) for n in cfg.system[default]]
     unknown = [n for n in names if n not in BASELINES]
     if unknown:

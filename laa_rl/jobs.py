@@ -37,7 +37,7 @@ from laa_rl.rundir import (
     write_json,
 )
 from laa_rl.train import TrainResult, train
-from laa_rl.validate import validate_config
+from laa_rl.validate import check_command_line, validate_config
 
 log = logging.getLogger(__name__)
 
@@ -53,6 +53,7 @@ def run(cfg: DictConfig, run_dir: str | Path, overrides: Sequence[str] = ()) -> 
     """
     run_dir = Path(run_dir)
     # Check the whole config before any work
+    check_command_line(cfg, overrides)  # misspelt + keys; flags as bools before any read
     ckpt = None
     if not cfg.train.enabled:
         cfg, ckpt = checkpoint_config(cfg, overrides)

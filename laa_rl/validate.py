@@ -14,71 +14,160 @@ constructor that needs it; this module adds the name of the setting to the error
 A training budget that cannot make a single gradient update (its frames never fill
 ``train.learning_starts``) is refused; ``train.updates_per_step=0`` (no updates, asked for)
 is allowed with a warning.
+
+The flags (:data:`FLAGS`) are normalised in place to bools, as YAML reads them
+(``age.known_control=no`` is false, ``estimator.use_age=maybe`` an error); a key appended
+with ``+`` that no part of the config reads (``+trian.lr=0.5``) is refused naming the
+closest known one (:func:`check_command_line`); :class:`OutputDirCheck` (a Hydra callback)
+refuses an empty or unwritable ``hydra.run.dir`` / ``hydra.sweep.dir`` before Hydra creates
+it. docs/settings.md lists what is refused and why.
 """
 
 from __future__ import annotations
 
 import logging
-import math
-from collections.abc import Callable, Mapping
+import os
+from collections.abc import Callable, Mapping, Sequence
 from functools import partial
+from pathlib import Path
 from typing import Any
 
 import torch
+from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
+
+from laa_rl.checks import check_flag, check_integer, check_number, check_probability, closest
 
 LOGGER_BACKENDS = ("csv", "tensorboard", "wandb", "none", None)
 AGE_KEYS = ("age", "noisy_age")
+#: every setting that is a flag (the optional ones of network and age too); ``train.resume``
+#: is ``auto`` or a flag
+FLAGS = (
+    "allow_config_change",
+    "train.enabled",
+    "train.save_buffer",
+    "train.progress",
+    "estimator.use_age",
+    "age.known_control",
+    "age.noisy_age",
+    "network.allow_unstable",
+    "network.check_finite",
+    "network.diagnostics",
+)
+#: sections whose builders take options that conf/ leaves out, so a ``+`` may add them (each
+#: builder refuses a name it does not know): laa_rl.envs.make_env's network and age
+#: mappings, the system's params (laa_rl.systems.params)
+APPENDABLE = ("network", "age", "system.env")
 
 log = logging.getLogger(__name__)
 
+integer = check_integer  # eval.num_episodes=-3 must be an integer >= 1
+number = check_number  # train.lr=-1 must be a finite number > 0
+
 
 def validate_config(cfg: DictConfig) -> None:
-    """``ValueError`` naming the first bad setting of ``cfg`` (see the module docstring)."""
+    """``ValueError`` naming the first bad setting of ``cfg`` (see the module docstring).
+
+    Normalises the flags of ``cfg`` in place (:func:`normalise_flags`)."""
+    normalise_flags(cfg)
     _check_run(cfg)
     if cfg.train.enabled:
         _check_train_budget(cfg)
-    _check_eval_budget(cfg.eval)
+    _check_eval_budget(cfg)
     dims = _check_env(cfg)
     if cfg.estimator.age_key not in AGE_KEYS:
         raise ValueError(f"estimator.age_key={cfg.estimator.age_key!r} is not one of {AGE_KEYS}")
+    integer("estimator.hidden_size", cfg.estimator.hidden_size, 1)
     laa = _named("estimator", None, lambda: _make_laa(cfg, dims))
     if cfg.train.enabled:
         _check_training_parts(cfg, laa)
         _check_updates(cfg)
+        _check_first_batch(cfg)
     _check_eval_parts(cfg, dims)
 
 
+def check_command_line(cfg: DictConfig, overrides: Sequence[str]) -> None:
+    """What the command line may get wrong before any setting is read: a key appended with
+    ``+`` (or ``++``) that no part of the config reads is refused, naming the closest known
+    setting; the flags are normalised (:func:`normalise_flags`).
+
+    ``overrides`` are Hydra's (``hydra.overrides.task``). A ``+`` of a config group
+    (``+experiment=fixed``, ``+pq=...``) adds no key of its own name and is not checked
+    here (Hydra refuses an unknown option); a ``+`` under :data:`APPENDABLE` is left to
+    the builder of that section, which knows its options.
+    """
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    missing = object()
+    known = _setting_names(OmegaConf.to_container(cfg, resolve=False))
+    for override in OverridesParser.create().parse_overrides(list(overrides)):
+        key = override.key_or_group
+        if not (override.is_add() or override.is_force_add()) or key.startswith("hydra."):
+            continue
+        if OmegaConf.select(cfg, key, default=missing, throw_on_missing=False) is missing:
+            continue  # a config group (+experiment=...): no key of that name
+        if key.rpartition(".")[0] in APPENDABLE:
+            continue
+        # the key's own ancestors and descendants are what this override created
+        others = [k for k in known if not _related(k, key)]
+        raise ValueError(
+            f"{override.input_line}: no setting {key!r} in the config{closest(key, others)} "
+            "(every setting is defined in conf/; a + adds only the options that conf/ leaves "
+            f"out, under {', '.join(APPENDABLE)})"
+        )
+    normalise_flags(cfg)
+
+
+def normalise_flags(cfg: DictConfig) -> None:
+    """Each flag of :data:`FLAGS` present in ``cfg`` as a bool, in place
+    (:func:`laa_rl.checks.check_flag`: ``no``/``off`` are false, as YAML reads them; anything
+    but a boolean is a ``ValueError`` naming the setting); ``train.resume`` likewise unless
+    ``auto``."""
+    missing = object()
+    for name in FLAGS:
+        value = OmegaConf.select(cfg, name, default=missing, throw_on_missing=False)
+        if value is not missing:
+            OmegaConf.update(cfg, name, check_flag(name, value), force_add=False)
+    resume = OmegaConf.select(cfg, "train.resume", default="auto")
+    if resume != "auto":
+        try:
+            cfg.train.resume = check_flag("train.resume", resume)
+        except ValueError:
+            from laa_rl.factories import RESUME_MODES
+
+            raise ValueError(f"train.resume={resume!r} is not one of {RESUME_MODES}") from None
+
+
+def _related(name: str, key: str) -> bool:
+    """``name`` is ``key``, one of its ancestors or one of its descendants."""
+    return name == key or key.startswith(f"{name}.") or name.startswith(f"{key}.")
+
+
+def _setting_names(tree: Any, prefix: str = "") -> list[str]:
+    """Every dotted key of a plain config tree (sections and leaves)."""
+    names = []
+    if isinstance(tree, Mapping):
+        for key, value in tree.items():
+            name = f"{prefix}{key}"
+            names += [name, *_setting_names(value, f"{name}.")]
+    return names
+
+
 # --------------------------------------------------------------------------- helpers
-def integer(name: str, value: Any, minimum: int | None = None) -> int:
-    """``value`` as an int (``8``, ``8.0``; not ``True`` or ``"8"``), else a ``ValueError``
-    that names the setting: ``eval.num_episodes=-3 must be an integer >= 1``."""
-    ok = not isinstance(value, bool) and (
-        isinstance(value, int) or (isinstance(value, float) and value.is_integer())
-    )
-    if not ok or (minimum is not None and value < minimum):
-        bound = f" >= {minimum}" if minimum is not None else ""
-        raise ValueError(f"{name}={value!r} must be an integer{bound}")
-    return int(value)
 
 
-def number(name: str, value: Any, *, minimum: float = 0.0, strict: bool = False) -> float:
-    """``value`` as a finite float ``>= minimum`` (``> minimum`` with ``strict``)."""
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool)
-    ok = ok and math.isfinite(value) and (value > minimum if strict else value >= minimum)
-    if not ok:
-        bound = f"> {minimum:g}" if strict else f">= {minimum:g}"
-        raise ValueError(f"{name}={value!r} must be a finite number {bound}")
-    return float(value)
-
-
-def _named(name: str, value: Any, build: Callable[[], Any]) -> Any:
-    """``build()``, with ``name=value`` put in front of the message of a bad-value error."""
+def _named(name: str, value: Any, build: Callable[[], Any], *, unstable: str = "") -> Any:
+    """``build()``, with ``name=value`` put in front of the message of a bad-value error;
+    ``unstable``: how this setting allows an unstable queue, in the words of the config
+    (the network's own message says ``allow_unstable=True``, the Python argument)."""
     try:
         return build()
     except (ValueError, TypeError, KeyError) as err:
         shown = "" if value is None else f"={_container(value)}"
-        raise ValueError(f"{name}{shown}: {_message(err)}") from err
+        message = _message(err)
+        if unstable:
+            message = message.replace("pass allow_unstable=True", f"set {unstable}")
+        raise ValueError(f"{name}{shown}: {message}") from err
 
 
 def _message(err: BaseException) -> str:
@@ -96,24 +185,14 @@ def _check_run(cfg: DictConfig) -> None:
     backend = cfg.logger.backend
     if backend not in LOGGER_BACKENDS:
         raise ValueError(f"logger.backend={backend!r} is not one of {LOGGER_BACKENDS}")
-    if not isinstance(cfg.get("allow_config_change", False), bool):
-        raise ValueError(f"allow_config_change={cfg.allow_config_change!r} must be true or false")
 
 
 def _check_train_budget(cfg: DictConfig) -> None:
-    """The sizes and rates of the training run."""
-    t = cfg.train
-    for name in ("num_envs", "episodes", "episode_len", "chunk_len", "batch_size"):
-        integer(f"train.{name}", t[name], 1)
-    integer("train.buffer_size", t.buffer_size, 1)
-    integer("train.scaling_envs", t.scaling_envs, 1)
-    integer("train.scaling_warmup", t.scaling_warmup, 2)
-    integer("train.learning_starts", t.learning_starts, 0)
-    integer("train.checkpoint_every", t.checkpoint_every, 0)
-    number("train.updates_per_step", t.updates_per_step)
-    number("train.lr", t.lr, strict=True)
-    number("train.weight_decay", t.weight_decay)
-    number("train.lr_min", t.get("lr_min", 0.0))
+    """The sizes and rates of the training run (:func:`laa_rl.factories.validate_train_cfg`,
+    the checks ``train`` itself runs)."""
+    from laa_rl.factories import validate_train_cfg
+
+    validate_train_cfg(OmegaConf.to_container(cfg.train, resolve=True))
 
 
 def _check_updates(cfg: DictConfig) -> None:
@@ -148,10 +227,64 @@ def _check_updates(cfg: DictConfig) -> None:
         )
 
 
-def _check_eval_budget(e: DictConfig) -> None:
+def _check_first_batch(cfg: DictConfig) -> None:
+    """That the first mini-batch finds as many experiences in the buffer as it samples.
+
+    Updates start once the buffer holds ``train.learning_starts`` experiences; it grows by
+    ``train.num_envs`` x (a chunk of ``train.chunk_len`` slots) at a time, capped at
+    ``train.buffer_size``. A larger batch would repeat samples (the sampler draws with
+    replacement): the first updates would fit a few experiences many times over.
+    """
+    from laa_rl.episodes import episode_plan
+
+    t = cfg.train
+    if float(t.updates_per_step) == 0:
+        return
+    tcfg = OmegaConf.to_container(t, resolve=True)
+    episode_len, _ = episode_plan(tcfg, OmegaConf.to_container(cfg.network, resolve=True))
+    envs, chunk = int(t.num_envs), min(int(t.chunk_len), episode_len)
+    starts, per_round = max(int(t.learning_starts), 1), envs * episode_len
+    full_rounds, rest = divmod(starts - 1, per_round)
+    chunks = -(-(rest + 1) // (envs * chunk))  # chunks of this round to reach `starts`
+    held = min(full_rounds * per_round + min(chunks * envs * chunk, per_round), int(t.buffer_size))
+    if t.replay == "sequence":
+        slices = max(1, int(t.batch_size) // (int(t.seq_len) - int(t.burn_in)))
+        drawn, what = slices * int(t.seq_len), f"{slices} slices x train.seq_len={t.seq_len}"
+    else:
+        drawn, what = int(t.batch_size), "the batch"
+    if drawn > held:
+        raise ValueError(
+            f"train.batch_size={t.batch_size} ({what}: {drawn} samples) > the {held} "
+            f"experiences the buffer holds at the first update (train.learning_starts="
+            f"{t.learning_starts}, reached in chunks of train.num_envs={envs} x "
+            f"train.chunk_len={chunk} slots, at most train.buffer_size={t.buffer_size}): "
+            f"lower train.batch_size or raise train.learning_starts to >= {drawn}"
+        )
+
+
+#: eval.seed_offset values whose episodes training also runs: 0 is the training env's seed
+#: (seed + 0: training round 0's states, noise, packets and controls), the scale warm-up's
+#: offset its episodes (laa_rl.episodes.SCALING_SEED_OFFSET)
+def colliding_seed_offsets() -> dict[int, str]:
+    """``{eval.seed_offset: what training runs with that seed}``."""
+    from laa_rl.episodes import SCALING_SEED_OFFSET
+
+    return {0: "training round 0", SCALING_SEED_OFFSET: "the scale warm-up (train.scaling_envs)"}
+
+
+def _check_eval_budget(cfg: DictConfig) -> None:
+    e = cfg.eval
     integer("eval.num_episodes", e.num_episodes, 1)
     integer("eval.episode_len", e.episode_len, 1)
     integer("eval.seed_offset", e.seed_offset, 0)
+    taken = colliding_seed_offsets()
+    if int(e.seed_offset) in taken:
+        raise ValueError(
+            f"eval.seed_offset={e.seed_offset} must be an integer >= 1 other than "
+            f"{sorted(set(taken) - {0})}: the test episodes (seed + eval.seed_offset = "
+            f"{int(cfg.seed) + int(e.seed_offset)}) would be those of "
+            f"{taken[int(e.seed_offset)]}, with the same states, noise, packets and controls"
+        )
     age_keys = e.age_keys
     if not OmegaConf.is_list(age_keys) or len(age_keys) == 0:
         raise ValueError(
@@ -189,9 +322,68 @@ def _check_env(cfg: DictConfig) -> tuple[int, int]:
     where = f"system={cfg.system.name}, system.env"
     _named(where, cfg.system.env, lambda: make_system(system, num_envs=1, seed=0))
     network = OmegaConf.to_container(cfg.network, resolve=True)
-    _named("network", network, lambda: make_network(network, seed=0))
+    flag = "network.allow_unstable=true"
+    advice = flag if "allow_unstable" in network else f"+{flag}"
+    _named("network", network, lambda: make_network(network, seed=0), unstable=advice)
+    _check_network_lists(cfg, network)
+    _check_unstable_plan(cfg, network)
     env = _named("age", cfg.age, lambda: make_train_env(cfg, num_envs=1, seed=0))
     return system_dims(env)
+
+
+def per_env_lists(network: Mapping) -> dict[str, list]:
+    """The ``p`` and ``q`` of a fixed network that are per-env lists, ``{name: list}``."""
+    if network.get("mode", "fixed") != "fixed":
+        return {}
+    return {k: list(network[k]) for k in ("p", "q") if isinstance(network.get(k), (list, tuple))}
+
+
+def _check_network_lists(cfg: DictConfig, network: Mapping) -> None:
+    """A per-env ``network.p`` / ``network.q`` list has one entry per env of every batch the
+    training network runs in: the training rounds (``train.num_envs``) and the scale
+    warm-up (``train.scaling_envs``). The evaluation scores one setting per (p, q), so a
+    list network is tested on ``eval.networks``, never on itself."""
+    lists = per_env_lists(network)
+    t = cfg.train
+    batches = {"train.num_envs": (t.num_envs, "the training rounds")}
+    batches["train.scaling_envs"] = (t.scaling_envs, "the scale warm-up")
+    for key, values in lists.items():
+        for i, value in enumerate(values):
+            check_probability(f"network.{key}[{i}]", value)
+        wrong = [name for name, (size, _) in batches.items() if int(size) != len(values)]
+        if cfg.train.enabled and wrong:
+            sizes = ", ".join(f"{name}={size} ({what})" for name, (size, what) in batches.items())
+            raise ValueError(
+                f"network.{key}={values} is a per-env list of {len(values)} entries: it needs "
+                f"one entry per env of every batch the training network runs in: {sizes}. "
+                f"Set {' and '.join(f'{name}={len(values)}' for name in wrong)}, or give "
+                f"network.{key} one value"
+            )
+    if lists and cfg.eval.networks is None:
+        raise ValueError(
+            f"network.{next(iter(lists))} is a per-env list and eval.networks=null tests on "
+            "the training network, but a test setting takes one p and one q (metrics.json "
+            "scores each setting by its p and q): list the settings to test on, e.g. "
+            "eval.networks=[{mode: fixed, p: 0.1, q: 0.3},{mode: fixed, p: 0.2, q: 0.3}]"
+        )
+
+
+def _check_unstable_plan(cfg: DictConfig, network: Mapping) -> None:
+    """An unstable queue (``allow_unstable``) has no stationary mean age to size the training
+    episodes by (``train.episode_len_mean_ages``)."""
+    from laa_rl.network.theory import check_stable
+
+    factor = cfg.train.get("episode_len_mean_ages")
+    if not cfg.train.enabled or factor is None or network.get("mode", "fixed") != "fixed":
+        return
+    try:
+        check_stable(torch.as_tensor(network["p"]), torch.as_tensor(network["q"]))
+    except ValueError:
+        raise ValueError(
+            f"network.allow_unstable=true with p={network['p']}, q={network['q']}: an "
+            "unstable queue has no stationary mean age to size the training episodes by "
+            f"(train.episode_len_mean_ages={factor}); set train.episode_len_mean_ages=null"
+        ) from None
 
 
 def _make_laa(cfg: DictConfig, dims: tuple[int, int]):
@@ -201,12 +393,11 @@ def _make_laa(cfg: DictConfig, dims: tuple[int, int]):
 
 
 def _check_training_parts(cfg: DictConfig, laa: torch.nn.Module) -> None:
-    """train's own checks, then the buffer, optimizer, schedule and loss it would build."""
+    """The buffer, optimizer, schedule and loss training would build."""
     from laa_rl import factories
     from laa_rl.losses import make_loss_fn
 
     tcfg = OmegaConf.to_container(cfg.train, resolve=True)
-    factories.validate_train_cfg(tcfg)  # train's own checks, run early
     factories.make_replay_buffer(tcfg)
     factories.make_optimizer(laa, tcfg)
     factories.scheduled_lr(tcfg, 0, 1)
@@ -233,8 +424,18 @@ def _check_eval_parts(cfg: DictConfig, dims: tuple[int, int]) -> None:
                 f"eval.networks[{i}]={network!r} must be a network setting, e.g. "
                 "{mode: fixed, p: 0.1, q: 0.3}"
             )
+        lists = per_env_lists(network)
+        if lists:
+            key, values = next(iter(lists.items()))
+            raise ValueError(
+                f"eval.networks[{i}].{key}={values} is a list, but a test setting takes one "
+                f"p and one q (its episodes are scored together, in metrics.json by p and "
+                f"q): give each (p, q) its own entry of eval.networks, e.g. "
+                f"eval.networks=[{{mode: fixed, p: 0.1, q: 0.3}},{{mode: fixed, p: 0.2, q: 0.3}}]"
+            )
         build = partial(make_env, env_system, network, age, num_envs=1, seed=0)
-        _named(f"eval.networks[{i}]", network, build)
+        where = f"eval.networks[{i}]"
+        _named(where, network, build, unstable=f"allow_unstable: true in {where}")
 
 
 def _container(value: Any) -> Any:
@@ -243,3 +444,59 @@ def _container(value: Any) -> Any:
     if isinstance(value, Mapping):
         return dict(value)
     return value
+
+
+# --------------------------------------------------------------------------- run directory
+def check_output_dir(setting: str, path: Any) -> Path:
+    """``path`` as a ``Path`` if a run can write there, else a ``ValueError`` naming
+    ``setting``: an empty path (it would be the current directory, e.g. the repository
+    root), a file where a directory must be, or a directory that is not writable
+    (read-only). The directory itself need not exist: its nearest existing ancestor must be
+    writable, so it can be made."""
+    if path is None or not str(path).strip():
+        raise ValueError(
+            f"{setting}={'' if path is None else str(path)!r} is empty: the run would write into "
+            f"the current directory ({Path.cwd()}); give {setting} a directory of its own"
+        )
+    target = Path(str(path)).absolute()
+    existing = target
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        raise ValueError(f"{setting}={path}: {existing} is a file, not a directory")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise ValueError(
+            f"{setting}={path}: {existing} is not writable (read-only): choose a writable {setting}"
+        )
+    return target
+
+
+class OutputDirCheck(Callback):
+    """Hydra callback (``conf/config.yaml``, ``hydra.callbacks``): refuse an unusable run
+    directory before Hydra makes it and opens its log file there
+    (:func:`check_output_dir`); of a multirun, ``hydra.sweep.dir``, and a
+    ``hydra.sweep.subdir`` that is empty (every job would share one directory).
+
+    Hydra turns an exception in a callback into a warning and goes on, so the refusal
+    leaves as ``SystemExit`` (the message on stderr, exit status 1).
+    """
+
+    def on_run_start(self, config: DictConfig, **kwargs: Any) -> None:
+        _exit_on_error(lambda: check_output_dir("hydra.run.dir", config.hydra.run.dir))
+
+    def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
+        _exit_on_error(lambda: check_output_dir("hydra.sweep.dir", config.hydra.sweep.dir))
+        subdir = OmegaConf.to_container(config.hydra.sweep, resolve=False).get("subdir")
+        if subdir is None or not str(subdir).strip():
+            raise SystemExit(
+                f"Error: hydra.sweep.subdir={subdir!r} is empty: every job of the sweep would "
+                "write into hydra.sweep.dir itself; keep the default "
+                "${hydra.job.num}_${hydra.job.override_dirname}"
+            )
+
+
+def _exit_on_error(check: Callable[[], Any]) -> None:
+    try:
+        check()
+    except ValueError as err:
+        raise SystemExit(f"Error: {err}") from None

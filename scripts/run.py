@@ -22,14 +22,25 @@ the other jobs go on, and the sweep ends with a summary and a non-zero exit
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
-import hydra
-from hydra.core.hydra_config import HydraConfig
-from omegaconf import DictConfig
+try:
+    import hydra
+    from hydra.core.hydra_config import HydraConfig
+    from omegaconf import DictConfig
 
-from laa_rl.jobs import run
-from laa_rl.metrics_table import table_from_metrics
+    from laa_rl.jobs import run
+    from laa_rl.metrics_table import table_from_metrics
+except ModuleNotFoundError as missing:  # a Python without the project's dependencies
+    if (missing.name or "").startswith("laa_rl."):
+        raise  # a module of the package itself: a bug, not the set-up
+    sys.exit(
+        f"scripts/run.py: {missing} in {sys.executable}: this Python lacks laa-rl's "
+        "dependencies. Install them with `bash scripts/setup.sh`, then run "
+        "`scripts/python scripts/run.py ...` (it picks the interpreter the set-up installed "
+        "into)"
+    )
 
 
 @hydra.main(config_path="../conf", config_name="config", version_base="1.3")

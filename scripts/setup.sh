@@ -8,6 +8,11 @@
 # torch 2.13.0 goes first when it is absent, as the CPU build: a configured index's
 # torch==2.13.0+cpu, else PyTorch's CPU index, else PyPI's torch==2.13.0 (on Linux a
 # multi-GB CUDA build). TORCH_INDEX_URL=<index> picks the index (e.g. a CUDA one).
+# POSIX-sh guard: what follows is bash (pipefail, [[ ]]); `sh` is often dash
+if [ -z "${BASH_VERSION:-}" ]; then
+    echo "$0: run it with bash: bash $0" >&2
+    exit 2
+fi
 set -euo pipefail
 cd "$(dirname "$0")/.."
 base=${PYTHON:-python3}

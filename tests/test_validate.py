@@ -56,7 +56,7 @@ BAD = [
     ("train.buffer_size=100", "train.buffer_size=100 < train.learning_starts=256"),
     ("network.p=0.5", "network={'mode': 'fixed', 'p': 0.5, 'q': 0.3}: the queue is unstable"),
     ("system.env.dt=-1", "system=linear_vehicle, system.env={'dt': -1"),
-    ("estimator.hidden_size=0", "estimator: hidden_size=0"),
+    ("estimator.hidden_size=0", "estimator.hidden_size=0 must be an integer >= 1"),
     ("estimator.age_key=true_age", "estimator.age_key='true_age' is not one of"),
     ("seed=-1", "seed=-1 must be an integer >= 0"),
     ("num_threads=0", "num_threads=0 must be an integer >= 1"),

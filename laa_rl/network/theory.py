@@ -17,12 +17,15 @@ Number = float | int
 
 
 def check_stable(p: Number | torch.Tensor, q: Number | torch.Tensor) -> None:
-    """Raise ``ValueError`` unless ``p < q`` everywhere (queue stability, utilisation < 1)."""
-    unstable = torch.as_tensor(p) >= torch.as_tensor(q)
+    """Raise ``ValueError`` unless the queue is stable everywhere: ``p < q`` (utilisation
+    < 1), or ``q = 1`` (every packet is delivered in its own slot, so even ``p = q = 1``, a
+    packet every slot, never queues)."""
+    p_t, q_t = torch.as_tensor(p), torch.as_tensor(q)
+    unstable = (p_t >= q_t) & (q_t < 1)
     if bool(unstable.any()):
         raise ValueError(
-            f"the queue is unstable unless p < q (utilisation p/q < 1), got p={p!r}, q={q!r}; "
-            "pass allow_unstable=True to simulate it anyway"
+            f"the queue is unstable unless p < q (utilisation p/q < 1) or q = 1, got p={p!r}, "
+            f"q={q!r}; pass allow_unstable=True to simulate it anyway"
         )
 
 
@@ -32,7 +35,7 @@ def average_age(p: Number | torch.Tensor, q: Number | torch.Tensor) -> float | t
     .. math::
 
         \bar\Delta(p, q) = \frac1p + \frac1q - 2 + \frac{p^2 (1 - q)}{q^2 (q - p)},
-        \qquad 0 < p < q \le 1.
+        \qquad 0 < p < q \le 1 \text{ or } p = q = 1.
 
     Derivation (timing of ``keys.py``). Packet ``k`` arrives in slot ``a_k`` (interarrival
     ``Y_k = a_k - a_{k-1}``, geometric(``p``) on ``{1, 2, ...}``) and is delivered in slot
@@ -62,7 +65,9 @@ def average_age(p: Number | torch.Tensor, q: Number | torch.Tensor) -> float | t
         ``mean age = (1 - p)/p + 1/q - 1 + p^2 (1 - q) / (q^2 (q - p))``,
 
     the formula above. Check: ``q = 1`` (every packet delivered in its own slot) gives
-    ``1/p - 1``, the mean of the age ``0, 1, ..., Y - 1`` over geometric cycles.
+    ``1/p - 1``, the mean of the age ``0, 1, ..., Y - 1`` over geometric cycles; its last
+    term is 0 there (``1 - q = 0``), also at ``p = q = 1`` (a packet every slot, age 0),
+    where the formula as written reads 0/0.
 
     Args:
         p: arrival (update) probability per slot, in ``(0, 1]``; float or tensor.
@@ -73,9 +78,15 @@ def average_age(p: Number | torch.Tensor, q: Number | torch.Tensor) -> float | t
         The mean age in slots: a float for float inputs, else a tensor.
 
     Raises:
-        ValueError: ``p`` or ``q`` outside ``(0, 1]``, or ``p >= q`` (no stationary age).
+        ValueError: ``p`` or ``q`` outside ``(0, 1]``, or ``p >= q < 1`` (no stationary
+            age).
     """
     check_probability("p", p)
     check_probability("q", q)
     check_stable(p, q)
-    return 1 / p + 1 / q - 2 + p**2 * (1 - q) / (q**2 * (q - p))
+    if isinstance(p, torch.Tensor) or isinstance(q, torch.Tensor):
+        p_t, q_t = torch.as_tensor(p), torch.as_tensor(q)
+        waiting = torch.where(q_t == 1, 0.0, p_t**2 * (1 - q_t) / (q_t**2 * (q_t - p_t)))
+        return 1 / p_t + 1 / q_t - 2 + waiting
+    waiting = 0.0 if q == 1 else p**2 * (1 - q) / (q**2 * (q - p))
+    return 1 / p + 1 / q - 2 + waiting

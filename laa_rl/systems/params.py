@@ -19,11 +19,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
-from laa_rl.checks import check_choice, check_finite_positive, check_positive
+from laa_rl.checks import check_choice, check_finite_positive, check_positive, closest
 
 __all__ = ["INTEGRATORS", "CartpoleParams", "LinearVehicleParams", "with_overrides"]
 
@@ -33,6 +34,14 @@ ParamsT = TypeVar("ParamsT", "CartpoleParams", "LinearVehicleParams")
 
 def _set(obj: object, name: str, value: Any) -> None:
     object.__setattr__(obj, name, value)  # frozen: normalised once, in __post_init__
+
+
+def _finite(name: str, value: Any) -> float:
+    """``float(value)`` for a finite number (no string, no bool), else a ``ValueError``."""
+    ok = isinstance(value, numbers.Real) and not isinstance(value, bool)
+    if not ok or not math.isfinite(value):
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
+    return float(value)
 
 
 @dataclass(frozen=True)
@@ -66,10 +75,7 @@ class CartpoleParams:
         _set(self, "force_mag", check_finite_positive("force_mag", self.force_mag, allow_zero=True))
         for name in ("half_length", "mass_cart", "mass_pole"):
             _set(self, name, check_finite_positive(name, getattr(self, name)))
-        gravity = float(self.gravity)
-        if not math.isfinite(gravity):
-            raise ValueError(f"gravity must be a finite float, got {self.gravity!r}")
-        _set(self, "gravity", gravity)
+        _set(self, "gravity", _finite("gravity", self.gravity))
         if self.vel_limit is not None:
             limit = check_positive("vel_limit", self.vel_limit)
             _set(self, "vel_limit", None if math.isinf(limit) else limit)
@@ -118,7 +124,7 @@ class LinearVehicleParams:
         _set(self, "vel_limit", check_positive("vel_limit", self.vel_limit))
         for name in ("init_pos_limit", "init_vel_limit"):
             if getattr(self, name) is not None:
-                _set(self, name, float(getattr(self, name)))
+                _set(self, name, check_positive(name, getattr(self, name), allow_zero=True))
         check_finite_positive("init_pos_limit", self.init_pos_high, allow_zero=True)
         check_finite_positive("init_vel_limit", self.init_vel_high, allow_zero=True)
         if self.init_pos_high > self.pos_limit or self.init_vel_high > self.vel_limit:
@@ -160,5 +166,8 @@ def with_overrides(
     names = [f.name for f in dataclasses.fields(cls)]
     unknown = sorted(set(overrides) - set(names))
     if unknown:
-        raise ValueError(f"unknown {cls.__name__} field(s) {unknown}; allowed: {names}")
+        raise ValueError(
+            f"unknown {cls.__name__} field(s) {unknown}; allowed: {names}"
+            f"{closest(unknown[0], names)}"
+        )
     return dataclasses.replace(base, **overrides) if overrides else base
