@@ -324,8 +324,8 @@ def _check_env(cfg: DictConfig) -> tuple[int, int]:
     network = OmegaConf.to_container(cfg.network, resolve=True)
     flag = "network.allow_unstable=true"
     advice = flag if "allow_unstable" in network else f"+{flag}"
-    _named("network", network, lambda: make_network(network, seed=0), unstable=advice)
     _check_network_lists(cfg, network)
+    _named("network", network, lambda: make_network(network, seed=0), unstable=advice)
     _check_unstable_plan(cfg, network)
     env = _named("age", cfg.age, lambda: make_train_env(cfg, num_envs=1, seed=0))
     return system_dims(env)

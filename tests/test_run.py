@@ -206,3 +206,63 @@ def test_scripts_python_picks_the_interpreter_setup_installs_into(tmp_path, case
         check=True,
     )
     assert proc.stdout.strip() == expected[case]
+
+
+@pytest.mark.skipif(shutil.which("dash") is None, reason="needs a POSIX sh that is not bash")
+@pytest.mark.parametrize("script", ["setup.sh", "python"])
+def test_the_bash_scripts_run_with_sh_say_run_it_with_bash(tmp_path, script):
+    """Before: ``Illegal option -o pipefail``. A copy alone in a scratch checkout, so the
+    guard's failure could not install anything."""
+    (tmp_path / "scripts").mkdir()
+    copy = tmp_path / "scripts" / script
+    shutil.copy2(ROOT / "scripts" / script, copy)
+    env = {**os.environ, "PYTHON": "/bin/false"}
+    proc = subprocess.run(
+        ["dash", str(copy), "-c", "pass"], cwd=tmp_path, env=env, capture_output=True, text=True
+    )
+    assert proc.returncode == 2
+    assert proc.stderr == f"{copy}: run it with bash: bash {copy}\n"
+    assert sorted(p.name for p in tmp_path.rglob("*")) == sorted(["scripts", script])
+
+
+def test_run_script_on_a_python_without_the_dependencies_says_to_run_the_setup(tmp_path):
+    """``python -S``: no site-packages, so no hydra (before: ``No module named 'hydra'``)."""
+    proc = subprocess.run(
+        [sys.executable, "-S", str(ROOT / "scripts" / "run.py")],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        env={k: v for k, v in os.environ.items() if k != "PYTHONPATH"},
+    )
+    assert proc.returncode == 1
+    assert proc.stderr.startswith("scripts/run.py: No module named 'hydra' in ")
+    assert "`bash scripts/setup.sh`" in proc.stderr and "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize("where", ["empty", "under a file"])
+def test_an_unusable_run_directory_is_refused_before_hydra_makes_it(tmp_path, where):
+    """Before: an empty hydra.run.dir ran in the current directory (the repository root, as
+    the README runs it); a directory that cannot be made ended in Hydra's traceback."""
+    (tmp_path / "afile").write_text("")
+    run_dir = "" if where == "empty" else str(tmp_path / "afile" / "run")
+    proc = run_script(*TINY, f"hydra.run.dir={run_dir}", cwd=tmp_path)
+    assert proc.returncode == 1
+    expected = {
+        "empty": f"Error: hydra.run.dir='' is empty: the run would write into the current "
+        f"directory ({tmp_path}); give hydra.run.dir a directory of its own\n",
+        "under a file": f"Error: hydra.run.dir={run_dir}: {tmp_path / 'afile'} is a file, not "
+        "a directory\n",
+    }[where]
+    assert proc.stderr.endswith(expected), proc.stderr[-2000:]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]
+
+
+def test_a_sweep_without_subdirectories_is_refused(tmp_path):
+    proc = run_script(
+        "-m", *TINY, f"hydra.sweep.dir={tmp_path / 's'}", "hydra.sweep.subdir=", cwd=tmp_path
+    )
+    assert proc.returncode == 1
+    assert (
+        "Error: hydra.sweep.subdir='' is empty: every job of the sweep would write" in proc.stderr
+    )
+    assert not (tmp_path / "s").exists()
