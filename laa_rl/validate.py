@@ -36,7 +36,7 @@ import torch
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
-from laa_rl.checks import check_flag, check_integer, check_number, check_probability, closest
+from laa_rl.checks import check_flag, check_integer, check_probability, closest
 
 LOGGER_BACKENDS = ("csv", "tensorboard", "wandb", "none", None)
 AGE_KEYS = ("age", "noisy_age")
@@ -62,7 +62,6 @@ APPENDABLE = ("network", "age", "system.env")
 log = logging.getLogger(__name__)
 
 integer = check_integer  # eval.num_episodes=-3 must be an integer >= 1
-number = check_number  # train.lr=-1 must be a finite number > 0
 
 
 def validate_config(cfg: DictConfig) -> None:
