@@ -86,10 +86,10 @@ def validate_train_cfg(tcfg: MutableMapping) -> None:
     norm = tcfg.get("max_grad_norm")
     if norm is not None:
         check_number("train.max_grad_norm", norm, strict=True, hint=" (or null: no clipping)")
-    snapshot_updates(tcfg.get("snapshot_updates"))
+    check_snapshot_updates(tcfg.get("snapshot_updates"))
 
 
-def snapshot_updates(milestones: Any) -> list[int]:
+def check_snapshot_updates(milestones: Any) -> list[int]:
     """``train.snapshot_updates`` as a list of gradient-step counts, each an integer >= 1,
     strictly increasing (``null`` or ``[]``: none), else a ``ValueError`` naming it."""
     if milestones is None:
