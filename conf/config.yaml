@@ -3,7 +3,7 @@
 #   python scripts/run.py +experiment=ablation_noage
 #   python scripts/run.py -m network.p=0.01,0.1,0.297            # a sweep (multirun)
 #   python scripts/run.py -m +experiment=fixed +pq='glob(*)'     # the paper's (p, q) grid
-#   python scripts/run.py -m ... hydra/launcher=joblib           # in parallel on this machine
+#   python scripts/run.py -m ... hydra/launcher=local            # in parallel on this machine
 #   python scripts/run.py -m ... hydra/launcher=slurm            # on a Slurm cluster (submitit)
 defaults:
   - system: linear_vehicle
@@ -21,6 +21,10 @@ device: cpu
 # naming them. true: go on training the stored model under the new settings (metrics.json
 # lists the changes). See the README's "Runs".
 allow_config_change: false
+# A run that blows up ends as failed, saying why (docs/runs.md); null turns a test off.
+divergence:
+  loss_factor: 1.0e4  # training stops at a mini-batch loss above this x the first update's
+  rmse_factor: 10.0   # the run fails if the LAA's RMSE is above this x hold's (same episodes)
 # torch intra-op threads; 1 is fastest for these small batches on a shared CPU (2 threads
 # spin against other processes). null keeps torch's default.
 num_threads: 1

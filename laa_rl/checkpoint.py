@@ -7,7 +7,10 @@ A checkpoint is a ``torch.save`` of a dict:
 ``model``      the LAA's ``state_dict`` (weights and fitted scales)
 ``optimizer``  Adam's ``state_dict``
 ``buffer``     the replay buffer's ``state_dict`` (``train.save_buffer=true``), else None
-``counters``   round, frames, updates, update credit, segments (:class:`laa_rl.train.Counters`)
+``counters``   round, frames, updates, update credit, segments, first loss
+               (:class:`laa_rl.train.Counters`)
+``seconds``    wall seconds of training up to this checkpoint, every segment of a resumed
+               run together
 ``rng``        python, numpy, torch and env-stack generator states
 ``config``     the run's resolved config (what :mod:`laa_rl.rundir` compares on a rerun)
 =============  =======================================================================
@@ -30,6 +33,7 @@ that is not a readable laa-rl checkpoint, or whose model does not fit, raises
 
 from __future__ import annotations
 
+import errno
 import logging
 import os
 from collections.abc import Mapping
@@ -50,6 +54,11 @@ log = logging.getLogger(__name__)
 
 class CheckpointError(ValueError):
     """A checkpoint file that cannot be read or does not fit the model asking for it."""
+
+
+class CheckpointWriteError(OSError):
+    """A checkpoint that could not be written (its ``errno`` says why: ``ENOSPC``, a full
+    disk); the partial file is removed and the previous checkpoint kept."""
 
 
 def model_signature(cfg: DictConfig | Mapping, laa: torch.nn.Module) -> dict:
@@ -143,8 +152,10 @@ def make_payload(
     rng: Mapping,
     *,
     save_buffer: bool,
+    seconds: float = 0.0,
 ) -> dict:
-    """The checkpoint dict (see the module docstring); ``counters`` is a dataclass."""
+    """The checkpoint dict (see the module docstring); ``counters`` is a dataclass,
+    ``seconds`` the wall seconds of training so far (all segments)."""
     config = OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else cfg
     return {
         "signature": model_signature(cfg, laa),
@@ -152,6 +163,7 @@ def make_payload(
         "optimizer": optimizer.state_dict(),
         "buffer": buffer.state_dict() if save_buffer else None,
         "counters": asdict(counters),
+        "seconds": float(seconds),
         "rng": dict(rng),
         "config": dict(config),
     }
@@ -159,10 +171,29 @@ def make_payload(
 
 def save_checkpoint(path: str | Path, payload: Mapping[str, Any]) -> None:
     """``torch.save`` to ``checkpoint.tmp``, keep the current file as ``checkpoint.prev.pt``,
-    then rename the new one into place (each step atomic)."""
+    then rename the new one into place (each step atomic).
+
+    A failed write removes ``checkpoint.tmp`` and leaves the files as they were;
+    :class:`CheckpointWriteError` says "no space left on device" when the disk is full.
+    """
     path = Path(path)
     tmp, previous = path.with_name(PARTIAL_NAME), path.with_name(PREVIOUS_NAME)
-    torch.save(dict(payload), tmp)
+    try:
+        with open(tmp, "wb") as file:  # a Python file: a full disk raises OSError(ENOSPC)
+            torch.save(dict(payload), file)
+    except BaseException as err:  # a kill (KeyboardInterrupt) too: no partial file stays
+        written = tmp.stat().st_size if tmp.is_file() else 0
+        tmp.unlink(missing_ok=True)
+        if is_disk_full(err):
+            raise CheckpointWriteError(
+                errno.ENOSPC,
+                f"no space left on device: checkpoint {path} could not be written (stopped "
+                f"after {written / 2**20:.1f} MiB; the partial file is removed). "
+                + (f"The previous checkpoint {path} is kept. " if path.is_file() else "")
+                + "Free some space (train.save_buffer=false makes checkpoints much smaller) "
+                "and rerun the same command to resume",
+            ) from err
+        raise
     if path.is_file():  # a hard link keeps a checkpoint.pt on disk at every moment
         previous.unlink(missing_ok=True)
         try:
@@ -203,6 +234,21 @@ def resume_checkpoint(run_dir: str | Path, *, mmap: bool = False, quiet: bool = 
             f"the file(s) or rerun with train.resume=false (which overwrites them)"
         )
     return None
+
+
+def is_disk_full(err: BaseException) -> bool:
+    """Whether ``err`` (or an error it was raised from) is a full disk (``ENOSPC``, or a
+    quota: ``EDQUOT``)."""
+    full = {errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC)}
+    seen: set[int] = set()
+    while err is not None and id(err) not in seen:
+        seen.add(id(err))
+        if isinstance(err, OSError) and err.errno in full:
+            return True
+        if "No space left on device" in str(err):  # torch's C++ writer words it so
+            return True
+        err = err.__cause__ or err.__context__
+    return False
 
 
 def _one_line(err: BaseException) -> str:

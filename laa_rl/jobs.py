@@ -2,54 +2,90 @@
 
     # Check        the whole config (laa_rl.validate), before any work
     # Own          the run directory (laa_rl.rundir.RunLock); refuse a rerun that changes
-                   the model-defining settings of its checkpoint (allow_config_change=true)
+                   the model-defining settings of its checkpoint (allow_config_change=true);
+                   a training that starts afresh moves an earlier run aside (previous/)
     # Record       .hydra/config.yaml: the effective config of the run
     # Train        Algorithm 1 (laa_rl.train.train), or load eval.checkpoint
     # Evaluate     every estimator on the same held-out episodes (laa_rl.evaluate)
-    # Write        metrics.json (strict JSON)
+    # Judge        a diverged run (training loss or evaluation RMSE exploded) fails
+    # Write        evaluations/<name>.json, and metrics.json unless it holds a larger
+                   evaluation of the same model (laa_rl.rundir.record_evaluation)
+
+Divergence (``divergence`` in ``conf/config.yaml``): training stops with
+:class:`~laa_rl.train.DivergedError` when a mini-batch loss exceeds ``loss_factor`` times the
+run's first one (the untrained model's), and a run whose LAA scores an RMSE above
+``rmse_factor`` times hold's on the same episodes (any setting, any age key) fails with it
+after its evaluation is kept under ``evaluations/`` (no ``metrics.json``): an LAA that far
+behind the estimator that does nothing has not learnt, it has blown up. ``null`` turns a
+test off; without hold among the baselines the RMSE test is skipped.
 
 Evaluating a checkpoint (``train.enabled=false``, ``+experiment=evaluate``): the
 model-defining sections come from the config stored in the checkpoint
 (:func:`laa_rl.evaluate.config_for_checkpoint`) and are what ``.hydra/config.yaml`` and
 ``metrics.json`` record; an override on the command line that contradicts them (say
 ``system=linear_vehicle`` for a cartpole checkpoint) is refused, naming the settings.
+An evaluation writes only its own files: into a new directory, its own earlier one, or the
+training run of that very checkpoint (``checkpoint=<run dir> hydra.run.dir=<run dir>``: the
+evaluation joins the run's, its ``.hydra/`` and training record kept); into any other run's
+directory it is refused before any work (:class:`RunDirectoryTakenError`).
 """
 
 from __future__ import annotations
 
+import json
 import logging
-from collections.abc import Sequence
+import math
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from laa_rl.checkpoint import apply_model, checkpoint_file, load_checkpoint, resume_checkpoint
+from laa_rl.checkpoint import (
+    CHECKPOINT_NAME,
+    PREVIOUS_NAME,
+    apply_model,
+    checkpoint_file,
+    load_checkpoint,
+    resume_checkpoint,
+)
 from laa_rl.evaluate import config_for_checkpoint, evaluate_config
 from laa_rl.factories import make_laa, make_train_env, system_dims
 from laa_rl.rundir import (
+    EVALUATIONS_DIR,
+    METRICS_NAME,
     MODEL_SECTIONS,
     ConfigChangedError,
     RunLock,
     changed_settings,
     describe_changes,
+    evaluation_name,
+    model_identity,
     record_config,
+    record_evaluation,
+    set_aside_previous_run,
     write_json,
 )
-from laa_rl.train import TrainResult, train
+from laa_rl.train import DIVERGENCE_DEFAULTS, DivergedError, TrainResult, train
 from laa_rl.validate import validate_config
 
 log = logging.getLogger(__name__)
 
 
+class RunDirectoryTakenError(ValueError):
+    """An evaluation pointed at a directory that holds another run's record."""
+
+
 def run(cfg: DictConfig, run_dir: str | Path, overrides: Sequence[str] = ()) -> dict:
-    """Check, own ``run_dir``, train (or load ``eval.checkpoint``), evaluate, write
-    ``run_dir/metrics.json``; returns the metrics.
+    """Check, own ``run_dir``, train (or load ``eval.checkpoint``), evaluate, keep the
+    evaluation (``evaluations/<name>.json`` and, as a rule, ``metrics.json``); returns the
+    metrics of this evaluation.
 
     ``overrides`` are the command line's (Hydra's ``hydra.overrides.task``): when a
     checkpoint is evaluated, a model-defining one that contradicts it is refused.
     Raises ``ValueError`` for a bad setting (before any work), ``ConfigChangedError``,
-    ``CheckpointError``, ``RunDirectoryBusyError`` and ``NonFiniteLossError``.
+    ``RunDirectoryTakenError``, ``CheckpointError``, ``RunDirectoryBusyError`` and
+    ``DivergedError`` (``NonFiniteLossError`` among them).
     """
     run_dir = Path(run_dir)
     # Check the whole config before any work
@@ -57,32 +93,156 @@ def run(cfg: DictConfig, run_dir: str | Path, overrides: Sequence[str] = ()) -> 
     if not cfg.train.enabled:
         cfg, ckpt = checkpoint_config(cfg, overrides)
     validate_config(cfg)
+    rmse_factor = divergence_factor(cfg, "rmse_factor")
+    divergence_factor(cfg, "loss_factor")
     if cfg.get("num_threads"):
         torch.set_num_threads(int(cfg.num_threads))
 
     # Own the run directory, then record what runs in it
     with RunLock(run_dir):
-        changes = rerun_changes(cfg, run_dir) if cfg.train.enabled else []
-        record_config(run_dir, cfg)
-
-        # Train (Algorithm 1), or load the checkpoint
         if cfg.train.enabled:
+            changes = rerun_changes(cfg, run_dir)
+            cfg = start_clean(cfg, run_dir)
+            record_config(run_dir, cfg)
+            # Train (Algorithm 1)
             result = train(cfg, run_dir)
             laa, info = result.model, train_info(cfg, result, changes)
+            model = model_identity(vars(result.counters), cfg)
         else:
+            model = model_identity(ckpt.get("counters"), cfg)
+            joins_training = evaluation_target(run_dir, cfg, model) == "training"
+            if not joins_training:
+                record_config(run_dir, cfg)
+            # ... or load the checkpoint
             laa = model_from_checkpoint(cfg, ckpt)
             info = {"checkpoint": str(cfg.eval.checkpoint)}
+            if joins_training:
+                info = training_record(run_dir) or info
 
         # Evaluate (all estimators on the same held-out episodes)
         metrics = evaluate_config(cfg, laa.eval())
         metrics["train"] = info
-        write_json(run_dir / "metrics.json", metrics)
+        metrics["eval"]["name"] = evaluation_name(cfg.eval, int(cfg.seed), model)
+        metrics["eval"]["model"] = model
+        metrics["eval"]["config"] = OmegaConf.to_container(cfg.eval, resolve=True)
+
+        # Judge, then keep the evaluation
+        exploded = exploded_settings(metrics, rmse_factor)
+        if exploded:
+            fail_diverged(run_dir, metrics, exploded, rmse_factor)
+        record_evaluation(run_dir, metrics)
     return metrics
+
+
+# --------------------------------------------------------------------------- divergence
+def divergence_factor(cfg: DictConfig, name: str) -> float | None:
+    """``divergence.<name>`` (``loss_factor`` or ``rmse_factor``): None (the test off) or a
+    number above 1, else ``ValueError`` naming the setting."""
+    section = cfg.get("divergence")
+    value = DIVERGENCE_DEFAULTS[name] if section is None else section.get(name)
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 1:
+        raise ValueError(
+            f"divergence.{name}={value!r} must be a number > 1 (a multiple of the "
+            f"{'first loss' if name == 'loss_factor' else 'hold RMSE'}), or null to turn "
+            "the test off"
+        )
+    return float(value)
+
+
+def exploded_settings(metrics: Mapping, factor: float | None) -> list[str]:
+    """The settings where the LAA's RMSE is not finite or above ``factor`` times hold's
+    (one line each); ``[]`` when ``factor`` is None or hold was not evaluated."""
+    if factor is None:
+        return []
+    out = []
+    for setting in metrics["settings"]:
+        scores = setting["estimators"]
+        if "laa" not in scores or "hold" not in scores:
+            continue
+        laa, hold = scores["laa"]["rmse_total"], scores["hold"]["rmse_total"]
+        if laa is None or not math.isfinite(laa) or laa > factor * hold:
+            out.append(f"{setting['label']}: LAA RMSE {laa:.4g} vs hold {hold:.4g}")
+    return out
+
+
+def fail_diverged(run_dir: Path, metrics: dict, exploded: list[str], factor: float) -> None:
+    """Keep the evaluation of a diverged model under ``evaluations/`` (not as
+    ``metrics.json``, which figures read) and raise :class:`DivergedError`."""
+    reason = f"the LAA's RMSE is above divergence.rmse_factor={factor:g} x hold's"
+    metrics["outcome"] = {"status": "diverged", "reason": reason, "settings": exploded}
+    path = run_dir / EVALUATIONS_DIR / f"{metrics['eval']['name']}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_json(path, metrics)
+    raise DivergedError(
+        f"the model diverged: {reason} on the same episodes ({'; '.join(exploded)}). Its "
+        f"evaluation is in {path}, no {METRICS_NAME} written. Train it again with a lower "
+        "train.lr, or clip the gradients (train.max_grad_norm)"
+    )
+
+
+# --------------------------------------------------------------------------- run directories
+def start_clean(cfg: DictConfig, run_dir: Path) -> DictConfig:
+    """A training that starts afresh in ``run_dir`` (``train.resume=false``, or ``auto``
+    with no checkpoint there) moves what an earlier run left to ``previous/<time>/``
+    (:func:`laa_rl.rundir.set_aside_previous_run`); a ``train.init_from`` that pointed at
+    a moved file follows it. Returns the config to train with."""
+    resume = cfg.train.resume
+    has_checkpoint = any((run_dir / n).is_file() for n in (CHECKPOINT_NAME, PREVIOUS_NAME))
+    if not (resume is False or (resume == "auto" and not has_checkpoint)):
+        return cfg
+    moved = set_aside_previous_run(run_dir)
+    init_from = cfg.train.get("init_from")
+    if moved is not None and init_from:
+        source = Path(str(init_from)).resolve()
+        if source.is_relative_to(run_dir.resolve()) and not source.exists():
+            cfg = cfg.copy()
+            cfg.train.init_from = str(moved / source.relative_to(run_dir.resolve()))
+            log.warning("train.init_from now names the moved file %s", cfg.train.init_from)
+    return cfg
+
+
+def evaluation_target(run_dir: Path, cfg: DictConfig, model: Mapping) -> str:
+    """What ``run_dir`` is to an evaluation of ``cfg.eval.checkpoint``: ``"new"`` (no run
+    record), ``"evaluation"`` (its own earlier evaluation of the same model), ``"training"``
+    (the run that trained this checkpoint, ``run_dir/checkpoint.pt``), else
+    :class:`RunDirectoryTakenError` naming the run that owns it."""
+    record = run_dir / ".hydra" / "config.yaml"
+    metrics_path = run_dir / METRICS_NAME
+    if not any(p.exists() for p in (record, metrics_path, run_dir / CHECKPOINT_NAME)):
+        return "new"
+    checkpoint = Path(str(cfg.eval.checkpoint)).resolve()
+    if checkpoint == (run_dir / CHECKPOINT_NAME).resolve():
+        return "training"
+    stored = OmegaConf.load(record) if record.is_file() else None
+    evaluated = None if stored is None else OmegaConf.select(stored, "eval.checkpoint")
+    own = evaluated is not None and Path(str(evaluated)).resolve() == checkpoint
+    if own and not stored.train.enabled:
+        return "evaluation"
+    owner = "another run"
+    if stored is not None:
+        what = f"the evaluation of {evaluated}" if not stored.train.enabled else "a training run"
+        owner = f"{what} ({stored.system.name})"
+    raise RunDirectoryTakenError(
+        f"{run_dir} holds the record of {owner}; an evaluation of {checkpoint} writes its "
+        "own files, never over another run's. Choose another hydra.run.dir (leave it out "
+        "for a new one), or the checkpoint's own run directory to add the evaluation to it"
+    )
+
+
+def training_record(run_dir: Path) -> dict | None:
+    """The ``train`` entry of ``run_dir``'s ``metrics.json`` (None when there is none)."""
+    path = run_dir / METRICS_NAME
+    if not path.is_file():
+        return None
+    return json.loads(path.read_text()).get("train")
 
 
 def train_info(cfg: DictConfig, result: TrainResult, changes: list) -> dict:
     """The ``train`` entry of ``metrics.json``: counters (``updates``: gradient steps
-    taken), wall seconds, resumed or not, the training network, changed settings."""
+    taken), wall seconds of the whole training (every segment of a resumed run), resumed or
+    not, the training network, changed settings."""
     info = {
         "updates": result.counters.updates,
         "counters": vars(result.counters),

@@ -33,6 +33,8 @@ log the same steps twice.
 from __future__ import annotations
 
 import datetime
+import errno
+import hashlib
 import json
 import logging
 import math
@@ -46,6 +48,11 @@ from typing import Any
 from omegaconf import DictConfig, OmegaConf
 
 LOCK_NAME = "run.lock"
+METRICS_NAME = "metrics.json"
+#: every evaluation of a run directory, one file each (:func:`record_evaluation`)
+EVALUATIONS_DIR = "evaluations"
+#: where a fresh start moves an earlier run's files (:func:`set_aside_previous_run`)
+PREVIOUS_DIR = "previous"
 #: the config sections that define a run's model (and its training network)
 MODEL_SECTIONS = ("system", "network", "age", "estimator", "train", "seed")
 #: keys of those sections that steer the run, not the model
@@ -126,10 +133,20 @@ class RunLock:
             log.warning(
                 "%s: the run that held it ended without releasing it (%s)", self.path, previous
             )
-        os.ftruncate(fd, 0)
-        os.lseek(fd, 0, os.SEEK_SET)
-        os.write(fd, (json.dumps(holder_info()) + "\n").encode())
-        os.fsync(fd)
+        try:
+            os.ftruncate(fd, 0)
+            os.lseek(fd, 0, os.SEEK_SET)
+            os.write(fd, (json.dumps(holder_info()) + "\n").encode())
+            os.fsync(fd)
+        except OSError as err:
+            os.close(fd)
+            if err.errno == errno.ENOSPC:
+                raise OSError(
+                    errno.ENOSPC,
+                    f"no space left on device: cannot write {self.path}; free some space "
+                    "and rerun the same command",
+                ) from err
+            raise
         self._fd = fd
 
     def release(self) -> None:
@@ -239,10 +256,20 @@ def strict_json(data: Any) -> Any:
 
 
 def write_json(path: str | Path, data: Mapping) -> None:
-    """Write ``data`` as indented, strict JSON (NaN and inf as ``null``), atomically."""
+    """Write ``data`` as indented, strict JSON (NaN and inf as ``null``), atomically; a
+    failed write leaves no partial file (a full disk is said in words)."""
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(strict_json(data), indent=2, allow_nan=False) + "\n")
+    text = json.dumps(strict_json(data), indent=2, allow_nan=False) + "\n"
+    try:
+        tmp.write_text(text)
+    except OSError as err:
+        tmp.unlink(missing_ok=True)
+        if err.errno == errno.ENOSPC:
+            raise OSError(
+                errno.ENOSPC, f"no space left on device: cannot write {path}; free some space"
+            ) from err
+        raise
     tmp.replace(path)
 
 
@@ -264,3 +291,136 @@ def _step(row: str) -> float:
         return float(row.split(",", 1)[0])
     except ValueError:
         return -math.inf  # a header or a line torchrl did not write: kept
+
+
+# --------------------------------------------------------------------------- fresh starts
+def set_aside_previous_run(run_dir: str | Path) -> Path | None:
+    """Move what an earlier run left in ``run_dir`` to ``run_dir/previous/<UTC time>/``
+    (a training that starts afresh there starts clean: no old log rows, snapshots or
+    metrics beside the new ones); returns that folder, or None when there was nothing.
+
+    Kept in place: ``run.lock``, ``previous/`` and Hydra's log files (``*.log`` at the top,
+    which the running job is appending to).
+    """
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        return None
+    leftovers = [
+        p
+        for p in sorted(run_dir.iterdir())
+        if p.name not in (LOCK_NAME, PREVIOUS_DIR) and not (p.is_file() and p.suffix == ".log")
+    ]
+    if not leftovers:
+        return None
+    stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H-%M-%SZ")
+    target, n = run_dir / PREVIOUS_DIR / stamp, 1
+    while target.exists():
+        target, n = run_dir / PREVIOUS_DIR / f"{stamp}-{n}", n + 1
+    target.mkdir(parents=True)
+    for path in leftovers:
+        path.rename(target / path.name)
+    log.warning("a fresh start in %s: the earlier run's files were moved to %s", run_dir, target)
+    return target
+
+
+# --------------------------------------------------------------------------- evaluations
+def model_identity(counters: Mapping | None, cfg: DictConfig | Mapping) -> dict:
+    """What tells one trained model from another in evaluation records: its training
+    counters (round, frames, updates; None for a checkpoint without them) and a hash of its
+    model-defining settings."""
+    counters = counters or {}
+    return {
+        "round": counters.get("round"),
+        "frames": counters.get("frames"),
+        "updates": counters.get("updates"),
+        "settings": short_hash(model_settings(cfg)),
+    }
+
+
+def short_hash(data: Any) -> str:
+    """10 hex digits of the SHA-256 of ``data`` as canonical JSON."""
+    text = json.dumps(strict_json(data), sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:10]
+
+
+def evaluation_name(eval_cfg: DictConfig | Mapping, seed: int, model: Mapping) -> str:
+    """The name of an evaluation, ``<episodes>x<slots>_<hash>``: the budget, then a hash of
+    every ``eval`` setting (less ``checkpoint``: ``model`` says which model), the seed and
+    the model's identity (:func:`model_identity`). Equal names: the same test of the same
+    model, hence the same numbers."""
+    if isinstance(eval_cfg, DictConfig):
+        eval_cfg = OmegaConf.to_container(eval_cfg, resolve=True)
+    settings = {k: v for k, v in dict(eval_cfg).items() if k != "checkpoint"}
+    budget = f"{int(eval_cfg['num_episodes'])}x{int(eval_cfg['episode_len'])}"
+    return f"{budget}_{short_hash({'eval': settings, 'seed': int(seed), 'model': dict(model)})}"
+
+
+def evaluation_budget(metrics: Mapping) -> int:
+    """Slots simulated per test setting (episodes x slots) of a ``metrics.json`` dict."""
+    budget = metrics.get("eval") or {}
+    return int(budget.get("num_episodes", 0)) * int(budget.get("episode_len", 0))
+
+
+def record_evaluation(run_dir: str | Path, metrics: Mapping) -> Path:
+    """Keep an evaluation: ``evaluations/<name>.json`` always, and ``metrics.json`` unless
+    that holds a larger evaluation (more episodes x slots per setting) of the same model,
+    which stays (with a warning naming both). A ``metrics.json`` about to be replaced whose
+    evaluation is not yet under ``evaluations/`` is copied there first. Returns the file of
+    this evaluation under ``evaluations/``."""
+    run_dir = Path(run_dir)
+    own = run_dir / EVALUATIONS_DIR / f"{metrics['eval']['name']}.json"
+    own.parent.mkdir(parents=True, exist_ok=True)
+    write_json(own, metrics)
+    path = run_dir / METRICS_NAME
+    current = _read_json(path)
+    larger = current is not None and evaluation_budget(current) > evaluation_budget(metrics)
+    if larger and same_model(current, metrics):
+        log.warning(
+            "%s keeps the larger evaluation of this model (%s episodes x %s slots); this "
+            "one (%s x %s) is in %s",
+            path,
+            current["eval"]["num_episodes"],
+            current["eval"]["episode_len"],
+            metrics["eval"]["num_episodes"],
+            metrics["eval"]["episode_len"],
+            own,
+        )
+        return own
+    if current is not None:
+        _keep_evaluation(run_dir, current)
+    write_json(path, metrics)
+    return own
+
+
+def same_model(current: Mapping, new: Mapping) -> bool:
+    """Whether two ``metrics.json`` dicts evaluate the same model: their ``eval.model``, or
+    (a file written before evaluations had one) equal training counters."""
+    old = (current.get("eval") or {}).get("model")
+    if old is not None:
+        return old == new["eval"]["model"]
+    before = (current.get("train") or {}).get("counters")
+    after = (new.get("train") or {}).get("counters")
+    keys = ("round", "frames", "updates")
+    return bool(before and after) and all(before.get(k) == after.get(k) for k in keys)
+
+
+def _keep_evaluation(run_dir: Path, metrics: Mapping) -> None:
+    """Copy a ``metrics.json`` dict to ``evaluations/`` unless its file is there already."""
+    name = (metrics.get("eval") or {}).get("name")
+    if name is None:  # written before evaluations were named
+        name = f"earlier_{metrics.get('eval', {}).get('num_episodes', 0)}x"
+        name += f"{metrics.get('eval', {}).get('episode_len', 0)}_{short_hash(metrics)}"
+    path = run_dir / EVALUATIONS_DIR / f"{name}.json"
+    if not path.is_file():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_json(path, metrics)
+
+
+def _read_json(path: Path) -> dict | None:
+    if not path.is_file():
+        return None
+    try:
+        data = json.loads(path.read_text())
+    except ValueError:
+        return None
+    return data if isinstance(data, dict) else None

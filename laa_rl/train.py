@@ -72,7 +72,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictSequential
 from torchrl.data import TensorDictReplayBuffer
@@ -111,6 +111,8 @@ from laa_rl.rng import rng_state, seed_everything, set_rng_state
 from laa_rl.rundir import trim_csv_logs
 
 __all__ = [  # the loop's own names, then what it builds from (importable from here too)
+    "DIVERGENCE_DEFAULTS",
+    "DivergedError",
     "NonFiniteLossError",
     "Counters",
     "TrainResult",
@@ -142,7 +144,18 @@ __all__ = [  # the loop's own names, then what it builds from (importable from h
 SNAPSHOT_DIR = "snapshots"
 
 
-class NonFiniteLossError(FloatingPointError):
+#: the ``divergence`` section's defaults (conf/config.yaml; docs/runs.md): training stops
+#: when a mini-batch loss exceeds ``loss_factor`` x the run's first one; a run fails when
+#: the LAA's RMSE exceeds ``rmse_factor`` x hold's (laa_rl.jobs)
+DIVERGENCE_DEFAULTS = {"loss_factor": 1.0e4, "rmse_factor": 10.0}
+
+
+class DivergedError(FloatingPointError):
+    """A run whose training loss or evaluation error exploded; the last good checkpoint is
+    kept."""
+
+
+class NonFiniteLossError(DivergedError):
     """Raised when a training loss is NaN or infinite; the last good checkpoint is kept."""
 
 
@@ -155,6 +168,7 @@ class Counters:
     updates: int = 0  # gradient steps taken
     credit: float = 0.0  # fractional update credit carried between chunks
     segments: int = 0  # trajectory segments written (ids for the SliceSampler)
+    first_loss: float | None = None  # the first update's loss: the divergence test's unit
 
 
 @dataclass
@@ -200,7 +214,8 @@ def train(cfg: DictConfig, run_dir: str | Path) -> TrainResult:
     """Train an LAA by Algorithm 1 (see the module docstring); returns the model and counters.
 
     Writes ``checkpoint.pt`` and the logs under ``run_dir``. Raises ``NonFiniteLossError``
-    on a NaN/inf loss (the last good checkpoint stays), ``FileNotFoundError`` for a missing
+    on a NaN/inf loss and ``DivergedError`` on a loss above ``divergence.loss_factor`` x
+    the first update's (the last good checkpoint stays), ``FileNotFoundError`` for a missing
     checkpoint that ``train.resume=true`` or ``train.init_from`` asks for, ``ValueError`` for a
     checkpoint of another system or input size.
     """
@@ -236,14 +251,14 @@ def train(cfg: DictConfig, run_dir: str | Path) -> TrainResult:
     logger = make_logger(cfg, run_dir)
 
     # Resume (or initialise)
-    counters, resumed = Counters(), False
+    counters, resumed, seconds_before = Counters(), False, 0.0
     resume = tcfg["resume"]
     found = resume_checkpoint(run_dir) if resume in ("auto", True) else None
     if resume is True and found is None:
         raise FileNotFoundError(f"train.resume=true but no checkpoint at {ckpt_path}")
     if found is not None:
         counters = _restore(found, cfg, laa, optimizer, buffer, env)
-        resumed = True
+        resumed, seconds_before = True, float(found[1].get("seconds", 0.0))
         trim_csv_logs(run_dir / "logs", counters.frames)  # rows of the rounds to redo
         if counters.round >= num_rounds:
             logger = None  # finished already: a rerun logs nothing
@@ -266,6 +281,9 @@ def train(cfg: DictConfig, run_dir: str | Path) -> TrainResult:
     total_updates = int(num_rounds * episode_len * float(tcfg["updates_per_step"]))
     losses: list[float] = []
     snapshots = sorted(int(u) for u in tcfg.get("snapshot_updates") or ())
+    loss_factor = OmegaConf.select(
+        cfg, "divergence.loss_factor", default=DIVERGENCE_DEFAULTS["loss_factor"]
+    )
     updates_at_round_start = counters.updates
     start = time.perf_counter()
     for _round in range(counters.round, num_rounds):
@@ -293,6 +311,12 @@ def train(cfg: DictConfig, run_dir: str | Path) -> TrainResult:
                         f"(round {counters.round}); stopped. Last good checkpoint kept: "
                         f"{ckpt_path if ckpt_path.is_file() else 'none written yet'}"
                     )
+                loss_value = loss.item()
+                if counters.first_loss is None:
+                    counters.first_loss = loss_value
+                elif _exploded(loss_value, loss_factor, counters.first_loss):
+                    pbar.close()
+                    raise _diverged(loss_value, loss_factor, counters, ckpt_path, tcfg)
                 set_lr(optimizer, scheduled_lr(tcfg, counters.updates, total_updates))
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
@@ -300,7 +324,7 @@ def train(cfg: DictConfig, run_dir: str | Path) -> TrainResult:
                     torch.nn.utils.clip_grad_norm_(laa.parameters(), max_grad_norm)
                 optimizer.step()
                 counters.updates += 1
-                chunk_losses.append(loss.item())
+                chunk_losses.append(loss_value)
             pbar.update(n_envs * steps)
             if chunk_losses:
                 losses.append(float(np.mean(chunk_losses)))
@@ -318,7 +342,10 @@ def train(cfg: DictConfig, run_dir: str | Path) -> TrainResult:
         every = int(tcfg["checkpoint_every"])
         if every > 0 and (counters.round % every == 0 or counters.round == num_rounds):
             rng, keep = rng_state(env), bool(tcfg["save_buffer"])
-            payload = make_payload(cfg, laa, optimizer, buffer, counters, rng, save_buffer=keep)
+            seconds = seconds_before + time.perf_counter() - start
+            payload = make_payload(
+                cfg, laa, optimizer, buffer, counters, rng, save_buffer=keep, seconds=seconds
+            )
             save_checkpoint(ckpt_path, payload)
         for milestone in snapshots:  # weights at planned update counts (learning curves)
             if updates_at_round_start < milestone <= counters.updates:
@@ -326,11 +353,29 @@ def train(cfg: DictConfig, run_dir: str | Path) -> TrainResult:
                 break
         updates_at_round_start = counters.updates
     pbar.close()
-    seconds = time.perf_counter() - start
+    seconds = seconds_before + time.perf_counter() - start  # every segment of the training
     if logger is not None:
         logger.log_metrics({"train/seconds": seconds}, step=counters.frames)
     return TrainResult(
         laa, counters, ckpt_path if ckpt_path.is_file() else None, losses, seconds, resumed
+    )
+
+
+def _exploded(loss: float, factor: float | None, first_loss: float) -> bool:
+    """Whether ``loss`` is above ``factor`` x the first update's (``factor=None``: never)."""
+    return factor is not None and first_loss > 0 and loss > factor * first_loss
+
+
+def _diverged(
+    loss: float, factor: float, counters: Counters, ckpt_path: Path, tcfg
+) -> DivergedError:
+    """The error of a loss that exploded (see :data:`DIVERGENCE_DEFAULTS`)."""
+    kept = ckpt_path if ckpt_path.is_file() else "none written yet"
+    return DivergedError(
+        f"training diverged: loss {loss:.4g} at update {counters.updates + 1} (round "
+        f"{counters.round}) is above divergence.loss_factor={factor:g} x the first update's "
+        f"loss {counters.first_loss:.4g}; stopped. Last good checkpoint kept: {kept}. Lower "
+        f"train.lr (now {tcfg['lr']}), or clip the gradients (train.max_grad_norm)"
     )
 
 

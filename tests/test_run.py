@@ -6,8 +6,10 @@ import json
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -133,21 +135,23 @@ def test_launcher_configs_compose(launcher):
             config_name="config", overrides=[f"hydra/launcher={launcher}"], return_hydra_config=True
         )
     target = cfg.hydra.launcher._target_
-    assert ("Slurm" in target) if launcher == "slurm" else ("Joblib" in target)
+    expected = {"joblib": "JoblibLauncher", "local": "ProcessJoblibLauncher", "slurm": "Slurm"}
+    assert expected[launcher] in target
 
 
 # --------------------------------------------------------------------------- sweeps
-# one round of 8 episodes x 50 slots, eval 4 x 60; train.lr=1e30 diverges at its 2nd update
-SWEEP = [*TINY, "logger.backend=none", "train.episodes=8", "train.episode_len=50"]
+# one round of 8 episodes x 50 slots, eval 4 x 60; train.lr=1e6 explodes at its 2nd update
+# (a loss ~1e28, finite: the RMSE would be ~1e14)
+SWEEP = [*TINY, "logger.backend=none", "train.episode_len=50"]
 SWEEP += ["train.scaling_warmup=20", "eval.num_episodes=4", "eval.episode_len=60"]
 
 
-@pytest.mark.parametrize("launcher", ["basic", "joblib"])
-def test_a_failing_sweep_job_fails_alone_and_is_summarised(tmp_path, launcher):
+@pytest.mark.parametrize("launcher", ["basic", "local"])
+def test_a_diverged_sweep_job_fails_alone_and_is_summarised(tmp_path, launcher):
     sweep = tmp_path / "sweep"
-    args = ["-m", "train.lr=1e30,1e-3", *SWEEP, f"hydra.sweep.dir={sweep}"]
-    if launcher == "joblib":  # side by side: the healthy job must not be killed
-        args.append("hydra/launcher=joblib")
+    args = ["-m", "train.lr=1e6,1e-3", "train.episodes=8", *SWEEP, f"hydra.sweep.dir={sweep}"]
+    if launcher == "local":  # side by side: the healthy job must not be killed
+        args.append("hydra/launcher=local")
     proc = run_script(*args, cwd=tmp_path)
     assert proc.returncode != 0
     (healthy,) = sweep.glob("1_*/metrics.json")
@@ -155,7 +159,45 @@ def test_a_failing_sweep_job_fails_alone_and_is_summarised(tmp_path, launcher):
     assert not list(sweep.glob("0_*/metrics.json"))
     summary = proc.stderr[proc.stderr.index("[sweep]") :]
     assert summary.startswith("[sweep] 2 job(s): 1 completed, 1 failed or unfinished:")
-    assert "#0 train.lr=1e+30: NonFiniteLossError: non-finite loss" in summary
+    assert "#0 train.lr=1000000.0: DivergedError: training diverged: loss" in summary
+    assert "above divergence.loss_factor=10000 x the first update's loss" in summary
+    assert "#1" not in summary
+
+
+def _job_status(sweep: Path, num: int) -> dict | None:
+    for path in (sweep / ".jobs").glob(f"*.{num}.json"):
+        try:
+            return json.loads(path.read_text())
+        except ValueError:  # being replaced
+            return None
+    return None
+
+
+def test_a_killed_job_fails_alone_and_is_named(tmp_path):
+    """kill -9 of one job's process (what the out-of-memory killer does) under
+    hydra/launcher=local: the other job finishes, the summary names the killed one."""
+    sweep = tmp_path / "sweep"
+    args = ["-m", "train.episodes=800,8", *SWEEP, "train.lr=1e-3", f"hydra.sweep.dir={sweep}"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "HYDRA_FULL_ERROR": "0"}
+    cmd = [sys.executable, str(ROOT / "scripts" / "run.py"), *args, "hydra/launcher=local"]
+    proc = subprocess.Popen(
+        cmd, cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    try:
+        deadline = time.monotonic() + 240
+        while (status := _job_status(sweep, 0)) is None or "pid" not in status:
+            assert proc.poll() is None and time.monotonic() < deadline, "job #0 never started"
+            time.sleep(0.2)
+        os.kill(status["pid"], signal.SIGKILL)
+        _, stderr = proc.communicate(timeout=300)
+    finally:
+        proc.kill()
+    assert proc.returncode != 0
+    (healthy,) = sweep.glob("1_*/metrics.json")
+    assert json.loads(healthy.read_text())["train"]["updates"] > 0
+    summary = stderr[stderr.index("[sweep]") :]
+    assert summary.startswith("[sweep] 2 job(s): 1 completed, 1 failed or unfinished:")
+    assert "#0 train.episodes=800: JobKilledError: its process was killed by signal 9" in summary
     assert "#1" not in summary
 
 
