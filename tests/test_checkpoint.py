@@ -3,23 +3,29 @@ naming it, a resume falls back to the previous checkpoint and equals an uninterr
 
 from __future__ import annotations
 
+import errno
 import logging
+import os
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
+import laa_rl.train as train_mod
 from laa_rl.checkpoint import (
     CHECKPOINT_NAME,
     PARTIAL_NAME,
     PREVIOUS_NAME,
     CheckpointError,
+    CheckpointWriteError,
     apply_model,
     load_checkpoint,
     resume_checkpoint,
     save_checkpoint,
 )
+from laa_rl.rundir import RunLock
 from laa_rl.train import make_laa, train
 
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
@@ -139,3 +145,46 @@ def test_weights_that_do_not_fit_are_a_clear_error(trained):
     del ckpt["model"]["fc2.weight"]
     with pytest.raises(CheckpointError, match="weights in .* do not fit this LAA .*fc2.weight"):
         apply_model(ckpt, trained, cfg, make_laa(cfg, 6, 4))
+
+
+def test_a_full_disk_leaves_no_partial_file_and_says_so(tmp_path, monkeypatch):
+    """The write dies with ENOSPC after 64 KiB: checkpoint.tmp is removed at once (its space
+    is free for the rerun's run.lock), the error says so in words, the previous file stays."""
+    path = tmp_path / CHECKPOINT_NAME
+    save_checkpoint(path, fake(1))
+
+    def full_disk(obj, file):
+        with open(file, "wb") if isinstance(file, (str, Path)) else file as out:
+            out.write(b"x" * 65536)
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(torch, "save", full_disk)
+    with pytest.raises(CheckpointWriteError, match="no space left on device: checkpoint") as err:
+        save_checkpoint(path, fake(2))
+    monkeypatch.undo()
+    assert err.value.errno == errno.ENOSPC
+    assert "0.1 MiB" in str(err.value) and "rerun the same command to resume" in str(err.value)
+    assert not (tmp_path / PARTIAL_NAME).exists()
+    assert load_checkpoint(path)["signature"] == {"tag": 1}
+    with RunLock(tmp_path):  # the rerun takes the directory
+        pass
+
+
+def test_train_seconds_count_every_segment_of_a_resumed_run(tmp_path, monkeypatch):
+    """A clock that moves 1 s per collected chunk (2 chunks a round): one round, then a
+    second in a rerun, takes 2 + 2 s, as the two rounds straight do."""
+    now = [0.0]
+    real_step_mdp = train_mod.step_mdp
+
+    def one_second_a_chunk(td):
+        now[0] += 1.0
+        return real_step_mdp(td)
+
+    monkeypatch.setattr(train_mod, "time", SimpleNamespace(perf_counter=lambda: now[0]))
+    monkeypatch.setattr(train_mod, "step_mdp", one_second_a_chunk)
+    first = train(cfg_of("train.episodes=8"), tmp_path / "run")
+    assert first.seconds == 2.0
+    rerun = train(cfg_of("train.episodes=16"), tmp_path / "run")
+    assert rerun.resumed and rerun.counters.round == 2
+    assert rerun.seconds == 4.0 == train(cfg_of("train.episodes=16"), tmp_path / "straight").seconds
+    assert load_checkpoint(tmp_path / "run")["seconds"] == 4.0

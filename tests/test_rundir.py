@@ -8,6 +8,7 @@ import json
 import logging
 import math
 import os
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -20,6 +21,7 @@ from omegaconf import OmegaConf
 
 import laa_rl.train as train_mod
 from laa_rl import jobs
+from laa_rl.jobs import RunDirectoryTakenError
 from laa_rl.report import load_run
 from laa_rl.rundir import (
     LOCK_NAME,
@@ -29,6 +31,7 @@ from laa_rl.rundir import (
     changed_settings,
     trim_csv_logs,
 )
+from laa_rl.train import DivergedError
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF = str(ROOT / "conf")
@@ -228,3 +231,111 @@ def test_metrics_json_is_strict_with_one_episode(tmp_path):
     assert metrics["train"]["updates"] > 0
     (laa,) = [r for r in load_run(tmp_path) if r.estimator == "laa"]  # the figures read it
     assert math.isnan(laa.ci_low) and math.isnan(laa.ci_high) and laa.rmse > 0
+
+
+# --------------------------------------------------------------------------- fresh starts
+def _files(run: Path) -> dict[Path, bytes]:
+    return {p.relative_to(run): p.read_bytes() for p in sorted(run.rglob("*")) if p.is_file()}
+
+
+def test_a_fresh_start_in_a_finished_directory_moves_the_old_run_aside(tmp_path):
+    """train.resume=false: the first run's files go, unchanged, to previous/<time>/; the new
+    run's logs hold each step once and its snapshots are its own."""
+    run = tmp_path / "run"
+    jobs.run(cfg_of("train.snapshot_updates=[1]"), run)
+    old = _files(run)
+    assert any(p.parts[0] == "snapshots" for p in old)
+    metrics = jobs.run(cfg_of("train.resume=false", "train.snapshot_updates=[100000]"), run)
+    assert metrics["train"]["resumed"] is False
+    (previous,) = (run / "previous").iterdir()
+    assert _files(previous) == old  # nothing lost
+    assert _steps(run, "train/loss") == _steps(previous, "train/loss")  # once each
+    assert not list(run.glob("snapshots/*.pt"))  # none planned in the new run
+    assert sorted(p.name for p in run.iterdir()) == sorted(
+        [".hydra", "checkpoint.pt", "evaluations", "logs", "metrics.json", "previous"]
+    )
+
+
+# --------------------------------------------------------------------------- evaluations kept
+def test_a_rerun_keeps_the_larger_evaluation_and_every_evaluation(finished, tmp_path, caplog):
+    """Evaluated at 6 episodes, rerun with the everyday 4: metrics.json keeps the 6 (with a
+    warning), evaluations/ holds both; an equal budget replaces it; a metrics.json written
+    before evaluations were named (no eval.model) is kept by its training counters."""
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "checkpoint.pt").write_bytes((finished / "checkpoint.pt").read_bytes())
+    large = jobs.run(cfg_of("logger.backend=none", "eval.num_episodes=6"), run)
+    with caplog.at_level(logging.WARNING, logger="laa_rl.rundir"):
+        small = jobs.run(cfg_of("logger.backend=none"), run)
+    assert small["eval"]["num_episodes"] == 4 and small["eval"]["name"] != large["eval"]["name"]
+    kept = json.loads((run / "metrics.json").read_text())
+    assert kept["eval"]["name"] == large["eval"]["name"]
+    assert kept["settings"] == json.loads(json.dumps(large["settings"]))
+    assert "keeps the larger evaluation of this model (6 episodes x 60 slots)" in caplog.text
+    names = {p.stem for p in (run / "evaluations").glob("*.json")}
+    assert names == {large["eval"]["name"], small["eval"]["name"]}
+
+    legacy = {**kept, "eval": {k: v for k, v in kept["eval"].items() if k not in ("model", "name")}}
+    (run / "metrics.json").write_text(json.dumps(legacy))
+    jobs.run(cfg_of("logger.backend=none"), run)
+    assert json.loads((run / "metrics.json").read_text()) == legacy
+
+    same_size = cfg_of("logger.backend=none", "eval.num_episodes=6", "eval.seed_offset=7")
+    other = jobs.run(same_size, run)
+    assert json.loads((run / "metrics.json").read_text())["eval"]["name"] == other["eval"]["name"]
+    assert len(list((run / "evaluations").glob("*.json"))) == 4  # the legacy file kept too
+
+
+def test_an_evaluation_never_writes_over_another_runs_record(finished, cartpole):
+    """A cartpole checkpoint evaluated into the vehicle run's directory is refused before
+    any work, every file of that run as it was."""
+    before = _files(finished)
+    overrides = ["+experiment=evaluate", f"checkpoint={cartpole}"]
+    with pytest.raises(RunDirectoryTakenError, match=r"holds the record of a training run"):
+        jobs.run(cfg_of(*overrides), finished, overrides=overrides)
+    assert _files(finished) == before
+
+
+def test_an_evaluation_in_the_checkpoints_own_run_directory_joins_its_record(finished, tmp_path):
+    """checkpoint=<run dir> hydra.run.dir=<run dir>: the training record and .hydra/ stay;
+    the larger evaluation becomes metrics.json, the first one stays in evaluations/."""
+    run = tmp_path / "run"
+    shutil.copytree(finished, run)
+    record = (run / ".hydra" / "config.yaml").read_text()
+    trained = json.loads((run / "metrics.json").read_text())
+    overrides = ["+experiment=evaluate", f"checkpoint={run}", "eval.num_episodes=6"]
+    metrics = jobs.run(cfg_of(*overrides), run, overrides=overrides)
+    assert metrics["eval"]["model"] == trained["eval"]["model"]  # the same model
+    on_disk = json.loads((run / "metrics.json").read_text())
+    assert on_disk["train"] == trained["train"] and on_disk["eval"]["num_episodes"] == 6
+    assert (run / ".hydra" / "config.yaml").read_text() == record
+    names = {p.stem for p in (run / "evaluations").glob("*.json")}
+    assert names == {trained["eval"]["name"], metrics["eval"]["name"]}
+
+
+# --------------------------------------------------------------------------- divergence
+def test_a_loss_that_explodes_stops_the_training(tmp_path):
+    with pytest.raises(DivergedError, match=r"training diverged: loss .*e\+\d\d at update 2"):
+        jobs.run(cfg_of("logger.backend=none", "train.lr=1e6"), tmp_path)
+    assert not (tmp_path / "metrics.json").exists()
+
+
+def test_a_model_whose_rmse_explodes_fails_and_its_evaluation_is_kept_aside(tmp_path):
+    """The loss test off, lr=1e6 trains to an RMSE ~1e14 (hold's ~7): the run fails naming
+    the setting and both RMSEs; the evaluation is kept, marked, but not as metrics.json."""
+    cfg = cfg_of("logger.backend=none", "train.lr=1e6", "divergence.loss_factor=null")
+    with pytest.raises(DivergedError, match=r"rmse_factor=10 x hold's .*age: LAA RMSE .*e\+\d+ vs"):
+        jobs.run(cfg, tmp_path)
+    assert not (tmp_path / "metrics.json").exists()
+    (kept,) = (tmp_path / "evaluations").glob("*.json")
+    assert json.loads(kept.read_text())["outcome"]["status"] == "diverged"
+
+
+BAD_FACTORS = ["divergence.rmse_factor=1", "divergence.loss_factor=-5", "divergence.loss_factor=x"]
+
+
+@pytest.mark.parametrize("override", BAD_FACTORS)
+def test_a_bad_divergence_factor_is_refused_before_any_work(tmp_path, override):
+    with pytest.raises(ValueError, match=rf"{override.split('=')[0]}=.* must be a number > 1"):
+        jobs.run(cfg_of(override), tmp_path / "run")
+    assert not (tmp_path / "run").exists()
