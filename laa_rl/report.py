@@ -36,6 +36,8 @@ from collections.abc import Callable, Iterable, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from laa_rl.rundir import PREVIOUS_DIR
+
 FIG7_Q = 0.007  # the slow network of Fig. 7
 
 #: display names of the estimators (``laa_rl.evaluate.BASELINES`` plus ``laa``)
@@ -176,7 +178,9 @@ def load_run(run_dir: str | Path) -> list[Record]:
 
 
 def find_runs(patterns: Iterable[str | Path]) -> list[Path]:
-    """Run directories (holding ``metrics.json``) at or below the paths / globs given."""
+    """Run directories (holding ``metrics.json``) at or below the paths / globs given; an
+    earlier run that a fresh start moved into a run's ``previous/<time>/`` is left out
+    below a folder (named by itself, it is found)."""
     runs: set[Path] = set()
     for pattern in patterns:
         matches = glob.glob(str(pattern), recursive=True) or []
@@ -184,10 +188,17 @@ def find_runs(patterns: Iterable[str | Path]) -> list[Path]:
             if (match / "metrics.json").is_file():
                 runs.add(match)
             elif match.is_dir():
-                runs.update(p.parent for p in match.rglob("metrics.json"))
+                found = (p.parent for p in match.rglob("metrics.json"))
+                runs.update(run for run in found if not _set_aside(run.relative_to(match)))
             elif match.name == "metrics.json":
                 runs.add(match.parent)
     return sorted(runs)
+
+
+def _set_aside(relative: Path) -> bool:
+    """Whether a run directory (relative to the folder searched) lies in a run's
+    ``previous/`` (:func:`laa_rl.rundir.set_aside_previous_run`)."""
+    return PREVIOUS_DIR in relative.parts[:-1]
 
 
 def collect(patterns: Iterable[str | Path]) -> list[Record]:

@@ -47,12 +47,27 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
+from laa_rl.checkpoint import CHECKPOINT_NAME, PARTIAL_NAME, PREVIOUS_NAME
+
 LOCK_NAME = "run.lock"
 METRICS_NAME = "metrics.json"
 #: every evaluation of a run directory, one file each (:func:`record_evaluation`)
 EVALUATIONS_DIR = "evaluations"
 #: where a fresh start moves an earlier run's files (:func:`set_aside_previous_run`)
 PREVIOUS_DIR = "previous"
+#: what a run writes in its directory (besides run.lock and Hydra's log file)
+RUN_FILES = (
+    ".hydra",
+    CHECKPOINT_NAME,
+    PREVIOUS_NAME,
+    PARTIAL_NAME,
+    METRICS_NAME,
+    f"{METRICS_NAME}.tmp",
+    EVALUATIONS_DIR,
+    "logs",  # laa_rl.factories.make_logger
+    "snapshots",  # laa_rl.train.SNAPSHOT_DIR
+    "wandb",  # the wandb logger's own folder
+)
 #: the config sections that define a run's model (and its training network)
 MODEL_SECTIONS = ("system", "network", "age", "estimator", "train", "seed")
 #: keys of those sections that steer the run, not the model
@@ -295,21 +310,17 @@ def _step(row: str) -> float:
 
 # --------------------------------------------------------------------------- fresh starts
 def set_aside_previous_run(run_dir: str | Path) -> Path | None:
-    """Move what an earlier run left in ``run_dir`` to ``run_dir/previous/<UTC time>/``
-    (a training that starts afresh there starts clean: no old log rows, snapshots or
-    metrics beside the new ones); returns that folder, or None when there was nothing.
+    """Move what an earlier run wrote in ``run_dir`` (the entries of :data:`RUN_FILES`) to
+    ``run_dir/previous/<UTC time>/``, so a training that starts afresh there starts clean:
+    no old log rows, snapshots or metrics beside the new ones. Returns that folder, or None
+    when there was nothing to move.
 
-    Kept in place: ``run.lock``, ``previous/`` and Hydra's log files (``*.log`` at the top,
-    which the running job is appending to).
+    Anything else stays where it is: ``run.lock``, ``previous/``, Hydra's log files (which
+    the running job is appending to) and files no run writes (a ``hydra.run.dir`` pointed at
+    a folder of other things moves none of them).
     """
     run_dir = Path(run_dir)
-    if not run_dir.is_dir():
-        return None
-    leftovers = [
-        p
-        for p in sorted(run_dir.iterdir())
-        if p.name not in (LOCK_NAME, PREVIOUS_DIR) and not (p.is_file() and p.suffix == ".log")
-    ]
+    leftovers = [run_dir / name for name in RUN_FILES if (run_dir / name).exists()]
     if not leftovers:
         return None
     stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H-%M-%SZ")

@@ -22,7 +22,7 @@ from omegaconf import OmegaConf
 import laa_rl.train as train_mod
 from laa_rl import jobs
 from laa_rl.jobs import RunDirectoryTakenError
-from laa_rl.report import load_run
+from laa_rl.report import find_runs, load_run
 from laa_rl.rundir import (
     LOCK_NAME,
     ConfigChangedError,
@@ -254,6 +254,24 @@ def test_a_fresh_start_in_a_finished_directory_moves_the_old_run_aside(tmp_path)
     assert sorted(p.name for p in run.iterdir()) == sorted(
         [".hydra", "checkpoint.pt", "evaluations", "logs", "metrics.json", "previous"]
     )
+    assert find_runs([tmp_path]) == [run]  # the figures read the new run only
+
+
+def test_a_fresh_start_moves_only_what_a_run_writes(tmp_path):
+    """hydra.run.dir pointed at a folder that holds other things: those stay."""
+    (tmp_path / "notes.txt").write_text("mine")
+    (tmp_path / "data").mkdir()
+    jobs.run(cfg_of("logger.backend=none", "train.resume=false"), tmp_path)
+    assert not (tmp_path / "previous").exists()
+    jobs.run(cfg_of("logger.backend=none", "train.resume=false"), tmp_path)
+    (previous,) = (tmp_path / "previous").iterdir()
+    assert sorted(p.name for p in previous.iterdir()) == [
+        ".hydra",
+        "checkpoint.pt",
+        "evaluations",
+        "metrics.json",
+    ]
+    assert (tmp_path / "notes.txt").read_text() == "mine" and (tmp_path / "data").is_dir()
 
 
 # --------------------------------------------------------------------------- evaluations kept
