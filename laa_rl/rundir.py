@@ -27,7 +27,15 @@ Files
 every check: a refused run leaves the record of the run that owns the directory as it was.
 :func:`write_json` writes strict JSON (a NaN or inf is written as ``null``).
 :func:`trim_csv_logs` drops the CSV log rows past a checkpoint, so a resumed run does not
-log the same steps twice.
+log the same steps twice. :func:`set_aside_previous_run` moves an earlier run's files to
+``previous/<time>/`` before a training starts afresh in its directory.
+
+Evaluations
+-----------
+Every evaluation is kept: :func:`record_evaluation` writes it to
+``evaluations/<episodes>x<slots>_<hash>.json`` (:func:`evaluation_name`: the budget, then a
+hash of the ``eval`` settings, the seed and :func:`model_identity`), and makes it
+``metrics.json`` unless that holds a larger evaluation of the same model, which stays.
 """
 
 from __future__ import annotations
