@@ -37,6 +37,7 @@ import logging
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import torch
 from omegaconf import DictConfig, OmegaConf
@@ -98,26 +99,12 @@ def run(cfg: DictConfig, run_dir: str | Path, overrides: Sequence[str] = ()) -> 
     if cfg.get("num_threads"):
         torch.set_num_threads(int(cfg.num_threads))
 
-    # Own the run directory, then record what runs in it
+    # Own the run directory, record what runs in it, train (or load the checkpoint)
     with RunLock(run_dir):
         if cfg.train.enabled:
-            changes = rerun_changes(cfg, run_dir)
-            cfg = start_clean(cfg, run_dir)
-            record_config(run_dir, cfg)
-            # Train (Algorithm 1)
-            result = train(cfg, run_dir)
-            laa, info = result.model, train_info(cfg, result, changes)
-            model = model_identity(vars(result.counters), cfg)
+            cfg, laa, info, model = train_here(cfg, run_dir)
         else:
-            model = model_identity(ckpt.get("counters"), cfg)
-            joins_training = evaluation_target(run_dir, cfg, model) == "training"
-            if not joins_training:
-                record_config(run_dir, cfg)
-            # ... or load the checkpoint
-            laa = model_from_checkpoint(cfg, ckpt)
-            info = {"checkpoint": str(cfg.eval.checkpoint)}
-            if joins_training:
-                info = training_record(run_dir) or info
+            laa, info, model = load_here(cfg, ckpt, run_dir)
 
         # Evaluate (all estimators on the same held-out episodes)
         metrics = evaluate_config(cfg, laa.eval())
@@ -132,6 +119,31 @@ def run(cfg: DictConfig, run_dir: str | Path, overrides: Sequence[str] = ()) -> 
             fail_diverged(run_dir, metrics, exploded, rmse_factor)
         record_evaluation(run_dir, metrics)
     return metrics
+
+
+def train_here(cfg: DictConfig, run_dir: Path) -> tuple[DictConfig, Any, dict, dict]:
+    """Check a rerun, start clean if training afresh, record the config, train (Algorithm
+    1); ``(config, LAA, train record, model identity)``."""
+    changes = rerun_changes(cfg, run_dir)
+    cfg = start_clean(cfg, run_dir)
+    record_config(run_dir, cfg)
+    result = train(cfg, run_dir)
+    info = train_info(cfg, result, changes)
+    return cfg, result.model, info, model_identity(vars(result.counters), cfg)
+
+
+def load_here(cfg: DictConfig, ckpt: dict, run_dir: Path) -> tuple[Any, dict, dict]:
+    """The LAA of the checkpoint to evaluate into ``run_dir`` (refused when that is another
+    run's directory, :func:`evaluation_target`); ``(LAA, train record, model identity)``.
+    Joining the checkpoint's own training run keeps that run's ``.hydra/`` and record."""
+    joins_training = evaluation_target(run_dir, cfg) == "training"
+    if not joins_training:
+        record_config(run_dir, cfg)
+    laa = model_from_checkpoint(cfg, ckpt)
+    info = {"checkpoint": str(cfg.eval.checkpoint)}
+    if joins_training:
+        info = training_record(run_dir) or info
+    return laa, info, model_identity(ckpt.get("counters"), cfg)
 
 
 # --------------------------------------------------------------------------- divergence
@@ -203,7 +215,7 @@ def start_clean(cfg: DictConfig, run_dir: Path) -> DictConfig:
     return cfg
 
 
-def evaluation_target(run_dir: Path, cfg: DictConfig, model: Mapping) -> str:
+def evaluation_target(run_dir: Path, cfg: DictConfig) -> str:
     """What ``run_dir`` is to an evaluation of ``cfg.eval.checkpoint``: ``"new"`` (no run
     record), ``"evaluation"`` (its own earlier evaluation of the same model), ``"training"``
     (the run that trained this checkpoint, ``run_dir/checkpoint.pt``), else

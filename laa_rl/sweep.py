@@ -182,7 +182,8 @@ class ProcessPerJobLauncher(PluginJoblibLauncher):
         sweep_dir = Path(str(self.config.hydra.sweep.dir))
         sweep_dir.mkdir(parents=True, exist_ok=True)
         n_jobs = int(self.joblib.get("n_jobs") or 1)
-        n_jobs = os.cpu_count() or 1 if n_jobs < 0 else n_jobs
+        if n_jobs < 0:  # joblib's meaning: -1 all CPUs, -2 all but one, ...
+            n_jobs = max((os.cpu_count() or 1) + 1 + n_jobs, 1)
         log.info(
             "Launching %d jobs, %d at a time, each in its own process", len(job_overrides), n_jobs
         )
