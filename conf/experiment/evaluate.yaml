@@ -11,8 +11,10 @@
 # config stored in the checkpoint (laa_rl.evaluate.config_for_checkpoint), so the LAA is
 # rebuilt exactly as trained and, by default, tested on its training network with the same
 # held-out episodes as its training run; everything under eval (budget, age keys, networks,
-# baselines) comes from this command. Results go to this run's metrics.json (run.checkpoint
-# names the checkpoint).
+# baselines) comes from this command. Results go to this run's metrics.json and
+# evaluations/ (run.checkpoint names the checkpoint): a new directory by default, or the
+# checkpoint's own run directory (hydra.run.dir=outputs/RUN: the evaluation joins that run's
+# record); another run's directory is refused (docs/runs.md).
 checkpoint: ???
 train:
   enabled: false
