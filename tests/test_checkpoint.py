@@ -13,6 +13,7 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
+import laa_rl.rundir as rundir
 import laa_rl.train as train_mod
 from laa_rl.checkpoint import (
     CHECKPOINT_NAME,
@@ -188,3 +189,15 @@ def test_train_seconds_count_every_segment_of_a_resumed_run(tmp_path, monkeypatc
     assert rerun.resumed and rerun.counters.round == 2
     assert rerun.seconds == 4.0 == train(cfg_of("train.episodes=16"), tmp_path / "straight").seconds
     assert load_checkpoint(tmp_path / "run")["seconds"] == 4.0
+
+
+def test_a_full_disk_when_taking_the_lock_says_so_and_holds_nothing(tmp_path, monkeypatch):
+    def full_disk(fd, data):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    with monkeypatch.context() as patch:
+        patch.setattr(rundir.os, "write", full_disk)
+        with pytest.raises(OSError, match="no space left on device: cannot write .*run.lock"):
+            RunLock(tmp_path).acquire()
+    with RunLock(tmp_path):  # nothing held: the rerun takes it
+        pass
