@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -192,6 +193,11 @@ def test_a_killed_job_fails_alone_and_is_named(tmp_path):
         _, stderr = proc.communicate(timeout=300)
     finally:
         proc.kill()
+        for num in (0, 1):  # a job process left running by a failed test
+            left = _job_status(sweep, num) or {}
+            if left.get("status") == "running" and left.get("pid"):
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(left["pid"], signal.SIGKILL)
     assert proc.returncode != 0
     (healthy,) = sweep.glob("1_*/metrics.json")
     assert json.loads(healthy.read_text())["train"]["updates"] > 0
