@@ -17,7 +17,8 @@ run's first one (the untrained model's), and a run whose LAA scores an RMSE abov
 ``rmse_factor`` times hold's on the same episodes (any setting, any age key) fails with it
 after its evaluation is kept under ``evaluations/`` (no ``metrics.json``): an LAA that far
 behind the estimator that does nothing has not learnt, it has blown up. ``null`` turns a
-test off; without hold among the baselines the RMSE test is skipped.
+test off; without hold among the baselines the RMSE test is skipped, and a config without
+the section (one not composed from ``conf/``) runs without either.
 
 Evaluating a checkpoint (``train.enabled=false``, ``+experiment=evaluate``): the
 model-defining sections come from the config stored in the checkpoint
@@ -67,7 +68,7 @@ from laa_rl.rundir import (
     set_aside_previous_run,
     write_json,
 )
-from laa_rl.train import DIVERGENCE_DEFAULTS, DivergedError, TrainResult, train
+from laa_rl.train import DivergedError, TrainResult, train
 from laa_rl.validate import validate_config
 
 log = logging.getLogger(__name__)
@@ -148,10 +149,11 @@ def load_here(cfg: DictConfig, ckpt: dict, run_dir: Path) -> tuple[Any, dict, di
 
 # --------------------------------------------------------------------------- divergence
 def divergence_factor(cfg: DictConfig, name: str) -> float | None:
-    """``divergence.<name>`` (``loss_factor`` or ``rmse_factor``): None (the test off) or a
-    number above 1, else ``ValueError`` naming the setting."""
+    """``divergence.<name>`` (``loss_factor`` or ``rmse_factor``): None (the test off; also
+    for a config without the section, one not composed from ``conf/``) or a number above
+    1, else ``ValueError`` naming the setting."""
     section = cfg.get("divergence")
-    value = DIVERGENCE_DEFAULTS[name] if section is None else section.get(name)
+    value = None if section is None else section.get(name)
     if value is None:
         return None
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 1:

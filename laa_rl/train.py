@@ -111,7 +111,6 @@ from laa_rl.rng import rng_state, seed_everything, set_rng_state
 from laa_rl.rundir import trim_csv_logs
 
 __all__ = [  # the loop's own names, then what it builds from (importable from here too)
-    "DIVERGENCE_DEFAULTS",
     "DivergedError",
     "NonFiniteLossError",
     "Counters",
@@ -144,15 +143,9 @@ __all__ = [  # the loop's own names, then what it builds from (importable from h
 SNAPSHOT_DIR = "snapshots"
 
 
-#: the ``divergence`` section's defaults (conf/config.yaml; docs/runs.md): training stops
-#: when a mini-batch loss exceeds ``loss_factor`` x the run's first one; a run fails when
-#: the LAA's RMSE exceeds ``rmse_factor`` x hold's (laa_rl.jobs)
-DIVERGENCE_DEFAULTS = {"loss_factor": 1.0e4, "rmse_factor": 10.0}
-
-
 class DivergedError(FloatingPointError):
-    """A run whose training loss or evaluation error exploded; the last good checkpoint is
-    kept."""
+    """A run whose training loss or evaluation error exploded (``divergence`` in
+    ``conf/config.yaml``, docs/runs.md); the last good checkpoint is kept."""
 
 
 class NonFiniteLossError(DivergedError):
@@ -281,9 +274,7 @@ def train(cfg: DictConfig, run_dir: str | Path) -> TrainResult:
     total_updates = int(num_rounds * episode_len * float(tcfg["updates_per_step"]))
     losses: list[float] = []
     snapshots = sorted(int(u) for u in tcfg.get("snapshot_updates") or ())
-    loss_factor = OmegaConf.select(
-        cfg, "divergence.loss_factor", default=DIVERGENCE_DEFAULTS["loss_factor"]
-    )
+    loss_factor = OmegaConf.select(cfg, "divergence.loss_factor")  # conf/config.yaml
     updates_at_round_start = counters.updates
     start = time.perf_counter()
     for _round in range(counters.round, num_rounds):
@@ -369,7 +360,7 @@ def _exploded(loss: float, factor: float | None, first_loss: float) -> bool:
 def _diverged(
     loss: float, factor: float, counters: Counters, ckpt_path: Path, tcfg
 ) -> DivergedError:
-    """The error of a loss that exploded (see :data:`DIVERGENCE_DEFAULTS`)."""
+    """The error of a loss that exploded (``divergence.loss_factor``)."""
     kept = ckpt_path if ckpt_path.is_file() else "none written yet"
     return DivergedError(
         f"training diverged: loss {loss:.4g} at update {counters.updates + 1} (round "
