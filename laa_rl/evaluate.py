@@ -40,6 +40,7 @@ import torch
 from omegaconf import OmegaConf
 from tensordict.nn import TensorDictModuleBase
 
+from laa_rl.checkpoint import CHECKPOINT_BACKFILL
 from laa_rl.factories import (
     BASELINES,
     baseline_names,
@@ -209,10 +210,6 @@ def evaluate_config(cfg, laa) -> dict:
 
 #: sections of a checkpoint's config that define its model and its training network
 CHECKPOINT_SECTIONS = ("system", "network", "age", "estimator", "train", "seed")
-
-#: settings added after the first checkpoints were written, each with the value that rebuilds
-#: the models written before it; a stored config that lacks one gets it from here
-CHECKPOINT_BACKFILL = {"estimator": {"increment_scale": "constant"}}
 
 
 def config_for_checkpoint(cfg, stored: Mapping | None):

@@ -6,7 +6,8 @@
     # Record       .hydra/config.yaml: the effective config of the run
     # Train        Algorithm 1 (laa_rl.train.train), or load eval.checkpoint
     # Evaluate     every estimator on the same held-out episodes (laa_rl.evaluate)
-    # Write        metrics.json (strict JSON)
+    # Write        metrics.json (strict JSON), and error_by_age.json (laa_rl.error_by_age:
+                   the online estimator's error bar)
 
 Evaluating a checkpoint (``train.enabled=false``, ``+experiment=evaluate``): the
 model-defining sections come from the config stored in the checkpoint
@@ -25,6 +26,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from laa_rl.checkpoint import apply_model, checkpoint_file, load_checkpoint, resume_checkpoint
+from laa_rl.error_by_age import write_error_by_age
 from laa_rl.evaluate import config_for_checkpoint, evaluate_config
 from laa_rl.factories import make_laa, make_train_env, system_dims
 from laa_rl.rundir import (
@@ -76,6 +78,7 @@ def run(cfg: DictConfig, run_dir: str | Path, overrides: Sequence[str] = ()) -> 
         # Evaluate (all estimators on the same held-out episodes)
         metrics = evaluate_config(cfg, laa.eval())
         metrics["train"] = info
+        metrics["error_by_age"] = write_error_by_age(cfg, laa, run_dir)
         write_json(run_dir / "metrics.json", metrics)
     return metrics
 

@@ -23,8 +23,9 @@ LAYERS = [
     {"envs"},
     {"estimators"},
     {"factories", "rng", "losses", "scoring", "metrics_table"},
+    {"online"},
     {"episodes"},
-    {"train", "evaluate"},
+    {"train", "evaluate", "error_by_age"},
     {"validate", "jobs", "sweep"},
     {"report", "plots", "age_vs_rate"},
 ]

@@ -1,0 +1,173 @@
+"""The per-slot step of a wrapped estimator on flat tensors, with its recurrent state per
+stream: what :class:`laa_rl.online.OnlineEstimator` drives.
+
+Each core steps any subset of the streams by one slot: ``step(rows, y_tilde, age, received,
+is_init) -> estimate`` with ``rows`` int64 [K] (``None``: every stream), ``y_tilde`` float64
+[K, measurement_dim] (y~ of the slot), ``age`` float64 [K, 2] (slots, state and control
+group), ``received`` and ``is_init`` bool [K]; the estimate is float64 [K, target_dim].
+The inputs are exactly those the age layer hands an estimator in the simulator
+(``docs/architecture.md``), so a core computes what the estimator computes in a rollout.
+
+* :class:`CellCore`: the LAA's cell as a function ``(prev, y~, age, h, c) -> (y^, h, c)``
+  (:meth:`laa_rl.estimators.laa.LAA.step`, or the same step exported to a file,
+  :mod:`laa_rl.online.export`); state ``prev``, ``h``, ``c`` per stream.
+* :class:`ModuleCore`: any laa-rl estimator module (the filters, hold, dead reckoning) called
+  on a one-slot tensordict; its tensordict state (the keys of its primer) per stream. A
+  filter that keeps history in the module itself (the KF, the UKF: "one module instance
+  serves one batch of envs, called once per slot in order") gets one copy of the module
+  per stream (:func:`keeps_module_history`); its state cannot be saved as tensors.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Callable
+
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModuleBase
+
+from laa_rl.estimators.base import next_key
+from laa_rl.estimators.kalman import KalmanFilterEstimator
+from laa_rl.estimators.ukf import UKFEstimator
+
+StepFn = Callable[..., tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
+
+
+def _take(value: torch.Tensor, rows: torch.Tensor | None) -> torch.Tensor:
+    return value if rows is None else value.index_select(0, rows)
+
+
+def _put(dest: torch.Tensor, rows: torch.Tensor | None, value: torch.Tensor) -> None:
+    if rows is None:
+        dest.copy_(value)
+    else:
+        dest.index_copy_(0, rows, value.to(dest.dtype))
+
+
+class CellCore:
+    """The LAA's step as a function, its state ``(prev, h, c)`` per stream.
+
+    Args:
+        step_fn: ``(prev [K, D], y~ [K, M], age [K, 2], h [K, H], c [K, H]) -> (y^, h, c)``
+            in ``dtype`` (the age is passed also when the model does not read it).
+        num_streams, target_dim, hidden_size: sizes.
+        carry_lstm_state: carry ``(h, c)`` across slots (the LAA's setting), else zeros.
+        dtype: the model's float dtype (its weights').
+    """
+
+    def __init__(
+        self,
+        step_fn: StepFn,
+        *,
+        num_streams: int,
+        target_dim: int,
+        hidden_size: int,
+        carry_lstm_state: bool,
+        dtype: torch.dtype,
+    ) -> None:
+        self.step_fn = step_fn
+        self.carry_lstm_state = bool(carry_lstm_state)
+        self.dtype = dtype
+        self.state = {
+            "prev": torch.zeros(num_streams, target_dim, dtype=dtype),
+            "h": torch.zeros(num_streams, hidden_size, dtype=dtype),
+            "c": torch.zeros(num_streams, hidden_size, dtype=dtype),
+        }
+        self.target_dim = target_dim
+
+    @torch.no_grad()
+    def step(
+        self,
+        rows: torch.Tensor | None,
+        y_tilde: torch.Tensor,
+        age: torch.Tensor,
+        received: torch.Tensor,
+        is_init: torch.Tensor,
+    ) -> torch.Tensor:
+        y = y_tilde.to(self.dtype)
+        prev = _take(self.state["prev"], rows)
+        h, c = _take(self.state["h"], rows), _take(self.state["c"], rows)
+        if bool(is_init.any()):  # restart as the LAA does: y^(-1) = y~(0), h = c = 0
+            init = is_init[:, None]
+            prev = torch.where(init, y[:, : self.target_dim], prev)
+            h, c = h.masked_fill(init, 0.0), c.masked_fill(init, 0.0)
+        if not self.carry_lstm_state:
+            h, c = torch.zeros_like(h), torch.zeros_like(c)
+        estimate, h, c = self.step_fn(prev, y, age.to(self.dtype), h, c)
+        _put(self.state["prev"], rows, estimate)
+        _put(self.state["h"], rows, h)
+        _put(self.state["c"], rows, c)
+        return estimate.double()
+
+
+def keeps_module_history(estimator: TensorDictModuleBase) -> bool:
+    """Whether ``estimator`` keeps per-env history in the module, not in the tensordict:
+    the KF (the known-control response ring; in every mode the bound on the slots since
+    the anchor that sizes its power tables) and the UKF (its prior rings)."""
+    return isinstance(estimator, (KalmanFilterEstimator, UKFEstimator))
+
+
+class ModuleCore:
+    """An estimator module stepped on one-slot tensordicts, its tensordict state per stream.
+
+    Args:
+        module: an estimator with the interface of ``docs/architecture.md``
+            (``measurement_key``, ``age_key``, ``received_key``, ``is_init_key``, ``out_key``,
+            ``make_tensordict_primer``).
+        num_streams: number of streams.
+    """
+
+    def __init__(self, module: TensorDictModuleBase, *, num_streams: int) -> None:
+        self.module = module
+        self.per_stream = keeps_module_history(module)
+        copies = range(num_streams) if self.per_stream else ()
+        self.modules = [copy.deepcopy(module) for _ in copies]
+        primer = module.make_tensordict_primer()
+        self.state = {
+            key: torch.zeros(num_streams, *spec.shape, dtype=spec.dtype)
+            for key, spec in primer.primers.items(include_nested=True, leaves_only=True)
+        }
+
+    @torch.no_grad()
+    def step(
+        self,
+        rows: torch.Tensor | None,
+        y_tilde: torch.Tensor,
+        age: torch.Tensor,
+        received: torch.Tensor,
+        is_init: torch.Tensor,
+    ) -> torch.Tensor:
+        if not self.per_stream:
+            return self._call(self.module, rows, y_tilde, age, received, is_init)
+        ids = range(y_tilde.shape[0]) if rows is None else rows.tolist()
+        out = [
+            self._call(
+                self.modules[stream],
+                torch.tensor([stream]),
+                y_tilde[i : i + 1],
+                age[i : i + 1],
+                received[i : i + 1],
+                is_init[i : i + 1],
+            )
+            for i, stream in enumerate(ids)
+        ]
+        return torch.cat(out)
+
+    def _call(self, module, rows, y_tilde, age, received, is_init) -> torch.Tensor:
+        m = self.module
+        td = TensorDict(
+            {
+                m.measurement_key: y_tilde,
+                m.age_key: age,
+                m.received_key: received[:, None],
+                m.is_init_key: is_init[:, None],
+            },
+            batch_size=[y_tilde.shape[0]],
+        )
+        for key, value in self.state.items():
+            td.set(key, _take(value, rows))
+        td = module(td)
+        for key, value in self.state.items():
+            _put(value, rows, td.get(next_key(key)))
+        return td.get(m.out_key).double()

@@ -1,0 +1,628 @@
+"""``OnlineEstimator``: a trained estimator on live, timestamped packets (``docs/online.md``).
+
+The simulator hands an estimator, in every slot ``t``, the freshest measurement received so
+far ``y~(t)``, its age ``Delta(t) = t - stamp`` (slots) and whether it was refreshed in the
+slot; this class builds those same inputs from packets that carry a send time in seconds,
+and steps the estimator slot by slot up to the time an estimate is asked for.
+
+Time
+----
+Seconds map to slots of the model's ``dt``: a time ``tau`` is slot
+``round((tau - origin) / dt)`` (the nearest slot; half-way rounds up). ``origin`` is the
+stream's first packet's ``sent_at`` (its slot 0, where the estimator starts, as the
+simulator's reset starts from ``y(0)`` at age 0), or the ``origin`` given to the
+constructor (the same grid for every stream; a stream then starts at its first packet's
+slot). A packet's stamp is the slot of its ``sent_at``; ``estimate(now)`` steps the stream
+to the slot of ``now`` and returns the estimate of that slot.
+
+Packets
+-------
+* A packet is used from the first slot stepped after it is received: with ``received_at``
+  given, the stream is first stepped to the slot before ``received_at``'s, so the packet
+  counts in the slot of its reception (the simulator's delivery slot); without it, in the
+  slot of the next ``estimate``.
+* Fresher means a later ``sent_at`` than the freshest packet received (in seconds); a packet
+  that is not fresher updates nothing and is counted: ``duplicate`` when its ``sent_at`` and
+  payload equal the freshest packet's, else ``stale``.
+* Clock skew: a stamp later than the slot at which the packet is used (``sent_at`` in the
+  future of the estimator's clock) is clamped to that slot (age 0), with a
+  :class:`ClockSkewWarning`, and counted (``future``).
+* Time going backwards (``now`` or ``received_at`` before the latest time the stream has
+  seen) is refused (``ValueError``).
+* A bad packet (NaN or inf payload or time, a payload of the wrong size or of a
+  non-floating dtype, a missing field, an unknown stream) is refused with a ``ValueError``
+  before anything changes: the estimator goes on as if it never came.
+
+Known control (a model trained with ``age.known_control=true``): the control part of
+``y~`` is the control the plant applies, given to :meth:`OnlineEstimator.estimate`
+(``control=``) and held over the slots that call steps (zero-order hold), at control age 0;
+the control part of a packet's payload is then not used.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from laa_rl.online.cores import CellCore, ModuleCore
+from laa_rl.online.error_table import ErrorByAge
+
+COUNTERS = ("accepted", "stale", "duplicate", "future")
+#: the fields of a packet (:meth:`OnlineEstimator.receive_packet`): required, optional
+PACKET_FIELDS = ("measurement", "sent_at")
+OPTIONAL_PACKET_FIELDS = ("stream", "received_at")
+
+
+class ClockSkewWarning(UserWarning):
+    """A packet's ``sent_at`` lies in the future of the slot it is used at (clamped)."""
+
+
+@dataclass
+class OnlineEstimate:
+    """The estimates of some streams at one time.
+
+    Attributes:
+        estimate: float64 [K, target_dim] (``[target_dim]`` for one stream asked as an int),
+            the estimate of the state at ``slot``, in the components' units.
+        age_s: float64 [K], the age of the measurement it is based on, in seconds
+            (``age_slots * dt``).
+        age_slots: int64 [K], the same in slots (the state group's).
+        error: float64 [K, target_dim], the expected RMSE of the estimator at this age per
+            component (empirical, measured in simulation: ``docs/online.md``); NaN where the
+            estimator has no error table.
+        slot: int64 [K], the slot estimated (of the stream's grid).
+        time_s: float, the ``now`` asked for.
+    """
+
+    estimate: torch.Tensor
+    age_s: torch.Tensor
+    age_slots: torch.Tensor
+    error: torch.Tensor
+    slot: torch.Tensor
+    time_s: float
+
+
+def _finite_time(name: str, value: Any, count: int) -> torch.Tensor:
+    """``value`` as float64 [count] seconds; ``ValueError`` unless finite reals."""
+    if value is None:
+        raise ValueError(f"{name} is missing (a time in seconds on the estimator's clock)")
+    try:
+        t = torch.as_tensor(value, dtype=torch.float64 if _is_real(value) else None)
+    except (TypeError, ValueError, RuntimeError) as err:
+        raise ValueError(f"{name}={value!r} is not a time in seconds ({err})") from None
+    if t.dtype == torch.bool or t.is_complex() or not (t.is_floating_point() or t.dtype.is_signed):
+        raise ValueError(f"{name} has dtype {t.dtype}; a time in seconds is a real number")
+    t = t.to(torch.float64).reshape(-1)
+    if t.numel() == 1 and count > 1:
+        t = t.expand(count)
+    if t.numel() != count:
+        raise ValueError(f"{name} has {t.numel()} entries for {count} packets")
+    if not bool(torch.isfinite(t).all()):
+        raise ValueError(f"{name}={t.tolist()} must be finite (seconds)")
+    return t
+
+
+def _is_real(value: Any) -> bool:
+    """A Python real number or a (nested) list of them (read as float64, not float32)."""
+    if isinstance(value, (list, tuple)):
+        return all(_is_real(v) for v in value)
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+class OnlineEstimator:
+    """A trained estimator on timestamped packets, for one stream or a batch of streams.
+
+    Args:
+        estimator: an :class:`~laa_rl.estimators.laa.LAA`, an exported LAA step
+            (:func:`laa_rl.online.export.load_exported_step`), or any laa-rl estimator module
+            (KF, UKF, hold, dead reckoning).
+        dt: slot length of the model, seconds (its system's ``dt``).
+        num_streams: independent streams, ids ``0 .. num_streams - 1``.
+        measurement_dim: size of a packet's payload (default: the estimator's).
+        known_control: the model knows the applied control (``control=`` in
+            :meth:`estimate`); default: False.
+        origin: time of slot 0 for every stream, seconds; ``None``: each stream's first
+            ``sent_at``.
+        error_table: the estimator's :class:`~laa_rl.online.error_table.ErrorByAge`
+            (``None``: the error bar is NaN).
+        description: how the model is named in errors (e.g. its checkpoint).
+    """
+
+    def __init__(
+        self,
+        estimator: Any,
+        *,
+        dt: float,
+        num_streams: int = 1,
+        measurement_dim: int | None = None,
+        known_control: bool = False,
+        origin: float | None = None,
+        error_table: ErrorByAge | None = None,
+        description: str = "this estimator",
+    ) -> None:
+        if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
+            raise ValueError(f"dt={dt!r} must be a finite number of seconds > 0")
+        if isinstance(num_streams, bool) or not isinstance(num_streams, int) or num_streams < 1:
+            raise ValueError(f"num_streams={num_streams!r} must be an integer >= 1")
+        if origin is not None and not math.isfinite(float(origin)):
+            raise ValueError(f"origin={origin!r} must be finite seconds (or None)")
+        self.estimator = estimator
+        self.dt = float(dt)
+        self.num_streams = num_streams
+        self.known_control = bool(known_control)
+        self.origin = None if origin is None else float(origin)
+        self.error_table = error_table
+        self.description = description
+        self.target_dim = int(estimator.target_dim)
+        dim = measurement_dim if measurement_dim is not None else estimator.measurement_dim
+        if dim is None:
+            raise ValueError(f"{description} does not know its measurement_dim: pass it")
+        self.measurement_dim = int(dim)
+        if error_table is not None and error_table.rmse.shape[1] != self.target_dim:
+            raise ValueError(
+                f"error table has {error_table.rmse.shape[1]} components; {description} "
+                f"estimates {self.target_dim}"
+            )
+        self.core = self._make_core(estimator)
+        self._init_state()
+
+    # --- construction ------------------------------------------------------------------
+    def _make_core(self, estimator: Any) -> CellCore | ModuleCore:
+        cell = getattr(estimator, "cell_step", None)  # an exported step
+        if cell is None and hasattr(estimator, "step") and hasattr(estimator, "hidden_size"):
+            cell = _laa_cell(estimator)  # the LAA
+        if cell is None:
+            return ModuleCore(estimator, num_streams=self.num_streams)
+        return CellCore(
+            cell,
+            num_streams=self.num_streams,
+            target_dim=self.target_dim,
+            hidden_size=int(estimator.hidden_size),
+            carry_lstm_state=bool(estimator.carry_lstm_state),
+            dtype=estimator.dtype if hasattr(estimator, "dtype") else _weights_dtype(estimator),
+        )
+
+    def _init_state(self) -> None:
+        s, m = self.num_streams, self.measurement_dim
+        self.started = torch.zeros(s, dtype=torch.bool)
+        self.origin_s = torch.zeros(s, dtype=torch.float64)
+        self.stepped = torch.zeros(s, dtype=torch.bool)  # stepped once: past its start
+        self.slot = torch.zeros(s, dtype=torch.int64)  # the last slot stepped
+        self.latest_s = torch.full((s,), -math.inf, dtype=torch.float64)  # latest time seen
+        self.held = torch.zeros(s, m, dtype=torch.float64)  # y~
+        self.held_stamp = torch.zeros(s, dtype=torch.int64)  # its stamp (slot)
+        self.held_sent_s = torch.full((s,), -math.inf, dtype=torch.float64)
+        self.pending = torch.zeros(s, dtype=torch.bool)  # fresher y~ not yet stepped
+        self.held_control = torch.zeros(s, m - self.target_dim, dtype=torch.float64)  # known
+        self.last_estimate = torch.full((s, self.target_dim), math.nan, dtype=torch.float64)
+        self.last_age = torch.zeros(s, dtype=torch.int64)
+        self.counts = torch.zeros(s, len(COUNTERS), dtype=torch.int64)
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, **kwargs: Any) -> OnlineEstimator:
+        """The model of a checkpoint (a file or a run directory), configured from the
+        checkpoint's own config (system, ``dt``, age, known control); keyword arguments go
+        to :func:`laa_rl.online.models.estimator_from_checkpoint` (``estimator="laa"`` or a
+        baseline's name, ``age_key``) and to the constructor (``num_streams``, ``origin``)."""
+        from laa_rl.online.models import online_from_checkpoint
+
+        return online_from_checkpoint(cls, path, **kwargs)
+
+    @classmethod
+    def from_name(cls, name: str, *, models: str | Path | None = None, **kwargs: Any):
+        """The model named ``name`` in ``outputs/reference/models.json`` (or ``models``),
+        as :meth:`from_checkpoint`."""
+        from laa_rl.online.models import checkpoint_of_name
+
+        return cls.from_checkpoint(checkpoint_of_name(name, models), **kwargs)
+
+    # --- the clock ---------------------------------------------------------------------
+    def slot_of(self, time_s: torch.Tensor, streams: torch.Tensor) -> torch.Tensor:
+        """The slots (int64) of times ``time_s`` [K] on the grids of ``streams`` [K]."""
+        origin = self.origin_s.index_select(0, streams)
+        return torch.floor((time_s - origin) / self.dt + 0.5).to(torch.int64)
+
+    # --- packets -----------------------------------------------------------------------
+    def receive(
+        self,
+        measurement: Any,
+        sent_at: Any,
+        stream: int | Sequence[int] | torch.Tensor | None = None,
+        *,
+        received_at: Any = None,
+    ) -> None:
+        """Take one packet, or a batch (one per stream): its payload ``[measurement_dim]``
+        (``[K, measurement_dim]`` for ``K`` streams) and its send time in seconds.
+
+        ``stream``: an id, or ``K`` distinct ids (default: stream 0). ``received_at``: the
+        time of reception (seconds; default: the packet counts from the next
+        :meth:`estimate`). A bad packet raises ``ValueError`` and changes nothing.
+        """
+        streams, single = self._streams(stream)
+        payload = self._payload(measurement, streams.numel(), single)
+        sent_s = _finite_time("sent_at", sent_at, streams.numel())
+        recv_s = None
+        if received_at is not None:
+            recv_s = _finite_time("received_at", received_at, streams.numel())
+            self._check_forward("received_at", recv_s, streams)
+            stepped = self.stepped.index_select(0, streams)
+            if bool(stepped.any()):  # the slots before the reception, without the packet
+                rows = streams[stepped]
+                self._advance(rows, self.slot_of(recv_s[stepped], rows) - 1)
+            self.latest_s.index_copy_(0, streams, recv_s)
+        self._stage(streams, payload, sent_s)
+
+    def receive_packet(self, packet: Mapping[str, Any]) -> None:
+        """:meth:`receive` from a mapping with ``measurement`` and ``sent_at`` (and
+        optionally ``stream``, ``received_at``); ``ValueError`` naming a missing or unknown
+        field."""
+        if not isinstance(packet, Mapping):
+            raise ValueError(f"a packet is a mapping of fields, got {type(packet).__name__}")
+        missing = [f for f in PACKET_FIELDS if packet.get(f) is None]
+        unknown = sorted(set(packet) - set(PACKET_FIELDS) - set(OPTIONAL_PACKET_FIELDS))
+        if missing or unknown:
+            raise ValueError(
+                f"packet fields: missing {missing}, unknown {unknown}; a packet has "
+                f"{list(PACKET_FIELDS)} and optionally {list(OPTIONAL_PACKET_FIELDS)}"
+            )
+        self.receive(
+            packet["measurement"],
+            packet["sent_at"],
+            packet.get("stream"),
+            received_at=packet.get("received_at"),
+        )
+
+    def _stage(self, streams: torch.Tensor, payload: torch.Tensor, sent_s: torch.Tensor) -> None:
+        """Make the fresher packets the held ``y~`` (used from the next slot stepped)."""
+        new = ~self.started.index_select(0, streams)
+        if bool(new.any()):  # a stream's first packet sets its grid (slot 0 at its sent_at)
+            rows = streams[new]
+            origin = sent_s[new] if self.origin is None else torch.full_like(rows, 0.0).double()
+            if self.origin is not None:
+                origin.fill_(self.origin)
+            self.origin_s.index_copy_(0, rows, origin)
+            self.started.index_fill_(0, rows, True)
+        held_sent = self.held_sent_s.index_select(0, streams)
+        fresher = sent_s > held_sent
+        same = (sent_s == held_sent) & (payload == self.held.index_select(0, streams)).all(-1)
+        for column, counted in enumerate((fresher, ~fresher & ~same, same)):
+            self.counts[:, column].index_add_(0, streams, counted.long())
+        rows = streams[fresher]
+        if rows.numel():
+            self.held.index_copy_(0, rows, payload[fresher])
+            self.held_sent_s.index_copy_(0, rows, sent_s[fresher])
+            self.held_stamp.index_copy_(0, rows, self.slot_of(sent_s[fresher], rows))
+            self.pending.index_fill_(0, rows, True)
+
+    # --- estimates ---------------------------------------------------------------------
+    def estimate(
+        self,
+        now: Any,
+        stream: int | Sequence[int] | torch.Tensor | None = None,
+        *,
+        control: Any = None,
+    ) -> OnlineEstimate:
+        """The estimate of the state at time ``now`` (seconds) of ``stream`` (an id, ids,
+        or ``None``: every stream if there are several, else stream 0), with its age and
+        error bar.
+
+        Steps each stream slot by slot to the slot of ``now``. ``control``: the applied
+        control ``[control_dim]`` (``[K, control_dim]``), required by a known-control model
+        and refused by others. ``ValueError`` (nothing changed) for a stream without a
+        packet yet, ``now`` before the latest time the stream has seen, or a bad control.
+        """
+        if stream is None and self.num_streams > 1:
+            stream = torch.arange(self.num_streams)
+        streams, single = self._streams(stream)
+        now_s = _finite_time("now", now, 1)
+        control_t = self._control(control, streams.numel(), single)
+        not_started = streams[~self.started.index_select(0, streams)]
+        if not_started.numel():
+            raise ValueError(
+                f"stream(s) {not_started.tolist()} have received no packet yet: an estimate "
+                "starts from a stream's first measurement"
+            )
+        times = now_s.expand(streams.numel())
+        self._check_forward("now", times, streams)
+        self.latest_s.index_copy_(0, streams, times)
+        if control_t is not None:
+            self.held_control.index_copy_(0, streams, control_t)
+        self._advance(streams, self.slot_of(times, streams))
+        return self._result(streams, single, float(now_s[0]))
+
+    def _advance(self, streams: torch.Tensor, target: torch.Tensor) -> None:
+        """Step ``streams`` [K] slot by slot up to the slots ``target`` [K]. A stream not
+        stepped yet starts at the stamp of its freshest packet (``is_init`` there); one
+        whose start lies after its target (its first packet sent in the future of now) has
+        its stamp clamped to the target (:class:`ClockSkewWarning`)."""
+        fresh = streams[~self.stepped.index_select(0, streams)]
+        if fresh.numel():
+            start = self.held_stamp.index_select(0, fresh)
+            fresh_target = target[~self.stepped.index_select(0, streams)]
+            late = start > fresh_target
+            if bool(late.any()):
+                self._shift_grid(fresh[late], start[late] - fresh_target[late])
+            self.slot.index_copy_(0, fresh, self.held_stamp.index_select(0, fresh) - 1)
+        steps = target - self.slot.index_select(0, streams)
+        if streams.numel() == 0 or int(steps.max()) <= 0:
+            return
+        every = streams.numel() == self.num_streams and bool(
+            (streams == torch.arange(self.num_streams)).all()
+        )
+        for j in range(int(steps.max())):
+            active = steps > j
+            if bool(active.all()):
+                self._step(None if every else streams)
+            else:
+                self._step(streams[active])
+
+    def _shift_grid(self, rows: torch.Tensor, shift: torch.Tensor) -> None:
+        warnings.warn(
+            f"stream(s) {rows.tolist()}: first packet sent {shift.tolist()} slot(s) after the "
+            "time it is used at; its stamp is clamped to that time (clock skew?)",
+            ClockSkewWarning,
+            stacklevel=4,
+        )
+        self.counts[:, 3].index_add_(0, rows, torch.ones_like(rows))
+        self.held_stamp.index_add_(0, rows, -shift)
+
+    def _step(self, rows: torch.Tensor | None) -> None:
+        """One slot of ``rows`` (``None``: every stream)."""
+        slot = _take(self.slot, rows) + 1
+        stamp = _take(self.held_stamp, rows)
+        future = stamp > slot
+        if bool(future.any()):
+            stamp = self._clamp_stamps(rows, future, slot, stamp)
+        is_init = ~_take(self.stepped, rows)
+        y_tilde = _take(self.held, rows)
+        lag = slot - stamp
+        age_state = lag.double()
+        if self.known_control:
+            control = _take(self.held_control, rows)
+            y_tilde = torch.cat([y_tilde[:, : self.target_dim], control], -1)
+            age = torch.stack([age_state, torch.zeros_like(age_state)], -1)
+        else:
+            age = torch.stack([age_state, age_state], -1)
+        received = _take(self.pending, rows) & ~is_init
+        estimate = self.core.step(rows, y_tilde, age, received, is_init)
+        if rows is None:
+            self.slot.copy_(slot)
+            self.stepped.fill_(True)
+            self.pending.fill_(False)
+            self.last_estimate.copy_(estimate)
+            self.last_age.copy_(lag)
+        else:
+            self.slot.index_copy_(0, rows, slot)
+            self.stepped.index_fill_(0, rows, True)
+            self.pending.index_fill_(0, rows, False)
+            self.last_estimate.index_copy_(0, rows, estimate)
+            self.last_age.index_copy_(0, rows, lag)
+
+    def _clamp_stamps(
+        self, rows: torch.Tensor | None, future: torch.Tensor, slot: torch.Tensor, stamp
+    ) -> torch.Tensor:
+        ids = (torch.arange(self.num_streams) if rows is None else rows)[future]
+        warnings.warn(
+            f"stream(s) {ids.tolist()}: a packet's sent_at is "
+            f"{(stamp - slot)[future].tolist()} slot(s) in the future of the slot it is used "
+            "at; its stamp is clamped to that slot (age 0; clock skew?)",
+            ClockSkewWarning,
+            stacklevel=5,
+        )
+        self.counts[:, 3].index_add_(0, ids, torch.ones_like(ids))
+        stamp = torch.where(future, slot, stamp)
+        _put(self.held_stamp, rows, stamp)
+        return stamp
+
+    def _result(self, streams: torch.Tensor, single: bool, now_s: float) -> OnlineEstimate:
+        age_slots = self.last_age.index_select(0, streams)
+        estimate = self.last_estimate.index_select(0, streams)
+        if self.error_table is None:
+            error = torch.full_like(estimate, math.nan)
+        else:
+            error = self.error_table.at(age_slots)
+        out = OnlineEstimate(
+            estimate=estimate,
+            age_s=age_slots.double() * self.dt,
+            age_slots=age_slots,
+            error=error,
+            slot=self.slot.index_select(0, streams),
+            time_s=now_s,
+        )
+        if single:
+            out.estimate, out.error = out.estimate[0], out.error[0]
+            out.age_s, out.age_slots, out.slot = out.age_s[0], out.age_slots[0], out.slot[0]
+        return out
+
+    # --- checks ------------------------------------------------------------------------
+    def _streams(self, stream: Any) -> tuple[torch.Tensor, bool]:
+        """``(ids int64 [K], single)``; ``ValueError`` for ids out of range or repeated."""
+        if stream is None:
+            stream = 0
+        single = isinstance(stream, int) and not isinstance(stream, bool)
+        ids = torch.as_tensor(stream)
+        if ids.dtype == torch.bool or ids.is_floating_point() or ids.is_complex():
+            raise ValueError(f"stream={stream!r} must be an integer id or a sequence of them")
+        ids = ids.to(torch.int64).reshape(-1)
+        bad = ids[(ids < 0) | (ids >= self.num_streams)]
+        if bad.numel():
+            raise ValueError(
+                f"stream id(s) {bad.tolist()} out of range: this estimator has "
+                f"num_streams={self.num_streams} (ids 0 .. {self.num_streams - 1})"
+            )
+        if ids.unique().numel() != ids.numel():
+            raise ValueError(f"stream ids {ids.tolist()} repeat: one packet per stream a call")
+        return ids, single
+
+    def _payload(self, measurement: Any, count: int, single: bool) -> torch.Tensor:
+        """The payload as float64 [count, measurement_dim]; ``ValueError`` naming the
+        packet's shape or dtype and the model's when they do not fit."""
+        if measurement is None:
+            raise ValueError("measurement is missing (the packet's payload)")
+        try:
+            y = torch.as_tensor(measurement, dtype=_payload_dtype(measurement))
+        except (TypeError, ValueError, RuntimeError) as err:
+            raise ValueError(f"measurement={measurement!r} is not a payload ({err})") from None
+        if not y.is_floating_point():
+            raise ValueError(
+                f"measurement has dtype {y.dtype}; a payload is floating point "
+                f"(float32 or float64 with measurement_dim={self.measurement_dim} entries)"
+            )
+        expected = (self.measurement_dim,) if single else (count, self.measurement_dim)
+        if tuple(y.shape) != expected and not (not single and count == 1 and y.dim() == 1):
+            raise ValueError(
+                f"measurement has shape {list(y.shape)}; {self.description} takes "
+                f"{list(expected)} (measurement_dim={self.measurement_dim}"
+                f"{'' if single else f', {count} stream(s)'})"
+            )
+        y = y.to(torch.float64).reshape(count, self.measurement_dim)
+        if not bool(torch.isfinite(y).all()):
+            raise ValueError(f"measurement {y.tolist()} has NaN or inf entries: refused")
+        return y
+
+    def _control(self, control: Any, count: int, single: bool) -> torch.Tensor | None:
+        """The applied control as float64 [count, control_dim] (known control), or None."""
+        control_dim = self.measurement_dim - self.target_dim
+        if not self.known_control:
+            if control is not None:
+                raise ValueError(
+                    f"control= is for a known-control model; {self.description} reads the "
+                    "control from the packets"
+                )
+            return None
+        if control is None:
+            raise ValueError(
+                f"{self.description} is a known-control model: pass control= (the applied "
+                f"control, {control_dim} entries per stream)"
+            )
+        try:
+            u = torch.as_tensor(control, dtype=_payload_dtype(control))
+        except (TypeError, ValueError, RuntimeError) as err:
+            raise ValueError(f"control={control!r} is not a control ({err})") from None
+        if not u.is_floating_point():
+            raise ValueError(f"control has dtype {u.dtype}; it is floating point")
+        if u.numel() != count * control_dim:
+            raise ValueError(
+                f"control has shape {list(u.shape)}; {self.description} takes "
+                f"{control_dim} entries per stream ({count} stream(s))"
+            )
+        u = u.to(torch.float64).reshape(count, control_dim)
+        if not bool(torch.isfinite(u).all()):
+            raise ValueError(f"control {u.tolist()} has NaN or inf entries: refused")
+        return u
+
+    def _check_forward(self, name: str, times: torch.Tensor, streams: torch.Tensor) -> None:
+        latest = self.latest_s.index_select(0, streams)
+        back = times < latest
+        if bool(back.any()):
+            raise ValueError(
+                f"{name}={times[back].tolist()} s is before the latest time stream(s) "
+                f"{streams[back].tolist()} have seen ({latest[back].tolist()} s): time "
+                "cannot go backwards"
+            )
+
+    # --- counters and state ------------------------------------------------------------
+    def stats(self, stream: int = 0) -> dict[str, int]:
+        """The packet counters of ``stream``: ``accepted``, ``stale``, ``duplicate``,
+        ``future`` (stamps clamped for clock skew)."""
+        streams, _ = self._streams(stream)
+        return dict(zip(COUNTERS, self.counts[int(streams[0])].tolist(), strict=True))
+
+    #: the tensors of :meth:`state_dict` besides the core's
+    STATE_NAMES = (
+        "started",
+        "stepped",
+        "origin_s",
+        "slot",
+        "latest_s",
+        "held",
+        "held_stamp",
+        "held_sent_s",
+        "pending",
+        "held_control",
+        "last_estimate",
+        "last_age",
+        "counts",
+    )
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """Every stream's state as plain tensors (``torch.save`` it; it loads with
+        ``torch.load(weights_only=True)``): held measurement, stamps, clock, counters and
+        the estimator's recurrent state (``core.<name>``)."""
+        if isinstance(self.core, ModuleCore) and self.core.per_stream:
+            raise NotImplementedError(
+                f"{type(self.estimator).__name__} keeps its history in the module (not in "
+                "tensors this class holds); its online state cannot be saved"
+            )
+        out = {name: getattr(self, name).clone() for name in self.STATE_NAMES}
+        out.update({f"core.{k}": v.clone() for k, v in self.core.state.items()})
+        return out
+
+    def load_state_dict(self, state: Mapping[str, torch.Tensor]) -> None:
+        """Restore :meth:`state_dict` (checked first: every entry, with its shape and
+        dtype, or ``ValueError`` and nothing changed)."""
+        own = self.state_dict()
+        missing = sorted(set(own) - set(state))
+        unknown = sorted(set(state) - set(own))
+        if missing or unknown:
+            raise ValueError(f"state: missing entries {missing}, unknown entries {unknown}")
+        for name, value in own.items():
+            given = state[name]
+            if not isinstance(given, torch.Tensor) or given.shape != value.shape:
+                shape = list(given.shape) if isinstance(given, torch.Tensor) else type(given)
+                raise ValueError(
+                    f"state[{name!r}] is {shape}; this estimator has {list(value.shape)}"
+                )
+            if given.dtype != value.dtype:
+                raise ValueError(f"state[{name!r}] has dtype {given.dtype}; expected {value.dtype}")
+        for name in self.STATE_NAMES:
+            getattr(self, name).copy_(state[name])
+        for key, value in self.core.state.items():
+            value.copy_(state[f"core.{key}"])
+
+
+def _take(value: torch.Tensor, rows: torch.Tensor | None) -> torch.Tensor:
+    return value if rows is None else value.index_select(0, rows)
+
+
+def _put(dest: torch.Tensor, rows: torch.Tensor | None, value: torch.Tensor) -> None:
+    if rows is None:
+        dest.copy_(value)
+    else:
+        dest.index_copy_(0, rows, value)
+
+
+def _laa_cell(laa: torch.nn.Module):
+    """The LAA's :meth:`~laa_rl.estimators.laa.LAA.step`, reading the age only if it is an
+    input of the model."""
+    use_age = bool(laa.use_age)
+
+    def cell(prev, y_tilde, age, h, c):
+        return laa.step(prev, y_tilde, age if use_age else None, h, c)
+
+    return cell
+
+
+def _payload_dtype(value: Any) -> torch.dtype | None:
+    """float64 for a list of Python floats (kept exact), else the value's own dtype (so an
+    integer or bool payload is seen as one, and refused)."""
+    if isinstance(value, (list, tuple)) and _is_real(value):
+        flat = _flatten(value)
+        return torch.float64 if any(isinstance(v, float) for v in flat) else None
+    return None
+
+
+def _flatten(value: Any) -> list:
+    if isinstance(value, (list, tuple)):
+        return [x for v in value for x in _flatten(v)]
+    return [value]
+
+
+def _weights_dtype(module: torch.nn.Module) -> torch.dtype:
+    return next(module.parameters()).dtype

@@ -1,0 +1,264 @@
+"""The online estimator: replaying a simulated rollout's packets gives the simulator's
+estimates slot by slot (LAA and every filter, both systems), the packet policy (stale,
+duplicate, clock skew, bad packets), the time mapping, batches of streams and saved state.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import warnings
+
+import pytest
+import torch
+from _online_replay import replay, rollout
+
+from laa_rl.estimators import HoldEstimator, KalmanFilterEstimator, UKFEstimator
+from laa_rl.factories import make_baseline
+from laa_rl.online import ClockSkewWarning, OnlineEstimator
+
+LV = "fig4_age_vs_noage/linear_vehicle_pq-q03_p01_estimator.use_age-True"
+CP = "fig4_age_vs_noage/cartpole_pq-q03_p01_estimator.use_age-True"
+LV_KNOWN = "fig3_known_control/linear_vehicle_network.p-0.1"
+CP_KNOWN = "fig3_known_control/cartpole_network.p-0.1"
+LV_NOAGE = "fig4_age_vs_noage/linear_vehicle_pq-q03_p01_estimator.use_age-False"
+
+# (model name, estimator, system, known control)
+CASES = [
+    (LV, "laa", "linear_vehicle", False),
+    (LV_NOAGE, "laa", "linear_vehicle", False),
+    (LV, "hold", "linear_vehicle", False),
+    (LV, "kalman_noise", "linear_vehicle", False),
+    (LV, "kalman_held", "linear_vehicle", False),
+    (LV_KNOWN, "laa", "linear_vehicle", True),
+    (LV_KNOWN, "kalman_known", "linear_vehicle", True),
+    (CP, "laa", "cartpole", False),
+    (CP, "hold", "cartpole", False),
+    (CP, "ukf_held", "cartpole", False),
+    (CP_KNOWN, "laa", "cartpole", True),
+    (CP_KNOWN, "ukf_known", "cartpole", True),
+]
+
+
+@pytest.mark.parametrize(("name", "estimator", "system", "known"), CASES)
+def test_replayed_packets_give_the_simulators_estimates(name, estimator, system, known):
+    slots = 160 if system == "linear_vehicle" else 400
+    td = rollout(system, 0.2, 0.3, known_control=known, envs=3, slots=slots, seed=5)
+    online = OnlineEstimator.from_name(name, estimator=estimator, num_streams=3)
+    assert online.known_control == known
+    with torch.no_grad():
+        expected = online.estimator.filter_sequence(td.clone())[online.estimator.out_key]
+    got = replay(online, td, known_control=known)
+    assert bool(td["received"].sum() > 20)  # packets arrived (and aged ones: q < 1)
+    scale = expected.abs().amax((0, 1)).double().clamp_min(1.0)
+    torch.testing.assert_close(got / scale, expected.double() / scale, rtol=0, atol=1e-6)
+    counts = online.counts.sum(0)
+    assert int(counts[0]) == int(td["received"].sum()) + 3  # + each stream's first packet
+    assert int(counts[1:].sum()) == 0
+
+
+def test_from_checkpoint_takes_the_models_config():
+    cart = OnlineEstimator.from_name(CP_KNOWN)
+    assert cart.dt == pytest.approx(0.01)  # conf/system/cartpole.yaml
+    assert cart.known_control and cart.measurement_dim == 4 and cart.target_dim == 3
+    vehicle = OnlineEstimator.from_name(LV)
+    assert vehicle.dt == pytest.approx(0.1) and not vehicle.known_control
+    with pytest.raises(ValueError, match="no model named 'nope'"):
+        OnlineEstimator.from_name("nope")
+    with pytest.raises(ValueError, match="measurement_dim=6"):
+        vehicle.receive(torch.zeros(4), 0.0)  # a cartpole packet to the vehicle's model
+    with pytest.raises(ValueError, match=r"has shape \[4\]"):
+        vehicle.receive(torch.zeros(4), 0.0)
+
+
+def _hold(**kwargs) -> OnlineEstimator:
+    return OnlineEstimator(HoldEstimator(2, 3), dt=0.1, **kwargs)
+
+
+def test_seconds_map_to_the_nearest_slot_of_dt():
+    online = _hold()
+    online.receive([1.0, 2.0, 0.0], sent_at=1.02)  # slot 0 of this stream
+    out = online.estimate(1.34)  # (1.34 - 1.02) / 0.1 = 3.2 -> slot 3
+    assert int(out.slot) == 3 and int(out.age_slots) == 3
+    assert float(out.age_s) == pytest.approx(0.3)
+    assert out.estimate.tolist() == [1.0, 2.0]
+    online.receive([5.0, 6.0, 0.0], sent_at=1.26)  # 2.4 -> stamp 2
+    out = online.estimate(1.55)  # 5.3 -> slot 5: age 3
+    assert (int(out.slot), int(out.age_slots)) == (5, 3)
+    assert out.estimate.tolist() == [5.0, 6.0]
+    assert math.isnan(float(out.error[0]))  # no error table given
+    grid = _hold(origin=0.0)  # one grid for every stream: slot 0 at t = 0
+    grid.receive([1.0, 2.0, 0.0], sent_at=1.02)  # slot 10
+    assert int(grid.estimate(1.34).age_slots) == 3  # slot 13
+
+
+def test_stale_and_duplicate_packets_update_nothing_and_are_counted():
+    online = _hold()
+    online.receive([1.0, 1.0, 0.0], sent_at=0.0)
+    online.receive([2.0, 2.0, 0.0], sent_at=0.5)
+    online.receive([3.0, 3.0, 0.0], sent_at=0.3)  # older than the freshest: stale
+    online.receive([2.0, 2.0, 0.0], sent_at=0.5)  # the freshest again: a duplicate
+    online.receive([9.0, 9.0, 0.0], sent_at=0.5)  # same time, other payload: not fresher
+    out = online.estimate(0.8)
+    assert out.estimate.tolist() == [2.0, 2.0] and int(out.age_slots) == 3
+    assert online.stats() == {"accepted": 2, "stale": 2, "duplicate": 1, "future": 0}
+
+
+def test_a_packet_from_the_future_is_clamped_with_a_warning():
+    online = _hold()
+    online.receive([1.0, 1.0, 0.0], sent_at=0.0)
+    online.estimate(1.0)
+    online.receive([2.0, 2.0, 0.0], sent_at=1.5, received_at=1.1)  # 4 slots ahead
+    with pytest.warns(ClockSkewWarning, match="future"):
+        out = online.estimate(1.1)
+    assert out.estimate.tolist() == [2.0, 2.0] and int(out.age_slots) == 0
+    assert int(online.estimate(1.3).age_slots) == 2  # its stamp is the clamped slot
+    assert online.stats()["future"] == 1
+    first = _hold()  # a stream's first packet: its grid is shifted to start now
+    first.receive([1.0, 1.0, 0.0], sent_at=5.0)
+    with pytest.warns(ClockSkewWarning):
+        assert int(first.estimate(4.0).age_slots) == 0
+    assert int(first.estimate(4.2).age_slots) == 2
+
+
+def test_time_going_backwards_is_refused():
+    online = _hold()
+    online.receive([1.0, 1.0, 0.0], sent_at=0.0)
+    online.estimate(1.0)
+    before = online.state_dict()
+    with pytest.raises(ValueError, match="cannot go backwards"):
+        online.estimate(0.9)
+    with pytest.raises(ValueError, match="cannot go backwards"):
+        online.receive([2.0, 2.0, 0.0], sent_at=0.5, received_at=0.95)
+    _assert_same_state(online.state_dict(), before)
+
+
+Y = [1.0, 1.0, 0.0, 0.0, 0.0, 0.0]
+BAD_PACKETS = [
+    ({"measurement": [1.0, math.nan, *Y[2:]], "sent_at": 0.5}, "NaN or inf"),
+    ({"measurement": [1.0, math.inf, *Y[2:]], "sent_at": 0.5}, "NaN or inf"),
+    ({"measurement": Y[:4], "sent_at": 0.5}, r"shape \[4\].*measurement_dim=6"),
+    ({"measurement": [Y], "sent_at": 0.5}, r"shape \[1, 6\]"),
+    ({"measurement": [1, 1, 0, 0, 0, 0], "sent_at": 0.5}, "dtype torch.int64"),
+    ({"measurement": [True] * 6, "sent_at": 0.5}, "dtype torch.bool"),
+    ({"measurement": Y, "sent_at": math.nan}, "sent_at.*finite"),
+    ({"measurement": Y, "sent_at": "0.5"}, "not a time in seconds"),
+    ({"measurement": "1 1 0", "sent_at": 0.5}, "not a payload"),
+    ({"measurement": Y}, r"missing \['sent_at'\]"),
+    ({"sent_at": 0.5}, r"missing \['measurement'\]"),
+    ({"measurement": Y, "sent_at": 0.5, "sent": 1}, r"unknown \['sent'\]"),
+    ({"measurement": Y, "sent_at": 0.5, "stream": 3}, "out of range"),
+    ({"measurement": Y, "sent_at": 0.5, "received_at": 0.1}, "cannot go backwards"),
+]
+
+
+@pytest.mark.parametrize(("packet", "message"), BAD_PACKETS)
+def test_a_bad_packet_is_refused_and_changes_nothing(packet, message):
+    def fed(bad: bool) -> OnlineEstimator:
+        online = OnlineEstimator.from_name(LV, estimator="laa")
+        online.receive_packet({"measurement": [1.0, 2.0, 0.5, 0.0, 0.1, 0.0], "sent_at": 0.0})
+        online.estimate(0.3)
+        if bad:
+            before = online.state_dict()
+            with pytest.raises(ValueError, match=message):
+                online.receive_packet(packet)
+            _assert_same_state(online.state_dict(), before)
+        online.receive([3.0, 2.0, 0.5, 0.0, 0.1, 0.0], sent_at=0.4, received_at=0.5)
+        return online
+
+    clean, after_bad = fed(False), fed(True)
+    for now in (0.5, 0.9):
+        torch.testing.assert_close(after_bad.estimate(now).estimate, clean.estimate(now).estimate)
+
+
+def _assert_same_state(a: dict, b: dict) -> None:
+    assert a.keys() == b.keys()
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], equal_nan=True, rtol=0, atol=0)
+
+
+def test_estimate_needs_a_packet_and_a_known_control_model_a_control():
+    online = _hold(num_streams=2)
+    online.receive([1.0, 1.0, 0.0], 0.0, stream=1)
+    with pytest.raises(ValueError, match=r"stream\(s\) \[0\] have received no packet"):
+        online.estimate(0.5)
+    assert online.estimate(0.5, stream=1).estimate.tolist() == [1.0, 1.0]
+    with pytest.raises(ValueError, match="known-control model"):
+        online.estimate(0.6, stream=1, control=[0.0])
+    known = OnlineEstimator.from_name(LV_KNOWN)
+    known.receive(torch.zeros(6), 0.0)
+    with pytest.raises(ValueError, match="pass control="):
+        known.estimate(0.1)
+    with pytest.raises(ValueError, match="2 entries per stream"):
+        known.estimate(0.1, control=[0.0, 0.0, 0.0])
+
+
+def test_a_batch_of_streams_equals_separate_estimators():
+    td = rollout("linear_vehicle", 0.2, 0.3, known_control=False, envs=3, slots=60, seed=2)
+    batch = OnlineEstimator.from_name(LV, num_streams=3)
+    singles = [OnlineEstimator.from_name(LV) for _ in range(3)]
+    dt = batch.dt
+    rng = torch.Generator().manual_seed(0)
+    times = {}  # each stream asks for estimates at its own times
+    for n, single in enumerate(singles):
+        single.receive(td["received_measurement"][n, 0], 0.0, received_at=0.0)
+        asks = torch.rand(60, generator=rng) < 0.4
+        times[n] = [t for t in range(60) if asks[t]]
+    batch.receive(td["received_measurement"][:, 0], torch.zeros(3), [0, 1, 2], received_at=0.0)
+    for t in range(1, 60):
+        ids = td["delivered"][:, t, 0].nonzero()[:, 0]
+        if ids.numel():
+            payload, stamp = td["delivered_measurement"][ids, t], td["delivered_stamp"][ids, t, 0]
+            batch.receive(payload, stamp.double() * dt, ids, received_at=t * dt)
+            for k, n in enumerate(ids.tolist()):
+                singles[n].receive(payload[k], float(stamp[k]) * dt, received_at=t * dt)
+        for n in range(3):
+            if t in times[n]:
+                got = batch.estimate(t * dt, n).estimate
+                torch.testing.assert_close(got, singles[n].estimate(t * dt).estimate)
+
+
+@pytest.mark.parametrize("estimator", ["laa", "hold"])
+def test_saved_state_restores_a_stream(estimator):
+    td = rollout("linear_vehicle", 0.2, 0.3, known_control=False, envs=2, slots=80, seed=3)
+    first = OnlineEstimator.from_name(LV, estimator=estimator, num_streams=2)
+    whole = replay(first, td)
+    half = td[:, :40]
+    online = OnlineEstimator.from_name(LV, estimator=estimator, num_streams=2)
+    replay(online, half)
+    buffer = io.BytesIO()
+    torch.save(online.state_dict(), buffer)
+    buffer.seek(0)
+    restored = OnlineEstimator.from_name(LV, estimator=estimator, num_streams=2)
+    restored.load_state_dict(torch.load(buffer, weights_only=True))
+    dt = restored.dt
+    for t in range(40, 80):
+        ids = td["delivered"][:, t, 0].nonzero()[:, 0]
+        if ids.numel():
+            stamp_s = td["delivered_stamp"][ids, t, 0].double() * dt
+            restored.receive(td["delivered_measurement"][ids, t], stamp_s, ids, received_at=t * dt)
+        torch.testing.assert_close(restored.estimate(t * dt).estimate, whole[:, t])
+    with pytest.raises(ValueError, match="missing entries"):
+        restored.load_state_dict({})
+
+
+@pytest.mark.parametrize("name", ["ukf", "kalman"])
+def test_state_of_a_filter_with_module_history_is_not_saved_silently(name):
+    module = UKFEstimator("held") if name == "ukf" else KalmanFilterEstimator("noise")
+    online = OnlineEstimator(module, dt=0.01)
+    online.receive(torch.zeros(module.measurement_dim), 0.0)
+    online.estimate(0.05)
+    with pytest.raises(NotImplementedError, match="keeps its history in the module"):
+        online.state_dict()
+
+
+def test_any_estimator_module_can_be_wrapped():
+    kf = make_baseline("kalman_noise", {"name": "linear_vehicle", "env": {}}, (6, 4), "age")
+    assert isinstance(kf, KalmanFilterEstimator)
+    online = OnlineEstimator(kf, dt=0.1)
+    online.receive([0.0, 0.0, 1.0, -2.0, 0.0, 0.0], 0.0)
+    out = online.estimate(0.5)  # the KF predicts 5 slots at constant velocity
+    torch.testing.assert_close(out.estimate[:2], torch.tensor([0.5, -1.0], dtype=torch.float64))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        online.estimate(0.6)
