@@ -222,6 +222,29 @@ class OnlineEstimator:
 
         return cls.from_checkpoint(checkpoint_of_name(name, models), **kwargs)
 
+    @classmethod
+    def from_export(cls, path: str | Path, **kwargs: Any) -> OnlineEstimator:
+        """The LAA step exported to ``path`` (:func:`laa_rl.online.export.export_laa_step`),
+        with the ``dt``, known control and error table stored in it; keyword arguments go to
+        the constructor."""
+        from laa_rl.online.export import load_exported_step
+
+        step = load_exported_step(path)
+        meta = step.meta
+        if "dt" not in meta:
+            raise ValueError(f"{path} does not store the model's dt: export it with dt=")
+        table = meta.get("error_by_age")
+        options = {
+            "dt": float(meta["dt"]),
+            "known_control": bool(meta.get("known_control", False)),
+            "error_table": None
+            if table is None
+            else ErrorByAge.from_dict(table, meta["components"]),
+            "description": f"the LAA exported to {path}",
+            **kwargs,
+        }
+        return cls(step, **options)
+
     # --- the clock ---------------------------------------------------------------------
     def slot_of(self, time_s: torch.Tensor, streams: torch.Tensor) -> torch.Tensor:
         """The slots (int64) of times ``time_s`` [K] on the grids of ``streams`` [K]."""
