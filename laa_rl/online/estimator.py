@@ -132,6 +132,7 @@ class OnlineEstimator:
         error_table: the estimator's :class:`~laa_rl.online.error_table.ErrorByAge`
             (``None``: the error bar is NaN).
         description: how the model is named in errors (e.g. its checkpoint).
+        components: the names of the estimated components (default ``y0, y1, ...``).
     """
 
     def __init__(
@@ -145,6 +146,7 @@ class OnlineEstimator:
         origin: float | None = None,
         error_table: ErrorByAge | None = None,
         description: str = "this estimator",
+        components: Sequence[str] | None = None,
     ) -> None:
         if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
             raise ValueError(f"dt={dt!r} must be a finite number of seconds > 0")
@@ -164,6 +166,10 @@ class OnlineEstimator:
         if dim is None:
             raise ValueError(f"{description} does not know its measurement_dim: pass it")
         self.measurement_dim = int(dim)
+        names = [f"y{i}" for i in range(self.target_dim)] if components is None else components
+        if len(names) != self.target_dim:
+            raise ValueError(f"components={list(names)} must name {self.target_dim} components")
+        self.components = [str(c) for c in names]
         if error_table is not None and error_table.rmse.shape[1] != self.target_dim:
             raise ValueError(
                 f"error table has {error_table.rmse.shape[1]} components; {description} "
@@ -241,6 +247,7 @@ class OnlineEstimator:
             if table is None
             else ErrorByAge.from_dict(table, meta["components"]),
             "description": f"the LAA exported to {path}",
+            "components": meta.get("components"),
             **kwargs,
         }
         return cls(step, **options)

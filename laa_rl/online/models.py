@@ -125,6 +125,7 @@ def online_from_checkpoint(
         known_control=info["known_control"],
         error_table=error_table_beside(Path(info["checkpoint"]), estimator),
         description=description,
+        components=info["components"],
         **kwargs,
     )
     online.info = info
