@@ -48,6 +48,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from laa_rl.online.cores import CellCore, ModuleCore
@@ -88,31 +89,39 @@ class OnlineEstimate:
     time_s: float
 
 
-def _finite_time(name: str, value: Any, count: int) -> torch.Tensor:
+def _array(name: str, value: Any, what: str) -> np.ndarray:
+    """``value`` (a number, a list, a numpy array or a tensor) as a numpy array;
+    ``ValueError`` naming ``name`` when it is not numbers."""
+    if isinstance(value, torch.Tensor):
+        return value.detach().cpu().numpy()
+    try:
+        out = np.asarray(value)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{name}={value!r} is not {what} ({err})") from None
+    if out.dtype.kind not in "biuf":
+        raise ValueError(f"{name}={value!r} is not {what} (dtype {out.dtype})")
+    return out
+
+
+def _finite_time(name: str, value: Any, count: int) -> np.ndarray:
     """``value`` as float64 [count] seconds; ``ValueError`` unless finite reals."""
     if value is None:
         raise ValueError(f"{name} is missing (a time in seconds on the estimator's clock)")
-    try:
-        t = torch.as_tensor(value, dtype=torch.float64 if _is_real(value) else None)
-    except (TypeError, ValueError, RuntimeError) as err:
-        raise ValueError(f"{name}={value!r} is not a time in seconds ({err})") from None
-    if t.dtype == torch.bool or t.is_complex() or not (t.is_floating_point() or t.dtype.is_signed):
+    if type(value) is float or type(value) is int:  # the common case, quickly
+        if not math.isfinite(value):
+            raise ValueError(f"{name}={[value]} must be finite (seconds)")
+        return np.full(count, float(value))
+    t = _array(name, value, "a time in seconds")
+    if t.dtype.kind not in "iuf":
         raise ValueError(f"{name} has dtype {t.dtype}; a time in seconds is a real number")
-    t = t.to(torch.float64).reshape(-1)
-    if t.numel() == 1 and count > 1:
-        t = t.expand(count)
-    if t.numel() != count:
-        raise ValueError(f"{name} has {t.numel()} entries for {count} packets")
-    if not bool(torch.isfinite(t).all()):
+    t = t.astype(np.float64).reshape(-1)
+    if t.size == 1 and count > 1:
+        t = np.repeat(t, count)
+    if t.size != count:
+        raise ValueError(f"{name} has {t.size} entries for {count} packets")
+    if not np.isfinite(t).all():
         raise ValueError(f"{name}={t.tolist()} must be finite (seconds)")
     return t
-
-
-def _is_real(value: Any) -> bool:
-    """A Python real number or a (nested) list of them (read as float64, not float32)."""
-    if isinstance(value, (list, tuple)):
-        return all(_is_real(v) for v in value)
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
 class OnlineEstimator:
@@ -195,20 +204,22 @@ class OnlineEstimator:
         )
 
     def _init_state(self) -> None:
+        """The per-stream bookkeeping, in numpy (cheap per element; saved as tensors)."""
         s, m = self.num_streams, self.measurement_dim
-        self.started = torch.zeros(s, dtype=torch.bool)
-        self.origin_s = torch.zeros(s, dtype=torch.float64)
-        self.stepped = torch.zeros(s, dtype=torch.bool)  # stepped once: past its start
-        self.slot = torch.zeros(s, dtype=torch.int64)  # the last slot stepped
-        self.latest_s = torch.full((s,), -math.inf, dtype=torch.float64)  # latest time seen
-        self.held = torch.zeros(s, m, dtype=torch.float64)  # y~
-        self.held_stamp = torch.zeros(s, dtype=torch.int64)  # its stamp (slot)
-        self.held_sent_s = torch.full((s,), -math.inf, dtype=torch.float64)
-        self.pending = torch.zeros(s, dtype=torch.bool)  # fresher y~ not yet stepped
-        self.held_control = torch.zeros(s, m - self.target_dim, dtype=torch.float64)  # known
-        self.last_estimate = torch.full((s, self.target_dim), math.nan, dtype=torch.float64)
-        self.last_age = torch.zeros(s, dtype=torch.int64)
-        self.counts = torch.zeros(s, len(COUNTERS), dtype=torch.int64)
+        self.started = np.zeros(s, dtype=bool)  # a packet has come
+        self.origin_s = np.zeros(s)  # seconds of slot 0 of the stream's grid
+        self.stepped = np.zeros(s, dtype=bool)  # stepped once: past its start
+        self.slot = np.zeros(s, dtype=np.int64)  # the last slot stepped
+        self.latest_s = np.full(s, -math.inf)  # the latest time seen
+        self.held = np.zeros((s, m))  # y~
+        self.held_stamp = np.zeros(s, dtype=np.int64)  # its stamp (slot)
+        self.held_sent_s = np.full(s, -math.inf)  # its sent_at
+        self.pending = np.zeros(s, dtype=bool)  # a fresher y~ not yet stepped
+        self.held_control = np.zeros((s, m - self.target_dim))  # known control, held
+        self.last_estimate = np.full((s, self.target_dim), math.nan)
+        self.last_age = np.zeros(s, dtype=np.int64)
+        self.counts = np.zeros((s, len(COUNTERS)), dtype=np.int64)
+        self._all = np.arange(s)
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, **kwargs: Any) -> OnlineEstimator:
@@ -253,10 +264,9 @@ class OnlineEstimator:
         return cls(step, **options)
 
     # --- the clock ---------------------------------------------------------------------
-    def slot_of(self, time_s: torch.Tensor, streams: torch.Tensor) -> torch.Tensor:
-        """The slots (int64) of times ``time_s`` [K] on the grids of ``streams`` [K]."""
-        origin = self.origin_s.index_select(0, streams)
-        return torch.floor((time_s - origin) / self.dt + 0.5).to(torch.int64)
+    def slot_of(self, time_s: np.ndarray, streams: np.ndarray) -> np.ndarray:
+        """The slots (int64) of times ``time_s`` [K] (s) on the grids of ``streams`` [K]."""
+        return np.floor((time_s - self.origin_s[streams]) / self.dt + 0.5).astype(np.int64)
 
     # --- packets -----------------------------------------------------------------------
     def receive(
@@ -275,17 +285,16 @@ class OnlineEstimator:
         :meth:`estimate`). A bad packet raises ``ValueError`` and changes nothing.
         """
         streams, single = self._streams(stream)
-        payload = self._payload(measurement, streams.numel(), single)
-        sent_s = _finite_time("sent_at", sent_at, streams.numel())
-        recv_s = None
+        payload = self._payload(measurement, streams.size, single)
+        sent_s = _finite_time("sent_at", sent_at, streams.size)
         if received_at is not None:
-            recv_s = _finite_time("received_at", received_at, streams.numel())
+            recv_s = _finite_time("received_at", received_at, streams.size)
             self._check_forward("received_at", recv_s, streams)
-            stepped = self.stepped.index_select(0, streams)
-            if bool(stepped.any()):  # the slots before the reception, without the packet
+            stepped = self.stepped[streams]
+            if stepped.any():  # the slots before the reception, without the packet
                 rows = streams[stepped]
                 self._advance(rows, self.slot_of(recv_s[stepped], rows) - 1)
-            self.latest_s.index_copy_(0, streams, recv_s)
+            self.latest_s[streams] = recv_s
         self._stage(streams, payload, sent_s)
 
     def receive_packet(self, packet: Mapping[str, Any]) -> None:
@@ -308,27 +317,28 @@ class OnlineEstimator:
             received_at=packet.get("received_at"),
         )
 
-    def _stage(self, streams: torch.Tensor, payload: torch.Tensor, sent_s: torch.Tensor) -> None:
+    def _stage(self, streams: np.ndarray, payload: np.ndarray, sent_s: np.ndarray) -> None:
         """Make the fresher packets the held ``y~`` (used from the next slot stepped)."""
-        new = ~self.started.index_select(0, streams)
-        if bool(new.any()):  # a stream's first packet sets its grid (slot 0 at its sent_at)
+        new = ~self.started[streams]
+        if new.any():  # a stream's first packet sets its grid (slot 0 at its sent_at)
             rows = streams[new]
-            origin = sent_s[new] if self.origin is None else torch.full_like(rows, 0.0).double()
-            if self.origin is not None:
-                origin.fill_(self.origin)
-            self.origin_s.index_copy_(0, rows, origin)
-            self.started.index_fill_(0, rows, True)
-        held_sent = self.held_sent_s.index_select(0, streams)
+            self.origin_s[rows] = sent_s[new] if self.origin is None else self.origin
+            self.started[rows] = True
+        held_sent = self.held_sent_s[streams]
         fresher = sent_s > held_sent
-        same = (sent_s == held_sent) & (payload == self.held.index_select(0, streams)).all(-1)
-        for column, counted in enumerate((fresher, ~fresher & ~same, same)):
-            self.counts[:, column].index_add_(0, streams, counted.long())
-        rows = streams[fresher]
-        if rows.numel():
-            self.held.index_copy_(0, rows, payload[fresher])
-            self.held_sent_s.index_copy_(0, rows, sent_s[fresher])
-            self.held_stamp.index_copy_(0, rows, self.slot_of(sent_s[fresher], rows))
-            self.pending.index_fill_(0, rows, True)
+        same = (sent_s == held_sent) & (payload == self.held[streams]).all(-1)
+        self.counts[streams, 0] += fresher
+        self.counts[streams, 1] += ~fresher & ~same
+        self.counts[streams, 2] += same
+        if fresher.all():
+            rows, fresh_payload, fresh_sent = streams, payload, sent_s
+        else:
+            rows, fresh_payload, fresh_sent = streams[fresher], payload[fresher], sent_s[fresher]
+        if rows.size:
+            self.held[rows] = fresh_payload
+            self.held_sent_s[rows] = fresh_sent
+            self.held_stamp[rows] = self.slot_of(fresh_sent, rows)
+            self.pending[rows] = True
 
     # --- estimates ---------------------------------------------------------------------
     def estimate(
@@ -348,111 +358,101 @@ class OnlineEstimator:
         packet yet, ``now`` before the latest time the stream has seen, or a bad control.
         """
         if stream is None and self.num_streams > 1:
-            stream = torch.arange(self.num_streams)
+            stream = self._all
         streams, single = self._streams(stream)
-        now_s = _finite_time("now", now, 1)
-        control_t = self._control(control, streams.numel(), single)
-        not_started = streams[~self.started.index_select(0, streams)]
-        if not_started.numel():
+        times = _finite_time("now", now, streams.size)
+        control_u = self._control(control, streams.size)
+        started = self.started[streams]
+        if not started.all():
             raise ValueError(
-                f"stream(s) {not_started.tolist()} have received no packet yet: an estimate "
-                "starts from a stream's first measurement"
+                f"stream(s) {streams[~started].tolist()} have received no packet yet: an "
+                "estimate starts from a stream's first measurement"
             )
-        times = now_s.expand(streams.numel())
         self._check_forward("now", times, streams)
-        self.latest_s.index_copy_(0, streams, times)
-        if control_t is not None:
-            self.held_control.index_copy_(0, streams, control_t)
+        self.latest_s[streams] = times
+        if control_u is not None:
+            self.held_control[streams] = control_u
         self._advance(streams, self.slot_of(times, streams))
-        return self._result(streams, single, float(now_s[0]))
+        return self._result(streams, single, float(times[0]))
 
-    def _advance(self, streams: torch.Tensor, target: torch.Tensor) -> None:
+    def _advance(self, streams: np.ndarray, target: np.ndarray) -> None:
         """Step ``streams`` [K] slot by slot up to the slots ``target`` [K]. A stream not
         stepped yet starts at the stamp of its freshest packet (``is_init`` there); one
         whose start lies after its target (its first packet sent in the future of now) has
         its stamp clamped to the target (:class:`ClockSkewWarning`)."""
-        fresh = streams[~self.stepped.index_select(0, streams)]
-        if fresh.numel():
-            start = self.held_stamp.index_select(0, fresh)
-            fresh_target = target[~self.stepped.index_select(0, streams)]
-            late = start > fresh_target
-            if bool(late.any()):
-                self._shift_grid(fresh[late], start[late] - fresh_target[late])
-            self.slot.index_copy_(0, fresh, self.held_stamp.index_select(0, fresh) - 1)
-        steps = target - self.slot.index_select(0, streams)
-        if streams.numel() == 0 or int(steps.max()) <= 0:
-            return
-        every = streams.numel() == self.num_streams and bool(
-            (streams == torch.arange(self.num_streams)).all()
+        fresh = ~self.stepped[streams]
+        if fresh.any():
+            rows = streams[fresh]
+            late = self.held_stamp[rows] > target[fresh]
+            if late.any():
+                self._warn_future(rows[late], self.held_stamp[rows[late]] - target[fresh][late])
+                self.held_stamp[rows[late]] = target[fresh][late]
+            self.slot[rows] = self.held_stamp[rows] - 1
+        steps = target - self.slot[streams]
+        most = int(steps.max()) if steps.size else 0
+        every = streams.size == self.num_streams and (
+            self.num_streams == 1 or bool((streams == self._all).all())
         )
-        for j in range(int(steps.max())):
+        for j in range(most):
             active = steps > j
-            if bool(active.all()):
+            if active.all():
                 self._step(None if every else streams)
             else:
                 self._step(streams[active])
 
-    def _shift_grid(self, rows: torch.Tensor, shift: torch.Tensor) -> None:
+    def _warn_future(self, rows: np.ndarray, ahead: np.ndarray) -> None:
         warnings.warn(
-            f"stream(s) {rows.tolist()}: first packet sent {shift.tolist()} slot(s) after the "
-            "time it is used at; its stamp is clamped to that time (clock skew?)",
+            f"stream(s) {rows.tolist()}: a packet's sent_at is {ahead.tolist()} slot(s) in "
+            "the future of the slot it is used at; its stamp is clamped to that slot (age 0; "
+            "clock skew?)",
             ClockSkewWarning,
             stacklevel=4,
         )
-        self.counts[:, 3].index_add_(0, rows, torch.ones_like(rows))
-        self.held_stamp.index_add_(0, rows, -shift)
+        self.counts[rows, 3] += 1
 
-    def _step(self, rows: torch.Tensor | None) -> None:
+    def _step(self, rows: np.ndarray | None) -> None:
         """One slot of ``rows`` (``None``: every stream)."""
-        slot = _take(self.slot, rows) + 1
-        stamp = _take(self.held_stamp, rows)
+        take = (lambda a: a) if rows is None else (lambda a: a[rows])
+        slot = take(self.slot) + 1
+        stamp = take(self.held_stamp)
         future = stamp > slot
-        if bool(future.any()):
-            stamp = self._clamp_stamps(rows, future, slot, stamp)
-        is_init = ~_take(self.stepped, rows)
-        y_tilde = _take(self.held, rows)
+        if future.any():
+            ids = self._all[future] if rows is None else rows[future]
+            self._warn_future(ids, (stamp - slot)[future])
+            stamp = np.where(future, slot, stamp)
+            self.held_stamp[ids] = slot[future]
+        is_init = ~take(self.stepped)
+        y_tilde = take(self.held)
         lag = slot - stamp
-        age_state = lag.double()
         if self.known_control:
-            control = _take(self.held_control, rows)
-            y_tilde = torch.cat([y_tilde[:, : self.target_dim], control], -1)
-            age = torch.stack([age_state, torch.zeros_like(age_state)], -1)
+            y_tilde = np.concatenate([y_tilde[:, : self.target_dim], take(self.held_control)], 1)
+            age = np.stack([lag, np.zeros_like(lag)], -1).astype(np.float64)
         else:
-            age = torch.stack([age_state, age_state], -1)
-        received = _take(self.pending, rows) & ~is_init
-        estimate = self.core.step(rows, y_tilde, age, received, is_init)
+            age = np.repeat(lag[:, None].astype(np.float64), 2, axis=1)
+        received = take(self.pending) & ~is_init
+        estimate = self.core.step(
+            None if rows is None else torch.from_numpy(rows),
+            torch.from_numpy(np.ascontiguousarray(y_tilde)),
+            torch.from_numpy(age),
+            torch.from_numpy(received),
+            torch.from_numpy(is_init),
+        ).numpy()
         if rows is None:
-            self.slot.copy_(slot)
-            self.stepped.fill_(True)
-            self.pending.fill_(False)
-            self.last_estimate.copy_(estimate)
-            self.last_age.copy_(lag)
+            self.slot[:] = slot
+            self.stepped[:] = True
+            self.pending[:] = False
+            self.last_estimate[:] = estimate
+            self.last_age[:] = lag
         else:
-            self.slot.index_copy_(0, rows, slot)
-            self.stepped.index_fill_(0, rows, True)
-            self.pending.index_fill_(0, rows, False)
-            self.last_estimate.index_copy_(0, rows, estimate)
-            self.last_age.index_copy_(0, rows, lag)
+            self.slot[rows] = slot
+            self.stepped[rows] = True
+            self.pending[rows] = False
+            self.last_estimate[rows] = estimate
+            self.last_age[rows] = lag
 
-    def _clamp_stamps(
-        self, rows: torch.Tensor | None, future: torch.Tensor, slot: torch.Tensor, stamp
-    ) -> torch.Tensor:
-        ids = (torch.arange(self.num_streams) if rows is None else rows)[future]
-        warnings.warn(
-            f"stream(s) {ids.tolist()}: a packet's sent_at is "
-            f"{(stamp - slot)[future].tolist()} slot(s) in the future of the slot it is used "
-            "at; its stamp is clamped to that slot (age 0; clock skew?)",
-            ClockSkewWarning,
-            stacklevel=5,
-        )
-        self.counts[:, 3].index_add_(0, ids, torch.ones_like(ids))
-        stamp = torch.where(future, slot, stamp)
-        _put(self.held_stamp, rows, stamp)
-        return stamp
-
-    def _result(self, streams: torch.Tensor, single: bool, now_s: float) -> OnlineEstimate:
-        age_slots = self.last_age.index_select(0, streams)
-        estimate = self.last_estimate.index_select(0, streams)
+    def _result(self, streams: np.ndarray, single: bool, now_s: float) -> OnlineEstimate:
+        age_slots = torch.from_numpy(self.last_age[streams])
+        estimate = torch.from_numpy(self.last_estimate[streams])
         if self.error_table is None:
             error = torch.full_like(estimate, math.nan)
         else:
@@ -462,7 +462,7 @@ class OnlineEstimator:
             age_s=age_slots.double() * self.dt,
             age_slots=age_slots,
             error=error,
-            slot=self.slot.index_select(0, streams),
+            slot=torch.from_numpy(self.slot[streams]),
             time_s=now_s,
         )
         if single:
@@ -471,52 +471,56 @@ class OnlineEstimator:
         return out
 
     # --- checks ------------------------------------------------------------------------
-    def _streams(self, stream: Any) -> tuple[torch.Tensor, bool]:
+    def _streams(self, stream: Any) -> tuple[np.ndarray, bool]:
         """``(ids int64 [K], single)``; ``ValueError`` for ids out of range or repeated."""
         if stream is None:
             stream = 0
-        single = isinstance(stream, int) and not isinstance(stream, bool)
-        ids = torch.as_tensor(stream)
-        if ids.dtype == torch.bool or ids.is_floating_point() or ids.is_complex():
+        if type(stream) is int:  # one stream, quickly
+            if not 0 <= stream < self.num_streams:
+                raise ValueError(self._range_message([stream]))
+            return self._all[stream : stream + 1], True
+        ids = _array("stream", stream, "a stream id")
+        if ids.dtype.kind not in "iu":
             raise ValueError(f"stream={stream!r} must be an integer id or a sequence of them")
-        ids = ids.to(torch.int64).reshape(-1)
+        ids = ids.astype(np.int64).reshape(-1)
         bad = ids[(ids < 0) | (ids >= self.num_streams)]
-        if bad.numel():
-            raise ValueError(
-                f"stream id(s) {bad.tolist()} out of range: this estimator has "
-                f"num_streams={self.num_streams} (ids 0 .. {self.num_streams - 1})"
-            )
-        if ids.unique().numel() != ids.numel():
+        if bad.size:
+            raise ValueError(self._range_message(bad.tolist()))
+        if ids.size > 1 and np.unique(ids).size != ids.size:
             raise ValueError(f"stream ids {ids.tolist()} repeat: one packet per stream a call")
-        return ids, single
+        return ids, False
 
-    def _payload(self, measurement: Any, count: int, single: bool) -> torch.Tensor:
+    def _range_message(self, bad: list) -> str:
+        return (
+            f"stream id(s) {bad} out of range: this estimator has num_streams="
+            f"{self.num_streams} (ids 0 .. {self.num_streams - 1})"
+        )
+
+    def _payload(self, measurement: Any, count: int, single: bool) -> np.ndarray:
         """The payload as float64 [count, measurement_dim]; ``ValueError`` naming the
         packet's shape or dtype and the model's when they do not fit."""
         if measurement is None:
             raise ValueError("measurement is missing (the packet's payload)")
-        try:
-            y = torch.as_tensor(measurement, dtype=_payload_dtype(measurement))
-        except (TypeError, ValueError, RuntimeError) as err:
-            raise ValueError(f"measurement={measurement!r} is not a payload ({err})") from None
-        if not y.is_floating_point():
+        y = _array("measurement", measurement, "a payload")
+        if y.dtype.kind != "f":
+            dtype = measurement.dtype if isinstance(measurement, torch.Tensor) else y.dtype
             raise ValueError(
-                f"measurement has dtype {y.dtype}; a payload is floating point "
+                f"measurement has dtype {dtype}; a payload is floating point "
                 f"(float32 or float64 with measurement_dim={self.measurement_dim} entries)"
             )
         expected = (self.measurement_dim,) if single else (count, self.measurement_dim)
-        if tuple(y.shape) != expected and not (not single and count == 1 and y.dim() == 1):
+        if y.shape != expected and not (not single and count == 1 and y.ndim == 1):
             raise ValueError(
                 f"measurement has shape {list(y.shape)}; {self.description} takes "
                 f"{list(expected)} (measurement_dim={self.measurement_dim}"
                 f"{'' if single else f', {count} stream(s)'})"
             )
-        y = y.to(torch.float64).reshape(count, self.measurement_dim)
-        if not bool(torch.isfinite(y).all()):
+        y = y.astype(np.float64).reshape(count, self.measurement_dim)
+        if not np.isfinite(y).all():
             raise ValueError(f"measurement {y.tolist()} has NaN or inf entries: refused")
         return y
 
-    def _control(self, control: Any, count: int, single: bool) -> torch.Tensor | None:
+    def _control(self, control: Any, count: int) -> np.ndarray | None:
         """The applied control as float64 [count, control_dim] (known control), or None."""
         control_dim = self.measurement_dim - self.target_dim
         if not self.known_control:
@@ -531,26 +535,23 @@ class OnlineEstimator:
                 f"{self.description} is a known-control model: pass control= (the applied "
                 f"control, {control_dim} entries per stream)"
             )
-        try:
-            u = torch.as_tensor(control, dtype=_payload_dtype(control))
-        except (TypeError, ValueError, RuntimeError) as err:
-            raise ValueError(f"control={control!r} is not a control ({err})") from None
-        if not u.is_floating_point():
+        u = _array("control", control, "a control")
+        if u.dtype.kind != "f":
             raise ValueError(f"control has dtype {u.dtype}; it is floating point")
-        if u.numel() != count * control_dim:
+        if u.size != count * control_dim:
             raise ValueError(
                 f"control has shape {list(u.shape)}; {self.description} takes "
                 f"{control_dim} entries per stream ({count} stream(s))"
             )
-        u = u.to(torch.float64).reshape(count, control_dim)
-        if not bool(torch.isfinite(u).all()):
+        u = u.astype(np.float64).reshape(count, control_dim)
+        if not np.isfinite(u).all():
             raise ValueError(f"control {u.tolist()} has NaN or inf entries: refused")
         return u
 
-    def _check_forward(self, name: str, times: torch.Tensor, streams: torch.Tensor) -> None:
-        latest = self.latest_s.index_select(0, streams)
+    def _check_forward(self, name: str, times: np.ndarray, streams: np.ndarray) -> None:
+        latest = self.latest_s[streams]
         back = times < latest
-        if bool(back.any()):
+        if back.any():
             raise ValueError(
                 f"{name}={times[back].tolist()} s is before the latest time stream(s) "
                 f"{streams[back].tolist()} have seen ({latest[back].tolist()} s): time "
@@ -564,7 +565,7 @@ class OnlineEstimator:
         streams, _ = self._streams(stream)
         return dict(zip(COUNTERS, self.counts[int(streams[0])].tolist(), strict=True))
 
-    #: the tensors of :meth:`state_dict` besides the core's
+    #: the arrays of :meth:`state_dict` besides the core's
     STATE_NAMES = (
         "started",
         "stepped",
@@ -590,7 +591,7 @@ class OnlineEstimator:
                 f"{type(self.estimator).__name__} keeps its history in the module (not in "
                 "tensors this class holds); its online state cannot be saved"
             )
-        out = {name: getattr(self, name).clone() for name in self.STATE_NAMES}
+        out = {name: torch.from_numpy(getattr(self, name).copy()) for name in self.STATE_NAMES}
         out.update({f"core.{k}": v.clone() for k, v in self.core.state.items()})
         return out
 
@@ -612,20 +613,9 @@ class OnlineEstimator:
             if given.dtype != value.dtype:
                 raise ValueError(f"state[{name!r}] has dtype {given.dtype}; expected {value.dtype}")
         for name in self.STATE_NAMES:
-            getattr(self, name).copy_(state[name])
+            getattr(self, name)[...] = state[name].numpy()
         for key, value in self.core.state.items():
             value.copy_(state[f"core.{key}"])
-
-
-def _take(value: torch.Tensor, rows: torch.Tensor | None) -> torch.Tensor:
-    return value if rows is None else value.index_select(0, rows)
-
-
-def _put(dest: torch.Tensor, rows: torch.Tensor | None, value: torch.Tensor) -> None:
-    if rows is None:
-        dest.copy_(value)
-    else:
-        dest.index_copy_(0, rows, value)
 
 
 def _laa_cell(laa: torch.nn.Module):
@@ -637,21 +627,6 @@ def _laa_cell(laa: torch.nn.Module):
         return laa.step(prev, y_tilde, age if use_age else None, h, c)
 
     return cell
-
-
-def _payload_dtype(value: Any) -> torch.dtype | None:
-    """float64 for a list of Python floats (kept exact), else the value's own dtype (so an
-    integer or bool payload is seen as one, and refused)."""
-    if isinstance(value, (list, tuple)) and _is_real(value):
-        flat = _flatten(value)
-        return torch.float64 if any(isinstance(v, float) for v in flat) else None
-    return None
-
-
-def _flatten(value: Any) -> list:
-    if isinstance(value, (list, tuple)):
-        return [x for v in value for x in _flatten(v)]
-    return [value]
 
 
 def _weights_dtype(module: torch.nn.Module) -> torch.dtype:

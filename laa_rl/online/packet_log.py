@@ -24,6 +24,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 
 RESERVED = ("received_at", "sent_at", "stream")
@@ -132,7 +133,7 @@ def estimate_log(
             while next_packet < len(log) and float(log.received_at[next_packet]) <= now:
                 _receive(online, log, next_packet)
                 next_packet += 1
-            streams = online.started.nonzero()[:, 0].tolist()
+            streams = np.flatnonzero(online.started).tolist()
         for stream in streams:
             rows.append(_row(online.estimate(now, stream), stream, now, components))
     return rows
