@@ -7,6 +7,8 @@
   ratio to filterpy's ``KalmanFilter.predict() + update()`` on the vehicle's 4-state model
   (median per step), the cost of the lightest model-based step in Python;
 * ``batch``: the same pair for ``--streams`` streams at once (one batched call each);
+* ``laa_step_alone``: the LAA's own step (``LAA.step``, no wrapper) on 1 and ``--streams``
+  rows, the floor under a pair (what the wrapper adds is the difference);
 * ``memory``: the bytes of the online state (``state_dict``) per stream after 10 and after
   ``--calls`` slots, and the growth of the process's allocated Python memory over the
   calls (``tracemalloc``), which a history growing with the stream would show.
@@ -83,6 +85,21 @@ def time_filterpy(calls: int) -> list[float]:
     return out
 
 
+def time_laa_step(online: OnlineEstimator, calls: int, streams: int) -> list[float]:
+    """Seconds of the LAA's own step (``LAA.step``, no wrapper) on ``streams`` rows: the
+    floor under a receive + estimate pair."""
+    laa = online.estimator
+    prev, y = torch.zeros(streams, laa.target_dim), torch.randn(streams, laa.measurement_dim)
+    age, h, c = torch.ones(streams, 2), torch.zeros(streams, 64), torch.zeros(streams, 64)
+    out = []
+    with torch.no_grad():
+        for _ in range(calls):
+            start = time.perf_counter()
+            prev, h, c = laa.step(prev, y, age, h, c)
+            out.append(time.perf_counter() - start)
+    return out
+
+
 def memory(calls: int) -> dict:
     """State bytes per stream after 10 and ``calls`` slots; Python allocations' growth."""
     online = OnlineEstimator.from_name(MODEL)
@@ -119,7 +136,13 @@ def main() -> None:
         "filterpy_kf_step_ms": 1e3 * statistics.median(reference),
         f"batch_{args.streams}_ms": 1e3 * statistics.median(batched),
     }
+    model = OnlineEstimator.from_name(MODEL)
+    med["laa_step_alone_ms"] = 1e3 * statistics.median(time_laa_step(model, args.calls, 1))
+    med[f"laa_step_alone_{args.streams}_ms"] = 1e3 * statistics.median(
+        time_laa_step(model, batch_calls, args.streams)
+    )
     med["single_over_filterpy"] = med["single_ms"] / med["filterpy_kf_step_ms"]
+    med["single_over_laa_step"] = med["single_ms"] / med["laa_step_alone_ms"]
     med[f"batch_{args.streams}_per_stream_us"] = (
         1e3 * med[f"batch_{args.streams}_ms"] / args.streams
     )

@@ -4,7 +4,8 @@ stream: what :class:`laa_rl.online.OnlineEstimator` drives.
 Each core steps any subset of the streams by one slot: ``step(rows, y_tilde, age, received,
 is_init) -> estimate`` with ``rows`` int64 [K] (``None``: every stream), ``y_tilde`` float64
 [K, measurement_dim] (y~ of the slot), ``age`` float64 [K, 2] (slots, state and control
-group), ``received`` and ``is_init`` bool [K]; the estimate is float64 [K, target_dim].
+group), ``received`` and ``is_init`` bool [K] (``any_init``: whether any ``is_init`` is set); the
+estimate is float64 [K, target_dim].
 The inputs are exactly those the age layer hands an estimator in the simulator
 (``docs/architecture.md``), so a core computes what the estimator computes in a rollout.
 
@@ -84,20 +85,24 @@ class CellCore:
         age: torch.Tensor,
         received: torch.Tensor,
         is_init: torch.Tensor,
+        any_init: bool = True,
     ) -> torch.Tensor:
         y = y_tilde.to(self.dtype)
         prev = _take(self.state["prev"], rows)
         h, c = _take(self.state["h"], rows), _take(self.state["c"], rows)
-        if bool(is_init.any()):  # restart as the LAA does: y^(-1) = y~(0), h = c = 0
+        if any_init:  # restart as the LAA does: y^(-1) = y~(0), h = c = 0
             init = is_init[:, None]
             prev = torch.where(init, y[:, : self.target_dim], prev)
             h, c = h.masked_fill(init, 0.0), c.masked_fill(init, 0.0)
         if not self.carry_lstm_state:
             h, c = torch.zeros_like(h), torch.zeros_like(c)
         estimate, h, c = self.step_fn(prev, y, age.to(self.dtype), h, c)
-        _put(self.state["prev"], rows, estimate)
-        _put(self.state["h"], rows, h)
-        _put(self.state["c"], rows, c)
+        if rows is None:  # every stream: the new tensors are the state
+            self.state.update(prev=estimate, h=h, c=c)
+        else:
+            _put(self.state["prev"], rows, estimate)
+            _put(self.state["h"], rows, h)
+            _put(self.state["c"], rows, c)
         return estimate.double()
 
 
@@ -137,6 +142,7 @@ class ModuleCore:
         age: torch.Tensor,
         received: torch.Tensor,
         is_init: torch.Tensor,
+        any_init: bool = True,
     ) -> torch.Tensor:
         if not self.per_stream:
             return self._call(self.module, rows, y_tilde, age, received, is_init)

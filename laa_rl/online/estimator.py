@@ -436,6 +436,7 @@ class OnlineEstimator:
             torch.from_numpy(age),
             torch.from_numpy(received),
             torch.from_numpy(is_init),
+            bool(is_init.any()),
         ).numpy()
         if rows is None:
             self.slot[:] = slot
@@ -451,24 +452,23 @@ class OnlineEstimator:
             self.last_age[rows] = lag
 
     def _result(self, streams: np.ndarray, single: bool, now_s: float) -> OnlineEstimate:
-        age_slots = torch.from_numpy(self.last_age[streams])
-        estimate = torch.from_numpy(self.last_estimate[streams])
+        age_slots = self.last_age[streams]
+        estimate = self.last_estimate[streams]
         if self.error_table is None:
-            error = torch.full_like(estimate, math.nan)
+            error = np.full_like(estimate, math.nan)
         else:
-            error = self.error_table.at(age_slots)
-        out = OnlineEstimate(
-            estimate=estimate,
-            age_s=age_slots.double() * self.dt,
-            age_slots=age_slots,
-            error=error,
-            slot=torch.from_numpy(self.slot[streams]),
+            error = self.error_table.at(torch.from_numpy(age_slots)).numpy()
+        slot = self.slot[streams]
+        if single:
+            estimate, error, age_slots, slot = estimate[0], error[0], age_slots[0], slot[0]
+        return OnlineEstimate(
+            estimate=torch.from_numpy(estimate),
+            age_s=torch.as_tensor(age_slots * self.dt),
+            age_slots=torch.as_tensor(age_slots),
+            error=torch.from_numpy(error),
+            slot=torch.as_tensor(slot),
             time_s=now_s,
         )
-        if single:
-            out.estimate, out.error = out.estimate[0], out.error[0]
-            out.age_s, out.age_slots, out.slot = out.age_s[0], out.age_slots[0], out.slot[0]
-        return out
 
     # --- checks ------------------------------------------------------------------------
     def _streams(self, stream: Any) -> tuple[np.ndarray, bool]:
