@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import pytest
 import torch
@@ -114,3 +115,22 @@ def test_the_evaluation_hook_writes_the_file_and_a_summary(tmp_path):
     assert body["num_episodes"] == 4 and body["episode_len"] == 300
     assert int(sum(body["tables"]["laa"].count)) == 4 * 300
     assert "not a posterior" in summary["meaning"]
+
+
+def test_every_reference_model_ships_its_error_table():
+    index = Path(__file__).resolve().parents[1] / "outputs" / "reference" / "models.json"
+    entries = json.loads(index.read_text())
+    for entry in entries:
+        path = checkpoint_of_name(entry["name"])
+        body = read_error_file(path.parent / ERROR_FILE_NAME)
+        assert body["system"] == entry["system"], entry["name"]
+        network = {k: body["network"][k] for k in entry["network"]}  # its training network
+        assert network == entry["network"], entry["name"]
+        table = body["tables"]["laa"]
+        assert int(table.count.sum()) == body["num_episodes"] * body["episode_len"]
+        assert bool((table.rmse > 0).all()) and bool(torch.isfinite(table.rmse).all())
+    online = OnlineEstimator.from_name(LV)
+    online.receive(torch.zeros(6), 0.0)
+    error = online.estimate(0.5).error  # age 5: the table's bin [5, 6)
+    stored = read_error_file(checkpoint_of_name(LV).parent / ERROR_FILE_NAME)["tables"]["laa"]
+    assert error.tolist() == stored.rmse[5].tolist() and stored.age_lo[5] == 5
