@@ -10,8 +10,9 @@
 * ``laa_step_alone``: the LAA's own step (``LAA.step``, no wrapper) on 1 and ``--streams``
   rows, the floor under a pair (what the wrapper adds is the difference);
 * ``memory``: the bytes of the online state (``state_dict``) per stream after 10 and after
-  ``--calls`` slots, and the growth of the process's allocated Python memory over the
-  calls (``tracemalloc``), which a history growing with the stream would show.
+  ``5 --calls`` slots, and the growth of the process's allocated Python memory
+  (``tracemalloc``) over ``--calls`` slots and over the ``4 --calls`` after them, which a
+  history growing with the stream would show.
 
 The figures go to ``benchmarks/README.md`` (the median of each; the machine and threads
 printed).
@@ -101,20 +102,25 @@ def time_laa_step(online: OnlineEstimator, calls: int, streams: int) -> list[flo
 
 
 def memory(calls: int) -> dict:
-    """State bytes per stream after 10 and ``calls`` slots; Python allocations' growth."""
+    """State bytes per stream after 10 and ``5 calls`` slots; the Python allocations'
+    growth over the first ``calls`` slots and over the ``4 calls`` after them (a history
+    kept per slot would grow four times as much in the second)."""
     online = OnlineEstimator.from_name(MODEL)
     time_single(online, 10)
     early = sum(v.numel() * v.element_size() for v in online.state_dict().values())
     tracemalloc.start()
-    before = tracemalloc.get_traced_memory()[0]
+    start = tracemalloc.get_traced_memory()[0]
     time_single(online, calls, first=10)
-    grown = tracemalloc.get_traced_memory()[0] - before
+    middle = tracemalloc.get_traced_memory()[0]
+    time_single(online, 4 * calls, first=10 + calls)
+    end = tracemalloc.get_traced_memory()[0]
     tracemalloc.stop()
     late = sum(v.numel() * v.element_size() for v in online.state_dict().values())
     return {
         "state_bytes_after_10": early,
-        f"state_bytes_after_{calls}": late,
-        "python_alloc_growth_bytes": grown,
+        f"state_bytes_after_{5 * calls + 10}": late,
+        f"python_alloc_growth_first_{calls}_bytes": middle - start,
+        f"python_alloc_growth_next_{4 * calls}_bytes": end - middle,
     }
 
 
