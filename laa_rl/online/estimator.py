@@ -35,8 +35,9 @@ Packets
 
 Known control (a model trained with ``age.known_control=true``): the control part of
 ``y~`` is the control the plant applies, given to :meth:`OnlineEstimator.estimate`
-(``control=``) and held over the slots that call steps (zero-order hold), at control age 0;
-the control part of a packet's payload is then not used.
+(``control=``) and held over every slot stepped until the next ``estimate`` gives another
+(zero-order hold), at control age 0; the control part of a packet's payload is then not
+used.
 """
 
 from __future__ import annotations
