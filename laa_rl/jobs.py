@@ -9,7 +9,8 @@
     # Evaluate     every estimator on the same held-out episodes (laa_rl.evaluate)
     # Judge        a diverged run (training loss or evaluation RMSE exploded) fails
     # Write        evaluations/<name>.json, and metrics.json unless it holds a larger
-                   evaluation of the same model (laa_rl.rundir.record_evaluation)
+                   evaluation of the same model (laa_rl.rundir.record_evaluation), and
+                   error_by_age.json (laa_rl.error_by_age: the online estimator's error bar)
 
 Divergence (``divergence`` in ``conf/config.yaml``): training stops with
 :class:`~laa_rl.train.DivergedError` when a mini-batch loss exceeds ``loss_factor`` times the
@@ -51,6 +52,7 @@ from laa_rl.checkpoint import (
     load_checkpoint,
     resume_checkpoint,
 )
+from laa_rl.error_by_age import write_error_by_age
 from laa_rl.evaluate import config_for_checkpoint, evaluate_config
 from laa_rl.factories import make_laa, make_train_env, system_dims
 from laa_rl.rundir import (
@@ -119,6 +121,7 @@ def run(cfg: DictConfig, run_dir: str | Path, overrides: Sequence[str] = ()) -> 
         exploded = exploded_settings(metrics, rmse_factor)
         if exploded:
             fail_diverged(run_dir, metrics, exploded, rmse_factor)
+        metrics["error_by_age"] = write_error_by_age(cfg, laa, run_dir)
         record_evaluation(run_dir, metrics)
     return metrics
 
