@@ -75,6 +75,7 @@ RUN_FILES = (
     "logs",  # laa_rl.factories.make_logger
     "snapshots",  # laa_rl.train.SNAPSHOT_DIR
     "wandb",  # the wandb logger's own folder
+    "error_by_age.json",  # laa_rl.online.error_table.ERROR_FILE_NAME
 )
 #: the config sections that define a run's model (and its training network)
 MODEL_SECTIONS = ("system", "network", "age", "estimator", "train", "seed")

@@ -252,7 +252,15 @@ def test_a_fresh_start_in_a_finished_directory_moves_the_old_run_aside(tmp_path)
     assert _steps(run, "train/loss") == _steps(previous, "train/loss")  # once each
     assert not list(run.glob("snapshots/*.pt"))  # none planned in the new run
     assert sorted(p.name for p in run.iterdir()) == sorted(
-        [".hydra", "checkpoint.pt", "evaluations", "logs", "metrics.json", "previous"]
+        [
+            ".hydra",
+            "checkpoint.pt",
+            "error_by_age.json",
+            "evaluations",
+            "logs",
+            "metrics.json",
+            "previous",
+        ]
     )
     assert find_runs([tmp_path]) == [run]  # the figures read the new run only
 
@@ -268,6 +276,7 @@ def test_a_fresh_start_moves_only_what_a_run_writes(tmp_path):
     assert sorted(p.name for p in previous.iterdir()) == [
         ".hydra",
         "checkpoint.pt",
+        "error_by_age.json",
         "evaluations",
         "metrics.json",
     ]
