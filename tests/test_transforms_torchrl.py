@@ -30,18 +30,21 @@ from laa_rl.transforms import AgeTransform, NetworkTransform
 from laa_rl.transforms._common import MissingKeyError
 
 
-def pair(key="observation", p=0.3, q=0.5, seed: int | None = 0, **age) -> Compose:
+def pair(
+    key="observation", p=0.3, q=0.5, seed: int | None = 0, mode: str = "fixed", **age
+) -> Compose:
     """NetworkTransform + AgeTransform on ``key`` (seeds ``seed``, ``seed + 1``)."""
     return Compose(
-        NetworkTransform(p, q, in_keys=[key], seed=seed),
+        NetworkTransform(p, q, in_keys=[key], seed=seed, mode=mode),
         AgeTransform(in_keys=[key], seed=None if seed is None else seed + 1, **age),
     )
 
 
-def unsqueezed_pendulum() -> TransformedEnv:
+def unsqueezed_pendulum(mode: str = "fixed") -> TransformedEnv:
     """TorchRL's PendulumEnv with ``th`` as a ``[*B, 1]`` vector behind the pair."""
     unsqueeze = UnsqueezeTransform(-1, in_keys=["th"], out_keys=["th_vec"])
-    return TransformedEnv(PendulumEnv(), Compose(unsqueeze, *pair("th_vec", p=0.3, q=0.4)))
+    transforms = pair("th_vec", p=0.3, q=0.4, mode=mode)
+    return TransformedEnv(PendulumEnv(), Compose(unsqueeze, *transforms))
 
 
 def check_received_is_generated_at_stamp(rollout: TensorDictBase, key: str) -> None:
@@ -136,17 +139,20 @@ def test_clone_gives_an_independent_queue_and_generator():
     assert td["next", "slot"][-1].item() == 5
 
 
-def test_state_dict_restores_the_queue_and_the_noise_exactly():
-    """Save mid-episode (through torch.save), restore into fresh transforms: the next
-    slots deliver the same packets with the same noisy ages as the original's."""
-    env = unsqueezed_pendulum()
+@pytest.mark.parametrize("mode", ["fixed", "varying"])
+def test_state_dict_restores_the_queue_and_the_noise_exactly(mode):
+    """Save the env's state dict mid-episode with torch.save, load it with a plain
+    torch.load (weights_only=True, its default: only tensors, builtins and torch's own
+    types load) into a fresh env: the next slots deliver the same packets with the same
+    noisy ages as the original's."""
+    env = unsqueezed_pendulum(mode)
     td = env.reset(PendulumEnv.gen_params(batch_size=[16]))
     td = step_mdp(env.rollout(20, tensordict=td, auto_reset=False)[..., -1])
     buffer = io.BytesIO()
-    torch.save(env.transform.state_dict(), buffer)
+    torch.save(env.state_dict(), buffer)
     buffer.seek(0)
-    restored = unsqueezed_pendulum()
-    restored.transform.load_state_dict(torch.load(buffer, weights_only=False))
+    restored = unsqueezed_pendulum(mode)
+    restored.load_state_dict(torch.load(buffer))
     action = torch.zeros(16, 1)
     a = env.rollout(
         15, lambda td: td.set("action", action), tensordict=td.clone(), auto_reset=False

@@ -222,7 +222,8 @@ class AgeTransform(Transform):
             "generator": None if generator is None else (generator.device, generator.get_state()),
             "noise": self._noise.block,
             "noise_pos": self._noise.pos,
-            "layout": (self._layout, self._flag_shape),
+            # plain tuples (a NamedTuple would not load with torch.load(weights_only=True))
+            "layout": (tuple(self._layout), tuple(self._flag_shape)),
         }
 
     def set_extra_state(self, state: dict[str, Any]) -> None:
@@ -232,7 +233,8 @@ class AgeTransform(Transform):
             self.generator = torch.Generator(device=device)
             self.generator.set_state(generator_state)
         self._noise.block, self._noise.pos = state["noise"], state["noise_pos"]
-        self._layout, self._flag_shape = state["layout"]
+        layout, flag_shape = state["layout"]
+        self._layout, self._flag_shape = Layout(*layout), tuple(flag_shape)
 
     def _apply(self, fn: Callable[[torch.Tensor], torch.Tensor], recurse: bool = True):
         out = super()._apply(fn, recurse)
