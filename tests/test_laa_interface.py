@@ -3,6 +3,8 @@ recurrent mode routes a call to the whole-sequence path, a sequence needs a time
 
 from __future__ import annotations
 
+import io
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -69,3 +71,51 @@ def test_recurrent_mode_runs_the_whole_sequence(rollout, laa):
 def test_a_sequence_without_a_time_dim_is_refused(rollout, laa):
     with pytest.raises(ValueError, match="needs a time dim"):
         laa.filter_sequence(rollout[:, 0].clone())
+
+
+# ------------------------------------------------ inputs checked as the filters check them
+@pytest.fixture(scope="module")
+def cartpole_rollout():
+    env = make_env({"name": "cartpole"}, {"mode": "fixed", "p": 0.3, "q": 0.5}, {}, seed=0)
+    torch.manual_seed(0)
+    return env.rollout(5, RandomPolicy(env.action_spec), break_when_any_done=False)
+
+
+def saved_and_loaded(laa: LAA) -> LAA:
+    """``laa`` through torch.save and a plain torch.load (weights_only=True) into a new LAA."""
+    buffer = io.BytesIO()
+    torch.save(laa.state_dict(), buffer)
+    buffer.seek(0)
+    loaded = LAA(**laa.init_kwargs)
+    loaded.load_state_dict(torch.load(buffer))
+    return loaded
+
+
+@pytest.mark.parametrize("path", ["step", "sequence"])
+def test_the_other_systems_rollout_is_refused_naming_the_size(cartpole_rollout, laa, path):
+    """A cartpole rollout (y of 4 entries) fed to a linear-vehicle LAA (6), also one
+    loaded from a saved state dict: the error names the key and both sizes."""
+    assert cartpole_rollout["received_measurement"].shape[-1] == 4
+    for model in (laa, saved_and_loaded(laa)):
+        td = cartpole_rollout.clone() if path == "sequence" else cartpole_rollout[:, 0].clone()
+        call = model.filter_sequence if path == "sequence" else model
+        with pytest.raises(ValueError, match="received_measurement has last dim 4; .*=6"):
+            call(td)
+
+
+@pytest.mark.parametrize("path", ["step", "sequence"])
+@pytest.mark.parametrize("key", ["received_measurement", "age", "is_init"])
+def test_an_absent_input_is_a_key_error_naming_the_key(rollout, laa, key, path):
+    td = rollout.exclude(key) if path == "sequence" else rollout[:, 0].exclude(key)
+    call = laa.filter_sequence if path == "sequence" else laa
+    with pytest.raises(KeyError, match=f"LAA reads '{key}', absent from the tensordict"):
+        call(td)
+
+
+@pytest.mark.parametrize("path", ["step", "sequence"])
+def test_an_age_of_the_wrong_size_is_refused(rollout, laa, path):
+    td = rollout.clone() if path == "sequence" else rollout[:, 0].clone()
+    td["age"] = torch.cat([td["age"], td["age"][..., :1]], -1)  # three groups
+    call = laa.filter_sequence if path == "sequence" else laa
+    with pytest.raises(ValueError, match="age has last dim 3; expected 2"):
+        call(td)

@@ -20,6 +20,9 @@ This module keeps the pieces every estimator needs small and in one place:
 * :func:`state_key` -- the naming rule of state keys;
 * :class:`StepInputs` / :meth:`EstimatorBase.read_inputs` -- the inputs of one slot, cast to
   float64, batch dims flattened to ``[N]``, with shape checks (``ValueError`` on bad dims);
+* :func:`require_input`, :func:`check_measurement`, :func:`check_age` -- the checks of
+  the inputs (a ``KeyError`` naming an absent key, a ``ValueError`` naming a wrong size),
+  which the LAA shares;
 * :meth:`EstimatorBase.read_state` -- a state entry, zeros when the key is absent and every
   env is at ``is_init`` (so a bare ``module(env.reset())`` works without a primer);
 * :func:`inferred_stamp` -- the stamp ``s = t - round(age)`` an estimator infers from the
@@ -187,18 +190,8 @@ class EstimatorBase(TensorDictModuleBase):
         ``time_dim=True`` the last batch dim of ``td`` is time: ``[N, T, ...]``."""
         meas = self._require(td, self.measurement_key)
         age = self._require(td, self.age_key)
-        if self.measurement_dim is not None and meas.shape[-1] != self.measurement_dim:
-            raise ValueError(
-                f"{self.measurement_key} has last dim {meas.shape[-1]}; "
-                f"this estimator needs measurement_dim={self.measurement_dim}"
-            )
-        if age.shape[-1] != 2:
-            raise ValueError(f"{self.age_key} has last dim {age.shape[-1]}; expected 2")
-        if meas.shape[-1] < self.target_dim:
-            raise ValueError(
-                f"{self.measurement_key} has last dim {meas.shape[-1]} < "
-                f"target_dim={self.target_dim}"
-            )
+        check_measurement(meas, self.measurement_key, self.measurement_dim, self.target_dim)
+        check_age(age, self.age_key)
         lead = (td.batch_size.numel(),)
         if time_dim:
             check_time_dim(td)
@@ -233,13 +226,7 @@ class EstimatorBase(TensorDictModuleBase):
         return out
 
     def _require(self, td: TensorDictBase, key: NestedKey) -> torch.Tensor:
-        value = td.get(key, None)
-        if value is None:
-            raise KeyError(
-                f"{type(self).__name__} reads {key!r}, absent from the tensordict; pass the "
-                "keys the age layer writes (measurement_key, age_key, received_key, is_init_key)"
-            )
-        return value
+        return require_input(td, key, type(self).__name__)
 
     # --- one slot ----------------------------------------------------------------------
     def forward(self, td: TensorDictBase) -> TensorDictBase:
@@ -301,6 +288,38 @@ class EstimatorBase(TensorDictModuleBase):
         for t in range(t_len):
             out[:, t], state, _ = self._step(inputs.at(t), state)
         return out
+
+
+def require_input(td: TensorDictBase, key: NestedKey, owner: str) -> torch.Tensor:
+    """``td[key]``, or a ``KeyError`` naming the key, the estimator ``owner`` and the fix."""
+    value = td.get(key, None)
+    if value is None:
+        raise KeyError(
+            f"{owner} reads {key!r}, absent from the tensordict; pass the keys the age "
+            "layer writes (measurement_key, age_key, received_key, is_init_key)"
+        )
+    return value
+
+
+def check_measurement(
+    measurement: torch.Tensor, key: NestedKey, measurement_dim: int | None, target_dim: int
+) -> None:
+    """``ValueError`` unless ``measurement``'s last dim is ``measurement_dim`` (``None``:
+    any) and holds the ``target_dim`` estimated components (another system's rollout)."""
+    size = measurement.shape[-1] if measurement.ndim else 1
+    if measurement_dim is not None and size != measurement_dim:
+        raise ValueError(
+            f"{key} has last dim {size}; this estimator needs measurement_dim={measurement_dim}"
+        )
+    if size < target_dim:
+        raise ValueError(f"{key} has last dim {size} < target_dim={target_dim}")
+
+
+def check_age(age: torch.Tensor, key: NestedKey) -> None:
+    """``ValueError`` unless ``age`` has the age layer's last dim of 2 (state, control)."""
+    size = age.shape[-1] if age.ndim else 1
+    if size != 2:
+        raise ValueError(f"{key} has last dim {size}; expected 2 (state group, control group)")
 
 
 def resolve_recurrent_mode(default: bool) -> bool:

@@ -78,9 +78,12 @@ from torchrl.envs import TensorDictPrimer
 from laa_rl import keys
 from laa_rl.checks import check_choice, check_positive
 from laa_rl.estimators.base import (
+    check_age,
     check_key,
+    check_measurement,
     check_time_dim,
     next_key,
+    require_input,
     resolve_recurrent_mode,
     state_key,
 )
@@ -286,8 +289,8 @@ class LAA(TensorDictModuleBase):
 
         ``h, c`` are ``[*B, hidden]``. Works on any batch shape, e.g. a ``[N, T]`` rollout.
         """
-        y_tilde = _as_dtype(td.get(self.measurement_key), self.feature_scale.dtype)
-        is_init = td.get(self.is_init_key)
+        y_tilde = _as_dtype(self.measurement_input(td), self.feature_scale.dtype)
+        is_init = require_input(td, self.is_init_key, type(self).__name__)
         anchor = y_tilde[..., : self.target_dim]
         prev = td.get(self.prev_key, None)
         h = td.get(self.h_key, None)
@@ -308,9 +311,22 @@ class LAA(TensorDictModuleBase):
         keep = is_init.logical_not()
         return prev, h * keep, c * keep
 
+    def measurement_input(self, td: TensorDictBase) -> torch.Tensor:
+        """``y~(t)`` [*B, measurement_dim] as stored; checked as the other estimators check
+        it (``KeyError`` naming an absent key, ``ValueError`` naming a wrong size, e.g. the
+        other system's rollout)."""
+        y_tilde = require_input(td, self.measurement_key, type(self).__name__)
+        check_measurement(y_tilde, self.measurement_key, self.measurement_dim, self.target_dim)
+        return y_tilde
+
     def age_input(self, td: TensorDictBase) -> torch.Tensor | None:
-        """The age entries the net reads (``None`` without age), float [*B, 2]."""
-        return _as_dtype(td.get(self.age_key), self.feature_scale.dtype) if self.use_age else None
+        """The age entries the net reads (``None`` without age), float [*B, 2] (checked as
+        :meth:`measurement_input`)."""
+        if not self.use_age:
+            return None
+        age = require_input(td, self.age_key, type(self).__name__)
+        check_age(age, self.age_key)
+        return _as_dtype(age, self.feature_scale.dtype)
 
     # --- the network ---------------------------------------------------------------------
     def features(
@@ -387,7 +403,7 @@ class LAA(TensorDictModuleBase):
         if self.recurrent_mode:
             return self.filter_sequence(tensordict)
         prev, h, c = self.effective_state(tensordict)
-        y_tilde = _as_dtype(tensordict.get(self.measurement_key), prev.dtype)
+        y_tilde = _as_dtype(tensordict.get(self.measurement_key), prev.dtype)  # (checked)
         estimate, h, c = self.step(prev, y_tilde, self.age_input(tensordict), h, c)
         tensordict.set(self.out_key, estimate)
         tensordict.set(next_key(self.prev_key), estimate)
@@ -413,9 +429,10 @@ class LAA(TensorDictModuleBase):
         lead = tensordict.batch_size[:-1]
         dtype = self.feature_scale.dtype
         check_time_dim(tensordict)
-        y_seq = _as_dtype(tensordict.get(self.measurement_key), dtype)
+        y_seq = _as_dtype(self.measurement_input(tensordict), dtype)
         y_seq = y_seq.reshape(-1, n_t, self.measurement_dim)
-        is_init = tensordict.get(self.is_init_key).reshape(-1, n_t)
+        is_init = require_input(tensordict, self.is_init_key, type(self).__name__)
+        is_init = is_init.reshape(-1, n_t)
         age = self.age_input(tensordict)
         age = None if age is None else age.reshape(-1, n_t, NUM_AGE_GROUPS)
         if not bool(is_init[:, 0].all()):
