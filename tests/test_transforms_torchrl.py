@@ -3,8 +3,11 @@ dicts, odd payloads, wrong stacks, seeding through collectors (issue 10, failure
 
 from __future__ import annotations
 
+import contextlib
 import doctest
 import io
+import multiprocessing
+from collections.abc import Iterator
 
 import pytest
 import torch
@@ -300,6 +303,101 @@ def test_parallel_env_workers_seeded_by_set_seed_draw_their_own_packets():
     assert not torch.equal(delivered[0], delivered[1])
     assert not torch.equal(first["next", "noisy_age"][0], first["next", "noisy_age"][1])
     assert torch.equal(run()["next", "delivered"], delivered)
+
+
+@contextlib.contextmanager
+def start_method(method: str) -> Iterator[None]:
+    """The global multiprocessing start method (how TorchRL's multiprocess collectors pick
+    theirs), restored afterwards."""
+    before = multiprocessing.get_start_method(allow_none=True)
+    multiprocessing.set_start_method(method, force=True)
+    try:
+        yield
+    finally:
+        multiprocessing.set_start_method(before, force=True)
+
+
+def _collect_from_workers(collector_name: str, method: str) -> TensorDictBase:
+    """One batch ``[worker, T]`` of a collector over two workers of a plain TransformedEnv
+    with ``seed=None`` transforms, after ``collector.set_seed(0)``."""
+    if collector_name == "Collector":
+        env = ParallelEnv(2, _unseeded_pendulum, mp_start_method=method)
+        policy = RandomPolicy(env.action_spec)
+        collector = Collector(env, policy, frames_per_batch=80, total_frames=80)
+    else:
+        with start_method(method):
+            collector = MultiSyncCollector(
+                [_unseeded_pendulum] * 2,
+                RandomPolicy(_unseeded_pendulum().action_spec),
+                frames_per_batch=80,
+                total_frames=80,
+                cat_results="stack",
+            )
+    try:
+        collector.set_seed(0)
+        return next(iter(collector))
+    finally:
+        collector.shutdown()
+
+
+@pytest.mark.parametrize(
+    ("collector_name", "method"),
+    [("Collector", "fork"), ("Collector", "spawn"), ("MultiSyncCollector", "fork")],
+    ids=["Collector-ParallelEnv-fork", "Collector-ParallelEnv-spawn", "MultiSync-fork"],
+)
+def test_collectors_give_each_worker_its_packets_and_the_seed_reproduces(collector_name, method):
+    """seed=None transforms after collector.set_seed(0), with no reset after it: every
+    worker draws its own packets, and the same seed replays them. The parent runs at the
+    global seed 0 too (torch.manual_seed(0), then set_seed(0): worker 0's torch seed does
+    not change) and draws between the two runs."""
+    torch.manual_seed(0)
+    first = _collect_from_workers(collector_name, method)
+    torch.rand(100)
+    second = _collect_from_workers(collector_name, method)
+    for key in ("delivered", "noisy_age"):
+        data = first["next", key]
+        assert data.shape[:2] == (2, 40) and data.any()
+        assert not torch.equal(data[0], data[1]), key
+        assert torch.equal(second["next", key], data), key
+
+
+def test_torch_manual_seed_after_the_collector_is_built_reproduces():
+    """One process (TorchRL's Collector.set_seed seeds the env only): a torch.manual_seed
+    with a new global seed after the collector's first reset re-seeds the seed=None
+    transforms at the next slot."""
+    runs = []
+    for program_seed in (3, 11):  # the global RNG when each collector is built
+        torch.manual_seed(program_seed)
+        env = _unseeded_pendulum()
+        collector = Collector(
+            env, RandomPolicy(env.action_spec), frames_per_batch=60, total_frames=60
+        )
+        torch.manual_seed(0)
+        collector.set_seed(0)
+        runs.append(next(iter(collector)))
+        collector.shutdown()
+    for key in ("delivered", "delivered_stamp", "noisy_age"):
+        assert torch.equal(runs[0]["next", key], runs[1]["next", key]), key
+    assert runs[0]["next", "delivered"].any()
+
+
+def test_networked_env_collector_set_seed_alone_reproduces():
+    """NetworkedEnv.set_seed reaches the transforms: collector.set_seed(0) after the
+    collector's first reset replays the packets and the noisy ages, whatever the global
+    RNG does."""
+    runs = []
+    for warmup in (3, 11):
+        torch.manual_seed(warmup)
+        env = NetworkedEnv(GymEnv("Pendulum-v1"), pair(seed=None))
+        env.rollout(warmup)
+        collector = Collector(
+            env, RandomPolicy(env.action_spec), frames_per_batch=60, total_frames=60
+        )
+        collector.set_seed(0)
+        runs.append(next(iter(collector)))
+        collector.shutdown()
+    for key in ("delivered", "delivered_stamp", "noisy_age"):
+        assert torch.equal(runs[0]["next", key], runs[1]["next", key]), key
 
 
 def _seeded_networked_pendulum() -> NetworkedEnv:

@@ -4,12 +4,21 @@ Keys, reset masks, the errors that name a missing key, and the seeding rule both
 
 * ``seed=<int>`` (or ``set_seed(<int>)``) pins the transform's own ``torch.Generator``: the
   stream starts from that seed and runs on across resets;
-* ``seed=None`` (the default) re-seeds that generator from torch's global RNG at every full
-  reset. This is how a seed reaches the transforms through TorchRL's own path: TorchRL's
-  ``TransformedEnv.set_seed`` seeds only the base env, but its multiprocess collectors and
-  ``ParallelEnv`` workers call ``torch.manual_seed(worker_seed)`` on ``set_seed`` and then
-  reset, so ``collector.set_seed(0)`` reproduces and every worker draws its own packets; in
-  one process, ``torch.manual_seed`` before the first reset does the same.
+* ``seed=None`` (the default) follows torch's global RNG: the generator is re-seeded from
+  it at every full reset, and at the next reset or step after ``torch.manual_seed`` has
+  re-seeded that RNG (:func:`laa_rl.network.seeding.torch_seed_epoch` says when).
+
+TorchRL 0.15 has no seeding hook for transforms: ``TransformedEnv.set_seed`` seeds the base
+env only. A seed reaches ``seed=None`` transforms through torch's global RNG, which
+TorchRL's ``ParallelEnv`` workers and multiprocess collectors seed with each worker's seed
+on ``set_seed`` (``torch.manual_seed(worker_seed)``, any start method). So
+``collector.set_seed(s)`` over a ``ParallelEnv``, or of a ``MultiSyncCollector`` /
+``MultiAsyncCollector``, gives every worker its own packets and replays them, with no reset
+needed after it. The single-process ``Collector`` seeds no RNG of torch's: call
+``torch.manual_seed(s)`` too (before the collector is built, or after it with a seed other
+than the global seed in place; else ``collector.reset()`` after it), or build the env as
+:class:`laa_rl.envs.NetworkedEnv`, whose ``set_seed`` seeds the transforms themselves
+(fixed seeds derived from ``s``), so ``collector.set_seed(s)`` alone replays.
 """
 
 from __future__ import annotations

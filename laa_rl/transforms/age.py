@@ -35,7 +35,12 @@ from torchrl.envs.transforms import Transform
 
 from laa_rl import keys
 from laa_rl.checks import check_choice, check_finite_positive, check_int, check_seed
-from laa_rl.network.seeding import clone_generator, seed_from_global_rng, seeded_generator
+from laa_rl.network.seeding import (
+    clone_generator,
+    seed_from_global_rng,
+    seeded_generator,
+    torch_seed_epoch,
+)
 from laa_rl.transforms._common import (
     FORWARD_ERROR,
     float_dtype,
@@ -99,8 +104,8 @@ class AgeTransform(Transform):
         noise_scale_high: upper end of the uniform scale ``V`` (paper: 2).
         noise_std_fraction: std of the additive Gaussian as a fraction of the delay (per
             packet) or of the age (per slot) (paper: 0.1).
-        seed: seed of the noisy-age generator (``None``: re-seeded from torch's global RNG
-            at every full reset); see :meth:`set_seed`.
+        seed: seed of the noisy-age generator (``None``: follows torch's global RNG, see
+            :mod:`laa_rl.transforms._common`); see :meth:`set_seed`.
         delivered_measurement_key, delivered_stamp_key, slot_key: inputs, written by
             ``NetworkTransform`` (defaults from :mod:`laa_rl.keys`); a delivered stamp of
             ``-1`` means "nothing delivered".
@@ -181,6 +186,7 @@ class AgeTransform(Transform):
         self.known_control = known_control
         self.noise_scale_high, self.noise_std_fraction = noise_scale_high, noise_std_fraction
         self._seed = seed
+        self._seed_epoch = -1  # torch_seed_epoch() when last seeded from the global RNG
         self._reset_key = reset_key
         self.generator: torch.Generator | None = None
         self._noise = NoiseFactors(noise_scale_high, noise_std_fraction, minus_one=per_packet)
@@ -196,11 +202,14 @@ class AgeTransform(Transform):
 
     # ------------------------------------------------------------------------- seeding
     def set_seed(self, seed: int | None) -> None:
-        """Seed the noisy-age generator (built on the measurement's device at reset);
-        ``None`` goes back to re-seeding from torch's global RNG at every full reset."""
+        """Seed the noisy-age generator now if it exists (else when the first reset builds
+        it, on the measurement's device); ``None`` goes back to following torch's global
+        RNG (see :mod:`laa_rl.transforms._common`)."""
         check_seed(seed)
         self._seed = seed
-        self.generator = None
+        if self.generator is not None:  # the next slot draws from the new stream
+            self.generator.manual_seed(seed_from_global_rng() if seed is None else seed)
+            self._seed_epoch = torch_seed_epoch()
         self._noise.discard()
 
     @property
@@ -233,6 +242,7 @@ class AgeTransform(Transform):
             self.generator = torch.Generator(device=device)
             self.generator.set_state(generator_state)
         self._noise.block, self._noise.pos = state["noise"], state["noise_pos"]
+        self._seed_epoch = torch_seed_epoch()  # the loaded stream runs on from here
         layout, flag_shape = state["layout"]
         self._layout, self._flag_shape = Layout(*layout), tuple(flag_shape)
 
@@ -309,6 +319,8 @@ class AgeTransform(Transform):
         return native_autoreset(self, tensordict, tensordict_reset)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        if self.generator is not None:
+            self._follow_torch_seed()
         held = read(tensordict, self.out_keys[0])
         held_stamp = read(tensordict, self.received_stamp_key)
         if held is None or held_stamp is None:  # (the error paths name the missing key)
@@ -372,14 +384,23 @@ class AgeTransform(Transform):
         return state + ([self.noisy_age_offset_key] if self.noisy_age_offset_key else [])
 
     def _prepare_generator(self, device: torch.device, full_reset: bool) -> None:
-        """A generator on ``device``; at a full reset with ``seed=None``, re-seeded from
-        torch's global RNG (see :mod:`laa_rl.transforms._common`)."""
+        """A generator on ``device``; with ``seed=None`` re-seeded from torch's global RNG
+        at a full reset (see :meth:`_follow_torch_seed`)."""
         generator = self.generator
         if generator is None or generator.device != device:
             self.generator = seeded_generator(device, self._seed)
+            self._seed_epoch = torch_seed_epoch()
             self._noise.discard()
-        elif full_reset and self._seed is None:
-            generator.manual_seed(seed_from_global_rng())
+        else:
+            self._follow_torch_seed(now=full_reset)
+
+    def _follow_torch_seed(self, now: bool = False) -> None:
+        """``seed=None``: re-seed the generator from torch's global RNG ``now`` (a full
+        reset), or when ``torch.manual_seed`` has re-seeded that RNG since it last did
+        (:func:`laa_rl.network.seeding.torch_seed_epoch`)."""
+        if self._seed is None and (now or torch_seed_epoch() != self._seed_epoch):
+            self.generator.manual_seed(seed_from_global_rng())
+            self._seed_epoch = torch_seed_epoch()
             self._noise.discard()
 
     # --------------------------------------------------------------------------- specs

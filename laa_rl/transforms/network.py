@@ -29,8 +29,9 @@ Seeding
 -------
 The queue draws from its own ``torch.Generator``, in blocks of slots (see
 :class:`~laa_rl.network.FCFSQueue`). ``seed=<int>`` or :meth:`NetworkTransform.set_seed`
-pins it; with ``seed=None`` it is re-seeded from torch's global RNG at every full reset,
-which is how TorchRL's ``set_seed`` path reaches it (see :mod:`laa_rl.transforms._common`).
+pins it; with ``seed=None`` it follows torch's global RNG (re-seeded from it at every full
+reset and after a ``torch.manual_seed``), which is how TorchRL's ``set_seed`` path reaches
+it (see :mod:`laa_rl.transforms._common`).
 """
 
 from __future__ import annotations
@@ -48,6 +49,7 @@ from laa_rl import keys
 from laa_rl.checks import all_finite, check_choice, check_seed
 from laa_rl.network.queue import MODES, FCFSQueue
 from laa_rl.network.rates import check_fixed_rates, check_varying_ranges
+from laa_rl.network.seeding import torch_seed_epoch
 from laa_rl.transforms._common import (
     FORWARD_ERROR,
     INT64_MAX,
@@ -97,8 +99,8 @@ class NetworkTransform(Transform):
             speed).
         diagnostics: also write ``queue_length``, ``network_p`` and ``network_q`` every
             slot (default ``False``: three keys fewer per step).
-        seed: seed of the queue's generator (``None``: re-seeded from torch's global RNG at
-            every full reset; see the module docstring).
+        seed: seed of the queue's generator (``None``: follows torch's global RNG; see the
+            module docstring).
         capacity: initial ring-buffer capacity per env (it doubles when needed).
         slot_key, delivered_key, delivered_stamp_key, queue_length_key, network_p_key,
         network_q_key: the other output keys (defaults from :mod:`laa_rl.keys`).
@@ -173,6 +175,7 @@ class NetworkTransform(Transform):
         self.delivered_stamp_key, self.queue_length_key = delivered_stamp_key, queue_length_key
         self.network_p_key, self.network_q_key = network_p_key, network_q_key
         self._seed = seed
+        self._seed_epoch = -1  # torch_seed_epoch() when last seeded from the global RNG
         self._reset_key = reset_key
         self.queue: FCFSQueue | None = None
 
@@ -187,11 +190,20 @@ class NetworkTransform(Transform):
     # ------------------------------------------------------------------------- seeding
     def set_seed(self, seed: int | None) -> None:
         """Seed the queue's generator (now if the queue exists, else when it is built);
-        ``None`` goes back to re-seeding from torch's global RNG at every full reset."""
+        ``None`` goes back to following torch's global RNG."""
         check_seed(seed)
         self._seed = seed
         if self.queue is not None:
             self.queue.manual_seed(seed)
+            self._seed_epoch = torch_seed_epoch()
+
+    def _follow_torch_seed(self, now: bool = False) -> None:
+        """``seed=None``: re-seed the queue from torch's global RNG ``now`` (a full reset),
+        or when ``torch.manual_seed`` has re-seeded that RNG since it last did
+        (:func:`laa_rl.network.seeding.torch_seed_epoch`)."""
+        if self._seed is None and (now or torch_seed_epoch() != self._seed_epoch):
+            self.queue.manual_seed(None)
+            self._seed_epoch = torch_seed_epoch()
 
     @property
     def reset_key(self) -> NestedKey:
@@ -214,6 +226,7 @@ class NetworkTransform(Transform):
         self._seed = state["seed"]
         queue = state["queue"]
         self.queue = None if queue is None else FCFSQueue.from_state_dict(queue)
+        self._seed_epoch = torch_seed_epoch()  # the loaded stream runs on from here
 
     def _apply(self, fn: Callable[[torch.Tensor], torch.Tensor], recurse: bool = True):
         out = super()._apply(fn, recurse)
@@ -277,12 +290,13 @@ class NetworkTransform(Transform):
         mask = reset_mask(tensordict, self.reset_key)
         if not self._queue_matches(measurement, batch_size):
             self.queue = self._build_queue(measurement, batch_size)  # fresh: all reset
+            self._seed_epoch = torch_seed_epoch()
         elif mask is None:
             self.queue.reset()
-            if self._seed is None:
-                self.queue.manual_seed(None)  # from torch's global RNG (module docstring)
+            self._follow_torch_seed(now=True)
         else:
             self.queue.reset(mask.reshape(-1))
+            self._follow_torch_seed()
         num_envs, device = batch_size.numel(), measurement.device
         nothing = torch.zeros(num_envs, dtype=torch.bool, device=device)
         no_stamp = torch.full((num_envs,), -1, dtype=torch.int64, device=device)
@@ -298,6 +312,7 @@ class NetworkTransform(Transform):
         queue = self.queue
         if queue is None:
             raise RuntimeError("NetworkTransform: call env.reset() before env.step()")
+        self._follow_torch_seed()
         measurement = read(next_tensordict, self.in_keys[0])
         if measurement is None:
             require(next_tensordict, self.in_keys[0], "NetworkTransform", IN_KEY_HINT)
