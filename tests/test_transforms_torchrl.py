@@ -13,7 +13,7 @@ import pytest
 import torch
 from _counter_env import AutoResetCounter
 from tensordict import TensorDictBase
-from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.collectors import Collector, MultiAsyncCollector, MultiSyncCollector
 from torchrl.envs import (
     Compose,
     GymEnv,
@@ -24,6 +24,7 @@ from torchrl.envs import (
 )
 from torchrl.envs.custom import PendulumEnv
 from torchrl.envs.utils import RandomPolicy, check_env_specs, step_mdp
+from torchrl.testing.mocking_classes import NestedCountingEnv
 
 import laa_rl.transforms.age
 import laa_rl.transforms.network
@@ -259,6 +260,33 @@ def test_stepping_a_tensordict_without_the_age_state_says_so():
         env.rand_step(td)
 
 
+# ------------------------------------------------------------- nested reset keys
+@pytest.mark.parametrize(
+    ("has_root_done", "reset_key"), [(False, None), (True, ("data", "_reset"))]
+)
+def test_a_nested_reset_key_is_refused_before_any_reset(has_root_done, reset_key):
+    """TorchRL's multi-agent layout (the reset key ("data", "_reset") only, or passed for
+    an env that also has a root done): an auto-reset would keep only what the reset wrote
+    under "data", not the transforms' root keys, so the stack is refused, at the specs."""
+
+    def make() -> TransformedEnv:
+        key = ("data", "states")
+        base = NestedCountingEnv(nest_done=True, has_root_done=has_root_done, batch_size=(2,))
+        return TransformedEnv(
+            base,
+            Compose(
+                NetworkTransform(0.5, 1.0, in_keys=[key], reset_key=reset_key),
+                AgeTransform(in_keys=[key], reset_key=reset_key),
+            ),
+        )
+
+    refused = r"NetworkTransform needs a reset key at the root .*got \('data', '_reset'\)"
+    with pytest.raises(ValueError, match=refused):
+        _ = make().observation_spec
+    with pytest.raises(ValueError, match=refused):
+        make().reset()
+
+
 # ---------------------------------------------------------------------- 7. seeding
 def _collect(env, frames=60) -> TensorDictBase:
     collector = Collector(
@@ -325,25 +353,43 @@ def _collect_from_workers(collector_name: str, method: str) -> TensorDictBase:
         policy = RandomPolicy(env.action_spec)
         collector = Collector(env, policy, frames_per_batch=80, total_frames=80)
     else:
+        policy = RandomPolicy(_unseeded_pendulum().action_spec)
         with start_method(method):
-            collector = MultiSyncCollector(
-                [_unseeded_pendulum] * 2,
-                RandomPolicy(_unseeded_pendulum().action_spec),
-                frames_per_batch=80,
-                total_frames=80,
-                cat_results="stack",
-            )
+            if collector_name == "MultiSyncCollector":
+                collector = MultiSyncCollector(
+                    [_unseeded_pendulum] * 2,
+                    policy,
+                    frames_per_batch=80,
+                    total_frames=80,
+                    cat_results="stack",
+                )
+            else:
+                collector = MultiAsyncCollector(
+                    [_unseeded_pendulum] * 2, policy, frames_per_batch=40, total_frames=400
+                )
     try:
         collector.set_seed(0)
-        return next(iter(collector))
+        if collector_name != "MultiAsyncCollector":
+            return next(iter(collector))
+        first_batches = {}  # each worker's first batch, by its trajectory id
+        for batch in collector:
+            first_batches.setdefault(int(batch["collector", "traj_ids"][0]), batch)
+            if len(first_batches) == 2:
+                return torch.stack([first_batches[k] for k in sorted(first_batches)])
+        raise AssertionError("a worker delivered no batch")
     finally:
         collector.shutdown()
 
 
 @pytest.mark.parametrize(
     ("collector_name", "method"),
-    [("Collector", "fork"), ("Collector", "spawn"), ("MultiSyncCollector", "fork")],
-    ids=["Collector-ParallelEnv-fork", "Collector-ParallelEnv-spawn", "MultiSync-fork"],
+    [
+        ("Collector", "fork"),
+        ("Collector", "spawn"),
+        ("MultiSyncCollector", "fork"),
+        ("MultiAsyncCollector", "fork"),
+    ],
+    ids=["Collector-ParallelEnv-fork", "Collector-ParallelEnv-spawn", "MultiSync", "MultiAsync"],
 )
 def test_collectors_give_each_worker_its_packets_and_the_seed_reproduces(collector_name, method):
     """seed=None transforms after collector.set_seed(0), with no reset after it: every
@@ -356,7 +402,7 @@ def test_collectors_give_each_worker_its_packets_and_the_seed_reproduces(collect
     second = _collect_from_workers(collector_name, method)
     for key in ("delivered", "noisy_age"):
         data = first["next", key]
-        assert data.shape[:2] == (2, 40) and data.any()
+        assert data.shape[0] == 2 and data.shape[1] >= 40 and data.any()
         assert not torch.equal(data[0], data[1]), key
         assert torch.equal(second["next", key], data), key
 

@@ -6,7 +6,8 @@ reproducible. A generator that follows torch's global RNG re-seeds from it when
 :func:`torch_seed_epoch` moves, i.e. when ``torch.manual_seed`` has re-seeded that RNG:
 
 * with a seed other than the current global seed (``torch.initial_seed()`` changes: one
-  cheap call a check);
+  cheap call a check; ``torch.set_rng_state`` with a state of another seed counts too, as
+  the state holds its seed);
 * in a forked child that still runs at the global seed it inherited from its parent (a
   TorchRL worker of a parent that called ``torch.manual_seed(s)`` and is then seeded with
   the same ``s``): ``torch.initial_seed()`` does not change, so the RNG's state is

@@ -1,6 +1,7 @@
 """Plumbing shared by :class:`NetworkTransform` and :class:`AgeTransform`.
 
-Keys, reset masks, the errors that name a missing key, and the seeding rule both follow:
+Keys, reset masks (the reset key must be at the root: :func:`check_root_reset_key`), the
+errors that name a missing key, and the seeding rule both follow:
 
 * ``seed=<int>`` (or ``set_seed(<int>)``) pins the transform's own ``torch.Generator``: the
   stream starts from that seed and runs on across resets;
@@ -112,19 +113,43 @@ def reset_mask(tensordict: TensorDictBase, reset_key: NestedKey) -> torch.Tensor
 
 
 def single_reset_key(transform: Transform, reset_key: NestedKey | None) -> NestedKey:
-    """``reset_key`` if given, else the one reset key of ``transform``'s parent env."""
-    if reset_key is not None:
+    """``reset_key`` if given, else the one reset key of ``transform``'s parent env; either
+    must be a root key (:func:`check_root_reset_key`)."""
+    if reset_key is None:
+        parent = transform.parent
+        if parent is None:
+            return "_reset"
+        reset_keys = parent.reset_keys
+        if len(reset_keys) != 1:
+            raise ValueError(
+                f"{type(transform).__name__} needs one reset key, the env has {reset_keys}; "
+                "pass reset_key explicitly"
+            )
+        reset_key = reset_keys[0]
+    return check_root_reset_key(type(transform).__name__, reset_key)
+
+
+def check_root_reset_key(owner: str, reset_key: NestedKey) -> NestedKey:
+    """``reset_key`` if it is at the root, else a ``ValueError`` saying why and what works.
+
+    The transforms keep one queue and one age per env of the root batch and write their
+    keys at the root. Under a nested reset key (a multi-agent done, e.g. ``("agents",
+    "_reset")``) TorchRL's auto-reset keeps only the entries of that key's group, so what
+    the reset wrote at the root would be dropped while the queue was reset (ages < 0).
+    """
+    if isinstance(reset_key, tuple) and len(reset_key) == 1:
+        reset_key = reset_key[0]
+    if isinstance(reset_key, str):
         return reset_key
-    parent = transform.parent
-    if parent is None:
-        return "_reset"
-    reset_keys = parent.reset_keys
-    if len(reset_keys) != 1:
-        raise ValueError(
-            f"{type(transform).__name__} needs one reset key, the env has {reset_keys}; "
-            "pass reset_key explicitly"
-        )
-    return reset_keys[0]
+    group = reset_key[:-1]
+    raise ValueError(
+        f"{owner} needs a reset key at the root of the tensordict, got {reset_key!r}: at "
+        f"an auto-reset TorchRL keeps only what the reset wrote in the group {group!r}, "
+        "while this transform keeps one state per env of the root batch and writes its "
+        "keys at the root (they would go stale: wrong slots, negative ages). Use an env "
+        "with a root done (and pass reset_key='_reset' if it also has nested ones), or "
+        "put the transforms on a single-agent env"
+    )
 
 
 def native_autoreset(transform, tensordict: TensorDictBase, tensordict_reset: TensorDictBase):

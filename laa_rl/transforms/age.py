@@ -405,6 +405,8 @@ class AgeTransform(Transform):
 
     # --------------------------------------------------------------------------- specs
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        if self.parent is not None:
+            _ = self.reset_key  # a nested one is refused here, before any reset
         hint = f"pass in_keys=[<the measurement key>] ({ORDER_HINT})"
         measurement_spec = require_spec(observation_spec, self.in_keys[0], "AgeTransform", hint)
         for key in (self.slot_key, self.delivered_stamp_key, self.delivered_measurement_key):

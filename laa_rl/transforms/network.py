@@ -349,8 +349,10 @@ class NetworkTransform(Transform):
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         batch = observation_spec.shape
         parent = self.parent
-        if parent is not None and parent.batch_locked:
-            self._check_batch(batch)
+        if parent is not None:
+            _ = self.reset_key  # a nested one is refused here, before any reset
+            if parent.batch_locked:
+                self._check_batch(batch)
         in_spec = require_spec(observation_spec, self.in_keys[0], "NetworkTransform", IN_KEY_HINT)
         device, shape = observation_spec.device, (*batch, 1)
 
