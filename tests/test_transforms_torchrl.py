@@ -168,6 +168,26 @@ def test_state_dict_restores_the_queue_and_the_noise_exactly(mode):
         assert torch.equal(a["next", key], b["next", key]), key
 
 
+def test_a_collectors_state_dict_loads_with_a_plain_torch_load():
+    """TorchRL's Collector.state_dict() holds the env's (with both transforms): saved with
+    torch.save, it loads with torch.load's default weights_only=True into a new env."""
+    env = TransformedEnv(GymEnv("Pendulum-v1"), pair())
+    collector = Collector(env, RandomPolicy(env.action_spec), frames_per_batch=20, total_frames=20)
+    next(iter(collector))
+    buffer = io.BytesIO()
+    torch.save(collector.state_dict(), buffer)
+    collector.shutdown()
+    buffer.seek(0)
+    restored = TransformedEnv(GymEnv("Pendulum-v1"), pair())
+    restored.load_state_dict(torch.load(buffer)["env_state_dict"])
+    queue, restored_queue = env.transform[0].queue, restored.transform[0].queue
+    assert int(restored_queue.slot[0]) == int(queue.slot[0]) == 20
+    assert torch.equal(restored_queue.generator.get_state(), queue.generator.get_state())
+    assert torch.equal(
+        restored.transform[1].generator.get_state(), env.transform[1].generator.get_state()
+    )
+
+
 def test_to_keeps_the_queue():
     env = TransformedEnv(GymEnv("CartPole-v1"), pair())
     env.rollout(5, break_when_any_done=False)
