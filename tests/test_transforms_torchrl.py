@@ -391,7 +391,9 @@ def _collect_from_workers(collector_name: str, method: str) -> TensorDictBase:
         collector.set_seed(0)
         if collector_name != "MultiAsyncCollector":
             return next(iter(collector))
-        first_batches = {}  # each worker's first batch, by its trajectory id
+        # each worker's first batch, told apart by its trajectory ids (which worker gets
+        # which ids depends on timing: the test compares the pair in either order)
+        first_batches = {}
         for batch in collector:
             first_batches.setdefault(int(batch["collector", "traj_ids"][0]), batch)
             if len(first_batches) == 2:
@@ -420,11 +422,15 @@ def test_collectors_give_each_worker_its_packets_and_the_seed_reproduces(collect
     first = _collect_from_workers(collector_name, method)
     torch.rand(100)
     second = _collect_from_workers(collector_name, method)
+    replays = [second["next"]]
+    if collector_name == "MultiAsyncCollector":
+        replays.append(second["next"].flip(0))  # the workers in the other order
     for key in ("delivered", "noisy_age"):
         data = first["next", key]
         assert data.shape[0] == 2 and data.shape[1] >= 40 and data.any()
         assert not torch.equal(data[0], data[1]), key
-        assert torch.equal(second["next", key], data), key
+    keys = ("delivered", "noisy_age")
+    assert any(all(torch.equal(r[k], first["next", k]) for k in keys) for r in replays)
 
 
 def test_torch_manual_seed_after_the_collector_is_built_reproduces():

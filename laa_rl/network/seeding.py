@@ -38,18 +38,18 @@ __all__ = [
 class _GlobalSeedWatch:
     """What :func:`torch_seed_epoch` knows of torch's global RNG in this process."""
 
-    __slots__ = ("drawn", "epoch", "fresh_state", "seed")
+    __slots__ = ("drawn", "epoch", "fresh_state", "inherited", "seed")
 
     def __init__(self) -> None:
-        self.seed = torch.initial_seed()  # the global seed at the last look
+        self.seed: int | None = torch.initial_seed()  # the global seed at the last look
         self.epoch = 0  # re-seeds seen so far
-        self.fresh_state: torch.Tensor | None = None  # forked child at its inherited seed
-        self.drawn = False  # a follower drew from the global RNG since the last re-seed
+        self.inherited = False  # a forked child still at the global seed of its parent
+        self.fresh_state: torch.Tensor | None = None  # that seed's fresh RNG state
+        self.drawn = False  # a follower drew from the global RNG since the fork
 
     def after_fork_in_child(self) -> None:
-        self.seed = torch.initial_seed()
-        self.fresh_state = torch.Generator().manual_seed(self.seed).get_state()
-        self.drawn = False
+        # no torch call inside a fork hook: the next look reads the inherited seed
+        self.seed, self.inherited, self.fresh_state, self.drawn = None, True, None, False
 
 
 _WATCH = _GlobalSeedWatch()
@@ -62,14 +62,16 @@ def torch_seed_epoch() -> int:
     process: a generator that follows the global RNG re-seeds when it moves (module doc)."""
     watch = _WATCH
     seed = torch.initial_seed()
-    if seed != watch.seed:
-        watch.seed, watch.epoch, watch.fresh_state = seed, watch.epoch + 1, None
-    elif (
-        watch.fresh_state is not None
-        and watch.drawn
-        and torch.equal(torch.get_rng_state(), watch.fresh_state)
-    ):
-        watch.epoch, watch.fresh_state = watch.epoch + 1, None
+    if watch.seed is None:  # the first look since a fork
+        watch.seed = seed
+    elif seed != watch.seed:
+        watch.seed, watch.epoch, watch.inherited = seed, watch.epoch + 1, False
+        watch.fresh_state = None
+    elif watch.inherited and watch.drawn:
+        if watch.fresh_state is None:
+            watch.fresh_state = torch.Generator().manual_seed(seed).get_state()
+        if torch.equal(torch.get_rng_state(), watch.fresh_state):
+            watch.epoch, watch.inherited, watch.fresh_state = watch.epoch + 1, False, None
     return watch.epoch
 
 
