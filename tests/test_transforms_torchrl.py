@@ -3,14 +3,17 @@ dicts, odd payloads, wrong stacks, seeding through collectors (issue 10, failure
 
 from __future__ import annotations
 
+import contextlib
 import doctest
 import io
+import multiprocessing
+from collections.abc import Iterator
 
 import pytest
 import torch
 from _counter_env import AutoResetCounter
 from tensordict import TensorDictBase
-from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.collectors import Collector, MultiAsyncCollector, MultiSyncCollector
 from torchrl.envs import (
     Compose,
     GymEnv,
@@ -21,6 +24,7 @@ from torchrl.envs import (
 )
 from torchrl.envs.custom import PendulumEnv
 from torchrl.envs.utils import RandomPolicy, check_env_specs, step_mdp
+from torchrl.testing.mocking_classes import NestedCountingEnv
 
 import laa_rl.transforms.age
 import laa_rl.transforms.network
@@ -30,18 +34,21 @@ from laa_rl.transforms import AgeTransform, NetworkTransform
 from laa_rl.transforms._common import MissingKeyError
 
 
-def pair(key="observation", p=0.3, q=0.5, seed: int | None = 0, **age) -> Compose:
+def pair(
+    key="observation", p=0.3, q=0.5, seed: int | None = 0, mode: str = "fixed", **age
+) -> Compose:
     """NetworkTransform + AgeTransform on ``key`` (seeds ``seed``, ``seed + 1``)."""
     return Compose(
-        NetworkTransform(p, q, in_keys=[key], seed=seed),
+        NetworkTransform(p, q, in_keys=[key], seed=seed, mode=mode),
         AgeTransform(in_keys=[key], seed=None if seed is None else seed + 1, **age),
     )
 
 
-def unsqueezed_pendulum() -> TransformedEnv:
+def unsqueezed_pendulum(mode: str = "fixed") -> TransformedEnv:
     """TorchRL's PendulumEnv with ``th`` as a ``[*B, 1]`` vector behind the pair."""
     unsqueeze = UnsqueezeTransform(-1, in_keys=["th"], out_keys=["th_vec"])
-    return TransformedEnv(PendulumEnv(), Compose(unsqueeze, *pair("th_vec", p=0.3, q=0.4)))
+    transforms = pair("th_vec", p=0.3, q=0.4, mode=mode)
+    return TransformedEnv(PendulumEnv(), Compose(unsqueeze, *transforms))
 
 
 def check_received_is_generated_at_stamp(rollout: TensorDictBase, key: str) -> None:
@@ -136,17 +143,20 @@ def test_clone_gives_an_independent_queue_and_generator():
     assert td["next", "slot"][-1].item() == 5
 
 
-def test_state_dict_restores_the_queue_and_the_noise_exactly():
-    """Save mid-episode (through torch.save), restore into fresh transforms: the next
-    slots deliver the same packets with the same noisy ages as the original's."""
-    env = unsqueezed_pendulum()
+@pytest.mark.parametrize("mode", ["fixed", "varying"])
+def test_state_dict_restores_the_queue_and_the_noise_exactly(mode):
+    """Save the env's state dict mid-episode with torch.save, load it with a plain
+    torch.load (weights_only=True, its default: only tensors, builtins and torch's own
+    types load) into a fresh env: the next slots deliver the same packets with the same
+    noisy ages as the original's."""
+    env = unsqueezed_pendulum(mode)
     td = env.reset(PendulumEnv.gen_params(batch_size=[16]))
     td = step_mdp(env.rollout(20, tensordict=td, auto_reset=False)[..., -1])
     buffer = io.BytesIO()
-    torch.save(env.transform.state_dict(), buffer)
+    torch.save(env.state_dict(), buffer)
     buffer.seek(0)
-    restored = unsqueezed_pendulum()
-    restored.transform.load_state_dict(torch.load(buffer, weights_only=False))
+    restored = unsqueezed_pendulum(mode)
+    restored.load_state_dict(torch.load(buffer))
     action = torch.zeros(16, 1)
     a = env.rollout(
         15, lambda td: td.set("action", action), tensordict=td.clone(), auto_reset=False
@@ -156,6 +166,26 @@ def test_state_dict_restores_the_queue_and_the_noise_exactly():
     )
     for key in ("slot", "delivered", "delivered_stamp", "noisy_age", "received_measurement"):
         assert torch.equal(a["next", key], b["next", key]), key
+
+
+def test_a_collectors_state_dict_loads_with_a_plain_torch_load():
+    """TorchRL's Collector.state_dict() holds the env's (with both transforms): saved with
+    torch.save, it loads with torch.load's default weights_only=True into a new env."""
+    env = TransformedEnv(GymEnv("Pendulum-v1"), pair())
+    collector = Collector(env, RandomPolicy(env.action_spec), frames_per_batch=20, total_frames=20)
+    next(iter(collector))
+    buffer = io.BytesIO()
+    torch.save(collector.state_dict(), buffer)
+    collector.shutdown()
+    buffer.seek(0)
+    restored = TransformedEnv(GymEnv("Pendulum-v1"), pair())
+    restored.load_state_dict(torch.load(buffer)["env_state_dict"])
+    queue, restored_queue = env.transform[0].queue, restored.transform[0].queue
+    assert int(restored_queue.slot[0]) == int(queue.slot[0]) == 20
+    assert torch.equal(restored_queue.generator.get_state(), queue.generator.get_state())
+    assert torch.equal(
+        restored.transform[1].generator.get_state(), env.transform[1].generator.get_state()
+    )
 
 
 def test_to_keeps_the_queue():
@@ -250,6 +280,33 @@ def test_stepping_a_tensordict_without_the_age_state_says_so():
         env.rand_step(td)
 
 
+# ------------------------------------------------------------- nested reset keys
+@pytest.mark.parametrize(
+    ("has_root_done", "reset_key"), [(False, None), (True, ("data", "_reset"))]
+)
+def test_a_nested_reset_key_is_refused_before_any_reset(has_root_done, reset_key):
+    """TorchRL's multi-agent layout (the reset key ("data", "_reset") only, or passed for
+    an env that also has a root done): an auto-reset would keep only what the reset wrote
+    under "data", not the transforms' root keys, so the stack is refused, at the specs."""
+
+    def make() -> TransformedEnv:
+        key = ("data", "states")
+        base = NestedCountingEnv(nest_done=True, has_root_done=has_root_done, batch_size=(2,))
+        return TransformedEnv(
+            base,
+            Compose(
+                NetworkTransform(0.5, 1.0, in_keys=[key], reset_key=reset_key),
+                AgeTransform(in_keys=[key], reset_key=reset_key),
+            ),
+        )
+
+    refused = r"NetworkTransform needs a reset key at the root .*got \('data', '_reset'\)"
+    with pytest.raises(ValueError, match=refused):
+        _ = make().observation_spec
+    with pytest.raises(ValueError, match=refused):
+        make().reset()
+
+
 # ---------------------------------------------------------------------- 7. seeding
 def _collect(env, frames=60) -> TensorDictBase:
     collector = Collector(
@@ -294,6 +351,125 @@ def test_parallel_env_workers_seeded_by_set_seed_draw_their_own_packets():
     assert not torch.equal(delivered[0], delivered[1])
     assert not torch.equal(first["next", "noisy_age"][0], first["next", "noisy_age"][1])
     assert torch.equal(run()["next", "delivered"], delivered)
+
+
+@contextlib.contextmanager
+def start_method(method: str) -> Iterator[None]:
+    """The global multiprocessing start method (how TorchRL's multiprocess collectors pick
+    theirs), restored afterwards."""
+    before = multiprocessing.get_start_method(allow_none=True)
+    multiprocessing.set_start_method(method, force=True)
+    try:
+        yield
+    finally:
+        multiprocessing.set_start_method(before, force=True)
+
+
+def _collect_from_workers(collector_name: str, method: str) -> TensorDictBase:
+    """One batch ``[worker, T]`` of a collector over two workers of a plain TransformedEnv
+    with ``seed=None`` transforms, after ``collector.set_seed(0)``."""
+    if collector_name == "Collector":
+        env = ParallelEnv(2, _unseeded_pendulum, mp_start_method=method)
+        policy = RandomPolicy(env.action_spec)
+        collector = Collector(env, policy, frames_per_batch=80, total_frames=80)
+    else:
+        policy = RandomPolicy(_unseeded_pendulum().action_spec)
+        with start_method(method):
+            if collector_name == "MultiSyncCollector":
+                collector = MultiSyncCollector(
+                    [_unseeded_pendulum] * 2,
+                    policy,
+                    frames_per_batch=80,
+                    total_frames=80,
+                    cat_results="stack",
+                )
+            else:
+                collector = MultiAsyncCollector(
+                    [_unseeded_pendulum] * 2, policy, frames_per_batch=40, total_frames=400
+                )
+    try:
+        collector.set_seed(0)
+        if collector_name != "MultiAsyncCollector":
+            return next(iter(collector))
+        # each worker's first batch, told apart by its trajectory ids (which worker gets
+        # which ids depends on timing: the test compares the pair in either order)
+        first_batches = {}
+        for batch in collector:
+            first_batches.setdefault(int(batch["collector", "traj_ids"][0]), batch)
+            if len(first_batches) == 2:
+                return torch.stack([first_batches[k] for k in sorted(first_batches)])
+        raise AssertionError("a worker delivered no batch")
+    finally:
+        collector.shutdown()
+
+
+@pytest.mark.parametrize(
+    ("collector_name", "method"),
+    [
+        ("Collector", "fork"),
+        ("Collector", "spawn"),
+        ("MultiSyncCollector", "fork"),
+        ("MultiAsyncCollector", "fork"),
+    ],
+    ids=["Collector-ParallelEnv-fork", "Collector-ParallelEnv-spawn", "MultiSync", "MultiAsync"],
+)
+def test_collectors_give_each_worker_its_packets_and_the_seed_reproduces(collector_name, method):
+    """seed=None transforms after collector.set_seed(0), with no reset after it: every
+    worker draws its own packets, and the same seed replays them. The parent runs at the
+    global seed 0 too (torch.manual_seed(0), then set_seed(0): worker 0's torch seed does
+    not change) and draws between the two runs."""
+    torch.manual_seed(0)
+    first = _collect_from_workers(collector_name, method)
+    torch.rand(100)
+    second = _collect_from_workers(collector_name, method)
+    replays = [second["next"]]
+    if collector_name == "MultiAsyncCollector":
+        replays.append(second["next"].flip(0))  # the workers in the other order
+    for key in ("delivered", "noisy_age"):
+        data = first["next", key]
+        assert data.shape[0] == 2 and data.shape[1] >= 40 and data.any()
+        assert not torch.equal(data[0], data[1]), key
+    keys = ("delivered", "noisy_age")
+    assert any(all(torch.equal(r[k], first["next", k]) for k in keys) for r in replays)
+
+
+def test_torch_manual_seed_after_the_collector_is_built_reproduces():
+    """One process (TorchRL's Collector.set_seed seeds the env only): a torch.manual_seed
+    with a new global seed after the collector's first reset re-seeds the seed=None
+    transforms at the next slot."""
+    runs = []
+    for program_seed in (3, 11):  # the global RNG when each collector is built
+        torch.manual_seed(program_seed)
+        env = _unseeded_pendulum()
+        collector = Collector(
+            env, RandomPolicy(env.action_spec), frames_per_batch=60, total_frames=60
+        )
+        torch.manual_seed(0)
+        collector.set_seed(0)
+        runs.append(next(iter(collector)))
+        collector.shutdown()
+    for key in ("delivered", "delivered_stamp", "noisy_age"):
+        assert torch.equal(runs[0]["next", key], runs[1]["next", key]), key
+    assert runs[0]["next", "delivered"].any()
+
+
+def test_networked_env_collector_set_seed_alone_reproduces():
+    """NetworkedEnv.set_seed reaches the transforms: collector.set_seed(0) after the
+    collector's first reset replays the packets and the noisy ages, whatever the global
+    RNG does."""
+    runs = []
+    for warmup in (3, 11):
+        torch.manual_seed(warmup)
+        env = NetworkedEnv(GymEnv("Pendulum-v1"), pair(seed=None))
+        env.rollout(warmup)
+        collector = Collector(
+            env, RandomPolicy(env.action_spec), frames_per_batch=60, total_frames=60
+        )
+        collector.set_seed(0)
+        runs.append(next(iter(collector)))
+        collector.shutdown()
+    for key in ("delivered", "delivered_stamp", "noisy_age"):
+        assert torch.equal(runs[0]["next", key], runs[1]["next", key]), key
 
 
 def _seeded_networked_pendulum() -> NetworkedEnv:

@@ -1,15 +1,25 @@
 """Plumbing shared by :class:`NetworkTransform` and :class:`AgeTransform`.
 
-Keys, reset masks, the errors that name a missing key, and the seeding rule both follow:
+Keys, reset masks (the reset key must be at the root: :func:`check_root_reset_key`), the
+errors that name a missing key, and the seeding rule both follow:
 
 * ``seed=<int>`` (or ``set_seed(<int>)``) pins the transform's own ``torch.Generator``: the
   stream starts from that seed and runs on across resets;
-* ``seed=None`` (the default) re-seeds that generator from torch's global RNG at every full
-  reset. This is how a seed reaches the transforms through TorchRL's own path: TorchRL's
-  ``TransformedEnv.set_seed`` seeds only the base env, but its multiprocess collectors and
-  ``ParallelEnv`` workers call ``torch.manual_seed(worker_seed)`` on ``set_seed`` and then
-  reset, so ``collector.set_seed(0)`` reproduces and every worker draws its own packets; in
-  one process, ``torch.manual_seed`` before the first reset does the same.
+* ``seed=None`` (the default) follows torch's global RNG: the generator is re-seeded from
+  it at every full reset, and at the next reset or step after ``torch.manual_seed`` has
+  re-seeded that RNG (:func:`laa_rl.network.seeding.torch_seed_epoch` says when).
+
+TorchRL 0.15 has no seeding hook for transforms: ``TransformedEnv.set_seed`` seeds the base
+env only. A seed reaches ``seed=None`` transforms through torch's global RNG, which
+TorchRL's ``ParallelEnv`` workers and multiprocess collectors seed with each worker's seed
+on ``set_seed`` (``torch.manual_seed(worker_seed)``, any start method). So
+``collector.set_seed(s)`` over a ``ParallelEnv``, or of a ``MultiSyncCollector`` /
+``MultiAsyncCollector``, gives every worker its own packets and replays them, with no reset
+needed after it. The single-process ``Collector`` seeds no RNG of torch's: call
+``torch.manual_seed(s)`` too (before the collector is built, or after it with a seed other
+than the global seed in place; else ``collector.reset()`` after it), or build the env as
+:class:`laa_rl.envs.NetworkedEnv`, whose ``set_seed`` seeds the transforms themselves
+(fixed seeds derived from ``s``), so ``collector.set_seed(s)`` alone replays.
 """
 
 from __future__ import annotations
@@ -103,19 +113,43 @@ def reset_mask(tensordict: TensorDictBase, reset_key: NestedKey) -> torch.Tensor
 
 
 def single_reset_key(transform: Transform, reset_key: NestedKey | None) -> NestedKey:
-    """``reset_key`` if given, else the one reset key of ``transform``'s parent env."""
-    if reset_key is not None:
+    """``reset_key`` if given, else the one reset key of ``transform``'s parent env; either
+    must be a root key (:func:`check_root_reset_key`)."""
+    if reset_key is None:
+        parent = transform.parent
+        if parent is None:
+            return "_reset"
+        reset_keys = parent.reset_keys
+        if len(reset_keys) != 1:
+            raise ValueError(
+                f"{type(transform).__name__} needs one reset key, the env has {reset_keys}; "
+                "pass reset_key explicitly"
+            )
+        reset_key = reset_keys[0]
+    return check_root_reset_key(type(transform).__name__, reset_key)
+
+
+def check_root_reset_key(owner: str, reset_key: NestedKey) -> NestedKey:
+    """``reset_key`` if it is at the root, else a ``ValueError`` saying why and what works.
+
+    The transforms keep one queue and one age per env of the root batch and write their
+    keys at the root. Under a nested reset key (a multi-agent done, e.g. ``("agents",
+    "_reset")``) TorchRL's auto-reset keeps only the entries of that key's group, so what
+    the reset wrote at the root would be dropped while the queue was reset (ages < 0).
+    """
+    if isinstance(reset_key, tuple) and len(reset_key) == 1:
+        reset_key = reset_key[0]
+    if isinstance(reset_key, str):
         return reset_key
-    parent = transform.parent
-    if parent is None:
-        return "_reset"
-    reset_keys = parent.reset_keys
-    if len(reset_keys) != 1:
-        raise ValueError(
-            f"{type(transform).__name__} needs one reset key, the env has {reset_keys}; "
-            "pass reset_key explicitly"
-        )
-    return reset_keys[0]
+    group = reset_key[:-1]
+    raise ValueError(
+        f"{owner} needs a reset key at the root of the tensordict, got {reset_key!r}: at "
+        f"an auto-reset TorchRL keeps only what the reset wrote in the group {group!r}, "
+        "while this transform keeps one state per env of the root batch and writes its "
+        "keys at the root (they would go stale: wrong slots, negative ages). Use an env "
+        "with a root done (and pass reset_key='_reset' if it also has nested ones), or "
+        "put the transforms on a single-agent env"
+    )
 
 
 def native_autoreset(transform, tensordict: TensorDictBase, tensordict_reset: TensorDictBase):
