@@ -21,25 +21,30 @@ machine's load affects every config alike. Read the ratios, not the absolute rat
         [--variants] [--profile CONFIG]
 
 ``--variants`` adds the pair with one option changed (diagnostics keys, the per-slot noisy
-age, no noisy age, no finiteness check), to show what each costs, and a stand-in that
+age, no noisy age, no finiteness check), to show what each costs, a stand-in that
 writes the pair's ten keys with one trivial op each (the floor of any transform pair
-writing that many keys).
+writing that many keys), and the pair with its keys written and read through tensordict's
+private ``_set_str(..., validated=True)`` / ``_get_str`` (no shape check; a benchmark-only
+patch, :func:`private_tensordict_calls`: the library uses the public ``set`` / ``get``).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import cProfile
 import pstats
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Unbounded
 from torchrl.envs import Compose, EnvBase, InitTracker, StepCounter, Transform, TransformedEnv
 from torchrl.envs.custom import PendulumEnv
 
+import laa_rl.transforms.age
+import laa_rl.transforms.network
 from laa_rl.envs import make_env
 from laa_rl.transforms import AgeTransform, NetworkTransform
 
@@ -125,6 +130,42 @@ VARIANTS: dict[str, Callable[[], EnvBase]] = {
 }
 
 
+#: configs timed with the transforms' key access through tensordict's private calls
+PRIVATE_CALLS = "pair, private tensordict set/get"
+VARIANTS[PRIVATE_CALLS] = CONFIGS["Network + Age"]
+
+
+def private_write(td: TensorDictBase, key, value: torch.Tensor) -> None:
+    """``td.set`` without the shape check, through tensordict's private ``_set_str``
+    (benchmark only: what the public ``set`` costs over it)."""
+    if type(key) is str and type(td) is TensorDict:
+        td._set_str(key, value, validated=True, inplace=False)  # private: benchmark only
+    else:
+        td.set(key, value)
+
+
+def private_read(td: TensorDictBase, key) -> torch.Tensor | None:
+    """``td.get(key, None)`` through tensordict's private ``_get_str`` (benchmark only)."""
+    if type(key) is str and type(td) is TensorDict:
+        return td._get_str(key, None)  # private: benchmark only
+    return td.get(key, None)
+
+
+@contextlib.contextmanager
+def private_tensordict_calls() -> Iterator[None]:
+    """The transforms' ``write`` / ``read`` swapped for :func:`private_write` /
+    :func:`private_read` while the block runs (benchmark only)."""
+    modules = [laa_rl.transforms.age, laa_rl.transforms.network]
+    saved = [(module, module.write, module.read) for module in modules]
+    for module in modules:
+        module.write, module.read = private_write, private_read
+    try:
+        yield
+    finally:
+        for module, write, read in saved:
+            module.write, module.read = write, read
+
+
 def stepper(name: str, batch: int) -> Callable[[], None]:
     """One ``step_and_maybe_reset`` with a random action, on a warm env of ``batch`` envs."""
     if name == "full linear stack":
@@ -162,7 +203,11 @@ def measure(batch: int, seconds: float, rounds: int, names: list[str]) -> dict[s
     best = dict.fromkeys(names, 0.0)
     for _ in range(rounds):
         for name, step in steppers.items():
-            best[name] = max(best[name], cpu_rate(step, batch, seconds))
+            calls = (
+                private_tensordict_calls() if name == PRIVATE_CALLS else contextlib.nullcontext()
+            )
+            with calls:
+                best[name] = max(best[name], cpu_rate(step, batch, seconds))
     return best
 
 

@@ -10,13 +10,10 @@ from __future__ import annotations
 
 import random
 from collections.abc import Mapping
-from typing import Any
 
 import numpy as np
 import torch
-from torchrl.envs import EnvBase
-
-_SKIP_ATTRS = ("_parent", "_container")  # back-references of torchrl transforms
+from torchrl.envs import Compose, EnvBase, Transform, TransformedEnv
 
 
 def seed_everything(seed: int) -> None:
@@ -26,30 +23,38 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def _find_generators(obj: Any, prefix: str = "env", seen: set | None = None) -> dict:
-    """Every ``torch.Generator`` reachable from an env stack, by attribute path.
+def env_generators(env: EnvBase) -> dict[str, torch.Generator]:
+    """Every ``torch.Generator`` of an env stack, by where it lives.
 
-    Walks the attributes of laa_rl/torchrl objects and ``nn.Module`` children (not the
-    transforms' back-references to their env), each object and generator once.
+    Each stateful part names its own streams: a transform (or base env) with a
+    ``generators()`` method returns ``{name: generator}``; a base env without one counts
+    its ``rng`` attribute, TorchRL's convention for an env's generator (e.g.
+    ``PendulumEnv``), if that is a ``torch.Generator``. The stack is read through TorchRL's
+    public API: a ``TransformedEnv``'s ``transform`` (a ``Compose`` is read transform by
+    transform) and ``base_env``. Paths read ``"transform.0.queue"``, ``"base_env.rng"``.
     """
-    seen = set() if seen is None else seen
-    if id(obj) in seen or not hasattr(obj, "__dict__"):
-        return {}
-    seen.add(id(obj))
     found: dict[str, torch.Generator] = {}
-    for name, value in sorted(vars(obj).items()):
-        path = f"{prefix}.{name}"
-        if name in _SKIP_ATTRS or id(value) in seen:
-            continue
-        if isinstance(value, torch.Generator):
-            seen.add(id(value))
-            found[path] = value
-        elif name == "_modules" and isinstance(value, dict):
-            for child_name, child in value.items():
-                found.update(_find_generators(child, f"{prefix}.{child_name}", seen))
-        elif type(value).__module__.split(".")[0] in ("laa_rl", "torchrl"):
-            found.update(_find_generators(value, path, seen))
+    prefix = ""
+    while isinstance(env, TransformedEnv):
+        found.update(_transform_generators(env.transform, f"{prefix}transform"))
+        env, prefix = env.base_env, f"{prefix}base_env."
+    named = getattr(env, "generators", None)
+    if callable(named):
+        found.update({f"{prefix}{name}": g for name, g in named().items()})
+    elif isinstance(getattr(env, "rng", None), torch.Generator):
+        found[f"{prefix}rng"] = env.rng
     return found
+
+
+def _transform_generators(transform: Transform, path: str) -> dict[str, torch.Generator]:
+    """The generators a transform (or each transform of a ``Compose``) names."""
+    if isinstance(transform, Compose):
+        found: dict[str, torch.Generator] = {}
+        for index, inner in enumerate(transform):
+            found.update(_transform_generators(inner, f"{path}.{index}"))
+        return found
+    named = getattr(transform, "generators", None)
+    return {f"{path}.{name}": g for name, g in named().items()} if callable(named) else {}
 
 
 def rng_state(env: EnvBase | None = None) -> dict:
@@ -60,7 +65,7 @@ def rng_state(env: EnvBase | None = None) -> dict:
         "torch": torch.get_rng_state(),
     }
     if env is not None:
-        state["env"] = {path: g.get_state() for path, g in _find_generators(env).items()}
+        state["env"] = {path: g.get_state() for path, g in env_generators(env).items()}
     return state
 
 
@@ -70,7 +75,7 @@ def set_rng_state(state: Mapping, env: EnvBase | None = None) -> None:
     np.random.set_state(state["numpy"])  # noqa: NPY002
     torch.set_rng_state(state["torch"])
     if env is not None:
-        generators = _find_generators(env)
+        generators = env_generators(env)
         saved = state.get("env", {})
         if set(generators) != set(saved):
             raise ValueError(

@@ -231,7 +231,7 @@ class LAA(TensorDictModuleBase):
         self.register_buffer("delta_scale", scale_buffer(delta_scale, target_dim, "delta_scale"))
         # sigma_c(Delta) on the age grid, [AGE_GRID_SIZE, target_dim]; fitted with the scales
         self.register_buffer("hold_error", torch.ones(AGE_GRID_SIZE, target_dim))
-        self._register_load_state_dict_pre_hook(default_hold_error)
+        self.register_load_state_dict_pre_hook(default_hold_error)
         given = torch.tensor([feature_scale is not None, delta_scale is not None])
         self.register_buffer("scale_given", given)
         self.register_buffer("angle_mask", angle_mask, persistent=False)

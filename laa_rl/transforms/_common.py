@@ -27,7 +27,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.envs.transforms import Transform
 
@@ -61,23 +61,12 @@ def one_key(keys: NestedKey | Sequence[NestedKey] | None, name: str, default: Ne
 
 
 def write(td: TensorDictBase, key: NestedKey, value: torch.Tensor) -> None:
-    """``td.set(key, value)`` for a value of the right shape, without the shape check.
-
-    A string key of a plain ``TensorDict`` goes through ``_set_str(..., validated=True)``,
-    as TorchRL writes in its own step loop (``step_mdp``): the transforms build every value
-    on the tensordict's device from its batch shape, so the check (a few microseconds a
-    key) is skipped; other keys and tensordict types take ``set``.
-    """
-    if type(key) is str and type(td) is TensorDict:
-        td._set_str(key, value, validated=True, inplace=False)
-    else:
-        td.set(key, value)
+    """``td.set(key, value)``: the one way the transforms write a key."""
+    td.set(key, value)
 
 
 def read(td: TensorDictBase, key: NestedKey) -> torch.Tensor | None:
-    """``td.get(key, None)``; a string key of a plain ``TensorDict`` through ``_get_str``."""
-    if type(key) is str and type(td) is TensorDict:
-        return td._get_str(key, None)
+    """``td.get(key, None)``: the one way the transforms read a key that may be absent."""
     return td.get(key, None)
 
 

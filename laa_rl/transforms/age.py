@@ -212,6 +212,11 @@ class AgeTransform(Transform):
             self._seed_epoch = torch_seed_epoch()
         self._noise.discard()
 
+    def generators(self) -> dict[str, torch.Generator]:
+        """The transform's random stream by name (for checkpoints: :mod:`laa_rl.rng`):
+        ``"noisy_age"`` once the first reset has built it, else none."""
+        return {} if self.generator is None else {"noisy_age": self.generator}
+
     @property
     def reset_key(self) -> NestedKey:
         return single_reset_key(self, self._reset_key)

@@ -205,6 +205,11 @@ class NetworkTransform(Transform):
             self.queue.manual_seed(None)
             self._seed_epoch = torch_seed_epoch()
 
+    def generators(self) -> dict[str, torch.Generator]:
+        """The transform's random stream by name (for checkpoints: :mod:`laa_rl.rng`):
+        ``"queue"`` once the first reset has built the queue, else none."""
+        return {} if self.queue is None else {"queue": self.queue.generator}
+
     @property
     def reset_key(self) -> NestedKey:
         return single_reset_key(self, self._reset_key)
