@@ -42,25 +42,17 @@ from tensordict.nn import TensorDictModuleBase
 
 from laa_rl.checkpoint import CHECKPOINT_BACKFILL
 from laa_rl.factories import (
-    BASELINES,
     baseline_names,
     eval_estimators,
-    make_baseline,
     make_train_env,
     system_dims,
 )
-from laa_rl.metrics_table import table_from_metrics
 from laa_rl.scoring import (
-    Z95,
     EstimatorScore,
     evaluate,
-    run_episodes,
-    score,
-    with_primers,
 )
 
-__all__ = [  # this module's own names, then the engine's, the factories' and the table's
-    "CHECKPOINT_BACKFILL",
+__all__ = [
     "CHECKPOINT_SECTIONS",
     "config_for_checkpoint",
     "evaluate_config",
@@ -68,17 +60,6 @@ __all__ = [  # this module's own names, then the engine's, the factories' and th
     "network_label",
     "noisy_age_model",
     "run_info",
-    "Z95",
-    "EstimatorScore",
-    "evaluate",
-    "run_episodes",
-    "score",
-    "with_primers",
-    "BASELINES",
-    "baseline_names",
-    "eval_estimators",
-    "make_baseline",
-    "table_from_metrics",
 ]
 
 

@@ -362,10 +362,3 @@ def model_from_checkpoint(cfg: DictConfig, ckpt: dict):
     laa = make_laa(cfg, *system_dims(env))
     apply_model(ckpt, cfg.eval.checkpoint, cfg, laa)
     return laa
-
-
-def load_for_eval(cfg: DictConfig, overrides: Sequence[str] = ()):
-    """``(laa, train info, effective config)`` for ``train.enabled=false``: the LAA of
-    ``eval.checkpoint`` rebuilt from the checkpoint's own config (:func:`checkpoint_config`)."""
-    cfg, ckpt = checkpoint_config(cfg, overrides)
-    return model_from_checkpoint(cfg, ckpt), {"checkpoint": str(cfg.eval.checkpoint)}, cfg

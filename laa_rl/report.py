@@ -40,7 +40,7 @@ from laa_rl.rundir import PREVIOUS_DIR
 
 FIG7_Q = 0.007  # the slow network of Fig. 7
 
-#: display names of the estimators (``laa_rl.evaluate.BASELINES`` plus ``laa``)
+#: display names of the estimators (``laa_rl.factories.BASELINES`` plus ``laa``)
 DISPLAY = {
     "hold": "hold",
     "kalman_noise": "KF (noise control)",

@@ -89,12 +89,9 @@ from laa_rl.checkpoint import (
     resume_checkpoint,
     save_checkpoint,
 )
-from laa_rl.episodes import SCALING_SEED_OFFSET, chunk_lengths, episode_plan, scaling_rollout
+from laa_rl.episodes import chunk_lengths, episode_plan, scaling_rollout
 from laa_rl.estimators.laa import LAA
 from laa_rl.factories import (
-    REPLAY_MODES,
-    REPLAY_STATES,
-    RESUME_MODES,
     config_dict,
     make_laa,
     make_logger,
@@ -110,7 +107,7 @@ from laa_rl.losses import make_loss_fn
 from laa_rl.rng import rng_state, seed_everything, set_rng_state
 from laa_rl.rundir import trim_csv_logs
 
-__all__ = [  # the loop's own names, then what it builds from (importable from here too)
+__all__ = [
     "DivergedError",
     "NonFiniteLossError",
     "Counters",
@@ -119,25 +116,6 @@ __all__ = [  # the loop's own names, then what it builds from (importable from h
     "experiences",
     "snapshot_path",
     "save_snapshot",
-    "REPLAY_MODES",
-    "REPLAY_STATES",
-    "RESUME_MODES",
-    "SCALING_SEED_OFFSET",
-    "episode_plan",
-    "load_model",
-    "make_laa",
-    "make_logger",
-    "make_loss_fn",
-    "make_optimizer",
-    "make_replay_buffer",
-    "make_train_env",
-    "rng_state",
-    "scaling_rollout",
-    "scheduled_lr",
-    "seed_everything",
-    "set_lr",
-    "set_rng_state",
-    "system_dims",
 ]
 
 SNAPSHOT_DIR = "snapshots"

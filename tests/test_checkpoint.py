@@ -26,8 +26,9 @@ from laa_rl.checkpoint import (
     resume_checkpoint,
     save_checkpoint,
 )
+from laa_rl.factories import make_laa
 from laa_rl.rundir import RunLock
-from laa_rl.train import make_laa, train
+from laa_rl.train import train
 
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
 # two rounds of 8 episodes x 50 slots: a checkpoint after each, so checkpoint.prev.pt exists

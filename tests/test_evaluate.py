@@ -18,14 +18,9 @@ from laa_rl import keys
 from laa_rl.envs import make_env
 from laa_rl.estimators.laa import LAA
 from laa_rl.estimators.simple import DeadReckoningEstimator, HoldEstimator
-from laa_rl.evaluate import (
-    Z95,
-    baseline_names,
-    config_for_checkpoint,
-    evaluate,
-    evaluate_config,
-    score,
-)
+from laa_rl.evaluate import config_for_checkpoint, evaluate_config
+from laa_rl.factories import baseline_names
+from laa_rl.scoring import Z95, evaluate, score
 
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
 TINY = ["train=tiny", "eval=tiny", "logger.backend=none", "train.progress=false"]

@@ -11,9 +11,10 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 from tensordict import TensorDict
 
+from laa_rl.episodes import episode_plan, scaling_rollout
 from laa_rl.estimators.laa import AGE_GRID_SIZE, AGE_GRID_STEP, LAA, fit_hold_error
+from laa_rl.factories import make_laa
 from laa_rl.losses import make_loss_fn, make_loss_reduction
-from laa_rl.train import episode_plan, make_laa, scaling_rollout
 
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
 

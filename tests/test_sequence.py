@@ -14,7 +14,8 @@ from tensordict import TensorDict
 from laa_rl.envs import make_env
 from laa_rl.estimators import KalmanFilterEstimator, UKFEstimator
 from laa_rl.estimators.sequence import packet_events
-from laa_rl.evaluate import evaluate, make_baseline
+from laa_rl.factories import make_baseline
+from laa_rl.scoring import evaluate
 
 
 def test_events_of_a_hand_written_case():

@@ -14,8 +14,9 @@ from tensordict.nn import TensorDictSequential
 from torchrl.envs.utils import RandomPolicy
 
 from laa_rl import keys
+from laa_rl.factories import make_laa, make_train_env
 from laa_rl.losses import make_loss_fn
-from laa_rl.train import experiences, make_laa, make_train_env, train
+from laa_rl.train import experiences, train
 
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
 TINY = ["train=tiny", "eval=tiny", "logger.backend=none", "train.progress=false"]
