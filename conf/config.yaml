@@ -25,8 +25,7 @@ allow_config_change: false
 divergence:
   loss_factor: 1.0e4  # training stops at a mini-batch loss above this x the first update's
   rmse_factor: 10.0   # the run fails if the LAA's RMSE is above this x hold's (same episodes)
-# torch intra-op threads; 1 is fastest for these small batches on a shared CPU (2 threads
-# spin against other processes). null keeps torch's default.
+# torch intra-op threads (why 1: docs/training.md, "Threads"); null keeps torch's default.
 num_threads: 1
 
 logger:

@@ -3,8 +3,8 @@
 The scoring engine (one batched rollout, every estimator over the recorded sequence, the
 RMSE and its interval) is :mod:`laa_rl.scoring`; the baselines are built by
 :mod:`laa_rl.factories` (``BASELINES``, ``make_baseline``, ``eval_estimators``); a metrics
-dict prints as a table with :func:`laa_rl.metrics_table.table_from_metrics`. Their names are
-importable from here too.
+dict prints as a table with :func:`laa_rl.metrics_table.table_from_metrics`. Import each
+name from its own module.
 
 From a config (:func:`evaluate_config`, what ``scripts/run.py`` calls)
 ---------------------------------------------------------------------
@@ -21,8 +21,8 @@ seed, wall seconds) and ``run`` (what the LAA is: system, training network, age,
 which :mod:`laa_rl.report` reads to draw the paper's figures.
 
 Cost: the UKF's work grows with the age (each packet is propagated from its stamp), so heavy
-load costs more; memory is the recorded inputs, about 110 bytes per episode-slot. The wall
-times of an ``eval=paper`` pass (``python benchmarks/bench.py eval``) are in
+load costs more; memory is the recorded inputs, linear in episodes x slots. The memory and
+the wall times of an ``eval=paper`` pass (``python benchmarks/bench.py eval``) are in
 ``benchmarks/README.md``.
 
 Evaluating a checkpoint (``train.enabled=false``, ``+experiment=evaluate``):

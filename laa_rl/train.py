@@ -39,8 +39,8 @@ network entered slot t with (R2D2's stored state).
   ``replay_state=zero``: the cell starts from zeros, as a literal reading of Algorithm 1 (it
   stores only ``I(t)``); the LAA is then built with ``carry_lstm_state=False`` so the test
   also zeroes ``(h, c)`` each slot and train and test agree: the recurrence is the fed-back
-  y^(t-1) alone. This is the default; it measured better than ``stored``, whose stored states
-  come from older weights than the ones replaying them (see ``docs/training.md``).
+  y^(t-1) alone. This is the default: ``stored`` replays states that older weights made,
+  not the ones replaying them (the comparison: ``docs/training.md``).
 * ``replay=sequence``: slices of ``seq_len`` consecutive slots of one episode
   (:class:`torchrl.data.replay_buffers.SliceSampler`), started from the stored (or zero)
   state and the stored y^(t0-1); the first ``burn_in`` slots only refresh the state, the rest

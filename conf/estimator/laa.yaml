@@ -6,7 +6,7 @@ age_key: age             # age | noisy_age (the age the LAA reads while training
 # relative (default): increments over the last received measurement, scaled inputs;
 # raw: the paper's raw form I(t) = [y^(t-1), y~(t), Delta(t)] -> y^(t).
 parameterisation: relative
-age_transform: scale     # scale (Delta / age_scale) | log1p | none; scale measured better
+age_transform: scale     # scale (Delta / age_scale) | log1p | none
 age_scale: 100.0         # slots, for age_transform=scale
 feature_scale: null      # per measurement component; null: RMS on the warm-up rollout
 delta_scale: null        # per target component; null: std of y - y~ on the warm-up rollout

@@ -23,7 +23,7 @@ weight_decay: 1.0e-3
 max_grad_norm: null
 # increment: the squared error divided by the LAA's squared increment scale (a constant), so
 # Adam's coupled L2 decay does not outweigh small errors; measurement: the paper's loss in
-# y's units (the reference runs; there the cartpole at p = 0.3, q = 0.5 collapsed to hold).
+# y's units (why increment is the default: docs/training.md, "Loss units").
 loss_units: increment
 # what each replayed sample counts for: none (Algorithm 1) | hold (each squared error over the
 # hold estimator's mean squared error at that age: long outages no longer drown fresh slots)
@@ -37,7 +37,7 @@ loss_age_power: 3.0
 replay: transition     # transition (Algorithm 1) | sequence (slices with burn-in)
 # zero: a replayed transition starts its LSTM cell from zeros (a literal Algorithm 1, which
 # stores only I(t)) and the test zeroes (h, c) every slot too; stored: R2D2-style (h, c) saved
-# with each sample, state carried at test. zero measured better (docs/training.md).
+# with each sample, state carried at test (why zero is the default: docs/training.md).
 replay_state: zero
 seq_len: 32            # sequence replay: slots per slice ...
 burn_in: 8             # ... of which the first burn_in only refresh the state

@@ -4,4 +4,4 @@ defaults:
   - _self_
 replay: sequence
 replay_state: stored   # slices start from the stored (h, c) (zero: from zeros + burn-in)
-updates_per_step: 1.0  # a sequence update costs ~10 transition updates
+updates_per_step: 1.0  # a sequence update costs many transition updates (docs/training.md)

@@ -41,11 +41,10 @@ class NoiseFactors:
 
     Each slot's factor is ``max(0, V + f Z)`` with ``V ~ U(0, scale_high)``,
     ``Z ~ N(0, 1)`` and ``f = std_fraction`` (per slot: the noisy age is ``age * factor``),
-    or that minus one (per packet: the offset is ``delay * factor``). A plain object, so
-    the per-slot update skips ``nn.Module.__setattr__`` (a few microseconds a slot).
+    or that minus one (per packet: the offset is ``delay * factor``). A plain object, not
+    an ``nn.Module``: its block is pending draws, not a buffer, and the transform saves it
+    in its extra state.
     """
-
-    __slots__ = ("block", "minus_one", "pos", "scale_high", "std_fraction")
 
     def __init__(
         self,
