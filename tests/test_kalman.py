@@ -469,3 +469,13 @@ def test_a_system_configs_env_block_builds_the_filter():
     assert est.params == LinearVehicleParams()
     torch.testing.assert_close(est.Q, q + 3.0 * b @ b.T)
     torch.testing.assert_close(est.F, f)
+
+
+def test_kalman_noise_model_accepts_a_zero_control_variance_and_refuses_a_negative_one():
+    # control_var = 0: the control adds no covariance, Q is the process noise alone
+    zero = KalmanFilterEstimator("noise", control_var=0.0)
+    torch.testing.assert_close(zero.Q, KalmanFilterEstimator("known").Q, rtol=0, atol=0)
+    one = KalmanFilterEstimator("noise", control_var=1.0)
+    torch.testing.assert_close(one.Q, zero.Q + one.B @ one.B.mT, rtol=1e-12, atol=0)
+    with pytest.raises(ValueError, match="control_var"):
+        KalmanFilterEstimator("noise", control_var=-1.0)

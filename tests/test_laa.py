@@ -9,7 +9,14 @@ import torch
 from tensordict import TensorDict
 
 from laa_rl import keys
-from laa_rl.estimators.laa import LAA, laa_parameter_count, wrap_angle
+from laa_rl.estimators.laa import (
+    AGE_GRID_SIZE,
+    AGE_GRID_STEP,
+    LAA,
+    fit_hold_error,
+    laa_parameter_count,
+    wrap_angle,
+)
 
 # (measurement_dim, target_dim, use_age) -> hand-computed parameter count:
 # LSTM 4 (n_in 64 + 64 64 + 2 64), FC1 64 64 + 64, FC2 64 n_out + n_out
@@ -220,3 +227,28 @@ def test_bad_arguments_raise_value_error(kwargs, match):
     args = {"measurement_dim": 6, "target_dim": 4, **kwargs}
     with pytest.raises(ValueError, match=match):
         LAA(**args)
+
+
+def test_fit_hold_error_puts_ages_past_the_grid_on_its_last_point():
+    # |delta| = 1 at grid point 2, e^3 at 1e8 slots (past the last point, 31 at ~5.4e6):
+    # point 31 gets e^3, and the points between are log-linear: exp(3 (k - 2) / 29)
+    n = 400
+    ages = torch.tensor([math.expm1(2 * AGE_GRID_STEP)] * n + [1e8] * n)
+    sign = torch.tensor([1.0, -1.0]).repeat(n)  # |delta| constant: the RMS is exact
+    delta = (torch.cat([torch.ones(n), torch.full((n,), math.exp(3.0))]) * sign).unsqueeze(-1)
+    fitted = fit_hold_error(delta, ages)[:, 0]
+    last = AGE_GRID_SIZE - 1
+    torch.testing.assert_close(fitted[last], torch.tensor(math.exp(3.0)))
+    for k in (10, 20, last - 1):
+        torch.testing.assert_close(fitted[k], torch.tensor(math.exp(3.0 * (k - 2) / (last - 2))))
+
+
+def test_a_checkpoint_from_before_the_hold_error_loads_a_flat_curve():
+    # a state dict without "hold_error" (older checkpoints): the curve is delta_scale at
+    # every age
+    old = LAA(6, 4, feature_scale=[1.0] * 6, delta_scale=[1.0, 2.0, 3.0, 4.0])
+    state = {k: v for k, v in old.state_dict().items() if k != "hold_error"}
+    new = LAA(6, 4, feature_scale=[1.0] * 6, delta_scale=[1.0] * 4)
+    new.load_state_dict(state)
+    expected = torch.tensor([1.0, 2.0, 3.0, 4.0]).expand(AGE_GRID_SIZE, 4)
+    assert torch.equal(new.hold_error, expected)

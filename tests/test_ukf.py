@@ -346,3 +346,20 @@ def test_a_system_configs_env_block_builds_the_filter():
     conf = OmegaConf.load(Path(__file__).parents[1] / "conf/system/cartpole.yaml")
     est = UKFEstimator("held", **OmegaConf.to_container(conf.env))
     assert est.params == CartpoleParams()
+
+
+def test_ukf_prediction_with_a_zero_centre_weight_matches_filterpy():
+    # alpha = 1, beta = 0, kappa = 0: lambda = 0 and Wc[0] = 0 (the centre point leaves the
+    # covariance); the fast prediction against filterpy's unscented transform, row by row
+    est = UKFEstimator("held", alpha=1.0, beta=0.0, kappa=0.0)
+    points = FilterpyPoints(3, alpha=1.0, beta=0.0, kappa=0.0)
+    assert points.Wc[0] == 0.0
+    k = 8
+    mean, cov, force = random_ukf_inputs(k)
+    got_m, got_p = est.predict(mean, cov, force)
+    for i in range(k):
+        sigmas = torch.as_tensor(points.sigma_points(mean[i].numpy(), cov[i].numpy()))
+        moved = est.fx(sigmas[None], force[i].view(1, 1))[0].numpy()
+        want_m, want_p = filterpy_transform(moved, points.Wm, points.Wc, est.Q.numpy())
+        torch.testing.assert_close(got_m[i], torch.as_tensor(want_m), rtol=0, atol=1e-12)
+        torch.testing.assert_close(got_p[i], torch.as_tensor(want_p), rtol=0, atol=1e-12)
