@@ -1,5 +1,5 @@
 """Estimators fed by an age layer with custom keys, in recurrent mode, and the bad inputs
-around them (issue 10 failure 8, issue 11 items in the transforms and the estimator base)."""
+around them (in the transforms and the estimator base)."""
 
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
 """The transforms as a TorchRL user meets them: foreign envs, batched envs, clones, state
-dicts, odd payloads, wrong stacks, seeding through collectors (issue 10, failures 1-7)."""
+dicts, odd payloads, wrong stacks, seeding through collectors."""
 
 from __future__ import annotations
 
@@ -69,10 +69,10 @@ def check_received_is_generated_at_stamp(rollout: TensorDictBase, key: str) -> N
     assert torch.equal(nxt["age"][..., 0], (nxt["slot"][..., 0] - stamp).to(nxt["age"].dtype))
 
 
-# ------------------------------------------------------- 1. outside a batched env
+# ---------------------------------------------------------- outside a batched env
 def test_pair_outside_a_serial_env_of_gym_cartpole():
     env = TransformedEnv(SerialEnv(2, lambda: GymEnv("CartPole-v1")), pair())
-    assert env.observation_spec["age"].shape == (2, 2)  # was a RecursionError
+    assert env.observation_spec["age"].shape == (2, 2)  # the spec of a batched env resolves
     check_env_specs(env)
     rollout = env.rollout(40, break_when_any_done=False)
     assert rollout["next", "received_measurement"].shape == (2, 40, 4)
@@ -127,7 +127,7 @@ def test_pair_outside_a_parallel_env():
     assert rollout["next", "delivered"].any()
 
 
-# ---------------------------------------------------------- 2. clone, to, state_dict
+# ------------------------------------------------------------- clone, to, state_dict
 def test_clone_gives_an_independent_queue_and_generator():
     env = TransformedEnv(GymEnv("CartPole-v1"), pair())
     td = env.rollout(5, break_when_any_done=False)
@@ -196,7 +196,7 @@ def test_to_keeps_the_queue():
     assert env.transform[0].queue is queue and int(queue.slot[0]) == 5
 
 
-# --------------------------------------------------------- 3. multi-dim payloads
+# ------------------------------------------------------------ multi-dim payloads
 def test_multi_dimensional_payload_keeps_its_shape_in_a_batched_env():
     env = TransformedEnv(
         SerialEnv(2, lambda: GymEnv("CartPole-v1")),
@@ -211,7 +211,7 @@ def test_multi_dimensional_payload_keeps_its_shape_in_a_batched_env():
     env.close()
 
 
-# ------------------------------------------------------ 4. integer observations
+# --------------------------------------------------------- integer observations
 def test_integer_observations_keep_their_dtype_and_get_a_float_age():
     env = TransformedEnv(GymEnv("FrozenLake-v1"), pair(p=0.5, q=0.6))
     check_env_specs(env)
@@ -223,7 +223,7 @@ def test_integer_observations_keep_their_dtype_and_get_a_float_age():
     check_received_is_generated_at_stamp(rollout.unsqueeze(0), "observation")
 
 
-# ---------------------------------------------------- 5. scalar observation keys
+# ------------------------------------------------------- scalar observation keys
 def test_scalar_observation_key_of_torchrl_pendulum():
     env = TransformedEnv(PendulumEnv(), pair("th"))
     td = env.reset(PendulumEnv.gen_params(batch_size=[4]))
@@ -240,7 +240,7 @@ def test_scalar_key_in_known_control_mode_has_an_empty_control_part():
     assert (nxt["age"][..., 1] == 0).all() and nxt["received_measurement"].shape == (3, 20)
 
 
-# ------------------------------------------------------------- 6. wrong stacks
+# ---------------------------------------------------------------- wrong stacks
 @pytest.mark.parametrize(
     ("transforms", "missing", "advice"),
     [
@@ -307,7 +307,7 @@ def test_a_nested_reset_key_is_refused_before_any_reset(has_root_done, reset_key
         make().reset()
 
 
-# ---------------------------------------------------------------------- 7. seeding
+# ------------------------------------------------------------------------- seeding
 def _collect(env, frames=60) -> TensorDictBase:
     collector = Collector(
         env, RandomPolicy(env.action_spec), frames_per_batch=frames, total_frames=frames
