@@ -7,28 +7,38 @@ import that points upward is caught as well as a top-level one.
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
 
 import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "laa_rl"
+ARCHITECTURE = PACKAGE.parent / "docs" / "architecture.md"
+
+
+def picture_layers(text: str) -> list[set[str]]:
+    """The layers of the picture under "## The layers", bottom first.
+
+    Each line's left column (up to a run of two spaces) holds comma-separated parts of
+    ``laa_rl``; a line opening with ``<-`` starts the layer above, any other line adds to
+    the layer it follows.
+    """
+    section = text.split("## The layers", 1)[1]
+    block = section.split("```", 2)[1]
+    layers: list[set[str]] = []
+    for line in block.strip("\n").splitlines():
+        left = re.split(r"\s{2,}", line.strip(), maxsplit=1)[0]
+        names = {name.strip() for name in left.removeprefix("<-").split(",") if name.strip()}
+        if left.startswith("<-") or not layers:
+            layers.append(names)
+        else:
+            layers[-1] |= names
+    return layers
+
 
 #: the picture of docs/architecture.md, bottom first: a module may import its own layer
 #: and the layers below it
-LAYERS = [
-    {"keys", "checks", "ring_buffer", "checkpoint", "rundir"},
-    {"network"},
-    {"transforms"},
-    {"systems"},
-    {"envs"},
-    {"estimators"},
-    {"factories", "rng", "losses", "scoring", "metrics_table"},
-    {"online"},
-    {"episodes"},
-    {"train", "evaluate", "error_by_age"},
-    {"validate", "jobs", "sweep"},
-    {"report", "plots", "age_vs_rate"},
-]
+LAYERS = picture_layers(ARCHITECTURE.read_text())
 RANK = {name: rank for rank, layer in enumerate(LAYERS) for name in layer}
 
 
@@ -52,9 +62,28 @@ def _imports(path: Path) -> set[str]:
 MODULES = sorted(p for p in PACKAGE.rglob("*.py") if p.name != "__init__.py" or p.parent != PACKAGE)
 
 
-def test_every_module_has_a_layer():
+def test_the_picture_names_every_part_of_the_package_and_nothing_else():
     parts = {p.relative_to(PACKAGE).with_suffix("").parts[0] for p in MODULES}
-    assert parts - set(RANK) == set()
+    assert parts - set(RANK) == set(), "parts of laa_rl missing from docs/architecture.md"
+    assert set(RANK) - parts == set(), "docs/architecture.md names parts laa_rl does not have"
+    assert sum(len(layer) for layer in LAYERS) == len(RANK), "a part in two layers"
+
+
+def test_the_picture_reads_as_layers():
+    picture = """## The layers
+```
+keys, checks,        bottom
+rundir               more of it
+  <- network, envs   above
+     online          the same layer
+  <- train           the top
+```
+"""
+    assert picture_layers(picture) == [
+        {"keys", "checks", "rundir"},
+        {"network", "envs", "online"},
+        {"train"},
+    ]
 
 
 @pytest.mark.parametrize("path", MODULES, ids=lambda p: str(p.relative_to(PACKAGE)))
