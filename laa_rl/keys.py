@@ -52,9 +52,14 @@ DELIVERED_STAMP = "delivered_stamp"  # int64 [*B, 1], its stamp (else -1)
 QUEUE_LENGTH = "queue_length"  # int64 [*B, 1], packets waiting or in service after the slot
 NETWORK_P = "network_p"  # float [*B, 1], arrival probability of this episode
 NETWORK_Q = "network_q"  # float [*B, 1], service probability of this episode
+NETWORK_DROPPED = "network_dropped"  # int64 [*B, 1], packets the discipline dropped so far
+NETWORK_LOST = "network_lost"  # int64 [*B, 1], packets erased on the link so far
 
 # --- age (AgeTransform) ----------------------------------------------------------------
 RECEIVED = "received"  # bool [*B, 1], y~ was refreshed by a delivered packet this slot
+# bool [*B, 1], the delivered packet is fresher than y~ (its stamp larger than the held
+# one); a delivered packet that is not fresh (out of order) updates nothing
+FRESH = "fresh"
 RECEIVED_MEASUREMENT = "received_measurement"  # y~(t), float [*B, measurement_dim]
 RECEIVED_STAMP = "received_stamp"  # int64 [*B, 2], U_t per group (state, control)
 AGE = "age"  # true age Delta(t) per group, float [*B, 2]

@@ -1,4 +1,9 @@
-"""Closed-form mean age of information of the discrete-time FCFS Geo/Geo/1 queue.
+"""Closed-form mean age of information of the discrete-time single-server disciplines.
+
+FCFS Geo/Geo/1 (the paper's queue), LCFS with preemption, blocking Geo/Geo/1/1 and
+Geo/Geo/1/2* (:mod:`laa_rl.network.buffer`), each derived below in the slot convention of
+:mod:`laa_rl.keys`. Finite buffers of other sizes and erasures have no closed form here:
+:func:`laa_rl.network.chain.chain_average_age` computes them exactly.
 
 The timing convention is the one of :mod:`laa_rl.keys` (arrival, then service, then age
 update, all inside the same slot). Pure Python / torch, no TorchRL. The range check of a
@@ -11,7 +16,10 @@ import torch
 
 from laa_rl.checks import check_probability
 
-__all__ = ["average_age", "check_probability", "check_stable"]
+__all__ = ["DISCIPLINES", "average_age", "check_probability", "check_stable"]
+
+#: the disciplines with a closed-form mean age
+DISCIPLINES = ("fcfs", "lcfs_preemptive", "blocking", "replace")
 
 Number = float | int
 
@@ -26,7 +34,110 @@ def check_stable(p: Number | torch.Tensor, q: Number | torch.Tensor) -> None:
         )
 
 
-def average_age(p: Number | torch.Tensor, q: Number | torch.Tensor) -> float | torch.Tensor:
+def average_age(
+    p: Number | torch.Tensor, q: Number | torch.Tensor, discipline: str = "fcfs"
+) -> float | torch.Tensor:
+    """Long-run mean true age (in slots) of ``discipline`` (one of :data:`DISCIPLINES`),
+    with arrival probability ``p`` and service probability ``q`` per slot (floats or
+    tensors, broadcast; a float for float inputs). ``"fcfs"`` needs ``p < q``; the others
+    hold at most two packets and are stable for every ``p, q`` in ``(0, 1]``.
+
+    Raises:
+        ValueError: an unknown discipline, ``p`` or ``q`` outside ``(0, 1]`` (or bools),
+            or ``p >= q`` for ``"fcfs"``.
+    """
+    if discipline not in DISCIPLINES:
+        raise ValueError(f"discipline={discipline!r} is not one of {DISCIPLINES}")
+    check_probability("p", p)
+    check_probability("q", q)
+    if discipline == "lcfs_preemptive":
+        return lcfs_preemptive_age(p, q)
+    if discipline == "blocking":
+        return blocking_age(p, q)
+    if discipline == "replace":
+        return replace_age(p, q)
+    return fcfs_age(p, q)
+
+
+def lcfs_preemptive_age(p, q):
+    r"""Mean age of LCFS with preemption (the newest packet replaces the one in service).
+
+    .. math:: \bar\Delta = \frac1p + \frac1q - 2.
+
+    Derivation. The system holds only the newest packet, so at the end of slot ``t`` the
+    receiver holds the newest packet stamped ``a`` for which some service success fell in
+    a slot ``j`` with ``a <= j <= t`` (at ``j`` the system held ``a`` or a newer packet and
+    delivered it; conversely the delivered packet succeeded at its delivery slot). Going
+    back from ``t``: the last success is ``X`` slots back, ``P(X = k) = (1 - q)^k q`` on
+    ``{0, 1, ...}``; from that slot back, the last arrival is ``Y`` slots earlier, ``P(Y =
+    k) = (1 - p)^k p`` (the arrival coin of slot ``j`` counts: arrival comes before
+    service). The age is ``X + Y``, the coins independent, so the mean is ``(1 - q)/q + (1 -
+    p)/p``. Checks: ``q = 1`` gives ``1/p - 1`` (the FCFS value, every packet delivered at
+    once), ``p = 1`` gives ``(1 - q)/q`` (a fresh packet every slot, a geometric wait).
+    """
+    return 1 / p + 1 / q - 2
+
+
+def blocking_age(p, q):
+    r"""Mean age of blocking Geo/Geo/1/1 (an arrival finding the server busy is dropped).
+
+    .. math::
+
+        \bar\Delta = E[T] + \frac{E[C^2] - E[C]}{2 E[C]},\quad E[T] = \frac{1-q}{q},\
+        E[C] = \frac1p + E[T],\ E[C^2] = \frac{1-p}{p^2} + \frac{1-q}{q^2} + E[C]^2.
+
+    Derivation (renewal-reward, as for FCFS). After a delivery the system is empty; the
+    next packet arrives ``Y`` slots later (geometric(``p``) on ``{1, 2, ...}``), is served
+    after ``T`` more slots (``P(T = k) = (1 - q)^k q`` on ``{0, 1, ...}``: it may leave in
+    its arrival slot) and every arrival meanwhile is dropped. The cycle between deliveries
+    lasts ``C = Y + T``; during it the age runs ``T', T' + 1, ..., T' + C - 1`` with ``T'``
+    the previous packet's system time, independent of ``C``. So the mean age is
+    ``(E[C] E[T'] + E[C (C - 1)] / 2) / E[C]``, the formula above. Checks: ``q = 1`` gives
+    ``(1 - p)/p``; ``p = 1`` gives ``2 (1 - q)/q``.
+    """
+    mean_service = (1 - q) / q
+    mean_cycle = 1 / p + mean_service
+    second_moment = (1 - p) / p**2 + (1 - q) / q**2 + mean_cycle**2
+    return mean_service + (second_moment - mean_cycle) / (2 * mean_cycle)
+
+
+def replace_age(p, q):
+    r"""Mean age of Geo/Geo/1/2* (one in service, one waiting place the newest arrival
+    takes).
+
+    .. math::
+
+        \bar\Delta = \frac1p + \frac2q - 2 + \frac{p}{r^2} + \frac{1 - 2p}{r}
+        - \frac{(1 - p)(2p + 2q - 3pq)}{D},
+
+    with ``r = p + q - pq`` (the probability that a slot has an arrival or a success) and
+    ``D = q^2 (1 - p) + p q (1 - q) + p^2 (1 - q)^2``.
+
+    Derivation (stationary first moments). At the end of a slot the system holds ``n`` in
+    ``{0, 1, 2}`` packets: a chain with stationary law ``pi`` proportional to ``(q^2 (1 -
+    p), p q (1 - q), p^2 (1 - q)^2)`` (normaliser ``D``). In each slot the ages ``x =
+    (Delta, a_head, a_waiting)`` grow by one, an arrival sets the waiting place's age to 0
+    (joining, or replacing the packet there), and a success sets ``Delta = a_head`` and
+    moves the waiting packet to the head: every branch is an affine map of ``x`` taken
+    with a probability that depends on ``n`` only. The stationary moments ``v_n = E[x 1{N
+    = n}]`` therefore solve the nine equations ``v_m = sum_(n -> m) P(branch) (A v_n + b
+    pi_n)`` (written out by :func:`laa_rl.network.chain.chain_average_age` for any
+    buffer), and the mean age ``v_0[0] + v_1[0] + v_2[0]`` solved symbolically is the
+    formula above. Checks: ``q = 1`` gives ``1/p - 1``; ``p = 1`` gives ``2/q - 1``.
+    """
+    either = p + q - p * q
+    norm = q**2 * (1 - p) + p * q * (1 - q) + p**2 * (1 - q) ** 2
+    return (
+        1 / p
+        + 2 / q
+        - 2
+        + p / either**2
+        + (1 - 2 * p) / either
+        - (1 - p) * (2 * p + 2 * q - 3 * p * q) / norm
+    )
+
+
+def fcfs_age(p: Number | torch.Tensor, q: Number | torch.Tensor) -> float | torch.Tensor:
     r"""Long-run mean true age (in slots) of the FCFS Geo/Geo/1 queue of :mod:`laa_rl.keys`.
 
     .. math::

@@ -74,7 +74,10 @@ class AgeTransform(Transform):
 
     In every slot (after the network's delivery): if a packet was delivered with a stamp
     fresher than the held one, ``y~`` becomes its payload and the stamps its stamp;
-    otherwise ``y~`` is held and the age grows by one. At reset ``y~(0) = y(0)``, stamps 0,
+    otherwise ``y~`` is held and the age grows by one. So ``y~`` is always the freshest
+    measurement received (the largest stamp): on a network that reorders packets, an older
+    packet delivered late updates nothing and the age never jumps up on a delivery
+    (``delivered`` True, ``fresh`` False). At reset ``y~(0) = y(0)``, stamps 0,
     ages 0 and ``received`` False (no packet).
 
     Args:
@@ -104,12 +107,13 @@ class AgeTransform(Transform):
         delivered_measurement_key, delivered_stamp_key, slot_key: inputs, written by
             ``NetworkTransform`` (defaults from :mod:`laa_rl.keys`); a delivered stamp of
             ``-1`` means "nothing delivered".
-        received_key, received_stamp_key, age_key, noisy_age_key, noisy_age_offset_key:
-            the other outputs (defaults from :mod:`laa_rl.keys`); the offset
+        received_key, fresh_key, received_stamp_key, age_key, noisy_age_key,
+            noisy_age_offset_key: the other outputs (defaults from :mod:`laa_rl.keys`); the offset
             ``noisy_age - age`` is written in the per-packet model only.
         reset_key: the partial-reset key; defaults to the parent env's only reset key.
 
-    Writes: ``received`` bool ``[*B, 1]`` (a fresher packet arrived in this slot),
+    Writes: ``received`` and ``fresh`` bool ``[*B, 1]`` (a fresher packet arrived in this
+    slot: the same flag under the estimators' key and the network-facing one),
     ``received_measurement`` ``[*B, *F]`` (``y~(t)``, the measurement's dtype),
     ``received_stamp`` int64 ``[*B, 2]``, ``age`` and ``noisy_age`` ``[*B, 2]`` (in slots,
     ``>= 0``, float: see the module docstring), and, per packet, ``noisy_age_offset``
@@ -159,6 +163,7 @@ class AgeTransform(Transform):
         noisy_age_key: NestedKey = keys.NOISY_AGE,
         noisy_age_offset_key: NestedKey = keys.NOISY_AGE_OFFSET,
         reset_key: NestedKey | None = None,
+        fresh_key: NestedKey = keys.FRESH,
     ) -> None:
         in_key = one_key(in_keys, "AgeTransform in_keys", keys.MEASUREMENT)
         out_key = one_key(out_keys, "AgeTransform out_keys", keys.RECEIVED_MEASUREMENT)
@@ -172,6 +177,7 @@ class AgeTransform(Transform):
         self.delivered_measurement_key = delivered_measurement_key
         self.delivered_stamp_key, self.slot_key = delivered_stamp_key, slot_key
         self.received_key, self.received_stamp_key = received_key, received_stamp_key
+        self.fresh_key = fresh_key
         self.age_key = age_key
         self.noisy_age_key = noisy_age_key if noisy_age else None
         self.noisy_age_model = noisy_age_model
@@ -191,7 +197,8 @@ class AgeTransform(Transform):
     @property
     def written_keys(self) -> list[NestedKey]:
         """Every key written per slot."""
-        written = [self.received_key, self.out_keys[0], self.received_stamp_key, self.age_key]
+        written = [self.received_key, self.fresh_key, self.out_keys[0], self.received_stamp_key]
+        written.append(self.age_key)
         return written + [k for k in (self.noisy_age_key, self.noisy_age_offset_key) if k]
 
     # ------------------------------------------------------------------------- seeding
@@ -356,6 +363,7 @@ class AgeTransform(Transform):
         offset: torch.Tensor | None,
     ) -> TensorDictBase:
         write(td, self.received_key, received)
+        write(td, self.fresh_key, received)
         write(td, self.out_keys[0], measurement)
         write(td, self.received_stamp_key, stamp)
         write(td, self.age_key, age)
@@ -388,9 +396,10 @@ class AgeTransform(Transform):
             require_spec(observation_spec, key, "AgeTransform", ORDER_HINT)
         batch, device = observation_spec.shape, observation_spec.device
         layout = self._set_layout(measurement_spec.shape[len(batch) :], measurement_spec.dtype)
-        observation_spec[self.received_key] = Categorical(
-            2, shape=(*batch, 1), dtype=torch.bool, device=device
-        )
+        for key in (self.received_key, self.fresh_key):
+            observation_spec[key] = Categorical(
+                2, shape=(*batch, 1), dtype=torch.bool, device=device
+            )
         for key, spec in self._state_specs(observation_spec).items():
             observation_spec[key] = spec
         age_spec = group_specs(batch, device, layout.age_dtype)["age"]

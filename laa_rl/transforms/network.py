@@ -1,7 +1,9 @@
-"""``NetworkTransform``: measurements travel to the estimator through a FCFS Geo/Geo/1 queue.
+"""``NetworkTransform``: measurements travel to the estimator through a network model.
 
-A TorchRL :class:`~torchrl.envs.transforms.Transform` over :class:`laa_rl.network.FCFSQueue`,
-usable on any TorchRL env (its keys are arguments), e.g.
+A TorchRL :class:`~torchrl.envs.transforms.Transform` over a batched network simulator: the
+paper's FCFS Geo/Geo/1 queue :class:`laa_rl.network.FCFSQueue` by default, or any model of
+:mod:`laa_rl.network.models` (``model=LCFSPreemptive()``, ``model=FixedDelay(delay=3)``,
+...). Usable on any TorchRL env (its keys are arguments), e.g.
 ``TransformedEnv(GymEnv("Pendulum-v1"), NetworkTransform(0.1, 0.3, in_keys=["observation"]))``.
 
 Where the state lives
@@ -46,6 +48,7 @@ from torchrl.envs.transforms import Transform
 
 from laa_rl import keys
 from laa_rl.checks import all_finite, check_choice, check_seed
+from laa_rl.network.models import SIMULATORS, NetworkModel
 from laa_rl.network.queue import MODES, FCFSQueue
 from laa_rl.network.rates import check_fixed_rates, check_varying_ranges
 from laa_rl.transforms._common import (
@@ -95,8 +98,12 @@ class NetworkTransform(Transform):
         check_finite: raise ``ValueError`` when a NaN/inf measurement reaches the network,
             or comes out of a reset as ``y(0)`` (one host sync per step; ``False`` for
             speed).
-        diagnostics: also write ``queue_length``, ``network_p`` and ``network_q`` every
-            slot (default ``False``: three keys fewer per step).
+        diagnostics: also write ``queue_length``, ``network_p``, ``network_q``,
+            ``network_dropped`` and ``network_lost`` every slot (default ``False``: five keys
+            fewer per step).
+        model: the network model (:mod:`laa_rl.network.models`); ``None``: the paper's FCFS
+            queue with an infinite buffer (``FCFS()`` builds the same). ``p``, ``q`` and the
+            mode are the model's arrival and service probabilities.
         seed: seed of the queue's generator (``None``: re-seeded from torch's global RNG at
             every full reset; see the module docstring).
         capacity: initial ring-buffer capacity per env (it doubles when needed).
@@ -155,12 +162,19 @@ class NetworkTransform(Transform):
         network_p_key: NestedKey = keys.NETWORK_P,
         network_q_key: NestedKey = keys.NETWORK_Q,
         reset_key: NestedKey | None = None,
+        model: NetworkModel | None = None,
+        network_dropped_key: NestedKey = keys.NETWORK_DROPPED,
+        network_lost_key: NestedKey = keys.NETWORK_LOST,
     ) -> None:
+        if model is not None and not isinstance(model, NetworkModel):
+            raise ValueError(
+                f"model must be a laa_rl.network.models.NetworkModel (or None), got {model!r}"
+            )
         in_key = one_key(in_keys, "NetworkTransform in_keys", keys.MEASUREMENT)
         out_key = one_key(out_keys, "NetworkTransform out_keys", keys.DELIVERED_MEASUREMENT)
         check_choice("mode", mode, MODES)
         if mode == "fixed":
-            check_fixed_rates(p, q, allow_unstable)
+            check_fixed_rates(p, q, allow_unstable or not _grows_unbounded(model))
         check_varying_ranges(q_range, p_low)
         check_seed(seed)
         super().__init__(in_keys=[in_key], out_keys=[out_key])
@@ -174,6 +188,8 @@ class NetworkTransform(Transform):
         self.network_p_key, self.network_q_key = network_p_key, network_q_key
         self._seed = seed
         self._reset_key = reset_key
+        self.model = model
+        self.network_dropped_key, self.network_lost_key = network_dropped_key, network_lost_key
         self.queue: FCFSQueue | None = None
 
     @property
@@ -182,6 +198,7 @@ class NetworkTransform(Transform):
         written = [self.slot_key, self.delivered_key, self.out_keys[0], self.delivered_stamp_key]
         if self.diagnostics:
             written += [self.queue_length_key, self.network_p_key, self.network_q_key]
+            written += [self.network_dropped_key, self.network_lost_key]
         return written
 
     # ------------------------------------------------------------------------- seeding
@@ -208,12 +225,14 @@ class NetworkTransform(Transform):
         return {
             "seed": self._seed,
             "queue": None if self.queue is None else self.queue.state_dict(),
+            "simulator": None if self.queue is None else type(self.queue).__name__,
         }
 
     def set_extra_state(self, state: dict[str, Any]) -> None:
         self._seed = state["seed"]
         queue = state["queue"]
-        self.queue = None if queue is None else FCFSQueue.from_state_dict(queue)
+        simulator = SIMULATORS[state.get("simulator") or "FCFSQueue"]
+        self.queue = None if queue is None else simulator.from_state_dict(queue)
 
     def _apply(self, fn: Callable[[torch.Tensor], torch.Tensor], recurse: bool = True):
         out = super()._apply(fn, recurse)
@@ -236,6 +255,25 @@ class NetworkTransform(Transform):
 
     def _build_queue(self, measurement: torch.Tensor, batch_size: torch.Size) -> FCFSQueue:
         self._check_batch(batch_size)
+        if self.model is not None:
+            rates = {
+                "p": self.p,
+                "q": self.q,
+                "mode": self.mode,
+                "q_range": self.q_range,
+                "p_low": self.p_low,
+                "allow_unstable": self.allow_unstable,
+            }
+            return self.model.build(
+                batch_size.numel(),
+                measurement.shape[len(batch_size) :],
+                rates=rates,
+                check_finite=self.check_finite,
+                capacity=self.capacity,
+                dtype=measurement.dtype,
+                device=measurement.device,
+                seed=self._seed,
+            )
         return FCFSQueue(
             batch_size.numel(),
             measurement.shape[len(batch_size) :],
@@ -328,6 +366,9 @@ class NetworkTransform(Transform):
             pq = queue.probabilities.to(float_dtype(payload.dtype), copy=True)
             write(td, self.network_p_key, pq[0].view(shape))
             write(td, self.network_q_key, pq[1].view(shape))
+            dropped, lost = _drop_counts(queue)
+            write(td, self.network_dropped_key, dropped.view(shape))
+            write(td, self.network_lost_key, lost.view(shape))
         return td
 
     # --------------------------------------------------------------------------- specs
@@ -355,7 +396,26 @@ class NetworkTransform(Transform):
             observation_spec[self.queue_length_key] = count(0)
             for key in (self.network_p_key, self.network_q_key):
                 observation_spec[key] = Bounded(0.0, 1.0, shape=shape, dtype=dtype, device=device)
+            observation_spec[self.network_dropped_key] = count(0)
+            observation_spec[self.network_lost_key] = count(0)
         return observation_spec
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         raise NotImplementedError(FORWARD_ERROR.format(type(self).__name__))
+
+
+def _grows_unbounded(model: NetworkModel | None) -> bool:
+    """The model's buffer can grow without bound when ``p >= q`` (an infinite FCFS buffer
+    with Bernoulli service)."""
+    if model is None:
+        return True
+    return getattr(model, "buffer", 0) is None and getattr(model, "service_trace", 0) is None
+
+
+def _drop_counts(queue) -> tuple[torch.Tensor, torch.Tensor]:
+    """int64 ``[N]`` ``(dropped, lost)`` since the reset (the infinite FCFS queue loses
+    nothing: zeros)."""
+    if isinstance(queue, FCFSQueue):
+        zeros = torch.zeros_like(queue.slot)
+        return zeros, zeros
+    return queue.dropped, queue.lost

@@ -1,0 +1,157 @@
+"""Per-packet delays: every packet travels on its own, so packets overtake each other.
+
+:class:`DelayLine` gives the packet generated in slot ``s`` a delay of ``D >= 0`` slots and
+delivers it in slot ``s + D`` (``D = 0``: in its own slot, age 0). ``D`` is
+
+* ``"fixed"``: a constant, or one value per env and episode drawn uniformly from
+  ``[low, high]`` (TorchRL's ``ObservationDelay`` / gymnasium's ``DelayObservation``
+  arguments; with ``p = 1`` the received observation is ``y(t - D)``);
+* ``"geometric"``: i.i.d. per packet, ``P(D = k) = (1 - q)^k q`` on ``{0, 1, ...}`` (each packet
+  served by its own server, Geo/Geo/infinity);
+* ``"uniform"``: i.i.d. per packet on ``{low, ..., high}``;
+* ``"pmf"``: i.i.d. per packet, ``P(D = k) = pmf[k]``;
+* ``"trace"``: a per-packet log (:mod:`laa_rl.network.traces`) decides which slots send a
+  packet, its delay and whether it is lost (``p`` is then unused).
+
+Storage: per env a ring indexed by the slot of delivery (cell ``due mod M``), so each slot
+reads one cell. Two packets due in the same slot cannot both be delivered (at most one a
+slot): the fresher (later) one takes the cell and the older one counts in ``dropped``;
+it would carry nothing new to a receiver that keeps the freshest measurement. Unbounded
+delays (geometric) grow the ring when a delay does not fit. Pure torch.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from laa_rl.network.simulator import SlotNetwork
+from laa_rl.ring_buffer import grow_ring, grown_capacity
+
+__all__ = ["DELAY_KINDS", "DelayLine"]
+
+DELAY_KINDS = ("fixed", "geometric", "uniform", "pmf", "trace")
+
+
+class DelayLine(SlotNetwork):
+    """``N`` networks that delay each packet independently (module docstring).
+
+    Args:
+        num_envs, payload_shape: as in :class:`~laa_rl.network.simulator.SlotNetwork`.
+        kind: one of :data:`DELAY_KINDS`.
+        pmf: the delay pmf (``kind="pmf"``), a tuple summing to 1.
+        trace: ``(sent, delay, lost)`` tensors ``[T]`` of a per-packet log (``"trace"``).
+        **kwargs: the shared settings; the parameters ``delay`` (``"fixed"``) or ``low``,
+            ``high`` (``"uniform"``) come in ``parameters``.
+    """
+
+    own_draws = 1
+
+    def __init__(
+        self, num_envs: int, payload_shape=(), *, kind: str, pmf=None, trace=None, **kwargs
+    ):
+        if trace is not None:
+            kwargs["trace_slots"] = len(trace[0])
+        super().__init__(num_envs, payload_shape, **kwargs)
+        self.kind = kind
+        self._cdf = None if pmf is None else torch.tensor(pmf, dtype=torch.float64).cumsum(0)
+        self._trace = None if trace is None else tuple(t.to(self.device) for t in trace)
+        self._capacity = self._max_delay() + 1
+        self._allocate(self._capacity)
+        self.reset()
+
+    def _max_delay(self) -> int:
+        """The largest delay the source can give (a start for the unbounded geometric)."""
+        if self.kind == "fixed":
+            return int(self._ranges["delay"][0][1])
+        if self.kind == "uniform":
+            return int(self._ranges["high"][0][1])
+        if self.kind == "pmf":
+            return len(self._cdf) - 1
+        if self.kind == "trace":
+            return int(self._trace[1].max())
+        return 63
+
+    def _allocate(self, capacity: int) -> None:
+        rows = capacity * self.num_envs
+        self._payloads = torch.zeros(
+            rows + 2, *self.payload_shape, dtype=self.dtype, device=self.device
+        )
+        self._stamps = torch.full((rows + 2,), -1, dtype=torch.int64, device=self.device)
+
+    @property
+    def length(self) -> torch.Tensor:
+        held = self._stamps[: self._capacity * self.num_envs].view(self._capacity, -1) >= 0
+        return held.sum(0)
+
+    def _empty(self, mask: torch.Tensor) -> None:
+        ring = self._stamps[: self._capacity * self.num_envs].view(self._capacity, -1)
+        ring.masked_fill_(mask, -1)
+
+    # ---------------------------------------------------------------------- delays
+    def _arrive(self, uniform: torch.Tensor, slot: torch.Tensor) -> torch.Tensor:
+        if self.kind == "trace":
+            return self._trace[0][self._trace_row(slot)]
+        return super()._arrive(uniform, slot)
+
+    def _delays(self, uniform: torch.Tensor, slot: torch.Tensor) -> torch.Tensor:
+        """int64 ``[N]``: the delay of the packet generated in this slot."""
+        if self.kind == "fixed":
+            return self._episode["delay"]
+        if self.kind == "uniform":
+            low, high = self._episode["low"], self._episode["high"]
+            return low + (uniform * (high - low + 1)).to(torch.int64).clamp_max(high - low)
+        if self.kind == "pmf":
+            cdf = self._cdf.to(self.device)
+            index = torch.searchsorted(cdf, uniform.to(torch.float64), right=True)
+            return index.clamp_max(len(cdf) - 1)
+        if self.kind == "trace":
+            return self._trace[1][self._trace_row(slot)]
+        q = self._pq[1].to(torch.float64)  # geometric on {0, 1, ...}: P(D >= k) = (1 - q)^k
+        delay = torch.log1p(-uniform.to(torch.float64)) / torch.log1p(-q).clamp_max(-1e-300)
+        return delay.floor().clamp_max(2**40).to(torch.int64)
+
+    def _fit(self, delay: torch.Tensor, arrive: torch.Tensor, slot: torch.Tensor) -> None:
+        """Grow the ring if an arriving packet's delay does not fit (geometric only)."""
+        if self.kind != "geometric":
+            return
+        longest = int(torch.where(arrive, delay, 0).max())
+        if longest < self._capacity:
+            return
+        capacity = grown_capacity(self._capacity, 2 * (longest + 1))
+        num = self.num_envs
+        rings = []
+        for storage in (self._payloads, self._stamps):
+            ring = storage[: self._capacity * num].view(self._capacity, num, *storage.shape[1:])
+            if storage is self._stamps:  # the empty cells of the grown ring hold stamp -1
+                ring = ring + 1
+            rings.append(grow_ring(ring, capacity, slot).flatten(0, 1))
+        rings[1] = rings[1] - 1
+        self._capacity = capacity
+        self._allocate(capacity)
+        self._payloads[: capacity * num] = rings[0]
+        self._stamps[: capacity * num] = rings[1]
+
+    # ------------------------------------------------------------------------ slot
+    def _advance(self, payload, slot, arrive, serve, uniforms, active):
+        num = self.num_envs
+        delay = self._delays(uniforms[0], slot)
+        lost = torch.zeros_like(arrive)
+        if self.kind == "trace":
+            lost = arrive & self._trace[2][self._trace_row(slot)]
+            arrive = arrive & ~lost
+        self._fit(delay, arrive, slot)
+        capacity, scratch = self._capacity, self._capacity * num + 1
+        due_row = ((slot + delay) % capacity) * num + self._env_index
+        dropped = arrive & (self._stamps.index_select(0, due_row) >= 0)
+        write_row = torch.where(arrive, due_row, scratch)
+        self._payloads.index_copy_(0, write_row, payload)
+        self._stamps.index_copy_(0, write_row, slot)
+        now_row = (slot % capacity) * num + self._env_index
+        stamp = self._stamps.index_select(0, now_row)
+        delivered = stamp >= 0
+        if active is not None:
+            delivered = delivered & active
+        read_row = torch.where(delivered, now_row, capacity * num)
+        self._stamps.index_fill_(0, torch.where(delivered, now_row, scratch), -1)
+        out = self._payloads.index_select(0, read_row)
+        return delivered, out, stamp.masked_fill(~delivered, -1), dropped, lost

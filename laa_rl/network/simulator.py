@@ -1,0 +1,359 @@
+"""The common part of the slot-by-slot network simulators (pure torch, ``N`` envs at once).
+
+A simulator advances ``N`` independent networks one slot per :meth:`SlotNetwork.step`, in
+the order of :mod:`laa_rl.keys`: the slot counter ``t -> t + 1``; the **arrival** of the
+new measurement (Bernoulli ``p``, stamp ``t + 1``, or as a trace says); the discipline's
+**service** (Bernoulli ``q`` success, or a delivery-opportunity trace); then an
+**erasure** of the delivered packet (i.i.d. with probability ``loss``, or Gilbert-Elliott).
+At most one packet is delivered per slot.
+
+This base class holds what every discipline shares: ``p`` and ``q`` per env (fixed, or drawn
+per episode as :mod:`laa_rl.network.rates` says), the per-episode draws of the model's other
+parameters (:mod:`laa_rl.network.params`), the erasure channel, the trace offsets, the
+counters and the generator. A discipline (a subclass) implements :meth:`_advance`: what
+its storage does in one slot given the coins. One ``torch.rand(rows, N)`` a slot feeds every
+coin.
+
+Counters (int64 ``[N]``, since the env's last reset): ``arrivals`` (packets that entered the
+network), ``deliveries`` (delivered to the receiver), ``dropped`` (discarded by the
+discipline: a full buffer, a preempted or replaced packet, one overtaken in its slot of
+delivery) and ``lost`` (erased on the link, or lost in a trace), so that
+``arrivals == deliveries + dropped + lost + length`` in every env: no packet disappears
+uncounted.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import torch
+
+from laa_rl.checks import all_finite
+from laa_rl.network.params import Range, draw_parameter
+from laa_rl.network.queue import Delivery
+from laa_rl.network.rates import check_varying_ranges, draw_varying_rates, per_env_rate
+from laa_rl.network.seeding import seed_from_global_rng
+from laa_rl.network.theory import check_stable
+
+__all__ = ["GILBERT_ELLIOTT_KEYS", "SlotNetwork"]
+
+#: the Gilbert-Elliott channel's parameters: transitions good -> bad and bad -> good per
+#: slot, and the loss probability of a delivered packet in each state
+GILBERT_ELLIOTT_KEYS = ("good_to_bad", "bad_to_good", "loss_good", "loss_bad")
+_COUNTERS = ("slot", "arrivals", "deliveries", "dropped", "lost")
+
+
+class SlotNetwork:
+    """Base of the batched slot-by-slot network simulators (see the module docstring).
+
+    Args:
+        num_envs: ``N``.
+        payload_shape: shape of one packet's payload.
+        p, q: arrival and service probabilities per slot in ``(0, 1]`` (float or ``N``
+            entries), fixed mode.
+        mode: ``"fixed"`` or ``"varying"`` (``p``, ``q`` drawn per env at every reset).
+        q_range, p_low: the varying-mode ranges (:mod:`laa_rl.network.rates`).
+        stable_check: refuse ``p >= q`` (disciplines whose buffer can grow without bound).
+        parameters: the model's other scalar parameters, ``name -> ((low, high), integer)``;
+            each env draws its value at every reset (a constant when ``low == high``); the
+            drawn values are ``self.parameter(name)``.
+        loss: i.i.d. erasure probability range of a delivered packet (``None``: none).
+        gilbert_elliott: ranges of :data:`GILBERT_ELLIOTT_KEYS` (``None``: no bursty loss);
+            every env starts an episode in the good state.
+        opportunities: bool ``[T]``, a delivery-opportunity trace replacing the Bernoulli
+            ``q`` service coin (``None``: Bernoulli ``q``).
+        trace_slots: the period of the model's traces (each env plays them from its own
+            random offset, drawn at every reset, and wraps around).
+        check_finite, dtype, device, seed: as in :class:`~laa_rl.network.FCFSQueue`.
+    """
+
+    #: uniforms per env and slot the discipline draws itself (after the shared coins)
+    own_draws = 0
+
+    def __init__(
+        self,
+        num_envs: int,
+        payload_shape: Sequence[int] = (),
+        p: float | torch.Tensor = 0.1,
+        q: float | torch.Tensor = 0.3,
+        *,
+        mode: str = "fixed",
+        q_range: tuple[float, float] = (1e-2, 1.0),
+        p_low: float = 1e-3,
+        stable_check: bool = False,
+        parameters: Mapping[str, tuple[Range, bool]] | None = None,
+        loss: Range | None = None,
+        gilbert_elliott: Mapping[str, Range] | None = None,
+        opportunities: torch.Tensor | None = None,
+        trace_slots: int | None = None,
+        check_finite: bool = True,
+        dtype: torch.dtype = torch.float32,
+        device: torch.device | str | None = None,
+        seed: int | None = None,
+    ) -> None:
+        self.num_envs = num_envs
+        self.payload_shape = torch.Size(payload_shape)
+        self.mode, self.check_finite, self.dtype = mode, check_finite, dtype
+        self.device = torch.device(device) if device is not None else torch.device("cpu")
+        self._log_q_range, self._log_p_low = check_varying_ranges(q_range, p_low)
+        self.generator = torch.Generator(device=self.device)
+        self.manual_seed(seed)
+        if mode == "fixed":
+            p = per_env_rate("p", p, num_envs, self.device)
+            q = per_env_rate("q", q, num_envs, self.device)
+            if stable_check:
+                check_stable(p, q)
+            self._pq = torch.stack([p, q])
+        else:
+            self._pq = torch.empty(2, num_envs, dtype=torch.float32, device=self.device)
+        ranges = dict(parameters or {})
+        if loss is not None:
+            ranges["loss"] = (loss, False)
+        for key in GILBERT_ELLIOTT_KEYS if gilbert_elliott is not None else ():
+            ranges[key] = (gilbert_elliott[key], False)
+        self._ranges = ranges
+        self._episode = {name: self._draw(name) for name in ranges}
+        self._erasure = "none" if loss is None else "iid"
+        self._erasure = "gilbert_elliott" if gilbert_elliott is not None else self._erasure
+        self._bad = torch.zeros(num_envs, dtype=torch.bool, device=self.device)
+        self._opportunities = None if opportunities is None else opportunities.to(self.device)
+        if self._opportunities is not None:
+            trace_slots = len(self._opportunities) if trace_slots is None else trace_slots
+        self._trace_slots = trace_slots
+        self._offset = torch.zeros(num_envs, dtype=torch.int64, device=self.device)
+        self._coin_rows = 2 + {"none": 0, "iid": 1, "gilbert_elliott": 2}[self._erasure]
+        self._counters = torch.zeros(
+            len(_COUNTERS), num_envs, dtype=torch.int64, device=self.device
+        )
+        self._env_index = torch.arange(num_envs, device=self.device)
+        self._empty_payload = torch.zeros(
+            num_envs, *self.payload_shape, dtype=dtype, device=self.device
+        )
+
+    # ------------------------------------------------------------------ what it shows
+    @property
+    def slot(self) -> torch.Tensor:
+        """int64 ``[N]``: the current slot ``t`` (0 at reset)."""
+        return self._counters[0]
+
+    @property
+    def arrivals(self) -> torch.Tensor:
+        """int64 ``[N]``: packets that entered the network since the env's last reset."""
+        return self._counters[1]
+
+    @property
+    def deliveries(self) -> torch.Tensor:
+        """int64 ``[N]``: packets delivered to the receiver since the env's last reset."""
+        return self._counters[2]
+
+    @property
+    def dropped(self) -> torch.Tensor:
+        """int64 ``[N]``: packets the discipline discarded since the env's last reset."""
+        return self._counters[3]
+
+    @property
+    def lost(self) -> torch.Tensor:
+        """int64 ``[N]``: packets erased on the link (or lost in a trace) since the reset."""
+        return self._counters[4]
+
+    @property
+    def length(self) -> torch.Tensor:
+        """int64 ``[N]``: packets held by the network (waiting, in service or in flight)."""
+        raise NotImplementedError
+
+    @property
+    def p(self) -> torch.Tensor:
+        """float32 ``[N]``: arrival probability per slot (this episode's)."""
+        return self._pq[0]
+
+    @property
+    def q(self) -> torch.Tensor:
+        """float32 ``[N]``: service success probability per slot (this episode's)."""
+        return self._pq[1]
+
+    @property
+    def probabilities(self) -> torch.Tensor:
+        """float32 ``[2, N]``: ``[p; q]``."""
+        return self._pq
+
+    def parameter(self, name: str) -> torch.Tensor:
+        """``[N]``: this episode's value of the model parameter ``name`` per env."""
+        return self._episode[name]
+
+    # ---------------------------------------------------------------------- seeding
+    def manual_seed(self, seed: int | None) -> None:
+        """Re-seed the generator (``None``: a seed from torch's global RNG)."""
+        self.generator.manual_seed(seed_from_global_rng() if seed is None else int(seed))
+
+    def _draw(self, name: str) -> torch.Tensor:
+        value_range, integer = self._ranges[name]
+        return draw_parameter(
+            value_range, self.num_envs, self.generator, self.device, integer=integer
+        )
+
+    # ----------------------------------------------------------------------- reset
+    def reset(self, mask: torch.Tensor | None = None) -> None:
+        """Empty the networks of the envs where ``mask`` (bool ``[N]``) is True (all if
+        None): counters to 0, parameters drawn again (varying ``p``, ``q``; ranges), the
+        channel back to its good state, a new trace offset. Other envs are untouched."""
+        if mask is None:
+            mask = torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
+        mask = mask.reshape(self.num_envs).to(device=self.device, dtype=torch.bool)
+        self._counters = self._counters.masked_fill(mask, 0)
+        if self.mode == "varying":
+            drawn = draw_varying_rates(
+                self.num_envs, self._log_q_range, self._log_p_low, self.generator, self.device
+            )
+            self._pq = torch.where(mask, drawn, self._pq)
+        for name in self._ranges:
+            self._episode[name] = torch.where(mask, self._draw(name), self._episode[name])
+        self._bad = self._bad & ~mask
+        if self._trace_slots is not None:
+            offset = torch.randint(
+                0, self._trace_slots, (self.num_envs,), generator=self.generator, device=self.device
+            )
+            self._offset = torch.where(mask, offset, self._offset)
+        self._empty(mask)
+
+    def _empty(self, mask: torch.Tensor) -> None:
+        """The discipline empties its storage in the envs of ``mask``."""
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------------ step
+    def step(self, payload: torch.Tensor, *, active: torch.Tensor | None = None) -> Delivery:
+        """Advance every network by one slot and return what it delivers.
+
+        Args:
+            payload: ``[N, *payload_shape]``, the measurement generated in this slot.
+            active: optional bool ``[N]``: only these envs advance (partial steps).
+
+        Raises:
+            ValueError: ``payload`` of the wrong shape, or (``check_finite``) non-finite.
+        """
+        expected = (self.num_envs, *self.payload_shape)
+        if tuple(payload.shape) != expected:
+            raise ValueError(f"payload must have shape {expected}, got {tuple(payload.shape)}")
+        if self.check_finite and not all_finite(payload):
+            raise ValueError(
+                "a non-finite (NaN/inf) measurement reached the network; check the system, "
+                "or pass check_finite=False to skip this check"
+            )
+        if payload.dtype != self.dtype:
+            payload = payload.to(self.dtype)
+        rows = self._coin_rows + self.own_draws
+        uniforms = torch.rand(rows, self.num_envs, generator=self.generator, device=self.device)
+        tick = torch.ones_like(self._counters[0])
+        if active is not None:
+            active = active.reshape(self.num_envs).to(device=self.device, dtype=torch.bool)
+            tick = active.to(torch.int64)
+        slot = self._counters[0] + tick
+        arrive = self._arrive(uniforms[0], slot)
+        serve = uniforms[1] < self._pq[1]
+        if self._opportunities is not None:
+            serve = self._opportunities[self._trace_row(slot)]
+        if active is not None:
+            arrive, serve = arrive & active, serve & active
+        delivered, out, stamp, dropped, lost = self._advance(
+            payload, slot, arrive, serve, uniforms[self._coin_rows :], active
+        )
+        if self._erasure != "none":
+            erased = delivered & self._erased(uniforms[2 : self._coin_rows], active)
+            delivered = delivered & ~erased
+            out = torch.where(erased.view(-1, *[1] * len(self.payload_shape)), 0, out)
+            stamp = stamp.masked_fill(erased, -1)
+            lost = lost + erased
+        increment = torch.stack(
+            [
+                tick,
+                arrive.to(torch.int64),
+                delivered.to(torch.int64),
+                dropped.to(torch.int64),
+                lost.to(torch.int64),
+            ]
+        )
+        self._counters = self._counters + increment
+        return Delivery(delivered, out, stamp)
+
+    def _arrive(self, uniform: torch.Tensor, slot: torch.Tensor) -> torch.Tensor:
+        """bool ``[N]``: a packet enters the network in this slot (Bernoulli ``p``)."""
+        return uniform < self._pq[0]
+
+    def _trace_row(self, slot: torch.Tensor) -> torch.Tensor:
+        """int64 ``[N]``: the trace row each env plays in ``slot`` (its offset, wrapped)."""
+        return (self._offset + slot - 1).remainder(self._trace_slots)
+
+    def _erased(self, uniforms: torch.Tensor, active: torch.Tensor | None) -> torch.Tensor:
+        """bool ``[N]``: the link erases a packet delivered in this slot (the
+        Gilbert-Elliott state moves first, once a slot, in active envs)."""
+        if self._erasure == "iid":
+            return uniforms[0] < self._episode["loss"]
+        stay_bad = uniforms[0] >= self._episode["bad_to_good"]
+        go_bad = uniforms[0] < self._episode["good_to_bad"]
+        bad = torch.where(self._bad, stay_bad, go_bad)
+        self._bad = bad if active is None else torch.where(active, bad, self._bad)
+        loss = torch.where(self._bad, self._episode["loss_bad"], self._episode["loss_good"])
+        return uniforms[1] < loss
+
+    def _advance(
+        self,
+        payload: torch.Tensor,
+        slot: torch.Tensor,
+        arrive: torch.Tensor,
+        serve: torch.Tensor,
+        uniforms: torch.Tensor,
+        active: torch.Tensor | None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """One slot of the discipline: ``(delivered bool [N], payload [N, *F] (zeros where
+        none), stamp int64 [N] (-1 where none), dropped bool [N], lost bool [N])``.
+
+        ``uniforms`` (``[own_draws, N]``) are the discipline's own draws; ``arrive`` and
+        ``serve`` are already False in inactive envs."""
+        raise NotImplementedError
+
+    # -------------------------------------------------------------- state management
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to rebuild the simulator (tensors cloned, generator state)."""
+        state = {k: _clone(v) for k, v in vars(self).items() if k != "generator"}
+        state["generator_state"] = self.generator.get_state()
+        return state
+
+    @classmethod
+    def from_state_dict(cls, state: Mapping[str, Any]) -> SlotNetwork:
+        """The simulator saved by :meth:`state_dict`."""
+        network = cls.__new__(cls)
+        vars(network).update({k: _clone(v) for k, v in state.items() if k != "generator_state"})
+        network.generator = torch.Generator(device=network.device)
+        network.generator.set_state(state["generator_state"])
+        return network
+
+    def clone(self) -> SlotNetwork:
+        """An independent copy (same packets, counters, parameters and generator state)."""
+        return type(self).from_state_dict(self.state_dict())
+
+    def apply(self, fn: Callable[[torch.Tensor], torch.Tensor]) -> None:
+        """Apply ``fn`` to every tensor (``.to()``); on a new device the generator is
+        rebuilt there, seeded from the old one."""
+        for name, value in list(vars(self).items()):
+            if isinstance(value, torch.Tensor):
+                setattr(self, name, fn(value))
+            elif isinstance(value, dict):
+                setattr(
+                    self,
+                    name,
+                    {k: fn(v) if isinstance(v, torch.Tensor) else v for k, v in value.items()},
+                )
+        device = self._counters.device
+        self.dtype = self._empty_payload.dtype
+        if device != self.device:
+            seed = seed_from_global_rng(self.generator)
+            self.device, self.generator = device, torch.Generator(device=device)
+            self.generator.manual_seed(seed)
+
+
+def _clone(value: Any) -> Any:
+    if isinstance(value, torch.Tensor):
+        return value.clone()
+    if isinstance(value, dict):
+        return {k: _clone(v) for k, v in value.items()}
+    return value

@@ -1,0 +1,76 @@
+"""The infinite-buffer FCFS queue with an erasure channel or a delivery-opportunity trace.
+
+:class:`UnboundedFCFS` is :class:`~laa_rl.network.FCFSQueue`'s storage and slot recursion
+(:func:`laa_rl.network.slots.step_slot`, reached through its coin overrides) driven by the
+coins of :class:`~laa_rl.network.simulator.SlotNetwork`, which adds the erasures and the
+traces. The plain FCFS queue (no loss, Bernoulli service) stays
+:class:`~laa_rl.network.FCFSQueue` itself. Pure torch.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import torch
+
+from laa_rl.network.queue import FCFSQueue
+from laa_rl.network.simulator import SlotNetwork
+
+__all__ = ["UnboundedFCFS"]
+
+
+class UnboundedFCFS(SlotNetwork):
+    """``N`` FCFS queues with an infinite (growing) buffer, behind the shared coins.
+
+    Args:
+        num_envs, payload_shape: as in :class:`~laa_rl.network.simulator.SlotNetwork`.
+        capacity: the initial ring capacity of the queue (it doubles when needed).
+        **kwargs: the shared settings of :class:`~laa_rl.network.simulator.SlotNetwork`.
+    """
+
+    def __init__(self, num_envs: int, payload_shape=(), *, capacity: int = 64, **kwargs):
+        super().__init__(num_envs, payload_shape, **kwargs)
+        # the queue's own p, q and generator are unused: every coin is passed in
+        self.queue = FCFSQueue(
+            num_envs,
+            payload_shape,
+            0.5,
+            1.0,
+            check_finite=False,
+            capacity=capacity,
+            dtype=self.dtype,
+            device=self.device,
+            seed=0,
+        )
+        self.reset()
+
+    @property
+    def length(self) -> torch.Tensor:
+        return self.queue.length
+
+    def _empty(self, mask: torch.Tensor) -> None:
+        if hasattr(self, "queue"):
+            self.queue.reset(mask)
+
+    def _advance(self, payload, slot, arrive, serve, uniforms, active):
+        delivery = self.queue.step(payload, arrive=arrive, succeed=serve, active=active)
+        nothing = torch.zeros_like(arrive)
+        return delivery.delivered, delivery.payload, delivery.stamp, nothing, nothing
+
+    def state_dict(self) -> dict[str, Any]:
+        state = super().state_dict()
+        state["queue"] = self.queue.state_dict()
+        return state
+
+    @classmethod
+    def from_state_dict(cls, state: Mapping[str, Any]) -> UnboundedFCFS:
+        network = super().from_state_dict({k: v for k, v in state.items() if k != "queue"})
+        network.queue = FCFSQueue.from_state_dict(state["queue"])
+        return network
+
+    def apply(self, fn: Callable[[torch.Tensor], torch.Tensor]) -> None:
+        queue = vars(self).pop("queue")
+        super().apply(fn)
+        queue.apply(fn)
+        self.queue = queue
