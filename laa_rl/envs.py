@@ -19,6 +19,7 @@ import torch
 from torchrl.envs import Compose, EnvBase, InitTracker, StepCounter, Transform, TransformedEnv
 
 from laa_rl import keys
+from laa_rl.network import NetworkModel
 from laa_rl.transforms import AgeTransform, NetworkTransform
 
 SYSTEMS = ("linear_vehicle", "cartpole")
@@ -33,6 +34,7 @@ NETWORK_OPTIONS = frozenset(
         "check_finite",
         "diagnostics",
         "capacity",
+        "model",
     }
 )
 AGE_OPTIONS = frozenset(
@@ -119,9 +121,37 @@ def _options(kind: str, config: Mapping[str, Any] | None, allowed: frozenset) ->
     return options
 
 
+def network_model(model: Mapping[str, Any] | NetworkModel | None) -> NetworkModel | None:
+    """The network model of a config's ``network.model``: ``None`` (the FCFS queue), a
+    :class:`~laa_rl.network.NetworkModel`, or a mapping with a ``_target_`` (built with
+    Hydra's ``instantiate``, e.g. ``{"_target_": "laa_rl.network.Blocking", "loss": 0.1}``).
+    """
+    if model is None or isinstance(model, NetworkModel):
+        return model
+    if not isinstance(model, Mapping) or "_target_" not in model:
+        raise ValueError(
+            f"network.model must be a mapping with a _target_ (conf/network/model/*.yaml) or "
+            f"null, got {model!r}"
+        )
+    from hydra.utils import instantiate
+
+    try:
+        built = instantiate(dict(model), _convert_="all")
+    except Exception as err:  # Hydra wraps the model's ValueError: show the model's message
+        cause = err.__cause__ if err.__cause__ is not None else err
+        raise ValueError(f"network.model ({model['_target_']}): {cause}") from err
+    if not isinstance(built, NetworkModel):
+        raise ValueError(
+            f"network.model._target_={model['_target_']!r} is not a laa_rl.network model"
+        )
+    return built
+
+
 def make_network(network: Mapping[str, Any], *, seed: int | None = None) -> NetworkTransform:
-    """``NetworkTransform`` from a config ``{"mode": ..., "p": ..., "q": ..., ...}``."""
+    """``NetworkTransform`` from a config ``{"mode": ..., "p": ..., "q": ..., ...}``
+    (``"model"``: see :func:`network_model`)."""
     options = _options("network", network, NETWORK_OPTIONS)
+    options["model"] = network_model(options.get("model"))
     mode = options.setdefault("mode", "fixed")
     if mode == "fixed" and ("p" not in options or "q" not in options):
         raise ValueError(f"a fixed network needs p and q, got {dict(network)}")

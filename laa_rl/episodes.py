@@ -54,11 +54,21 @@ def needed_episode_len(tcfg: Mapping, network: Mapping) -> int:
     needed = int(tcfg.get("episode_len_min") or 0)
     factor = tcfg["episode_len_mean_ages"]
     if factor is not None and network.get("mode", "fixed") == "fixed":
-        from laa_rl.network import average_age
-
-        mean_age = float(average_age(network["p"], network["q"]))
-        needed = max(needed, math.ceil(float(factor) * mean_age))
+        mean_age = _mean_age(network)
+        if mean_age is not None:  # a model without theory (a trace, random delays): none
+            needed = max(needed, math.ceil(float(factor) * mean_age))
     return needed
+
+
+def _mean_age(network: Mapping) -> float | None:
+    """The fixed network's stationary mean age in slots, where theory gives it."""
+    from laa_rl.envs import network_model
+    from laa_rl.network import average_age
+
+    model = network_model(network.get("model"))
+    if model is None:
+        return float(average_age(network["p"], network["q"]))
+    return model.mean_age(network["p"], network["q"])
 
 
 def chunk_lengths(episode_len: int, chunk_len: int) -> Iterator[int]:

@@ -83,9 +83,13 @@ __all__ = [  # this module's own names, then the engine's, the factories' and th
 
 def network_label(network: Mapping) -> str:
     """Short label of a network setting, e.g. ``p=0.1,q=0.3`` or ``varying``."""
+    model = network.get("model")
+    suffix = ""
+    if isinstance(model, Mapping) and "_target_" in model:
+        suffix = " " + str(model["_target_"]).rsplit(".", 1)[-1]
     if network.get("mode", "fixed") == "fixed":
-        return f"p={network['p']:g},q={network['q']:g}"
-    return str(network.get("mode"))
+        return f"p={network['p']:g},q={network['q']:g}{suffix}"
+    return f"{network.get('mode')}{suffix}"
 
 
 def evaluate_network(

@@ -30,10 +30,12 @@ import torch
 
 from laa_rl.checks import check_choice, check_int
 from laa_rl.network.buffer import DROP_POLICIES, BufferedQueue
+from laa_rl.network.chain import chain_average_age
 from laa_rl.network.delay import DelayLine
 from laa_rl.network.params import Range, check_pmf, parameter_range
 from laa_rl.network.queue import FCFSQueue
 from laa_rl.network.simulator import GILBERT_ELLIOTT_KEYS, SlotNetwork
+from laa_rl.network.theory import DISCIPLINES, average_age
 from laa_rl.network.traces import load_opportunity_trace, load_packet_trace
 from laa_rl.network.unbounded import UnboundedFCFS
 
@@ -109,6 +111,11 @@ class NetworkModel:
             "gilbert_elliott": self.gilbert_elliott,
         }
 
+    def mean_age(self, p: float, q: float) -> float | None:
+        """The long-run mean age (slots) at fixed ``p``, ``q``, where theory gives it
+        (a closed form or the exact chain); ``None`` otherwise."""
+        return None
+
     def build(
         self,
         num_envs: int,
@@ -160,6 +167,22 @@ class _QueueModel(NetworkModel):
             if dt is None:
                 raise ValueError("service_trace needs dt, the slot length in seconds")
             self._opportunities = load_opportunity_trace(service_trace, dt)
+
+    def mean_age(self, p: float, q: float) -> float | None:
+        ranges = [self.loss, *(self.gilbert_elliott or {}).values()]
+        if self._opportunities is not None or any(r and r[0] != r[1] for r in ranges):
+            return None  # a trace, or parameters drawn per episode
+        if self.buffer is None:
+            return float(average_age(p, q)) if self.lossless and p < q else None
+        if self.lossless and self.discipline in DISCIPLINES and self.discipline != "fcfs":
+            return float(average_age(p, q, self.discipline))
+        loss = 0.0 if self.loss is None else self.loss[0]
+        channel = None
+        if self.gilbert_elliott is not None:
+            channel = {k: v[0] for k, v in self.gilbert_elliott.items()}
+        return chain_average_age(
+            p, q, buffer=self.buffer, drop=self.drop, loss=loss, gilbert_elliott=channel
+        )
 
     def build(
         self,
@@ -338,6 +361,13 @@ class FixedDelay(NetworkModel):
     def __init__(self, *, delay: int | Sequence[int] = 1, **erasure) -> None:
         super().__init__(**erasure)
         self.delay = parameter_range("delay", delay, integer=True, high=_MAX_DELAY)
+
+    def mean_age(self, p: float, q: float) -> float | None:
+        """``mean delay + (1 - p) / p``: the newest generated packet is ``(1 - p)/p`` slots
+        old on average (geometric), and it reaches the receiver ``delay`` slots later."""
+        if not self.lossless:
+            return None
+        return (self.delay[0] + self.delay[1]) / 2 + (1 - p) / p
 
     def build(
         self,

@@ -177,6 +177,11 @@ class SlotNetwork:
         """float32 ``[2, N]``: ``[p; q]``."""
         return self._pq
 
+    @property
+    def trace_offset(self) -> torch.Tensor:
+        """int64 ``[N]``: the trace row each env played in slot 1 of its episode."""
+        return self._offset
+
     def parameter(self, name: str) -> torch.Tensor:
         """``[N]``: this episode's value of the model parameter ``name`` per env."""
         return self._episode[name]
