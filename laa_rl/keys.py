@@ -43,6 +43,8 @@ from __future__ import annotations
 MEASUREMENT = "measurement"  # y(t) = [x_est(t), u(t-1)], float [*B, measurement_dim]
 STATE = "state"  # full physical state x(t), float [*B, state_dim]
 ACTION = "action"  # control u(t) applied at slot t
+# int64 [*B, 1], age of the action applied over ActionNetworkTransform's network (slots)
+ACTION_AGE = "action_age"
 
 # --- network (NetworkTransform) --------------------------------------------------------
 SLOT = "slot"  # int64 [*B, 1], t; 0 at reset
