@@ -64,6 +64,47 @@ def plot_age_vs_rate(
     return _save(fig, path)
 
 
+def plot_age_by_discipline(
+    simulated: Mapping[str, Mapping[str, Sequence[float]]],
+    q: float,
+    path: str | Path,
+    n_curve_points: int = 200,
+) -> Path:
+    """Figure 2 per discipline: mean age vs ``p`` at one ``q``, closed form and simulation.
+
+    Args:
+        simulated: ``{discipline: {"p": [...], "mean_age": [...], "ci95": [...]}}`` for
+            disciplines of :data:`laa_rl.network.DISCIPLINES` (``fcfs`` drawn for ``p < q``,
+            the others up to ``p = 1``).
+        q: the service probability of every curve.
+        path: PNG file to write.
+        n_curve_points: resolution of the closed-form curves.
+    """
+    fig, ax = plt.subplots(figsize=(5.0, 3.6))
+    for i, (discipline, points) in enumerate(simulated.items()):
+        color = f"C{i}"
+        top = q if discipline == "fcfs" else 1.0
+        grid = [top * (k + 0.5) / n_curve_points for k in range(n_curve_points)]
+        ages = [float(average_age(p, q, discipline)) for p in grid]
+        ax.plot(grid, ages, color=color, label=f"{discipline} (closed form)")
+        ax.errorbar(
+            points["p"],
+            points["mean_age"],
+            yerr=points.get("ci95"),
+            fmt="o",
+            color=color,
+            markersize=4,
+            capsize=2,
+        )
+    ax.set_xlabel("arrival probability p (packets / slot)")
+    ax.set_ylabel("mean age (slots)")
+    ax.set_yscale("log")
+    ax.set_title(f"Average age by discipline, q = {q:g} (points: simulation)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
 def plot_rmse_bars(
     groups: Mapping[str, Mapping[str, tuple[float, float, float]]],
     path: str | Path,

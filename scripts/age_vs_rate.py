@@ -1,9 +1,12 @@
 """Figure 2: mean age vs arrival rate p for q = 0.3 and 0.5, closed form vs simulation.
 
     python scripts/age_vs_rate.py [--out DIR] [--slots 20000] [--replicas 16]
+    python scripts/age_vs_rate.py --disciplines fcfs blocking --discipline-q 0.5
 
-Writes ``metrics.json`` and ``figures/fig2_age_vs_rate.png`` into a run directory
-(default ``outputs/age_vs_rate/<date>_<time>/``).
+Writes ``metrics.json``, ``figures/fig2_age_vs_rate.png`` (FCFS, per q) and
+``figures/fig2_disciplines.png`` (FCFS, LCFS with preemption, blocking and Geo/Geo/1/2* at
+one q; ``--disciplines`` with no name: none) into a run directory (default
+``outputs/age_vs_rate/<date>_<time>/``).
 """
 
 from __future__ import annotations
@@ -11,6 +14,7 @@ from __future__ import annotations
 import argparse
 
 from laa_rl.age_vs_rate import run
+from laa_rl.network import DISCIPLINES
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -22,6 +26,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--slots", type=int, default=20_000)
     parser.add_argument("--warmup", type=int, default=2_000)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--disciplines",
+        nargs="*",
+        default=list(DISCIPLINES),
+        choices=DISCIPLINES,
+        help="curves of the per-discipline figure",
+    )
+    parser.add_argument("--discipline-q", type=float, default=0.5)
     args = parser.parse_args(argv)
     out = run(
         args.out,
@@ -31,6 +43,8 @@ def main(argv: list[str] | None = None) -> None:
         slots=args.slots,
         warmup=args.warmup,
         seed=args.seed,
+        disciplines=args.disciplines,
+        discipline_q=args.discipline_q,
     )
     print(f"wrote {out / 'metrics.json'} and {out / 'figures' / 'fig2_age_vs_rate.png'}")
 

@@ -51,6 +51,7 @@ def test_script_writes_metrics_and_figure(tmp_path):
         [
             *("--out", str(tmp_path), "--q", "0.3", "0.5", "--points", "1"),
             *("--replicas", "24", "--slots", "2000", "--warmup", "300"),
+            "--disciplines",  # none: the per-discipline panel has its own test
         ]
     )
     metrics = json.loads((tmp_path / "metrics.json").read_text())
@@ -67,3 +68,26 @@ def test_script_writes_metrics_and_figure(tmp_path):
     # the figure: 5 x 3.6 in at 150 dpi, both q's closed-form curve and points drawn
     png = tmp_path / "figures" / "fig2_age_vs_rate.png"
     assert_png_figure(png, size=(750, 540), series_colors=["C0", "C1"])
+
+
+def test_the_discipline_panel_agrees_with_each_closed_form(tmp_path):
+    """One rate per discipline at q = 0.5 (FCFS at p = 0.25, the others at p = 0.505)."""
+    script.main(
+        [
+            *("--out", str(tmp_path), "--q", "0.5", "--points", "1"),
+            *("--replicas", "32", "--slots", "1000", "--warmup", "150"),
+        ]
+    )
+    panel = json.loads((tmp_path / "metrics.json").read_text())["disciplines"]
+    assert panel["q"] == 0.5
+    assert set(panel["results"]) == {"fcfs", "lcfs_preemptive", "blocking", "replace"}
+    for name, row in panel["results"].items():
+        assert max(row["p"]) > 0.5 or name == "fcfs"  # the others run past p = q
+        for p, simulated, ci95 in zip(row["p"], row["mean_age"], row["ci95"], strict=True):
+            truth = average_age(p, 0.5, name)
+            assert abs(simulated - truth) < K_SE * ci95 / 1.96, (name, p, simulated, truth)
+    assert_png_figure(
+        tmp_path / "figures" / "fig2_disciplines.png",
+        size=(750, 540),
+        series_colors=["C0", "C1", "C2", "C3"],
+    )
