@@ -20,6 +20,11 @@ machine's load affects every config alike. Read the ratios, not the absolute rat
     python benchmarks/transforms.py [--batch 1024 1] [--seconds 0.5] [--rounds 5]
         [--variants] [--profile CONFIG]
 
+``--models`` times ``NetworkTransform`` alone on each network model of
+:mod:`laa_rl.network.models` against the default FCFS queue in the same rounds, and prints
+each model's cost per step over the FCFS queue's: of the whole step, and of the transform
+alone (the step's cost minus that of ``TransformedEnv`` with no transform).
+
 ``--variants`` adds the pair with one option changed (diagnostics keys, the per-slot noisy
 age, no noisy age, no finiteness check), to show what each costs, and a stand-in that
 writes the pair's ten keys with one trivial op each (the floor of any transform pair
@@ -33,6 +38,7 @@ import cProfile
 import pstats
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import torch
 from tensordict import TensorDictBase
@@ -40,6 +46,7 @@ from torchrl.data import Unbounded
 from torchrl.envs import Compose, EnvBase, InitTracker, StepCounter, Transform, TransformedEnv
 from torchrl.envs.custom import PendulumEnv
 
+from laa_rl import network as models
 from laa_rl.envs import make_env
 from laa_rl.transforms import AgeTransform, NetworkTransform
 
@@ -125,13 +132,39 @@ VARIANTS: dict[str, Callable[[], EnvBase]] = {
 }
 
 
+TRACES = Path(__file__).resolve().parents[1] / "examples" / "traces"
+GILBERT_ELLIOTT = {"good_to_bad": 0.05, "bad_to_good": 0.3, "loss_good": 0.01, "loss_bad": 0.5}
+#: ``--models``: NetworkTransform alone, on each network model (p = 0.1, q = 0.3)
+MODEL_CONFIGS: dict[str, Callable[[], models.NetworkModel | None]] = {
+    "fcfs (default)": lambda: None,
+    "fcfs buffer=8": lambda: models.FCFS(buffer=8),
+    "fcfs loss=0.1": lambda: models.FCFS(loss=0.1),
+    "lcfs_preemptive": models.LCFSPreemptive,
+    "blocking": models.Blocking,
+    "replace + Gilbert-Elliott": lambda: models.Replace(gilbert_elliott=GILBERT_ELLIOTT),
+    "random_delay geometric": models.RandomDelay,
+    "random_delay pmf": lambda: models.RandomDelay(distribution="pmf", pmf=[0.5, 0.3, 0.2]),
+    "fixed_delay [1, 5]": lambda: models.FixedDelay(delay=[1, 5]),
+    "trace (link.csv)": lambda: models.PacketTrace(path=str(TRACES / "link.csv"), dt=0.1),
+    "fcfs, opportunity trace": lambda: models.FCFS(
+        service_trace=str(TRACES / "opportunities.txt"), dt=0.1
+    ),
+}
+
+
+def network_only(name: str) -> EnvBase:
+    model = MODEL_CONFIGS[name]()
+    return pendulum(NetworkTransform(0.1, 0.3, in_keys=["observation"], seed=0, model=model))
+
+
 def stepper(name: str, batch: int) -> Callable[[], None]:
     """One ``step_and_maybe_reset`` with a random action, on a warm env of ``batch`` envs."""
     if name == "full linear stack":
         env = make_env({"name": "linear_vehicle"}, NETWORK, num_envs=batch, seed=0)
         td, rand_shape = env.reset(), ()
     else:
-        env = {**CONFIGS, **VARIANTS}[name]()  # batch-unlocked: batch from the reset's params
+        # batch-unlocked: batch from the reset's params
+        env = network_only(name) if name in MODEL_CONFIGS else {**CONFIGS, **VARIANTS}[name]()
         td, rand_shape = env.reset(PendulumEnv.gen_params(batch_size=[batch])), (batch,)
     spec = env.full_action_spec
     state = {"td": td}
@@ -183,12 +216,17 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seconds", type=float, default=0.5, help="CPU seconds per round")
     parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--variants", action="store_true", help="also time single options")
+    parser.add_argument("--models", action="store_true", help="time each network model")
     parser.add_argument("--profile", choices=[*CONFIGS, *VARIANTS], help="cProfile one config")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     if args.profile:
         for batch in args.batch:
             profile(args.profile, batch)
+        return
+    if args.models:
+        for batch in args.batch:
+            compare_models(batch, args.seconds, args.rounds)
         return
     print(f"torch {torch.__version__}, 1 thread; env-steps/s (ratio to the bare env)")
     names = [*CONFIGS, *(VARIANTS if args.variants else [])]
@@ -199,6 +237,20 @@ def main(argv: list[str] | None = None) -> None:
         bare = rates["bare"]
         cells = " | ".join(f"{rate:,.0f} ({rate / bare:.2f}x)" for rate in rates.values())
         print(f"| {batch} | {cells} |")
+
+
+def compare_models(batch: int, seconds: float, rounds: int) -> None:
+    """Each model's cost per step over the default FCFS queue's (module docstring)."""
+    floor = "TransformedEnv, no transform"
+    rates = measure(batch, seconds, rounds, [floor, *MODEL_CONFIGS])
+    cost = {name: 1 / rate for name, rate in rates.items()}
+    fcfs = "fcfs (default)"
+    print(f"batch {batch}: cost per step / the FCFS queue's (whole step; transform alone)")
+    print("| model | env-steps/s | step cost ratio | transform cost ratio |")
+    print("|---|---|---|---|")
+    for name in MODEL_CONFIGS:
+        alone = (cost[name] - cost[floor]) / (cost[fcfs] - cost[floor])
+        print(f"| {name} | {rates[name]:,.0f} | {cost[name] / cost[fcfs]:.2f} | {alone:.2f} |")
 
 
 if __name__ == "__main__":

@@ -33,10 +33,12 @@ def _counter(num_envs: int) -> AutoResetCounter:
 
 
 def _uniform_stream(seed: int, rows: int, num_envs: int):
-    """The uniforms a simulator draws: one ``torch.rand(rows, N)`` a slot from its seed."""
+    """The uniforms a simulator draws from its seed, slot by slot: ``torch.rand(R, rows, N)``
+    blocks of ``R = min(64, 32768 // (rows N))`` slots (laa_rl.network.simulator)."""
     generator = torch.Generator().manual_seed(seed)
+    slots = max(1, min(64, 32768 // (rows * num_envs)))
     while True:
-        yield torch.rand(rows, num_envs, generator=generator)
+        yield from torch.rand(slots, rows, num_envs, generator=generator)
 
 
 def _reference_buffer(p, q, buffer, drop, uniforms, slots):

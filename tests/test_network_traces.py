@@ -118,3 +118,21 @@ def test_the_shipped_traces_are_what_the_script_makes(tmp_path):
         assert (tmp_path / name).read_text() == (ROOT / "examples" / "traces" / name).read_text()
     load_packet_trace(ROOT / "examples" / "traces" / "link.csv", 0.1)
     load_opportunity_trace(ROOT / "examples" / "traces" / "opportunities.txt", 0.1)
+
+
+def test_a_partial_reset_replays_from_a_new_offset(tmp_path):
+    """Mid-block: the reset env restarts from its new offset, the others go on in line."""
+    rows = ["sent_at,received_at"] + [f"{k * 0.1:.2f},{k * 0.1:.2f}" for k in range(0, 40, 3)]
+    model = PacketTrace(path=str(_write(tmp_path, "t.csv", "\n".join(rows) + "\n")), dt=0.1)
+    network = model.build(5, (), rates={"p": 0.5, "q": 0.5}, seed=3)
+    for _ in range(7):
+        network.step(torch.zeros(5))
+    mask = torch.tensor([True, False, True, False, False])
+    network.reset(mask)
+    offset, start = network.trace_offset.clone(), network.slot.clone()
+    period = 40  # slots 0, 3, ..., 39
+    for _ in range(30):
+        stamp = network.step(torch.zeros(5)).stamp
+        rows = (offset + network.slot - 1) % period  # delay 0: sent and delivered at once
+        assert torch.equal(stamp >= 0, rows % 3 == 0)
+    assert torch.equal(start[mask], torch.zeros(2, dtype=torch.int64))

@@ -67,25 +67,28 @@ class BufferedQueue(SlotNetwork):
         cells = (int(self._head[env]) + torch.arange(int(self._length[env]))) % self.buffer
         return self._stamps[env * self._cells + cells.to(self.device)]
 
-    def _advance(self, payload, slot, arrive, serve, uniforms, active):
+    def _advance(self, payload, slot, arrive, serve, erase, uniforms, active):
         size, head, length = self.buffer, self._head, self._length
         full = length == size
         dropped = arrive & full
+        grows = arrive & ~full
         tail = (head + length) % size  # == head when full
         if self.drop == "newest":
             tail = torch.where(full, (tail - 1) % size, tail)
-        joins = arrive if self.drop != "arrival" else arrive & ~full
-        write_cell = torch.where(joins, tail, size + 1)
-        write_row = self._row0 + write_cell
+        joins = grows if self.drop == "arrival" else arrive
+        write_row = self._row0 + torch.where(joins, tail, size + 1)
         self._payloads.index_copy_(0, write_row, payload)
         self._stamps.index_copy_(0, write_row, slot)
         if self.drop == "oldest":  # the head made room
             head = torch.where(dropped, (head + 1) % size, head)
-        length = length + (joins & ~full)
+        length = length + grows
         served = serve & (length > 0)
-        read_row = self._row0 + torch.where(served, head, size)
+        delivered, lost = served, self._no_envs
+        if erase is not None:
+            delivered, lost = served & ~erase, served & erase
+        read_row = self._row0 + torch.where(delivered, head, size)
         out = self._payloads.index_select(0, read_row)
         stamp = self._stamps.index_select(0, read_row)
         self._head = torch.where(served, (head + 1) % size, head)
         self._length = length - served.to(torch.int64)
-        return served, out, stamp, dropped, torch.zeros_like(dropped)
+        return delivered, out, stamp, dropped, lost

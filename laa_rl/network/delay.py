@@ -54,7 +54,13 @@ class DelayLine(SlotNetwork):
         super().__init__(num_envs, payload_shape, **kwargs)
         self.kind = kind
         self._cdf = None if pmf is None else torch.tensor(pmf, dtype=torch.float64).cumsum(0)
-        self._trace = None if trace is None else tuple(t.to(self.device) for t in trace)
+        self._trace_code = None  # per trace slot: the delay, -1 (no packet) or -2 (lost)
+        if trace is not None:
+            sent, delay, lost = trace
+            code = torch.where(lost, -2, delay).masked_fill(~sent, -1)
+            self._trace_code = code.to(self.device)
+        self._block_delays = None  # [R, N]: the random delays of the block's packets
+        self._code_now = self._block_codes = None  # the trace codes of this slot, the block
         self._capacity = self._max_delay() + 1
         self._allocate(self._capacity)
         self.reset()
@@ -68,7 +74,7 @@ class DelayLine(SlotNetwork):
         if self.kind == "pmf":
             return len(self._cdf) - 1
         if self.kind == "trace":
-            return int(self._trace[1].max())
+            return max(int(self._trace_code.max()), 0)
         return 63
 
     def _allocate(self, capacity: int) -> None:
@@ -88,58 +94,68 @@ class DelayLine(SlotNetwork):
         ring.masked_fill_(mask, -1)
 
     # ---------------------------------------------------------------------- delays
-    def _arrive(self, uniform: torch.Tensor, slot: torch.Tensor) -> torch.Tensor:
-        if self.kind == "trace":
-            return self._trace[0][self._trace_row(slot)]
-        return super()._arrive(uniform, slot)
+    def _arrive(self, coin: torch.Tensor, slot: torch.Tensor) -> torch.Tensor:
+        if self.kind != "trace":
+            return coin
+        if self._rows_fresh:
+            self._code_now = self._block_codes[self._pos - 1]
+        else:
+            self._code_now = self._trace_code[self._rows_now]
+        return self._code_now != -1  # the trace sends a packet (received or lost)
 
-    def _delays(self, uniform: torch.Tensor, slot: torch.Tensor) -> torch.Tensor:
-        """int64 ``[N]``: the delay of the packet generated in this slot."""
-        if self.kind == "fixed":
-            return self._episode["delay"]
+    def _prepare_block(self) -> None:
+        """The random delays of the block's slots at once, and room for the longest (or
+        the trace's codes of the block's slots)."""
+        if self.kind == "trace":
+            self._block_codes = self._trace_code[self._block_rows]
+        if self.kind not in ("geometric", "uniform", "pmf"):
+            return
+        uniform = self._uniforms[:, self._coin_rows].to(torch.float64)
         if self.kind == "uniform":
             low, high = self._episode["low"], self._episode["high"]
-            return low + (uniform * (high - low + 1)).to(torch.int64).clamp_max(high - low)
-        if self.kind == "pmf":
+            spread = (uniform * (high - low + 1)).to(torch.int64)
+            delays = low + torch.minimum(spread, high - low)
+        elif self.kind == "pmf":
             cdf = self._cdf.to(self.device)
-            index = torch.searchsorted(cdf, uniform.to(torch.float64), right=True)
-            return index.clamp_max(len(cdf) - 1)
-        if self.kind == "trace":
-            return self._trace[1][self._trace_row(slot)]
-        q = self._pq[1].to(torch.float64)  # geometric on {0, 1, ...}: P(D >= k) = (1 - q)^k
-        delay = torch.log1p(-uniform.to(torch.float64)) / torch.log1p(-q).clamp_max(-1e-300)
-        return delay.floor().clamp_max(2**40).to(torch.int64)
+            delays = torch.searchsorted(cdf, uniform, right=True).clamp_max(len(cdf) - 1)
+        else:  # geometric on {0, 1, ...}: P(D >= k) = (1 - q)^k
+            log_fail = torch.log1p(-self._pq[1].to(torch.float64)).clamp_max(-1e-300)
+            delays = (torch.log1p(-uniform) / log_fail).floor().clamp_max(2**40)
+            delays = delays.to(torch.int64)
+        self._block_delays = delays
+        if len(delays) and self.kind == "geometric":
+            self._fit(int(delays.max()))
 
-    def _fit(self, delay: torch.Tensor, arrive: torch.Tensor, slot: torch.Tensor) -> None:
-        """Grow the ring if an arriving packet's delay does not fit (geometric only)."""
-        if self.kind != "geometric":
-            return
-        longest = int(torch.where(arrive, delay, 0).max())
+    def _fit(self, longest: int) -> None:
+        """Grow the ring (geometric delays) so that a delay of ``longest`` slots fits."""
         if longest < self._capacity:
             return
         capacity = grown_capacity(self._capacity, 2 * (longest + 1))
-        num = self.num_envs
+        num, first = self.num_envs, self._counters[0] + 1  # the dues still to come
         rings = []
         for storage in (self._payloads, self._stamps):
             ring = storage[: self._capacity * num].view(self._capacity, num, *storage.shape[1:])
             if storage is self._stamps:  # the empty cells of the grown ring hold stamp -1
                 ring = ring + 1
-            rings.append(grow_ring(ring, capacity, slot).flatten(0, 1))
-        rings[1] = rings[1] - 1
+            rings.append(grow_ring(ring, capacity, first).flatten(0, 1))
         self._capacity = capacity
         self._allocate(capacity)
         self._payloads[: capacity * num] = rings[0]
-        self._stamps[: capacity * num] = rings[1]
+        self._stamps[: capacity * num] = rings[1] - 1
 
     # ------------------------------------------------------------------------ slot
-    def _advance(self, payload, slot, arrive, serve, uniforms, active):
+    def _advance(self, payload, slot, arrive, serve, erase, uniforms, active):
         num = self.num_envs
-        delay = self._delays(uniforms[0], slot)
-        lost = torch.zeros_like(arrive)
-        if self.kind == "trace":
-            lost = arrive & self._trace[2][self._trace_row(slot)]
-            arrive = arrive & ~lost
-        self._fit(delay, arrive, slot)
+        lost = self._no_envs
+        if self.kind == "fixed":
+            delay = self._episode["delay"]
+        elif self.kind == "trace":
+            code = self._code_now
+            lost = (code == -2) & arrive
+            arrive = (code >= 0) & arrive
+            delay = code.clamp_min(0)
+        else:
+            delay = self._block_delays[self._pos - 1]
         capacity, scratch = self._capacity, self._capacity * num + 1
         due_row = ((slot + delay) % capacity) * num + self._env_index
         dropped = arrive & (self._stamps.index_select(0, due_row) >= 0)
@@ -148,10 +164,11 @@ class DelayLine(SlotNetwork):
         self._stamps.index_copy_(0, write_row, slot)
         now_row = (slot % capacity) * num + self._env_index
         stamp = self._stamps.index_select(0, now_row)
-        delivered = stamp >= 0
-        if active is not None:
-            delivered = delivered & active
-        read_row = torch.where(delivered, now_row, capacity * num)
-        self._stamps.index_fill_(0, torch.where(delivered, now_row, scratch), -1)
-        out = self._payloads.index_select(0, read_row)
+        leaves = stamp >= 0  # (inactive envs: their current cell was emptied last slot)
+        delivered = leaves
+        if erase is not None:
+            delivered = leaves & ~erase
+            lost = lost | (leaves & erase)
+        self._stamps.index_fill_(0, torch.where(leaves, now_row, scratch), -1)
+        out = self._payloads.index_select(0, torch.where(delivered, now_row, capacity * num))
         return delivered, out, stamp.masked_fill(~delivered, -1), dropped, lost

@@ -11,8 +11,10 @@ This base class holds what every discipline shares: ``p`` and ``q`` per env (fix
 per episode as :mod:`laa_rl.network.rates` says), the per-episode draws of the model's other
 parameters (:mod:`laa_rl.network.params`), the erasure channel, the trace offsets, the
 counters and the generator. A discipline (a subclass) implements :meth:`_advance`: what
-its storage does in one slot given the coins. One ``torch.rand(rows, N)`` a slot feeds every
-coin.
+its storage does in one slot given the coins. The uniforms are drawn a block of slots at a
+time (one ``torch.rand(R, rows, N)``: on the CPU the numbers of ``R`` calls of
+``torch.rand(rows, N)``) and compared with the probabilities once a block (again after a
+reset that redraws them).
 
 Counters (int64 ``[N]``, since the env's last reset): ``arrivals`` (packets that entered the
 network), ``deliveries`` (delivered to the receiver), ``dropped`` (discarded by the
@@ -122,11 +124,21 @@ class SlotNetwork:
             trace_slots = len(self._opportunities) if trace_slots is None else trace_slots
         self._trace_slots = trace_slots
         self._offset = torch.zeros(num_envs, dtype=torch.int64, device=self.device)
+        self._block_rows = self._block_service = self._rows_now = None
+        self._rows_fresh = False
         self._coin_rows = 2 + {"none": 0, "iid": 1, "gilbert_elliott": 2}[self._erasure]
         self._counters = torch.zeros(
             len(_COUNTERS), num_envs, dtype=torch.int64, device=self.device
         )
         self._env_index = torch.arange(num_envs, device=self.device)
+        self._all_envs = torch.ones(num_envs, dtype=torch.bool, device=self.device)
+        self._no_envs = torch.zeros(num_envs, dtype=torch.bool, device=self.device)
+        # the block of draws (see _draw_block), empty until the first step
+        self._uniforms = torch.empty(
+            0, self._coin_rows + self.own_draws, num_envs, device=self.device
+        )
+        self._pos = 0
+        self._coins = torch.empty(0, 3, num_envs, dtype=torch.bool, device=self.device)
         self._empty_payload = torch.zeros(
             num_envs, *self.payload_shape, dtype=dtype, device=self.device
         )
@@ -188,8 +200,11 @@ class SlotNetwork:
 
     # ---------------------------------------------------------------------- seeding
     def manual_seed(self, seed: int | None) -> None:
-        """Re-seed the generator (``None``: a seed from torch's global RNG)."""
+        """Re-seed the generator (``None``: a seed from torch's global RNG); the draws still
+        pending in the current block are discarded."""
         self.generator.manual_seed(seed_from_global_rng() if seed is None else int(seed))
+        if hasattr(self, "_uniforms"):
+            self._uniforms, self._coins, self._pos = self._uniforms[:0], self._coins[:0], 0
 
     def _draw(self, name: str) -> torch.Tensor:
         value_range, integer = self._ranges[name]
@@ -220,6 +235,7 @@ class SlotNetwork:
             )
             self._offset = torch.where(mask, offset, self._offset)
         self._empty(mask)
+        self._flip_coins()  # the rest of the block, with the new probabilities and offsets
 
     def _empty(self, mask: torch.Tensor) -> None:
         """The discipline empties its storage in the envs of ``mask``."""
@@ -246,53 +262,84 @@ class SlotNetwork:
             )
         if payload.dtype != self.dtype:
             payload = payload.to(self.dtype)
-        rows = self._coin_rows + self.own_draws
-        uniforms = torch.rand(rows, self.num_envs, generator=self.generator, device=self.device)
-        tick = torch.ones_like(self._counters[0])
+        if self._pos == len(self._uniforms):
+            self._draw_block()
+        uniforms, coins = self._uniforms[self._pos], self._coins[self._pos]
+        self._pos += 1
+        tick = self._all_envs
         if active is not None:
-            active = active.reshape(self.num_envs).to(device=self.device, dtype=torch.bool)
-            tick = active.to(torch.int64)
+            tick = active.reshape(self.num_envs).to(device=self.device, dtype=torch.bool)
+            active = tick
         slot = self._counters[0] + tick
-        arrive = self._arrive(uniforms[0], slot)
-        serve = uniforms[1] < self._pq[1]
+        if self._trace_slots is not None:
+            self._rows_now = self._trace_rows(slot, active)
+        arrive = self._arrive(coins[0], slot)
+        serve = coins[1]
         if self._opportunities is not None:
-            serve = self._opportunities[self._trace_row(slot)]
+            serve = self._block_service[self._pos - 1] if self._rows_fresh else None
+            if serve is None:
+                serve = self._opportunities[self._rows_now]
         if active is not None:
             arrive, serve = arrive & active, serve & active
+        erase = None
+        if self._erasure == "iid":
+            erase = coins[2]
+        elif self._erasure == "gilbert_elliott":
+            erase = self._bursty_erasure(uniforms[2:4], active)
         delivered, out, stamp, dropped, lost = self._advance(
-            payload, slot, arrive, serve, uniforms[self._coin_rows :], active
+            payload, slot, arrive, serve, erase, uniforms[self._coin_rows :], active
         )
-        if self._erasure != "none":
-            erased = delivered & self._erased(uniforms[2 : self._coin_rows], active)
-            delivered = delivered & ~erased
-            out = torch.where(erased.view(-1, *[1] * len(self.payload_shape)), 0, out)
-            stamp = stamp.masked_fill(erased, -1)
-            lost = lost + erased
-        increment = torch.stack(
-            [
-                tick,
-                arrive.to(torch.int64),
-                delivered.to(torch.int64),
-                dropped.to(torch.int64),
-                lost.to(torch.int64),
-            ]
-        )
+        increment = torch.stack([tick, arrive, delivered, dropped, lost])
         self._counters = self._counters + increment
         return Delivery(delivered, out, stamp)
 
-    def _arrive(self, uniform: torch.Tensor, slot: torch.Tensor) -> torch.Tensor:
-        """bool ``[N]``: a packet enters the network in this slot (Bernoulli ``p``)."""
-        return uniform < self._pq[0]
+    def _draw_block(self) -> None:
+        """The uniforms of the next slots at once, ``[R, rows, N]`` (on the CPU the numbers
+        of ``R`` calls of ``torch.rand(rows, N)``), and their Bernoulli coins."""
+        rows = self._coin_rows + self.own_draws
+        slots = max(1, min(64, 32768 // (rows * self.num_envs)))
+        shape = (slots, rows, self.num_envs)
+        self._uniforms = torch.rand(shape, generator=self.generator, device=self.device)
+        self._pos = 0
+        self._flip_coins()
 
-    def _trace_row(self, slot: torch.Tensor) -> torch.Tensor:
-        """int64 ``[N]``: the trace row each env plays in ``slot`` (its offset, wrapped)."""
+    def _flip_coins(self) -> None:
+        """The block's coins from its uniforms and this episode's probabilities: arrival
+        (``p``), service (``q``) and, with i.i.d. loss, erasure (``loss``)."""
+        thresholds = [self._pq[0], self._pq[1]]
+        if self._erasure == "iid":
+            thresholds.append(self._episode["loss"])
+        self._coins = self._uniforms[:, : len(thresholds)] < torch.stack(thresholds)
+        if self._trace_slots is not None:  # the rows of the block's slots, if all are full
+            ahead = torch.arange(len(self._uniforms), device=self.device).unsqueeze(1)
+            first = self._offset + self._counters[0] - self._pos  # row of block slot 0
+            self._block_rows = (first + ahead).remainder(self._trace_slots)
+            self._rows_fresh = True
+            if self._opportunities is not None:
+                self._block_service = self._opportunities[self._block_rows]
+        self._prepare_block()
+
+    def _prepare_block(self) -> None:
+        """What the discipline derives from a block of uniforms at once (none here)."""
+
+    def _arrive(self, coin: torch.Tensor, slot: torch.Tensor) -> torch.Tensor:
+        """bool ``[N]``: a packet enters the network in this slot (``coin``: Bernoulli
+        ``p``)."""
+        return coin
+
+    def _trace_rows(self, slot: torch.Tensor, active: torch.Tensor | None) -> torch.Tensor:
+        """int64 ``[N]``: the trace row each env plays in ``slot`` (its offset, wrapped):
+        the block's precomputed rows while every step is a full one, else computed now
+        (a partial step puts the envs' slots out of line with the block's)."""
+        if active is not None:
+            self._rows_fresh = False
+        if self._rows_fresh:
+            return self._block_rows[self._pos - 1]
         return (self._offset + slot - 1).remainder(self._trace_slots)
 
-    def _erased(self, uniforms: torch.Tensor, active: torch.Tensor | None) -> torch.Tensor:
-        """bool ``[N]``: the link erases a packet delivered in this slot (the
-        Gilbert-Elliott state moves first, once a slot, in active envs)."""
-        if self._erasure == "iid":
-            return uniforms[0] < self._episode["loss"]
+    def _bursty_erasure(self, uniforms: torch.Tensor, active: torch.Tensor | None):
+        """bool ``[N]``: the Gilbert-Elliott link erases a packet delivered in this slot
+        (its state moves first, once a slot, in active envs)."""
         stay_bad = uniforms[0] >= self._episode["bad_to_good"]
         go_bad = uniforms[0] < self._episode["good_to_bad"]
         bad = torch.where(self._bad, stay_bad, go_bad)
@@ -306,12 +353,15 @@ class SlotNetwork:
         slot: torch.Tensor,
         arrive: torch.Tensor,
         serve: torch.Tensor,
+        erase: torch.Tensor | None,
         uniforms: torch.Tensor,
         active: torch.Tensor | None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """One slot of the discipline: ``(delivered bool [N], payload [N, *F] (zeros where
         none), stamp int64 [N] (-1 where none), dropped bool [N], lost bool [N])``.
 
+        ``erase`` (bool ``[N]``, ``None``: no erasure channel): a packet leaving the
+        network in this slot is lost instead of delivered (it counts in ``lost``).
         ``uniforms`` (``[own_draws, N]``) are the discipline's own draws; ``arrive`` and
         ``serve`` are already False in inactive envs."""
         raise NotImplementedError

@@ -53,10 +53,15 @@ class UnboundedFCFS(SlotNetwork):
         if hasattr(self, "queue"):
             self.queue.reset(mask)
 
-    def _advance(self, payload, slot, arrive, serve, uniforms, active):
+    def _advance(self, payload, slot, arrive, serve, erase, uniforms, active):
         delivery = self.queue.step(payload, arrive=arrive, succeed=serve, active=active)
-        nothing = torch.zeros_like(arrive)
-        return delivery.delivered, delivery.payload, delivery.stamp, nothing, nothing
+        delivered, out, stamp = delivery
+        lost = self._no_envs
+        if erase is not None:
+            lost, delivered = delivered & erase, delivered & ~erase
+            out = torch.where(lost.view(-1, *[1] * len(self.payload_shape)), 0, out)
+            stamp = stamp.masked_fill(lost, -1)
+        return delivered, out, stamp, self._no_envs, lost
 
     def state_dict(self) -> dict[str, Any]:
         state = super().state_dict()
