@@ -174,7 +174,13 @@ def evaluate_config(cfg, laa) -> dict:
     :func:`run_info`.
     """
     ecfg = cfg.eval
+    # resolved in the whole config: a network model's dt is ${system.env.dt}
     networks = ecfg.networks if ecfg.networks is not None else [cfg.network]
+    if OmegaConf.is_config(cfg):
+        networks = [
+            OmegaConf.to_container(n, resolve=True) if OmegaConf.is_config(n) else n
+            for n in networks
+        ]
     age_keys = [str(a) for a in ecfg.age_keys]
     if not age_keys:
         raise ValueError("eval.age_keys is empty; use [age], [noisy_age] or [age, noisy_age]")

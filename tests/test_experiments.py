@@ -89,6 +89,20 @@ CASES = [
     ("known_control", [], {"laa", "hold", "kalman_known"}, 1, ["age"]),
     ("ablation_noage", [], {"laa", "hold", "kalman_noise"}, 1, ["age"]),
     ("learning_curve", [], {"laa", "hold", "kalman_noise"}, 1, ["age"]),
+    (
+        "networks",
+        ["network/model=blocking", "+pq=q05_p03"],
+        {"laa", "hold", "kalman_noise"},
+        1,
+        ["age"],
+    ),
+    (
+        "networks",
+        ["network/model=trace", f"network.model.path={ROOT / 'examples/traces/link.csv'}"],
+        {"laa", "hold", "kalman_noise"},
+        1,
+        ["age"],
+    ),
 ]
 
 
@@ -133,6 +147,7 @@ def test_every_experiment_file_is_covered_and_documented():
         ("fig6_fixed", {"system": 2, "pq": 6}),
         ("fig7_fixed", {"system": 2, "network.p": 3}),
         ("fig67_varying", {"system": 2}),
+        ("networks", {"network/model": 3, "+pq": 2}),
     ],
 )
 def test_figure_sweeps_compose_at_every_point(name, expected):

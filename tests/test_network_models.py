@@ -238,3 +238,36 @@ def test_finite_buffers_accept_an_overloaded_link():
         NetworkTransform(0.6, 0.3)
     NetworkTransform(0.6, 0.3, model=Blocking())
     NetworkTransform(0.6, 0.3, model=FCFS(buffer=5))
+
+
+def test_varying_mode_draws_rates_per_env_and_episode_for_any_model():
+    network = Blocking(loss=[0.0, 0.4]).build(
+        256, (), rates={"p": 0.1, "q": 0.3, "mode": "varying"}, seed=0
+    )
+    p, q, loss = network.p.clone(), network.q.clone(), network.parameter("loss").clone()
+    assert bool((p < q).all()) and len(set(q.tolist())) == 256
+    assert float(loss.min()) >= 0.0 and float(loss.max()) <= 0.4 and loss.std() > 0.05
+    mask = torch.arange(256) < 128
+    network.reset(mask)
+    assert not torch.equal(network.q[mask], q[mask]) and torch.equal(network.q[~mask], q[~mask])
+    assert torch.equal(network.parameter("loss")[~mask], loss[~mask])
+
+
+@pytest.mark.parametrize("model", [Replace(loss=0.2), RandomDelay(), FixedDelay(delay=2)], ids=repr)
+def test_a_transform_with_a_model_saves_and_restores_its_network(model):
+    def env(seed):
+        return TransformedEnv(
+            _counter(4),
+            NetworkTransform(0.5, 0.6, in_keys=["measurement"], seed=seed, model=model),
+        )
+
+    first = env(0)
+    td = first.rollout(20, break_when_any_done=False)
+    second = env(1)
+    second.reset()
+    second.transform.load_state_dict(first.transform.state_dict())
+    last = td[:, -1]["next"].exclude("reward", "done", "terminated")
+    a = first.rollout(30, auto_reset=False, tensordict=last, break_when_any_done=False)
+    b = second.rollout(30, auto_reset=False, tensordict=last, break_when_any_done=False)
+    assert torch.equal(a["next", "delivered_stamp"], b["next", "delivered_stamp"])
+    assert type(second.transform.queue).__name__ == type(first.transform.queue).__name__

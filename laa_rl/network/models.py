@@ -417,6 +417,11 @@ class PacketTrace(NetworkModel):
         self.path, self.dt = path, dt
         self._trace = load_packet_trace(path, dt)
 
+    @property
+    def merged_rows(self) -> int:
+        """Rows merged into another row of their sent slot (one packet a slot)."""
+        return self._trace.merged_rows
+
     def build(
         self,
         num_envs,
