@@ -223,6 +223,8 @@ def test_age_under_reordering_keeps_the_freshest_and_never_jumps_up():
         (lambda: RandomDelay(distribution="pmf", pmf=[1.2, -0.2]), "pmf[1]"),
         (lambda: RandomDelay(distribution="uniform", low=3, high=1), "low <= high"),
         (lambda: FixedDelay(delay=-1), "delay"),
+        (lambda: FCFS(drop="oldest"), "needs a finite buffer"),
+        (lambda: RandomDelay(high=3), "set the uniform delay"),
         (lambda: FixedDelay(delay=1.5), "delay"),
         (lambda: PacketTrace(path="no/such/file.csv", dt=0.1), "no/such/file.csv"),
     ],

@@ -242,6 +242,8 @@ class FCFS(_QueueModel):
         if buffer is not None:
             check_int("buffer", buffer, 1)
         check_choice("drop", drop, DROP_POLICIES)
+        if buffer is None and drop != "arrival":
+            raise ValueError(f"drop={drop!r} needs a finite buffer (buffer=K); got buffer=None")
         super().__init__(**kwargs)
         self.buffer, self.drop = buffer, drop
 
@@ -303,6 +305,12 @@ class RandomDelay(NetworkModel):
             raise ValueError(f"the uniform delay needs low <= high, got low={low}, high={high}")
         if self.high > _MAX_DELAY:
             raise ValueError(f"high must be <= {_MAX_DELAY} slots, got {high}")
+        if distribution != "uniform" and (low, high) != (0, 0):
+            raise ValueError(
+                f"low={low}, high={high} set the uniform delay; distribution={distribution!r}"
+            )
+        if distribution != "pmf" and pmf is not None:
+            raise ValueError(f"pmf is for distribution='pmf', got distribution={distribution!r}")
         if distribution == "pmf" and pmf is None:
             raise ValueError("distribution='pmf' needs pmf, a list of probabilities")
         self.pmf = None if pmf is None else check_pmf("pmf", list(pmf))
