@@ -273,3 +273,13 @@ def test_a_transform_with_a_model_saves_and_restores_its_network(model):
     b = second.rollout(30, auto_reset=False, tensordict=last, break_when_any_done=False)
     assert torch.equal(a["next", "delivered_stamp"], b["next", "delivered_stamp"])
     assert type(second.transform.queue).__name__ == type(first.transform.queue).__name__
+
+
+def test_the_fcfs_model_is_the_default_queue_bit_for_bit():
+    def stamps(model):
+        env = TransformedEnv(
+            _counter(8), NetworkTransform(0.3, 0.5, in_keys=["measurement"], seed=4, model=model)
+        )
+        return env.rollout(300, break_when_any_done=False)["next", "delivered_stamp"]
+
+    assert torch.equal(stamps(None), stamps(FCFS()))
