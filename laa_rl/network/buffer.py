@@ -50,7 +50,16 @@ class BufferedQueue(SlotNetwork):
         )
         self._stamps = torch.full((rows,), -1, dtype=torch.int64, device=self.device)
         self._row0 = self._env_index * self._cells
-        self._head = torch.zeros(num_envs, dtype=torch.int64, device=self.device)
+        self._empty_row, self._sink_row = self._row0 + buffer, self._row0 + buffer + 1
+        # the ring's next and previous row of every row (one gather moves a pointer)
+        cell = torch.arange(rows, device=self.device) % self._cells
+        base = torch.arange(rows, device=self.device) - cell
+        ring = cell < buffer
+        self._next_row = torch.where(ring, base + (cell + 1) % buffer, base + cell)
+        self._prev_row = torch.where(ring, base + (cell - 1) % buffer, base + cell)
+        # the rows of the head and of the next free place, and the packets held
+        self._head = self._row0.clone()
+        self._tail = self._row0.clone()
         self._length = torch.zeros(num_envs, dtype=torch.int64, device=self.device)
         self.reset()
 
@@ -59,36 +68,40 @@ class BufferedQueue(SlotNetwork):
         return self._length
 
     def _empty(self, mask: torch.Tensor) -> None:
-        self._head = self._head.masked_fill(mask, 0)
+        self._head = torch.where(mask, self._row0, self._head)
+        self._tail = torch.where(mask, self._row0, self._tail)
         self._length = self._length.masked_fill(mask, 0)
 
     def queued_stamps(self, env: int) -> torch.Tensor:
         """Stamps of env ``env``'s packets, head first (for inspection and tests)."""
-        cells = (int(self._head[env]) + torch.arange(int(self._length[env]))) % self.buffer
+        head = int(self._head[env]) - env * self._cells
+        cells = (head + torch.arange(int(self._length[env]))) % self.buffer
         return self._stamps[env * self._cells + cells.to(self.device)]
 
     def _advance(self, payload, slot, arrive, serve, erase, uniforms, active):
-        size, head, length = self.buffer, self._head, self._length
-        full = length == size
+        head, tail, length = self._head, self._tail, self._length
+        full = length == self.buffer
         dropped = arrive & full
-        grows = arrive & ~full
-        tail = (head + length) % size  # == head when full
-        if self.drop == "newest":
-            tail = torch.where(full, (tail - 1) % size, tail)
-        joins = grows if self.drop == "arrival" else arrive
-        write_row = self._row0 + torch.where(joins, tail, size + 1)
+        grows = arrive > full  # joins a free place
+        if self.drop == "newest":  # a full buffer's last packet is replaced
+            place = torch.where(full, self._prev_row[tail], tail)
+            moves = grows
+        else:  # "oldest": the full buffer's tail is its head, which is dropped
+            place, moves = tail, grows if self.drop == "arrival" else arrive
+        write_row = torch.where(arrive if self.drop != "arrival" else grows, place, self._sink_row)
         self._payloads.index_copy_(0, write_row, payload)
         self._stamps.index_copy_(0, write_row, slot)
+        self._tail = torch.where(moves, self._next_row[tail], tail)
         if self.drop == "oldest":  # the head made room
-            head = torch.where(dropped, (head + 1) % size, head)
+            head = torch.where(dropped, self._next_row[head], head)
         length = length + grows
         served = serve & (length > 0)
         delivered, lost = served, self._no_envs
         if erase is not None:
             delivered, lost = served & ~erase, served & erase
-        read_row = self._row0 + torch.where(delivered, head, size)
+        read_row = torch.where(delivered, head, self._empty_row)
         out = self._payloads.index_select(0, read_row)
         stamp = self._stamps.index_select(0, read_row)
-        self._head = torch.where(served, (head + 1) % size, head)
+        self._head = torch.where(served, self._next_row[head], head)
         self._length = length - served.to(torch.int64)
         return delivered, out, stamp, dropped, lost

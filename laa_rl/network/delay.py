@@ -107,7 +107,7 @@ class DelayLine(SlotNetwork):
         """The random delays of the block's slots at once, and room for the longest (or
         the trace's codes of the block's slots)."""
         if self.kind == "trace":
-            self._block_codes = self._trace_code[self._block_rows]
+            self._block_codes = self._trace_code[self._block_rows].unbind(0)
         if self.kind not in ("geometric", "uniform", "pmf"):
             return
         uniform = self._uniforms[:, self._coin_rows].to(torch.float64)
@@ -122,8 +122,8 @@ class DelayLine(SlotNetwork):
             log_fail = torch.log1p(-self._pq[1].to(torch.float64)).clamp_max(-1e-300)
             delays = (torch.log1p(-uniform) / log_fail).floor().clamp_max(2**40)
             delays = delays.to(torch.int64)
-        self._block_delays = delays
-        if len(delays) and self.kind == "geometric":
+        self._block_delays = delays.unbind(0)
+        if self._block_len and self.kind == "geometric":
             self._fit(int(delays.max()))
 
     def _fit(self, longest: int) -> None:
@@ -131,7 +131,7 @@ class DelayLine(SlotNetwork):
         if longest < self._capacity:
             return
         capacity = grown_capacity(self._capacity, 2 * (longest + 1))
-        num, first = self.num_envs, self._counters[0] + 1  # the dues still to come
+        num, first = self.num_envs, self._slot + 1  # the dues still to come
         rings = []
         for storage in (self._payloads, self._stamps):
             ring = storage[: self._capacity * num].view(self._capacity, num, *storage.shape[1:])
@@ -155,7 +155,7 @@ class DelayLine(SlotNetwork):
             arrive = (code >= 0) & arrive
             delay = code.clamp_min(0)
         else:
-            delay = self._block_delays[self._pos - 1]
+            delay = self._block_delays[self._pos - 1]  # (a per-slot view of the block's)
         capacity, scratch = self._capacity, self._capacity * num + 1
         due_row = ((slot + delay) % capacity) * num + self._env_index
         dropped = arrive & (self._stamps.index_select(0, due_row) >= 0)

@@ -127,8 +127,9 @@ class SlotNetwork:
         self._block_rows = self._block_service = self._rows_now = None
         self._rows_fresh = False
         self._coin_rows = 2 + {"none": 0, "iid": 1, "gilbert_elliott": 2}[self._erasure]
-        self._counters = torch.zeros(
-            len(_COUNTERS), num_envs, dtype=torch.int64, device=self.device
+        self._slot = torch.zeros(num_envs, dtype=torch.int64, device=self.device)
+        self._counts = torch.zeros(
+            len(_COUNTERS) - 1, num_envs, dtype=torch.int64, device=self.device
         )
         self._env_index = torch.arange(num_envs, device=self.device)
         self._all_envs = torch.ones(num_envs, dtype=torch.bool, device=self.device)
@@ -137,8 +138,8 @@ class SlotNetwork:
         self._uniforms = torch.empty(
             0, self._coin_rows + self.own_draws, num_envs, device=self.device
         )
-        self._pos = 0
-        self._coins = torch.empty(0, 3, num_envs, dtype=torch.bool, device=self.device)
+        self._pos = self._block_len = 0
+        self._slot_coins, self._slot_uniforms = [(), (), ()], [()] * 4
         self._empty_payload = torch.zeros(
             num_envs, *self.payload_shape, dtype=dtype, device=self.device
         )
@@ -147,27 +148,27 @@ class SlotNetwork:
     @property
     def slot(self) -> torch.Tensor:
         """int64 ``[N]``: the current slot ``t`` (0 at reset)."""
-        return self._counters[0]
+        return self._slot
 
     @property
     def arrivals(self) -> torch.Tensor:
         """int64 ``[N]``: packets that entered the network since the env's last reset."""
-        return self._counters[1]
+        return self._counts[0]
 
     @property
     def deliveries(self) -> torch.Tensor:
         """int64 ``[N]``: packets delivered to the receiver since the env's last reset."""
-        return self._counters[2]
+        return self._counts[1]
 
     @property
     def dropped(self) -> torch.Tensor:
         """int64 ``[N]``: packets the discipline discarded since the env's last reset."""
-        return self._counters[3]
+        return self._counts[2]
 
     @property
     def lost(self) -> torch.Tensor:
         """int64 ``[N]``: packets erased on the link (or lost in a trace) since the reset."""
-        return self._counters[4]
+        return self._counts[3]
 
     @property
     def length(self) -> torch.Tensor:
@@ -204,7 +205,7 @@ class SlotNetwork:
         pending in the current block are discarded."""
         self.generator.manual_seed(seed_from_global_rng() if seed is None else int(seed))
         if hasattr(self, "_uniforms"):
-            self._uniforms, self._coins, self._pos = self._uniforms[:0], self._coins[:0], 0
+            self._uniforms, self._pos, self._block_len = self._uniforms[:0], 0, 0
 
     def _draw(self, name: str) -> torch.Tensor:
         value_range, integer = self._ranges[name]
@@ -220,7 +221,8 @@ class SlotNetwork:
         if mask is None:
             mask = torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
         mask = mask.reshape(self.num_envs).to(device=self.device, dtype=torch.bool)
-        self._counters = self._counters.masked_fill(mask, 0)
+        self._slot = self._slot.masked_fill(mask, 0)
+        self._counts = self._counts.masked_fill(mask, 0)
         if self.mode == "varying":
             drawn = draw_varying_rates(
                 self.num_envs, self._log_q_range, self._log_p_low, self.generator, self.device
@@ -262,35 +264,39 @@ class SlotNetwork:
             )
         if payload.dtype != self.dtype:
             payload = payload.to(self.dtype)
-        if self._pos == len(self._uniforms):
+        if self._pos == self._block_len:
             self._draw_block()
-        uniforms, coins = self._uniforms[self._pos], self._coins[self._pos]
+        pos = self._pos
         self._pos += 1
         tick = self._all_envs
         if active is not None:
             tick = active.reshape(self.num_envs).to(device=self.device, dtype=torch.bool)
             active = tick
-        slot = self._counters[0] + tick
+        slot = self._slot + tick
         if self._trace_slots is not None:
             self._rows_now = self._trace_rows(slot, active)
-        arrive = self._arrive(coins[0], slot)
-        serve = coins[1]
+        arrive = self._arrive(self._slot_coins[0][pos], slot)
+        serve = self._slot_coins[1][pos]
         if self._opportunities is not None:
-            serve = self._block_service[self._pos - 1] if self._rows_fresh else None
-            if serve is None:
+            if self._rows_fresh:
+                serve = self._block_service[pos]
+            else:
                 serve = self._opportunities[self._rows_now]
         if active is not None:
             arrive, serve = arrive & active, serve & active
         erase = None
         if self._erasure == "iid":
-            erase = coins[2]
+            erase = self._slot_coins[2][pos]
         elif self._erasure == "gilbert_elliott":
-            erase = self._bursty_erasure(uniforms[2:4], active)
+            erase = self._bursty_erasure(
+                self._slot_uniforms[2][pos], self._slot_uniforms[3][pos], active
+            )
+        own = self._slot_uniforms[self._coin_rows][pos] if self.own_draws else None
         delivered, out, stamp, dropped, lost = self._advance(
-            payload, slot, arrive, serve, erase, uniforms[self._coin_rows :], active
+            payload, slot, arrive, serve, erase, own, active
         )
-        increment = torch.stack([tick, arrive, delivered, dropped, lost])
-        self._counters = self._counters + increment
+        self._slot = slot
+        self._counts = self._counts + torch.stack([arrive, delivered, dropped, lost])
         return Delivery(delivered, out, stamp)
 
     def _draw_block(self) -> None:
@@ -300,7 +306,7 @@ class SlotNetwork:
         slots = max(1, min(64, 32768 // (rows * self.num_envs)))
         shape = (slots, rows, self.num_envs)
         self._uniforms = torch.rand(shape, generator=self.generator, device=self.device)
-        self._pos = 0
+        self._pos, self._block_len = 0, slots
         self._flip_coins()
 
     def _flip_coins(self) -> None:
@@ -309,14 +315,17 @@ class SlotNetwork:
         thresholds = [self._pq[0], self._pq[1]]
         if self._erasure == "iid":
             thresholds.append(self._episode["loss"])
-        self._coins = self._uniforms[:, : len(thresholds)] < torch.stack(thresholds)
+        coins = self._uniforms[:, : len(thresholds)] < torch.stack(thresholds)
+        # per kind, one view per slot (unbind: cheaper than indexing a tensor every slot)
+        self._slot_coins = [kind.unbind(0) for kind in coins.unbind(1)]
+        self._slot_uniforms = [kind.unbind(0) for kind in self._uniforms.unbind(1)]
         if self._trace_slots is not None:  # the rows of the block's slots, if all are full
-            ahead = torch.arange(len(self._uniforms), device=self.device).unsqueeze(1)
-            first = self._offset + self._counters[0] - self._pos  # row of block slot 0
+            ahead = torch.arange(self._block_len, device=self.device).unsqueeze(1)
+            first = self._offset + self._slot - self._pos  # row of block slot 0
             self._block_rows = (first + ahead).remainder(self._trace_slots)
             self._rows_fresh = True
             if self._opportunities is not None:
-                self._block_service = self._opportunities[self._block_rows]
+                self._block_service = self._opportunities[self._block_rows].unbind(0)
         self._prepare_block()
 
     def _prepare_block(self) -> None:
@@ -334,18 +343,20 @@ class SlotNetwork:
         if active is not None:
             self._rows_fresh = False
         if self._rows_fresh:
-            return self._block_rows[self._pos - 1]
+            return self._block_rows[self._pos - 1]  # (only for a discipline that asks)
         return (self._offset + slot - 1).remainder(self._trace_slots)
 
-    def _bursty_erasure(self, uniforms: torch.Tensor, active: torch.Tensor | None):
+    def _bursty_erasure(
+        self, move: torch.Tensor, erase: torch.Tensor, active: torch.Tensor | None
+    ) -> torch.Tensor:
         """bool ``[N]``: the Gilbert-Elliott link erases a packet delivered in this slot
         (its state moves first, once a slot, in active envs)."""
-        stay_bad = uniforms[0] >= self._episode["bad_to_good"]
-        go_bad = uniforms[0] < self._episode["good_to_bad"]
+        stay_bad = move >= self._episode["bad_to_good"]
+        go_bad = move < self._episode["good_to_bad"]
         bad = torch.where(self._bad, stay_bad, go_bad)
         self._bad = bad if active is None else torch.where(active, bad, self._bad)
         loss = torch.where(self._bad, self._episode["loss_bad"], self._episode["loss_good"])
-        return uniforms[1] < loss
+        return erase < loss
 
     def _advance(
         self,
@@ -362,8 +373,8 @@ class SlotNetwork:
 
         ``erase`` (bool ``[N]``, ``None``: no erasure channel): a packet leaving the
         network in this slot is lost instead of delivered (it counts in ``lost``).
-        ``uniforms`` (``[own_draws, N]``) are the discipline's own draws; ``arrive`` and
-        ``serve`` are already False in inactive envs."""
+        ``uniforms`` (``[N]``, with ``own_draws``; else ``None``) is the slot's own uniform
+        of the discipline; ``arrive`` and ``serve`` are already False in inactive envs."""
         raise NotImplementedError
 
     # -------------------------------------------------------------- state management
@@ -398,7 +409,7 @@ class SlotNetwork:
                     name,
                     {k: fn(v) if isinstance(v, torch.Tensor) else v for k, v in value.items()},
                 )
-        device = self._counters.device
+        device = self._slot.device
         self.dtype = self._empty_payload.dtype
         if device != self.device:
             seed = seed_from_global_rng(self.generator)
