@@ -99,7 +99,7 @@ def plot_age_by_discipline(
     ax.set_xlabel("arrival probability p (packets / slot)")
     ax.set_ylabel("mean age (slots)")
     ax.set_yscale("log")
-    ax.set_title(f"Average age by discipline, q = {q:g} (points: simulation)")
+    ax.set_title(f"Average age by discipline, q = {q:g} (points: simulated)", fontsize=10)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     return _save(fig, path)
