@@ -54,13 +54,23 @@ def needed_episode_len(tcfg: Mapping, network: Mapping) -> int:
     needed = int(tcfg.get("episode_len_min") or 0)
     factor = tcfg["episode_len_mean_ages"]
     if factor is not None and network.get("mode", "fixed") == "fixed":
-        from laa_rl.network import average_age
+        mean_age = _mean_age(network)
+        if mean_age is not None:  # a model without theory (a trace, random delays): none
+            needed = max(needed, math.ceil(float(factor) * mean_age))
+    return needed
 
+
+def _mean_age(network: Mapping) -> float | None:
+    """The fixed network's stationary mean age in slots, where theory gives it."""
+    from laa_rl.envs import network_model
+    from laa_rl.network import average_age
+
+    model = network_model(network.get("model"))
+    if model is None:
         # per-env lists: the longest mean age decides (one episode length for the batch)
         p, q = (torch.as_tensor(network[k], dtype=torch.float64) for k in ("p", "q"))
-        mean_age = float(torch.as_tensor(average_age(p, q)).max())
-        needed = max(needed, math.ceil(float(factor) * mean_age))
-    return needed
+        return float(torch.as_tensor(average_age(p, q)).max())
+    return model.mean_age(network["p"], network["q"])
 
 
 def chunk_lengths(episode_len: int, chunk_len: int) -> Iterator[int]:

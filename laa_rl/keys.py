@@ -43,6 +43,8 @@ from __future__ import annotations
 MEASUREMENT = "measurement"  # y(t) = [x_est(t), u(t-1)], float [*B, measurement_dim]
 STATE = "state"  # full physical state x(t), float [*B, state_dim]
 ACTION = "action"  # control u(t) applied at slot t
+# int64 [*B, 1], age of the action applied over ActionNetworkTransform's network (slots)
+ACTION_AGE = "action_age"
 
 # --- network (NetworkTransform) --------------------------------------------------------
 SLOT = "slot"  # int64 [*B, 1], t; 0 at reset
@@ -52,9 +54,14 @@ DELIVERED_STAMP = "delivered_stamp"  # int64 [*B, 1], its stamp (else -1)
 QUEUE_LENGTH = "queue_length"  # int64 [*B, 1], packets waiting or in service after the slot
 NETWORK_P = "network_p"  # float [*B, 1], arrival probability of this episode
 NETWORK_Q = "network_q"  # float [*B, 1], service probability of this episode
+NETWORK_DROPPED = "network_dropped"  # int64 [*B, 1], packets the discipline dropped so far
+NETWORK_LOST = "network_lost"  # int64 [*B, 1], packets erased on the link so far
 
 # --- age (AgeTransform) ----------------------------------------------------------------
 RECEIVED = "received"  # bool [*B, 1], y~ was refreshed by a delivered packet this slot
+# bool [*B, 1], the delivered packet is fresher than y~ (its stamp larger than the held
+# one); a delivered packet that is not fresh (out of order) updates nothing
+FRESH = "fresh"
 RECEIVED_MEASUREMENT = "received_measurement"  # y~(t), float [*B, measurement_dim]
 RECEIVED_STAMP = "received_stamp"  # int64 [*B, 2], U_t per group (state, control)
 AGE = "age"  # true age Delta(t) per group, float [*B, 2]
