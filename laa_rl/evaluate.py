@@ -65,9 +65,13 @@ __all__ = [
 
 def network_label(network: Mapping) -> str:
     """Short label of a network setting, e.g. ``p=0.1,q=0.3`` or ``varying``."""
+    model = network.get("model")
+    suffix = ""
+    if isinstance(model, Mapping) and "_target_" in model:
+        suffix = " " + str(model["_target_"]).rsplit(".", 1)[-1]
     if network.get("mode", "fixed") == "fixed":
-        return f"p={network['p']:g},q={network['q']:g}"
-    return str(network.get("mode"))
+        return f"p={network['p']:g},q={network['q']:g}{suffix}"
+    return f"{network.get('mode')}{suffix}"
 
 
 def evaluate_network(
@@ -152,7 +156,13 @@ def evaluate_config(cfg, laa) -> dict:
     :func:`run_info`.
     """
     ecfg = cfg.eval
+    # resolved in the whole config: a network model's dt is ${system.env.dt}
     networks = ecfg.networks if ecfg.networks is not None else [cfg.network]
+    if OmegaConf.is_config(cfg):
+        networks = [
+            OmegaConf.to_container(n, resolve=True) if OmegaConf.is_config(n) else n
+            for n in networks
+        ]
     age_keys = [str(a) for a in ecfg.age_keys]
     if not age_keys:
         raise ValueError("eval.age_keys is empty; use [age], [noisy_age] or [age, noisy_age]")

@@ -9,6 +9,7 @@ from torchrl.envs.custom import PendulumEnv
 
 from laa_rl.envs import make_env
 from laa_rl.rng import env_generators, rng_state, set_rng_state
+from laa_rl.transforms import ActionNetworkTransform
 
 NETWORK = {"mode": "fixed", "p": 0.3, "q": 0.5}
 
@@ -34,6 +35,15 @@ def test_the_stack_names_the_system_queue_and_noisy_age_streams():
         "transform.1.noisy_age": age.generator,
         "base_env.rng": env.base_env.rng,
     }
+
+
+def test_the_action_channel_names_its_network_stream():
+    env = make_env({"name": "linear_vehicle"}, NETWORK, num_envs=2, seed=0)
+    env.append_transform(ActionNetworkTransform(1.0, 0.6, seed=2))
+    env.reset()
+    found = env_generators(env)
+    assert found["transform.3.network"] is env.transform[3].network.generator
+    assert len(found) == 4  # system, queue, noisy age, action channel
 
 
 def test_a_part_names_its_streams_whatever_its_attributes_are_called():
