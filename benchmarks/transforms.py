@@ -53,7 +53,9 @@ import laa_rl.transforms.action
 import laa_rl.transforms.age
 import laa_rl.transforms.network
 from laa_rl import network as models
+from laa_rl.checks import all_finite
 from laa_rl.envs import make_env
+from laa_rl.network import FCFSQueue
 from laa_rl.transforms import AgeTransform, NetworkTransform
 
 NETWORK = {"mode": "fixed", "p": 0.1, "q": 0.3}
@@ -138,9 +140,11 @@ VARIANTS: dict[str, Callable[[], EnvBase]] = {
 }
 
 
-#: configs timed with the transforms' key access through tensordict's private calls
+#: configs timed with the transforms' key access through tensordict's private calls, and
+#: with the FCFS queue stepped slot by slot (no block plan)
 PRIVATE_CALLS = "pair, private tensordict set/get"
-VARIANTS[PRIVATE_CALLS] = CONFIGS["Network + Age"]
+SLOT_BY_SLOT = "pair, queue slot by slot"
+VARIANTS[PRIVATE_CALLS] = VARIANTS[SLOT_BY_SLOT] = CONFIGS["Network + Age"]
 
 
 def private_write(td: TensorDictBase, key, value: torch.Tensor) -> None:
@@ -199,6 +203,33 @@ def network_only(name: str) -> EnvBase:
     return pendulum(NetworkTransform(0.1, 0.3, in_keys=["observation"], seed=0, model=model))
 
 
+@contextlib.contextmanager
+def queue_slot_by_slot() -> Iterator[None]:
+    """``FCFSQueue.step`` on its slot-by-slot path (the one overridden coins and partial
+    steps take) for every slot, the block plan unused, while the block runs (benchmark
+    only: what the block plan gains). The draws and results are the same."""
+    planned = FCFSQueue.step
+
+    def one_slot(self, payload, *, arrive=None, succeed=None, active=None):
+        if arrive is None and succeed is None and active is None:
+            if payload.shape != self._batch_payload_shape:  # the checks of step
+                raise ValueError(f"payload of shape {tuple(payload.shape)}")
+            if self.check_finite and not all_finite(payload):
+                raise ValueError("a non-finite measurement reached the network")
+            return self._step_one(payload, None, None, None)
+        return planned(self, payload, arrive=arrive, succeed=succeed, active=active)
+
+    FCFSQueue.step = one_slot
+    try:
+        yield
+    finally:
+        FCFSQueue.step = planned
+
+
+#: the patch each patched config is timed under
+PATCHES = {PRIVATE_CALLS: private_tensordict_calls, SLOT_BY_SLOT: queue_slot_by_slot}
+
+
 def stepper(name: str, batch: int) -> Callable[[], None]:
     """One ``step_and_maybe_reset`` with a random action, on a warm env of ``batch`` envs."""
     if name == "full linear stack":
@@ -237,10 +268,7 @@ def measure(batch: int, seconds: float, rounds: int, names: list[str]) -> dict[s
     best = dict.fromkeys(names, 0.0)
     for _ in range(rounds):
         for name, step in steppers.items():
-            calls = (
-                private_tensordict_calls() if name == PRIVATE_CALLS else contextlib.nullcontext()
-            )
-            with calls:
+            with PATCHES.get(name, contextlib.nullcontext)():
                 best[name] = max(best[name], cpu_rate(step, batch, seconds))
     return best
 

@@ -12,7 +12,9 @@ from omegaconf import DictConfig
 from tensordict import TensorDictBase
 from torchrl.envs.utils import RandomPolicy
 
+from laa_rl.envs import network_model
 from laa_rl.factories import make_train_env
+from laa_rl.network import average_age
 
 #: the scale warm-up's env seed is ``seed + SCALING_SEED_OFFSET`` (evaluation uses
 #: ``seed + eval.seed_offset``, 1000 by default)
@@ -62,9 +64,6 @@ def needed_episode_len(tcfg: Mapping, network: Mapping) -> int:
 
 def _mean_age(network: Mapping) -> float | None:
     """The fixed network's stationary mean age in slots, where theory gives it."""
-    from laa_rl.envs import network_model
-    from laa_rl.network import average_age
-
     model = network_model(network.get("model"))
     if model is None:
         # per-env lists: the longest mean age decides (one episode length for the batch)

@@ -42,6 +42,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from hydra.core.override_parser.overrides_parser import OverridesParser
 from omegaconf import DictConfig, OmegaConf
 
 from laa_rl.checkpoint import (
@@ -332,8 +333,6 @@ def overridden_model_settings(overrides: Sequence[str]) -> list[str]:
     """The model-defining settings or sections that command-line overrides set
     (``system=cartpole`` -> ``system``, ``network.p=0.2`` -> ``network.p``, a ``pq``
     preset -> ``network``)."""
-    from hydra.core.override_parser.overrides_parser import OverridesParser
-
     prefixes = []
     for override in OverridesParser.create().parse_overrides(list(overrides)):
         key = override.key_or_group

@@ -36,6 +36,8 @@ from collections.abc import Callable, Iterable, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from omegaconf import OmegaConf
+
 from laa_rl.rundir import PREVIOUS_DIR
 
 FIG7_Q = 0.007  # the slow network of Fig. 7
@@ -107,7 +109,6 @@ def _run_info(run_dir: Path, metrics: Mapping) -> dict:
     cfg_path = run_dir / ".hydra" / "config.yaml"
     if not cfg_path.is_file():
         raise ValueError(f"{run_dir}: metrics.json has no 'run' entry and there is no {cfg_path}")
-    from omegaconf import OmegaConf
 
     cfg = OmegaConf.load(cfg_path)
     return {
@@ -128,8 +129,6 @@ def _noisy_age_model(run_dir: Path, setting: Mapping) -> str | None:
         return str(setting["noisy_age_model"])
     cfg_path = run_dir / ".hydra" / "config.yaml"
     if cfg_path.is_file():
-        from omegaconf import OmegaConf
-
         return str(OmegaConf.load(cfg_path).age.get("noisy_age_model", "per_slot"))
     return "per_slot"
 

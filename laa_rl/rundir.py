@@ -53,6 +53,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from laa_rl.checkpoint import CHECKPOINT_NAME, PARTIAL_NAME, PREVIOUS_NAME
@@ -255,8 +256,6 @@ def _flatten(value: Any, prefix: str) -> dict[str, Any]:
 def record_config(run_dir: str | Path, cfg: DictConfig | Mapping) -> Path:
     """Write ``run_dir/.hydra/config.yaml`` (and, under Hydra, ``hydra.yaml`` and
     ``overrides.yaml``, as Hydra itself would); returns the ``.hydra`` directory."""
-    from hydra.core.hydra_config import HydraConfig
-
     out = Path(run_dir) / ".hydra"
     out.mkdir(parents=True, exist_ok=True)
     cfg = cfg if isinstance(cfg, DictConfig) else OmegaConf.create(dict(cfg))

@@ -33,10 +33,26 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from hydra.core.override_parser.overrides_parser import OverridesParser
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
-from laa_rl.checks import check_flag, check_integer, check_probability, closest
+from laa_rl import factories
+from laa_rl.checks import check_choice, check_flag, check_integer, check_probability, closest
+from laa_rl.envs import make_env, make_network, make_system
+from laa_rl.episodes import SCALING_SEED_OFFSET, episode_plan
+from laa_rl.factories import (
+    RESUME_MODES,
+    baseline_names,
+    eval_estimators,
+    make_laa,
+    make_train_env,
+    system_dims,
+    validate_train_cfg,
+)
+from laa_rl.losses import make_loss_fn
+from laa_rl.network.theory import check_stable
+from laa_rl.transforms.age import NOISY_AGE_MODELS
 
 LOGGER_BACKENDS = ("csv", "tensorboard", "wandb", "none", None)
 AGE_KEYS = ("age", "noisy_age")
@@ -95,8 +111,6 @@ def check_command_line(cfg: DictConfig, overrides: Sequence[str]) -> None:
     here (Hydra refuses an unknown option); a ``+`` under :data:`APPENDABLE` is left to
     the builder of that section, which knows its options.
     """
-    from hydra.core.override_parser.overrides_parser import OverridesParser
-
     missing = object()
     known = _setting_names(OmegaConf.to_container(cfg, resolve=False))
     for override in OverridesParser.create().parse_overrides(list(overrides)):
@@ -132,8 +146,6 @@ def normalise_flags(cfg: DictConfig) -> None:
         try:
             cfg.train.resume = check_flag("train.resume", resume)
         except ValueError:
-            from laa_rl.factories import RESUME_MODES
-
             raise ValueError(f"train.resume={resume!r} is not one of {RESUME_MODES}") from None
 
 
@@ -189,16 +201,12 @@ def _check_run(cfg: DictConfig) -> None:
 def _check_train_budget(cfg: DictConfig) -> None:
     """The sizes and rates of the training run (:func:`laa_rl.factories.validate_train_cfg`,
     the checks ``train`` itself runs)."""
-    from laa_rl.factories import validate_train_cfg
-
     validate_train_cfg(OmegaConf.to_container(cfg.train, resolve=True))
 
 
 def _check_updates(cfg: DictConfig) -> None:
     """That the run makes at least one gradient update (its episodes as planned by
     :func:`laa_rl.episodes.episode_plan`)."""
-    from laa_rl.episodes import episode_plan
-
     t = cfg.train
     ups, starts, size = float(t.updates_per_step), int(t.learning_starts), int(t.buffer_size)
     if ups == 0:
@@ -234,8 +242,6 @@ def _check_first_batch(cfg: DictConfig) -> None:
     ``train.buffer_size``. A larger batch would repeat samples (the sampler draws with
     replacement): the first updates would fit a few experiences many times over.
     """
-    from laa_rl.episodes import episode_plan
-
     t = cfg.train
     if float(t.updates_per_step) == 0:
         return
@@ -266,8 +272,6 @@ def _check_first_batch(cfg: DictConfig) -> None:
 #: offset its episodes (laa_rl.episodes.SCALING_SEED_OFFSET)
 def colliding_seed_offsets() -> dict[int, str]:
     """``{eval.seed_offset: what training runs with that seed}``."""
-    from laa_rl.episodes import SCALING_SEED_OFFSET
-
     return {0: "training round 0", SCALING_SEED_OFFSET: "the scale warm-up (train.scaling_envs)"}
 
 
@@ -300,9 +304,6 @@ def _check_eval_budget(cfg: DictConfig) -> None:
         )
     model = e.get("noisy_age_model")
     if model is not None:
-        from laa_rl.checks import check_choice
-        from laa_rl.transforms.age import NOISY_AGE_MODELS
-
         check_choice("eval.noisy_age_model", model, (*NOISY_AGE_MODELS, None))
     networks = e.networks
     if networks is not None and (not OmegaConf.is_list(networks) or len(networks) == 0):
@@ -314,9 +315,6 @@ def _check_eval_budget(cfg: DictConfig) -> None:
 
 def _check_env(cfg: DictConfig) -> tuple[int, int]:
     """Build the system, the training network and the whole stack (one env each)."""
-    from laa_rl.envs import make_network, make_system
-    from laa_rl.factories import make_train_env, system_dims
-
     system = {"name": cfg.system.name, **OmegaConf.to_container(cfg.system.env, resolve=True)}
     where = f"system={cfg.system.name}, system.env"
     _named(where, cfg.system.env, lambda: make_system(system, num_envs=1, seed=0))
@@ -370,8 +368,6 @@ def _check_network_lists(cfg: DictConfig, network: Mapping) -> None:
 def _check_unstable_plan(cfg: DictConfig, network: Mapping) -> None:
     """An unstable queue (``allow_unstable``) has no stationary mean age to size the training
     episodes by (``train.episode_len_mean_ages``)."""
-    from laa_rl.network.theory import check_stable
-
     factor = cfg.train.get("episode_len_mean_ages")
     if not cfg.train.enabled or factor is None or network.get("mode", "fixed") != "fixed":
         return
@@ -386,16 +382,12 @@ def _check_unstable_plan(cfg: DictConfig, network: Mapping) -> None:
 
 
 def _make_laa(cfg: DictConfig, dims: tuple[int, int]):
-    from laa_rl.factories import make_laa
 
     return make_laa(cfg, *dims)
 
 
 def _check_training_parts(cfg: DictConfig, laa: torch.nn.Module) -> None:
     """The buffer, optimizer, schedule and loss training would build."""
-    from laa_rl import factories
-    from laa_rl.losses import make_loss_fn
-
     tcfg = OmegaConf.to_container(cfg.train, resolve=True)
     factories.make_replay_buffer(tcfg)
     factories.make_optimizer(laa, tcfg)
@@ -405,9 +397,6 @@ def _check_training_parts(cfg: DictConfig, laa: torch.nn.Module) -> None:
 
 def _check_eval_parts(cfg: DictConfig, dims: tuple[int, int]) -> None:
     """Every baseline of every age key on this system, the env of every test network."""
-    from laa_rl.envs import make_env
-    from laa_rl.factories import baseline_names, eval_estimators
-
     e = cfg.eval
     names = _named("eval.baselines", e.baselines, lambda: baseline_names(cfg))
     system = OmegaConf.to_container(cfg.system, resolve=True)

@@ -54,6 +54,7 @@ import torch
 
 from laa_rl.online.cores import CellCore, ModuleCore
 from laa_rl.online.error_table import ErrorByAge
+from laa_rl.online.export import load_exported_step
 
 COUNTERS = ("accepted", "stale", "duplicate", "future")
 #: the fields of a packet (:meth:`OnlineEstimator.receive_packet`): required, optional
@@ -228,6 +229,7 @@ class OnlineEstimator:
         checkpoint's own config (system, ``dt``, age, known control); keyword arguments go
         to :func:`laa_rl.online.models.estimator_from_checkpoint` (``estimator="laa"`` or a
         baseline's name, ``age_key``) and to the constructor (``num_streams``, ``origin``)."""
+        # imported here: models pulls in TorchRL, which an exported step does without
         from laa_rl.online.models import online_from_checkpoint
 
         return online_from_checkpoint(cls, path, **kwargs)
@@ -236,7 +238,7 @@ class OnlineEstimator:
     def from_name(cls, name: str, *, models: str | Path | None = None, **kwargs: Any):
         """The model named ``name`` in ``outputs/reference/models.json`` (or ``models``),
         as :meth:`from_checkpoint`."""
-        from laa_rl.online.models import checkpoint_of_name
+        from laa_rl.online.models import checkpoint_of_name  # (TorchRL: as above)
 
         return cls.from_checkpoint(checkpoint_of_name(name, models), **kwargs)
 
@@ -245,8 +247,6 @@ class OnlineEstimator:
         """The LAA step exported to ``path`` (:func:`laa_rl.online.export.export_laa_step`),
         with the ``dt``, known control and error table stored in it; keyword arguments go to
         the constructor."""
-        from laa_rl.online.export import load_exported_step
-
         step = load_exported_step(path)
         meta = step.meta
         if "dt" not in meta:
