@@ -67,8 +67,10 @@ run directory's checkpoint if there is one; ``true`` requires it; ``false`` star
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -190,144 +192,205 @@ def train(cfg: DictConfig, run_dir: str | Path) -> TrainResult:
     checkpoint that ``train.resume=true`` or ``train.init_from`` asks for, ``ValueError`` for a
     checkpoint of another system or input size.
     """
+    run = _build_run(cfg, Path(run_dir))
+    counters, resumed, seconds_before = _start(run)
+    losses: list[float] = []
+    start = time.perf_counter()
+    with _progress_bar(run, counters) as pbar:
+        for _round in range(counters.round, run.num_rounds):
+            updates_at_round_start = counters.updates
+            td = run.env.reset()  # every round: a full reset (resume replays from here)
+            for steps in chunk_lengths(run.episode_len, int(run.tcfg["chunk_len"])):
+                td = _collect(run, td, steps, counters)
+                chunk_losses = _update_burst(run, counters, steps)
+                pbar.update(run.num_envs * steps)
+                if chunk_losses:
+                    losses.append(float(np.mean(chunk_losses)))
+                    pbar.set_postfix(loss=f"{losses[-1]:.4g}")
+                    _log_losses(run, counters, losses[-1])
+            counters.round += 1
+            _save_round(run, counters, seconds_before, start, updates_at_round_start)
+    seconds = seconds_before + time.perf_counter() - start  # every segment of the training
+    if run.logger is not None:
+        run.logger.log_metrics({"train/seconds": seconds}, step=counters.frames)
+    checkpoint = run.ckpt_path if run.ckpt_path.is_file() else None
+    return TrainResult(run.laa, counters, checkpoint, losses, seconds, resumed)
+
+
+# --------------------------------------------------------------------- the loop's steps
+@dataclass
+class _Run:
+    """What one training run is made of: its settings, its plan and its built parts."""
+
+    cfg: DictConfig
+    tcfg: dict
+    run_dir: Path
+    ckpt_path: Path
+    num_envs: int
+    episode_len: int
+    num_rounds: int
+    env: EnvBase
+    laa: LAA
+    policy: TensorDictSequential
+    buffer: TensorDictReplayBuffer
+    loss_fn: Callable[[TensorDictBase], torch.Tensor]
+    optimizer: torch.optim.Optimizer
+    logger: Any
+    with_state: bool  # the experiences keep the LSTM state (sequence or stored replay)
+    loss_factor: float | None  # divergence.loss_factor (conf/config.yaml); None: no test
+
+    @property
+    def total_updates(self) -> int:
+        """The gradient steps the whole run plans (the lr schedule's horizon)."""
+        return int(self.num_rounds * self.episode_len * float(self.tcfg["updates_per_step"]))
+
+
+def _build_run(cfg: DictConfig, run_dir: Path) -> _Run:
+    """Check the ``train`` section, seed, plan the episodes and build the run's parts (env,
+    LAA with its primer, policy, replay buffer, loss, optimizer, logger), in that order."""
     tcfg = config_dict(cfg.train)
     validate_train_cfg(tcfg)
-    max_grad_norm = tcfg.get("max_grad_norm")
-    max_grad_norm = None if max_grad_norm is None else float(max_grad_norm)
-    run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    ckpt_path = run_dir / CHECKPOINT_NAME
     seed_everything(int(cfg.seed))
-    n_envs = int(tcfg["num_envs"])
+    num_envs = int(tcfg["num_envs"])
     episode_len, num_rounds = episode_plan(tcfg, config_dict(cfg.network))
-
-    # Create environment
-    env = make_train_env(cfg, num_envs=n_envs, seed=int(cfg.seed))
-    measurement_dim, target_dim = system_dims(env)
-
-    # Create model
-    laa = make_laa(cfg, measurement_dim, target_dim)
+    env = make_train_env(cfg, num_envs=num_envs, seed=int(cfg.seed))
+    laa = make_laa(cfg, *system_dims(env))
     env.append_transform(laa.make_tensordict_primer())
     policy = TensorDictSequential(laa, RandomPolicy(env.action_spec))
-
-    # Create replay buffer
     buffer = make_replay_buffer(tcfg)
     loss_fn = make_loss_fn(laa, tcfg)
-    with_state = tcfg["replay"] == "sequence" or tcfg["replay_state"] == "stored"
-
-    # Create optimizer
     optimizer = make_optimizer(laa, tcfg)
+    return _Run(
+        cfg=cfg,
+        tcfg=tcfg,
+        run_dir=run_dir,
+        ckpt_path=run_dir / CHECKPOINT_NAME,
+        num_envs=num_envs,
+        episode_len=episode_len,
+        num_rounds=num_rounds,
+        env=env,
+        laa=laa,
+        policy=policy,
+        buffer=buffer,
+        loss_fn=loss_fn,
+        optimizer=optimizer,
+        logger=make_logger(cfg, run_dir),
+        with_state=tcfg["replay"] == "sequence" or tcfg["replay_state"] == "stored",
+        loss_factor=OmegaConf.select(cfg, "divergence.loss_factor"),
+    )
 
-    # Create logger
-    logger = make_logger(cfg, run_dir)
 
-    # Resume (or initialise)
-    counters, resumed, seconds_before = Counters(), False, 0.0
-    resume = tcfg["resume"]
-    found = resume_checkpoint(run_dir) if resume in ("auto", True) else None
+def _start(run: _Run) -> tuple[Counters, bool, float]:
+    """Resume from the run directory's checkpoint (``train.resume``), or initialise (the
+    weights of ``train.init_from``, the scales' warm-up); returns the counters, whether the
+    run resumed, and the seconds trained before."""
+    resume = run.tcfg["resume"]
+    found = resume_checkpoint(run.run_dir) if resume in ("auto", True) else None
     if resume is True and found is None:
-        raise FileNotFoundError(f"train.resume=true but no checkpoint at {ckpt_path}")
-    if found is not None:
-        counters = _restore(found, cfg, laa, optimizer, buffer, env)
-        resumed, seconds_before = True, float(found[1].get("seconds", 0.0))
-        trim_csv_logs(run_dir / "logs", counters.frames)  # rows of the rounds to redo
-        if counters.round >= num_rounds:
-            logger = None  # finished already: a rerun logs nothing
-    else:
-        if tcfg.get("init_from"):
-            load_model(tcfg["init_from"], cfg, laa)
-        if not laa.scaling_fitted:
-            laa.fit_scaling(scaling_rollout(cfg))
+        raise FileNotFoundError(f"train.resume=true but no checkpoint at {run.ckpt_path}")
+    if found is None:
+        if run.tcfg.get("init_from"):
+            load_model(run.tcfg["init_from"], run.cfg, run.laa)
+        if not run.laa.scaling_fitted:
+            run.laa.fit_scaling(scaling_rollout(run.cfg))
+        return Counters(), False, 0.0
+    counters = _restore(found, run.cfg, run.laa, run.optimizer, run.buffer, run.env)
+    trim_csv_logs(run.run_dir / "logs", counters.frames)  # rows of the rounds to redo
+    if counters.round >= run.num_rounds:
+        run.logger = None  # finished already: a rerun logs nothing
+    return counters, True, float(found[1].get("seconds", 0.0))
 
-    # Main loop
-    total_frames = num_rounds * n_envs * episode_len
-    pbar = tqdm(
-        total=total_frames,
+
+def _progress_bar(run: _Run, counters: Counters) -> tqdm:
+    """The frames bar (``train.progress``), from the frames already collected."""
+    return tqdm(
+        total=run.num_rounds * run.num_envs * run.episode_len,
         initial=counters.frames,
         unit="frame",
-        disable=not tcfg["progress"],
+        disable=not run.tcfg["progress"],
         desc="train LAA",
     )
-    learning_starts = max(int(tcfg["learning_starts"]), 1)
-    total_updates = int(num_rounds * episode_len * float(tcfg["updates_per_step"]))
-    losses: list[float] = []
-    snapshots = sorted(int(u) for u in tcfg.get("snapshot_updates") or ())
-    loss_factor = OmegaConf.select(cfg, "divergence.loss_factor")  # conf/config.yaml
-    updates_at_round_start = counters.updates
-    start = time.perf_counter()
-    for _round in range(counters.round, num_rounds):
-        td = env.reset()
-        for steps in chunk_lengths(episode_len, int(tcfg["chunk_len"])):
-            with torch.no_grad():
-                rollout = env.rollout(
-                    steps, policy, tensordict=td, auto_reset=False, break_when_any_done=False
-                )
-            td = step_mdp(rollout[..., -1])
-            buffer.extend(experiences(laa, rollout, counters.segments, with_state=with_state))
-            counters.segments += n_envs
-            counters.frames += n_envs * steps
-            counters.credit += steps * float(tcfg["updates_per_step"])
-            chunk_losses = []
-            while counters.credit >= 1:
-                counters.credit -= 1
-                if len(buffer) < learning_starts:
-                    continue
-                loss = loss_fn(buffer.sample())
-                if not torch.isfinite(loss):
-                    pbar.close()
-                    raise NonFiniteLossError(
-                        f"non-finite loss {loss.item()} at update {counters.updates + 1} "
-                        f"(round {counters.round}); stopped. Last good checkpoint kept: "
-                        f"{ckpt_path if ckpt_path.is_file() else 'none written yet'}"
-                    )
-                loss_value = loss.item()
-                if counters.first_loss is None:
-                    counters.first_loss = loss_value
-                elif _exploded(loss_value, loss_factor, counters.first_loss):
-                    pbar.close()
-                    raise _diverged(loss_value, loss_factor, counters, ckpt_path, tcfg)
-                set_lr(optimizer, scheduled_lr(tcfg, counters.updates, total_updates))
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                if max_grad_norm is not None:
-                    torch.nn.utils.clip_grad_norm_(laa.parameters(), max_grad_norm)
-                optimizer.step()
-                counters.updates += 1
-                chunk_losses.append(loss_value)
-            pbar.update(n_envs * steps)
-            if chunk_losses:
-                losses.append(float(np.mean(chunk_losses)))
-                pbar.set_postfix(loss=f"{losses[-1]:.4g}")
-                if logger is not None:
-                    logger.log_metrics(
-                        {
-                            "train/loss": losses[-1],
-                            "train/updates": counters.updates,
-                            "train/buffer": len(buffer),
-                        },
-                        step=counters.frames,
-                    )
-        counters.round += 1
-        every = int(tcfg["checkpoint_every"])
-        if every > 0 and (counters.round % every == 0 or counters.round == num_rounds):
-            rng, keep = rng_state(env), bool(tcfg["save_buffer"])
-            seconds = seconds_before + time.perf_counter() - start
-            payload = make_payload(
-                cfg, laa, optimizer, buffer, counters, rng, save_buffer=keep, seconds=seconds
-            )
-            save_checkpoint(ckpt_path, payload)
-        for milestone in snapshots:  # weights at planned update counts (learning curves)
-            if updates_at_round_start < milestone <= counters.updates:
-                save_snapshot(run_dir, cfg, laa, optimizer, counters)
-                break
-        updates_at_round_start = counters.updates
-    pbar.close()
-    seconds = seconds_before + time.perf_counter() - start  # every segment of the training
-    if logger is not None:
-        logger.log_metrics({"train/seconds": seconds}, step=counters.frames)
-    return TrainResult(
-        laa, counters, ckpt_path if ckpt_path.is_file() else None, losses, seconds, resumed
-    )
+
+
+def _collect(run: _Run, td: TensorDictBase, steps: int, counters: Counters) -> TensorDictBase:
+    """Run the policy ``steps`` slots from ``td``, store the experiences; the next root."""
+    with torch.no_grad():
+        rollout = run.env.rollout(
+            steps, run.policy, tensordict=td, auto_reset=False, break_when_any_done=False
+        )
+    run.buffer.extend(experiences(run.laa, rollout, counters.segments, with_state=run.with_state))
+    counters.segments += run.num_envs
+    counters.frames += run.num_envs * steps
+    counters.credit += steps * float(run.tcfg["updates_per_step"])
+    return step_mdp(rollout[..., -1])
+
+
+def _update_burst(run: _Run, counters: Counters, steps: int) -> list[float]:
+    """The gradient steps the update credit allows after a chunk (none while the buffer
+    holds fewer than ``learning_starts`` experiences); their losses."""
+    learning_starts = max(int(run.tcfg["learning_starts"]), 1)
+    chunk_losses = []
+    while counters.credit >= 1:
+        counters.credit -= 1
+        if len(run.buffer) < learning_starts:
+            continue
+        chunk_losses.append(_update(run, counters))
+    return chunk_losses
+
+
+def _update(run: _Run, counters: Counters) -> float:
+    """One gradient step on a replayed mini-batch (scheduled lr, optional clipping); its
+    loss, after the NaN and divergence checks."""
+    loss = run.loss_fn(run.buffer.sample())
+    if not torch.isfinite(loss):
+        kept = run.ckpt_path if run.ckpt_path.is_file() else "none written yet"
+        raise NonFiniteLossError(
+            f"non-finite loss {loss.item()} at update {counters.updates + 1} "
+            f"(round {counters.round}); stopped. Last good checkpoint kept: {kept}"
+        )
+    loss_value = loss.item()
+    if counters.first_loss is None:
+        counters.first_loss = loss_value
+    elif _exploded(loss_value, run.loss_factor, counters.first_loss):
+        raise _diverged(loss_value, run.loss_factor, counters, run.ckpt_path, run.tcfg)
+    set_lr(run.optimizer, scheduled_lr(run.tcfg, counters.updates, run.total_updates))
+    run.optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    max_grad_norm = run.tcfg.get("max_grad_norm")
+    if max_grad_norm is not None:
+        torch.nn.utils.clip_grad_norm_(run.laa.parameters(), float(max_grad_norm))
+    run.optimizer.step()
+    counters.updates += 1
+    return loss_value
+
+
+def _log_losses(run: _Run, counters: Counters, loss: float) -> None:
+    """The chunk's mean loss, the update count and the buffer size, at the frame count."""
+    if run.logger is not None:
+        metrics = {"train/loss": loss, "train/updates": counters.updates}
+        run.logger.log_metrics({**metrics, "train/buffer": len(run.buffer)}, step=counters.frames)
+
+
+def _save_round(
+    run: _Run, counters: Counters, seconds_before: float, start: float, updates_before: int
+) -> None:
+    """After a round: the checkpoint (every ``checkpoint_every`` rounds and the last) and
+    a snapshot of the weights if the round passed a ``snapshot_updates`` milestone."""
+    every = int(run.tcfg["checkpoint_every"])
+    if every > 0 and (counters.round % every == 0 or counters.round == run.num_rounds):
+        rng, keep = rng_state(run.env), bool(run.tcfg["save_buffer"])
+        seconds = seconds_before + time.perf_counter() - start
+        payload = make_payload(
+            run.cfg, run.laa, run.optimizer, run.buffer, counters, rng,
+            save_buffer=keep, seconds=seconds,
+        )  # fmt: skip
+        save_checkpoint(run.ckpt_path, payload)
+    snapshots = sorted(int(u) for u in run.tcfg.get("snapshot_updates") or ())
+    for milestone in snapshots:  # weights at planned update counts (learning curves)
+        if updates_before < milestone <= counters.updates:
+            save_snapshot(run.run_dir, run.cfg, run.laa, run.optimizer, counters)
+            break
 
 
 def _exploded(loss: float, factor: float | None, first_loss: float) -> bool:

@@ -259,6 +259,8 @@ class AgeTransform(Transform):
         self._layout, self._flag_shape = Layout(*layout), tuple(flag_shape)
 
     def _apply(self, fn: Callable[[torch.Tensor], torch.Tensor], recurse: bool = True):
+        # nn.Module's one hook for .to() / .cuda() / .double(), overridden as TorchRL's
+        # VecNorm does: state that is no tensor (a generator) must follow the device too
         out = super()._apply(fn, recurse)
         old = self.generator
         device = None if old is None else fn(torch.empty(0, device=old.device)).device

@@ -253,6 +253,8 @@ class NetworkTransform(Transform):
         self._seed_epoch = torch_seed_epoch()  # the loaded stream runs on from here
 
     def _apply(self, fn: Callable[[torch.Tensor], torch.Tensor], recurse: bool = True):
+        # nn.Module's one hook for .to() / .cuda() / .double(), overridden as TorchRL's
+        # VecNorm does: state that is no tensor (a generator) must follow the device too
         out = super()._apply(fn, recurse)
         if self.queue is not None:
             self.queue.apply(fn)
