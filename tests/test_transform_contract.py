@@ -6,7 +6,8 @@ compose, env, model, replay buffer, inverse. Each class below runs that set on o
 transform over a foreign env (gymnasium's ``Pendulum-v1`` through TorchRL's ``GymEnv``),
 against TorchRL's own ``check_env_specs`` or the behaviour a stateful transform owes: it
 runs inside ``env.reset`` / ``env.step`` only and says so anywhere else. The transforms'
-other behaviour (queue, ages, seeding, clones, state dicts) is in ``test_transforms*.py``,
+other behaviour (queue, ages, seeding, clones, state dicts, the action channel) is in
+``test_transforms*.py``, ``test_action_channel.py``,
 ``test_network_transform.py`` and ``test_age_transform.py``.
 """
 
@@ -17,6 +18,7 @@ from collections.abc import Callable
 import pytest
 import torch
 from tensordict import TensorDict
+from test_action_channel import ActuatorEcho
 from torch import nn
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.envs import (
@@ -30,7 +32,8 @@ from torchrl.envs import (
 from torchrl.envs.libs.gym import GymEnv
 from torchrl.envs.utils import check_env_specs
 
-from laa_rl.transforms import AgeTransform, NetworkTransform
+from laa_rl.network import FixedDelay
+from laa_rl.transforms import ActionNetworkTransform, AgeTransform, NetworkTransform
 
 STATEFUL = "is stateful: it runs inside env.reset / env.step only"
 
@@ -135,3 +138,28 @@ class TestNetworkTransform(ContractBase):
 class TestAgeTransform(ContractBase):
     make = staticmethod(age)
     below = staticmethod(lambda: [network()])
+
+
+class TestActionNetworkTransform(ContractBase):
+    make = staticmethod(lambda: ActionNetworkTransform(1.0, 1.0, model=FixedDelay(delay=2)))
+
+    def test_transform_rb(self):
+        # in a replay buffer the inverse runs on extend: refused, no env has reset it
+        buffer = ReplayBuffer(storage=LazyTensorStorage(10), transform=self.make())
+        with pytest.raises(RuntimeError, match="call env.reset"):
+            buffer.extend(TensorDict({"action": torch.zeros(4, 1)}, batch_size=[4]))
+
+    def test_transform_inverse(self):
+        # the action path is the inverse one: the base env applies the action of 2 steps
+        # ago (the default, 0, before); ActuatorEcho observes what it applied
+        transform = self.make()
+        assert list(transform.in_keys_inv) == ["action"]
+        with pytest.raises(RuntimeError, match="call env.reset"):
+            transform.inv(TensorDict({"action": torch.ones(1, 1)}, batch_size=[1]))
+        env = TransformedEnv(ActuatorEcho(1), transform)
+        td, applied = env.reset(), []
+        for t in range(1, 6):
+            td = env.step(td.set("action", torch.full((1, 1), float(t))))
+            applied.append(float(td["next", "applied"].item()))
+            td = td["next"]
+        assert applied == [0.0, 0.0, 1.0, 2.0, 3.0]
