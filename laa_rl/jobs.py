@@ -18,7 +18,7 @@ model-defining sections come from the config stored in the checkpoint
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import torch
@@ -42,12 +42,20 @@ from laa_rl.validate import validate_config
 log = logging.getLogger(__name__)
 
 
-def run(cfg: DictConfig, run_dir: str | Path, overrides: Sequence[str] = ()) -> dict:
+def run(
+    cfg: DictConfig,
+    run_dir: str | Path,
+    overrides: Sequence[str] = (),
+    *,
+    train_fn: Callable[[DictConfig, Path], TrainResult] = train,
+) -> dict:
     """Check, own ``run_dir``, train (or load ``eval.checkpoint``), evaluate, write
     ``run_dir/metrics.json``; returns the metrics.
 
     ``overrides`` are the command line's (Hydra's ``hydra.overrides.task``): when a
     checkpoint is evaluated, a model-defining one that contradicts it is refused.
+    ``train_fn(cfg, run_dir)`` trains (:func:`laa_rl.train.train`; the ensemble launcher
+    passes the result of the run's model trained in an ensemble).
     Raises ``ValueError`` for a bad setting (before any work), ``ConfigChangedError``,
     ``CheckpointError``, ``RunDirectoryBusyError`` and ``NonFiniteLossError``.
     """
@@ -67,7 +75,7 @@ def run(cfg: DictConfig, run_dir: str | Path, overrides: Sequence[str] = ()) -> 
 
         # Train (Algorithm 1), or load the checkpoint
         if cfg.train.enabled:
-            result = train(cfg, run_dir)
+            result = train_fn(cfg, run_dir)
             laa, info = result.model, train_info(cfg, result, changes)
         else:
             laa = model_from_checkpoint(cfg, ckpt)

@@ -26,6 +26,7 @@ LAYERS = [
     {"episodes"},
     {"train", "evaluate"},
     {"validate", "jobs", "sweep"},
+    {"ensemble"},
     {"report", "plots", "age_vs_rate"},
 ]
 RANK = {name: rank for rank, layer in enumerate(LAYERS) for name in layer}

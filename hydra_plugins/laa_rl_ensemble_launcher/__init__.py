@@ -1,0 +1,1 @@
+"""``hydra/launcher=ensemble``: a sweep's compatible LAA jobs trained as one batched run."""

@@ -1,0 +1,216 @@
+"""K LAAs as one batched model: parameters stacked over a leading model dim, one update.
+
+``torch.func.vmap`` has no batching rule for ``nn.LSTMCell``'s kernel, so the stacked
+models run :class:`PythonCellLAA`, an :class:`~laa_rl.estimators.laa.LAA` whose cell is
+written out in tensor ops (the same gates, in ``nn.LSTMCell``'s order ``i, f, g, o``, on
+the same parameters). Under ``vmap`` over the model dim each ``F.linear`` with a stacked
+weight becomes one batched matrix product (``bmm``), so the K models cost one update's
+kernel launches. Everything else of the LAA (its input scaling, output map, the fitted
+hold-error curve the balanced loss reads, :mod:`laa_rl.losses`) is the LAA's own code, run
+through ``torch.func.functional_call`` with model k's parameters and buffers.
+
+The parameters are the LAA's own ``state_dict`` entries stacked: :meth:`StackedLAA.export`
+gives model k's ``state_dict``, exactly what a run of that model alone holds, and
+:meth:`StackedLAA.load_member` puts one back, so checkpoints are interchangeable.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+from torch.func import functional_call, stack_module_state, vmap
+
+from laa_rl.estimators.base import next_key
+from laa_rl.estimators.laa import LAA
+
+
+class PythonCellLAA(LAA):
+    """An LAA whose LSTM cell is plain tensor ops, so ``torch.func.vmap`` batches it.
+
+    Same parameters, same ``state_dict`` and the same function as :class:`LAA` (up to float
+    rounding: the fused kernel sums the gates in another order). With
+    ``carry_lstm_state=False`` the incoming ``(h, c)`` are zero by construction (the LAA
+    zeroes them every slot, the zero-state replay starts from zeros), so the recurrent
+    product and the forget gate are skipped: ``weight_hh`` then gets no gradient from the
+    graph (a lone LAA's is exactly 0), which the trainer fills with zeros so that Adam's
+    weight decay reaches it as in a lone run.
+    """
+
+    def step(
+        self,
+        prev: torch.Tensor,
+        y_tilde: torch.Tensor,
+        age: torch.Tensor | None,
+        h: torch.Tensor,
+        c: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """One slot, differentiable: ``(y^(t), h(t), c(t))``, any leading batch shape."""
+        x = self.features(prev, y_tilde, age)
+        cell = self.lstm
+        gates = F.linear(x, cell.weight_ih, cell.bias_ih)
+        if self.carry_lstm_state:
+            gates = gates + F.linear(h, cell.weight_hh, cell.bias_hh)
+        else:  # (h, c) are zero at every slot: h W_hh^T is 0, the forget gate multiplies 0
+            gates = gates + cell.bias_hh
+        in_gate, forget_gate, cell_gate, out_gate = gates.chunk(4, dim=-1)
+        c_new = torch.sigmoid(in_gate) * torch.tanh(cell_gate)
+        if self.carry_lstm_state:
+            c_new = torch.sigmoid(forget_gate) * c + c_new
+        h = torch.sigmoid(out_gate) * torch.tanh(c_new)
+        c = c_new
+        out = self.fc2(torch.relu(self.fc1(h)))
+        return self.decode(out, y_tilde, age), h, c
+
+
+class _Call(nn.Module):
+    """``forward`` calls ``fn(laa, *args)``: what ``functional_call`` reparametrises."""
+
+    def __init__(self, laa: LAA, fn: Callable) -> None:
+        super().__init__()
+        self.laa = laa
+        self.fn = fn
+
+    def forward(self, *args):
+        return self.fn(self.laa, *args)
+
+
+def _step(laa: LAA, prev, y_tilde, age, h, c):
+    return laa.step(prev, y_tilde, age, h, c)
+
+
+class StackedLAA(nn.Module):
+    """K LAAs of one architecture with their parameters and buffers stacked on dim 0.
+
+    Args:
+        members: the K LAAs (same sizes and input form; their scales may differ).
+        loss_fn: ``(laa, batch) -> scalar``, e.g. ``lambda laa, b: make_loss_fn(laa, tcfg)(b)``
+            built on the template; evaluated per model under ``vmap``.
+    """
+
+    def __init__(self, members: Sequence[LAA]) -> None:
+        super().__init__()
+        if not members:
+            raise ValueError("StackedLAA needs at least one member")
+        self.num_models = len(members)
+        self.template = PythonCellLAA(**members[0].init_kwargs)
+        self.template.load_state_dict(members[0].state_dict())
+        params, buffers = stack_module_state(list(members))
+        self.param_names = list(params)
+        self.stacked = nn.ParameterDict(
+            {_safe(k): nn.Parameter(v.detach().clone()) for k, v in params.items()}
+        )
+        self.buffer_names = [k for k, _ in members[0].named_buffers(remove_duplicate=False)]
+        self.buffer_names = [k for k in self.buffer_names if k in members[0].state_dict()]
+        for name in self.buffer_names:
+            self.register_buffer(_safe(name), buffers[name].clone())
+
+    # --- the members' state ----------------------------------------------------------------
+    def member_state(self) -> tuple[dict, dict]:
+        """``(params, buffers)`` by LAA name, each ``[K, ...]`` (the stacked tensors)."""
+        params = {k: self.stacked[_safe(k)] for k in self.param_names}
+        buffers = {k: getattr(self, _safe(k)) for k in self.buffer_names}
+        return params, buffers
+
+    def parameters_in_order(self) -> list[nn.Parameter]:
+        """The stacked parameters in the order of ``LAA.parameters()`` (the optimizer's)."""
+        return [self.stacked[_safe(k)] for k in self.param_names]
+
+    def export(self, k: int) -> dict[str, torch.Tensor]:
+        """Model ``k``'s ``state_dict``: the keys and shapes of a lone LAA's."""
+        params, buffers = self.member_state()
+        out = {name: params[name][k].detach().clone() for name in self.param_names}
+        out.update({name: buffers[name][k].clone() for name in self.buffer_names})
+        return {name: out[name] for name in self.template.state_dict()}
+
+    @torch.no_grad()
+    def load_member(self, k: int, state_dict: Mapping[str, torch.Tensor]) -> None:
+        """Put a lone LAA's ``state_dict`` into slot ``k``."""
+        params, buffers = self.member_state()
+        for name, tensor in {**params, **buffers}.items():
+            tensor[k].copy_(state_dict[name])
+
+    def to_laa(self, k: int, laa: LAA) -> LAA:
+        """Load model ``k`` into ``laa`` (an LAA of the same architecture); returns it."""
+        laa.load_state_dict(self.export(k))
+        return laa
+
+    # --- batched calls ---------------------------------------------------------------------
+    def _prefixed(self) -> tuple[dict, dict]:
+        params, buffers = self.member_state()
+        return {f"laa.{k}": v for k, v in params.items()}, {
+            f"laa.{k}": v for k, v in buffers.items()
+        }
+
+    def vmapped(self, fn: Callable, *args):
+        """``fn(laa_k, *args_k)`` for every model k at once; ``args`` are ``[K, ...]``."""
+        module = _Call(self.template, fn)
+        params, buffers = self._prefixed()
+
+        def one(p, b, *a):
+            return functional_call(module, (p, b), a)
+
+        return vmap(one)(params, buffers, *args)
+
+    def step(self, prev, y_tilde, age, h, c):
+        """``LAA.step`` of every model on its own inputs ``[K, B, ...]``."""
+        if age is None:
+            return self.vmapped(
+                lambda laa, p, y, h_, c_: laa.step(p, y, None, h_, c_), prev, y_tilde, h, c
+            )
+        return self.vmapped(_step, prev, y_tilde, age, h, c)
+
+    def losses(self, loss_fn: Callable, batch: TensorDictBase) -> torch.Tensor:
+        """``[K]`` losses, model k on ``batch[k]`` (a ``[K, B]`` tensordict)."""
+        fields = batch.to_dict()
+        size = batch.batch_size[1:]
+
+        def one(laa, data):
+            return loss_fn(laa, TensorDict(data, batch_size=size))
+
+        return self.vmapped(one, fields)
+
+
+def _safe(name: str) -> str:
+    """A parameter name usable as a module attribute (no dots)."""
+    return name.replace(".", "__")
+
+
+class StackedOnlineLAA(TensorDictModuleBase):
+    """The K models online over one env batch of ``K * N`` envs, env ``k * N + n`` read by
+    model k: the tensordict module :class:`LAA` is, batched over the models.
+
+    Reads and writes the keys of the template LAA (its ``out_key`` and recurrent state).
+    """
+
+    def __init__(self, stacked: StackedLAA, envs_per_model: int) -> None:
+        super().__init__()
+        self.stacked = stacked
+        self.envs_per_model = int(envs_per_model)
+        laa = stacked.template
+        self.in_keys = list(laa.in_keys)
+        self.out_keys = list(laa.out_keys)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        laa = self.stacked.template
+        k, n = self.stacked.num_models, self.envs_per_model
+        prev, h, c = laa.effective_state(tensordict)
+        y_tilde = tensordict.get(laa.measurement_key).to(prev.dtype)
+        age = laa.age_input(tensordict)
+
+        def per_model(x):
+            return None if x is None else x.reshape(k, n, *x.shape[1:])
+
+        estimate, h, c = self.stacked.step(
+            per_model(prev), per_model(y_tilde), per_model(age), per_model(h), per_model(c)
+        )
+        estimate = estimate.reshape(k * n, -1)
+        tensordict.set(laa.out_key, estimate)
+        tensordict.set(next_key(laa.prev_key), estimate)
+        tensordict.set(next_key(laa.h_key), h.reshape(k * n, 1, -1))
+        tensordict.set(next_key(laa.c_key), c.reshape(k * n, 1, -1))
+        return tensordict
