@@ -1,0 +1,254 @@
+"""The ensemble trainer (laa_rl.ensemble): K LAAs in one batched update, each model what its
+lone run is, each run directory what its lone run writes."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from tensordict import TensorDict
+
+import laa_rl.ensemble.trainer as trainer_mod
+from laa_rl.ensemble import StackedLAA, check_batchable, train_ensemble
+from laa_rl.ensemble.replay import StackedReplay
+from laa_rl.estimators.laa import LAA
+from laa_rl.factories import make_replay_buffer
+from laa_rl.losses import make_loss_fn
+from laa_rl.train import NonFiniteLossError, train
+
+CONF = str(Path(__file__).resolve().parents[1] / "conf")
+SMALL = [
+    "train=tiny",
+    "eval=tiny",
+    "logger.backend=none",
+    "train.episodes=16",
+    "train.episode_len=50",
+]
+
+
+def cfg_of(*overrides: str):
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        return compose(config_name="config", overrides=[*SMALL, *overrides])
+
+
+def _members(k: int, carry: bool) -> list[LAA]:
+    out = []
+    for i in range(k):
+        torch.manual_seed(i)
+        laa = LAA(6, 4, invariant_components=[0, 1], carry_lstm_state=carry)
+        with torch.no_grad():  # each model its own scales and hold-error curve
+            laa.feature_scale.uniform_(0.5, 2.0)
+            laa.delta_scale.uniform_(0.5, 2.0)
+            laa.hold_error.uniform_(0.5, 2.0)
+        laa.scale_given.fill_(True)
+        out.append(laa)
+    return out
+
+
+@pytest.mark.parametrize("carry", [False, True])
+def test_the_batched_step_loss_and_gradients_are_each_lone_models(carry):
+    members = _members(3, carry)
+    stacked = StackedLAA(members)
+    gen = torch.Generator().manual_seed(0)
+    k, b = 3, 64
+    prev, y_tilde = torch.randn(k, b, 4, generator=gen), torch.randn(k, b, 6, generator=gen)
+    age = torch.rand(k, b, 2, generator=gen) * 80
+    h, c = torch.randn(k, b, 64, generator=gen), torch.randn(k, b, 64, generator=gen)
+    if not carry:  # the LAA zeroes (h, c) every slot: the batched cell relies on that
+        h, c = torch.zeros_like(h), torch.zeros_like(c)
+    est, h1, c1 = stacked.step(prev, y_tilde, age, h, c)
+    for i, laa in enumerate(members):
+        ref = laa.step(prev[i], y_tilde[i], age[i], h[i], c[i])
+        for got, want in zip((est[i], h1[i], c1[i]), ref, strict=True):
+            torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
+    tcfg = {"loss_units": "increment", "loss_weighting": "hold", "loss_hold_power": None}
+    tcfg.update(replay="transition", replay_state="stored" if carry else "zero")
+    batch = TensorDict(
+        prev=prev, y_tilde=y_tilde, age=age, h=h, c=c, loss_age=age[..., :1],
+        target=torch.randn(k, b, 4, generator=gen), batch_size=[k, b],
+    )  # fmt: skip
+    template_loss = make_loss_fn(stacked.template, tcfg)
+    losses = stacked.losses(lambda laa, data: template_loss(data), batch)
+    losses.sum().backward()
+    for i, laa in enumerate(members):
+        lone = make_loss_fn(laa, tcfg)(batch[i])
+        lone.backward()
+        torch.testing.assert_close(losses[i], lone, rtol=1e-5, atol=1e-6)
+        for name, param in laa.named_parameters():
+            grad = stacked.stacked[name.replace(".", "__")].grad
+            if grad is None:  # weight_hh off the graph at zero state: the lone grad is 0
+                assert not carry and name == "lstm.weight_hh"
+                assert param.grad.abs().max() == 0
+            else:
+                torch.testing.assert_close(grad[i], param.grad, rtol=1e-4, atol=1e-6)
+
+
+def test_export_is_exactly_a_lone_laas_state_dict():
+    members = _members(2, False)
+    stacked = StackedLAA(members)
+    for i, laa in enumerate(members):
+        exported = stacked.export(i)
+        assert list(exported) == list(laa.state_dict())
+        for key, value in laa.state_dict().items():
+            assert torch.equal(exported[key], value), key
+    fresh = LAA(6, 4, invariant_components=[0, 1], carry_lstm_state=False)
+    stacked.load_member(0, members[1].state_dict())
+    assert torch.equal(stacked.to_laa(0, fresh).fc2.weight, members[1].fc2.weight)
+
+
+def test_the_replay_rows_are_lone_buffers():
+    """Model k's row, exported, is the buffer a lone run builds from the same writes
+    (including the wrap-around), and reads back."""
+    tcfg = {"buffer_size": 7, "replay": "transition", "batch_size": 4}
+    replay, lone = StackedReplay(2, 7), [make_replay_buffer(tcfg) for _ in range(2)]
+    for chunk in range(3):  # 3 x 4 writes into 7 cells
+        data = TensorDict(x=torch.arange(8.0).reshape(2, 4) + 10 * chunk, batch_size=[2, 4])
+        replay.extend(data)
+        for i in range(2):
+            lone[i].extend(data[i].clone())
+    for i in range(2):
+        state = replay.member_state_dict(i, tcfg)
+        want = lone[i].state_dict()
+        assert state["_writer"] == want["_writer"]
+        assert torch.equal(state["_storage"]["_storage"]["x"], want["_storage"]["_storage"]["x"])
+    back = StackedReplay(2, 7)
+    for i in range(2):
+        back.load_member(i, lone[i].state_dict(), tcfg)
+    assert torch.equal(back.data["x"], replay.data["x"])
+    assert (back.cursor, back.length) == (replay.cursor, replay.length) == (5, 7)
+    # each row is drawn by its own generator as TorchRL's RandomSampler draws
+    gens = [torch.Generator().manual_seed(s) for s in (1, 2)]
+    cells = replay.sample_indices(gens, 5)
+    for i, seed in enumerate((1, 2)):
+        torch.manual_seed(seed)
+        assert torch.equal(cells[i], torch.randint(0, 7, (5,)))
+
+
+def _state(laa: LAA) -> dict:
+    return {k: v.clone() for k, v in laa.state_dict().items()}
+
+
+def test_separate_collection_trains_each_model_as_its_lone_run(tmp_path):
+    """Same seed, same config: the ensemble's models are the lone runs' to float rounding
+    (the experiences, mini-batches, Adam steps and checkpoints alike)."""
+    cfgs = [cfg_of("seed=3"), cfg_of("seed=5", "network.p=0.2", "network.q=0.5")]
+    lone = [train(cfg, tmp_path / f"lone{i}") for i, cfg in enumerate(cfgs)]
+    dirs = [tmp_path / "e0", tmp_path / "e1"]
+    results = train_ensemble(cfgs, dirs, collect="separate")
+    for solo, ens, run_dir, lone_dir in zip(lone, results, dirs, ("lone0", "lone1"), strict=True):
+        assert ens.counters == solo.counters and ens.counters.updates > 50
+        for key, value in _state(solo.model).items():
+            torch.testing.assert_close(ens.model.state_dict()[key], value, rtol=1e-4, atol=1e-5)
+        assert ens.losses == pytest.approx(solo.losses, rel=1e-4)
+        a = torch.load(tmp_path / lone_dir / "checkpoint.pt", weights_only=False)
+        b = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+        assert a.keys() == b.keys() and a["signature"] == b["signature"]
+        assert a["counters"] == b["counters"] and a["config"] == b["config"]
+        assert a["optimizer"]["param_groups"] == b["optimizer"]["param_groups"]
+        for i, state in a["optimizer"]["state"].items():
+            for name, value in state.items():
+                torch.testing.assert_close(
+                    b["optimizer"]["state"][i][name], value, atol=1e-5, rtol=1e-4
+                )
+        n = a["buffer"]["_storage"]["_len"]
+        assert a["buffer"]["_writer"] == b["buffer"]["_writer"]
+        for key, value in a["buffer"]["_storage"]["_storage"].items():
+            stored = b["buffer"]["_storage"]["_storage"][key][:n]
+            torch.testing.assert_close(stored, value[:n], rtol=1e-4, atol=1e-4, msg=key)
+        assert torch.equal(a["rng"]["torch"], b["rng"]["torch"])
+
+
+def test_shared_collection_gives_each_model_its_own_network(tmp_path):
+    """One env batch: model k's envs run model k's (p, q), seen in what it stores."""
+    cfgs = [cfg_of("network.p=0.5", "network.q=0.9"), cfg_of("seed=1", "network.p=0.02")]
+    results = train_ensemble(cfgs, [tmp_path / "a", tmp_path / "b"])
+    ages = []
+    for run_dir in ("a", "b"):
+        ckpt = torch.load(tmp_path / run_dir / "checkpoint.pt", weights_only=False)
+        n = ckpt["buffer"]["_storage"]["_len"]
+        ages.append(ckpt["buffer"]["_storage"]["_storage"]["loss_age"][:n].mean().item())
+    # stationary mean ages 1.2 slots (p = 0.5, q = 0.9) and 49 (p = 0.02, q = 0.9); the
+    # 50-slot episodes from a reset (age 0) keep the second one lower
+    assert ages[0] < 4 and ages[1] > 10
+    assert all(r.counters.updates > 50 for r in results)
+
+
+def test_a_killed_ensemble_resumes_every_model_exactly(tmp_path, monkeypatch):
+    cfgs = [cfg_of("train.episodes=24"), cfg_of("seed=2", "train.episodes=24", "network.p=0.2")]
+    whole = train_ensemble(cfgs, [tmp_path / "w0", tmp_path / "w1"])
+    real_end_round = trainer_mod._end_round
+    calls = []
+
+    def killed_after_first_round(*args, **kwargs):
+        real_end_round(*args, **kwargs)
+        calls.append(1)
+        if len(calls) == 1:
+            raise KeyboardInterrupt
+
+    dirs = [tmp_path / "k0", tmp_path / "k1"]
+    monkeypatch.setattr(trainer_mod, "_end_round", killed_after_first_round)
+    with pytest.raises(KeyboardInterrupt):
+        train_ensemble(cfgs, dirs)
+    monkeypatch.setattr(trainer_mod, "_end_round", real_end_round)
+    resumed = train_ensemble(cfgs, dirs)
+    for a, b in zip(whole, resumed, strict=True):
+        assert b.resumed and b.counters == a.counters
+        for key, value in a.model.state_dict().items():
+            assert torch.equal(b.model.state_dict()[key], value), key
+    # and a lone run resumes an ensemble's checkpoint: finished, nothing retrained
+    lone = train(cfgs[0], dirs[0])
+    assert lone.resumed and lone.counters == whole[0].counters
+    assert torch.equal(lone.model.fc2.weight, whole[0].model.fc2.weight)
+
+
+def test_a_nan_in_one_model_stops_that_model_only(tmp_path, monkeypatch):
+    cfgs = [cfg_of("seed=3"), cfg_of("seed=4", "network.p=0.2")]
+    reference = train_ensemble(cfgs[:1] * 2, [tmp_path / "r0", tmp_path / "r1"], collect="separate")
+    real_losses = StackedLAA.losses
+    calls = []
+
+    def poisoned(self, loss_fn, batch):
+        losses = real_losses(self, loss_fn, batch)
+        calls.append(1)
+        if len(calls) >= 40:  # model 1 diverges at its 40th update
+            losses = torch.where(torch.arange(len(losses)) == 1, math.nan, losses)
+        return losses
+
+    monkeypatch.setattr(StackedLAA, "losses", poisoned)
+    dirs = [tmp_path / "a", tmp_path / "b"]
+    results = train_ensemble([cfgs[0], cfgs[1]], dirs, collect="separate")
+    assert isinstance(results[1], NonFiniteLossError)
+    assert "at update 40" in str(results[1])
+    ok = results[0]
+    assert ok.counters == reference[0].counters  # model 0 trained to the end ...
+    for key, value in reference[0].model.state_dict().items():  # ... unaffected by model 1
+        torch.testing.assert_close(ok.model.state_dict()[key], value, rtol=1e-5, atol=1e-6)
+    b = torch.load(dirs[1] / "checkpoint.pt", weights_only=False)
+    assert b["counters"]["updates"] < 40  # model 1 keeps its last good checkpoint
+
+
+def test_jobs_that_cannot_batch_are_refused_naming_the_setting():
+    with pytest.raises(ValueError, match="train.lr"):
+        check_batchable([cfg_of(), cfg_of("train.lr=0.01")])
+    plan = "train.episode_len_mean_ages=8"
+    with pytest.raises(ValueError, match="episode plan"):  # the mean age lengthens episodes
+        fast = ("network.p=0.5", "network.q=0.9")
+        check_batchable([cfg_of(plan, *fast), cfg_of("network.p=0.297", plan)])
+    with pytest.raises(ValueError, match="replay"):
+        check_batchable([cfg_of("train.replay=sequence"), cfg_of("train.replay=sequence")])
+    with pytest.raises(ValueError, match="collect"):
+        train_ensemble([cfg_of()], ["x"], collect="joint")
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_the_ensemble_trains_on_cuda_float32(tmp_path):
+    cfgs = [cfg_of("device=cuda"), cfg_of("device=cuda", "seed=1", "network.p=0.2")]
+    results = train_ensemble(cfgs, [tmp_path / "a", tmp_path / "b"])
+    for result in results:
+        assert result.counters.updates > 50
+        assert result.model.fc2.weight.device.type == "cuda"
+        assert result.model.fc2.weight.dtype == torch.float32
+        assert all(math.isfinite(v) for v in result.losses)

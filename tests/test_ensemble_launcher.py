@@ -1,0 +1,111 @@
+"""hydra/launcher=ensemble: which jobs it groups, what it refuses, and that each job's run
+directory is what a lone run writes (end to end through scripts/run.py)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+from laa_rl.ensemble.launching import (
+    ALONE_NO_PARTNER,
+    check_devices,
+    check_launcher_options,
+    plan_groups,
+)
+from laa_rl.jobs import load_for_eval
+
+ROOT = Path(__file__).resolve().parents[1]
+CONF = str(ROOT / "conf")
+TINY = ["train=tiny", "eval=tiny", "train.progress=false"]
+
+
+def cfg_of(*overrides: str):
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        return compose(config_name="config", overrides=[*TINY, *overrides])
+
+
+def test_jobs_group_by_everything_but_p_q_seed():
+    cfgs = [
+        cfg_of("network.p=0.1"),
+        cfg_of("network.p=0.2", "seed=1"),
+        cfg_of("network.p=0.1", "train.lr=0.01"),  # another lr: alone
+        cfg_of("network.q=0.5", "seed=2", "eval.num_episodes=4"),  # eval may differ
+        cfg_of("train.replay=sequence", "train.chunk_len=50"),
+        cfg_of("train.enabled=false"),
+        cfg_of("train.batch_size=0"),  # refused by the config check
+    ]
+    groups, alone = plan_groups(cfgs, max_models=32)
+    assert groups == [[0, 1, 3]]
+    assert alone[2] == ALONE_NO_PARTNER
+    assert "train.replay='sequence'" in alone[4]
+    assert "train.enabled=false" in alone[5]
+    assert "train.batch_size" in alone[6]
+    split, rest = plan_groups(cfgs[:2] + cfgs[3:4], max_models=2)
+    assert split == [[0, 1]] and rest == {2: ALONE_NO_PARTNER}
+
+
+@pytest.mark.parametrize(
+    ("collect", "max_models", "match"),
+    [("joint", 4, "hydra.launcher.collect='joint'"), ("shared", 0, "max_models=0"),
+     ("shared", 2.5, "max_models=2.5"), ("shared", True, "max_models=True")],
+)  # fmt: skip
+def test_launcher_options_out_of_range_are_refused(collect, max_models, match):
+    with pytest.raises(ValueError, match=match):
+        check_launcher_options(collect, max_models)
+
+
+def test_an_unavailable_device_is_refused_naming_it():
+    missing = f"cuda:{torch.cuda.device_count()}"
+    with pytest.raises(ValueError, match=f"device='{missing}'"):
+        check_devices([cfg_of(), cfg_of(f"device={missing}")])
+    with pytest.raises(ValueError, match="device='tpu9'"):
+        check_devices([cfg_of("device=tpu9")])
+    check_devices([cfg_of()])
+
+
+def run_sweep(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "HYDRA_FULL_ERROR": "0"}
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ROOT), env.get("PYTHONPATH")]))
+    return subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "run.py"), "-m", *args],
+        cwd=cwd, env=env, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+
+
+def test_a_sweep_trains_its_group_as_one_and_writes_lone_run_directories(tmp_path):
+    sweep = tmp_path / "sweep"
+    args = [*TINY, "hydra/launcher=ensemble", f"hydra.sweep.dir={sweep}", "logger.backend=csv"]
+    proc = run_sweep(*args, "seed=0,1", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "[ensemble] jobs #0, #1 trained as one ensemble" in proc.stdout
+    dirs = sorted(p for p in sweep.iterdir() if p.name[0].isdigit())
+    assert len(dirs) == 2
+    for run_dir in dirs:
+        metrics = json.loads((run_dir / "metrics.json").read_text())
+        assert metrics["train"]["resumed"] is False and metrics["train"]["updates"] > 50
+        assert (run_dir / ".hydra" / "config.yaml").is_file()
+        assert (run_dir / ".hydra" / "overrides.yaml").is_file()
+        assert list(run_dir.glob("logs/**/train/loss.csv"))
+        assert not (run_dir / "run.lock").exists()
+        ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+        recorded = (run_dir / ".hydra" / "config.yaml").read_text()
+        assert f"seed: {ckpt['config']['seed']}\n" in recorded
+    # again with a third seed: the finished two and a fresh one cannot resume as one
+    # ensemble, so each runs alone, saying why (the finished ones retrain nothing)
+    again = run_sweep(*args, "seed=0,1,2", cwd=tmp_path)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "[ensemble] job #2 runs alone: its ensemble could not train" in again.stdout
+    assert json.loads((dirs[0] / "metrics.json").read_text())["train"]["resumed"] is True
+    # a grouped job's checkpoint evaluates as a lone run's (+experiment=evaluate)
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        cfg = compose("config", overrides=["+experiment=evaluate", f"checkpoint='{dirs[0]}'"])
+    laa, info, _ = load_for_eval(cfg)
+    ckpt = torch.load(dirs[0] / "checkpoint.pt", weights_only=False)
+    assert torch.equal(laa.fc2.weight, ckpt["model"]["fc2.weight"])
