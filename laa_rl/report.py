@@ -21,9 +21,15 @@ vehicle, the noise-control KF, next to the estimators of the paper's figure:
   LAA trained on the time-varying network vs the LAAs trained on each fixed setting (drawn
   where a time-varying run exists).
 
-When several runs give a value for the same (figure, p, series), e.g. the baselines that
-every run scores on the same held-out episodes, the first run (sorted by path) is used and
-the number of runs is reported; differing values are listed in :attr:`Report.conflicts`.
+Seeds are an axis: the records of one (figure, p, series) from runs with different
+``seed`` s are aggregated (:func:`aggregate_seeds`) into their mean with a 95% interval
+over seeds (Student's t on the per-seed RMSEs, ``n - 1`` degrees of freedom, floored at 0)
+beside the interval over episodes (the mean of the seeds' own intervals). The baselines
+are aggregated alike: each seed's runs score them on that seed's held-out episodes. Runs of
+one series and p with the same seed (or none recorded), e.g. the baselines that the
+with-age and the no-age run score on the same episodes, give one value: the first run
+(sorted by path) is used and the number of runs is reported; differing values are listed
+in :attr:`Report.conflicts`.
 """
 
 from __future__ import annotations
@@ -33,7 +39,7 @@ import glob
 import json
 import math
 from collections.abc import Callable, Iterable, Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 FIG7_Q = 0.007  # the slow network of Fig. 7
@@ -71,6 +77,17 @@ class Record:
     num_episodes: int = 0
     num_slots: int = 0
     noisy_age_model: str | None = None  # per_packet | per_slot where age_key is noisy_age
+    seed: int | None = None  # the run's seed (None: not recorded)
+    num_seeds: int = 1  # > 1: a mean over seeds (aggregate_seeds)
+    seed_ci_low: float = math.nan  # 95% interval over seeds (NaN for one seed)
+    seed_ci_high: float = math.nan
+
+    @property
+    def interval(self) -> tuple[float, float]:
+        """The interval a figure draws: over seeds when there are several, else episodes."""
+        if self.num_seeds > 1:
+            return self.seed_ci_low, self.seed_ci_high
+        return self.ci_low, self.ci_high
 
     @property
     def on_training_network(self) -> bool:
@@ -108,11 +125,13 @@ def _run_info(run_dir: Path, metrics: Mapping) -> dict:
     from omegaconf import OmegaConf
 
     cfg = OmegaConf.load(cfg_path)
+    seed = cfg.get("seed")
     return {
         "system": str(cfg.system.name),
         "train_network": OmegaConf.to_container(cfg.network, resolve=True),
         "use_age": bool(cfg.estimator.use_age),
         "known_control": bool(cfg.age.get("known_control", False)),
+        "seed": None if seed is None else int(seed),
     }
 
 
@@ -170,6 +189,7 @@ def load_run(run_dir: str | Path) -> list[Record]:
                     num_episodes=int(s.get("num_episodes", 0)),
                     num_slots=int(s.get("num_slots", 0)),
                     noisy_age_model=noisy_age_model,
+                    seed=None if info.get("seed") is None else int(info["seed"]),
                 )
             )
     return records
@@ -324,22 +344,68 @@ def figure_groups(records: Iterable[Record], specs: Iterable[FigureSpec] = FIGUR
                 r.estimator == "laa" for _, r in items
             ):
                 continue
-            groups: dict[float, dict[str, Record]] = {}
+            by_seed: dict[tuple[float, str], dict[int | None, Record]] = {}
             counts: dict[tuple[float, str], int] = {}
             for name, r in items:
-                group = groups.setdefault(r.test_p, {})
                 counts[(r.test_p, name)] = counts.get((r.test_p, name), 0) + 1
-                if name not in group:
-                    group[name] = r
-                elif not math.isclose(group[name].rmse, r.rmse, rel_tol=1e-9):
+                seeds = by_seed.setdefault((r.test_p, name), {})
+                first = seeds.setdefault(r.seed, r)
+                if first is not r and not math.isclose(first.rmse, r.rmse, rel_tol=1e-9):
                     conflicts.append(
                         f"{spec.name} {system} q={q:g} p={r.test_p:g} {name}: "
-                        f"{group[name].rmse:.6g} ({group[name].run}) vs {r.rmse:.6g} ({r.run})"
+                        f"{first.rmse:.6g} ({first.run}) vs {r.rmse:.6g} ({r.run})"
                     )
+            groups: dict[float, dict[str, Record]] = {}
+            for (p, name), seeds in by_seed.items():
+                groups.setdefault(p, {})[name] = aggregate_seeds(list(seeds.values()))
             fig_name = _figure_name(spec, q)
             groups = dict(sorted(groups.items()))
             figures.append(Figure(fig_name, spec.title, system, q, groups, counts))
     return Report(figures, conflicts)
+
+
+#: Student's t 0.975 quantiles for 1..30 degrees of freedom
+_T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179,
+         2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064,
+         2.060, 2.056, 2.052, 2.048, 2.045, 2.042)  # fmt: skip
+
+
+def t_quantile_975(dof: int) -> float:
+    """Student's t 0.975 quantile (a table to 30 degrees of freedom, then the Cornish-Fisher
+    expansion, within 1e-3)."""
+    if dof < 1:
+        raise ValueError(f"degrees of freedom must be >= 1, got {dof}")
+    if dof <= len(_T975):
+        return _T975[dof - 1]
+    z = 1.959964
+    return z + (z**3 + z) / (4 * dof) + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * dof**2)
+
+
+def aggregate_seeds(records: list[Record]) -> Record:
+    """One record for the runs of different seeds in ``records`` (one record a seed): the
+    mean RMSE (and components), the 95% interval over seeds ``mean +- t s / sqrt(n)``
+    (floored at 0), the mean of the per-seed intervals over episodes. One record: itself."""
+    if len(records) == 1:
+        return records[0]
+    n = len(records)
+    values = [r.rmse for r in records]
+    mean = sum(values) / n
+    sd = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
+    half = t_quantile_975(n - 1) * sd / math.sqrt(n)
+    names = [c for c in records[0].components if all(c in r.components for r in records)]
+    first = records[0]
+    return replace(
+        first,
+        run=f"{first.run} (+{n - 1} seed{'s' if n > 2 else ''})",
+        rmse=mean,
+        ci_low=sum(r.ci_low for r in records) / n,
+        ci_high=sum(r.ci_high for r in records) / n,
+        components={c: sum(r.components[c] for r in records) / n for c in names},
+        seed=None,
+        num_seeds=n,
+        seed_ci_low=max(mean - half, 0.0),
+        seed_ci_high=mean + half,
+    )
 
 
 def figure_file_stem(fig: Figure) -> str:
@@ -351,6 +417,11 @@ def figure_file_stem(fig: Figure) -> str:
 def _cell(r: Record | None) -> str:
     if r is None:
         return "-"
+    if r.num_seeds > 1:
+        return (
+            f"{r.rmse:.4g} [{r.seed_ci_low:.3g}, {r.seed_ci_high:.3g}] over {r.num_seeds} "
+            f"seeds; episodes [{r.ci_low:.3g}, {r.ci_high:.3g}]"
+        )
     return f"{r.rmse:.4g} [{r.ci_low:.3g}, {r.ci_high:.3g}]"
 
 
@@ -359,7 +430,9 @@ def markdown_table(report: Report) -> str:
     lines = ["# RMSE behind the figures", ""]
     lines += [
         "RMSE = sqrt(mean over slots and episodes of ||y - y^||^2) over the estimated "
-        "components (their units), with a 95% confidence interval over episodes.",
+        "components (their units), with a 95% confidence interval over episodes; where runs "
+        "of several seeds give a value, their mean, the 95% interval over seeds (Student's "
+        "t) and the mean of their intervals over episodes.",
         "",
     ]
     for fig in report.figures:

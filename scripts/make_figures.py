@@ -6,7 +6,8 @@
 Each argument is a run directory, a folder above run directories, or a glob (quote it);
 a run directory holds ``metrics.json`` (and ``.hydra/config.yaml``), as ``scripts/run.py``
 writes. Writes into ``--out``: one PNG per figure panel, ``<figure>_<system>_q<q>.png``
-(grouped bars of RMSE vs p per estimator with 95% CIs, see ``laa_rl.report``),
+(grouped bars of RMSE vs p per estimator with 95% CIs: over seeds where runs of several
+seeds give the value, their mean; else over episodes; see ``laa_rl.report``),
 ``results.md`` (the numbers behind every figure) and ``records.csv`` (every score of
 every run, with per-component RMSEs).
 """
@@ -45,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     for fig in report.figures:
         groups = {
-            f"{p:g}": {s: (r.rmse, r.ci_low, r.ci_high) for s, r in group.items()}
+            f"{p:g}": {s: (r.rmse, *r.interval) for s, r in group.items()}
             for p, group in fig.groups.items()
         }
         path = plot_rmse_bars(

@@ -13,7 +13,14 @@ import yaml
 from _images import assert_png_figure
 from hydra import compose, initialize_config_dir
 
-from laa_rl.report import collect, figure_file_stem, figure_groups, find_runs, markdown_table
+from laa_rl.report import (
+    collect,
+    figure_file_stem,
+    figure_groups,
+    find_runs,
+    markdown_table,
+    t_quantile_975,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -53,6 +60,7 @@ def fake_run(
     noisy_factor: float = 2.0,
     noisy_age_model: str | None = "per_packet",
     with_run_entry: bool = True,
+    seed: int | None = None,
 ) -> Path:
     """A run directory with a hand-written metrics.json (and .hydra/config.yaml)."""
     run = root / name
@@ -75,6 +83,8 @@ def fake_run(
             "use_age": use_age,
             "known_control": known,
         }
+        if seed is not None:
+            metrics["run"]["seed"] = seed
     (run / "metrics.json").write_text(json.dumps(metrics))
     config = {
         "system": {"name": system},
@@ -82,6 +92,8 @@ def fake_run(
         "estimator": {"use_age": use_age},
         "age": {"known_control": known},
     }
+    if seed is not None:
+        config["seed"] = seed
     (run / ".hydra" / "config.yaml").write_text(yaml.safe_dump(config))
     return run
 
@@ -286,3 +298,58 @@ def test_make_figures_on_tiny_real_runs(tmp_path):
     laa = metrics["settings"][0]["estimators"]["laa"]["rmse_total"]
     assert f"| 0.297 | {laa:.4g} [" in table
     assert "TVKF (held control), noisy age" in table and "KF (noise control)" in table
+
+
+def test_runs_that_differ_in_seed_aggregate_into_a_mean_with_an_interval_over_seeds(tmp_path):
+    """Three seeds at p = 0.1 (LAA 1.0, 1.2, 1.4; hold 10, 12, 14): mean 1.2, s = 0.2,
+    t(0.975, 2) = 4.303, half width 4.303 * 0.2 / sqrt(3) = 0.49688; the interval over
+    episodes is the mean of the runs' own ([0.9 r, 1.1 r]): [1.08, 1.32]."""
+    root = tmp_path / "runs"
+    train = {"mode": "fixed", "p": 0.1, "q": 0.3}
+    for seed, r in enumerate((1.0, 1.2, 1.4)):
+        fake_run(root, f"s{seed}", train=train, seed=seed, scores={"laa": r, "hold": 10 * r})
+        # the no-age run of the same seed scores hold on the same episodes: one value a seed
+        fake_run(root, f"s{seed}_noage", train=train, seed=seed, use_age=False,
+                 scores={"laa": 2 * r, "hold": 10 * r})  # fmt: skip
+    report = figure_groups(collect([root]))
+    assert report.conflicts == []
+    (fig,) = [f for f in report.figures if f.name == "fig4_age_vs_noage"]
+    laa, hold = fig.groups[0.1]["LAA"], fig.groups[0.1]["hold"]
+    assert laa.num_seeds == hold.num_seeds == 3
+    assert laa.rmse == pytest.approx(1.2)
+    half = 4.303 * 0.2 / math.sqrt(3)
+    assert laa.interval == pytest.approx((1.2 - half, 1.2 + half))
+    assert (laa.ci_low, laa.ci_high) == pytest.approx((1.08, 1.32))
+    assert laa.components == pytest.approx({"a": 0.6})
+    assert hold.rmse == pytest.approx(12.0)
+    assert hold.interval == pytest.approx((12.0 - 10 * half, 12.0 + 10 * half))
+    assert fig.groups[0.1]["LAA (no age)"].rmse == pytest.approx(2.4)
+    table = markdown_table(report)
+    assert f"1.2 [{1.2 - half:.3g}, {1.2 + half:.3g}] over 3 seeds; episodes [1.08, 1.32]" in table
+    out = tmp_path / "figures"
+    assert make_figures.main([str(root), "--out", str(out)]) == 0
+    assert (out / "fig4_age_vs_noage_linear_vehicle_q0p3.png").is_file()
+
+
+def test_two_seeds_floor_the_interval_at_zero_and_same_seed_values_still_conflict(tmp_path):
+    root = tmp_path / "runs"
+    train = {"mode": "fixed", "p": 0.1, "q": 0.3}
+    fake_run(root, "a", train=train, seed=0, scores={"laa": 1.0, "hold": 5.0})
+    fake_run(root, "b", train=train, seed=1, scores={"laa": 3.0, "hold": 5.0})
+    fake_run(root, "c", train=train, seed=1, scores={"laa": 3.5, "hold": 5.0})
+    report = figure_groups(collect([root]))
+    (fig,) = [f for f in report.figures if f.name == "fig4_age_vs_noage"]
+    laa = fig.groups[0.1]["LAA"]  # seeds 0 and 1 (c: same seed as b, first by path used)
+    assert laa.num_seeds == 2 and laa.rmse == pytest.approx(2.0)
+    half = 12.706 * math.sqrt(2.0) / math.sqrt(2)  # s = sqrt(2), t(0.975, 1) = 12.706
+    assert laa.interval == pytest.approx((0.0, 2.0 + half))
+    assert len(report.conflicts) == 1 and "3 (" in report.conflicts[0]
+    assert fig.groups[0.1]["hold"].interval == pytest.approx((5.0, 5.0))  # no spread
+
+
+def test_t_quantiles_against_tabulated_values():
+    assert t_quantile_975(1) == 12.706 and t_quantile_975(30) == 2.042
+    assert t_quantile_975(40) == pytest.approx(2.0211, abs=1e-3)
+    assert t_quantile_975(120) == pytest.approx(1.9799, abs=1e-3)
+    with pytest.raises(ValueError, match="degrees of freedom"):
+        t_quantile_975(0)
