@@ -177,22 +177,28 @@ def test_shared_collection_gives_each_model_its_own_network(tmp_path):
 
 
 def test_a_killed_ensemble_resumes_every_model_exactly(tmp_path, monkeypatch):
+    """Killed between the two models' checkpoints of round 2: the first resumes from its
+    previous checkpoint, both from round 1, and end as an uninterrupted ensemble."""
     cfgs = [cfg_of("train.episodes=24"), cfg_of("seed=2", "train.episodes=24", "network.p=0.2")]
     whole = train_ensemble(cfgs, [tmp_path / "w0", tmp_path / "w1"])
-    real_end_round = trainer_mod._end_round
+    real_checkpoint = trainer_mod._Loop._checkpoint
     calls = []
 
-    def killed_after_first_round(*args, **kwargs):
-        real_end_round(*args, **kwargs)
-        calls.append(1)
-        if len(calls) == 1:
+    def killed_at_the_third_write(self, k, member):
+        if len(calls) == 3:
             raise KeyboardInterrupt
+        calls.append(k)
+        real_checkpoint(self, k, member)
 
     dirs = [tmp_path / "k0", tmp_path / "k1"]
-    monkeypatch.setattr(trainer_mod, "_end_round", killed_after_first_round)
+    monkeypatch.setattr(trainer_mod._Loop, "_checkpoint", killed_at_the_third_write)
     with pytest.raises(KeyboardInterrupt):
         train_ensemble(cfgs, dirs)
-    monkeypatch.setattr(trainer_mod, "_end_round", real_end_round)
+    monkeypatch.setattr(trainer_mod._Loop, "_checkpoint", real_checkpoint)
+    rounds = [
+        torch.load(d / "checkpoint.pt", weights_only=False)["counters"]["round"] for d in dirs
+    ]
+    assert rounds == [2, 1]
     resumed = train_ensemble(cfgs, dirs)
     for a, b in zip(whole, resumed, strict=True):
         assert b.resumed and b.counters == a.counters
@@ -202,6 +208,22 @@ def test_a_killed_ensemble_resumes_every_model_exactly(tmp_path, monkeypatch):
     lone = train(cfgs[0], dirs[0])
     assert lone.resumed and lone.counters == whole[0].counters
     assert torch.equal(lone.model.fc2.weight, whole[0].model.fc2.weight)
+
+
+def test_models_of_different_episode_plans_train_together_as_their_lone_runs(tmp_path):
+    """p = 0.297 lengthens the episodes (mean age x 8 > 50 slots): 1 x 100 slots against
+    2 x 50; chunk_len 25 divides both, so they share the chunks and reset apart."""
+    plan = ("train.episode_len_mean_ages=8", "train.chunk_len=25")
+    cfgs = [cfg_of(*plan, "network.p=0.5", "network.q=0.9"), cfg_of(*plan, "network.p=0.297")]
+    lone = [train(cfg, tmp_path / f"lone{i}") for i, cfg in enumerate(cfgs)]
+    assert [r.counters.round for r in lone] == [2, 1]
+    results = train_ensemble(cfgs, [tmp_path / "e0", tmp_path / "e1"], collect="separate")
+    for solo, ens in zip(lone, results, strict=True):
+        assert ens.counters == solo.counters
+        for key, value in solo.model.state_dict().items():
+            torch.testing.assert_close(ens.model.state_dict()[key], value, rtol=1e-4, atol=1e-5)
+    shared = train_ensemble(cfgs, [tmp_path / "s0", tmp_path / "s1"])
+    assert [r.counters for r in shared] == [r.counters for r in lone]
 
 
 def test_a_nan_in_one_model_stops_that_model_only(tmp_path, monkeypatch):
@@ -233,10 +255,10 @@ def test_a_nan_in_one_model_stops_that_model_only(tmp_path, monkeypatch):
 def test_jobs_that_cannot_batch_are_refused_naming_the_setting():
     with pytest.raises(ValueError, match="train.lr"):
         check_batchable([cfg_of(), cfg_of("train.lr=0.01")])
-    plan = "train.episode_len_mean_ages=8"
+    plan = ("train.episode_len_mean_ages=8", "train.chunk_len=30")  # 30 divides no episode
     with pytest.raises(ValueError, match="episode plan"):  # the mean age lengthens episodes
         fast = ("network.p=0.5", "network.q=0.9")
-        check_batchable([cfg_of(plan, *fast), cfg_of("network.p=0.297", plan)])
+        check_batchable([cfg_of(*plan, *fast), cfg_of("network.p=0.297", *plan)])
     with pytest.raises(ValueError, match="replay"):
         check_batchable([cfg_of("train.replay=sequence"), cfg_of("train.replay=sequence")])
     with pytest.raises(ValueError, match="collect"):

@@ -113,6 +113,7 @@ class Member:
     losses: list[float] = field(default_factory=list)
     failure: BaseException | None = None
     resumed: bool = False
+    updates_at_round_start: int = 0  # for the snapshots of the round
 
     @property
     def alive(self) -> bool:
@@ -122,7 +123,9 @@ class Member:
 # --------------------------------------------------------------------------- grouping
 def batch_key(cfg: DictConfig) -> tuple:
     """What must be equal for two jobs to train as one ensemble: the resolved config less
-    ``network.p``, ``network.q``, ``seed``, ``eval`` and ``hydra``, plus the episode plan."""
+    ``network.p``, ``network.q``, ``seed``, ``eval`` and ``hydra``; of the episode plans
+    (which the network's mean age can lengthen), the total slots and, unless ``chunk_len``
+    divides the episodes, their length (:class:`Plan`)."""
     flat = config_dict(cfg)
     flat.pop("hydra", None)
     flat.pop("eval", None)
@@ -131,8 +134,7 @@ def batch_key(cfg: DictConfig) -> tuple:
     network.pop("p", None)
     network.pop("q", None)
     flat["network"] = network
-    plan = episode_plan(config_dict(cfg.train), config_dict(cfg.network))
-    return (repr(sorted(_flatten(flat).items())), plan)
+    return (repr(sorted(_flatten(flat).items())), _plan_key(cfg))
 
 
 def unbatchable_reason(cfg: DictConfig) -> str | None:
@@ -186,6 +188,50 @@ def group_seed(seeds: Sequence[int]) -> int:
 
 
 # --------------------------------------------------------------------------- the loop
+@dataclass
+class Plan:
+    """The slots of an ensemble: each model's episodes (its lone run's plan) on one clock.
+
+    ``chunks``: the chunk lengths, in slots, every model collects in (its lone run's);
+    ``episode_lens[k]`` / ``rounds[k]``: model k's episodes. Every model has the same
+    ``total_slots``; where the episode lengths differ, ``chunk_len`` divides each of them, so
+    every model resets on a chunk boundary (its envs alone: a partial reset). A *sync
+    point* is a slot where every model ends a round: checkpoints are written there.
+    """
+
+    episode_lens: list[int]
+    rounds: list[int]
+    chunks: list[int]
+
+    @property
+    def total_slots(self) -> int:
+        return self.episode_lens[0] * self.rounds[0]
+
+    def resets(self, slot: int) -> list[bool]:
+        """Which models start an episode at ``slot``."""
+        return [slot % length == 0 for length in self.episode_lens]
+
+
+def make_plan(cfgs: Sequence[DictConfig]) -> Plan:
+    """The :class:`Plan` of configs that :func:`check_batchable` accepts."""
+    plans = [episode_plan(config_dict(c.train), config_dict(c.network)) for c in cfgs]
+    lens, rounds = [p[0] for p in plans], [p[1] for p in plans]
+    chunk_len = int(cfgs[0].train.chunk_len)
+    if len(set(lens)) == 1:
+        chunks = list(chunk_lengths(lens[0], chunk_len)) * rounds[0]
+    else:
+        chunks = [chunk_len] * (lens[0] * rounds[0] // chunk_len)
+    return Plan(lens, rounds, chunks)
+
+
+def _plan_key(cfg: DictConfig) -> tuple:
+    """What of the episode plan must agree across an ensemble: the total slots and, unless
+    ``chunk_len`` divides the episodes, their length."""
+    length, rounds = episode_plan(config_dict(cfg.train), config_dict(cfg.network))
+    aligned = length % int(cfg.train.chunk_len) == 0
+    return (length * rounds, "chunk_len divides the episodes" if aligned else length)
+
+
 def train_ensemble(
     cfgs: Sequence[DictConfig],
     run_dirs: Sequence[str | Path],
@@ -205,29 +251,14 @@ def train_ensemble(
     check_batchable(cfgs)
     for cfg in cfgs:
         validate_train_cfg(config_dict(cfg.train))
-    cfg0 = cfgs[0]
-    tcfg = config_dict(cfg0.train)
-    device = torch.device(str(cfg0.device))
-    n_envs, k_models = int(tcfg["num_envs"]), len(cfgs)
-    episode_len, num_rounds = episode_plan(tcfg, config_dict(cfg0.network))
-    max_grad_norm = tcfg.get("max_grad_norm")
+    tcfg = config_dict(cfgs[0].train)
+    plan = make_plan(cfgs)
     with torch.random.fork_rng(devices=[]):
         saved_python, saved_numpy = random.getstate(), np.random.get_state()  # noqa: NPY002
         try:
-            members, env, policy_stream = _build(cfgs, run_dirs, collect, n_envs)
-            return _run(
-                members,
-                env,
-                policy_stream,
-                tcfg,
-                collect,
-                device,
-                n_envs,
-                episode_len,
-                num_rounds,
-                max_grad_norm,
-                k_models,
-            )
+            members, env, policy_stream = _build(cfgs, run_dirs, collect, int(tcfg["num_envs"]))
+            loop = _Loop(members, env, policy_stream, tcfg, plan, torch.device(str(cfgs[0].device)))
+            return loop.run()
         finally:
             random.setstate(saved_python)
             np.random.set_state(saved_numpy)  # noqa: NPY002
@@ -237,192 +268,203 @@ def _build(cfgs, run_dirs, collect, n_envs):
     """The members (their LAAs initialised as their lone runs'), the collection env."""
     dims = None
     members = []
-    seeds = [int(c.seed) for c in cfgs]
     for cfg, run_dir in zip(cfgs, run_dirs, strict=True):
         run_dir = Path(run_dir)
         run_dir.mkdir(parents=True, exist_ok=True)
-        random.seed(int(cfg.seed))
+        random.seed(int(cfg.seed))  # the globals as a lone run seeds them
         np.random.seed(int(cfg.seed) % 2**32)  # noqa: NPY002
         torch.manual_seed(int(cfg.seed))
-        env = (
-            make_train_env(cfg, num_envs=n_envs, seed=int(cfg.seed))
-            if collect == "separate"
-            else None
-        )
+        env = None
+        if collect == "separate":
+            env = make_train_env(cfg, num_envs=n_envs, seed=int(cfg.seed))
         if dims is None:
-            probe = env or make_train_env(cfg, num_envs=1, seed=0)
-            dims = system_dims(probe)
+            dims = system_dims(env or make_train_env(cfg, num_envs=1, seed=0))
         laa = make_laa(cfg, *dims)
         if env is not None:
             env.append_transform(laa.make_tensordict_primer())
         generator = torch.Generator().manual_seed(0)
-        generator.set_state(torch.get_rng_state())
-        members.append(
-            Member(
-                cfg,
-                run_dir,
-                laa,
-                generator,
-                random.getstate(),
-                np.random.get_state(),  # noqa: NPY002
-                env=env,
-            )
-        )
-    env, policy_stream = None, None
-    if collect == "shared":
-        seed = group_seed(seeds)
-        shared = OmegaConf.create(config_dict(cfgs[0]))
-        shared.network.p = [float(c.network.p) for c in cfgs for _ in range(n_envs)]
-        shared.network.q = [float(c.network.q) for c in cfgs for _ in range(n_envs)]
-        env = make_train_env(shared, num_envs=n_envs * len(cfgs), seed=seed)
-        env.append_transform(members[0].laa.make_tensordict_primer())
-        policy_stream = torch.Generator().manual_seed(seed)
-    return members, env, policy_stream
+        generator.set_state(torch.get_rng_state())  # the lone run's global stream from here
+        python_state, numpy_state = random.getstate(), np.random.get_state()  # noqa: NPY002
+        members.append(Member(cfg, run_dir, laa, generator, python_state, numpy_state, env=env))
+    if collect == "separate":
+        return members, None, None
+    seed = group_seed([int(c.seed) for c in cfgs])
+    shared = OmegaConf.create(config_dict(cfgs[0]))
+    shared.network.p = [float(c.network.p) for c in cfgs for _ in range(n_envs)]
+    shared.network.q = [float(c.network.q) for c in cfgs for _ in range(n_envs)]
+    env = make_train_env(shared, num_envs=n_envs * len(cfgs), seed=seed)
+    env.append_transform(members[0].laa.make_tensordict_primer())
+    return members, env, torch.Generator().manual_seed(seed)
 
 
-def _run(
-    members,
-    env,
-    policy_stream,
-    tcfg,
-    collect,
-    device,
-    n_envs,
-    episode_len,
-    num_rounds,
-    max_grad_norm,
-    k_models,
-):
-    resume = tcfg["resume"]
-    found = _resume_points(members) if resume in ("auto", True) else [None] * k_models
-    if resume is True and any(f is None for f in found):
-        pairs = zip(members, found, strict=True)
-        missing = [str(m.run_dir / CHECKPOINT_NAME) for m, f in pairs if f is None]
-        raise FileNotFoundError(f"train.resume=true but no checkpoint at {', '.join(missing)}")
-    if any(f is not None for f in found) and any(f is None for f in found):
-        raise CheckpointError(
-            "some runs of this ensemble have a checkpoint and others not: "
-            + ", ".join(
-                f"{m.run_dir}: {'yes' if f else 'no'}" for m, f in zip(members, found, strict=True)
-            )
-        )
-    resumed = found[0] is not None
-    if not resumed:
+class _Loop:
+    """Algorithm 1 for the members in lockstep (the parts of :func:`laa_rl.train.train`)."""
+
+    def __init__(self, members, env, policy_stream, tcfg, plan: Plan, device) -> None:
+        self.members, self.env, self.policy_stream = members, env, policy_stream
+        self.tcfg, self.plan, self.device = tcfg, plan, device
+        self.n_envs, self.k = int(tcfg["num_envs"]), len(members)
+        self.clock = _Clock(Counters())
+
+    def run(self) -> list[TrainResult | BaseException]:
+        tcfg, members = self.tcfg, self.members
+        resumed = self._resume_or_fit()
+        self.online = None
+        if self.env is not None:
+            head = StackedOnlineLAA(self.stacked, self.n_envs)
+            self.online = TensorDictSequential(head, RandomPolicy(self.env.action_spec))
         for member in members:
-            if not member.laa.scaling_fitted:
-                member.laa.fit_scaling(scaling_rollout(member.cfg))
-    stacked = StackedLAA([m.laa for m in members]).to(device)
-    params = stacked.parameters_in_order()
-    optimizer = make_optimizer(_Params(params), tcfg)
-    replay = StackedReplay(k_models, int(tcfg["buffer_size"]), device)
-    if resumed:
-        _restore(found, members, stacked, optimizer, replay, env, policy_stream, tcfg)
-    for member in members:
-        member.logger = make_logger(member.cfg, member.run_dir)
-        if resumed:
-            trim_csv_logs(member.run_dir / "logs", member.counters.frames)
-            if member.counters.round >= num_rounds:
-                member.logger = None
-    template_loss = make_loss_fn(stacked.template, tcfg)
-    online = (
-        TensorDictSequential(StackedOnlineLAA(stacked, n_envs), RandomPolicy(env.action_spec))
-        if env is not None
-        else None
-    )
-    with_state = tcfg["replay_state"] == "stored"
-    counters0 = members[0].counters
-    pbar = tqdm(
-        total=num_rounds * n_envs * episode_len * k_models,
-        initial=counters0.frames * k_models,
-        unit="frame",
-        disable=not tcfg["progress"],
-        desc=f"train {k_models} LAAs",
-    )
-    learning_starts = max(int(tcfg["learning_starts"]), 1)
-    updates_per_step = float(tcfg["updates_per_step"])
-    total_updates = int(num_rounds * episode_len * updates_per_step)
-    snapshots = sorted(int(u) for u in tcfg.get("snapshot_updates") or ())
-    batch_size = int(tcfg["batch_size"])
-    start = time.perf_counter()
-    clock = _Clock(counters0)
-    for _round in range(counters0.round, num_rounds):
-        td = env.reset() if env is not None else [m.env.reset() for m in members]
-        for steps in chunk_lengths(episode_len, int(tcfg["chunk_len"])):
-            if collect == "shared":
-                data, td = _collect_shared(
-                    online,
-                    env,
-                    td,
-                    steps,
-                    policy_stream,
-                    stacked,
-                    with_state,
-                    clock.segments,
-                    k_models,
-                    n_envs,
-                )
-            else:
-                data, td = _collect_separate(
-                    members, stacked, td, steps, with_state, clock.segments
-                )
-            replay.extend(data)
-            clock.advance(n_envs, steps, updates_per_step)
+            member.logger = make_logger(member.cfg, member.run_dir)
+            if resumed:
+                trim_csv_logs(member.run_dir / "logs", member.counters.frames)
+                if self.clock.slot(self.n_envs) >= self.plan.total_slots:
+                    member.logger = None  # finished already: a rerun logs nothing
+        self.template_loss = make_loss_fn(self.stacked.template, tcfg)
+        updates_per_step = float(tcfg["updates_per_step"])
+        self.total_updates = int(self.plan.total_slots * updates_per_step)
+        self.snapshots = sorted(int(u) for u in tcfg.get("snapshot_updates") or ())
+        frames_total = self.plan.total_slots * self.n_envs * self.k
+        pbar = tqdm(total=frames_total, initial=self.clock.frames * self.k, unit="frame",
+                    disable=not tcfg["progress"], desc=f"train {self.k} LAAs")  # fmt: skip
+        start = time.perf_counter()
+        slot, td = 0, None
+        for steps in self.plan.chunks:
+            if slot < self.clock.slot(self.n_envs):  # done before the resume point
+                slot += steps
+                continue
+            td = self._reset(td, slot)
+            data, td = self._collect(td, steps)
+            self.replay.extend(data)
+            self.clock.advance(self.n_envs, steps, updates_per_step)
             chunk_losses = []
-            while clock.credit >= 1:
-                clock.credit -= 1
-                if len(replay) < learning_starts:
-                    continue
-                losses = _update(
-                    members,
-                    stacked,
-                    params,
-                    optimizer,
-                    replay,
-                    template_loss,
-                    batch_size,
-                    tcfg,
-                    clock,
-                    total_updates,
-                    max_grad_norm,
-                )
-                chunk_losses.append(losses)
-            pbar.update(n_envs * steps * k_models)
-            _log_chunk(members, clock, chunk_losses, len(replay))
-        clock.round += 1
-        _end_round(
-            members,
-            stacked,
-            optimizer,
-            replay,
-            env,
-            policy_stream,
-            tcfg,
-            clock,
-            num_rounds,
-            snapshots,
-        )
-    pbar.close()
-    seconds = time.perf_counter() - start
-    results: list[TrainResult | BaseException] = []
-    for k, member in enumerate(members):
-        if member.failure is not None:
-            results.append(member.failure)
-            continue
-        if member.logger is not None:
-            member.logger.log_metrics({"train/seconds": seconds}, step=member.counters.frames)
-        laa = stacked.to_laa(k, member.laa)
-        ckpt = member.run_dir / CHECKPOINT_NAME
-        results.append(
-            TrainResult(
-                laa,
-                member.counters,
-                ckpt if ckpt.is_file() else None,
-                member.losses,
-                seconds,
-                resumed,
+            while self.clock.credit >= 1:
+                self.clock.credit -= 1
+                if len(self.replay) >= max(int(tcfg["learning_starts"]), 1):
+                    chunk_losses.append(self._update())
+            pbar.update(self.n_envs * steps * self.k)
+            _log_chunk(members, self.clock, chunk_losses, len(self.replay))
+            slot += steps
+            self._end_of_chunk(slot)
+        pbar.close()
+        return self._results(time.perf_counter() - start, resumed)
+
+    # --- set-up --------------------------------------------------------------------------
+    def _resume_or_fit(self) -> bool:
+        tcfg, members = self.tcfg, self.members
+        resume = tcfg["resume"]
+        found = _resume_points(members) if resume in ("auto", True) else [None] * self.k
+        pairs = list(zip(members, found, strict=True))
+        if resume is True and any(f is None for f in found):
+            missing = [str(m.run_dir / CHECKPOINT_NAME) for m, f in pairs if f is None]
+            raise FileNotFoundError(f"train.resume=true but no checkpoint at {', '.join(missing)}")
+        if any(f is not None for f in found) and any(f is None for f in found):
+            held = ", ".join(f"{m.run_dir}: {'yes' if f else 'no'}" for m, f in pairs)
+            raise CheckpointError(
+                f"some runs of this ensemble have a checkpoint and others not ({held})"
             )
-        )
-    return results
+        resumed = found[0] is not None
+        if not resumed:
+            for member in members:
+                if not member.laa.scaling_fitted:
+                    member.laa.fit_scaling(scaling_rollout(member.cfg))
+        self.stacked = StackedLAA([m.laa for m in members]).to(self.device)
+        self.params = self.stacked.parameters_in_order()
+        self.optimizer = make_optimizer(_Params(self.params), tcfg)
+        self.replay = StackedReplay(self.k, int(tcfg["buffer_size"]), self.device)
+        if resumed:
+            _restore(found, members, self.stacked, self.optimizer, self.replay, self.env,
+                     self.policy_stream, tcfg)  # fmt: skip
+            self.clock = _Clock(members[0].counters)
+        for member in members:
+            member.updates_at_round_start = member.counters.updates
+        return resumed
+
+    # --- collection --------------------------------------------------------------------
+    def _reset(self, td, slot: int):
+        """Start the episodes of the models whose episode starts at ``slot``."""
+        starting = self.plan.resets(slot)
+        if self.env is None:  # each model its own env stack
+            tds = td or [None] * self.k
+            return [m.env.reset() if go else t for m, t, go in zip(self.members, tds, starting,
+                                                                    strict=True)]  # fmt: skip
+        if all(starting) or td is None:
+            return self.env.reset()
+        if not any(starting):
+            return td
+        mask = torch.tensor(starting, device=td.device).repeat_interleave(self.n_envs)
+        td["_reset"] = mask.unsqueeze(-1)
+        return self.env.reset(td)
+
+    def _collect(self, td, steps: int):
+        with_state = self.tcfg["replay_state"] == "stored"
+        if self.env is None:
+            return _collect_separate(self.members, self.stacked, td, steps, with_state,
+                                     self.clock.segments)  # fmt: skip
+        return _collect_shared(self.online, self.env, td, steps, self.policy_stream, self.stacked,
+                               with_state, self.clock.segments, self.k, self.n_envs)  # fmt: skip
+
+    # --- updates -----------------------------------------------------------------------
+    def _update(self) -> torch.Tensor:
+        tcfg = self.tcfg
+        max_grad_norm = tcfg.get("max_grad_norm")
+        return _update(self.members, self.stacked, self.params, self.optimizer, self.replay,
+                       self.template_loss, int(tcfg["batch_size"]), tcfg, self.clock,
+                       self.total_updates, max_grad_norm)  # fmt: skip
+
+    # --- rounds, checkpoints -------------------------------------------------------------
+    def _end_of_chunk(self, slot: int) -> None:
+        """Count the rounds that end at ``slot``; snapshots; checkpoints at sync points."""
+        ended = self.plan.resets(slot)
+        for member, end in zip(self.members, ended, strict=True):
+            if end and member.alive:
+                member.counters.round += 1
+        if all(ended):
+            every = int(self.tcfg["checkpoint_every"])
+            last = slot == self.plan.total_slots
+            due = any(m.counters.round % every == 0 for m in self.members) if every > 0 else False
+            if every > 0 and (due or last):
+                for k, member in enumerate(self.members):
+                    if member.alive:
+                        self._checkpoint(k, member)
+        for k, (member, end) in enumerate(zip(self.members, ended, strict=True)):
+            if not (end and member.alive):
+                continue
+            start, now = member.updates_at_round_start, member.counters.updates
+            if any(start < u <= now for u in self.snapshots):
+                self._snapshot(k, member)
+            member.updates_at_round_start = now
+
+    def _checkpoint(self, k: int, member: Member) -> None:
+        laa = self.stacked.to_laa(k, member.laa)
+        opt = StateDictOf(_member_optimizer_state(self.optimizer, k))
+        keep = bool(self.tcfg["save_buffer"])
+        buffer = StateDictOf(self.replay.member_state_dict(k, self.tcfg)) if keep else None
+        rng = _member_rng(member, self.env, self.policy_stream)
+        payload = make_payload(member.cfg, laa, opt, buffer, member.counters, rng,
+                               save_buffer=keep)  # fmt: skip
+        save_checkpoint(member.run_dir / CHECKPOINT_NAME, payload)
+
+    def _snapshot(self, k: int, member: Member) -> None:
+        laa = self.stacked.to_laa(k, member.laa)
+        opt = StateDictOf(_member_optimizer_state(self.optimizer, k))
+        path = snapshot_path(member.run_dir, member.counters.updates)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        payload = make_payload(member.cfg, laa, opt, None, member.counters, {}, save_buffer=False)
+        save_checkpoint(path, payload)
+
+    def _results(self, seconds: float, resumed: bool) -> list[TrainResult | BaseException]:
+        results: list[TrainResult | BaseException] = []
+        for k, member in enumerate(self.members):
+            if member.failure is not None:
+                results.append(member.failure)
+                continue
+            if member.logger is not None:
+                member.logger.log_metrics({"train/seconds": seconds}, step=member.counters.frames)
+            laa = self.stacked.to_laa(k, member.laa)
+            ckpt = member.run_dir / CHECKPOINT_NAME
+            results.append(TrainResult(laa, member.counters, ckpt if ckpt.is_file() else None,
+                                       member.losses, seconds, resumed))  # fmt: skip
+        return results
 
 
 class _Params:
@@ -437,12 +479,15 @@ class _Params:
 
 class _Clock:
     """The counters the models share while they train in lockstep (copied to each alive
-    member's :class:`~laa_rl.train.Counters`)."""
+    member's :class:`~laa_rl.train.Counters`; the rounds are each model's own)."""
 
     def __init__(self, counters: Counters) -> None:
-        self.round, self.frames, self.updates = counters.round, counters.frames, counters.updates
+        self.frames, self.updates = counters.frames, counters.updates
         self.credit, self.segments = counters.credit, counters.segments
-        self.updates_at_round_start = counters.updates
+
+    def slot(self, n_envs: int) -> int:
+        """Slots collected so far (per env)."""
+        return self.frames // n_envs
 
     def advance(self, n_envs: int, steps: int, updates_per_step: float) -> None:
         self.segments += n_envs
@@ -450,7 +495,7 @@ class _Clock:
         self.credit += steps * updates_per_step
 
     def to(self, counters: Counters) -> None:
-        counters.round, counters.frames, counters.updates = self.round, self.frames, self.updates
+        counters.frames, counters.updates = self.frames, self.updates
         counters.credit, counters.segments = self.credit, self.segments
 
 
@@ -508,7 +553,7 @@ def _update(
         if member.alive and not finite[k]:
             member.failure = NonFiniteLossError(
                 f"non-finite loss {losses[k].item()} at update {clock.updates + 1} "
-                f"(round {clock.round}); stopped. Last good checkpoint kept: "
+                f"(round {member.counters.round}); stopped. Last good checkpoint kept: "
                 f"{_last_good(member)}"
             )
     alive = torch.tensor([m.alive for m in members], device=losses.device)
@@ -561,38 +606,6 @@ def _log_chunk(members, clock, chunk_losses, buffer_len) -> None:
 
 
 # --------------------------------------------------------------------------- checkpoints
-def _end_round(
-    members, stacked, optimizer, replay, env, policy_stream, tcfg, clock, num_rounds, snapshots
-) -> None:
-    every = int(tcfg["checkpoint_every"])
-    write = every > 0 and (clock.round % every == 0 or clock.round == num_rounds)
-    passed = any(clock.updates_at_round_start < u <= clock.updates for u in snapshots)
-    for k, member in enumerate(members):
-        if not member.alive:
-            continue
-        clock.to(member.counters)
-        if not (write or passed):
-            continue
-        laa = stacked.to_laa(k, member.laa)
-        opt = StateDictOf(_member_optimizer_state(optimizer, k))
-        if write:
-            keep = bool(tcfg["save_buffer"])
-            buffer = StateDictOf(replay.member_state_dict(k, tcfg)) if keep else None
-            rng = _member_rng(member, env, policy_stream)
-            payload = make_payload(
-                member.cfg, laa, opt, buffer, member.counters, rng, save_buffer=keep
-            )
-            save_checkpoint(member.run_dir / CHECKPOINT_NAME, payload)
-        if passed:
-            path = snapshot_path(member.run_dir, member.counters.updates)
-            path.parent.mkdir(parents=True, exist_ok=True)
-            payload = make_payload(
-                member.cfg, laa, opt, None, member.counters, {}, save_buffer=False
-            )
-            save_checkpoint(path, payload)
-    clock.updates_at_round_start = clock.updates
-
-
 def _member_optimizer_state(optimizer: torch.optim.Optimizer, k: int) -> dict:
     """Model ``k``'s rows of the stacked Adam state, as a lone run's Adam ``state_dict``."""
     full = optimizer.state_dict()
@@ -614,22 +627,22 @@ def _member_rng(member: Member, env, policy_stream) -> dict:
 
 
 def _resume_points(members) -> list:
-    """Each model's ``(path, checkpoint)`` at one common round (``None``: none at all)."""
+    """Each model's ``(path, checkpoint)`` at one common slot (``None``: none at all)."""
     found = [resume_checkpoint(m.run_dir) for m in members]
-    rounds = [f[1]["counters"]["round"] for f in found if f is not None]
+    rounds = [f[1]["counters"]["frames"] for f in found if f is not None]
     if not rounds or len(set(rounds)) == 1:
         return found
     target = min(rounds)
     aligned = []
     for member, point in zip(members, found, strict=True):
-        if point is not None and point[1]["counters"]["round"] != target:
+        if point is not None and point[1]["counters"]["frames"] != target:
             previous = member.run_dir / PREVIOUS_NAME
             ckpt = load_checkpoint(previous) if previous.is_file() else None
-            if ckpt is None or ckpt["counters"]["round"] != target:
+            if ckpt is None or ckpt["counters"]["frames"] != target:
                 raise CheckpointError(
-                    "the runs of this ensemble stopped at different rounds "
-                    f"({sorted(set(rounds))}) and {member.run_dir} keeps no checkpoint of "
-                    f"round {target}: train them alone"
+                    "the runs of this ensemble stopped at different points (frames "
+                    f"{sorted(set(rounds))}) and {member.run_dir} keeps no checkpoint at "
+                    f"{target} frames: train them alone"
                 )
             point = (previous, ckpt)
         aligned.append(point)
