@@ -31,6 +31,7 @@ BENCHMARKS = {
     "filters": "bench_filters.py",
     "eval": "bench_eval.py",
     "train": "bench_train.py",
+    "ensemble": "bench_ensemble.py",
     "profile": "profile_env.py",
 }
 

@@ -117,7 +117,10 @@ def test_the_replay_rows_are_lone_buffers():
     back = StackedReplay(2, 7)
     for i in range(2):
         back.load_member(i, lone[i].state_dict(), tcfg)
-    assert torch.equal(back.data["x"], replay.data["x"])
+    for i in range(2):
+        assert torch.equal(back.member_data(i)["x"], replay.member_data(i)["x"])
+        assert torch.equal(replay.gather(torch.tensor([[0, 6], [1, 2]]))["x"][i],
+                           replay.member_data(i)["x"][[0, 6] if i == 0 else [1, 2]])  # fmt: skip
     assert (back.cursor, back.length) == (replay.cursor, replay.length) == (5, 7)
     # each row is drawn by its own generator as TorchRL's RandomSampler draws
     gens = [torch.Generator().manual_seed(s) for s in (1, 2)]
@@ -173,6 +176,10 @@ def test_shared_collection_gives_each_model_its_own_network(tmp_path):
     # stationary mean ages 1.2 slots (p = 0.5, q = 0.9) and 49 (p = 0.02, q = 0.9); the
     # 50-slot episodes from a reset (age 0) keep the second one lower
     assert ages[0] < 4 and ages[1] > 10
+    # each model's scales are fitted on its own network's warm-up: the hold error of the
+    # stale network (its increments) is the larger
+    small, large = (r.model.delta_scale for r in results)
+    assert bool((small < large).all()), (small, large)
     assert all(r.counters.updates > 50 for r in results)
 
 

@@ -5,10 +5,11 @@ a lone run of it would (evaluation, ``metrics.json``), through Hydra's ``run_job
     python scripts/run.py -m +pq='glob(*)' seed=0,1,2 hydra/launcher=ensemble
 
 Jobs join a group when their configs differ only in ``network.p``, ``network.q`` and
-``seed`` (the ``eval`` section may differ too: each job is evaluated alone) and have the same
-episode plan; see ``docs/ensemble.md``. Every other job runs as the basic launcher runs it,
-after a line saying why. A grouped job runs ``laa_rl.jobs.run`` (the job of
-``scripts/run.py``) with its model's ensemble result in place of its training.
+``seed`` (the ``eval`` section may differ too: each job is evaluated alone) and their
+episode plans fit one clock (:func:`laa_rl.ensemble.batch_key`); see ``docs/ensemble.md``.
+Every other job runs as the basic launcher runs it, after a line saying why. A grouped job
+runs ``laa_rl.jobs.run`` (the job of ``scripts/run.py``) with its model's ensemble result in
+place of its training.
 """
 
 from __future__ import annotations

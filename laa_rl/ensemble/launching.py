@@ -25,7 +25,7 @@ log = logging.getLogger(__name__)
 
 ALONE_NO_PARTNER = (
     "no other job of this sweep differs from it only in "
-    f"{', '.join(MEMBER_SETTINGS)} with the same episode plan"
+    f"{', '.join(MEMBER_SETTINGS)} with an episode plan on the same clock"
 )
 
 
@@ -62,14 +62,14 @@ def plan_groups(
     buckets: dict[tuple, list[int]] = {}
     alone: dict[int, str] = {}
     for i, cfg in enumerate(cfgs):
+        reason = unbatchable_reason(cfg)
+        if reason:
+            alone[i] = reason
+            continue
         try:
             validate_config(cfg)
         except Exception as err:  # the job itself reports it, as a lone run would
             alone[i] = f"its config is refused ({err})"
-            continue
-        reason = unbatchable_reason(cfg)
-        if reason:
-            alone[i] = reason
             continue
         buckets.setdefault(batch_key(cfg), []).append(i)
     groups = []

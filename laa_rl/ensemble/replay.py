@@ -14,6 +14,7 @@ and :meth:`StackedReplay.load_member` reads one back: checkpoints are interchang
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 
 import torch
@@ -26,7 +27,13 @@ INDEX_KEY = "index"
 
 
 class StackedReplay:
-    """K replay buffers of ``capacity`` experiences each, written and sampled together."""
+    """K replay buffers of ``capacity`` experiences each, written and sampled together.
+
+    The floating-point fields (what the loss reads) are packed side by side in one
+    ``[K, capacity, F]`` tensor, so a sample is one gather of whole rows (one cache line
+    each, not one per field); the others (``is_init``, ``traj``) are kept apart and only
+    read back for a lone run's buffer.
+    """
 
     def __init__(self, num_models: int, capacity: int, device: torch.device | str = "cpu"):
         if capacity < 1:
@@ -34,7 +41,9 @@ class StackedReplay:
         self.num_models = int(num_models)
         self.capacity = int(capacity)
         self.device = torch.device(device)
-        self.data: TensorDictBase | None = None
+        self.packed: torch.Tensor | None = None  # [K, capacity, F] float fields
+        self.fields: list[tuple[str, tuple[int, ...]]] = []  # (name, shape) in packing order
+        self.other: TensorDictBase | None = None  # [K, capacity] non-float fields
         self.cursor = 0  # next cell written
         self.write_count = 0  # experiences written per model, ever
         self.length = 0  # experiences held per model
@@ -43,28 +52,43 @@ class StackedReplay:
         return self.length
 
     def _allocate(self, like: TensorDictBase) -> None:
-        row = like[:, 0]
-        self.data = TensorDict(
-            {
-                k: torch.zeros(
-                    self.num_models, self.capacity, *v.shape[1:], dtype=v.dtype, device=self.device
-                )
-                for k, v in row.items(include_nested=True, leaves_only=True)
-            },
-            batch_size=[self.num_models, self.capacity],
-        )
+        k, c = self.num_models, self.capacity
+        floats = {n: v for n, v in like.items() if v.is_floating_point()}
+        self.fields = [(n, tuple(v.shape[2:])) for n, v in sorted(floats.items())]
+        width = sum(math.prod(shape) for _, shape in self.fields)
+        dtype = next(iter(floats.values())).dtype
+        self.packed = torch.zeros(k, c, width, dtype=dtype, device=self.device)
+        self.other = TensorDict(
+            {n: torch.zeros(k, c, *v.shape[2:], dtype=v.dtype, device=self.device)
+             for n, v in like.items() if not v.is_floating_point()},
+            batch_size=[k, c],
+        )  # fmt: skip
+
+    def _pack(self, data: TensorDictBase) -> torch.Tensor:
+        lead = data.batch_size
+        parts = [data.get(n).reshape(*lead, -1) for n, _ in self.fields]
+        return torch.cat(parts, dim=-1).to(self.device)
+
+    def _unpack(self, packed: torch.Tensor) -> TensorDict:
+        lead, out, start = packed.shape[:-1], {}, 0
+        for name, shape in self.fields:
+            width = math.prod(shape)
+            out[name] = packed[..., start : start + width].reshape(*lead, *shape)
+            start += width
+        return TensorDict(out, batch_size=lead)
 
     def extend(self, data: TensorDictBase) -> None:
         """Append ``data`` ``[K, M]`` (model k's M new experiences in row k)."""
         if data.batch_size[0] != self.num_models:
             raise ValueError(
-                f"expected {self.num_models} rows (one per model), got {data.batch_size}"
+                f"expected {self.num_models} rows (one a model), got {data.batch_size}"
             )
-        if self.data is None:
+        if self.packed is None:
             self._allocate(data)
         m = data.batch_size[1]
         cells = (self.cursor + torch.arange(m, device=self.device)) % self.capacity
-        self.data[:, cells] = data.to(self.device)
+        self.packed[:, cells] = self._pack(data)
+        self.other[:, cells] = data.select(*self.other.keys()).to(self.device)
         self.cursor = (self.cursor + m) % self.capacity
         self.write_count += m
         self.length = min(self.length + m, self.capacity)
@@ -77,16 +101,23 @@ class StackedReplay:
         return torch.stack(rows).to(self.device)
 
     def gather(self, cells: torch.Tensor) -> TensorDictBase:
-        """The experiences at ``cells`` ``[K, B]``, model k's from row k: ``[K, B]``."""
-        rows = torch.arange(self.num_models, device=self.device).unsqueeze(-1)
-        return self.data[rows, cells]
+        """The floating-point fields at ``cells`` ``[K, B]``, model k's from row k."""
+        flat = self.packed.reshape(-1, self.packed.shape[-1])
+        rows = torch.arange(self.num_models, device=self.device).unsqueeze(-1) * self.capacity
+        return self._unpack(flat[(rows + cells).reshape(-1)].reshape(*cells.shape, -1))
+
+    def member_data(self, k: int) -> TensorDict:
+        """Model ``k``'s stored experiences (every field), oldest cell first."""
+        data = self._unpack(self.packed[k, : self.length])
+        data.update(self.other[k, : self.length])
+        return data
 
     # --- a lone run's buffer ---------------------------------------------------------------
     def member_state_dict(self, k: int, tcfg: Mapping) -> dict:
         """Model ``k``'s buffer as the ``state_dict`` of a lone run's replay buffer."""
         buffer = make_replay_buffer(tcfg)
         if self.length:
-            buffer.extend(self.data[k, : self.length].to("cpu").clone())
+            buffer.extend(self.member_data(k).to("cpu").clone())
         state = buffer.state_dict()
         state["_writer"]["_cursor"] = self.cursor
         state["_writer"]["_write_count"] = self.write_count
@@ -108,9 +139,10 @@ class StackedReplay:
         if not length:
             return
         stored = buffer.storage[:length].exclude(INDEX_KEY)
-        if self.data is None:
+        if self.packed is None:
             self._allocate(stored.unsqueeze(0).expand(self.num_models, length))
-        self.data[k, :length] = stored.to(self.device)
+        self.packed[k, :length] = self._pack(stored)
+        self.other[k, :length] = stored.select(*self.other.keys()).to(self.device)
         self.length, self.cursor, self.write_count = length, cursor, write_count
 
 

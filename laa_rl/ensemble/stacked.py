@@ -36,9 +36,9 @@ class PythonCellLAA(LAA):
     rounding: the fused kernel sums the gates in another order). With
     ``carry_lstm_state=False`` the incoming ``(h, c)`` are zero by construction (the LAA
     zeroes them every slot, the zero-state replay starts from zeros), so the recurrent
-    product and the forget gate are skipped: ``weight_hh`` then gets no gradient from the
-    graph (a lone LAA's is exactly 0), which the trainer fills with zeros so that Adam's
-    weight decay reaches it as in a lone run.
+    product and the forget gate's rows are skipped: their gradients, exactly 0 in a lone
+    LAA, come out 0 (the forget rows) or absent (``weight_hh``, which the trainer fills with
+    zeros so that Adam's weight decay reaches it as in a lone run).
     """
 
     def step(
@@ -52,17 +52,21 @@ class PythonCellLAA(LAA):
         """One slot, differentiable: ``(y^(t), h(t), c(t))``, any leading batch shape."""
         x = self.features(prev, y_tilde, age)
         cell = self.lstm
-        gates = F.linear(x, cell.weight_ih, cell.bias_ih)
         if self.carry_lstm_state:
+            gates = F.linear(x, cell.weight_ih, cell.bias_ih)
             gates = gates + F.linear(h, cell.weight_hh, cell.bias_hh)
-        else:  # (h, c) are zero at every slot: h W_hh^T is 0, the forget gate multiplies 0
-            gates = gates + cell.bias_hh
-        in_gate, forget_gate, cell_gate, out_gate = gates.chunk(4, dim=-1)
-        c_new = torch.sigmoid(in_gate) * torch.tanh(cell_gate)
-        if self.carry_lstm_state:
-            c_new = torch.sigmoid(forget_gate) * c + c_new
-        h = torch.sigmoid(out_gate) * torch.tanh(c_new)
-        c = c_new
+            in_gate, forget_gate, cell_gate, out_gate = gates.chunk(4, dim=-1)
+            c = torch.sigmoid(forget_gate) * c + torch.sigmoid(in_gate) * torch.tanh(cell_gate)
+        else:  # (h, c) are zero: h W_hh^T is 0 and the forget gate multiplies 0, so only the
+            # rows of the input, cell and output gates are computed
+            hidden = self.hidden_size
+            keep = torch.cat([torch.arange(hidden), torch.arange(2 * hidden, 4 * hidden)])
+            keep = keep.to(x.device)
+            bias = cell.bias_ih.index_select(-1, keep) + cell.bias_hh.index_select(-1, keep)
+            gates = F.linear(x, cell.weight_ih.index_select(-2, keep), bias)
+            in_gate, cell_gate, out_gate = gates.chunk(3, dim=-1)
+            c = torch.sigmoid(in_gate) * torch.tanh(cell_gate)
+        h = torch.sigmoid(out_gate) * torch.tanh(c)
         out = self.fc2(torch.relu(self.fc1(h)))
         return self.decode(out, y_tilde, age), h, c
 
@@ -87,9 +91,9 @@ class StackedLAA(nn.Module):
     """K LAAs of one architecture with their parameters and buffers stacked on dim 0.
 
     Args:
-        members: the K LAAs (same sizes and input form; their scales may differ).
-        loss_fn: ``(laa, batch) -> scalar``, e.g. ``lambda laa, b: make_loss_fn(laa, tcfg)(b)``
-            built on the template; evaluated per model under ``vmap``.
+        members: the K LAAs (same sizes and input form; their scales may differ). Their
+            weights and buffers are copied; ``template`` (a :class:`PythonCellLAA` of the
+            same settings) is what ``functional_call`` runs with model k's tensors.
     """
 
     def __init__(self, members: Sequence[LAA]) -> None:

@@ -4,9 +4,12 @@ over the models.
     results = train_ensemble([cfg_1, ..., cfg_K], [run_dir_1, ..., run_dir_K])
 
 The configs may differ in ``network.p``, ``network.q`` and ``seed`` only
-(:func:`check_batchable` says why not otherwise), and their episode plans
-(:func:`laa_rl.episodes.episode_plan`, which the network's mean age can lengthen) must be
-the same: the K runs then take their rounds, chunks and gradient steps in lockstep.
+(:func:`check_batchable` says why not otherwise; ``train.replay=transition``). Their
+episode plans (:func:`laa_rl.episodes.episode_plan`, which the network's mean age can
+lengthen) must give the same total slots and either the same episode length or lengths
+that ``train.chunk_len`` divides (:class:`Plan`): the K runs then take their chunks and
+gradient steps in lockstep, each model's envs starting their episodes on its own
+boundaries (a partial reset of the shared env batch).
 
 What is shared and what is each model's
 ---------------------------------------
@@ -19,8 +22,10 @@ What is shared and what is each model's
   and seeded as its lone run's, with its own stream for the controls: model k's
   experiences, mini-batches and updates are then those of its lone run, to float rounding
   (the batched cell sums in another order).
-* **Each model's own**: its parameters and fitted scales (its own warm-up rollout,
-  :func:`laa_rl.episodes.scaling_rollout`, as a lone run), its row of the replay memory
+* **Each model's own**: its parameters and fitted scales (fitted on its own warm-up
+  episodes: with ``collect="separate"`` its lone run's,
+  :func:`laa_rl.episodes.scaling_rollout`; with ``shared``, its envs of warm-ups batched
+  over the models, :func:`shared_scaling`), its row of the replay memory
   (:class:`~laa_rl.ensemble.replay.StackedReplay`), its Adam moments (one Adam over the
   stacked parameters: Adam is elementwise, so that is K Adams), its learning rate schedule
   (the same function of the same step count for all), its random stream for the
@@ -39,9 +44,15 @@ Files: each model's run directory receives what its lone run writes there
 that model's LAA ``state_dict``, Adam state, replay buffer, counters and RNG states, in the
 lone format, so :func:`laa_rl.train.train` resumes it and ``+experiment=evaluate`` loads it.
 The checkpoint's ``rng`` also holds an ``ensemble`` entry (the shared collection's stream),
-which a lone run ignores. Resuming an ensemble resumes every model from its checkpoint at
-the same round (a kill between two models' checkpoint writes leaves some one round ahead:
-those resume from ``checkpoint.prev.pt``).
+which a lone run ignores. Checkpoints are written at the slots where every model ends a
+round (*sync points*: every round when the plans agree), for each model as its
+``train.checkpoint_every`` asks. Resuming an ensemble resumes every model from its
+checkpoint at the same sync point (a kill between two models' checkpoint writes leaves
+some one sync point ahead: those resume from ``checkpoint.prev.pt``).
+
+Device: ``device=cuda`` puts the env batch, the replay memory, the stacked models and the
+update on the GPU (float32); the mini-batch indices are drawn on the CPU (each model's
+stream) and moved, and the random controls then draw from CUDA's generator.
 
 ``TrainResult.seconds`` is the ensemble's wall time (each model's share is not separable).
 """
@@ -74,7 +85,7 @@ from laa_rl.checkpoint import (
 )
 from laa_rl.ensemble.replay import StackedReplay, StateDictOf
 from laa_rl.ensemble.stacked import StackedLAA, StackedOnlineLAA
-from laa_rl.episodes import chunk_lengths, episode_plan, scaling_rollout
+from laa_rl.episodes import SCALING_SEED_OFFSET, chunk_lengths, episode_plan, scaling_rollout
 from laa_rl.estimators.laa import LAA
 from laa_rl.factories import (
     config_dict,
@@ -256,8 +267,11 @@ def train_ensemble(
     with torch.random.fork_rng(devices=[]):
         saved_python, saved_numpy = random.getstate(), np.random.get_state()  # noqa: NPY002
         try:
+            device = torch.device(str(cfgs[0].device))
             members, env, policy_stream = _build(cfgs, run_dirs, collect, int(tcfg["num_envs"]))
-            loop = _Loop(members, env, policy_stream, tcfg, plan, torch.device(str(cfgs[0].device)))
+            for member in members:
+                member.laa.to(device)
+            loop = _Loop(members, env, policy_stream, tcfg, plan, device)
             return loop.run()
         finally:
             random.setstate(saved_python)
@@ -289,12 +303,45 @@ def _build(cfgs, run_dirs, collect, n_envs):
     if collect == "separate":
         return members, None, None
     seed = group_seed([int(c.seed) for c in cfgs])
-    shared = OmegaConf.create(config_dict(cfgs[0]))
-    shared.network.p = [float(c.network.p) for c in cfgs for _ in range(n_envs)]
-    shared.network.q = [float(c.network.q) for c in cfgs for _ in range(n_envs)]
-    env = make_train_env(shared, num_envs=n_envs * len(cfgs), seed=seed)
+    env = make_train_env(_shared_config(cfgs, n_envs), num_envs=n_envs * len(cfgs), seed=seed)
     env.append_transform(members[0].laa.make_tensordict_primer())
     return members, env, torch.Generator().manual_seed(seed)
+
+
+#: the most envs one shared warm-up rollout runs (its memory grows with envs x slots)
+WARMUP_ENVS = 1024
+
+
+def shared_scaling(members: Sequence[Member]) -> None:
+    """Fit every model's scales on warm-ups batched over the models: each model's
+    ``train.scaling_envs`` envs on its own network, ``train.scaling_warmup`` slots, as
+    :func:`laa_rl.episodes.scaling_rollout` (random controls), in rollouts of at most
+    :data:`WARMUP_ENVS` envs, seeded from the models' seeds (the same distribution as a
+    lone run's warm-up, other draws)."""
+    cfg0 = members[0].cfg
+    envs, slots = int(cfg0.train.scaling_envs), int(cfg0.train.scaling_warmup)
+    per_rollout = max(1, WARMUP_ENVS // envs)
+    unfitted = [m for m in members if not m.laa.scaling_fitted]  # as a lone run: given scales
+    for start in range(0, len(unfitted), per_rollout):
+        part = unfitted[start : start + per_rollout]
+        seed = group_seed([int(m.cfg.seed) for m in part]) + SCALING_SEED_OFFSET
+        env = make_train_env(_shared_config([m.cfg for m in part], envs), num_envs=envs * len(part),
+                             seed=seed)  # fmt: skip
+        with torch.random.fork_rng(devices=[]), torch.no_grad():
+            torch.manual_seed(seed)
+            rollout = env.rollout(max(slots, 2), RandomPolicy(env.action_spec),
+                                  break_when_any_done=False)  # fmt: skip
+        rollout = rollout.reshape(len(part), envs, -1)
+        for k, member in enumerate(part):
+            member.laa.fit_scaling(rollout[k])
+
+
+def _shared_config(cfgs: Sequence[DictConfig], envs_per_model: int) -> DictConfig:
+    """The first config with a per-env network: model k's p, q on its envs."""
+    shared = OmegaConf.create(config_dict(cfgs[0]))
+    shared.network.p = [float(c.network.p) for c in cfgs for _ in range(envs_per_model)]
+    shared.network.q = [float(c.network.q) for c in cfgs for _ in range(envs_per_model)]
+    return shared
 
 
 class _Loop:
@@ -364,9 +411,12 @@ class _Loop:
             )
         resumed = found[0] is not None
         if not resumed:
-            for member in members:
-                if not member.laa.scaling_fitted:
-                    member.laa.fit_scaling(scaling_rollout(member.cfg))
+            if self.env is None:  # as each lone run: its own warm-up
+                for member in members:
+                    if not member.laa.scaling_fitted:
+                        member.laa.fit_scaling(scaling_rollout(member.cfg))
+            else:
+                shared_scaling(members)
         self.stacked = StackedLAA([m.laa for m in members]).to(self.device)
         self.params = self.stacked.parameters_in_order()
         self.optimizer = make_optimizer(_Params(self.params), tcfg)
@@ -462,8 +512,16 @@ class _Loop:
                 member.logger.log_metrics({"train/seconds": seconds}, step=member.counters.frames)
             laa = self.stacked.to_laa(k, member.laa)
             ckpt = member.run_dir / CHECKPOINT_NAME
-            results.append(TrainResult(laa, member.counters, ckpt if ckpt.is_file() else None,
-                                       member.losses, seconds, resumed))  # fmt: skip
+            results.append(
+                TrainResult(
+                    model=laa,
+                    counters=member.counters,
+                    checkpoint=ckpt if ckpt.is_file() else None,
+                    losses=member.losses,
+                    seconds=seconds,
+                    resumed=resumed,
+                )
+            )
         return results
 
 

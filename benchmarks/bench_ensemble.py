@@ -1,0 +1,181 @@
+"""Benchmark: a sweep's models trained by the ensemble launcher vs the basic launcher.
+
+    python benchmarks/bench_ensemble.py                       # Fig. 4's six with-age models
+    python benchmarks/bench_ensemble.py --seeds 3 --skip-basic
+    python benchmarks/bench_ensemble.py --device cuda         # the same on a GPU
+
+The jobs are Fig. 4's with-age linear-vehicle models (``+experiment=fig4_age_vs_noage
+system=linear_vehicle estimator.use_age=true``, the six ``pq`` settings, ``--seeds`` seeds
+each) at the quick budget scaled by ``--episode-len`` (quick: 1000 slots an episode, 4
+rounds; the default 250 keeps 4 rounds of 250 slots: a quarter of the updates). Both
+sides run in this process, one after the other, one torch thread:
+
+* **basic**: each job as the basic launcher runs it, ``laa_rl.jobs.run`` (train, evaluate,
+  write), one by one; its mean is "one model";
+* **ensemble**: what ``hydra/launcher=ensemble`` does: the groups of
+  :func:`laa_rl.ensemble.launching.plan_groups` trained by ``train_ensemble`` and every job
+  finished by ``laa_rl.jobs.run`` (its evaluation), the others alone.
+
+Printed: wall seconds of each side, training and evaluation apart, and the ratios to one
+model. ``--json`` also writes them. The paper-budget line (``--paper-rate``) times
+``--paper-slots`` slots of ``train=paper``'s loop (one env a model, one update a slot) for
+one model alone and for the six settings in one ensemble, and multiplies by the preset's
+planned slots (200 x 40000 = 8e6 updates a model).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+from hydra import compose, initialize_config_dir
+
+from laa_rl.ensemble import train_ensemble
+from laa_rl.ensemble.launching import plan_groups
+from laa_rl.jobs import run
+from laa_rl.train import train
+
+CONF = str(Path(__file__).resolve().parents[1] / "conf")
+PQ = ("q03_p001", "q03_p01", "q03_p0297", "q05_p001", "q05_p03", "q05_p0499")
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--seeds", type=int, default=1, help="seeds per setting")
+    ap.add_argument("--episode-len", type=int, default=250, help="slots (quick: 1000)")
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--collect", default="shared", choices=("shared", "separate"))
+    ap.add_argument("--skip-basic", action="store_true", help="ensemble side only")
+    ap.add_argument("--basic-jobs", type=int, default=None, help="time only the first N")
+    ap.add_argument("--paper-rate", action="store_true", help="the train=paper cost line")
+    ap.add_argument("--paper-slots", type=int, default=500, help="slots timed for it")
+    ap.add_argument("--json", type=Path, default=None)
+    return ap.parse_args(argv)
+
+
+def job_configs(args) -> list:
+    overrides = [
+        "+experiment=fig4_age_vs_noage", "system=linear_vehicle", "estimator.use_age=true",
+        "train=quick", "eval=quick", "logger.backend=none", "train.progress=false",
+        f"train.episode_len={args.episode_len}", f"device={args.device}", "num_threads=1",
+    ]  # fmt: skip
+    cfgs = []
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        for seed in range(args.seeds):
+            for pq in PQ:
+                cfgs.append(compose("config", overrides=[*overrides, f"pq={pq}", f"seed={seed}"]))
+    return cfgs
+
+
+def basic(cfgs, root: Path) -> dict:
+    """Each job alone: train + evaluate, timed apart."""
+    train_s, total_s, scores = [], [], []
+    for i, cfg in enumerate(cfgs):
+        start = time.perf_counter()
+        metrics = run(cfg, root / f"basic{i}")
+        total_s.append(time.perf_counter() - start)
+        train_s.append(metrics["train"]["seconds"])
+        scores.append(laa_score(metrics))
+    return {"jobs": len(cfgs), "total_s": sum(total_s), "per_job_s": total_s,
+            "train_loop_s": train_s, "laa": scores}  # fmt: skip
+
+
+def laa_score(metrics: dict) -> list:
+    """``[rmse, ci_low, ci_high]`` of the LAA on its training network, true age."""
+    setting = next(s for s in metrics["settings"] if s.get("age_key", "age") == "age")
+    laa = setting["estimators"]["laa"]
+    return [laa["rmse_total"], *laa["rmse_total_ci95"]]
+
+
+def ensemble(cfgs, root: Path, collect: str) -> dict:
+    """The ensemble launcher's work: groups trained together, every job finished alone."""
+    start = time.perf_counter()
+    groups, alone = plan_groups(cfgs, max_models=64)
+    trained = {}
+    for members in groups:
+        dirs = [root / f"ens{i}" for i in members]
+        results = train_ensemble([cfgs[i] for i in members], dirs, collect=collect)
+        trained.update(zip(members, results, strict=True))
+    train_done = time.perf_counter()
+    scores = []
+    for i, cfg in enumerate(cfgs):
+        if i in trained:
+            metrics = run(cfg, root / f"ens{i}", train_fn=lambda _c, _d, r=trained[i]: r)
+        else:
+            metrics = run(cfg, root / f"ens{i}")
+        scores.append(laa_score(metrics))
+    end = time.perf_counter()
+    return {"jobs": len(cfgs), "groups": [len(g) for g in groups], "alone": len(alone),
+            "train_s": train_done - start, "total_s": end - start, "laa": scores}  # fmt: skip
+
+
+def paper_rate(args) -> dict:
+    """Seconds per slot of ``train=paper`` (one env a model, an update every slot) for one
+    model trained alone (``laa_rl.train.train``) and the six settings in one ensemble,
+    timed over ``--paper-slots`` slots of the real loop (after the scale warm-up), and what
+    the preset's planned slots cost at those rates."""
+    overrides = [
+        "train=paper", "logger.backend=none", "train.progress=false", "num_threads=1",
+        "train.episodes=1", f"train.episode_len={args.paper_slots}", "train.learning_starts=1",
+        "train.scaling_envs=16", "train.scaling_warmup=50", "train.buffer_size=100000",
+        f"device={args.device}",
+    ]  # fmt: skip
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        paper = compose("config", overrides=["train=paper"])
+        cfgs = [compose("config", overrides=[*overrides, f"+pq={pq}"]) for pq in PQ]
+    planned = int(paper.train.episodes) * int(paper.train.episode_len)  # slots = updates
+    with tempfile.TemporaryDirectory() as tmp:
+        lone = train(cfgs[1], Path(tmp) / "lone")
+        together = train_ensemble(cfgs, [Path(tmp) / f"e{i}" for i in range(len(cfgs))])
+    lone_s = lone.seconds / args.paper_slots
+    ens_s = together[0].seconds / args.paper_slots
+    return {
+        "planned_slots": planned,
+        "lone_s_per_slot": lone_s,
+        "ensemble6_s_per_slot": ens_s,
+        "one_model_hours": lone_s * planned / 3600,
+        "six_alone_hours": 6 * lone_s * planned / 3600,
+        "six_ensemble_hours": ens_s * planned / 3600,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    torch.set_num_threads(1)
+    result: dict = {"device": args.device, "episode_len": args.episode_len, "seeds": args.seeds}
+    if args.paper_rate:
+        result["paper"] = paper_rate(args)
+        print(json.dumps(result["paper"], indent=2))
+    else:
+        cfgs = job_configs(args)
+        with tempfile.TemporaryDirectory() as tmp:
+            root = Path(tmp)
+            if not args.skip_basic:
+                result["basic"] = basic(cfgs[: args.basic_jobs], root)
+                one = result["basic"]["total_s"] / result["basic"]["jobs"]
+                result["one_model_s"] = one
+                print(f"basic: {result['basic']['jobs']} jobs {result['basic']['total_s']:.1f} s, "
+                      f"one model {one:.1f} s")  # fmt: skip
+            result["ensemble"] = ensemble(cfgs, root, args.collect)
+            ens = result["ensemble"]
+            print(f"ensemble: {ens['jobs']} jobs (groups {ens['groups']}, {ens['alone']} alone) "
+                  f"{ens['total_s']:.1f} s (training {ens['train_s']:.1f} s)")  # fmt: skip
+            if "one_model_s" in result:
+                print(f"ensemble / one model: {ens['total_s'] / result['one_model_s']:.2f}x")
+                pairs = zip(result["basic"]["laa"], ens["laa"], strict=False)  # --basic-jobs
+                for i, (alone, together) in enumerate(pairs):
+                    inside = alone[1] <= together[0] <= alone[2]
+                    print(f"  job {i}: LAA RMSE alone {alone[0]:.4g} [{alone[1]:.4g}, "
+                          f"{alone[2]:.4g}], in the ensemble {together[0]:.4g}"
+                          f"{'' if inside else '  (outside)'}")  # fmt: skip
+    if args.json is not None:
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
