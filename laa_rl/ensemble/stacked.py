@@ -56,7 +56,7 @@ class PythonCellLAA(LAA):
             gates = F.linear(x, cell.weight_ih, cell.bias_ih)
             gates = gates + F.linear(h, cell.weight_hh, cell.bias_hh)
             in_gate, forget_gate, cell_gate, out_gate = gates.chunk(4, dim=-1)
-            c = torch.sigmoid(forget_gate) * c + torch.sigmoid(in_gate) * torch.tanh(cell_gate)
+            c = torch.sigmoid(forget_gate) * c + torch.sigmoid(in_gate) * _tanh(cell_gate)
         else:  # (h, c) are zero: h W_hh^T is 0 and the forget gate multiplies 0, so only the
             # rows of the input, cell and output gates are computed
             hidden = self.hidden_size
@@ -65,10 +65,16 @@ class PythonCellLAA(LAA):
             bias = cell.bias_ih.index_select(-1, keep) + cell.bias_hh.index_select(-1, keep)
             gates = F.linear(x, cell.weight_ih.index_select(-2, keep), bias)
             in_gate, cell_gate, out_gate = gates.chunk(3, dim=-1)
-            c = torch.sigmoid(in_gate) * torch.tanh(cell_gate)
-        h = torch.sigmoid(out_gate) * torch.tanh(c)
+            c = torch.sigmoid(in_gate) * _tanh(cell_gate)
+        h = torch.sigmoid(out_gate) * _tanh(c)
         out = self.fc2(torch.relu(self.fc1(h)))
         return self.decode(out, y_tilde, age), h, c
+
+
+def _tanh(x: torch.Tensor) -> torch.Tensor:
+    """``tanh(x)`` as ``2 sigmoid(2 x) - 1``: the same function (to float rounding), and
+    torch's CPU ``sigmoid`` kernel is several times faster than its ``tanh``."""
+    return torch.sigmoid(2.0 * x) * 2.0 - 1.0
 
 
 class _Call(nn.Module):
