@@ -4,6 +4,7 @@ lone run is, each run directory what its lone run writes."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -17,7 +18,7 @@ from laa_rl.ensemble.replay import StackedReplay
 from laa_rl.estimators.laa import LAA
 from laa_rl.factories import make_replay_buffer
 from laa_rl.losses import make_loss_fn
-from laa_rl.train import NonFiniteLossError, train
+from laa_rl.train import DivergedError, NonFiniteLossError, TrainResult, train
 
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
 SMALL = [
@@ -230,7 +231,10 @@ def test_models_of_different_episode_plans_train_together_as_their_lone_runs(tmp
         for key, value in solo.model.state_dict().items():
             torch.testing.assert_close(ens.model.state_dict()[key], value, rtol=1e-4, atol=1e-5)
     shared = train_ensemble(cfgs, [tmp_path / "s0", tmp_path / "s1"])
-    assert [r.counters for r in shared] == [r.counters for r in lone]
+    # the same plan; the first loss (the divergence test's unit) is of other draws
+    counts = [replace(r.counters, first_loss=None) for r in shared]
+    assert counts == [replace(r.counters, first_loss=None) for r in lone]
+    assert all(r.counters.first_loss > 0 for r in shared)
 
 
 def test_a_nan_in_one_model_stops_that_model_only(tmp_path, monkeypatch):
@@ -257,6 +261,27 @@ def test_a_nan_in_one_model_stops_that_model_only(tmp_path, monkeypatch):
         torch.testing.assert_close(ok.model.state_dict()[key], value, rtol=1e-5, atol=1e-6)
     b = torch.load(dirs[1] / "checkpoint.pt", weights_only=False)
     assert b["counters"]["updates"] < 40  # model 1 keeps its last good checkpoint
+
+
+def test_an_exploding_loss_in_one_model_stops_that_model_only(tmp_path, monkeypatch):
+    """divergence.loss_factor as in a lone run: a finite loss 1e12 x the first stops it."""
+    real_losses = StackedLAA.losses
+    calls = []
+
+    def exploding(self, loss_fn, batch):
+        losses = real_losses(self, loss_fn, batch)
+        calls.append(1)
+        if len(calls) >= 30:  # model 1's loss explodes (finite) at its 30th update
+            losses = torch.where(torch.arange(len(losses)) == 1, losses * 1e12, losses)
+        return losses
+
+    monkeypatch.setattr(StackedLAA, "losses", exploding)
+    cfgs = [cfg_of("seed=3"), cfg_of("seed=4", "network.p=0.2")]
+    results = train_ensemble(cfgs, [tmp_path / "a", tmp_path / "b"], collect="separate")
+    assert isinstance(results[1], DivergedError)
+    assert not isinstance(results[1], NonFiniteLossError)
+    assert "at update 30" in str(results[1]) and "divergence.loss_factor" in str(results[1])
+    assert isinstance(results[0], TrainResult)
 
 
 def test_jobs_that_cannot_batch_are_refused_naming_the_setting():

@@ -101,7 +101,14 @@ from laa_rl.factories import (
 from laa_rl.losses import make_loss_fn
 from laa_rl.rng import rng_state, set_rng_state
 from laa_rl.rundir import trim_csv_logs
-from laa_rl.train import Counters, NonFiniteLossError, TrainResult, experiences, snapshot_path
+from laa_rl.train import (
+    Counters,
+    DivergedError,
+    NonFiniteLossError,
+    TrainResult,
+    experiences,
+    snapshot_path,
+)
 
 COLLECT_MODES = ("shared", "separate")
 #: the settings the models of one ensemble may differ in
@@ -590,6 +597,26 @@ def _collect_separate(members, stacked, tds, steps, with_state, segments):
 
 
 # --------------------------------------------------------------------------- updates
+def _loss_check(member: Member, loss: float, update: int) -> DivergedError | None:
+    """The lone run's divergence test (``divergence.loss_factor`` x the model's first
+    loss, :func:`laa_rl.train.train`) for one model: its error, or None (the first loss
+    is recorded)."""
+    counters = member.counters
+    if counters.first_loss is None:
+        counters.first_loss = loss
+        return None
+    factor = OmegaConf.select(member.cfg, "divergence.loss_factor")
+    if factor is None or counters.first_loss <= 0 or loss <= factor * counters.first_loss:
+        return None
+    return DivergedError(
+        f"training diverged: loss {loss:.4g} at update {update} (round {counters.round}) is "
+        f"above divergence.loss_factor={factor:g} x the first update's loss "
+        f"{counters.first_loss:.4g}; stopped. Last good checkpoint kept: {_last_good(member)}. "
+        f"Lower train.lr (now {member.cfg.train.lr}), or clip the gradients "
+        "(train.max_grad_norm)"
+    )
+
+
 def _update(
     members,
     stacked,
@@ -607,13 +634,16 @@ def _update(
     cells = replay.sample_indices([m.generator for m in members], batch_size)
     losses = stacked.losses(lambda laa, b: template_loss(b), replay.gather(cells))
     finite = torch.isfinite(losses).tolist()
+    values = losses.detach().tolist()
     for k, member in enumerate(members):
         if member.alive and not finite[k]:
             member.failure = NonFiniteLossError(
-                f"non-finite loss {losses[k].item()} at update {clock.updates + 1} "
+                f"non-finite loss {values[k]} at update {clock.updates + 1} "
                 f"(round {member.counters.round}); stopped. Last good checkpoint kept: "
                 f"{_last_good(member)}"
             )
+        elif member.alive:
+            member.failure = _loss_check(member, values[k], clock.updates + 1)
     alive = torch.tensor([m.alive for m in members], device=losses.device)
     set_lr(optimizer, scheduled_lr(tcfg, clock.updates, total_updates))
     optimizer.zero_grad(set_to_none=True)
