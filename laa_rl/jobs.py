@@ -37,7 +37,7 @@ from __future__ import annotations
 import json
 import logging
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -81,13 +81,21 @@ class RunDirectoryTakenError(ValueError):
     """An evaluation pointed at a directory that holds another run's record."""
 
 
-def run(cfg: DictConfig, run_dir: str | Path, overrides: Sequence[str] = ()) -> dict:
+def run(
+    cfg: DictConfig,
+    run_dir: str | Path,
+    overrides: Sequence[str] = (),
+    *,
+    train_fn: Callable[[DictConfig, Path], TrainResult] = train,
+) -> dict:
     """Check, own ``run_dir``, train (or load ``eval.checkpoint``), evaluate, keep the
     evaluation (``evaluations/<name>.json`` and, as a rule, ``metrics.json``); returns the
     metrics of this evaluation.
 
     ``overrides`` are the command line's (Hydra's ``hydra.overrides.task``): when a
     checkpoint is evaluated, a model-defining one that contradicts it is refused.
+    ``train_fn(cfg, run_dir)`` trains (:func:`laa_rl.train.train`; the ensemble launcher
+    passes the result of the run's model trained in an ensemble).
     Raises ``ValueError`` for a bad setting (before any work), ``ConfigChangedError``,
     ``RunDirectoryTakenError``, ``CheckpointError``, ``RunDirectoryBusyError`` and
     ``DivergedError`` (``NonFiniteLossError`` among them).
@@ -107,7 +115,7 @@ def run(cfg: DictConfig, run_dir: str | Path, overrides: Sequence[str] = ()) -> 
     # Own the run directory, record what runs in it, train (or load the checkpoint)
     with RunLock(run_dir):
         if cfg.train.enabled:
-            cfg, laa, info, model = train_here(cfg, run_dir)
+            cfg, laa, info, model = train_here(cfg, run_dir, train_fn)
         else:
             laa, info, model = load_here(cfg, ckpt, run_dir)
 
@@ -127,13 +135,19 @@ def run(cfg: DictConfig, run_dir: str | Path, overrides: Sequence[str] = ()) -> 
     return metrics
 
 
-def train_here(cfg: DictConfig, run_dir: Path) -> tuple[DictConfig, Any, dict, dict]:
+def train_here(
+    cfg: DictConfig,
+    run_dir: Path,
+    train_fn: Callable[[DictConfig, Path], TrainResult] = train,
+) -> tuple[DictConfig, Any, dict, dict]:
     """Check a rerun, start clean if training afresh, record the config, train (Algorithm
-    1); ``(config, LAA, train record, model identity)``."""
+    1, or ``train_fn``: a training done elsewhere, whose caller started clean before it);
+    ``(config, LAA, train record, model identity)``."""
     changes = rerun_changes(cfg, run_dir)
-    cfg = start_clean(cfg, run_dir)
+    if train_fn is train:
+        cfg = start_clean(cfg, run_dir)
     record_config(run_dir, cfg)
-    result = train(cfg, run_dir)
+    result = train_fn(cfg, run_dir)
     info = train_info(cfg, result, changes)
     return cfg, result.model, info, model_identity(vars(result.counters), cfg)
 

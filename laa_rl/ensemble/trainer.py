@@ -1,0 +1,775 @@
+"""K LAA runs trained as one: Algorithm 1 (:mod:`laa_rl.train`) with every step batched
+over the models.
+
+    results = train_ensemble([cfg_1, ..., cfg_K], [run_dir_1, ..., run_dir_K])
+
+The configs may differ in ``network.p``, ``network.q`` and ``seed`` only
+(:func:`check_batchable` says why not otherwise; ``train.replay=transition``). Their
+episode plans (:func:`laa_rl.episodes.episode_plan`, which the network's mean age can
+lengthen) must give the same total slots and either the same episode length or lengths
+that ``train.chunk_len`` divides (:class:`Plan`): the K runs then take their chunks and
+gradient steps in lockstep, each model's envs starting their episodes on its own
+boundaries (a partial reset of the shared env batch).
+
+What is shared and what is each model's
+---------------------------------------
+* **Collection**, ``collect="shared"`` (the default): one env batch of ``K * N`` envs, env
+  ``k * N + n`` on model k's network (per-env ``p``, ``q``), seeded from all the models'
+  seeds (:func:`group_seed`), its random controls from one stream of that seed; the K
+  online LAAs in one batched step (:class:`~laa_rl.ensemble.stacked.StackedOnlineLAA`).
+  Model k's episodes are then not those of its lone run (other random streams, the same
+  distribution). ``collect="separate"``: each model collects on its own env stack, built
+  and seeded as its lone run's, with its own stream for the controls: model k's
+  experiences, mini-batches and updates are then those of its lone run, to float rounding
+  (the batched cell sums in another order).
+* **Each model's own**: its parameters and fitted scales (fitted on its own warm-up
+  episodes: with ``collect="separate"`` its lone run's,
+  :func:`laa_rl.episodes.scaling_rollout`; with ``shared``, its envs of warm-ups batched
+  over the models, :func:`shared_scaling`), its row of the replay memory
+  (:class:`~laa_rl.ensemble.replay.StackedReplay`), its Adam moments (one Adam over the
+  stacked parameters: Adam is elementwise, so that is K Adams), its learning rate schedule
+  (the same function of the same step count for all), its random stream for the
+  mini-batches (seeded as a lone run's global stream), its counters, gradient-norm clip,
+  logger, checkpoint and snapshots.
+* **One update**: the K mini-batches' losses in one ``vmap`` of the LAA's loss
+  (:mod:`laa_rl.losses`), one backward of their sum (the models share no parameter, so each
+  gets its own gradient), one optimizer step.
+
+A non-finite loss stops that model only: it is left out of every later update (its
+gradient is masked to 0), keeps its last good checkpoint, and its result is the
+:class:`~laa_rl.train.NonFiniteLossError` its lone run raises; the others go on.
+
+Files: each model's run directory receives what its lone run writes there
+(``checkpoint.pt``, ``checkpoint.prev.pt``, ``logs/``, ``snapshots/``): the checkpoint holds
+that model's LAA ``state_dict``, Adam state, replay buffer, counters and RNG states, in the
+lone format, so :func:`laa_rl.train.train` resumes it and ``+experiment=evaluate`` loads it.
+The checkpoint's ``rng`` also holds an ``ensemble`` entry (the shared collection's stream),
+which a lone run ignores. Checkpoints are written at the slots where every model ends a
+round (*sync points*: every round when the plans agree), for each model as its
+``train.checkpoint_every`` asks. Resuming an ensemble resumes every model from its
+checkpoint at the same sync point (a kill between two models' checkpoint writes leaves
+some one sync point ahead: those resume from ``checkpoint.prev.pt``).
+
+Device: ``device=cuda`` puts the env batch, the replay memory, the stacked models and the
+update on the GPU (float32); the mini-batch indices are drawn on the CPU (each model's
+stream) and moved, and the random controls then draw from CUDA's generator.
+
+``TrainResult.seconds`` is the ensemble's wall time (each model's share is not separable).
+"""
+
+from __future__ import annotations
+
+import random
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tensordict.nn import TensorDictSequential
+from torchrl.envs import EnvBase
+from torchrl.envs.utils import RandomPolicy, step_mdp
+from tqdm.auto import tqdm
+
+from laa_rl.checkpoint import (
+    CHECKPOINT_NAME,
+    PREVIOUS_NAME,
+    CheckpointError,
+    apply_model,
+    load_checkpoint,
+    make_payload,
+    resume_checkpoint,
+    save_checkpoint,
+)
+from laa_rl.ensemble.replay import StackedReplay, StateDictOf
+from laa_rl.ensemble.stacked import StackedLAA, StackedOnlineLAA
+from laa_rl.episodes import SCALING_SEED_OFFSET, chunk_lengths, episode_plan, scaling_rollout
+from laa_rl.estimators.laa import LAA
+from laa_rl.factories import (
+    config_dict,
+    make_laa,
+    make_logger,
+    make_optimizer,
+    make_train_env,
+    scheduled_lr,
+    set_lr,
+    system_dims,
+    validate_train_cfg,
+)
+from laa_rl.losses import make_loss_fn
+from laa_rl.rng import rng_state, set_rng_state
+from laa_rl.rundir import trim_csv_logs
+from laa_rl.train import (
+    Counters,
+    DivergedError,
+    NonFiniteLossError,
+    TrainResult,
+    experiences,
+    snapshot_path,
+)
+
+COLLECT_MODES = ("shared", "separate")
+#: the settings the models of one ensemble may differ in
+MEMBER_SETTINGS = ("network.p", "network.q", "seed")
+
+
+@dataclass
+class Member:
+    """One model of an ensemble: its config, directory, streams, counters and outcome."""
+
+    cfg: DictConfig
+    run_dir: Path
+    laa: LAA
+    generator: torch.Generator  # its torch stream (mini-batches; controls when separate)
+    python_state: tuple
+    numpy_state: tuple
+    counters: Counters = field(default_factory=Counters)
+    env: EnvBase | None = None  # its own env stack (collect="separate")
+    logger: object = None
+    losses: list[float] = field(default_factory=list)
+    failure: BaseException | None = None
+    resumed: bool = False
+    updates_at_round_start: int = 0  # for the snapshots of the round
+
+    @property
+    def alive(self) -> bool:
+        return self.failure is None
+
+
+# --------------------------------------------------------------------------- grouping
+def batch_key(cfg: DictConfig) -> tuple:
+    """What must be equal for two jobs to train as one ensemble: the resolved config less
+    ``network.p``, ``network.q``, ``seed``, ``eval`` and ``hydra``; of the episode plans
+    (which the network's mean age can lengthen), the total slots and, unless ``chunk_len``
+    divides the episodes, their length (:class:`Plan`)."""
+    flat = config_dict(cfg)
+    flat.pop("hydra", None)
+    flat.pop("eval", None)
+    flat.pop("seed", None)
+    network = dict(flat.get("network", {}))
+    network.pop("p", None)
+    network.pop("q", None)
+    flat["network"] = network
+    return (repr(sorted(_flatten(flat).items())), _plan_key(cfg))
+
+
+def unbatchable_reason(cfg: DictConfig) -> str | None:
+    """Why a job cannot train in an ensemble (``None``: it can)."""
+    if not cfg.train.enabled:
+        return "it evaluates a checkpoint (train.enabled=false): nothing to train"
+    if cfg.train.replay != "transition":
+        return f"train.replay={cfg.train.replay!r}: the ensemble replays transitions only"
+    if cfg.train.get("init_from"):
+        return "train.init_from is set: it starts from its own checkpoint"
+    return None
+
+
+def check_batchable(cfgs: Sequence[DictConfig]) -> None:
+    """``ValueError`` naming the first job that cannot join the first one's ensemble."""
+    for i, cfg in enumerate(cfgs):
+        reason = unbatchable_reason(cfg)
+        if reason:
+            raise ValueError(f"job {i} cannot train in an ensemble: {reason}")
+        if batch_key(cfg) != batch_key(cfgs[0]):
+            diff = _differences(cfgs[0], cfg)
+            raise ValueError(
+                f"job {i} differs from job 0 in more than {', '.join(MEMBER_SETTINGS)}: "
+                f"{diff or 'its episode plan (the network mean age lengthens episodes)'}"
+            )
+
+
+def _differences(a: DictConfig, b: DictConfig) -> list[str]:
+    fa, fb = _flatten(config_dict(a)), _flatten(config_dict(b))
+    skip = set(MEMBER_SETTINGS)
+    return sorted(
+        k
+        for k in fa.keys() | fb.keys()
+        if fa.get(k) != fb.get(k) and k not in skip and not k.startswith(("hydra.", "eval."))
+    )
+
+
+def _flatten(value, prefix: str = "") -> dict:
+    if isinstance(value, dict):
+        out = {}
+        for k, v in value.items():
+            out.update(_flatten(v, f"{prefix}{k}."))
+        return out
+    return {prefix[:-1]: repr(value)}
+
+
+def group_seed(seeds: Sequence[int]) -> int:
+    """The shared collection's seed: one 62-bit draw of ``numpy.random.SeedSequence(seeds)``."""
+    state = np.random.SeedSequence([int(s) for s in seeds]).generate_state(1, dtype=np.uint64)
+    return int(state[0] >> np.uint64(2))
+
+
+# --------------------------------------------------------------------------- the loop
+@dataclass
+class Plan:
+    """The slots of an ensemble: each model's episodes (its lone run's plan) on one clock.
+
+    ``chunks``: the chunk lengths, in slots, every model collects in (its lone run's);
+    ``episode_lens[k]`` / ``rounds[k]``: model k's episodes. Every model has the same
+    ``total_slots``; where the episode lengths differ, ``chunk_len`` divides each of them, so
+    every model resets on a chunk boundary (its envs alone: a partial reset). A *sync
+    point* is a slot where every model ends a round: checkpoints are written there.
+    """
+
+    episode_lens: list[int]
+    rounds: list[int]
+    chunks: list[int]
+
+    @property
+    def total_slots(self) -> int:
+        return self.episode_lens[0] * self.rounds[0]
+
+    def resets(self, slot: int) -> list[bool]:
+        """Which models start an episode at ``slot``."""
+        return [slot % length == 0 for length in self.episode_lens]
+
+
+def make_plan(cfgs: Sequence[DictConfig]) -> Plan:
+    """The :class:`Plan` of configs that :func:`check_batchable` accepts."""
+    plans = [episode_plan(config_dict(c.train), config_dict(c.network)) for c in cfgs]
+    lens, rounds = [p[0] for p in plans], [p[1] for p in plans]
+    chunk_len = int(cfgs[0].train.chunk_len)
+    if len(set(lens)) == 1:
+        chunks = list(chunk_lengths(lens[0], chunk_len)) * rounds[0]
+    else:
+        chunks = [chunk_len] * (lens[0] * rounds[0] // chunk_len)
+    return Plan(lens, rounds, chunks)
+
+
+def _plan_key(cfg: DictConfig) -> tuple:
+    """What of the episode plan must agree across an ensemble: the total slots and, unless
+    ``chunk_len`` divides the episodes, their length."""
+    length, rounds = episode_plan(config_dict(cfg.train), config_dict(cfg.network))
+    aligned = length % int(cfg.train.chunk_len) == 0
+    return (length * rounds, "chunk_len divides the episodes" if aligned else length)
+
+
+def train_ensemble(
+    cfgs: Sequence[DictConfig],
+    run_dirs: Sequence[str | Path],
+    *,
+    collect: str = "shared",
+) -> list[TrainResult | BaseException]:
+    """Train the K runs of ``cfgs`` in their ``run_dirs`` as one ensemble (module doc).
+
+    Returns, per run, its :class:`~laa_rl.train.TrainResult` or the exception that stopped
+    it (:class:`~laa_rl.train.NonFiniteLossError`). Raises ``ValueError`` before any work
+    for configs that cannot batch or a bad ``collect``.
+    """
+    if collect not in COLLECT_MODES:
+        raise ValueError(f"collect={collect!r} is not one of {COLLECT_MODES}")
+    if len(cfgs) != len(run_dirs) or not cfgs:
+        raise ValueError(f"need one run directory per config, got {len(cfgs)} and {len(run_dirs)}")
+    check_batchable(cfgs)
+    for cfg in cfgs:
+        validate_train_cfg(config_dict(cfg.train))
+    tcfg = config_dict(cfgs[0].train)
+    plan = make_plan(cfgs)
+    with torch.random.fork_rng(devices=[]):
+        saved_python, saved_numpy = random.getstate(), np.random.get_state()  # noqa: NPY002
+        try:
+            device = torch.device(str(cfgs[0].device))
+            members, env, policy_stream = _build(cfgs, run_dirs, collect, int(tcfg["num_envs"]))
+            for member in members:
+                member.laa.to(device)
+            loop = _Loop(members, env, policy_stream, tcfg, plan, device)
+            return loop.run()
+        finally:
+            random.setstate(saved_python)
+            np.random.set_state(saved_numpy)  # noqa: NPY002
+
+
+def _build(cfgs, run_dirs, collect, n_envs):
+    """The members (their LAAs initialised as their lone runs'), the collection env."""
+    dims = None
+    members = []
+    for cfg, run_dir in zip(cfgs, run_dirs, strict=True):
+        run_dir = Path(run_dir)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        random.seed(int(cfg.seed))  # the globals as a lone run seeds them
+        np.random.seed(int(cfg.seed) % 2**32)  # noqa: NPY002
+        torch.manual_seed(int(cfg.seed))
+        env = None
+        if collect == "separate":
+            env = make_train_env(cfg, num_envs=n_envs, seed=int(cfg.seed))
+        if dims is None:
+            dims = system_dims(env or make_train_env(cfg, num_envs=1, seed=0))
+        laa = make_laa(cfg, *dims)
+        if env is not None:
+            env.append_transform(laa.make_tensordict_primer())
+        generator = torch.Generator().manual_seed(0)
+        generator.set_state(torch.get_rng_state())  # the lone run's global stream from here
+        python_state, numpy_state = random.getstate(), np.random.get_state()  # noqa: NPY002
+        members.append(Member(cfg, run_dir, laa, generator, python_state, numpy_state, env=env))
+    if collect == "separate":
+        return members, None, None
+    seed = group_seed([int(c.seed) for c in cfgs])
+    env = make_train_env(_shared_config(cfgs, n_envs), num_envs=n_envs * len(cfgs), seed=seed)
+    env.append_transform(members[0].laa.make_tensordict_primer())
+    return members, env, torch.Generator().manual_seed(seed)
+
+
+#: the most envs one shared warm-up rollout runs (its memory grows with envs x slots)
+WARMUP_ENVS = 1024
+
+
+def shared_scaling(members: Sequence[Member]) -> None:
+    """Fit every model's scales on warm-ups batched over the models: each model's
+    ``train.scaling_envs`` envs on its own network, ``train.scaling_warmup`` slots, as
+    :func:`laa_rl.episodes.scaling_rollout` (random controls), in rollouts of at most
+    :data:`WARMUP_ENVS` envs, seeded from the models' seeds (the same distribution as a
+    lone run's warm-up, other draws)."""
+    cfg0 = members[0].cfg
+    envs, slots = int(cfg0.train.scaling_envs), int(cfg0.train.scaling_warmup)
+    per_rollout = max(1, WARMUP_ENVS // envs)
+    unfitted = [m for m in members if not m.laa.scaling_fitted]  # as a lone run: given scales
+    for start in range(0, len(unfitted), per_rollout):
+        part = unfitted[start : start + per_rollout]
+        seed = group_seed([int(m.cfg.seed) for m in part]) + SCALING_SEED_OFFSET
+        env = make_train_env(_shared_config([m.cfg for m in part], envs), num_envs=envs * len(part),
+                             seed=seed)  # fmt: skip
+        with torch.random.fork_rng(devices=[]), torch.no_grad():
+            torch.manual_seed(seed)
+            rollout = env.rollout(max(slots, 2), RandomPolicy(env.action_spec),
+                                  break_when_any_done=False)  # fmt: skip
+        rollout = rollout.reshape(len(part), envs, -1)
+        for k, member in enumerate(part):
+            member.laa.fit_scaling(rollout[k])
+
+
+def _shared_config(cfgs: Sequence[DictConfig], envs_per_model: int) -> DictConfig:
+    """The first config with a per-env network: model k's p, q on its envs."""
+    shared = OmegaConf.create(config_dict(cfgs[0]))
+    shared.network.p = [float(c.network.p) for c in cfgs for _ in range(envs_per_model)]
+    shared.network.q = [float(c.network.q) for c in cfgs for _ in range(envs_per_model)]
+    return shared
+
+
+class _Loop:
+    """Algorithm 1 for the members in lockstep (the parts of :func:`laa_rl.train.train`)."""
+
+    def __init__(self, members, env, policy_stream, tcfg, plan: Plan, device) -> None:
+        self.members, self.env, self.policy_stream = members, env, policy_stream
+        self.tcfg, self.plan, self.device = tcfg, plan, device
+        self.n_envs, self.k = int(tcfg["num_envs"]), len(members)
+        self.clock = _Clock(Counters())
+
+    def run(self) -> list[TrainResult | BaseException]:
+        tcfg, members = self.tcfg, self.members
+        resumed = self._resume_or_fit()
+        self.online = None
+        if self.env is not None:
+            head = StackedOnlineLAA(self.stacked, self.n_envs)
+            self.online = TensorDictSequential(head, RandomPolicy(self.env.action_spec))
+        for member in members:
+            member.logger = make_logger(member.cfg, member.run_dir)
+            if resumed:
+                trim_csv_logs(member.run_dir / "logs", member.counters.frames)
+                if self.clock.slot(self.n_envs) >= self.plan.total_slots:
+                    member.logger = None  # finished already: a rerun logs nothing
+        self.template_loss = make_loss_fn(self.stacked.template, tcfg)
+        updates_per_step = float(tcfg["updates_per_step"])
+        self.total_updates = int(self.plan.total_slots * updates_per_step)
+        self.snapshots = sorted(int(u) for u in tcfg.get("snapshot_updates") or ())
+        frames_total = self.plan.total_slots * self.n_envs * self.k
+        pbar = tqdm(total=frames_total, initial=self.clock.frames * self.k, unit="frame",
+                    disable=not tcfg["progress"], desc=f"train {self.k} LAAs")  # fmt: skip
+        start = time.perf_counter()
+        slot, td = 0, None
+        for steps in self.plan.chunks:
+            if slot < self.clock.slot(self.n_envs):  # done before the resume point
+                slot += steps
+                continue
+            td = self._reset(td, slot)
+            data, td = self._collect(td, steps)
+            self.replay.extend(data)
+            self.clock.advance(self.n_envs, steps, updates_per_step)
+            chunk_losses = []
+            while self.clock.credit >= 1:
+                self.clock.credit -= 1
+                if len(self.replay) >= max(int(tcfg["learning_starts"]), 1):
+                    chunk_losses.append(self._update())
+            pbar.update(self.n_envs * steps * self.k)
+            _log_chunk(members, self.clock, chunk_losses, len(self.replay))
+            slot += steps
+            self._end_of_chunk(slot)
+        pbar.close()
+        return self._results(time.perf_counter() - start, resumed)
+
+    # --- set-up --------------------------------------------------------------------------
+    def _resume_or_fit(self) -> bool:
+        tcfg, members = self.tcfg, self.members
+        resume = tcfg["resume"]
+        found = _resume_points(members) if resume in ("auto", True) else [None] * self.k
+        pairs = list(zip(members, found, strict=True))
+        if resume is True and any(f is None for f in found):
+            missing = [str(m.run_dir / CHECKPOINT_NAME) for m, f in pairs if f is None]
+            raise FileNotFoundError(f"train.resume=true but no checkpoint at {', '.join(missing)}")
+        if any(f is not None for f in found) and any(f is None for f in found):
+            held = ", ".join(f"{m.run_dir}: {'yes' if f else 'no'}" for m, f in pairs)
+            raise CheckpointError(
+                f"some runs of this ensemble have a checkpoint and others not ({held})"
+            )
+        resumed = found[0] is not None
+        if not resumed:
+            if self.env is None:  # as each lone run: its own warm-up
+                for member in members:
+                    if not member.laa.scaling_fitted:
+                        member.laa.fit_scaling(scaling_rollout(member.cfg))
+            else:
+                shared_scaling(members)
+        self.stacked = StackedLAA([m.laa for m in members]).to(self.device)
+        self.params = self.stacked.parameters_in_order()
+        self.optimizer = make_optimizer(_Params(self.params), tcfg)
+        self.replay = StackedReplay(self.k, int(tcfg["buffer_size"]), self.device)
+        if resumed:
+            _restore(found, members, self.stacked, self.optimizer, self.replay, self.env,
+                     self.policy_stream, tcfg)  # fmt: skip
+            self.clock = _Clock(members[0].counters)
+        for member in members:
+            member.updates_at_round_start = member.counters.updates
+        return resumed
+
+    # --- collection --------------------------------------------------------------------
+    def _reset(self, td, slot: int):
+        """Start the episodes of the models whose episode starts at ``slot``."""
+        starting = self.plan.resets(slot)
+        if self.env is None:  # each model its own env stack
+            tds = td or [None] * self.k
+            return [m.env.reset() if go else t for m, t, go in zip(self.members, tds, starting,
+                                                                    strict=True)]  # fmt: skip
+        if all(starting) or td is None:
+            return self.env.reset()
+        if not any(starting):
+            return td
+        mask = torch.tensor(starting, device=td.device).repeat_interleave(self.n_envs)
+        td["_reset"] = mask.unsqueeze(-1)
+        return self.env.reset(td)
+
+    def _collect(self, td, steps: int):
+        with_state = self.tcfg["replay_state"] == "stored"
+        if self.env is None:
+            return _collect_separate(self.members, self.stacked, td, steps, with_state,
+                                     self.clock.segments)  # fmt: skip
+        return _collect_shared(self.online, self.env, td, steps, self.policy_stream, self.stacked,
+                               with_state, self.clock.segments, self.k, self.n_envs)  # fmt: skip
+
+    # --- updates -----------------------------------------------------------------------
+    def _update(self) -> torch.Tensor:
+        tcfg = self.tcfg
+        max_grad_norm = tcfg.get("max_grad_norm")
+        return _update(self.members, self.stacked, self.params, self.optimizer, self.replay,
+                       self.template_loss, int(tcfg["batch_size"]), tcfg, self.clock,
+                       self.total_updates, max_grad_norm)  # fmt: skip
+
+    # --- rounds, checkpoints -------------------------------------------------------------
+    def _end_of_chunk(self, slot: int) -> None:
+        """Count the rounds that end at ``slot``; snapshots; checkpoints at sync points."""
+        ended = self.plan.resets(slot)
+        for member, end in zip(self.members, ended, strict=True):
+            if end and member.alive:
+                member.counters.round += 1
+        if all(ended):
+            every = int(self.tcfg["checkpoint_every"])
+            last = slot == self.plan.total_slots
+            due = any(m.counters.round % every == 0 for m in self.members) if every > 0 else False
+            if every > 0 and (due or last):
+                for k, member in enumerate(self.members):
+                    if member.alive:
+                        self._checkpoint(k, member)
+        for k, (member, end) in enumerate(zip(self.members, ended, strict=True)):
+            if not (end and member.alive):
+                continue
+            start, now = member.updates_at_round_start, member.counters.updates
+            if any(start < u <= now for u in self.snapshots):
+                self._snapshot(k, member)
+            member.updates_at_round_start = now
+
+    def _checkpoint(self, k: int, member: Member) -> None:
+        laa = self.stacked.to_laa(k, member.laa)
+        opt = StateDictOf(_member_optimizer_state(self.optimizer, k))
+        keep = bool(self.tcfg["save_buffer"])
+        buffer = StateDictOf(self.replay.member_state_dict(k, self.tcfg)) if keep else None
+        rng = _member_rng(member, self.env, self.policy_stream)
+        payload = make_payload(member.cfg, laa, opt, buffer, member.counters, rng,
+                               save_buffer=keep)  # fmt: skip
+        save_checkpoint(member.run_dir / CHECKPOINT_NAME, payload)
+
+    def _snapshot(self, k: int, member: Member) -> None:
+        laa = self.stacked.to_laa(k, member.laa)
+        opt = StateDictOf(_member_optimizer_state(self.optimizer, k))
+        path = snapshot_path(member.run_dir, member.counters.updates)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        payload = make_payload(member.cfg, laa, opt, None, member.counters, {}, save_buffer=False)
+        save_checkpoint(path, payload)
+
+    def _results(self, seconds: float, resumed: bool) -> list[TrainResult | BaseException]:
+        results: list[TrainResult | BaseException] = []
+        for k, member in enumerate(self.members):
+            if member.failure is not None:
+                results.append(member.failure)
+                continue
+            if member.logger is not None:
+                member.logger.log_metrics({"train/seconds": seconds}, step=member.counters.frames)
+            laa = self.stacked.to_laa(k, member.laa)
+            ckpt = member.run_dir / CHECKPOINT_NAME
+            results.append(
+                TrainResult(
+                    model=laa,
+                    counters=member.counters,
+                    checkpoint=ckpt if ckpt.is_file() else None,
+                    losses=member.losses,
+                    seconds=seconds,
+                    resumed=resumed,
+                )
+            )
+        return results
+
+
+class _Params:
+    """What ``make_optimizer`` reads: ``parameters()``."""
+
+    def __init__(self, params):
+        self._params = params
+
+    def parameters(self):
+        return iter(self._params)
+
+
+class _Clock:
+    """The counters the models share while they train in lockstep (copied to each alive
+    member's :class:`~laa_rl.train.Counters`; the rounds are each model's own)."""
+
+    def __init__(self, counters: Counters) -> None:
+        self.frames, self.updates = counters.frames, counters.updates
+        self.credit, self.segments = counters.credit, counters.segments
+
+    def slot(self, n_envs: int) -> int:
+        """Slots collected so far (per env)."""
+        return self.frames // n_envs
+
+    def advance(self, n_envs: int, steps: int, updates_per_step: float) -> None:
+        self.segments += n_envs
+        self.frames += n_envs * steps
+        self.credit += steps * updates_per_step
+
+    def to(self, counters: Counters) -> None:
+        counters.frames, counters.updates = self.frames, self.updates
+        counters.credit, counters.segments = self.credit, self.segments
+
+
+# --------------------------------------------------------------------------- collection
+def _collect_shared(online, env, td, steps, policy_stream, stacked, with_state, segments, k, n):
+    """One chunk on the shared env batch; experiences ``[K, N * steps]``."""
+    with torch.no_grad(), torch.random.fork_rng(devices=[]):
+        torch.set_rng_state(policy_stream.get_state())
+        rollout = env.rollout(
+            steps, online, tensordict=td, auto_reset=False, break_when_any_done=False
+        )
+        policy_stream.set_state(torch.get_rng_state())
+    data = experiences(stacked.template, rollout, segments, with_state=with_state)
+    data = data.reshape(k, n * steps)
+    data["traj"] = (segments + torch.arange(n)).repeat_interleave(steps).expand(k, -1).clone()
+    return data, step_mdp(rollout[..., -1])
+
+
+def _collect_separate(members, stacked, tds, steps, with_state, segments):
+    """One chunk on each model's own env stack, its controls from its own stream."""
+    parts, next_tds = [], []
+    for k, (member, td) in enumerate(zip(members, tds, strict=True)):
+        laa = stacked.to_laa(k, member.laa)
+        policy = TensorDictSequential(laa, RandomPolicy(member.env.action_spec))
+        with torch.no_grad(), torch.random.fork_rng(devices=[]):
+            torch.set_rng_state(member.generator.get_state())
+            rollout = member.env.rollout(
+                steps, policy, tensordict=td, auto_reset=False, break_when_any_done=False
+            )
+            member.generator.set_state(torch.get_rng_state())
+        parts.append(experiences(laa, rollout, segments, with_state=with_state))
+        next_tds.append(step_mdp(rollout[..., -1]))
+    return torch.stack(parts), next_tds
+
+
+# --------------------------------------------------------------------------- updates
+def _loss_check(member: Member, loss: float, update: int) -> DivergedError | None:
+    """The lone run's divergence test (``divergence.loss_factor`` x the model's first
+    loss, :func:`laa_rl.train.train`) for one model: its error, or None (the first loss
+    is recorded)."""
+    counters = member.counters
+    if counters.first_loss is None:
+        counters.first_loss = loss
+        return None
+    factor = OmegaConf.select(member.cfg, "divergence.loss_factor")
+    if factor is None or counters.first_loss <= 0 or loss <= factor * counters.first_loss:
+        return None
+    return DivergedError(
+        f"training diverged: loss {loss:.4g} at update {update} (round {counters.round}) is "
+        f"above divergence.loss_factor={factor:g} x the first update's loss "
+        f"{counters.first_loss:.4g}; stopped. Last good checkpoint kept: {_last_good(member)}. "
+        f"Lower train.lr (now {member.cfg.train.lr}), or clip the gradients "
+        "(train.max_grad_norm)"
+    )
+
+
+def _update(
+    members,
+    stacked,
+    params,
+    optimizer,
+    replay,
+    template_loss,
+    batch_size,
+    tcfg,
+    clock,
+    total_updates,
+    max_grad_norm,
+):
+    """One batched gradient step of every alive model; returns the ``[K]`` losses."""
+    cells = replay.sample_indices([m.generator for m in members], batch_size)
+    losses = stacked.losses(lambda laa, b: template_loss(b), replay.gather(cells))
+    finite = torch.isfinite(losses).tolist()
+    values = losses.detach().tolist()
+    for k, member in enumerate(members):
+        if member.alive and not finite[k]:
+            member.failure = NonFiniteLossError(
+                f"non-finite loss {values[k]} at update {clock.updates + 1} "
+                f"(round {member.counters.round}); stopped. Last good checkpoint kept: "
+                f"{_last_good(member)}"
+            )
+        elif member.alive:
+            member.failure = _loss_check(member, values[k], clock.updates + 1)
+    alive = torch.tensor([m.alive for m in members], device=losses.device)
+    set_lr(optimizer, scheduled_lr(tcfg, clock.updates, total_updates))
+    optimizer.zero_grad(set_to_none=True)
+    torch.where(alive, losses, torch.zeros_like(losses)).sum().backward()
+    for p in params:  # weight_hh is off the graph with zero LSTM state: its gradient is 0
+        if p.grad is None:
+            p.grad = torch.zeros_like(p)
+        else:
+            p.grad.masked_fill_(~alive.view(-1, *[1] * (p.dim() - 1)), 0.0)
+    if max_grad_norm is not None:
+        _clip_per_model(params, float(max_grad_norm))
+    optimizer.step()
+    clock.updates += 1
+    return losses.detach()
+
+
+def _clip_per_model(params, max_norm: float) -> None:
+    """``clip_grad_norm_`` of each model's own gradient (the stacked grads' row k)."""
+    norms = torch.stack([p.grad.flatten(1).pow(2).sum(1) for p in params]).sum(0).sqrt()
+    scale = (max_norm / (norms + 1e-6)).clamp(max=1.0)
+    for p in params:
+        p.grad.mul_(scale.view(-1, *[1] * (p.dim() - 1)))
+
+
+def _last_good(member: Member) -> str:
+    path = member.run_dir / CHECKPOINT_NAME
+    return str(path) if path.is_file() else "none written yet"
+
+
+def _log_chunk(members, clock, chunk_losses, buffer_len) -> None:
+    means = torch.stack(chunk_losses).mean(0).tolist() if chunk_losses else None
+    for k, member in enumerate(members):
+        if not member.alive:
+            continue
+        clock.to(member.counters)
+        if means is None:
+            continue
+        member.losses.append(float(means[k]))
+        if member.logger is not None:
+            member.logger.log_metrics(
+                {
+                    "train/loss": member.losses[-1],
+                    "train/updates": clock.updates,
+                    "train/buffer": buffer_len,
+                },
+                step=clock.frames,
+            )
+
+
+# --------------------------------------------------------------------------- checkpoints
+def _member_optimizer_state(optimizer: torch.optim.Optimizer, k: int) -> dict:
+    """Model ``k``'s rows of the stacked Adam state, as a lone run's Adam ``state_dict``."""
+    full = optimizer.state_dict()
+    state = {
+        i: {name: (v if name == "step" else v[k]).detach().clone().cpu() for name, v in s.items()}
+        for i, s in full["state"].items()
+    }
+    return {"state": state, "param_groups": full["param_groups"]}
+
+
+def _member_rng(member: Member, env, policy_stream) -> dict:
+    """The ``rng`` entry of model k's checkpoint: its streams as a lone run's globals."""
+    rng = rng_state(member.env if member.env is not None else env)
+    rng["python"], rng["numpy"] = member.python_state, member.numpy_state
+    rng["torch"] = member.generator.get_state()
+    if policy_stream is not None:
+        rng["ensemble"] = {"controls": policy_stream.get_state()}
+    return rng
+
+
+def _resume_points(members) -> list:
+    """Each model's ``(path, checkpoint)`` at one common slot (``None``: none at all)."""
+    found = [resume_checkpoint(m.run_dir) for m in members]
+    rounds = [f[1]["counters"]["frames"] for f in found if f is not None]
+    if not rounds or len(set(rounds)) == 1:
+        return found
+    target = min(rounds)
+    aligned = []
+    for member, point in zip(members, found, strict=True):
+        if point is not None and point[1]["counters"]["frames"] != target:
+            previous = member.run_dir / PREVIOUS_NAME
+            ckpt = load_checkpoint(previous) if previous.is_file() else None
+            if ckpt is None or ckpt["counters"]["frames"] != target:
+                raise CheckpointError(
+                    "the runs of this ensemble stopped at different points (frames "
+                    f"{sorted(set(rounds))}) and {member.run_dir} keeps no checkpoint at "
+                    f"{target} frames: train them alone"
+                )
+            point = (previous, ckpt)
+        aligned.append(point)
+    return aligned
+
+
+def _restore(found, members, stacked, optimizer, replay, env, policy_stream, tcfg) -> None:
+    """Load every model's checkpoint into its slot (model, Adam rows, buffer row, streams)."""
+    opt_state = optimizer.state_dict()
+    stacked_state: dict[int, dict[str, list]] = {}
+    for k, ((path, ckpt), member) in enumerate(zip(found, members, strict=True)):
+        apply_model(ckpt, path, member.cfg, member.laa)
+        stacked.load_member(k, member.laa.state_dict())
+        for i, s in ckpt["optimizer"]["state"].items():
+            for name, v in s.items():
+                stacked_state.setdefault(int(i), {}).setdefault(name, []).append(v)
+        if ckpt.get("buffer") is not None:
+            replay.load_member(k, ckpt["buffer"], tcfg)
+        rng = ckpt["rng"]
+        member.python_state, member.numpy_state = rng["python"], rng["numpy"]
+        member.generator.set_state(rng["torch"])
+        member.counters = Counters(**ckpt["counters"])
+        member.resumed = True
+        if member.env is not None:
+            member.env.reset()
+            set_rng_state(rng, member.env)
+    if env is not None:
+        env.reset()  # builds the lazily created generators, then restore them
+        set_rng_state(found[0][1]["rng"], env)
+        controls = found[0][1]["rng"].get("ensemble", {}).get("controls")
+        if controls is not None:
+            policy_stream.set_state(controls)
+    device = stacked.template.feature_scale.device
+    state = {}
+    for i, entries in stacked_state.items():
+        state[i] = {
+            name: (values[0] if name == "step" else torch.stack(values).to(device))
+            for name, values in entries.items()
+        }
+    optimizer.load_state_dict({"state": state, "param_groups": opt_state["param_groups"]})
+    for group in optimizer.param_groups:
+        group.update(lr=float(tcfg["lr"]), weight_decay=float(tcfg["weight_decay"]))
