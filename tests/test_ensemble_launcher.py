@@ -19,7 +19,7 @@ from laa_rl.ensemble.launching import (
     check_launcher_options,
     plan_groups,
 )
-from laa_rl.jobs import load_for_eval
+from laa_rl.jobs import checkpoint_config, model_from_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF = str(ROOT / "conf")
@@ -106,6 +106,6 @@ def test_a_sweep_trains_its_group_as_one_and_writes_lone_run_directories(tmp_pat
     # a grouped job's checkpoint evaluates as a lone run's (+experiment=evaluate)
     with initialize_config_dir(config_dir=CONF, version_base="1.3"):
         cfg = compose("config", overrides=["+experiment=evaluate", f"checkpoint='{dirs[0]}'"])
-    laa, info, _ = load_for_eval(cfg)
+    laa = model_from_checkpoint(*checkpoint_config(cfg))
     ckpt = torch.load(dirs[0] / "checkpoint.pt", weights_only=False)
     assert torch.equal(laa.fc2.weight, ckpt["model"]["fc2.weight"])
