@@ -9,6 +9,7 @@ defaults live there only); a missing key is an error.
 
 from __future__ import annotations
 
+import inspect
 import math
 from collections.abc import Callable, Mapping, MutableMapping, Sequence
 from pathlib import Path
@@ -115,9 +116,8 @@ def make_train_env(cfg: DictConfig, *, num_envs: int, seed: int) -> EnvBase:
     """The env stack of the config (``laa_rl.envs.make_env``), batched over ``num_envs``."""
     from laa_rl.envs import make_env
 
-    system = {"name": cfg.system.name, **config_dict(cfg.system.env)}
     return make_env(
-        system,
+        config_dict(cfg.system),
         config_dict(cfg.network),
         config_dict(cfg.age),
         num_envs=num_envs,
@@ -128,10 +128,14 @@ def make_train_env(cfg: DictConfig, *, num_envs: int, seed: int) -> EnvBase:
 
 def system_dims(env: EnvBase) -> tuple[int, int]:
     """``(measurement_dim, target_dim)`` of the system under an env stack."""
-    base = env.base_env if isinstance(env, TransformedEnv) else env
-    while isinstance(base, TransformedEnv):
-        base = base.base_env
-    return int(base.measurement_dim), int(base.target_dim)
+    layer = env
+    while True:  # the outermost env of the stack that is a system (it has the dims)
+        dims = [inspect.getattr_static(layer, n, None) for n in ("measurement_dim", "target_dim")]
+        if all(isinstance(d, int) for d in dims):
+            return int(dims[0]), int(dims[1])
+        if not isinstance(layer, TransformedEnv):
+            raise ValueError(f"{type(env).__name__} holds no laa-rl system (no measurement_dim)")
+        layer = layer.base_env
 
 
 def make_laa(cfg: DictConfig, measurement_dim: int, target_dim: int) -> LAA:
@@ -156,8 +160,8 @@ def make_laa(cfg: DictConfig, measurement_dim: int, target_dim: int) -> LAA:
         parameterisation=str(est.parameterisation),
         feature_scale=_opt_list(est["feature_scale"]),
         delta_scale=_opt_list(est["delta_scale"]),
-        angle_components=list(cfg.system["angle_components"]),
-        invariant_components=list(cfg.system["invariant_components"]),
+        angle_components=list(cfg.system.get("angle_components") or []),
+        invariant_components=list(cfg.system.get("invariant_components") or []),
         age_transform=str(est.age_transform),
         age_scale=float(est.age_scale),
         carry_lstm_state=not (replay == "transition" and replay_state == "zero"),
@@ -263,11 +267,13 @@ def _model_filter(name: str, system_name: str, estimator_cls: Callable, control_
     ``env`` block (its physical parameters) and ``control_model``."""
 
     def make(system: Mapping, dims: tuple[int, int], age_key: str, out_key: str):
-        if system["name"] != system_name:
-            raise ValueError(f"{name} needs system {system_name}, got {system['name']!r}")
-        return estimator_cls()(
-            control_model, age_key=age_key, out_key=out_key, **dict(system.get("env", {}))
-        )
+        from laa_rl.envs import system_kwargs
+        from laa_rl.envs import system_name as name_of
+
+        if name_of(system) != system_name:
+            raise ValueError(f"{name} needs system {system_name}, got {name_of(system)!r}")
+        params = system_kwargs(system)
+        return estimator_cls()(control_model, age_key=age_key, out_key=out_key, **params)
 
     return make
 
@@ -310,22 +316,25 @@ def baseline_names(cfg) -> list[str]:
     """The baselines of a run: ``eval.baselines`` (a list, one name, or a mapping from system
     name to either), else ``system.baselines`` (``system.baselines_known_control`` with known
     control)."""
+    from laa_rl.envs import SYSTEM_DEFAULTS, system_name
+
+    name = system_name(cfg.system)
     chosen = cfg.eval.baselines
     if chosen is not None:
         if OmegaConf.is_config(chosen):
             chosen = OmegaConf.to_container(chosen, resolve=True)
         if isinstance(chosen, Mapping):
-            if cfg.system.name not in chosen:
+            if name not in chosen:
                 raise ValueError(
-                    f"eval.baselines has no entry for system {cfg.system.name!r}; "
-                    f"it has {sorted(chosen)}"
+                    f"eval.baselines has no entry for system {name!r}; it has {sorted(chosen)}"
                 )
-            chosen = chosen[cfg.system.name]
+            chosen = chosen[name]
         names = [chosen] if isinstance(chosen, str) else [str(n) for n in chosen]
     else:
         known = check_flag("age.known_control", cfg.age.get("known_control", False))
         default = "baselines_known_control" if known else "baselines"
-        names = [str(n) for n in cfg.system[default]]
+        chosen = cfg.system.get(default)
+        names = [str(n) for n in (SYSTEM_DEFAULTS[default] if chosen is None else chosen)]
     unknown = [n for n in names if n not in BASELINES]
     if unknown:
         raise ValueError(f"unknown baseline(s) {unknown}; known: {sorted(BASELINES)}")

@@ -34,7 +34,7 @@ from typing import Any
 
 import torch
 from hydra.experimental.callback import Callback
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf, open_dict
 
 from laa_rl.checks import check_flag, check_integer, check_probability, closest
 
@@ -317,9 +317,12 @@ def _check_env(cfg: DictConfig) -> tuple[int, int]:
     from laa_rl.envs import make_network, make_system
     from laa_rl.factories import make_train_env, system_dims
 
-    system = {"name": cfg.system.name, **OmegaConf.to_container(cfg.system.env, resolve=True)}
-    where = f"system={cfg.system.name}, system.env"
-    _named(where, cfg.system.env, lambda: make_system(system, num_envs=1, seed=0))
+    system = OmegaConf.to_container(cfg.system, resolve=True)
+    where = f"system={_system_label(system)}"
+    if system.get("env") is not None:
+        where += ", system.env"
+    env = _named(where, system.get("env"), lambda: make_system(system, num_envs=1, seed=0))
+    complete_system_config(cfg, system_dims(env)[1])
     network = OmegaConf.to_container(cfg.network, resolve=True)
     flag = "network.allow_unstable=true"
     advice = flag if "allow_unstable" in network else f"+{flag}"
@@ -328,6 +331,29 @@ def _check_env(cfg: DictConfig) -> tuple[int, int]:
     _check_unstable_plan(cfg, network)
     env = _named("age", cfg.age, lambda: make_train_env(cfg, num_envs=1, seed=0))
     return system_dims(env)
+
+
+def _system_label(system: Mapping) -> str:
+    from laa_rl.envs import system_name
+
+    try:
+        return system_name(system)
+    except ValueError:
+        return str(system.get("name"))
+
+
+def complete_system_config(cfg: DictConfig, target_dim: int) -> None:
+    """Put the laa-rl keys the system config leaves out into ``cfg.system``, in place, with
+    their defaults (:func:`laa_rl.envs.system_defaults`: a config of only a ``_target_``
+    gets its name, components, no angle or invariant components, the hold baseline), so
+    every part of the run reads one complete section and ``.hydra/config.yaml`` records it."""
+    from laa_rl.envs import system_defaults
+
+    missing = system_defaults(OmegaConf.to_container(cfg.system, resolve=True), target_dim)
+    if missing:
+        with open_dict(cfg.system):
+            for key, value in missing.items():
+                cfg.system[key] = value
 
 
 def per_env_lists(network: Mapping) -> dict[str, list]:
@@ -412,9 +438,9 @@ def _check_eval_parts(cfg: DictConfig, dims: tuple[int, int]) -> None:
     names = _named("eval.baselines", e.baselines, lambda: baseline_names(cfg))
     system = OmegaConf.to_container(cfg.system, resolve=True)
     age_keys = [str(a) for a in e.age_keys]
-    where = f"eval.baselines={names} on system {cfg.system.name}"
+    where = f"eval.baselines={names} on system {_system_label(system)}"
     _named(where, None, lambda: eval_estimators(None, names, system, dims, age_keys))
-    env_system = {"name": system["name"], **system.get("env", {})}
+    env_system = system
     age = OmegaConf.to_container(cfg.age, resolve=True)
     for i, network in enumerate(e.networks or []):
         network = _container(network)

@@ -1,4 +1,5 @@
 # The paper's cartpole (gym dynamics, l = 1 m, m_c = 5 kg, m_p = 1 kg). `env` goes to CartpoleEnv.
+_target_: laa_rl.systems.CartpoleEnv   # called with batch_size, seed, device, dtype + env
 name: cartpole
 env:
   dt: 0.01           # s

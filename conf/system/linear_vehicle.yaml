@@ -1,4 +1,5 @@
 # The paper's vehicle in the plane (eq. 7). `env` goes to LinearVehicleEnv.
+_target_: laa_rl.systems.LinearVehicleEnv   # called with batch_size, seed, device, dtype + env
 name: linear_vehicle
 env:
   dt: 0.1            # s

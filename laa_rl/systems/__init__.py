@@ -11,6 +11,10 @@ shared by the env, its model functions and the filters. The model functions the 
 use live beside the envs: :func:`laa_rl.systems.linear_vehicle.transition_matrices`,
 :func:`laa_rl.systems.linear_vehicle.process_noise_cov`,
 :func:`laa_rl.systems.cartpole.cartpole_step`.
+
+Any other TorchRL env is a system too (docs/systems.md): :class:`ObservedSystemEnv` gives it
+the measurement ``y(t) = [observation(t), u(t-1)]``, and
+:func:`laa_rl.systems.gym.gym_system` makes a gymnasium id one (``conf/system/gym.yaml``).
 """
 
 from laa_rl.systems.cartpole import CartpoleEnv, cartpole_step
@@ -19,6 +23,7 @@ from laa_rl.systems.linear_vehicle import (
     process_noise_cov,
     transition_matrices,
 )
+from laa_rl.systems.observed import ObservationMeasurement, ObservedSystemEnv
 from laa_rl.systems.params import CartpoleParams, LinearVehicleParams
 
 __all__ = [
@@ -26,6 +31,8 @@ __all__ = [
     "CartpoleParams",
     "LinearVehicleEnv",
     "LinearVehicleParams",
+    "ObservationMeasurement",
+    "ObservedSystemEnv",
     "cartpole_step",
     "process_noise_cov",
     "transition_matrices",
