@@ -1,0 +1,71 @@
+"""Systems a user might bring, defined in tests/ only (laa_rl/ knows none of them)."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+
+class UnbatchedDrift(EnvBase):
+    """An unbatched env (batch ``[]``): x(t + 1) = x(t) + u(t) + noise; laa-rl batches it.
+
+    Takes ``seed`` only through TorchRL's ``set_seed`` (its signature does not name it)."""
+
+    def __init__(self, step_size: float = 1.0, obs_key: str = "observation") -> None:
+        super().__init__(batch_size=())
+        self.step_size, self.obs_key = step_size, obs_key
+        self.observation_spec = Composite({obs_key: Unbounded(shape=(2,))})
+        self.action_spec = Bounded(-1.0, 1.0, shape=(2,))
+        self.reward_spec = Unbounded(shape=(1,))
+        self.x = torch.zeros(2)
+        self.rng = torch.Generator()
+
+    def _set_seed(self, seed: int | None) -> None:
+        self.rng.manual_seed(int(seed or 0))
+
+    def _out(self) -> TensorDict:
+        false = torch.zeros(1, dtype=torch.bool)
+        return TensorDict(
+            {self.obs_key: self.x.clone(), "done": false, "terminated": false.clone()}, []
+        )
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        self.x = torch.randn(2, generator=self.rng)
+        return self._out()
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        noise = 0.01 * torch.randn(2, generator=self.rng)
+        self.x = self.x + self.step_size * tensordict["action"] + noise
+        return self._out().set("reward", torch.zeros(1))
+
+
+class ImageEnv(UnbatchedDrift):
+    """An env whose observation is no vector (``[2, 2]``)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.observation_spec = Composite(observation=Unbounded(shape=(2, 2)))
+
+
+class TwoActions(UnbatchedDrift):
+    """An env with two actions: laa-rl drives one."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.full_action_spec = Composite(
+            a=Bounded(-1.0, 1.0, shape=(1,)), b=Categorical(3, shape=())
+        )
+
+
+def not_an_env(num_envs: int = 1) -> dict:
+    """Returns something that is no TorchRL env."""
+    return {"num_envs": num_envs}
+
+
+def wrongly_batched(num_envs: int = 1) -> EnvBase:
+    """A batched env of the wrong size."""
+    from laa_rl.systems import LinearVehicleEnv
+
+    return LinearVehicleEnv(batch_size=(num_envs + 1,))

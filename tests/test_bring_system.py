@@ -1,0 +1,165 @@
+"""A system is a config with a ``_target_`` (docs/systems.md): any TorchRL env, batched or
+batched by laa-rl, measured as ``y(t) = [observation(t), u(t-1)]``; bad systems refused."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from torchrl.envs.utils import RandomPolicy
+
+from laa_rl.envs import make_env, make_system
+from laa_rl.factories import system_dims
+
+ROOT = Path(__file__).resolve().parents[1]
+FIXED = {"mode": "fixed", "p": 0.5, "q": 0.8}
+PENDULUM = {"_target_": "laa_rl.systems.gym.gym_system", "env_name": "Pendulum-v1"}
+USER = "_systems_user"  # tests/_systems_user.py, imported as a top-level module
+
+
+@pytest.fixture(autouse=True)
+def _tests_on_path(monkeypatch):
+    monkeypatch.syspath_prepend(str(Path(__file__).parent))
+
+
+def test_gym_pendulum_measurement_is_gymnasiums_observation_and_the_previous_torque():
+    env = make_env(PENDULUM, FIXED, {}, num_envs=2, seed=3)
+    assert system_dims(env) == (4, 3)
+    torch.manual_seed(0)
+    rollout = env.rollout(6, RandomPolicy(env.action_spec), break_when_any_done=False)
+    y, u = rollout["measurement"], rollout["action"]
+    # the control part: u(t-1), zero at the reset
+    assert torch.equal(y[:, 0, 3], torch.zeros(2))
+    assert torch.equal(y[:, 1:, 3:], u[:, :-1])
+    # the state part: what gymnasium's own Pendulum-v1 returns from the same start under the
+    # same torques (its state set to the env's first observation)
+    for i in range(2):
+        ref = gym.make("Pendulum-v1").unwrapped
+        ref.reset(seed=0)
+        cos0, sin0, thdot0 = y[i, 0, :3].double().tolist()
+        ref.state = np.array([np.arctan2(sin0, cos0), thdot0])
+        for t in range(5):
+            obs, *_ = ref.step(u[i, t].numpy())
+            assert np.allclose(obs, y[i, t + 1, :3].numpy(), atol=1e-5)
+
+
+def test_the_paper_systems_by_name_and_by_target_are_the_same_env():
+    by_name = make_env({"name": "cartpole"}, FIXED, {}, num_envs=3, seed=1)
+    by_target = make_env(
+        {"_target_": "laa_rl.systems.CartpoleEnv", "name": "cartpole"},
+        FIXED,
+        {},
+        num_envs=3,
+        seed=1,
+    )
+    runs = []
+    for env in (by_name, by_target):
+        torch.manual_seed(5)
+        runs.append(env.rollout(20, RandomPolicy(env.action_spec), break_when_any_done=False))
+    for key in ("measurement", "received_measurement", "age"):
+        assert torch.equal(runs[0][key], runs[1][key])
+
+
+def test_an_unbatched_env_is_batched_and_its_copies_seeded_apart():
+    system = {"_target_": f"{USER}.UnbatchedDrift", "step_size": 0.5}
+    env = make_system(system, num_envs=3, seed=7)
+    assert tuple(env.batch_size) == (3,)
+    first = env.reset()["observation"]
+    assert len({tuple(row.tolist()) for row in first}) == 3  # each copy its own draw
+    again = make_system(system, num_envs=3, seed=7).reset()["observation"]
+    assert torch.equal(first, again)
+    td = env.reset()
+    td["action"] = torch.full((3, 2), 1.0)
+    step = env.step(td)["next"]
+    # x(1) = x(0) + 0.5 u + noise (|noise| < 0.05), y(1) = [x(1), u(0)]
+    assert torch.allclose(step["measurement"][:, :2], td["observation"] + 0.5, atol=0.05)
+    assert torch.equal(step["measurement"][:, 2:], torch.ones(3, 2))
+
+
+def test_measurement_key_names_the_observation():
+    system = {"_target_": f"{USER}.UnbatchedDrift", "obs_key": "pos", "measurement_key": "pos"}
+    env = make_system(system, num_envs=2, seed=0)
+    td = env.reset()
+    assert torch.equal(td["measurement"][:, :2], td["pos"])
+
+
+def test_a_discrete_action_is_the_control_part_one_hot():
+    cartpole = {"_target_": "laa_rl.systems.gym.gym_system", "env_name": "CartPole-v1"}
+    env = make_env(cartpole, FIXED, {}, num_envs=2, seed=0)
+    assert system_dims(env) == (6, 4)
+    rollout = env.rollout(4, RandomPolicy(env.action_spec), break_when_any_done=False)
+    assert torch.equal(rollout["measurement"][:, 1:, 4:], rollout["action"][:, :-1].float())
+
+
+@pytest.mark.parametrize(
+    ("system", "expected"),
+    [
+        ({"_target_": "no_such_module.Env"}, "system._target_='no_such_module.Env' cannot be"),
+        ({"_target_": f"{USER}.not_an_env"}, "returned dict, expected a TorchRL EnvBase"),
+        ({"_target_": f"{USER}.wrongly_batched"}, "batch_size [3]; expected [2] (num_envs)"),
+        (
+            {"_target_": f"{USER}.UnbatchedDrift", "measurement_key": "obs"},
+            "system.measurement_key='obs': the env of system._target_",
+        ),
+        ({"_target_": f"{USER}.ImageEnv"}, "is not a vector [*batch_size, d]"),
+        ({"_target_": f"{USER}.TwoActions"}, "laa-rl drives one action"),
+        ({"name": "pendulum"}, "system name must be one of ('linear_vehicle', 'cartpole')"),
+        (
+            {"_target_": "laa_rl.systems.gym.gym_system", "env_name": "Pendulum-v2"},
+            "system.env_name='Pendulum-v2' is not a registered gymnasium id; did you mean",
+        ),
+    ],
+)
+def test_a_bad_system_is_refused_naming_the_setting(system, expected):
+    with pytest.raises(ValueError) as err:
+        make_system(system, num_envs=2, seed=0)
+    assert expected in str(err.value)
+
+
+def test_a_filter_on_a_system_without_its_model_is_refused_before_any_work(tmp_path):
+    from hydra import compose, initialize_config_dir
+
+    from laa_rl.jobs import run
+
+    with initialize_config_dir(str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose(
+            "config", ["system=pendulum", "train=tiny", "eval=tiny", "eval.baselines=[ukf_held]"]
+        )
+    with pytest.raises(ValueError, match=r"ukf_held needs system cartpole, got 'pendulum'"):
+        run(cfg, tmp_path / "run")
+    assert not (tmp_path / "run" / "metrics.json").exists()
+
+
+def test_a_users_system_outside_the_package_trains_and_scores_through_run_py(tmp_path):
+    """examples/custom_system.py on Hydra's search path, only its _target_ and own keys."""
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join([str(ROOT / "examples"), os.environ.get("PYTHONPATH", "")]),
+        "OMP_NUM_THREADS": "1",
+    }
+    cmd = [
+        sys.executable,
+        str(ROOT / "scripts" / "run.py"),
+        "--config-dir",
+        str(ROOT / "examples" / "conf"),
+        "system=damped_oscillator",
+        "train=tiny",
+        "eval=tiny",
+        f"hydra.run.dir={tmp_path}",
+    ]
+    proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert metrics["run"]["system"] == "DampedOscillatorEnv"
+    scores = metrics["settings"][0]["estimators"]
+    assert set(scores) == {"laa", "hold"}
+    assert set(scores["hold"]["rmse_components"]) == {"obs_0", "obs_1"}
+    recorded = (tmp_path / ".hydra" / "config.yaml").read_text()
+    assert "custom_system.DampedOscillatorEnv" in recorded and "components:" in recorded
