@@ -120,6 +120,7 @@ SYSTEM_KEYS = frozenset(
         "float64",
         "batching",
         "model",
+        "slot_seconds",
     }
 )
 #: how an unbatched env is batched: TorchRL's SerialEnv (one process) or ParallelEnv
@@ -165,6 +166,20 @@ def system_name(system: Mapping[str, Any]) -> str:
     if name:
         return str(name)
     return system_target(system).rpartition(".")[2]
+
+
+def system_dt(system: Mapping[str, Any]) -> float | None:
+    """The slot length of a system in seconds: ``env.dt`` (the paper's systems), else a
+    top-level ``dt`` (a key of the ``_target_``), else ``slot_seconds`` (a key laa-rl reads
+    only for this); ``None`` when the config gives none."""
+    for value in (
+        (system.get("env") or {}).get("dt"),
+        system.get("dt"),
+        system.get("slot_seconds"),
+    ):
+        if value is not None:
+            return float(value)
+    return None
 
 
 def system_defaults(system: Mapping[str, Any], target_dim: int) -> dict[str, Any]:

@@ -23,6 +23,7 @@ from omegaconf import OmegaConf
 from torchrl.envs.utils import RandomPolicy
 
 from laa_rl import keys
+from laa_rl.envs import system_dt
 from laa_rl.factories import baseline_names, eval_estimators, make_train_env, system_dims
 from laa_rl.online.error_table import (
     ERROR_FILE_NAME,
@@ -70,7 +71,7 @@ def measure_error_tables(
     header = {
         "system": str(cfg.system.name),
         "components": [str(c) for c in cfg.system.components],
-        "dt": float(cfg.system.env.dt),
+        "dt": system_dt(OmegaConf.to_container(cfg.system, resolve=True)),
         "network": OmegaConf.to_container(cfg.network, resolve=True),
         "age_key": keys.AGE,
         "num_episodes": int(num_episodes),

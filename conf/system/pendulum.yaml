@@ -11,3 +11,4 @@ invariant_components: []
 baselines: [hold]
 baselines_known_control: [hold]
 min_train_episode_len: null
+slot_seconds: 0.05   # s, Pendulum-v1's dt (the error-by-age tables, the online estimator)

@@ -86,13 +86,28 @@ def estimator_from_checkpoint(
     info = {
         "checkpoint": str(path),
         "system": str(system["name"]),
-        "dt": float(system["env"]["dt"]),
+        "dt": slot_seconds(system),
         "known_control": bool(cfg.age.get("known_control", False)),
         "measurement_dim": dims[0],
         "target_dim": dims[1],
         "components": [str(c) for c in system["components"]],
     }
     return module, info
+
+
+def slot_seconds(system: Mapping) -> float:
+    """The system's slot length in seconds (:func:`laa_rl.envs.system_dt`); a
+    ``ValueError`` for a system whose config gives none (the online estimator turns
+    seconds into slots with it)."""
+    from laa_rl.envs import system_dt
+
+    dt = system_dt(system)
+    if dt is None:
+        raise ValueError(
+            f"system {system.get('name')!r} gives no slot length: set system.slot_seconds "
+            "(seconds per slot) in its config to estimate it online"
+        )
+    return dt
 
 
 def error_table_beside(path: Path, estimator: str):
