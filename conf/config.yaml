@@ -7,6 +7,7 @@
 #   python scripts/run.py -m ... hydra/launcher=slurm            # on a Slurm cluster (submitit)
 defaults:
   - system: linear_vehicle
+  - policy: random    # the controls (conf/policy/): random, checkpoint, or your _target_
   - network: fixed
   - age: default
   - estimator: laa

@@ -10,9 +10,8 @@ from collections.abc import Iterator, Mapping
 import torch
 from omegaconf import DictConfig
 from tensordict import TensorDictBase
-from torchrl.envs.utils import RandomPolicy
 
-from laa_rl.factories import make_train_env
+from laa_rl.factories import make_policy, make_train_env
 
 #: the scale warm-up's env seed is ``seed + SCALING_SEED_OFFSET`` (evaluation uses
 #: ``seed + eval.seed_offset``, 1000 by default)
@@ -88,4 +87,5 @@ def scaling_rollout(cfg: DictConfig) -> TensorDictBase:
     # warm-up a function of the seed alone and leaves the training stream untouched
     with torch.random.fork_rng(devices=[]), torch.no_grad():
         torch.manual_seed(seed)
-        return env.rollout(max(slots, 2), RandomPolicy(env.action_spec), break_when_any_done=False)
+        policy = make_policy(cfg.get("policy"), env)
+        return env.rollout(max(slots, 2), policy, break_when_any_done=False)

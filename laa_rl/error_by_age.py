@@ -20,11 +20,16 @@ from pathlib import Path
 
 import torch
 from omegaconf import OmegaConf
-from torchrl.envs.utils import RandomPolicy
 
 from laa_rl import keys
 from laa_rl.envs import system_dt
-from laa_rl.factories import baseline_names, eval_estimators, make_train_env, system_dims
+from laa_rl.factories import (
+    baseline_names,
+    eval_estimators,
+    make_policy,
+    make_train_env,
+    system_dims,
+)
 from laa_rl.online.error_table import (
     ERROR_FILE_NAME,
     ErrorByAge,
@@ -58,7 +63,8 @@ def measure_error_tables(
     estimators = eval_estimators(laa, baseline_names(cfg), system, dims, [keys.AGE])
     with torch.no_grad(), torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        td = env.rollout(episode_len, RandomPolicy(env.action_spec), break_when_any_done=False)
+        policy = make_policy(cfg.get("policy"), env)
+        td = env.rollout(episode_len, policy, break_when_any_done=False)
         truth = td.get(keys.MEASUREMENT)[..., : dims[1]].double()
         age = td.get(keys.AGE)[..., 0].round().long()
         tables = {}

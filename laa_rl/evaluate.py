@@ -46,6 +46,7 @@ from laa_rl.factories import (
     baseline_names,
     eval_estimators,
     make_baseline,
+    make_policy,
     make_train_env,
     system_dims,
 )
@@ -122,6 +123,7 @@ def evaluate_network(
             num_slots=int(ecfg.episode_len),
             components=list(cfg.system.components),
             defer=defer,
+            driver=make_policy(cfg.get("policy"), env),
         )
     seconds = time.perf_counter() - start
     by_age: dict[str, dict[str, EstimatorScore]] = {age_key: {} for age_key in age_keys}

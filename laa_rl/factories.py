@@ -169,6 +169,93 @@ def make_laa(cfg: DictConfig, measurement_dim: int, target_dim: int) -> LAA:
     )
 
 
+# --------------------------------------------------------------------------- controls
+def make_policy(policy_cfg: Any, env: EnvBase) -> Callable[[Any], Any]:
+    """The controls that drive ``env`` (training, the scale warm-up, the evaluation).
+
+    ``policy_cfg`` is the ``policy`` section (``conf/policy/``): ``None`` or a mapping with a
+    ``_target_``, called with its other keys plus ``action_spec=env.action_spec`` when its
+    signature names ``action_spec`` (TorchRL's ``RandomPolicy``, the default: the paper's
+    exogenous driver) and ``env`` when it names ``env``. It returns a callable
+    ``tensordict -> tensordict`` that writes the env's action: any TorchRL policy module,
+    e.g. one loaded by :func:`load_policy` (``conf/policy/checkpoint.yaml``).
+    """
+    from torchrl.envs.utils import RandomPolicy
+
+    options = config_dict(policy_cfg)
+    if not options:
+        return RandomPolicy(env.action_spec)
+    target = options.pop("_target_", None)
+    if not isinstance(target, str) or not target:
+        raise ValueError(f"policy._target_={target!r} must name a callable returning a policy")
+    from hydra.utils import get_object
+
+    try:
+        factory = get_object(target)
+    except Exception as err:
+        raise ValueError(
+            f"policy._target_={target!r} cannot be imported ({type(err).__name__}: {err})"
+        ) from err
+    init = factory.__init__ if isinstance(factory, type) else factory
+    try:
+        named = set(inspect.signature(init).parameters)
+    except (TypeError, ValueError):
+        named = set()
+    runtime = {"action_spec": env.action_spec, "env": env}
+    options.update({k: v for k, v in runtime.items() if k in named and k not in options})
+    policy = factory(**options)
+    if not callable(policy):
+        raise ValueError(f"policy._target_={target!r} returned {policy!r}, not a policy")
+    return policy
+
+
+def load_policy(path: str, key: str | None = None) -> torch.nn.Module:
+    """A policy module saved with ``torch.save(module, path)`` (a ``TensorDictModule``, a
+    ``ProbabilisticActor``), or ``torch.load(path)[key]`` when the file holds a dict; put in
+    eval mode. Only load files you trust (``weights_only=False`` runs pickled code)."""
+    file = Path(path)
+    if not file.is_file():
+        raise ValueError(f"policy.path={path!r} is not a file")
+    loaded = torch.load(file, map_location="cpu", weights_only=False)
+    if key is not None:
+        if not isinstance(loaded, Mapping) or key not in loaded:
+            found = sorted(loaded) if isinstance(loaded, Mapping) else type(loaded).__name__
+            raise ValueError(f"policy.key={key!r} is not in {path} (it holds {found})")
+        loaded = loaded[key]
+    if not isinstance(loaded, torch.nn.Module):
+        raise ValueError(
+            f"policy.path={path!r} holds a {type(loaded).__name__}, expected a policy module "
+            "saved with torch.save(module, path) (or give policy.key)"
+        )
+    return loaded.eval()
+
+
+def check_policy(policy: Callable[[Any], Any], env: EnvBase) -> None:
+    """That ``policy`` drives ``env``: on a reset tensordict it writes the env's action,
+    within its spec (a ``ValueError`` naming the policy otherwise)."""
+    td = env.reset()
+    with torch.no_grad():
+        try:
+            out = policy(td)
+        except Exception as err:
+            raise ValueError(
+                f"policy {type(policy).__name__} cannot act on this system's tensordict "
+                f"({type(err).__name__}: {err}); it has keys {sorted(map(str, td.keys()))}"
+            ) from err
+    action = None if out is None else out.get(env.action_key, None)
+    if action is None:
+        raise ValueError(
+            f"policy {type(policy).__name__} writes no {env.action_key!r} (the system's action)"
+        )
+    spec = env.action_spec
+    if action.shape != spec.shape or not spec.is_in(action):
+        raise ValueError(
+            f"policy {type(policy).__name__} writes {env.action_key!r} of shape "
+            f"{list(action.shape)} outside the system's action spec {type(spec).__name__} of "
+            f"shape {list(spec.shape)}"
+        )
+
+
 def _opt_list(value: Any) -> list[float] | None:
     return None if value is None else [float(v) for v in value]
 
@@ -297,25 +384,90 @@ BASELINES: dict[str, Callable] = {
 }
 
 
+#: what a baseline entry may be: a name of :data:`BASELINES`, or a mapping with a
+#: ``_target_`` (docs/systems.md)
+BaselineEntry = str | Mapping
+
+
+def baseline_label(entry: BaselineEntry) -> str:
+    """The name a baseline is scored under: the string itself, or a mapping's ``name`` (else
+    its ``_target_``'s last part, lower case)."""
+    if isinstance(entry, str):
+        return entry
+    if not isinstance(entry, Mapping) or not isinstance(entry.get("_target_"), str):
+        raise ValueError(
+            f"a baseline is a name of {sorted(BASELINES)} or a mapping with a _target_, got "
+            f"{entry!r}"
+        )
+    return str(entry.get("name") or entry["_target_"].rpartition(".")[2].lower())
+
+
+def system_model(system: Mapping) -> dict[str, Any]:
+    """The system's model parameters a filter is completed with: its ``model`` mapping, else
+    its ``env`` block (the paper's systems: the physical parameters their filters share with
+    the env), else none."""
+    for section in ("model", "env"):
+        if isinstance(system.get(section), Mapping):
+            return dict(system[section])
+    return {}
+
+
+def _target_baseline(entry: Mapping, system: Mapping, dims: tuple[int, int], age_key, out_key):
+    """A ``_target_`` baseline: Hydra ``instantiate`` of the entry (``_partial_: true``
+    leaves a partial), completed with ``age_key``, ``out_key``, the dims its signature
+    names (``measurement_dim``, ``target_dim``) and the system's model
+    (:func:`system_model`: the names its signature takes, all of them for a ``**kwargs``);
+    a key the entry gives itself is never overridden."""
+    from hydra.utils import instantiate
+
+    options = {k: v for k, v in entry.items() if k != "name"}
+    label = baseline_label(entry)
+    try:
+        built = instantiate(options)
+    except Exception as err:
+        raise ValueError(f"baseline {label} (_target_={entry['_target_']!r}): {err}") from err
+    if not callable(built) or isinstance(built, TensorDictModuleBase):
+        return built
+    func = built.func if hasattr(built, "func") else built
+    init = func.__init__ if isinstance(func, type) else func
+    params = inspect.signature(init).parameters
+    takes_all = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
+    given = set(getattr(built, "keywords", {}) or {})
+    named = {"measurement_dim": dims[0], "target_dim": dims[1]}
+    extra = {k: v for k, v in named.items() if k in params and k not in given}
+    model = {k: v for k, v in system_model(system).items() if k not in given and k not in named}
+    extra.update({k: v for k, v in model.items() if k in params or takes_all})
+    return built(age_key=age_key, out_key=out_key, **extra)
+
+
 def make_baseline(
-    name: str,
+    name: BaselineEntry,
     system: Mapping,
     dims: tuple[int, int],
     age_key: str,
     out_key: str | None = None,
 ):
-    """Build the baseline ``name`` reading ``age_key``, writing ``out_key``
-    (default ``f"estimate_{name}"``)."""
+    """Build the baseline ``name`` (a name of :data:`BASELINES` or a ``_target_`` mapping)
+    reading ``age_key``, writing ``out_key`` (default ``f"estimate_{label}"``)."""
+    label = baseline_label(name)
+    out_key = f"{keys.ESTIMATE}_{label}" if out_key is None else out_key
+    if not isinstance(name, str):
+        return _target_baseline(name, system, dims, age_key, out_key)
     if name not in BASELINES:
         raise ValueError(f"unknown baseline {name!r}; known: {sorted(BASELINES)}")
-    out_key = f"{keys.ESTIMATE}_{name}" if out_key is None else out_key
     return BASELINES[name](system, dims, age_key, out_key)
 
 
-def baseline_names(cfg) -> list[str]:
-    """The baselines of a run: ``eval.baselines`` (a list, one name, or a mapping from system
+def _entry(entry: Any) -> BaselineEntry:
+    return dict(entry) if isinstance(entry, Mapping) else str(entry)
+
+
+def baseline_names(cfg) -> list[BaselineEntry]:
+    """The baselines of a run: ``eval.baselines`` (a list, one entry, or a mapping from system
     name to either), else ``system.baselines`` (``system.baselines_known_control`` with known
-    control)."""
+    control). An entry is a name of :data:`BASELINES` or a ``_target_`` mapping
+    (:func:`make_baseline`), e.g. ``{_target_: laa_rl.estimators.UKFEstimator, _partial_:
+    true, control_model: held}``, completed with the keys and the system's model."""
     from laa_rl.envs import SYSTEM_DEFAULTS, system_name
 
     name = system_name(cfg.system)
@@ -323,19 +475,25 @@ def baseline_names(cfg) -> list[str]:
     if chosen is not None:
         if OmegaConf.is_config(chosen):
             chosen = OmegaConf.to_container(chosen, resolve=True)
-        if isinstance(chosen, Mapping):
+        if isinstance(chosen, Mapping) and "_target_" in chosen:
+            chosen = [chosen]  # one _target_ baseline
+        elif isinstance(chosen, Mapping):
             if name not in chosen:
                 raise ValueError(
                     f"eval.baselines has no entry for system {name!r}; it has {sorted(chosen)}"
                 )
             chosen = chosen[name]
-        names = [chosen] if isinstance(chosen, str) else [str(n) for n in chosen]
+        names = [chosen] if isinstance(chosen, str) else [_entry(n) for n in chosen]
     else:
         known = check_flag("age.known_control", cfg.age.get("known_control", False))
         default = "baselines_known_control" if known else "baselines"
         chosen = cfg.system.get(default)
-        names = [str(n) for n in (SYSTEM_DEFAULTS[default] if chosen is None else chosen)]
-    unknown = [n for n in names if n not in BASELINES]
+        chosen = SYSTEM_DEFAULTS[default] if chosen is None else chosen
+        names = [_entry(n) for n in OmegaConf.to_container(OmegaConf.create(list(chosen)))]
+    labels = [baseline_label(n) for n in names]
+    if len(set(labels)) != len(labels):
+        raise ValueError(f"two baselines share a name: {labels} (give each a name)")
+    unknown = [n for n in names if isinstance(n, str) and n not in BASELINES]
     if unknown:
         raise ValueError(f"unknown baseline(s) {unknown}; known: {sorted(BASELINES)}")
     return names
@@ -343,7 +501,7 @@ def baseline_names(cfg) -> list[str]:
 
 def eval_estimators(
     laa: TensorDictModuleBase | None,
-    names: Sequence[str],
+    names: Sequence[BaselineEntry],
     system: Mapping,
     dims: tuple[int, int],
     age_keys: Sequence[str],
@@ -361,6 +519,7 @@ def eval_estimators(
             out_key = f"{keys.ESTIMATE}_laa_{age_key}"
             estimators[("laa", age_key)] = laa.clone(out_key=out_key, age_key=age_key).eval()
         for name in names:
-            out_key = f"{keys.ESTIMATE}_{name}_{age_key}"
-            estimators[(name, age_key)] = make_baseline(name, system, dims, age_key, out_key)
+            label = baseline_label(name)
+            out_key = f"{keys.ESTIMATE}_{label}_{age_key}"
+            estimators[(label, age_key)] = make_baseline(name, system, dims, age_key, out_key)
     return estimators

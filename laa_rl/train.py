@@ -77,7 +77,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictSequential
 from torchrl.data import TensorDictReplayBuffer
 from torchrl.envs import EnvBase
-from torchrl.envs.utils import RandomPolicy, step_mdp
+from torchrl.envs.utils import step_mdp
 from tqdm.auto import tqdm
 
 from laa_rl import keys
@@ -99,6 +99,7 @@ from laa_rl.factories import (
     make_laa,
     make_logger,
     make_optimizer,
+    make_policy,
     make_replay_buffer,
     make_train_env,
     scheduled_lr,
@@ -230,7 +231,7 @@ def train(cfg: DictConfig, run_dir: str | Path) -> TrainResult:
     # Create model
     laa = make_laa(cfg, measurement_dim, target_dim)
     env.append_transform(laa.make_tensordict_primer())
-    policy = TensorDictSequential(laa, RandomPolicy(env.action_spec))
+    policy = TensorDictSequential(laa, make_policy(cfg.get("policy"), env))
 
     # Create replay buffer
     buffer = make_replay_buffer(tcfg)

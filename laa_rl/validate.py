@@ -330,7 +330,22 @@ def _check_env(cfg: DictConfig) -> tuple[int, int]:
     _named("network", network, lambda: make_network(network, seed=0), unstable=advice)
     _check_unstable_plan(cfg, network)
     env = _named("age", cfg.age, lambda: make_train_env(cfg, num_envs=1, seed=0))
+    _check_policy(cfg, system)
     return system_dims(env)
+
+
+def _check_policy(cfg: DictConfig, system: Mapping) -> None:
+    """The controls (``policy``) are built and drive the system once, on a stack of one env
+    behind a fixed network (the training network may hold per-env lists)."""
+    from laa_rl.envs import make_env
+    from laa_rl.factories import check_policy, make_policy
+
+    age = OmegaConf.to_container(cfg.age, resolve=True)
+    env = make_env(system, {"mode": "fixed", "p": 0.3, "q": 0.6}, age, num_envs=1, seed=0)
+    policy_cfg = cfg.get("policy")
+    shown = None if policy_cfg is None else _container(policy_cfg)
+    policy = _named("policy", shown, lambda: make_policy(policy_cfg, env))
+    _named("policy", shown, lambda: check_policy(policy, env))
 
 
 def _system_label(system: Mapping) -> str:

@@ -7,6 +7,8 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from laa_rl.estimators.simple import HoldEstimator
+
 
 class UnbatchedDrift(EnvBase):
     """An unbatched env (batch ``[]``): x(t + 1) = x(t) + u(t) + noise; laa-rl batches it.
@@ -69,3 +71,37 @@ def wrongly_batched(num_envs: int = 1) -> EnvBase:
     from laa_rl.systems import LinearVehicleEnv
 
     return LinearVehicleEnv(batch_size=(num_envs + 1,))
+
+
+class ConstantPolicy:
+    """Controls held at ``value`` (a policy of the user's: any callable td -> td)."""
+
+    def __init__(self, action_spec, value: float = 0.5) -> None:
+        self.action_spec, self.value = action_spec, float(value)
+
+    def __call__(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = torch.full(self.action_spec.shape, self.value, dtype=self.action_spec.dtype)
+        return tensordict.set("action", action)
+
+
+def out_of_spec_policy(action_spec):
+    """A policy whose actions do not fit the spec."""
+    return lambda td: td.set("action", torch.zeros(*action_spec.shape, 7))
+
+
+class ScaledHold(HoldEstimator):
+    """A baseline of the user's: the held state part of y~ times ``gain``.
+
+    laa-rl builds it from ``{_target_: _systems_user.ScaledHold, _partial_: true, gain: g}``,
+    completing it with ``target_dim``, ``measurement_dim``, ``age_key`` and ``out_key``."""
+
+    def __init__(self, target_dim: int, measurement_dim: int, *, gain: float = 1.0, **keys):
+        super().__init__(target_dim, measurement_dim, **keys)
+        self.gain = float(gain)
+
+    def _step(self, inputs, state):
+        estimate, new_state, next_state = super()._step(inputs, state)
+        return self.gain * estimate, new_state, next_state
+
+    def _filter_sequence(self, inputs):
+        return self.gain * super()._filter_sequence(inputs)

@@ -130,9 +130,9 @@ def test_a_filter_on_a_system_without_its_model_is_refused_before_any_work(tmp_p
 
     with initialize_config_dir(str(ROOT / "conf"), version_base="1.3"):
         cfg = compose(
-            "config", ["system=pendulum", "train=tiny", "eval=tiny", "eval.baselines=[ukf_held]"]
+            "config", ["system=gym", "train=tiny", "eval=tiny", "eval.baselines=[ukf_held]"]
         )
-    with pytest.raises(ValueError, match=r"ukf_held needs system cartpole, got 'pendulum'"):
+    with pytest.raises(ValueError, match=r"ukf_held needs system cartpole, got 'Pendulum-v1'"):
         run(cfg, tmp_path / "run")
     assert not (tmp_path / "run" / "metrics.json").exists()
 
@@ -163,3 +163,84 @@ def test_a_users_system_outside_the_package_trains_and_scores_through_run_py(tmp
     assert set(scores["hold"]["rmse_components"]) == {"obs_0", "obs_1"}
     recorded = (tmp_path / ".hydra" / "config.yaml").read_text()
     assert "custom_system.DampedOscillatorEnv" in recorded and "components:" in recorded
+
+
+def test_a_policy_target_drives_the_controls_and_a_saved_module_loads():
+    from tensordict.nn import TensorDictModule
+
+    from laa_rl.factories import load_policy, make_policy
+
+    env = make_env({"name": "linear_vehicle"}, FIXED, {}, num_envs=2, seed=0)
+    policy = make_policy({"_target_": f"{USER}.ConstantPolicy", "value": 0.25}, env)
+    rollout = env.rollout(4, policy, break_when_any_done=False)
+    assert torch.equal(rollout["measurement"][:, 1:, 4:], torch.full((2, 3, 2), 0.25))
+    # a TorchRL policy module saved with torch.save, loaded through conf/policy/checkpoint.yaml
+    torch.manual_seed(0)
+    net = TensorDictModule(torch.nn.Linear(6, 2), in_keys=["measurement"], out_keys=["action"])
+    path = Path(pytest.importorskip("tempfile").mkdtemp()) / "actor.pt"
+    torch.save(net, path)
+    loaded = make_policy({"_target_": "laa_rl.factories.load_policy", "path": str(path)}, env)
+    td = env.reset()
+    expected = net.module(td["measurement"])
+    assert torch.allclose(loaded(td)["action"], expected)
+    with pytest.raises(ValueError, match=r"policy.key='actor' is not in"):
+        load_policy(str(path), key="actor")
+
+
+def _compose(*overrides: str):
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(str(ROOT / "conf"), version_base="1.3"):
+        return compose("config", ["train=tiny", "eval=tiny", *overrides])
+
+
+def test_a_policy_that_cannot_drive_the_system_is_refused_before_any_work(tmp_path):
+    from laa_rl.jobs import run
+
+    cfg = _compose(f"policy._target_={USER}.out_of_spec_policy")
+    with pytest.raises(ValueError, match=r"policy=.*out_of_spec_policy.*outside the system's"):
+        run(cfg, tmp_path / "run")
+    assert not (tmp_path / "run").exists() or not any((tmp_path / "run").iterdir())
+
+
+def test_a_system_a_baseline_and_a_policy_from_tests_only_run_through_the_job(tmp_path):
+    """Nothing under laa_rl/ names them: the system, the policy and the baseline are the
+    user's classes in tests/, each a _target_ of the config."""
+    from omegaconf import OmegaConf, open_dict
+
+    from laa_rl.jobs import run
+
+    cfg = _compose("eval.num_episodes=4", "eval.episode_len=30")
+    with open_dict(cfg):
+        cfg.system = OmegaConf.create({"_target_": f"{USER}.UnbatchedDrift", "step_size": 0.2})
+        cfg.policy = OmegaConf.create({"_target_": f"{USER}.ConstantPolicy", "value": 0.5})
+        scaled = {"_target_": f"{USER}.ScaledHold", "_partial_": True, "gain": 2.0}
+        cfg.eval.baselines = OmegaConf.create(["hold", {"name": "twice", **scaled}])
+    metrics = run(cfg, tmp_path / "run")
+    scores = metrics["settings"][0]["estimators"]
+    assert set(scores) == {"laa", "hold", "twice"}
+    assert metrics["run"]["system"] == "UnbatchedDrift"
+    # the scaled hold on the same episodes: 2 y~ - x = (y~ - x) + y~, so its error differs
+    # from hold's exactly where y~ is not zero; under u = 0.5 the drift leaves zero
+    assert scores["twice"]["rmse_total"] > scores["hold"]["rmse_total"]
+
+
+def test_a_partial_filter_target_is_completed_with_the_keys_and_the_systems_model():
+    """The issue's own example: the UKF with held control as a _target_ equals ukf_held."""
+    from omegaconf import OmegaConf
+
+    from laa_rl.factories import make_baseline
+
+    system = OmegaConf.to_container(OmegaConf.load(ROOT / "conf" / "system" / "cartpole.yaml"))
+    system["env"]["mass_cart"] = 3.0  # the model must follow the system's own parameters
+    entry = {"_target_": "laa_rl.estimators.UKFEstimator", "_partial_": True}
+    entry["control_model"] = "held"
+    by_target = make_baseline(entry, system, (4, 3), "age", "estimate_a")
+    by_name = make_baseline("ukf_held", system, (4, 3), "age", "estimate_b")
+    assert by_target.params == by_name.params and by_target.params.mass_cart == 3.0
+    env = make_env(system, FIXED, {}, num_envs=2, seed=0)
+    torch.manual_seed(0)
+    rollout = env.rollout(40, RandomPolicy(env.action_spec), break_when_any_done=False)
+    a = by_target.filter_sequence(rollout.clone())["estimate_a"]
+    b = by_name.filter_sequence(rollout.clone())["estimate_b"]
+    assert torch.equal(a, b)

@@ -16,6 +16,7 @@ from __future__ import annotations
 from typing import Any
 
 from laa_rl.estimators.kalman import KalmanFilterEstimator
+from laa_rl.estimators.model_ukf import ModelUKFEstimator
 from laa_rl.estimators.simple import DeadReckoningEstimator, HoldEstimator
 from laa_rl.estimators.ukf import UKFEstimator
 
@@ -24,6 +25,7 @@ __all__ = [
     "DeadReckoningEstimator",
     "HoldEstimator",
     "KalmanFilterEstimator",
+    "ModelUKFEstimator",
     "UKFEstimator",
 ]
 
