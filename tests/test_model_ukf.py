@@ -105,3 +105,25 @@ def test_bad_arguments_are_refused():
         ModelUKFEstimator(pendulum_step, 3, 4, control_var=1.0, linearize_at=[1.0])
     with pytest.raises(ValueError, match="transition=3 must be a callable"):
         ModelUKFEstimator(3, 3, 4)
+
+
+def test_the_pendulum_config_scores_against_its_held_torque_ukf():
+    """conf/system/pendulum.yaml's ukf_held entry, completed by the framework."""
+    from pathlib import Path
+
+    from hydra import compose, initialize_config_dir
+
+    from laa_rl.factories import baseline_label, baseline_names, make_baseline
+
+    conf = Path(__file__).resolve().parents[1] / "conf"
+    with initialize_config_dir(str(conf), version_base="1.3"):
+        cfg = compose("config", ["system=pendulum"])
+    entries = baseline_names(cfg)
+    assert [baseline_label(e) for e in entries] == ["hold", "ukf_held"]
+    system = dict(cfg.system)
+    est = make_baseline(entries[1], system, (4, 3), "age", "estimate_ukf_held_age")
+    assert isinstance(est, ModelUKFEstimator)
+    assert (est.target_dim, est.measurement_dim, est.out_key) == (3, 4, "estimate_ukf_held_age")
+    b = control_response()
+    want = 1e-6 * np.eye(3) + 8.0 / 3.0 * np.outer(b, b)
+    assert np.allclose(est.Q.numpy(), want, atol=1e-15)
