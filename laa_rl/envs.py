@@ -190,6 +190,15 @@ def system_defaults(system: Mapping[str, Any], target_dim: int) -> dict[str, Any
     return {k: v for k, v in defaults.items() if k not in system}
 
 
+def with_system_target(system: Mapping[str, Any]) -> dict[str, Any]:
+    """``system`` with the ``_target_`` its paper-system ``name`` stands for, where it has
+    none (a config written before systems had one), so it compares equal to today's."""
+    system = dict(system)
+    if "_target_" not in system and system.get("name") in SYSTEM_TARGETS:
+        system = {"_target_": SYSTEM_TARGETS[system["name"]], **system}
+    return system
+
+
 def system_kwargs(system: Mapping[str, Any]) -> dict[str, Any]:
     """The keyword arguments of a system's ``_target_``: its keys laa-rl does not read
     (:data:`SYSTEM_KEYS`) and the entries of its ``env`` block."""

@@ -52,6 +52,7 @@ from laa_rl.checkpoint import (
     load_checkpoint,
     resume_checkpoint,
 )
+from laa_rl.envs import with_system_target
 from laa_rl.error_by_age import write_error_by_age
 from laa_rl.evaluate import config_for_checkpoint, evaluate_config
 from laa_rl.factories import make_laa, make_train_env, system_dims
@@ -287,6 +288,8 @@ def rerun_changes(cfg: DictConfig, run_dir: Path) -> list:
     stored = None if found is None else found[1].get("config")
     if stored is None:
         return []
+    if isinstance(stored.get("system"), Mapping):  # a checkpoint from before system targets
+        stored = {**stored, "system": with_system_target(stored["system"])}
     changes = changed_settings(stored, cfg)
     if changes and not cfg.get("allow_config_change", False):
         raise ConfigChangedError(

@@ -244,3 +244,17 @@ def test_a_partial_filter_target_is_completed_with_the_keys_and_the_systems_mode
     a = by_target.filter_sequence(rollout.clone())["estimate_a"]
     b = by_name.filter_sequence(rollout.clone())["estimate_b"]
     assert torch.equal(a, b)
+
+
+def test_a_checkpoint_config_from_before_system_targets_resumes_as_the_same_model():
+    from omegaconf import OmegaConf
+
+    from laa_rl.envs import with_system_target
+    from laa_rl.rundir import changed_settings
+
+    cfg = _compose()
+    old = OmegaConf.to_container(cfg, resolve=True)
+    del old["system"]["_target_"]  # what a checkpoint written before _target_ holds
+    assert [c[0] for c in changed_settings(old, cfg)] == ["system._target_"]
+    old["system"] = with_system_target(old["system"])
+    assert changed_settings(old, cfg) == []
