@@ -288,11 +288,35 @@ def make_replay_buffer(tcfg: DictConfig | Mapping) -> TensorDictReplayBuffer:
     )
 
 
-def make_optimizer(model: torch.nn.Module, tcfg: DictConfig | Mapping) -> torch.optim.Adam:
-    """Adam with the paper's L2 weight decay (``torch.optim.Adam(weight_decay=...)``)."""
-    return torch.optim.Adam(
-        model.parameters(), lr=float(tcfg["lr"]), weight_decay=float(tcfg["weight_decay"])
-    )
+#: the optimizer a train section without ``optimizer`` gets (configs written before it)
+DEFAULT_OPTIMIZER = {"_target_": "torch.optim.Adam", "_partial_": True}
+
+
+def make_optimizer(model: torch.nn.Module, tcfg: DictConfig | Mapping) -> torch.optim.Optimizer:
+    """``train.optimizer`` (a ``_partial_`` ``_target_``, by default ``torch.optim.Adam``:
+    Adam with the paper's coupled L2 weight decay) completed with the model's parameters,
+    ``lr=train.lr`` and ``weight_decay=train.weight_decay``."""
+    from hydra.utils import instantiate
+
+    spec = config_dict(tcfg.get("optimizer")) or dict(DEFAULT_OPTIMIZER)
+    if not isinstance(spec.get("_target_"), str):
+        raise ValueError(
+            f"train.optimizer={spec!r} must be a _target_ mapping, e.g. "
+            "{_target_: torch.optim.AdamW, _partial_: true}"
+        )
+    try:
+        partial = instantiate({**spec, "_partial_": True})
+        optimizer = partial(
+            model.parameters(), lr=float(tcfg["lr"]), weight_decay=float(tcfg["weight_decay"])
+        )
+    except Exception as err:
+        raise ValueError(f"train.optimizer._target_={spec['_target_']!r}: {err}") from err
+    if not isinstance(optimizer, torch.optim.Optimizer):
+        raise ValueError(
+            f"train.optimizer._target_={spec['_target_']!r} built a {type(optimizer).__name__}, "
+            "not a torch.optim.Optimizer"
+        )
+    return optimizer
 
 
 def scheduled_lr(tcfg: Mapping, update: int, total_updates: int) -> float:

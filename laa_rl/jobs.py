@@ -55,7 +55,7 @@ from laa_rl.checkpoint import (
 from laa_rl.envs import with_system_target
 from laa_rl.error_by_age import write_error_by_age
 from laa_rl.evaluate import config_for_checkpoint, evaluate_config
-from laa_rl.factories import make_laa, make_train_env, system_dims
+from laa_rl.factories import DEFAULT_OPTIMIZER, make_laa, make_train_env, system_dims
 from laa_rl.rundir import (
     EVALUATIONS_DIR,
     METRICS_NAME,
@@ -290,6 +290,8 @@ def rerun_changes(cfg: DictConfig, run_dir: Path) -> list:
         return []
     if isinstance(stored.get("system"), Mapping):  # a checkpoint from before system targets
         stored = {**stored, "system": with_system_target(stored["system"])}
+    if isinstance(stored.get("train"), Mapping) and "optimizer" not in stored["train"]:
+        stored = {**stored, "train": {**stored["train"], "optimizer": dict(DEFAULT_OPTIMIZER)}}
     changes = changed_settings(stored, cfg)
     if changes and not cfg.get("allow_config_change", False):
         raise ConfigChangedError(

@@ -258,3 +258,19 @@ def test_a_checkpoint_config_from_before_system_targets_resumes_as_the_same_mode
     assert [c[0] for c in changed_settings(old, cfg)] == ["system._target_"]
     old["system"] = with_system_target(old["system"])
     assert changed_settings(old, cfg) == []
+
+
+def test_the_optimizer_is_a_partial_target_completed_with_lr_and_weight_decay():
+    from laa_rl.factories import make_optimizer
+
+    model = torch.nn.Linear(3, 2)
+    tcfg = dict(_compose().train)
+    adam = make_optimizer(model, tcfg)
+    assert type(adam) is torch.optim.Adam
+    assert adam.defaults["lr"] == tcfg["lr"] and adam.defaults["weight_decay"] == 1e-3
+    tcfg["optimizer"] = {"_target_": "torch.optim.AdamW", "_partial_": True, "amsgrad": True}
+    adamw = make_optimizer(model, tcfg)
+    assert type(adamw) is torch.optim.AdamW and adamw.defaults["amsgrad"] is True
+    tcfg["optimizer"] = {"_target_": "torch.nn.Linear", "_partial_": True}
+    with pytest.raises(ValueError, match=r"^train.optimizer._target_='torch.nn.Linear'"):
+        make_optimizer(model, tcfg)

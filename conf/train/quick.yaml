@@ -19,6 +19,11 @@ lr: 1.0e-3             # paper: 1e-4 (the quick budget has ~16k updates, not ~8e
 lr_schedule: cosine    # constant (paper) | cosine (lr -> lr_min over the planned updates)
 lr_min: 0.0
 weight_decay: 1.0e-3
+# the optimizer, completed with the LAA's parameters, lr and weight_decay (Adam's weight
+# decay is the paper's coupled L2); e.g. {_target_: torch.optim.AdamW, _partial_: true}
+optimizer:
+  _target_: torch.optim.Adam
+  _partial_: true
 # clip the global gradient norm before each step (null: no clipping, Algorithm 1 as written)
 max_grad_norm: null
 # increment: the squared error divided by the LAA's squared increment scale (a constant), so
