@@ -222,7 +222,8 @@ def test_a_flag_written_as_yaml_true_is_true(spelling):
 
 def test_every_flag_in_conf_is_checked():
     """Every setting of conf/ whose value is a bool is in validate.FLAGS (by its last name:
-    the group files write their keys without the section); Hydra's own are Hydra's."""
+    the group files write their keys without the section); Hydra's own are Hydra's (the
+    hydra/ group, and instantiate's ``_partial_`` of a ``_target_``)."""
     names = {name.rsplit(".", 1)[-1] for name in FLAGS}
     found = set()
 
@@ -230,7 +231,7 @@ def test_every_flag_in_conf_is_checked():
         for key, value in node.items():
             if isinstance(value, dict) and key != "hydra":
                 walk(value)
-            elif isinstance(value, bool):
+            elif isinstance(value, bool) and key != "_partial_":
                 found.add(str(key))
 
     for path in (ROOT / "conf").rglob("*.yaml"):
