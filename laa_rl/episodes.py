@@ -10,10 +10,9 @@ from collections.abc import Iterator, Mapping
 import torch
 from omegaconf import DictConfig
 from tensordict import TensorDictBase
-from torchrl.envs.utils import RandomPolicy
 
 from laa_rl.envs import network_model
-from laa_rl.factories import make_train_env
+from laa_rl.factories import make_policy, make_train_env
 from laa_rl.network import average_age
 
 #: the scale warm-up's env seed is ``seed + SCALING_SEED_OFFSET`` (evaluation uses
@@ -97,4 +96,5 @@ def scaling_rollout(cfg: DictConfig) -> TensorDictBase:
     # warm-up a function of the seed alone and leaves the training stream untouched
     with torch.random.fork_rng(devices=[]), torch.no_grad():
         torch.manual_seed(seed)
-        return env.rollout(max(slots, 2), RandomPolicy(env.action_spec), break_when_any_done=False)
+        policy = make_policy(cfg.get("policy"), env)
+        return env.rollout(max(slots, 2), policy, break_when_any_done=False)

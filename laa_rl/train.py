@@ -79,7 +79,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictSequential
 from torchrl.data import TensorDictReplayBuffer
 from torchrl.envs import EnvBase
-from torchrl.envs.utils import RandomPolicy, step_mdp
+from torchrl.envs.utils import step_mdp
 from tqdm.auto import tqdm
 
 from laa_rl import keys
@@ -98,6 +98,7 @@ from laa_rl.factories import (
     make_laa,
     make_logger,
     make_optimizer,
+    make_policy,
     make_replay_buffer,
     make_train_env,
     scheduled_lr,
@@ -257,7 +258,7 @@ def _build_run(cfg: DictConfig, run_dir: Path) -> _Run:
     env = make_train_env(cfg, num_envs=num_envs, seed=int(cfg.seed))
     laa = make_laa(cfg, *system_dims(env))
     env.append_transform(laa.make_tensordict_primer())
-    policy = TensorDictSequential(laa, RandomPolicy(env.action_spec))
+    policy = TensorDictSequential(laa, make_policy(cfg.get("policy"), env))
     buffer = make_replay_buffer(tcfg)
     loss_fn = make_loss_fn(laa, tcfg)
     optimizer = make_optimizer(laa, tcfg)
