@@ -382,7 +382,6 @@ def _check_unstable_plan(cfg: DictConfig, network: Mapping) -> None:
 
 
 def _make_laa(cfg: DictConfig, dims: tuple[int, int]):
-
     return make_laa(cfg, *dims)
 
 

@@ -13,10 +13,12 @@ from contextlib import ExitStack
 from pathlib import Path
 
 import torch
+from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 from laa_rl.ensemble.trainer import COLLECT_MODES, MEMBER_SETTINGS, batch_key, unbatchable_reason
 from laa_rl.jobs import rerun_changes, run, start_clean
+from laa_rl.metrics_table import table_from_metrics
 from laa_rl.rundir import RunLock, record_config
 from laa_rl.train import TrainResult
 from laa_rl.validate import validate_config
@@ -100,10 +102,6 @@ def ensemble_task(result: TrainResult | BaseException) -> Callable[[DictConfig],
     ``scripts/run.py`` runs) with ``result`` as its training; returns the LAA's RMSE."""
 
     def task(cfg: DictConfig) -> float:
-        from hydra.core.hydra_config import HydraConfig
-
-        from laa_rl.metrics_table import table_from_metrics
-
         hydra_cfg = HydraConfig.get()
         run_dir = Path(hydra_cfg.runtime.output_dir)
 
