@@ -27,6 +27,7 @@ LAYERS = [
     {"episodes"},
     {"train", "evaluate", "error_by_age"},
     {"validate", "jobs", "sweep"},
+    {"ensemble"},
     {"report", "plots", "age_vs_rate"},
 ]
 RANK = {name: rank for rank, layer in enumerate(LAYERS) for name in layer}
