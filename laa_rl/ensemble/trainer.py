@@ -70,7 +70,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict.nn import TensorDictSequential
 from torchrl.envs import EnvBase
-from torchrl.envs.utils import RandomPolicy, step_mdp
+from torchrl.envs.utils import step_mdp
 from tqdm.auto import tqdm
 
 from laa_rl.checkpoint import (
@@ -92,6 +92,7 @@ from laa_rl.factories import (
     make_laa,
     make_logger,
     make_optimizer,
+    make_policy,
     make_train_env,
     scheduled_lr,
     set_lr,
@@ -336,7 +337,7 @@ def shared_scaling(members: Sequence[Member]) -> None:
                              seed=seed)  # fmt: skip
         with torch.random.fork_rng(devices=[]), torch.no_grad():
             torch.manual_seed(seed)
-            rollout = env.rollout(max(slots, 2), RandomPolicy(env.action_spec),
+            rollout = env.rollout(max(slots, 2), make_policy(cfg0.get("policy"), env),
                                   break_when_any_done=False)  # fmt: skip
         rollout = rollout.reshape(len(part), envs, -1)
         for k, member in enumerate(part):
@@ -366,7 +367,8 @@ class _Loop:
         self.online = None
         if self.env is not None:
             head = StackedOnlineLAA(self.stacked, self.n_envs)
-            self.online = TensorDictSequential(head, RandomPolicy(self.env.action_spec))
+            controls = make_policy(members[0].cfg.get("policy"), self.env)  # the shared env's
+            self.online = TensorDictSequential(head, controls)
         for member in members:
             member.logger = make_logger(member.cfg, member.run_dir)
             if resumed:
@@ -584,7 +586,7 @@ def _collect_separate(members, stacked, tds, steps, with_state, segments):
     parts, next_tds = [], []
     for k, (member, td) in enumerate(zip(members, tds, strict=True)):
         laa = stacked.to_laa(k, member.laa)
-        policy = TensorDictSequential(laa, RandomPolicy(member.env.action_spec))
+        policy = TensorDictSequential(laa, make_policy(member.cfg.get("policy"), member.env))
         with torch.no_grad(), torch.random.fork_rng(devices=[]):
             torch.set_rng_state(member.generator.get_state())
             rollout = member.env.rollout(
