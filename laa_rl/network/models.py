@@ -23,6 +23,7 @@ Config: ``conf/network/model/<name>.yaml`` holds a ``_target_`` per model; Hydra
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from collections.abc import Mapping, Sequence
 from typing import Any, ClassVar
 
@@ -57,7 +58,7 @@ SIMULATORS = {cls.__name__: cls for cls in (FCFSQueue, BufferedQueue, DelayLine,
 _MAX_DELAY = 2**20  # slots: the largest delay a bounded delay model may be given
 
 
-class NetworkModel:
+class NetworkModel(ABC):
     """Base of the network models: the erasure channel and the build arguments.
 
     Keyword Args:
@@ -116,6 +117,7 @@ class NetworkModel:
         (a closed form or the exact chain); ``None`` otherwise."""
         return None
 
+    @abstractmethod
     def build(
         self,
         num_envs: int,
@@ -133,7 +135,6 @@ class NetworkModel:
         ``rates``: ``{"p", "q", "mode", "q_range", "p_low", "allow_unstable"}`` of the
         transform. Returns an object with :class:`~laa_rl.network.FCFSQueue`'s interface
         (``step``, ``reset``, ``slot``, ``clone``, ``state_dict`` ...)."""
-        raise NotImplementedError
 
     def __repr__(self) -> str:
         settings = {k: v for k, v in vars(self).items() if v is not None}

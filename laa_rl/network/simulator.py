@@ -26,6 +26,7 @@ uncounted.
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
@@ -46,7 +47,7 @@ GILBERT_ELLIOTT_KEYS = ("good_to_bad", "bad_to_good", "loss_good", "loss_bad")
 _COUNTERS = ("slot", "arrivals", "deliveries", "dropped", "lost")
 
 
-class SlotNetwork:
+class SlotNetwork(ABC):
     """Base of the batched slot-by-slot network simulators (see the module docstring).
 
     Args:
@@ -171,9 +172,9 @@ class SlotNetwork:
         return self._counts[3]
 
     @property
+    @abstractmethod
     def length(self) -> torch.Tensor:
         """int64 ``[N]``: packets held by the network (waiting, in service or in flight)."""
-        raise NotImplementedError
 
     @property
     def p(self) -> torch.Tensor:
@@ -239,9 +240,9 @@ class SlotNetwork:
         self._empty(mask)
         self._flip_coins()  # the rest of the block, with the new probabilities and offsets
 
+    @abstractmethod
     def _empty(self, mask: torch.Tensor) -> None:
         """The discipline empties its storage in the envs of ``mask``."""
-        raise NotImplementedError
 
     # ------------------------------------------------------------------------ step
     def step(self, payload: torch.Tensor, *, active: torch.Tensor | None = None) -> Delivery:
@@ -328,7 +329,7 @@ class SlotNetwork:
                 self._block_service = self._opportunities[self._block_rows].unbind(0)
         self._prepare_block()
 
-    def _prepare_block(self) -> None:
+    def _prepare_block(self) -> None:  # noqa: B027 (an optional hook, empty by default)
         """What the discipline derives from a block of uniforms at once (none here)."""
 
     def _arrive(self, coin: torch.Tensor, slot: torch.Tensor) -> torch.Tensor:
@@ -358,6 +359,7 @@ class SlotNetwork:
         loss = torch.where(self._bad, self._episode["loss_bad"], self._episode["loss_good"])
         return erase < loss
 
+    @abstractmethod
     def _advance(
         self,
         payload: torch.Tensor,
@@ -375,7 +377,6 @@ class SlotNetwork:
         network in this slot is lost instead of delivered (it counts in ``lost``).
         ``uniforms`` (``[N]``, with ``own_draws``; else ``None``) is the slot's own uniform
         of the discipline; ``arrive`` and ``serve`` are already False in inactive envs."""
-        raise NotImplementedError
 
     # -------------------------------------------------------------- state management
     def state_dict(self) -> dict[str, Any]:
