@@ -45,16 +45,7 @@ def plot_age_vs_rate(
             color=color,
             label=f"closed form, q = {q:g}",
         )
-        ax.errorbar(
-            points["p"],
-            points["mean_age"],
-            yerr=points.get("ci95"),
-            fmt="o",
-            color=color,
-            markersize=4,
-            capsize=2,
-            label=f"simulation, q = {q:g}",
-        )
+        _simulated_points(ax, points, color, label=f"simulation, q = {q:g}")
     ax.set_xlabel("arrival probability p (packets / slot)")
     ax.set_ylabel("mean age (slots)")
     ax.set_yscale("log")
@@ -87,15 +78,7 @@ def plot_age_by_discipline(
         grid = [top * (k + 0.5) / n_curve_points for k in range(n_curve_points)]
         ages = [float(average_age(p, q, discipline)) for p in grid]
         ax.plot(grid, ages, color=color, label=f"{discipline} (closed form)")
-        ax.errorbar(
-            points["p"],
-            points["mean_age"],
-            yerr=points.get("ci95"),
-            fmt="o",
-            color=color,
-            markersize=4,
-            capsize=2,
-        )
+        _simulated_points(ax, points, color)
     ax.set_xlabel("arrival probability p (packets / slot)")
     ax.set_ylabel("mean age (slots)")
     ax.set_yscale("log")
@@ -167,3 +150,18 @@ def _save(fig: plt.Figure, path: str | Path) -> Path:
     fig.savefig(path, dpi=150)
     plt.close(fig)
     return path
+
+
+def _simulated_points(ax, points: dict, color, label: str | None = None) -> None:
+    """The simulated mean ages of ``points`` (``p``, ``mean_age``, ``ci95``) as dots with
+    their 95% intervals."""
+    ax.errorbar(
+        points["p"],
+        points["mean_age"],
+        yerr=points.get("ci95"),
+        fmt="o",
+        color=color,
+        markersize=4,
+        capsize=2,
+        label=label,
+    )
