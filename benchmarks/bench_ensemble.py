@@ -10,11 +10,11 @@ each) at the quick budget scaled by ``--episode-len`` (quick: 1000 slots an epis
 rounds; the default 250 keeps 4 rounds of 250 slots: a quarter of the updates). Both
 sides run in this process, one after the other, one torch thread:
 
-* **basic**: each job as the basic launcher runs it, ``laa_rl.jobs.run`` (train, evaluate,
+* **basic**: each job as the basic launcher runs it, ``laa_rl.runs.jobs.run`` (train, evaluate,
   write), one by one; its mean is "one model";
 * **ensemble**: what ``hydra/launcher=ensemble`` does: the groups of
   :func:`laa_rl.ensemble.launching.plan_groups` trained by ``train_ensemble`` and every job
-  finished by ``laa_rl.jobs.run`` (its evaluation), the others alone.
+  finished by ``laa_rl.runs.jobs.run`` (its evaluation), the others alone.
 
 Printed: wall seconds of each side, training and evaluation apart, and the ratios to one
 model. ``--json`` also writes them. The paper-budget line (``--paper-rate``) times
@@ -36,7 +36,7 @@ from hydra import compose, initialize_config_dir
 
 from laa_rl.ensemble import train_ensemble
 from laa_rl.ensemble.launching import plan_groups
-from laa_rl.jobs import run
+from laa_rl.runs.jobs import run
 from laa_rl.train import train
 
 CONF = str(Path(__file__).resolve().parents[1] / "conf")

@@ -41,11 +41,11 @@ hydra:
     subdir: ${hydra.job.num}_${hydra.job.override_dirname}
   job:
     chdir: false
-  # .hydra/ is written by the job (laa_rl.rundir.record_config) once it owns the run
+  # .hydra/ is written by the job (laa_rl.storage.rundir.record_config) once it owns the run
   # directory, so a refused run does not overwrite the record of the run that owns it.
   output_subdir: null
   callbacks:
     output_dir_check:  # an empty or read-only run directory is refused before Hydra makes it
-      _target_: laa_rl.validate.OutputDirCheck
+      _target_: laa_rl.runs.validate.OutputDirCheck
     sweep_report:  # each job's outcome; a summary of the failures when a multirun ends
-      _target_: laa_rl.sweep.SweepReport
+      _target_: laa_rl.runs.sweep.SweepReport

@@ -15,7 +15,7 @@ with the same functions and the same messages::
                                          ->  estimator.hidden_size=1.5 must be an integer >= 1
 
 The config-level checks, which name a setting as written (``eval.num_episodes=-3 must be an
-integer >= 1``), are in :mod:`laa_rl.validate`.
+integer >= 1``), are in :mod:`laa_rl.runs.validate`.
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
 The scoring engine (one batched rollout, every estimator over the recorded sequence, the
 RMSE and its interval) is :mod:`laa_rl.scoring`; the baselines are built by
 :mod:`laa_rl.factories` (``BASELINES``, ``make_baseline``, ``eval_estimators``); a metrics
-dict prints as a table with :func:`laa_rl.metrics_table.table_from_metrics`. Import each
+dict prints as a table with :func:`laa_rl.figures.metrics_table.table_from_metrics`. Import each
 name from its own module.
 
 From a config (:func:`evaluate_config`, what ``scripts/run.py`` calls)
@@ -18,7 +18,7 @@ never the ground truth ``y(t)`` or the true age). All of them thus see the same
 trajectories, packets and controls.
 ``metrics.json`` holds one ``settings`` entry per (network, age key), ``eval`` (budget,
 seed, wall seconds) and ``run`` (what the LAA is: system, training network, age, control),
-which :mod:`laa_rl.report` reads to draw the paper's figures.
+which :mod:`laa_rl.figures.report` reads to draw the paper's figures.
 
 Cost: the UKF's work grows with the age (each packet is propagated from its stamp), so heavy
 load costs more; memory is the recorded inputs, linear in episodes x slots. The memory and
@@ -40,7 +40,6 @@ import torch
 from omegaconf import OmegaConf
 from tensordict.nn import TensorDictModuleBase
 
-from laa_rl.checkpoint import CHECKPOINT_BACKFILL
 from laa_rl.factories import (
     baseline_names,
     eval_estimators,
@@ -52,6 +51,7 @@ from laa_rl.scoring import (
     EstimatorScore,
     evaluate,
 )
+from laa_rl.storage.checkpoint import CHECKPOINT_BACKFILL
 
 __all__ = [
     "CHECKPOINT_SECTIONS",

@@ -2,7 +2,7 @@
 optimizer and its schedule, the logger, and the evaluation's baselines.
 
 Training (:mod:`laa_rl.train`), evaluation (:mod:`laa_rl.evaluate`), the config checks
-(:mod:`laa_rl.validate`) and the jobs build them from here, so one config gives the same
+(:mod:`laa_rl.runs.validate`) and the jobs build them from here, so one config gives the same
 objects everywhere. Every setting is read from the config as composed (``conf/``: the
 defaults live there only); a missing key is an error.
 """

@@ -14,7 +14,7 @@ The loop (:func:`train`) reads top to bottom::
 The parts live where one config gives them to training and evaluation alike: the factories in
 :mod:`laa_rl.factories`, the episode plan and the scale warm-up in :mod:`laa_rl.episodes`,
 the losses in :mod:`laa_rl.losses`, the RNG states in :mod:`laa_rl.rng`, the checkpoint
-files in :mod:`laa_rl.checkpoint`; their names are importable from here too.
+files in :mod:`laa_rl.storage.checkpoint`; their names are importable from here too.
 
 Episodes, rounds, replay ratio
 ------------------------------
@@ -83,14 +83,6 @@ from torchrl.envs.utils import step_mdp
 from tqdm.auto import tqdm
 
 from laa_rl import keys
-from laa_rl.checkpoint import (
-    CHECKPOINT_NAME,
-    apply_model,
-    load_model,
-    make_payload,
-    resume_checkpoint,
-    save_checkpoint,
-)
 from laa_rl.episodes import chunk_lengths, episode_plan, scaling_rollout
 from laa_rl.estimators.laa import LAA
 from laa_rl.factories import (
@@ -108,7 +100,15 @@ from laa_rl.factories import (
 )
 from laa_rl.losses import make_loss_fn
 from laa_rl.rng import rng_state, seed_everything, set_rng_state
-from laa_rl.rundir import trim_csv_logs
+from laa_rl.storage.checkpoint import (
+    CHECKPOINT_NAME,
+    apply_model,
+    load_model,
+    make_payload,
+    resume_checkpoint,
+    save_checkpoint,
+)
+from laa_rl.storage.rundir import trim_csv_logs
 
 __all__ = [
     "DivergedError",

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import argparse
 
-from laa_rl.age_vs_rate import run
+from laa_rl.figures.age_vs_rate import run
 from laa_rl.network import DISCIPLINES
 
 

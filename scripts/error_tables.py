@@ -20,10 +20,10 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from laa_rl.checkpoint import load_checkpoint
 from laa_rl.error_by_age import ERROR_SEED_OFFSET, measure_error_tables
 from laa_rl.online.error_table import ERROR_FILE_NAME, write_error_file
 from laa_rl.online.models import MODELS_INDEX, REPO_ROOT, estimator_from_checkpoint, model_config
+from laa_rl.storage.checkpoint import load_checkpoint
 
 
 def main() -> None:

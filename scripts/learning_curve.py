@@ -22,7 +22,7 @@ from pathlib import Path
 
 from hydra import compose, initialize_config_dir
 
-from laa_rl.jobs import run
+from laa_rl.runs.jobs import run
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
 BASELINES = ("hold", "kalman_noise")

@@ -7,7 +7,7 @@ Each argument is a run directory, a folder above run directories, or a glob (quo
 a run directory holds ``metrics.json`` (and ``.hydra/config.yaml``), as ``scripts/run.py``
 writes. Writes into ``--out``: one PNG per figure panel, ``<figure>_<system>_q<q>.png``
 (grouped bars of RMSE vs p per estimator with 95% CIs: over seeds where runs of several
-seeds give the value, their mean; else over episodes; see ``laa_rl.report``),
+seeds give the value, their mean; else over episodes; see ``laa_rl.figures.report``),
 ``results.md`` (the numbers behind every figure) and ``records.csv`` (every score of
 every run, with per-component RMSEs).
 """
@@ -18,8 +18,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from laa_rl.plots import plot_rmse_bars
-from laa_rl.report import (
+from laa_rl.figures.plots import plot_rmse_bars
+from laa_rl.figures.report import (
     collect,
     figure_file_stem,
     figure_groups,

@@ -11,13 +11,13 @@
     python scripts/run.py +experiment=evaluate checkpoint=outputs/run1 eval=paper
     python scripts/run.py -m +experiment=fig3_known_control # one paper figure (conf/experiment)
 
-The job itself is :func:`laa_rl.jobs.run`: check the whole config, own the run directory,
+The job itself is :func:`laa_rl.runs.jobs.run`: check the whole config, own the run directory,
 train (or load the checkpoint), evaluate, write ``metrics.json``. Each run directory holds
 ``.hydra/`` (the effective config), ``checkpoint.pt`` (and ``checkpoint.prev.pt``),
 ``metrics.json`` (RMSE per estimator, total and per component with 95% CIs, per network
 setting) and ``logs/`` (torchrl CSV logger by default). A failing job raises: in a multirun
 the other jobs go on, and the sweep ends with a summary and a non-zero exit
-(``laa_rl.sweep.SweepReport``).
+(``laa_rl.runs.sweep.SweepReport``).
 """
 
 from __future__ import annotations
@@ -30,8 +30,8 @@ try:
     from hydra.core.hydra_config import HydraConfig
     from omegaconf import DictConfig
 
-    from laa_rl.jobs import run
-    from laa_rl.metrics_table import table_from_metrics
+    from laa_rl.figures.metrics_table import table_from_metrics
+    from laa_rl.runs.jobs import run
 except ModuleNotFoundError as missing:  # a Python without the project's dependencies
     if (missing.name or "").startswith("laa_rl."):
         raise  # a module of the package itself: a bug, not the set-up

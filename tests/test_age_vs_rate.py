@@ -9,7 +9,7 @@ import pytest
 from _aoi_chain import exact_mean_age
 from _images import assert_png_figure
 
-from laa_rl.age_vs_rate import rate_grid, simulate_mean_age
+from laa_rl.figures.age_vs_rate import rate_grid, simulate_mean_age
 from laa_rl.network import average_age
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))

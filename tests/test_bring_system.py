@@ -126,7 +126,7 @@ def test_a_bad_system_is_refused_naming_the_setting(system, expected):
 def test_a_filter_on_a_system_without_its_model_is_refused_before_any_work(tmp_path):
     from hydra import compose, initialize_config_dir
 
-    from laa_rl.jobs import run
+    from laa_rl.runs.jobs import run
 
     with initialize_config_dir(str(ROOT / "conf"), version_base="1.3"):
         cfg = compose(
@@ -195,7 +195,7 @@ def _compose(*overrides: str):
 
 
 def test_a_policy_that_cannot_drive_the_system_is_refused_before_any_work(tmp_path):
-    from laa_rl.jobs import run
+    from laa_rl.runs.jobs import run
 
     cfg = _compose(f"policy._target_={USER}.out_of_spec_policy")
     with pytest.raises(ValueError, match=r"policy=.*out_of_spec_policy.*outside the system's"):
@@ -208,7 +208,7 @@ def test_a_system_a_baseline_and_a_policy_from_tests_only_run_through_the_job(tm
     user's classes in tests/, each a _target_ of the config."""
     from omegaconf import OmegaConf, open_dict
 
-    from laa_rl.jobs import run
+    from laa_rl.runs.jobs import run
 
     cfg = _compose("eval.num_episodes=4", "eval.episode_len=30")
     with open_dict(cfg):
@@ -250,7 +250,7 @@ def test_a_checkpoint_config_from_before_system_targets_resumes_as_the_same_mode
     from omegaconf import OmegaConf
 
     from laa_rl.envs import with_system_target
-    from laa_rl.rundir import changed_settings
+    from laa_rl.storage.rundir import changed_settings
 
     cfg = _compose()
     old = OmegaConf.to_container(cfg, resolve=True)

@@ -13,9 +13,10 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
-import laa_rl.rundir as rundir
+import laa_rl.storage.rundir as rundir
 import laa_rl.train as train_mod
-from laa_rl.checkpoint import (
+from laa_rl.factories import make_laa
+from laa_rl.storage.checkpoint import (
     CHECKPOINT_NAME,
     PARTIAL_NAME,
     PREVIOUS_NAME,
@@ -26,8 +27,7 @@ from laa_rl.checkpoint import (
     resume_checkpoint,
     save_checkpoint,
 )
-from laa_rl.factories import make_laa
-from laa_rl.rundir import RunLock
+from laa_rl.storage.rundir import RunLock
 from laa_rl.train import train
 
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
@@ -102,7 +102,7 @@ def test_resume_falls_back_to_the_previous_checkpoint_and_cleans_a_partial_write
     (run / CHECKPOINT_NAME).write_bytes(good[: len(good) // 2])
     (run / PREVIOUS_NAME).write_bytes((trained / PREVIOUS_NAME).read_bytes())
     (run / PARTIAL_NAME).write_bytes(b"cut short")
-    with caplog.at_level(logging.WARNING, logger="laa_rl.checkpoint"):
+    with caplog.at_level(logging.WARNING, logger="laa_rl.storage.checkpoint"):
         path, ckpt = resume_checkpoint(run)
     assert path == run / PREVIOUS_NAME and ckpt["counters"]["round"] == 1
     assert not (run / PARTIAL_NAME).exists()

@@ -19,7 +19,7 @@ from laa_rl.ensemble.launching import (
     check_launcher_options,
     plan_groups,
 )
-from laa_rl.jobs import checkpoint_config, model_from_checkpoint
+from laa_rl.runs.jobs import checkpoint_config, model_from_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF = str(ROOT / "conf")

@@ -12,11 +12,11 @@ import pytest
 import torch
 from _online_replay import rollout
 
-from laa_rl.checkpoint import load_checkpoint
 from laa_rl.error_by_age import measure_error_tables, write_error_by_age
 from laa_rl.online import ERROR_FILE_NAME, ErrorByAge, OnlineEstimator, read_error_file
 from laa_rl.online.error_table import bin_edges, table_from_samples, write_error_file
 from laa_rl.online.models import checkpoint_of_name, estimator_from_checkpoint, model_config
+from laa_rl.storage.checkpoint import load_checkpoint
 
 LV = "fig4_age_vs_noage/linear_vehicle_pq-q03_p01_estimator.use_age-True"
 K = 4.5  # standard errors (CONTRIBUTING)

@@ -312,7 +312,7 @@ def test_eval_noisy_age_model_sets_the_test_age_not_the_checkpoints():
 
 
 def test_eval_noisy_age_model_refuses_an_unknown_model():
-    from laa_rl.validate import validate_config
+    from laa_rl.runs.validate import validate_config
 
     with pytest.raises(ValueError, match=r"eval.noisy_age_model='per_hour' is not one of"):
         validate_config(cfg_of("eval.noisy_age_model=per_hour"))

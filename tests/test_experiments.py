@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 from hydra import compose, initialize_config_dir
 
-from laa_rl import jobs
+from laa_rl.runs import jobs
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF = str(ROOT / "conf")

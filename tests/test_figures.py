@@ -13,7 +13,7 @@ import yaml
 from _images import assert_png_figure
 from hydra import compose, initialize_config_dir
 
-from laa_rl.report import (
+from laa_rl.figures.report import (
     collect,
     figure_file_stem,
     figure_groups,

@@ -1,6 +1,6 @@
-"""laa_rl.metrics_table: a metrics dict printed as a table, checked on a hand-made case."""
+"""laa_rl.figures.metrics_table: a metrics dict printed as a table, checked on a hand-made case."""
 
-from laa_rl.metrics_table import table_from_metrics
+from laa_rl.figures.metrics_table import table_from_metrics
 
 
 def _scores(total, low, high, components):

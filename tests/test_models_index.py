@@ -12,7 +12,7 @@ import pytest
 import yaml
 from hydra import compose, initialize_config_dir
 
-from laa_rl.jobs import checkpoint_config, model_from_checkpoint
+from laa_rl.runs.jobs import checkpoint_config, model_from_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 INDEX = ROOT / "outputs" / "reference" / "models.json"

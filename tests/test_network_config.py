@@ -13,7 +13,7 @@ from omegaconf import OmegaConf
 
 from laa_rl.envs import make_network
 from laa_rl.network import MODELS
-from laa_rl.validate import validate_config
+from laa_rl.runs.validate import validate_config
 from tests.test_run import TINY, run_script
 
 ROOT = Path(__file__).resolve().parents[1]

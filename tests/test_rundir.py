@@ -20,10 +20,10 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
 import laa_rl.train as train_mod
-from laa_rl import jobs
-from laa_rl.jobs import RunDirectoryTakenError
-from laa_rl.report import find_runs, load_run
-from laa_rl.rundir import (
+from laa_rl.figures.report import find_runs, load_run
+from laa_rl.runs import jobs
+from laa_rl.runs.jobs import RunDirectoryTakenError
+from laa_rl.storage.rundir import (
     LOCK_NAME,
     ConfigChangedError,
     RunDirectoryBusyError,
@@ -66,7 +66,7 @@ def cartpole(tmp_path_factory) -> Path:
 HOLDER = textwrap.dedent(
     """
     import sys, time
-    from laa_rl.rundir import RunLock
+    from laa_rl.storage.rundir import RunLock
     with RunLock(sys.argv[1]):
         print("locked", flush=True)
         time.sleep(120)
@@ -101,7 +101,7 @@ def test_the_lock_of_a_killed_run_is_taken_over(held, caplog):
     os.kill(pid, 9)
     os.waitpid(pid, 0)
     assert (run / LOCK_NAME).is_file()  # a SIGKILL leaves the file, not the lock
-    with caplog.at_level(logging.WARNING, logger="laa_rl.rundir"), RunLock(run) as lock:
+    with caplog.at_level(logging.WARNING, logger="laa_rl.storage.rundir"), RunLock(run) as lock:
         holder = json.loads(lock.path.read_text())
     assert holder["pid"] == os.getpid() and {"host", "started", "command"} <= set(holder)
     assert f"pid {pid}" in caplog.text and "ended without releasing it" in caplog.text
@@ -292,7 +292,7 @@ def test_a_rerun_keeps_the_larger_evaluation_and_every_evaluation(finished, tmp_
     run.mkdir()
     (run / "checkpoint.pt").write_bytes((finished / "checkpoint.pt").read_bytes())
     large = jobs.run(cfg_of("logger.backend=none", "eval.num_episodes=6"), run)
-    with caplog.at_level(logging.WARNING, logger="laa_rl.rundir"):
+    with caplog.at_level(logging.WARNING, logger="laa_rl.storage.rundir"):
         small = jobs.run(cfg_of("logger.backend=none"), run)
     assert small["eval"]["num_episodes"] == 4 and small["eval"]["name"] != large["eval"]["name"]
     kept = json.loads((run / "metrics.json").read_text())

@@ -13,9 +13,9 @@ from hydra import compose, initialize_config_dir
 from tensordict import TensorDict
 
 import laa_rl.train as train_mod
-from laa_rl.checkpoint import load_model
 from laa_rl.evaluate import evaluate_config
 from laa_rl.factories import make_laa
+from laa_rl.storage.checkpoint import load_model
 from laa_rl.train import NonFiniteLossError, train
 
 CONF = str(Path(__file__).resolve().parents[1] / "conf")

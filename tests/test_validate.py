@@ -13,12 +13,13 @@ import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from laa_rl import jobs, keys
+from laa_rl import keys
 from laa_rl.envs import make_env
 from laa_rl.episodes import SCALING_SEED_OFFSET
 from laa_rl.factories import baseline_names, make_laa, make_train_env
 from laa_rl.network import average_age
-from laa_rl.validate import (
+from laa_rl.runs import jobs
+from laa_rl.runs.validate import (
     FLAGS,
     check_command_line,
     check_output_dir,

@@ -8,7 +8,7 @@ Jobs join a group when their configs differ only in ``network.p``, ``network.q``
 ``seed`` (the ``eval`` section may differ too: each job is evaluated alone) and their
 episode plans fit one clock (:func:`laa_rl.ensemble.batch_key`); see ``docs/ensemble.md``.
 Every other job runs as the basic launcher runs it, after a line saying why. A grouped job
-runs ``laa_rl.jobs.run`` (the job of ``scripts/run.py``) with its model's ensemble result in
+runs ``laa_rl.runs.jobs.run`` (the job of ``scripts/run.py``) with its model's ensemble result in
 place of its training.
 """
 

@@ -17,11 +17,11 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 from laa_rl.ensemble.trainer import COLLECT_MODES, MEMBER_SETTINGS, batch_key, unbatchable_reason
-from laa_rl.jobs import rerun_changes, run, start_clean
-from laa_rl.metrics_table import table_from_metrics
-from laa_rl.rundir import RunLock, record_config
+from laa_rl.figures.metrics_table import table_from_metrics
+from laa_rl.runs.jobs import rerun_changes, run, start_clean
+from laa_rl.runs.validate import validate_config
+from laa_rl.storage.rundir import RunLock, record_config
 from laa_rl.train import TrainResult
-from laa_rl.validate import validate_config
 
 log = logging.getLogger(__name__)
 
@@ -87,7 +87,7 @@ def plan_groups(
 
 def prepare_group(cfg: DictConfig, run_dir: Path, locks: ExitStack) -> None:
     """Own ``run_dir`` for the ensemble (held in ``locks``), refuse a rerun that changes its
-    model and move an earlier run aside on a fresh start (as :func:`laa_rl.jobs.run` does),
+    model and move an earlier run aside on a fresh start (as :func:`laa_rl.runs.jobs.run` does),
     record ``.hydra/``."""
     locks.enter_context(RunLock(run_dir))
     rerun_changes(cfg, run_dir)
@@ -98,7 +98,7 @@ def prepare_group(cfg: DictConfig, run_dir: Path, locks: ExitStack) -> None:
 
 
 def ensemble_task(result: TrainResult | BaseException) -> Callable[[DictConfig], float]:
-    """The task of a job trained in an ensemble: :func:`laa_rl.jobs.run` (what
+    """The task of a job trained in an ensemble: :func:`laa_rl.runs.jobs.run` (what
     ``scripts/run.py`` runs) with ``result`` as its training; returns the LAA's RMSE."""
 
     def task(cfg: DictConfig) -> float:

@@ -73,16 +73,6 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import step_mdp
 from tqdm.auto import tqdm
 
-from laa_rl.checkpoint import (
-    CHECKPOINT_NAME,
-    PREVIOUS_NAME,
-    CheckpointError,
-    apply_model,
-    load_checkpoint,
-    make_payload,
-    resume_checkpoint,
-    save_checkpoint,
-)
 from laa_rl.ensemble.replay import StackedReplay, StateDictOf
 from laa_rl.ensemble.stacked import StackedLAA, StackedOnlineLAA
 from laa_rl.episodes import SCALING_SEED_OFFSET, chunk_lengths, episode_plan, scaling_rollout
@@ -101,7 +91,17 @@ from laa_rl.factories import (
 )
 from laa_rl.losses import make_loss_fn
 from laa_rl.rng import rng_state, set_rng_state
-from laa_rl.rundir import trim_csv_logs
+from laa_rl.storage.checkpoint import (
+    CHECKPOINT_NAME,
+    PREVIOUS_NAME,
+    CheckpointError,
+    apply_model,
+    load_checkpoint,
+    make_payload,
+    resume_checkpoint,
+    save_checkpoint,
+)
+from laa_rl.storage.rundir import trim_csv_logs
 from laa_rl.train import (
     Counters,
     DivergedError,

@@ -1,6 +1,6 @@
 """The estimator of a checkpoint, configured from the checkpoint alone, for online use.
 
-A checkpoint (:mod:`laa_rl.checkpoint`) stores the run's resolved config; the system (its
+A checkpoint (:mod:`laa_rl.storage.checkpoint`) stores the run's resolved config; the system (its
 ``dt`` and physical parameters), the age settings (``known_control``) and the LAA's
 settings come from there, never from the caller, so the online model is the one that was
 trained and evaluated. The shipped reference models are named in
@@ -18,15 +18,15 @@ from typing import Any
 from omegaconf import OmegaConf
 
 from laa_rl import keys
-from laa_rl.checkpoint import (
+from laa_rl.factories import BASELINES, make_baseline, make_laa
+from laa_rl.online.error_table import ERROR_FILE_NAME, read_error_file
+from laa_rl.storage.checkpoint import (
     CHECKPOINT_BACKFILL,
     CheckpointError,
     apply_model,
     checkpoint_file,
     load_checkpoint,
 )
-from laa_rl.factories import BASELINES, make_baseline, make_laa
-from laa_rl.online.error_table import ERROR_FILE_NAME, read_error_file
 
 #: where the reference index lives, relative to the repository root
 MODELS_INDEX = Path("outputs") / "reference" / "models.json"

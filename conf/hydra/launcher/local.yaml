@@ -1,7 +1,7 @@
 # @package hydra.launcher
 # Parallel jobs on this machine: hydra/launcher=local. hydra-joblib-launcher's settings, each
 # job in a process of its own, so a killed job (kill -9, the out-of-memory killer) fails
-# alone and the others finish (laa_rl.sweep.ProcessPerJobLauncher; the plugin's own
+# alone and the others finish (laa_rl.runs.sweep.ProcessPerJobLauncher; the plugin's own
 # hydra/launcher=joblib loses every unfinished job when one of its workers is killed).
 defaults:
   - joblib

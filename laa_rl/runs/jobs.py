@@ -1,7 +1,7 @@
 """One job of ``scripts/run.py`` on a composed config, without Hydra::
 
-    # Check        the whole config (laa_rl.validate), before any work
-    # Own          the run directory (laa_rl.rundir.RunLock); refuse a rerun that changes
+    # Check        the whole config (laa_rl.runs.validate), before any work
+    # Own          the run directory (laa_rl.storage.rundir.RunLock); refuse a rerun that changes
                    the model-defining settings of its checkpoint (allow_config_change=true);
                    a training that starts afresh moves an earlier run aside (previous/)
     # Record       .hydra/config.yaml: the effective config of the run
@@ -9,7 +9,7 @@
     # Evaluate     every estimator on the same held-out episodes (laa_rl.evaluate)
     # Judge        a diverged run (training loss or evaluation RMSE exploded) fails
     # Write        evaluations/<name>.json, and metrics.json unless it holds a larger
-                   evaluation of the same model (laa_rl.rundir.record_evaluation), and
+                   evaluation of the same model (laa_rl.storage.rundir.record_evaluation), and
                    error_by_age.json (laa_rl.error_by_age: the online estimator's error bar)
 
 Divergence (``divergence`` in ``conf/config.yaml``): training stops with
@@ -45,7 +45,12 @@ import torch
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from omegaconf import DictConfig, OmegaConf
 
-from laa_rl.checkpoint import (
+from laa_rl.envs import with_system_target
+from laa_rl.error_by_age import write_error_by_age
+from laa_rl.evaluate import config_for_checkpoint, evaluate_config
+from laa_rl.factories import DEFAULT_OPTIMIZER, make_laa, make_train_env, system_dims
+from laa_rl.runs.validate import check_command_line, validate_config
+from laa_rl.storage.checkpoint import (
     CHECKPOINT_NAME,
     PREVIOUS_NAME,
     apply_model,
@@ -53,11 +58,7 @@ from laa_rl.checkpoint import (
     load_checkpoint,
     resume_checkpoint,
 )
-from laa_rl.envs import with_system_target
-from laa_rl.error_by_age import write_error_by_age
-from laa_rl.evaluate import config_for_checkpoint, evaluate_config
-from laa_rl.factories import DEFAULT_OPTIMIZER, make_laa, make_train_env, system_dims
-from laa_rl.rundir import (
+from laa_rl.storage.rundir import (
     EVALUATIONS_DIR,
     METRICS_NAME,
     MODEL_SECTIONS,
@@ -73,7 +74,6 @@ from laa_rl.rundir import (
     write_json,
 )
 from laa_rl.train import DivergedError, TrainResult, train
-from laa_rl.validate import check_command_line, validate_config
 
 log = logging.getLogger(__name__)
 
@@ -220,7 +220,7 @@ def fail_diverged(run_dir: Path, metrics: dict, exploded: list[str], factor: flo
 def start_clean(cfg: DictConfig, run_dir: Path) -> DictConfig:
     """A training that starts afresh in ``run_dir`` (``train.resume=false``, or ``auto``
     with no checkpoint there) moves what an earlier run left to ``previous/<time>/``
-    (:func:`laa_rl.rundir.set_aside_previous_run`); a ``train.init_from`` that pointed at
+    (:func:`laa_rl.storage.rundir.set_aside_previous_run`); a ``train.init_from`` that pointed at
     a moved file follows it. Returns the config to train with."""
     resume = cfg.train.resume
     has_checkpoint = any((run_dir / n).is_file() for n in (CHECKPOINT_NAME, PREVIOUS_NAME))

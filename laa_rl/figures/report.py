@@ -5,7 +5,7 @@ estimator per tested network setting and age key, plus ``run``: what its LAA is)
 ``.hydra/config.yaml`` (read when ``metrics.json`` has no ``run`` entry). Every
 (run, setting, estimator) becomes one :class:`Record`; a :class:`FigureSpec` selects records
 and names their series; :func:`figure_groups` arranges them as ``{p: {series: record}}``
-per figure, for :func:`laa_rl.plots.plot_rmse_bars` and :func:`markdown_table`.
+per figure, for :func:`laa_rl.figures.plots.plot_rmse_bars` and :func:`markdown_table`.
 
 The figures (``<name>_<system>_q<q>``), each with the hold floor and, for the linear
 vehicle, the noise-control KF, next to the estimators of the paper's figure:
@@ -44,7 +44,7 @@ from pathlib import Path
 
 from omegaconf import OmegaConf
 
-from laa_rl.rundir import PREVIOUS_DIR
+from laa_rl.storage.rundir import PREVIOUS_DIR
 
 FIG7_Q = 0.007  # the slow network of Fig. 7
 
@@ -216,7 +216,7 @@ def find_runs(patterns: Iterable[str | Path]) -> list[Path]:
 
 def _set_aside(relative: Path) -> bool:
     """Whether a run directory (relative to the folder searched) lies in a run's
-    ``previous/`` (:func:`laa_rl.rundir.set_aside_previous_run`)."""
+    ``previous/`` (:func:`laa_rl.storage.rundir.set_aside_previous_run`)."""
     return PREVIOUS_DIR in relative.parts[:-1]
 
 

@@ -12,7 +12,7 @@ A checkpoint is a ``torch.save`` of a dict:
 ``seconds``    wall seconds of training up to this checkpoint, every segment of a resumed
                run together
 ``rng``        python, numpy, torch and env-stack generator states
-``config``     the run's resolved config (what :mod:`laa_rl.rundir` compares on a rerun)
+``config``     the run's resolved config (what :mod:`laa_rl.storage.rundir` compares on a rerun)
 =============  =======================================================================
 
 Writing (:func:`save_checkpoint`): the payload goes to ``checkpoint.tmp``; then the current

@@ -22,8 +22,8 @@ from torchrl.envs.utils import RandomPolicy
 
 from laa_rl import keys
 from laa_rl.envs import make_env
+from laa_rl.figures.plots import plot_age_by_discipline, plot_age_vs_rate
 from laa_rl.network import DISCIPLINES, MODELS, average_age
-from laa_rl.plots import plot_age_by_discipline, plot_age_vs_rate
 
 
 def rate_grid(q: float, n_points: int) -> list[float]:

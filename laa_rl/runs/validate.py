@@ -1,7 +1,7 @@
 """Check a whole composed config before any work, naming each setting as the user wrote it.
 
 :func:`validate_config` runs before a job trains or evaluates anything (``scripts/run.py``
-calls it through :func:`laa_rl.jobs.run`), so a bad ``eval`` setting is refused in seconds,
+calls it through :func:`laa_rl.runs.jobs.run`), so a bad ``eval`` setting is refused in seconds,
 not after an hour of training. Most checks build the object the setting is for, once and
 small (the env stack with one env, the LAA, the replay buffer, the loss, every baseline of
 every age key, the env of every test network), so each range is written once, in the

@@ -14,7 +14,7 @@ Reruns (:func:`changed_settings`)
 Rerunning a directory resumes its checkpoint. The model-defining settings (the config
 sections ``system``, ``network``, ``age``, ``estimator``, ``train``, ``seed``, less the keys
 of :data:`RUN_CONTROL_KEYS`, which only steer the run) must then be those the checkpoint
-was trained with; :mod:`laa_rl.jobs` refuses a rerun that changes them, naming each
+was trained with; :mod:`laa_rl.runs.jobs` refuses a rerun that changes them, naming each
 setting, unless ``allow_config_change=true`` (then the stored model goes on training under
 the new settings, and ``metrics.json`` lists the changes). ``eval``, ``device``,
 ``num_threads`` and ``logger`` may change freely: rerunning a finished directory with
@@ -56,7 +56,7 @@ from typing import Any
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
-from laa_rl.checkpoint import CHECKPOINT_NAME, PARTIAL_NAME, PREVIOUS_NAME
+from laa_rl.storage.checkpoint import CHECKPOINT_NAME, PARTIAL_NAME, PREVIOUS_NAME
 
 LOCK_NAME = "run.lock"
 METRICS_NAME = "metrics.json"
