@@ -7,7 +7,8 @@ under ``f"{out_key}_<name>"`` with primers), so one evaluation loop runs them al
 * :class:`KalmanFilterEstimator` -- infinite-buffer TVKF, linear vehicle (known / held /
   noise controls).
 * :class:`UKFEstimator` -- unscented KF with the same aged-packet handling, cartpole.
-* :class:`HoldEstimator`, :class:`DeadReckoningEstimator` -- model-free floors.
+* :class:`HoldEstimator`, :class:`DeadReckoningEstimator` -- model-free floors;
+  :class:`ExtrapolationEstimator` -- dead reckoning of any system (finite differences).
 * ``LAA`` -- the paper's LSTM estimator (``laa_rl.estimators.laa``), imported lazily.
 """
 
@@ -15,6 +16,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from laa_rl.estimators.extrapolation import ExtrapolationEstimator
 from laa_rl.estimators.kalman import KalmanFilterEstimator
 from laa_rl.estimators.model_ukf import ModelUKFEstimator
 from laa_rl.estimators.simple import DeadReckoningEstimator, HoldEstimator
@@ -23,6 +25,7 @@ from laa_rl.estimators.ukf import UKFEstimator
 __all__ = [
     "LAA",
     "DeadReckoningEstimator",
+    "ExtrapolationEstimator",
     "HoldEstimator",
     "KalmanFilterEstimator",
     "ModelUKFEstimator",
