@@ -431,7 +431,8 @@ def test_bad_model_arguments():
 
 
 def test_model_functions_are_differentiable():
-    """The autograd path (used by torch.func, e.g. for an EKF) equals the fast path."""
+    """The model functions work under autograd and torch.func (e.g. for an EKF): the
+    Jacobian is eq. 7's F, and a step on a tensor that requires grad equals the plain one."""
     gen = torch.Generator().manual_seed(0)
     state = torch.randn(4, generator=gen, dtype=F64) * torch.tensor([100.0, 100, 3, 3])
     accel = torch.tensor([1.0, -2.0], dtype=F64)
@@ -439,10 +440,10 @@ def test_model_functions_are_differentiable():
     np.testing.assert_allclose(jac.numpy(), hand_matrices(0.1)[0], rtol=1e-15)
     for integrator in ("euler", "semi-implicit"):
         params = CartpoleParams(integrator=integrator)
-        fast = cartpole_step(state, 10.0, params)
-        slow = cartpole_step(state.clone().requires_grad_(), 10.0, params)
-        torch.testing.assert_close(slow.detach(), fast, rtol=0, atol=0)
-        slow.sum().backward()
+        plain = cartpole_step(state, 10.0, params)
+        tracked = cartpole_step(state.clone().requires_grad_(), 10.0, params)
+        torch.testing.assert_close(tracked.detach(), plain, rtol=0, atol=0)
+        tracked.sum().backward()
 
 
 # --- parameters ------------------------------------------------------------------------------

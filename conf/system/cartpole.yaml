@@ -17,5 +17,6 @@ baselines: [hold, ukf_held]         # compared in the eval (laa_rl.factories.BAS
 baselines_known_control: [hold, ukf_known]  # ... with age.known_control=true
 # slots: the shortest training episode (train.episode_len_min's default). The explicit Euler
 # integration adds energy, so the pole spins up over an episode and a test's late slots reach
-# states a shorter episode never shows (docs/training.md: half the error at 4000 vs 1000).
+# states a shorter episode never shows (the measurement: docs/training.md, "Training episodes
+# as long as the test's").
 min_train_episode_len: 4000

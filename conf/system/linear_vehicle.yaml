@@ -13,5 +13,6 @@ invariant_components: [0, 1]       # positions: fed to LAA only relative to y~ (
 baselines: [hold, kalman_noise]    # compared in the eval (laa_rl.factories.BASELINES)
 baselines_known_control: [hold, kalman_known]  # ... with age.known_control=true
 # slots, train.episode_len_min's default; null: none (its state distribution settles within
-# the first slots, and 4000-slot episodes measured no better than 1000)
+# the first slots, so longer episodes show it nothing new: docs/training.md, "Training
+# episodes as long as the test's")
 min_train_episode_len: null

@@ -49,11 +49,11 @@ def cartpole_step(
     then ``"euler"`` (gymnasium's default, the paper's) updates every coordinate from the
     old derivatives, ``x += dt x_dot; x_dot += dt x_acc; theta += dt theta_dot;
     theta_dot += dt theta_acc``, while ``"semi-implicit"`` updates the velocities first and
-    moves the positions with the new ones. Explicit Euler adds energy to the undamped pole
-    (with ``F = 0`` and the paper's parameters, about +4 J per 1000 steps): it swings ever
-    higher and ends up spinning, ``theta`` (never wrapped) growing without bound. The
-    semi-implicit rule drifts some 20 times slower, and downwards (slightly dissipative
-    for this coupled system). See :func:`cartpole_energy`. After the update the cart
+    moves the positions with the new ones. Explicit Euler adds energy to the undamped pole:
+    it swings ever higher and ends up spinning, ``theta`` (never wrapped) growing without
+    bound. The semi-implicit rule drifts much less, and downwards (slightly dissipative for
+    this coupled system); both drifts are measured in ``docs/training.md`` ("The cartpole's
+    integrators over an episode"). See :func:`cartpole_energy`. After the update the cart
     velocity is clamped to ``[-vel_limit, vel_limit]`` (in ``"semi-implicit"`` mode before
     it moves the cart); gymnasium clamps nothing.
 
@@ -68,61 +68,11 @@ def cartpole_step(
     Returns:
         the next state ``[..., 4]`` with ``state``'s dtype (``force`` is cast to it).
     """
-    if not (isinstance(force, torch.Tensor) and force.dtype == state.dtype):
-        force = torch.as_tensor(force, dtype=state.dtype, device=state.device)
-    batch = state.shape[:-1]
-    if force.shape != batch:
-        batch = _broadcast_shape(batch, force.shape)
-        if batch != state.shape[:-1]:
-            state = state.expand(*batch, 4)
+    force = torch.as_tensor(force, dtype=state.dtype, device=state.device)
+    if force.dim() and force.shape != state.shape[:-1]:  # in-place ops below need the full batch
+        state = state.expand(*torch.broadcast_shapes(state.shape[:-1], force.shape), 4)
     x, x_dot, theta, theta_dot = state.unbind(-1)
     x_acc, theta_acc = cartpole_accelerations(theta, theta_dot, force, params)
-    if _needs_grad(state, force):  # in-place clamps on views: keep autograd out of them
-        return _integrate_differentiable(x, x_dot, theta, theta_dot, x_acc, theta_acc, params)
-    dt, vel_limit = params.dt, params.vel_limit
-    if params.integrator == "euler":  # every coordinate from the old derivatives: one add
-        deriv = torch.stack((x_dot, x_acc, theta_dot, theta_acc), dim=-1)
-        out = torch.add(state, deriv, alpha=dt)
-        if vel_limit is not None:
-            out[..., 1].clamp_(-vel_limit, vel_limit)
-        return out
-    # semi-implicit: the velocities first (one add), then the positions with the new ones
-    vel = torch.stack((x_dot, theta_dot), dim=-1).add_(
-        torch.stack((x_acc, theta_acc), -1), alpha=dt
-    )
-    if vel_limit is not None:
-        vel[..., 0].clamp_(-vel_limit, vel_limit)
-    pos = torch.stack((x, theta), dim=-1).add_(vel, alpha=dt)
-    return torch.stack((pos, vel), dim=-1).flatten(-2)
-
-
-def _broadcast_shape(a: torch.Size, b: torch.Size) -> torch.Size:
-    """``torch.broadcast_shapes(a, b)`` in plain Python (that one costs more than a step)."""
-    if len(a) < len(b):
-        a, b = b, a
-    lead = len(a) - len(b)
-    dims = list(a[:lead])
-    for i, j in zip(a[lead:], b, strict=True):
-        if i != j and i != 1 and j != 1:
-            return torch.broadcast_shapes(a, b)  # raises the usual error
-        dims.append(j if i == 1 else i)
-    return torch.Size(dims)
-
-
-def _needs_grad(*tensors: torch.Tensor) -> bool:
-    return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
-
-
-def _integrate_differentiable(
-    x: torch.Tensor,
-    x_dot: torch.Tensor,
-    theta: torch.Tensor,
-    theta_dot: torch.Tensor,
-    x_acc: torch.Tensor,
-    theta_acc: torch.Tensor,
-    params: CartpoleParams,
-) -> torch.Tensor:
-    """The integrator step of :func:`cartpole_step` without ``out=`` (autograd, torch.func)."""
     new_x_dot, new_theta, new_theta_dot = cartpole_integrate(
         x_dot, theta, theta_dot, x_acc, theta_acc, params
     )

@@ -102,21 +102,6 @@ def process_noise_cov(
     return var[..., None, None] * eye
 
 
-def _apply_limits_(state: torch.Tensor, pos_limit: float, vel_limit: float) -> torch.Tensor:
-    """In-place version of :func:`apply_limits` (``state`` must own its memory).
-
-    Works on the ``[..., 2]`` position and velocity halves (few ops: at small batch each
-    torch call costs more than its arithmetic). The outward test may use the unclamped
-    velocity: clamping never changes a sign, so the mask equals the rule's.
-    """
-    pos, vel = state[..., :2], state[..., 2:]
-    outward = (pos * vel > 0).logical_and_(pos.abs() > pos_limit)
-    vel.masked_fill_(outward, 0.0)
-    vel.clamp_(-vel_limit, vel_limit)
-    pos.clamp_(-pos_limit, pos_limit)
-    return state
-
-
 def apply_limits(
     state: torch.Tensor,
     pos_limit: float = DEFAULT_VEHICLE.pos_limit,
@@ -142,14 +127,10 @@ def apply_limits(
         a new tensor, same shape and dtype, inside the box (differentiable almost
         everywhere, as ``clamp``).
     """
-    px, py, vx, vy = state.unbind(-1)
-    cols = []
-    for pos, vel in ((px, vx), (py, vy)):
-        vel = vel.clamp(-vel_limit, vel_limit)
-        outward = (pos * vel > 0) & (pos.abs() > pos_limit)
-        cols.append((pos.clamp(-pos_limit, pos_limit), vel.masked_fill(outward, 0.0)))
-    (px, vx), (py, vy) = cols
-    return torch.stack((px, py, vx, vy), dim=-1)
+    pos, vel = state[..., :2], state[..., 2:]
+    vel = vel.clamp(-vel_limit, vel_limit)
+    outward = (pos * vel > 0) & (pos.abs() > pos_limit)
+    return torch.cat((pos.clamp(-pos_limit, pos_limit), vel.masked_fill(outward, 0.0)), dim=-1)
 
 
 def linear_vehicle_step(
@@ -177,26 +158,10 @@ def linear_vehicle_step(
         the next state ``[..., 4]``, in the promoted dtype of the inputs.
     """
     half_dt2 = 0.5 * dt * dt
-    fast = (
-        state.shape[:-1] == accel.shape[:-1]
-        and state.dtype == accel.dtype
-        and not (torch.is_grad_enabled() and (state.requires_grad or accel.requires_grad))
-    )
-    if not fast:  # broadcasting, mixed dtypes or autograd: out= supports none of them
-        px, py, vx, vy = state.unbind(-1)
-        ux, uy = accel.unbind(-1)
-        new = (torch.add(px, vx, alpha=dt), torch.add(py, vy, alpha=dt))
-        new = (torch.add(new[0], ux, alpha=half_dt2), torch.add(new[1], uy, alpha=half_dt2))
-        nxt = torch.stack((*new, torch.add(vx, ux, alpha=dt), torch.add(vy, uy, alpha=dt)), -1)
-        return apply_limits(nxt if noise is None else nxt + noise, pos_limit, vel_limit)
-    # the same sums, on the position / velocity halves (the env's hot path)
-    nxt = torch.empty_like(state, memory_format=torch.contiguous_format)
     pos, vel = state[..., :2], state[..., 2:]
-    torch.add(pos, vel, alpha=dt, out=nxt[..., :2]).add_(accel, alpha=half_dt2)
-    torch.add(vel, accel, alpha=dt, out=nxt[..., 2:])
-    if noise is not None:
-        nxt = nxt.add_(noise) if noise.shape == nxt.shape else nxt + noise
-    return _apply_limits_(nxt, pos_limit, vel_limit)
+    new_pos = torch.add(torch.add(pos, vel, alpha=dt), accel, alpha=half_dt2)
+    nxt = torch.cat((new_pos, torch.add(vel, accel, alpha=dt)), dim=-1)
+    return apply_limits(nxt if noise is None else nxt + noise, pos_limit, vel_limit)
 
 
 class LinearVehicleEnv(BatchedSystemEnv):
