@@ -1,8 +1,8 @@
 """Collect run directories into the paper's figures (Figs. 3-7) and a markdown table.
 
 A run directory is what ``scripts/run.py`` writes: ``metrics.json`` (the RMSE of every
-estimator per tested network setting and age key, plus ``run``: what its LAA is) and
-``.hydra/config.yaml`` (read when ``metrics.json`` has no ``run`` entry). Every
+estimator per tested network setting and age key, and the noisy-age model of each noisy-age
+setting, plus ``run``: what its LAA is); the figures read nothing else. Every
 (run, setting, estimator) becomes one :class:`Record`; a :class:`FigureSpec` selects records
 and names their series; :func:`figure_groups` arranges them as ``{p: {series: record}}``
 per figure, for :func:`laa_rl.plots.plot_rmse_bars` and :func:`markdown_table`.
@@ -41,8 +41,6 @@ import math
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-
-from omegaconf import OmegaConf
 
 from laa_rl.rundir import PREVIOUS_DIR
 
@@ -120,36 +118,26 @@ def _same(a: float | None, b: float | None) -> bool:
 
 # --------------------------------------------------------------------------- loading
 def _run_info(run_dir: Path, metrics: Mapping) -> dict:
-    """``metrics["run"]``, else the same facts from ``.hydra/config.yaml``."""
-    if "run" in metrics:
-        return dict(metrics["run"])
-    cfg_path = run_dir / ".hydra" / "config.yaml"
-    if not cfg_path.is_file():
-        raise ValueError(f"{run_dir}: metrics.json has no 'run' entry and there is no {cfg_path}")
-
-    cfg = OmegaConf.load(cfg_path)
-    seed = cfg.get("seed")
-    return {
-        "system": str(cfg.system.name),
-        "train_network": OmegaConf.to_container(cfg.network, resolve=True),
-        "use_age": bool(cfg.estimator.use_age),
-        "known_control": bool(cfg.age.get("known_control", False)),
-        "seed": None if seed is None else int(seed),
-    }
+    """``metrics["run"]``: the facts of the model that the evaluation scored."""
+    if "run" not in metrics:
+        raise ValueError(
+            f"{run_dir}: metrics.json has no 'run' entry (written by laa_rl.evaluate); "
+            "evaluate the run again to rewrite it"
+        )
+    return dict(metrics["run"])
 
 
 def _noisy_age_model(run_dir: Path, setting: Mapping) -> str | None:
-    """How a setting's ``noisy_age`` was drawn: its ``noisy_age_model`` entry; for runs
-    written before the entry existed, the run's ``age.noisy_age_model``, and ``per_slot``
-    (the only model then) where the config has none."""
+    """How a setting's ``noisy_age`` was drawn: its ``noisy_age_model`` entry (``None``
+    for the true age)."""
     if setting.get("age_key", "age") != "noisy_age":
         return None
-    if setting.get("noisy_age_model"):
-        return str(setting["noisy_age_model"])
-    cfg_path = run_dir / ".hydra" / "config.yaml"
-    if cfg_path.is_file():
-        return str(OmegaConf.load(cfg_path).age.get("noisy_age_model", "per_slot"))
-    return "per_slot"
+    if not setting.get("noisy_age_model"):
+        raise ValueError(
+            f"{run_dir}: metrics.json setting {setting.get('label', setting['network'])!r} "
+            "tests the noisy age but names no noisy_age_model; evaluate the run again"
+        )
+    return str(setting["noisy_age_model"])
 
 
 def load_run(run_dir: str | Path) -> list[Record]:

@@ -18,6 +18,7 @@ from laa_rl.report import (
     figure_file_stem,
     figure_groups,
     find_runs,
+    load_run,
     markdown_table,
     t_quantile_975,
 )
@@ -126,14 +127,13 @@ def fake_runs(tmp_path) -> Path:
             noisy_factor=3.0,
             noisy_age_model="per_slot",
         )
-        # the no-age run: read back from .hydra/config.yaml only (no "run" entry)
+        # the no-age run
         fake_run(
             root,
             f"noage_{p}",
             train={"mode": "fixed", "p": p, "q": 0.3},
             use_age=False,
             scores={"laa": 1.5 * r, "hold": 10 * r, "kalman_held": 2 * r},
-            with_run_entry=False,
         )
     fake_run(
         root,
@@ -249,7 +249,7 @@ def test_records_csv_holds_every_score_of_every_run(fake_runs, tmp_path):
         assert int(row["num_episodes"]) == 4 and int(row["num_slots"]) == 10
         kind = run.name.split("_")[0]
         assert row["system"] == "linear_vehicle"
-        assert row["use_age"] == str(kind != "noage")  # the no-age run: from config.yaml
+        assert row["use_age"] == str(kind != "noage")
         assert row["known_control"] == str(kind == "known")
         assert row["train_mode"] == ("varying" if kind == "varying" else "fixed")
         if kind == "varying":
@@ -260,7 +260,7 @@ def test_records_csv_holds_every_score_of_every_run(fake_runs, tmp_path):
         display["kalman_known"] = "TVKF (known control)"
         expected_label = labels.get((kind, row["estimator"])) or display[row["estimator"]]
         assert row["label"] == expected_label
-        expected_model = {"age": "", "noisy_age": setting.get("noisy_age_model", "per_slot")}
+        expected_model = {"age": "", "noisy_age": setting.get("noisy_age_model")}
         assert row["noisy_age_model"] == expected_model[row["age_key"]]
         seen.add((run.name, row["estimator"], row["age_key"], row["test_p"]))
     assert len(seen) == len(rows)  # one row per (run, estimator, age key, tested p)
@@ -345,6 +345,28 @@ def test_two_seeds_floor_the_interval_at_zero_and_same_seed_values_still_conflic
     assert laa.interval == pytest.approx((0.0, 2.0 + half))
     assert len(report.conflicts) == 1 and "3 (" in report.conflicts[0]
     assert fig.groups[0.1]["hold"].interval == pytest.approx((5.0, 5.0))  # no spread
+
+
+def test_a_metrics_file_missing_what_the_figures_read_is_refused(tmp_path):
+    """The figures read metrics.json only: no ``run`` entry, or a noisy-age setting that
+    names no noisy-age model, is refused naming the run (not guessed from its config)."""
+    train = {"mode": "fixed", "p": 0.1, "q": 0.3}
+    scores = {"laa": 1.0, "hold": 2.0}
+    ok = fake_run(tmp_path, "ok", train=train, scores=scores, age_keys=("age", "noisy_age"))
+    assert {r.noisy_age_model for r in load_run(ok)} == {None, "per_packet"}
+    no_run = fake_run(tmp_path, "no_run", train=train, scores=scores, with_run_entry=False)
+    with pytest.raises(ValueError, match=r"no_run: metrics.json has no 'run' entry"):
+        load_run(no_run)
+    unnamed = fake_run(
+        tmp_path,
+        "unnamed",
+        train=train,
+        scores=scores,
+        age_keys=("noisy_age",),
+        noisy_age_model=None,
+    )
+    with pytest.raises(ValueError, match=r"unnamed: .*names no noisy_age_model"):
+        load_run(unnamed)
 
 
 def test_t_quantiles_against_tabulated_values():

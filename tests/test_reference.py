@@ -9,7 +9,6 @@ import sys
 from pathlib import Path
 
 import pytest
-import yaml
 from _aoi_chain import exact_mean_age
 from _images import assert_png_figure
 
@@ -71,15 +70,6 @@ def _stem(figure: str, system: str, q: float) -> str:
     return f"{figure}_{system}_q{q:g}".replace(".", "p")
 
 
-def _noisy_age_model(run: Path, setting: dict) -> str:
-    """The setting's noisy-age model; runs written before metrics.json named it: their
-    config's ``age.noisy_age_model``, and per slot (the only model then) without one."""
-    if setting.get("noisy_age_model"):
-        return setting["noisy_age_model"]
-    cfg = yaml.safe_load((run / ".hydra" / "config.yaml").read_text())
-    return cfg["age"].get("noisy_age_model", "per_slot")
-
-
 def _expected_laa_cells() -> dict[tuple[str, str, str], str]:
     """Every LAA cell of the paper's figures, rebuilt from each committed run's metrics.json
     by the figures' definitions: Fig. 3 the known-control LAA, Fig. 4 the LAA with / without
@@ -114,8 +104,10 @@ def _expected_laa_cells() -> dict[tuple[str, str, str], str]:
                     fig6 = _stem("fig6_varying_vs_fixed", system, q)
                     cells[(fig6, p, "LAA (fixed network)")] = cell
             if run["use_age"] and not run["known_control"] and not slow:
-                model = _noisy_age_model(path.parent, setting).replace("_", " ")
-                series = "LAA, true age" if age_key == "age" else f"LAA, noisy age ({model})"
+                if age_key == "age":
+                    series = "LAA, true age"
+                else:
+                    series = f"LAA, noisy age ({setting['noisy_age_model'].replace('_', ' ')})"
                 cells[(_stem("fig5_noisy_age", system, q), p, series)] = cell
     return cells
 
