@@ -51,10 +51,6 @@ REQUIRED_KEYS = ("signature", "model")
 
 log = logging.getLogger(__name__)
 
-#: settings added after the first checkpoints were written, each with the value that rebuilds
-#: the models written before it; a stored config that lacks one gets it from here
-CHECKPOINT_BACKFILL = {"estimator": {"increment_scale": "constant"}}
-
 
 class CheckpointError(ValueError):
     """A checkpoint file that cannot be read or does not fit the model asking for it."""

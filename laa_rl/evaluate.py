@@ -40,7 +40,6 @@ import torch
 from omegaconf import OmegaConf
 from tensordict.nn import TensorDictModuleBase
 
-from laa_rl.checkpoint import CHECKPOINT_BACKFILL
 from laa_rl.factories import (
     baseline_names,
     eval_estimators,
@@ -208,8 +207,7 @@ CHECKPOINT_SECTIONS = ("system", "network", "age", "estimator", "train", "seed")
 def config_for_checkpoint(cfg, stored: Mapping | None):
     """The config to evaluate a checkpoint with: ``stored`` (the config saved in the
     checkpoint) for :data:`CHECKPOINT_SECTIONS`, this command's ``cfg`` for the rest
-    (``eval`` above all), with :data:`CHECKPOINT_BACKFILL` for what an older checkpoint
-    lacks; ``train.enabled`` stays false. ``stored=None``: ``cfg`` unchanged.
+    (``eval`` above all); ``train.enabled`` stays false. ``stored=None``: ``cfg`` unchanged.
     """
     if stored is None:
         return cfg
@@ -217,7 +215,5 @@ def config_for_checkpoint(cfg, stored: Mapping | None):
     for section in CHECKPOINT_SECTIONS:
         if section in stored:
             merged[section] = stored[section]
-    for section, settings in CHECKPOINT_BACKFILL.items():
-        merged[section] = {**settings, **merged[section]}
     merged["train"] = {**dict(merged["train"]), "enabled": False}
     return OmegaConf.create(merged)

@@ -143,8 +143,7 @@ def make_laa(cfg: DictConfig, measurement_dim: int, target_dim: int) -> LAA:
 
     Every setting is read from the config as composed (``conf/estimator/*.yaml``,
     ``conf/system/*.yaml``, ``conf/train/*.yaml``: the defaults live there only); a missing
-    key is an error. A checkpoint's stored config gets the settings added after it was
-    written from :data:`laa_rl.evaluate.CHECKPOINT_BACKFILL`.
+    key is an error.
     """
     est = cfg.estimator
     replay_state = cfg.train["replay_state"]

@@ -19,7 +19,6 @@ from omegaconf import OmegaConf
 
 from laa_rl import keys
 from laa_rl.checkpoint import (
-    CHECKPOINT_BACKFILL,
     CheckpointError,
     apply_model,
     checkpoint_file,
@@ -52,14 +51,11 @@ def checkpoint_of_name(name: str, models: str | Path | None = None) -> Path:
 
 
 def model_config(ckpt: Mapping, path: Path):
-    """The checkpoint's stored config (with :data:`CHECKPOINT_BACKFILL`), as a DictConfig."""
+    """The checkpoint's stored config, as a DictConfig."""
     stored = ckpt.get("config")
     if not stored:
         raise CheckpointError(f"{path} stores no config: it cannot be used online")
-    merged = {k: v for k, v in dict(stored).items()}
-    for section, settings in CHECKPOINT_BACKFILL.items():
-        merged[section] = {**settings, **dict(merged.get(section, {}))}
-    return OmegaConf.create(merged)
+    return OmegaConf.create(dict(stored))
 
 
 def estimator_from_checkpoint(
