@@ -484,6 +484,35 @@ def make_env(
     Raises:
         ValueError: unknown system name or option (naming the closest known one), a flag
             that is no boolean, bad probabilities, bad seed.
+
+    Examples:
+        >>> import torch
+        >>> from laa_rl.envs import make_env
+        >>> env = make_env(
+        ...     {"name": "linear_vehicle"},
+        ...     {"mode": "fixed", "p": 0.1, "q": 0.3},
+        ...     {"known_control": False},
+        ...     num_envs=4,
+        ...     seed=0,
+        ...     max_steps=20,
+        ... )
+        >>> env.batch_size, type(env.base_env).__name__
+        (torch.Size([4]), 'LinearVehicleEnv')
+        >>> td = env.rollout(30, break_when_any_done=False)  # random controls
+        >>> nxt = td["next"]
+        >>> nxt["measurement"].shape, nxt["received_measurement"].shape, nxt["age"].shape
+        (torch.Size([4, 30, 6]), torch.Size([4, 30, 6]), torch.Size([4, 30, 2]))
+
+        The age of each group is the slot minus the stamp of the freshest packet received
+        (``laa_rl.keys``); ``max_steps`` truncates every episode at 20 slots, and the next
+        one starts from slot 0 with age 0:
+
+        >>> bool((nxt["age"] == nxt["slot"] - nxt["received_stamp"]).all())
+        True
+        >>> bool(nxt["truncated"][:, 19].all()), td["slot"][:, 20].flatten().tolist()
+        (True, [0, 0, 0, 0])
+        >>> bool((td["age"][:, 20] == 0).all())
+        True
     """
     if not isinstance(num_envs, int) or num_envs < 1:
         raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
