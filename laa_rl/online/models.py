@@ -18,6 +18,8 @@ from typing import Any
 from omegaconf import OmegaConf
 
 from laa_rl import keys
+from laa_rl.factories import BASELINES, make_baseline, make_laa
+from laa_rl.online.error_table import ERROR_FILE_NAME, read_error_file
 from laa_rl.storage.checkpoint import (
     CheckpointError,
     apply_model,
