@@ -51,7 +51,11 @@ def test_replayed_packets_give_the_simulators_estimates(name, estimator, system,
     got = replay(online, td, known_control=known)
     assert bool(td["received"].sum() > 20)  # packets arrived (and aged ones: q < 1)
     scale = expected.abs().amax((0, 1)).double().clamp_min(1.0)
-    torch.testing.assert_close(got / scale, expected.double() / scale, rtol=0, atol=1e-6)
+    # the LAA (float32) runs as the fused cell, a reassociation of the eager float32 sums:
+    # each is ~1e-6 of the range from the exact (float64) result, which the fused cell
+    # gives to 1e-12 (test_fused_cell_is_the_laas_step_in_float64); the filters are float64
+    atol = 4e-6 if estimator == "laa" else 1e-9
+    torch.testing.assert_close(got / scale, expected.double() / scale, rtol=0, atol=atol)
     counts = online.counts.sum(0)
     assert int(counts[0]) == int(td["received"].sum()) + 3  # + each stream's first packet
     assert int(counts[1:].sum()) == 0

@@ -2,13 +2,15 @@
 stream: what :class:`laa_rl.online.OnlineEstimator` drives.
 
 Each core steps any subset of the streams by one slot: ``step(rows, y_tilde, age, received,
-is_init) -> estimate`` with ``rows`` int64 [K] (``None``: every stream), ``y_tilde`` float64
-[K, measurement_dim] (y~ of the slot), ``age`` float64 [K, 2] (slots, state and control
-group), ``received`` and ``is_init`` bool [K] (``any_init``: whether any ``is_init`` is set); the
-estimate is float64 [K, target_dim].
+is_init) -> estimate`` on numpy arrays, with ``rows`` int64 [K] (``None``: every stream),
+``y_tilde`` float64 [K, measurement_dim] (y~ of the slot), ``age`` float64 [K, 2] (slots,
+state and control group), ``received`` and ``is_init`` bool [K] (``any_init``: whether any
+``is_init`` is set); the estimate is float64 [K, target_dim].
 The inputs are exactly those the age layer hands an estimator in the simulator
 (``docs/architecture.md``), so a core computes what the estimator computes in a rollout.
 
+* :class:`~laa_rl.online.fused.FusedLAACell`: the LAA's cell with its scalings folded into
+  one gate matrix (the fast path, used for every LAA it covers);
 * :class:`CellCore`: the LAA's cell as a function ``(prev, y~, age, h, c) -> (y^, h, c)``
   (:meth:`laa_rl.estimators.laa.LAA.step`, or the same step exported to a file,
   :mod:`laa_rl.online.export`); state ``prev``, ``h``, ``c`` per stream.
@@ -16,7 +18,8 @@ The inputs are exactly those the age layer hands an estimator in the simulator
   on a one-slot tensordict; its tensordict state (the keys of its primer) per stream. A
   filter that keeps history in the module itself (the KF, the UKF: "one module instance
   serves one batch of envs, called once per slot in order") gets one copy of the module
-  per stream (:func:`keeps_module_history`); its state cannot be saved as tensors.
+  per stream (:func:`keeps_module_history`), whose module-side history is saved and
+  restored through :mod:`laa_rl.online.history`.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ from __future__ import annotations
 import copy
 from collections.abc import Callable
 
+import numpy as np
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModuleBase
@@ -80,14 +84,16 @@ class CellCore:
     @torch.no_grad()
     def step(
         self,
-        rows: torch.Tensor | None,
-        y_tilde: torch.Tensor,
-        age: torch.Tensor,
-        received: torch.Tensor,
-        is_init: torch.Tensor,
+        rows: np.ndarray | None,
+        y_tilde: np.ndarray,
+        age: np.ndarray,
+        received: np.ndarray,
+        is_init: np.ndarray,
         any_init: bool = True,
-    ) -> torch.Tensor:
-        y = y_tilde.to(self.dtype)
+    ) -> np.ndarray:
+        rows = None if rows is None else torch.from_numpy(rows)
+        y = torch.from_numpy(y_tilde).to(self.dtype)
+        age, is_init = torch.from_numpy(age), torch.from_numpy(is_init)
         prev = _take(self.state["prev"], rows)
         h, c = _take(self.state["h"], rows), _take(self.state["c"], rows)
         if any_init:  # restart as the LAA does: y^(-1) = y~(0), h = c = 0
@@ -103,7 +109,7 @@ class CellCore:
             _put(self.state["prev"], rows, estimate)
             _put(self.state["h"], rows, h)
             _put(self.state["c"], rows, c)
-        return estimate.double()
+        return estimate.double().numpy()
 
 
 def keeps_module_history(estimator: TensorDictModuleBase) -> bool:
@@ -137,16 +143,19 @@ class ModuleCore:
     @torch.no_grad()
     def step(
         self,
-        rows: torch.Tensor | None,
-        y_tilde: torch.Tensor,
-        age: torch.Tensor,
-        received: torch.Tensor,
-        is_init: torch.Tensor,
+        rows: np.ndarray | None,
+        y_tilde: np.ndarray,
+        age: np.ndarray,
+        received: np.ndarray,
+        is_init: np.ndarray,
         any_init: bool = True,
-    ) -> torch.Tensor:
-        if not self.per_stream:
-            return self._call(self.module, rows, y_tilde, age, received, is_init)
+    ) -> np.ndarray:
         ids = range(y_tilde.shape[0]) if rows is None else rows.tolist()
+        rows = None if rows is None else torch.from_numpy(rows)
+        y_tilde, age = torch.from_numpy(y_tilde), torch.from_numpy(age)
+        received, is_init = torch.from_numpy(received), torch.from_numpy(is_init)
+        if not self.per_stream:
+            return self._call(self.module, rows, y_tilde, age, received, is_init).numpy()
         out = [
             self._call(
                 self.modules[stream],
@@ -158,7 +167,7 @@ class ModuleCore:
             )
             for i, stream in enumerate(ids)
         ]
-        return torch.cat(out)
+        return torch.cat(out).numpy()
 
     def _call(self, module, rows, y_tilde, age, received, is_init) -> torch.Tensor:
         m = self.module

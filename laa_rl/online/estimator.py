@@ -55,6 +55,7 @@ import torch
 from laa_rl.online.cores import CellCore, ModuleCore
 from laa_rl.online.error_table import ErrorByAge
 from laa_rl.online.export import load_exported_step
+from laa_rl.online.fused import FusedLAACell, fusable
 
 COUNTERS = ("accepted", "stale", "duplicate", "future")
 #: the fields of a packet (:meth:`OnlineEstimator.receive_packet`): required, optional
@@ -103,6 +104,15 @@ def _array(name: str, value: Any, what: str) -> np.ndarray:
     if out.dtype.kind not in "biuf":
         raise ValueError(f"{name}={value!r} is not {what} (dtype {out.dtype})")
     return out
+
+
+def _time_one(name: str, value: Any) -> float:
+    """One time in seconds as a float; ``ValueError`` unless a finite real."""
+    if type(value) is float or type(value) is int:
+        if not math.isfinite(value):
+            raise ValueError(f"{name}={[value]} must be finite (seconds)")
+        return float(value)
+    return float(_finite_time(name, value, 1)[0])
 
 
 def _finite_time(name: str, value: Any, count: int) -> np.ndarray:
@@ -188,12 +198,19 @@ class OnlineEstimator:
             )
         self.core = self._make_core(estimator)
         self._init_state()
+        if error_table is not None:  # looked up in numpy (ErrorByAge.at's rule)
+            self._error_hi = error_table.age_hi.numpy().astype(np.int64)
+            self._error_rmse = error_table.rmse.double().numpy()
 
     # --- construction ------------------------------------------------------------------
-    def _make_core(self, estimator: Any) -> CellCore | ModuleCore:
+    def _make_core(self, estimator: Any) -> FusedLAACell | CellCore | ModuleCore:
         cell = getattr(estimator, "cell_step", None)  # an exported step
         if cell is None and hasattr(estimator, "step") and hasattr(estimator, "hidden_size"):
-            cell = _laa_cell(estimator)  # the LAA
+            if fusable(estimator) is None:  # the LAA, fused (checked against its step)
+                fused = FusedLAACell(estimator, num_streams=self.num_streams)
+                fused.check()
+                return fused
+            cell = _laa_cell(estimator)  # an LAA the fused cell does not cover
         if cell is None:
             return ModuleCore(estimator, num_streams=self.num_streams)
         return CellCore(
@@ -269,6 +286,10 @@ class OnlineEstimator:
         """The slots (int64) of times ``time_s`` [K] (s) on the grids of ``streams`` [K]."""
         return np.floor((time_s - self.origin_s[streams]) / self.dt + 0.5).astype(np.int64)
 
+    def _slot_one(self, time_s: float, stream: int) -> int:
+        """:meth:`slot_of` of one time and stream, in Python floats (the same IEEE ops)."""
+        return math.floor((time_s - self.origin_s[stream]) / self.dt + 0.5)
+
     # --- packets -----------------------------------------------------------------------
     def receive(
         self,
@@ -285,6 +306,9 @@ class OnlineEstimator:
         time of reception (seconds; default: the packet counts from the next
         :meth:`estimate`). A bad packet raises ``ValueError`` and changes nothing.
         """
+        if stream is None or type(stream) is int:  # one stream: scalar bookkeeping
+            self._receive_one(self._stream_id(stream), measurement, sent_at, received_at)
+            return
         streams, single = self._streams(stream)
         payload = self._payload(measurement, streams.size, single)
         sent_s = _finite_time("sent_at", sent_at, streams.size)
@@ -297,6 +321,32 @@ class OnlineEstimator:
                 self._advance(rows, self.slot_of(recv_s[stepped], rows) - 1)
             self.latest_s[streams] = recv_s
         self._stage(streams, payload, sent_s)
+
+    def _receive_one(self, s: int, measurement: Any, sent_at: Any, received_at: Any) -> None:
+        """:meth:`receive` of one packet of stream ``s`` (every check before any change)."""
+        payload = self._payload(measurement, 1, True)[0]
+        sent_s = _time_one("sent_at", sent_at)
+        if received_at is not None:
+            recv_s = _time_one("received_at", received_at)
+            if recv_s < self.latest_s[s]:
+                self._check_forward("received_at", np.array([recv_s]), self._all[s : s + 1])
+            if self.stepped[s]:  # the slots before the reception, without the packet
+                self._advance_one(s, self._slot_one(recv_s, s) - 1)
+            self.latest_s[s] = recv_s
+        if not self.started[s]:
+            self.origin_s[s] = sent_s if self.origin is None else self.origin
+            self.started[s] = True
+        held_sent = self.held_sent_s[s]
+        if sent_s > held_sent:
+            self.counts[s, 0] += 1
+            self.held[s] = payload
+            self.held_sent_s[s] = sent_s
+            self.held_stamp[s] = self._slot_one(sent_s, s)
+            self.pending[s] = True
+        elif sent_s == held_sent and bool((payload == self.held[s]).all()):
+            self.counts[s, 2] += 1
+        else:
+            self.counts[s, 1] += 1
 
     def receive_packet(self, packet: Mapping[str, Any]) -> None:
         """:meth:`receive` from a mapping with ``measurement`` and ``sent_at`` (and
@@ -358,7 +408,9 @@ class OnlineEstimator:
         and refused by others. ``ValueError`` (nothing changed) for a stream without a
         packet yet, ``now`` before the latest time the stream has seen, or a bad control.
         """
-        if stream is None and self.num_streams > 1:
+        if type(stream) is int or (stream is None and self.num_streams == 1):
+            return self._estimate_one(self._stream_id(stream), now, control)
+        if stream is None:
             stream = self._all
         streams, single = self._streams(stream)
         times = _finite_time("now", now, streams.size)
@@ -375,6 +427,51 @@ class OnlineEstimator:
             self.held_control[streams] = control_u
         self._advance(streams, self.slot_of(times, streams))
         return self._result(streams, single, float(times[0]))
+
+    def _estimate_one(self, s: int, now: Any, control: Any) -> OnlineEstimate:
+        """:meth:`estimate` of one stream ``s`` (every check before any change)."""
+        now_s = _time_one("now", now)
+        control_u = self._control(control, 1)
+        if not self.started[s]:
+            raise ValueError(
+                f"stream(s) {[s]} have received no packet yet: an estimate starts from a "
+                "stream's first measurement"
+            )
+        if now_s < self.latest_s[s]:
+            self._check_forward("now", np.array([now_s]), self._all[s : s + 1])
+        self.latest_s[s] = now_s
+        if control_u is not None:
+            self.held_control[s] = control_u[0]
+        self._advance_one(s, self._slot_one(now_s, s))
+        age = int(self.last_age[s])
+        if self.error_table is None:
+            error = np.full(self.target_dim, math.nan)
+        else:
+            error = self._error_rmse[self._error_bin(age)].copy()
+        return OnlineEstimate(
+            estimate=torch.from_numpy(self.last_estimate[s].copy()),
+            age_s=torch.tensor(age * self.dt, dtype=torch.float64),
+            age_slots=torch.tensor(age),
+            error=torch.from_numpy(error),
+            slot=torch.tensor(int(self.slot[s])),
+            time_s=now_s,
+        )
+
+    def _error_bin(self, age: np.ndarray | int) -> np.ndarray | int:
+        """The error-table bins of ages (slots): :meth:`ErrorByAge.at`'s rule."""
+        index = np.searchsorted(self._error_hi, age, side="right")
+        return np.minimum(index, self._error_hi.size - 1)
+
+    def _advance_one(self, s: int, target: int) -> None:
+        """:meth:`_advance` of one stream."""
+        if not self.stepped[s]:
+            if self.held_stamp[s] > target:
+                self._warn_future(self._all[s : s + 1], np.array([self.held_stamp[s] - target]))
+                self.held_stamp[s] = target
+            self.slot[s] = self.held_stamp[s] - 1
+        rows = None if self.num_streams == 1 else self._all[s : s + 1]
+        for _ in range(int(target - self.slot[s])):
+            self._step(rows, one=s)
 
     def _advance(self, streams: np.ndarray, target: np.ndarray) -> None:
         """Step ``streams`` [K] slot by slot up to the slots ``target`` [K]. A stream not
@@ -411,9 +508,14 @@ class OnlineEstimator:
         )
         self.counts[rows, 3] += 1
 
-    def _step(self, rows: np.ndarray | None) -> None:
-        """One slot of ``rows`` (``None``: every stream)."""
-        take = (lambda a: a) if rows is None else (lambda a: a[rows])
+    def _step(self, rows: np.ndarray | None, one: int | None = None) -> None:
+        """One slot of ``rows`` (``None``: every stream); ``one``: the single stream
+        ``rows`` holds (its rows are then taken as slices, not gathers)."""
+        index = slice(None) if rows is None else rows if one is None else slice(one, one + 1)
+
+        def take(a: np.ndarray) -> np.ndarray:
+            return a[index]
+
         slot = take(self.slot) + 1
         stamp = take(self.held_stamp)
         future = stamp > slot
@@ -423,7 +525,7 @@ class OnlineEstimator:
             stamp = np.where(future, slot, stamp)
             self.held_stamp[ids] = slot[future]
         is_init = ~take(self.stepped)
-        y_tilde = take(self.held)
+        y_tilde = take(self.held).copy()
         lag = slot - stamp
         if self.known_control:
             y_tilde = np.concatenate([y_tilde[:, : self.target_dim], take(self.held_control)], 1)
@@ -431,26 +533,12 @@ class OnlineEstimator:
         else:
             age = np.repeat(lag[:, None].astype(np.float64), 2, axis=1)
         received = take(self.pending) & ~is_init
-        estimate = self.core.step(
-            None if rows is None else torch.from_numpy(rows),
-            torch.from_numpy(np.ascontiguousarray(y_tilde)),
-            torch.from_numpy(age),
-            torch.from_numpy(received),
-            torch.from_numpy(is_init),
-            bool(is_init.any()),
-        ).numpy()
-        if rows is None:
-            self.slot[:] = slot
-            self.stepped[:] = True
-            self.pending[:] = False
-            self.last_estimate[:] = estimate
-            self.last_age[:] = lag
-        else:
-            self.slot[rows] = slot
-            self.stepped[rows] = True
-            self.pending[rows] = False
-            self.last_estimate[rows] = estimate
-            self.last_age[rows] = lag
+        estimate = self.core.step(rows, y_tilde, age, received, is_init, bool(is_init.any()))
+        self.slot[index] = slot
+        self.stepped[index] = True
+        self.pending[index] = False
+        self.last_estimate[index] = estimate
+        self.last_age[index] = lag
 
     def _result(self, streams: np.ndarray, single: bool, now_s: float) -> OnlineEstimate:
         age_slots = self.last_age[streams]
@@ -458,7 +546,7 @@ class OnlineEstimator:
         if self.error_table is None:
             error = np.full_like(estimate, math.nan)
         else:
-            error = self.error_table.at(torch.from_numpy(age_slots)).numpy()
+            error = self._error_rmse[self._error_bin(age_slots)]
         slot = self.slot[streams]
         if single:
             estimate, error, age_slots, slot = estimate[0], error[0], age_slots[0], slot[0]
@@ -472,6 +560,13 @@ class OnlineEstimator:
         )
 
     # --- checks ------------------------------------------------------------------------
+    def _stream_id(self, stream: int | None) -> int:
+        """One stream's id (``None``: stream 0); ``ValueError`` out of range."""
+        s = 0 if stream is None else stream
+        if not 0 <= s < self.num_streams:
+            raise ValueError(self._range_message([s]))
+        return s
+
     def _streams(self, stream: Any) -> tuple[np.ndarray, bool]:
         """``(ids int64 [K], single)``; ``ValueError`` for ids out of range or repeated."""
         if stream is None:
