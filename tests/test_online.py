@@ -13,7 +13,7 @@ import pytest
 import torch
 from _online_replay import replay, rollout
 
-from laa_rl.estimators import HoldEstimator, KalmanFilterEstimator, UKFEstimator
+from laa_rl.estimators import HoldEstimator, KalmanFilterEstimator
 from laa_rl.factories import make_baseline
 from laa_rl.online import ClockSkewWarning, OnlineEstimator
 
@@ -222,38 +222,62 @@ def test_a_batch_of_streams_equals_separate_estimators():
                 torch.testing.assert_close(got, singles[n].estimate(t * dt).estimate)
 
 
-@pytest.mark.parametrize("estimator", ["laa", "hold"])
-def test_saved_state_restores_a_stream(estimator):
-    td = rollout("linear_vehicle", 0.2, 0.3, known_control=False, envs=2, slots=80, seed=3)
-    first = OnlineEstimator.from_name(LV, estimator=estimator, num_streams=2)
-    whole = replay(first, td)
-    half = td[:, :40]
-    online = OnlineEstimator.from_name(LV, estimator=estimator, num_streams=2)
-    replay(online, half)
+# every core: the fused LAA, hold (tensordict state), the KF and the UKF (module history)
+SAVED = [
+    (LV, "laa", "linear_vehicle", False),
+    (LV, "hold", "linear_vehicle", False),
+    (LV, "kalman_noise", "linear_vehicle", False),
+    (LV, "kalman_held", "linear_vehicle", False),
+    (LV_KNOWN, "kalman_known", "linear_vehicle", True),
+    (CP, "ukf_held", "cartpole", False),
+    (CP_KNOWN, "ukf_known", "cartpole", True),
+]
+
+
+@pytest.mark.parametrize(("name", "estimator", "system", "known"), SAVED)
+def test_a_restored_estimator_continues_bit_identically(name, estimator, system, known):
+    slots, half = 90, 60
+    td = rollout(system, 0.1, 0.3, known_control=known, envs=2, slots=slots, seed=3)
+    whole = replay(
+        OnlineEstimator.from_name(name, estimator=estimator, num_streams=2), td, known_control=known
+    )
+    online = OnlineEstimator.from_name(name, estimator=estimator, num_streams=2)
+    replay(online, td[:, :half], known_control=known)
     buffer = io.BytesIO()
     torch.save(online.state_dict(), buffer)
     buffer.seek(0)
-    restored = OnlineEstimator.from_name(LV, estimator=estimator, num_streams=2)
-    restored.load_state_dict(torch.load(buffer, weights_only=True))
-    dt = restored.dt
-    for t in range(40, 80):
+    saved = torch.load(buffer, weights_only=True)
+    if estimator.startswith(("kalman_known", "ukf")):  # a ring grew past its first capacity
+        ring = "mean" if estimator.startswith("ukf") else "response_ring"
+        assert max(saved[f"core.history.{i}.{ring}"].shape[0] for i in range(2)) > 16
+    restored = OnlineEstimator.from_name(name, estimator=estimator, num_streams=2)
+    restored.load_state_dict(saved)
+    dt, d = restored.dt, restored.target_dim
+    for t in range(half, slots):
         ids = td["delivered"][:, t, 0].nonzero()[:, 0]
         if ids.numel():
             stamp_s = td["delivered_stamp"][ids, t, 0].double() * dt
             restored.receive(td["delivered_measurement"][ids, t], stamp_s, ids, received_at=t * dt)
-        torch.testing.assert_close(restored.estimate(t * dt).estimate, whole[:, t])
+        control = td["measurement"][:, t, d:] if known else None
+        got = restored.estimate(t * dt, control=control).estimate
+        torch.testing.assert_close(got, whole[:, t], rtol=0, atol=0)
     with pytest.raises(ValueError, match="missing entries"):
         restored.load_state_dict({})
 
 
-@pytest.mark.parametrize("name", ["ukf", "kalman"])
-def test_state_of_a_filter_with_module_history_is_not_saved_silently(name):
-    module = UKFEstimator("held") if name == "ukf" else KalmanFilterEstimator("noise")
-    online = OnlineEstimator(module, dt=0.01)
-    online.receive(torch.zeros(module.measurement_dim), 0.0)
-    online.estimate(0.05)
-    with pytest.raises(NotImplementedError, match="keeps its history in the module"):
-        online.state_dict()
+def test_a_restore_is_checked_before_anything_changes():
+    online = OnlineEstimator.from_name(CP, estimator="ukf_held")
+    online.receive(torch.zeros(4), 0.0)
+    online.estimate(0.3)
+    state = online.state_dict()
+    before = online.state_dict()
+    bad = dict(state, **{"core.history.0.cov": torch.zeros(16, 1, 3, 4, dtype=torch.float64)})
+    with pytest.raises(ValueError, match=r"core.history.0.cov.*\[16, 1, 3, 4\]"):
+        online.load_state_dict(bad)
+    bad = dict(state, **{"core.history.0.calls": torch.tensor(3.0)})
+    with pytest.raises(ValueError, match="dtype torch.float32; expected torch.int64"):
+        online.load_state_dict(bad)
+    _assert_same_state(online.state_dict(), before)
 
 
 def test_any_estimator_module_can_be_wrapped():

@@ -25,7 +25,7 @@ The inputs are exactly those the age layer hands an estimator in the simulator
 from __future__ import annotations
 
 import copy
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 
 import numpy as np
 import torch
@@ -35,6 +35,7 @@ from tensordict.nn import TensorDictModuleBase
 from laa_rl.estimators.base import next_key
 from laa_rl.estimators.kalman import KalmanFilterEstimator
 from laa_rl.estimators.ukf import UKFEstimator
+from laa_rl.online.history import history_state, load_history_state, ring_entries
 
 StepFn = Callable[..., tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
 
@@ -139,6 +140,28 @@ class ModuleCore:
             key: torch.zeros(num_streams, *spec.shape, dtype=spec.dtype)
             for key, spec in primer.primers.items(include_nested=True, leaves_only=True)
         }
+
+    def history_state(self) -> dict[str, torch.Tensor]:
+        """Every stream's module-side history (:mod:`laa_rl.online.history`), as
+        ``"<stream>.<name>"`` entries (none unless :attr:`per_stream`)."""
+        return {
+            f"{i}.{key}": value
+            for i, module in enumerate(self.modules)
+            for key, value in history_state(module).items()
+        }
+
+    def ring_entries(self) -> set[str]:
+        """The entries of :meth:`history_state` whose leading dim (a ring's capacity) may
+        differ from this core's own."""
+        rings = ring_entries(self.module)
+        return {f"{i}.{name}" for i in range(len(self.modules)) for name in rings}
+
+    def load_history_state(self, state: Mapping[str, torch.Tensor]) -> None:
+        """Restore :meth:`history_state` (checked by the caller)."""
+        for i, module in enumerate(self.modules):
+            prefix = f"{i}."
+            own = {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
+            load_history_state(module, own)
 
     @torch.no_grad()
     def step(

@@ -106,6 +106,13 @@ def _array(name: str, value: Any, what: str) -> np.ndarray:
     return out
 
 
+def _few(values: np.ndarray, limit: int = 8) -> str:
+    """``values`` as a list for a message, the first ``limit`` of a long one."""
+    if values.size <= limit:
+        return str(values.tolist())
+    return f"{str(values[:limit].tolist())[:-1]}, ... ({values.size} in all)]"
+
+
 def _time_one(name: str, value: Any) -> float:
     """One time in seconds as a float; ``ValueError`` unless a finite real."""
     if type(value) is float or type(value) is int:
@@ -418,7 +425,7 @@ class OnlineEstimator:
         started = self.started[streams]
         if not started.all():
             raise ValueError(
-                f"stream(s) {streams[~started].tolist()} have received no packet yet: an "
+                f"stream(s) {_few(streams[~started])} have received no packet yet: an "
                 "estimate starts from a stream's first measurement"
             )
         self._check_forward("now", times, streams)
@@ -582,7 +589,8 @@ class OnlineEstimator:
         bad = ids[(ids < 0) | (ids >= self.num_streams)]
         if bad.size:
             raise ValueError(self._range_message(bad.tolist()))
-        if ids.size > 1 and np.unique(ids).size != ids.size:
+        increasing = ids.size < 2 or bool((ids[1:] > ids[:-1]).all())  # distinct, cheaply
+        if not increasing and np.unique(ids).size != ids.size:
             raise ValueError(f"stream ids {ids.tolist()} repeat: one packet per stream a call")
         return ids, False
 
@@ -649,8 +657,8 @@ class OnlineEstimator:
         back = times < latest
         if back.any():
             raise ValueError(
-                f"{name}={times[back].tolist()} s is before the latest time stream(s) "
-                f"{streams[back].tolist()} have seen ({latest[back].tolist()} s): time "
+                f"{name}={_few(times[back])} s is before the latest time stream(s) "
+                f"{_few(streams[back])} have seen ({_few(latest[back])} s): time "
                 "cannot go backwards"
             )
 
@@ -681,14 +689,13 @@ class OnlineEstimator:
     def state_dict(self) -> dict[str, torch.Tensor]:
         """Every stream's state as plain tensors (``torch.save`` it; it loads with
         ``torch.load(weights_only=True)``): held measurement, stamps, clock, counters and
-        the estimator's recurrent state (``core.<name>``)."""
-        if isinstance(self.core, ModuleCore) and self.core.per_stream:
-            raise NotImplementedError(
-                f"{type(self.estimator).__name__} keeps its history in the module (not in "
-                "tensors this class holds); its online state cannot be saved"
-            )
+        the estimator's recurrent state (``core.<name>``); for a KF or a UKF also each
+        stream's module-side history (``core.history.<stream>.<name>``,
+        :mod:`laa_rl.online.history`)."""
         out = {name: torch.from_numpy(getattr(self, name).copy()) for name in self.STATE_NAMES}
         out.update({f"core.{k}": v.clone() for k, v in self.core.state.items()})
+        if isinstance(self.core, ModuleCore):
+            out.update({f"core.history.{k}": v for k, v in self.core.history_state().items()})
         return out
 
     def load_state_dict(self, state: Mapping[str, torch.Tensor]) -> None:
@@ -699,9 +706,17 @@ class OnlineEstimator:
         unknown = sorted(set(state) - set(own))
         if missing or unknown:
             raise ValueError(f"state: missing entries {missing}, unknown entries {unknown}")
+        rings = set()
+        if isinstance(self.core, ModuleCore):  # a ring's capacity is the stream's own
+            rings = {f"core.history.{k}" for k in self.core.ring_entries()}
         for name, value in own.items():
             given = state[name]
-            if not isinstance(given, torch.Tensor) or given.shape != value.shape:
+            ring_ok = (
+                name in rings
+                and isinstance(given, torch.Tensor)
+                and given.shape[1:] == value.shape[1:]
+            )
+            if not ring_ok and (not isinstance(given, torch.Tensor) or given.shape != value.shape):
                 shape = list(given.shape) if isinstance(given, torch.Tensor) else type(given)
                 raise ValueError(
                     f"state[{name!r}] is {shape}; this estimator has {list(value.shape)}"
@@ -712,6 +727,11 @@ class OnlineEstimator:
             getattr(self, name)[...] = state[name].numpy()
         for key, value in self.core.state.items():
             value.copy_(state[f"core.{key}"])
+        if isinstance(self.core, ModuleCore):
+            prefix = "core.history."
+            self.core.load_history_state(
+                {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
+            )
 
 
 def _laa_cell(laa: torch.nn.Module):

@@ -292,9 +292,8 @@ class FusedLAACell:
         torch.mul(gates[:, :hidden], g, out=c)
         if c_in is not None:
             c.addcmul_(gates[:, hidden : 2 * hidden], torch.from_numpy(c_in))
-        torch.mul(c, 2, out=tmp).sigmoid_()
-        o = gates[:, ns - hidden : ns]
-        torch.addcmul(o.neg(), o, tmp, value=2, out=h)  # o tanh(c) = o (2 sigmoid(2c) - 1)
+        torch.mul(c, 2, out=tmp).sigmoid_().mul_(2).sub_(1)  # tanh(c) = 2 sigmoid(2c) - 1
+        torch.mul(gates[:, ns - hidden : ns], tmp, out=h)  # h = o tanh(c)
         torch.addmm(tw["b1"], h, tw["w1"], out=t["hid"]).relu_()
         torch.addmm(tw["b2"], t["hid"], tw["w2"], out=t["out"])
         return buf["h"], buf["c"], buf["out"]
