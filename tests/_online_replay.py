@@ -9,11 +9,26 @@ from torchrl.envs.utils import RandomPolicy
 from laa_rl.envs import make_env
 
 
-def rollout(system: str, p: float, q: float, *, known_control: bool, envs: int, slots: int, seed):
-    """A ``[envs, slots]`` rollout of the full stack (true age), controls seeded."""
+def rollout(
+    system: str,
+    p: float,
+    q: float,
+    *,
+    known_control: bool,
+    envs: int,
+    slots: int,
+    seed: int,
+    model: dict | None = None,
+):
+    """A ``[envs, slots]`` rollout of the full stack (true age), controls seeded;
+    ``model``: the network model's config (``conf/network/model``; default the FCFS
+    queue)."""
+    network = {"mode": "fixed", "p": p, "q": q}
+    if model is not None:
+        network["model"] = model
     env = make_env(
         {"name": system},
-        {"mode": "fixed", "p": p, "q": q},
+        network,
         {"known_control": known_control},
         num_envs=envs,
         seed=seed,

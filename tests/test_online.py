@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import io
 import math
+import tracemalloc
 import warnings
 
 import pytest
@@ -59,6 +60,42 @@ def test_replayed_packets_give_the_simulators_estimates(name, estimator, system,
     counts = online.counts.sum(0)
     assert int(counts[0]) == int(td["received"].sum()) + 3  # + each stream's first packet
     assert int(counts[1:].sum()) == 0
+
+
+# per-packet random delays (conf/network/model/random_delay.yaml): packets overtake each
+# other, so older packets are delivered after fresher ones
+REORDERING = {"_target_": "laa_rl.network.RandomDelay", "distribution": "geometric"}
+REORDER_CASES = [
+    (LV, "laa", "linear_vehicle", False),
+    (LV, "kalman_noise", "linear_vehicle", False),
+    (LV, "kalman_held", "linear_vehicle", False),
+    (LV_KNOWN, "kalman_known", "linear_vehicle", True),
+    (CP, "laa", "cartpole", False),
+    (CP, "ukf_held", "cartpole", False),
+    (CP_KNOWN, "ukf_known", "cartpole", True),
+]
+
+
+@pytest.mark.parametrize(("name", "estimator", "system", "known"), REORDER_CASES)
+def test_replay_over_a_reordering_network_gives_the_simulators_estimates(
+    name, estimator, system, known
+):
+    slots = 120 if system == "linear_vehicle" else 100
+    td = rollout(
+        system, 0.4, 0.3, known_control=known, envs=2, slots=slots, seed=11, model=REORDERING
+    )
+    online = OnlineEstimator.from_name(name, estimator=estimator, num_streams=2)
+    with torch.no_grad():
+        expected = online.estimator.filter_sequence(td.clone())[online.estimator.out_key]
+    got = replay(online, td, known_control=known)
+    overtaken = td["delivered"] & ~td["received"]  # delivered after a fresher packet
+    assert int(overtaken.sum()) >= 5
+    scale = expected.abs().amax((0, 1)).double().clamp_min(1.0)
+    atol = 4e-6 if estimator == "laa" else 1e-9  # as in the FCFS test above
+    torch.testing.assert_close(got / scale, expected.double() / scale, rtol=0, atol=atol)
+    counts = online.counts.sum(0)  # the overtaken packets are the online estimator's stale
+    assert int(counts[0]) == int(td["received"].sum()) + 2
+    assert int(counts[1]) == int(overtaken.sum()) and int(counts[2:].sum()) == 0
 
 
 def test_from_checkpoint_takes_the_models_config():
@@ -290,3 +327,28 @@ def test_any_estimator_module_can_be_wrapped():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         online.estimate(0.6)
+
+
+def test_memory_per_stream_is_constant_over_a_long_stream():
+    online = OnlineEstimator.from_name(LV)
+    dt, gen = online.dt, torch.Generator().manual_seed(0)
+    payloads = torch.randn(3000, online.measurement_dim, generator=gen).tolist()
+
+    def feed(first: int, last: int) -> None:
+        for k in range(first, last):  # a packet a slot, 3 slots old, some out of order
+            online.receive(payloads[k], (k - 3 - (k % 7 == 0) * 5) * dt, received_at=k * dt)
+            online.estimate(k * dt)
+
+    def state_bytes() -> dict[str, int]:
+        return {k: v.numel() * v.element_size() for k, v in online.state_dict().items()}
+
+    feed(0, 500)  # caches (the cell's work arrays) filled
+    early = state_bytes()
+    tracemalloc.start()
+    start = tracemalloc.get_traced_memory()[0]
+    feed(500, 3000)
+    growth = tracemalloc.get_traced_memory()[0] - start
+    tracemalloc.stop()
+    assert state_bytes() == early  # the same tensors, the same sizes, 2500 slots later
+    assert growth < 2500  # under a byte a slot: no per-slot history in Python objects
+    assert online.stats()["accepted"] > 2400 and online.stats()["stale"] > 300
