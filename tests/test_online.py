@@ -14,9 +14,10 @@ import pytest
 import torch
 from _online_replay import replay, rollout
 
-from laa_rl.estimators import HoldEstimator, KalmanFilterEstimator
+from laa_rl.estimators import LAA, HoldEstimator, KalmanFilterEstimator
 from laa_rl.factories import make_baseline
 from laa_rl.online import ClockSkewWarning, OnlineEstimator
+from laa_rl.online.fused import TORCH_FROM, FusedLAACell
 
 LV = "fig4_age_vs_noage/linear_vehicle_pq-q03_p01_estimator.use_age-True"
 CP = "fig4_age_vs_noage/cartpole_pq-q03_p01_estimator.use_age-True"
@@ -352,3 +353,64 @@ def test_memory_per_stream_is_constant_over_a_long_stream():
     assert state_bytes() == early  # the same tensors, the same sizes, 2500 slots later
     assert growth < 2500  # under a byte a slot: no per-slot history in Python objects
     assert online.stats()["accepted"] > 2400 and online.stats()["stale"] > 300
+
+
+FUSED_SETTINGS = [
+    {"angle_components": [0], "invariant_components": [1]},
+    {"invariant_components": [0, 1], "carry_lstm_state": False},
+    {"age_transform": "log1p", "increment_scale": "age"},
+    {"age_transform": "none", "use_age": False, "angle_components": [2, 3]},
+    {"parameterisation": "raw"},
+]
+
+
+@pytest.mark.parametrize("settings", FUSED_SETTINGS)
+@pytest.mark.parametrize("streams", [3, TORCH_FROM])  # the numpy and the torch backend
+def test_fused_cell_is_the_laas_step_in_float64(settings, streams):
+    torch.manual_seed(0)
+    laa = LAA(6, 4, feature_scale=[2.0, 3.0, 0.5, 1.5, 1.0, 4.0], delta_scale=[0.3] * 4, **settings)
+    with torch.no_grad():
+        laa.hold_error.copy_(torch.rand_like(laa.hold_error) + 0.1)
+        laa.fc2.weight.mul_(100.0)  # a trained-size output, not the untrained ~hold one
+    laa = laa.double()
+    cell = FusedLAACell(laa, num_streams=streams)
+    gen = torch.Generator().manual_seed(1)
+    prev = torch.randn(streams, 4, generator=gen, dtype=torch.float64) * 3
+    h = c = torch.zeros(streams, 64, dtype=torch.float64)
+    cell.prev[...] = prev.numpy()
+    init = torch.zeros(streams, dtype=torch.bool)
+    init[0] = True  # one stream restarts: y^(-1) = y~, h = c = 0
+    for _ in range(4):  # slots: the state (fed-back estimate, h, c) carried
+        y = torch.randn(streams, 6, generator=gen, dtype=torch.float64) * 4
+        age = torch.randint(0, 300, (streams, 1), generator=gen).double().expand(streams, 2)
+        prev = torch.where(init[:, None], y[:, :4], prev)
+        h, c = h.masked_fill(init[:, None], 0.0), c.masked_fill(init[:, None], 0.0)
+        if not laa.carry_lstm_state:
+            h, c = torch.zeros_like(h), torch.zeros_like(c)
+        with torch.no_grad():
+            prev, h, c = laa.step(prev, y, age if laa.use_age else None, h, c)
+        got = cell.step(None, y.numpy(), age.contiguous().numpy(), init.numpy(), init.numpy())
+        torch.testing.assert_close(torch.from_numpy(got), prev, rtol=0, atol=1e-12)
+        torch.testing.assert_close(torch.from_numpy(cell.c), c, rtol=0, atol=1e-12)
+        init = torch.zeros_like(init)
+
+
+def test_one_stream_calls_equal_the_batch_path():
+    single, batch = _hold(), _hold()  # the int form's scalar path; the list form's arrays
+    gen = torch.Generator().manual_seed(4)
+    for k in range(200):
+        y = torch.randn(3, generator=gen, dtype=torch.float64)
+        sent = (k - int(torch.randint(0, 6, (), generator=gen))) * 0.1  # stale, skewed
+        sent += 0.25 if k % 17 == 0 else 0.0  # now and then in the future
+        repeat = k % 11 == 0
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ClockSkewWarning)
+            for online, stream in ((single, None), (batch, [0])):
+                online.receive(y, sent, stream, received_at=k * 0.1)
+                if repeat:  # a duplicate of this packet
+                    online.receive(y, sent, stream, received_at=k * 0.1)
+                if k % 3 == 0:
+                    online.estimate(k * 0.1 + 0.05, stream)
+    _assert_same_state(single.state_dict(), batch.state_dict())
+    assert single.stats()["duplicate"] > 0 and single.stats()["stale"] > 0
+    assert single.stats()["future"] > 0
