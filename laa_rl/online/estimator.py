@@ -384,13 +384,14 @@ class OnlineEstimator:
             self.started[rows] = True
         held_sent = self.held_sent_s[streams]
         fresher = sent_s > held_sent
-        same = (sent_s == held_sent) & (payload == self.held[streams]).all(-1)
-        self.counts[streams, 0] += fresher
-        self.counts[streams, 1] += ~fresher & ~same
-        self.counts[streams, 2] += same
-        if fresher.all():
+        if fresher.all():  # the common case: only fresh packets
+            self.counts[streams, 0] += 1
             rows, fresh_payload, fresh_sent = streams, payload, sent_s
         else:
+            same = (sent_s == held_sent) & (payload == self.held[streams]).all(-1)
+            self.counts[streams, 0] += fresher
+            self.counts[streams, 1] += ~fresher & ~same
+            self.counts[streams, 2] += same
             rows, fresh_payload, fresh_sent = streams[fresher], payload[fresher], sent_s[fresher]
         if rows.size:
             self.held[rows] = fresh_payload

@@ -229,10 +229,16 @@ class FusedLAACell:
             u[:, self.h_at :] = h_in
         else:
             c_in = None
-        if k >= TORCH_FROM:
-            h, c, out = self._cell_torch(buf, c_in)
+        if rows is None:  # every stream: h and c are computed into the state itself
+            h_out, c_out = self.h, self.c
+            if c_in is not None:
+                c_in = c_in.copy()  # (it is the state c: read after c is written)
         else:
-            h, c, out = self._cell_numpy(buf, c_in)
+            h_out, c_out = buf["h"], buf["c"]
+        if k >= TORCH_FROM:
+            h, c, out = self._cell_torch(buf, c_in, h_out, c_out)
+        else:
+            h, c, out = self._cell_numpy(buf, c_in, h_out, c_out)
         if self.age_increment:  # the hold error at the age: the LAA's own curve
             with torch.no_grad():
                 scale = self.laa.hold_error_at(torch.from_numpy(age_f)).numpy()
@@ -241,18 +247,16 @@ class FusedLAACell:
             estimate = anchor + out
         else:
             estimate = out.copy()
-        if rows is None:
+        if rows is None:  # (h and c are already there)
             self.prev[...] = estimate
-            self.h[...] = h
-            self.c[...] = c
         else:
             self.prev[rows] = estimate
             self.h[rows] = h
             self.c[rows] = c
         return estimate.astype(np.float64)
 
-    def _cell_numpy(self, buf: dict, c_in: np.ndarray | None):
-        gates, hid, out, h, c = buf["gates"], buf["hid"], buf["out"], buf["h"], buf["c"]
+    def _cell_numpy(self, buf: dict, c_in: np.ndarray | None, h: np.ndarray, c: np.ndarray):
+        gates, hid, out = buf["gates"], buf["hid"], buf["out"]
         hidden, ns = self.hidden, self.n_sigmoid
         np.matmul(buf["u"], self.w, out=gates)
         np.add(gates, self.bias, out=gates)
@@ -277,7 +281,7 @@ class FusedLAACell:
         np.add(out, self.b2, out=out)
         return h, c, out
 
-    def _cell_torch(self, buf: dict, c_in: np.ndarray | None):
+    def _cell_torch(self, buf: dict, c_in: np.ndarray | None, h_np: np.ndarray, c_np: np.ndarray):
         t = buf.get("torch")
         if t is None:  # torch views of the numpy work arrays, and of the weights
             t = {key: torch.from_numpy(value) for key, value in buf.items()}
@@ -285,7 +289,10 @@ class FusedLAACell:
             buf["torch"] = t
         tw = self._torch_weights
         hidden, ns = self.hidden, self.n_sigmoid
-        gates, h, c, tmp = t["gates"], t["h"], t["c"], t["tmp"]
+        gates, tmp = t["gates"], t["tmp"]
+        state = h_np is self.h
+        h = self.state["h"] if state else t["h"]
+        c = self.state["c"] if state else t["c"]
         torch.addmm(tw["bias_t"], t["u"], tw["w_t"], out=gates)
         gates.sigmoid_()  # every gate; the tanh gate's columns were doubled
         g = gates[:, ns:].mul_(2).sub_(1)  # tanh(g) = 2 sigmoid(2g) - 1
@@ -295,8 +302,10 @@ class FusedLAACell:
         torch.mul(c, 2, out=tmp).sigmoid_().mul_(2).sub_(1)  # tanh(c) = 2 sigmoid(2c) - 1
         torch.mul(gates[:, ns - hidden : ns], tmp, out=h)  # h = o tanh(c)
         torch.addmm(tw["b1"], h, tw["w1"], out=t["hid"]).relu_()
-        torch.addmm(tw["b2"], t["hid"], tw["w2"], out=t["out"])
-        return buf["h"], buf["c"], buf["out"]
+        out = buf["out"]  # FC2's few outputs: numpy's product is cheaper at that shape
+        np.matmul(buf["hid"], self.w2, out=out)
+        np.add(out, self.b2, out=out)
+        return h_np, c_np, out
 
     # --- the self-check ----------------------------------------------------------------
     def check(self, atol: float = 1e-4) -> float:
