@@ -17,6 +17,7 @@ from _online_replay import replay, rollout
 from laa_rl.estimators import LAA, HoldEstimator, KalmanFilterEstimator
 from laa_rl.factories import make_baseline
 from laa_rl.online import ClockSkewWarning, OnlineEstimator
+from laa_rl.online.cores import CellCore
 from laa_rl.online.fused import TORCH_FROM, FusedLAACell
 
 LV = "fig4_age_vs_noage/linear_vehicle_pq-q03_p01_estimator.use_age-True"
@@ -414,3 +415,20 @@ def test_one_stream_calls_equal_the_batch_path():
     _assert_same_state(single.state_dict(), batch.state_dict())
     assert single.stats()["duplicate"] > 0 and single.stats()["stale"] > 0
     assert single.stats()["future"] > 0
+
+
+def test_an_laa_the_fused_cell_does_not_match_runs_its_eager_step(monkeypatch):
+    def mismatch(self, atol=1e-4):
+        raise ValueError("the fused LAA cell differs from LAA.step by 0.5")
+
+    monkeypatch.setattr(FusedLAACell, "check", mismatch)
+    with pytest.warns(UserWarning, match="runs LAA.step"):
+        eager = OnlineEstimator.from_name(LV)
+    assert isinstance(eager.core, CellCore)
+    monkeypatch.undo()
+    fused = OnlineEstimator.from_name(LV)
+    assert isinstance(fused.core, FusedLAACell)
+    for online in (eager, fused):
+        online.receive([1.0, 2.0, 0.5, 0.0, 0.1, 0.0], sent_at=0.0)
+    got, want = fused.estimate(0.7).estimate, eager.estimate(0.7).estimate
+    torch.testing.assert_close(got, want, rtol=0, atol=1e-5)

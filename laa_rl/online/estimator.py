@@ -214,9 +214,16 @@ class OnlineEstimator:
         cell = getattr(estimator, "cell_step", None)  # an exported step
         if cell is None and hasattr(estimator, "step") and hasattr(estimator, "hidden_size"):
             if fusable(estimator) is None:  # the LAA, fused (checked against its step)
-                fused = FusedLAACell(estimator, num_streams=self.num_streams)
-                fused.check()
-                return fused
+                try:
+                    fused = FusedLAACell(estimator, num_streams=self.num_streams)
+                    fused.check()
+                    return fused
+                except (AttributeError, ValueError) as err:  # an LAA it does not know
+                    warnings.warn(
+                        f"{self.description}: the fused LAA cell is not used ({err}); the online "
+                        "estimator runs LAA.step (same estimates, slower)",
+                        stacklevel=3,
+                    )
             cell = _laa_cell(estimator)  # an LAA the fused cell does not cover
         if cell is None:
             return ModuleCore(estimator, num_streams=self.num_streams)
