@@ -7,15 +7,18 @@ from __future__ import annotations
 
 import io
 import math
+import tracemalloc
 import warnings
 
 import pytest
 import torch
 from _online_replay import replay, rollout
 
-from laa_rl.estimators import HoldEstimator, KalmanFilterEstimator, UKFEstimator
+from laa_rl.estimators import LAA, HoldEstimator, KalmanFilterEstimator
 from laa_rl.factories import make_baseline
 from laa_rl.online import ClockSkewWarning, OnlineEstimator
+from laa_rl.online.cores import CellCore
+from laa_rl.online.fused import TORCH_FROM, FusedLAACell
 
 LV = "fig4_age_vs_noage/linear_vehicle_pq-q03_p01_estimator.use_age-True"
 CP = "fig4_age_vs_noage/cartpole_pq-q03_p01_estimator.use_age-True"
@@ -51,10 +54,50 @@ def test_replayed_packets_give_the_simulators_estimates(name, estimator, system,
     got = replay(online, td, known_control=known)
     assert bool(td["received"].sum() > 20)  # packets arrived (and aged ones: q < 1)
     scale = expected.abs().amax((0, 1)).double().clamp_min(1.0)
-    torch.testing.assert_close(got / scale, expected.double() / scale, rtol=0, atol=1e-6)
+    # the LAA (float32) runs as the fused cell, a reassociation of the eager float32 sums:
+    # each is ~1e-6 of the range from the exact (float64) result, which the fused cell
+    # gives to 1e-12 (test_fused_cell_is_the_laas_step_in_float64); the filters are float64
+    atol = 4e-6 if estimator == "laa" else 1e-9
+    torch.testing.assert_close(got / scale, expected.double() / scale, rtol=0, atol=atol)
     counts = online.counts.sum(0)
     assert int(counts[0]) == int(td["received"].sum()) + 3  # + each stream's first packet
     assert int(counts[1:].sum()) == 0
+
+
+# per-packet random delays (conf/network/model/random_delay.yaml): packets overtake each
+# other, so older packets are delivered after fresher ones
+REORDERING = {"_target_": "laa_rl.network.RandomDelay", "distribution": "geometric"}
+REORDER_CASES = [
+    (LV, "laa", "linear_vehicle", False),
+    (LV, "kalman_noise", "linear_vehicle", False),
+    (LV, "kalman_held", "linear_vehicle", False),
+    (LV_KNOWN, "kalman_known", "linear_vehicle", True),
+    (CP, "laa", "cartpole", False),
+    (CP, "ukf_held", "cartpole", False),
+    (CP_KNOWN, "ukf_known", "cartpole", True),
+]
+
+
+@pytest.mark.parametrize(("name", "estimator", "system", "known"), REORDER_CASES)
+def test_replay_over_a_reordering_network_gives_the_simulators_estimates(
+    name, estimator, system, known
+):
+    slots = 120 if system == "linear_vehicle" else 100
+    td = rollout(
+        system, 0.4, 0.3, known_control=known, envs=2, slots=slots, seed=11, model=REORDERING
+    )
+    online = OnlineEstimator.from_name(name, estimator=estimator, num_streams=2)
+    with torch.no_grad():
+        expected = online.estimator.filter_sequence(td.clone())[online.estimator.out_key]
+    got = replay(online, td, known_control=known)
+    overtaken = td["delivered"] & ~td["received"]  # delivered after a fresher packet
+    assert int(overtaken.sum()) >= 5
+    scale = expected.abs().amax((0, 1)).double().clamp_min(1.0)
+    atol = 4e-6 if estimator == "laa" else 1e-9  # as in the FCFS test above
+    torch.testing.assert_close(got / scale, expected.double() / scale, rtol=0, atol=atol)
+    counts = online.counts.sum(0)  # the overtaken packets are the online estimator's stale
+    assert int(counts[0]) == int(td["received"].sum()) + 2
+    assert int(counts[1]) == int(overtaken.sum()) and int(counts[2:].sum()) == 0
 
 
 def test_from_checkpoint_takes_the_models_config():
@@ -218,38 +261,62 @@ def test_a_batch_of_streams_equals_separate_estimators():
                 torch.testing.assert_close(got, singles[n].estimate(t * dt).estimate)
 
 
-@pytest.mark.parametrize("estimator", ["laa", "hold"])
-def test_saved_state_restores_a_stream(estimator):
-    td = rollout("linear_vehicle", 0.2, 0.3, known_control=False, envs=2, slots=80, seed=3)
-    first = OnlineEstimator.from_name(LV, estimator=estimator, num_streams=2)
-    whole = replay(first, td)
-    half = td[:, :40]
-    online = OnlineEstimator.from_name(LV, estimator=estimator, num_streams=2)
-    replay(online, half)
+# every core: the fused LAA, hold (tensordict state), the KF and the UKF (module history)
+SAVED = [
+    (LV, "laa", "linear_vehicle", False),
+    (LV, "hold", "linear_vehicle", False),
+    (LV, "kalman_noise", "linear_vehicle", False),
+    (LV, "kalman_held", "linear_vehicle", False),
+    (LV_KNOWN, "kalman_known", "linear_vehicle", True),
+    (CP, "ukf_held", "cartpole", False),
+    (CP_KNOWN, "ukf_known", "cartpole", True),
+]
+
+
+@pytest.mark.parametrize(("name", "estimator", "system", "known"), SAVED)
+def test_a_restored_estimator_continues_bit_identically(name, estimator, system, known):
+    slots, half = 90, 60
+    td = rollout(system, 0.1, 0.3, known_control=known, envs=2, slots=slots, seed=3)
+    whole = replay(
+        OnlineEstimator.from_name(name, estimator=estimator, num_streams=2), td, known_control=known
+    )
+    online = OnlineEstimator.from_name(name, estimator=estimator, num_streams=2)
+    replay(online, td[:, :half], known_control=known)
     buffer = io.BytesIO()
     torch.save(online.state_dict(), buffer)
     buffer.seek(0)
-    restored = OnlineEstimator.from_name(LV, estimator=estimator, num_streams=2)
-    restored.load_state_dict(torch.load(buffer, weights_only=True))
-    dt = restored.dt
-    for t in range(40, 80):
+    saved = torch.load(buffer, weights_only=True)
+    if estimator.startswith(("kalman_known", "ukf")):  # a ring grew past its first capacity
+        ring = "mean" if estimator.startswith("ukf") else "response_ring"
+        assert max(saved[f"core.history.{i}.{ring}"].shape[0] for i in range(2)) > 16
+    restored = OnlineEstimator.from_name(name, estimator=estimator, num_streams=2)
+    restored.load_state_dict(saved)
+    dt, d = restored.dt, restored.target_dim
+    for t in range(half, slots):
         ids = td["delivered"][:, t, 0].nonzero()[:, 0]
         if ids.numel():
             stamp_s = td["delivered_stamp"][ids, t, 0].double() * dt
             restored.receive(td["delivered_measurement"][ids, t], stamp_s, ids, received_at=t * dt)
-        torch.testing.assert_close(restored.estimate(t * dt).estimate, whole[:, t])
+        control = td["measurement"][:, t, d:] if known else None
+        got = restored.estimate(t * dt, control=control).estimate
+        torch.testing.assert_close(got, whole[:, t], rtol=0, atol=0)
     with pytest.raises(ValueError, match="missing entries"):
         restored.load_state_dict({})
 
 
-@pytest.mark.parametrize("name", ["ukf", "kalman"])
-def test_state_of_a_filter_with_module_history_is_not_saved_silently(name):
-    module = UKFEstimator("held") if name == "ukf" else KalmanFilterEstimator("noise")
-    online = OnlineEstimator(module, dt=0.01)
-    online.receive(torch.zeros(module.measurement_dim), 0.0)
-    online.estimate(0.05)
-    with pytest.raises(NotImplementedError, match="keeps its history in the module"):
-        online.state_dict()
+def test_a_restore_is_checked_before_anything_changes():
+    online = OnlineEstimator.from_name(CP, estimator="ukf_held")
+    online.receive(torch.zeros(4), 0.0)
+    online.estimate(0.3)
+    state = online.state_dict()
+    before = online.state_dict()
+    bad = dict(state, **{"core.history.0.cov": torch.zeros(16, 1, 3, 4, dtype=torch.float64)})
+    with pytest.raises(ValueError, match=r"core.history.0.cov.*\[16, 1, 3, 4\]"):
+        online.load_state_dict(bad)
+    bad = dict(state, **{"core.history.0.calls": torch.tensor(3.0)})
+    with pytest.raises(ValueError, match="dtype torch.float32; expected torch.int64"):
+        online.load_state_dict(bad)
+    _assert_same_state(online.state_dict(), before)
 
 
 def test_any_estimator_module_can_be_wrapped():
@@ -262,3 +329,106 @@ def test_any_estimator_module_can_be_wrapped():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         online.estimate(0.6)
+
+
+def test_memory_per_stream_is_constant_over_a_long_stream():
+    online = OnlineEstimator.from_name(LV)
+    dt, gen = online.dt, torch.Generator().manual_seed(0)
+    payloads = torch.randn(3000, online.measurement_dim, generator=gen).tolist()
+
+    def feed(first: int, last: int) -> None:
+        for k in range(first, last):  # a packet a slot, 3 slots old, some out of order
+            online.receive(payloads[k], (k - 3 - (k % 7 == 0) * 5) * dt, received_at=k * dt)
+            online.estimate(k * dt)
+
+    def state_bytes() -> dict[str, int]:
+        return {k: v.numel() * v.element_size() for k, v in online.state_dict().items()}
+
+    feed(0, 500)  # caches (the cell's work arrays) filled
+    early = state_bytes()
+    tracemalloc.start()
+    start = tracemalloc.get_traced_memory()[0]
+    feed(500, 3000)
+    growth = tracemalloc.get_traced_memory()[0] - start
+    tracemalloc.stop()
+    assert state_bytes() == early  # the same tensors, the same sizes, 2500 slots later
+    assert growth < 2500  # under a byte a slot: no per-slot history in Python objects
+    assert online.stats()["accepted"] > 2400 and online.stats()["stale"] > 300
+
+
+FUSED_SETTINGS = [
+    {"angle_components": [0], "invariant_components": [1]},
+    {"invariant_components": [0, 1], "carry_lstm_state": False},
+    {"age_transform": "log1p", "increment_scale": "age"},
+    {"age_transform": "none", "use_age": False, "angle_components": [2, 3]},
+    {"parameterisation": "raw"},
+]
+
+
+@pytest.mark.parametrize("settings", FUSED_SETTINGS)
+@pytest.mark.parametrize("streams", [3, TORCH_FROM])  # the numpy and the torch backend
+def test_fused_cell_is_the_laas_step_in_float64(settings, streams):
+    torch.manual_seed(0)
+    laa = LAA(6, 4, feature_scale=[2.0, 3.0, 0.5, 1.5, 1.0, 4.0], delta_scale=[0.3] * 4, **settings)
+    with torch.no_grad():
+        laa.hold_error.copy_(torch.rand_like(laa.hold_error) + 0.1)
+        laa.fc2.weight.mul_(100.0)  # a trained-size output, not the untrained ~hold one
+    laa = laa.double()
+    cell = FusedLAACell(laa, num_streams=streams)
+    gen = torch.Generator().manual_seed(1)
+    prev = torch.randn(streams, 4, generator=gen, dtype=torch.float64) * 3
+    h = c = torch.zeros(streams, 64, dtype=torch.float64)
+    cell.prev[...] = prev.numpy()
+    init = torch.zeros(streams, dtype=torch.bool)
+    init[0] = True  # one stream restarts: y^(-1) = y~, h = c = 0
+    for _ in range(4):  # slots: the state (fed-back estimate, h, c) carried
+        y = torch.randn(streams, 6, generator=gen, dtype=torch.float64) * 4
+        age = torch.randint(0, 300, (streams, 1), generator=gen).double().expand(streams, 2)
+        prev = torch.where(init[:, None], y[:, :4], prev)
+        h, c = h.masked_fill(init[:, None], 0.0), c.masked_fill(init[:, None], 0.0)
+        if not laa.carry_lstm_state:
+            h, c = torch.zeros_like(h), torch.zeros_like(c)
+        with torch.no_grad():
+            prev, h, c = laa.step(prev, y, age if laa.use_age else None, h, c)
+        got = cell.step(None, y.numpy(), age.contiguous().numpy(), init.numpy(), init.numpy())
+        torch.testing.assert_close(torch.from_numpy(got), prev, rtol=0, atol=1e-12)
+        torch.testing.assert_close(torch.from_numpy(cell.c), c, rtol=0, atol=1e-12)
+        init = torch.zeros_like(init)
+
+
+def test_one_stream_calls_equal_the_batch_path():
+    single, batch = _hold(), _hold()  # the int form's scalar path; the list form's arrays
+    gen = torch.Generator().manual_seed(4)
+    for k in range(200):
+        y = torch.randn(3, generator=gen, dtype=torch.float64)
+        sent = (k - int(torch.randint(0, 6, (), generator=gen))) * 0.1  # stale, skewed
+        sent += 0.25 if k % 17 == 0 else 0.0  # now and then in the future
+        repeat = k % 11 == 0
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ClockSkewWarning)
+            for online, stream in ((single, None), (batch, [0])):
+                online.receive(y, sent, stream, received_at=k * 0.1)
+                if repeat:  # a duplicate of this packet
+                    online.receive(y, sent, stream, received_at=k * 0.1)
+                if k % 3 == 0:
+                    online.estimate(k * 0.1 + 0.05, stream)
+    _assert_same_state(single.state_dict(), batch.state_dict())
+    assert single.stats()["duplicate"] > 0 and single.stats()["stale"] > 0
+    assert single.stats()["future"] > 0
+
+
+def test_an_laa_the_fused_cell_does_not_match_runs_its_eager_step(monkeypatch):
+    def mismatch(self, atol=1e-4):
+        raise ValueError("the fused LAA cell differs from LAA.step by 0.5")
+
+    monkeypatch.setattr(FusedLAACell, "check", mismatch)
+    with pytest.warns(UserWarning, match="runs LAA.step"):
+        eager = OnlineEstimator.from_name(LV)
+    assert isinstance(eager.core, CellCore)
+    monkeypatch.undo()
+    fused = OnlineEstimator.from_name(LV)
+    assert isinstance(fused.core, FusedLAACell)
+    for online in (eager, fused):
+        online.receive([1.0, 2.0, 0.5, 0.0, 0.1, 0.0], sent_at=0.0)
+    got, want = fused.estimate(0.7).estimate, eager.estimate(0.7).estimate
+    torch.testing.assert_close(got, want, rtol=0, atol=1e-5)

@@ -2,13 +2,15 @@
 stream: what :class:`laa_rl.online.OnlineEstimator` drives.
 
 Each core steps any subset of the streams by one slot: ``step(rows, y_tilde, age, received,
-is_init) -> estimate`` with ``rows`` int64 [K] (``None``: every stream), ``y_tilde`` float64
-[K, measurement_dim] (y~ of the slot), ``age`` float64 [K, 2] (slots, state and control
-group), ``received`` and ``is_init`` bool [K] (``any_init``: whether any ``is_init`` is set); the
-estimate is float64 [K, target_dim].
+is_init) -> estimate`` on numpy arrays, with ``rows`` int64 [K] (``None``: every stream),
+``y_tilde`` float64 [K, measurement_dim] (y~ of the slot), ``age`` float64 [K, 2] (slots,
+state and control group), ``received`` and ``is_init`` bool [K] (``any_init``: whether any
+``is_init`` is set); the estimate is float64 [K, target_dim].
 The inputs are exactly those the age layer hands an estimator in the simulator
 (``docs/architecture.md``), so a core computes what the estimator computes in a rollout.
 
+* :class:`~laa_rl.online.fused.FusedLAACell`: the LAA's cell with its scalings folded into
+  one gate matrix (the fast path, used for every LAA it covers);
 * :class:`CellCore`: the LAA's cell as a function ``(prev, y~, age, h, c) -> (y^, h, c)``
   (:meth:`laa_rl.estimators.laa.LAA.step`, or the same step exported to a file,
   :mod:`laa_rl.online.export`); state ``prev``, ``h``, ``c`` per stream.
@@ -16,14 +18,16 @@ The inputs are exactly those the age layer hands an estimator in the simulator
   on a one-slot tensordict; its tensordict state (the keys of its primer) per stream. A
   filter that keeps history in the module itself (the KF, the UKF: "one module instance
   serves one batch of envs, called once per slot in order") gets one copy of the module
-  per stream (:func:`keeps_module_history`); its state cannot be saved as tensors.
+  per stream (:func:`keeps_module_history`), whose module-side history is saved and
+  restored through :mod:`laa_rl.online.history`.
 """
 
 from __future__ import annotations
 
 import copy
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 
+import numpy as np
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModuleBase
@@ -31,6 +35,7 @@ from tensordict.nn import TensorDictModuleBase
 from laa_rl.estimators.base import next_key
 from laa_rl.estimators.kalman import KalmanFilterEstimator
 from laa_rl.estimators.ukf import UKFEstimator
+from laa_rl.online.history import history_state, load_history_state, ring_entries
 
 StepFn = Callable[..., tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
 
@@ -80,14 +85,16 @@ class CellCore:
     @torch.no_grad()
     def step(
         self,
-        rows: torch.Tensor | None,
-        y_tilde: torch.Tensor,
-        age: torch.Tensor,
-        received: torch.Tensor,
-        is_init: torch.Tensor,
+        rows: np.ndarray | None,
+        y_tilde: np.ndarray,
+        age: np.ndarray,
+        received: np.ndarray,
+        is_init: np.ndarray,
         any_init: bool = True,
-    ) -> torch.Tensor:
-        y = y_tilde.to(self.dtype)
+    ) -> np.ndarray:
+        rows = None if rows is None else torch.from_numpy(rows)
+        y = torch.from_numpy(y_tilde).to(self.dtype)
+        age, is_init = torch.from_numpy(age), torch.from_numpy(is_init)
         prev = _take(self.state["prev"], rows)
         h, c = _take(self.state["h"], rows), _take(self.state["c"], rows)
         if any_init:  # restart as the LAA does: y^(-1) = y~(0), h = c = 0
@@ -103,7 +110,7 @@ class CellCore:
             _put(self.state["prev"], rows, estimate)
             _put(self.state["h"], rows, h)
             _put(self.state["c"], rows, c)
-        return estimate.double()
+        return estimate.double().numpy()
 
 
 def keeps_module_history(estimator: TensorDictModuleBase) -> bool:
@@ -134,19 +141,44 @@ class ModuleCore:
             for key, spec in primer.primers.items(include_nested=True, leaves_only=True)
         }
 
+    def history_state(self) -> dict[str, torch.Tensor]:
+        """Every stream's module-side history (:mod:`laa_rl.online.history`), as
+        ``"<stream>.<name>"`` entries (none unless :attr:`per_stream`)."""
+        return {
+            f"{i}.{key}": value
+            for i, module in enumerate(self.modules)
+            for key, value in history_state(module).items()
+        }
+
+    def ring_entries(self) -> set[str]:
+        """The entries of :meth:`history_state` whose leading dim (a ring's capacity) may
+        differ from this core's own."""
+        rings = ring_entries(self.module)
+        return {f"{i}.{name}" for i in range(len(self.modules)) for name in rings}
+
+    def load_history_state(self, state: Mapping[str, torch.Tensor]) -> None:
+        """Restore :meth:`history_state` (checked by the caller)."""
+        for i, module in enumerate(self.modules):
+            prefix = f"{i}."
+            own = {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
+            load_history_state(module, own)
+
     @torch.no_grad()
     def step(
         self,
-        rows: torch.Tensor | None,
-        y_tilde: torch.Tensor,
-        age: torch.Tensor,
-        received: torch.Tensor,
-        is_init: torch.Tensor,
+        rows: np.ndarray | None,
+        y_tilde: np.ndarray,
+        age: np.ndarray,
+        received: np.ndarray,
+        is_init: np.ndarray,
         any_init: bool = True,
-    ) -> torch.Tensor:
-        if not self.per_stream:
-            return self._call(self.module, rows, y_tilde, age, received, is_init)
+    ) -> np.ndarray:
         ids = range(y_tilde.shape[0]) if rows is None else rows.tolist()
+        rows = None if rows is None else torch.from_numpy(rows)
+        y_tilde, age = torch.from_numpy(y_tilde), torch.from_numpy(age)
+        received, is_init = torch.from_numpy(received), torch.from_numpy(is_init)
+        if not self.per_stream:
+            return self._call(self.module, rows, y_tilde, age, received, is_init).numpy()
         out = [
             self._call(
                 self.modules[stream],
@@ -158,7 +190,7 @@ class ModuleCore:
             )
             for i, stream in enumerate(ids)
         ]
-        return torch.cat(out)
+        return torch.cat(out).numpy()
 
     def _call(self, module, rows, y_tilde, age, received, is_init) -> torch.Tensor:
         m = self.module
