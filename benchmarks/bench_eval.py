@@ -25,7 +25,7 @@ import torch
 from hydra import compose, initialize_config_dir
 
 from laa_rl.evaluate import evaluate_network
-from laa_rl.factories import make_laa, make_train_env, system_dims
+from laa_rl.factories import make_laa, make_run_env, system_dims
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
 BASELINES = {
@@ -58,7 +58,7 @@ def main(argv: list[str] | None = None) -> None:
         cfg = compose("config", overrides=overrides)
     network = {"mode": "fixed", "p": args.p, "q": args.q}
     cfg.network = network
-    laa = make_laa(cfg, *system_dims(make_train_env(cfg, num_envs=1, seed=0))).eval()
+    laa = make_laa(cfg, *system_dims(make_run_env(cfg, num_envs=1, seed=0))).eval()
     names = args.baselines.split(",") if args.baselines else BASELINES[args.system]
     row = dict(vars(args))
     row["seconds"] = timed(cfg, laa, network, names, args.slots, True)

@@ -12,7 +12,7 @@ from omegaconf import DictConfig
 from tensordict import TensorDictBase
 
 from laa_rl.envs import network_model
-from laa_rl.factories import make_policy, make_train_env
+from laa_rl.factories import make_policy, make_run_env
 from laa_rl.network import average_age
 
 #: the scale warm-up's env seed is ``seed + SCALING_SEED_OFFSET`` (evaluation uses
@@ -91,7 +91,7 @@ def scaling_rollout(cfg: DictConfig) -> TensorDictBase:
     """
     envs, slots = int(cfg.train.scaling_envs), int(cfg.train.scaling_warmup)
     seed = int(cfg.seed) + SCALING_SEED_OFFSET
-    env = make_train_env(cfg, num_envs=envs, seed=seed)
+    env = make_run_env(cfg, num_envs=envs, seed=seed)
     # the random controls draw from torch's global RNG: a forked, seeded one keeps the
     # warm-up a function of the seed alone and leaves the training stream untouched
     with torch.random.fork_rng(devices=[]), torch.no_grad():

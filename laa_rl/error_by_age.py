@@ -27,7 +27,7 @@ from laa_rl.factories import (
     baseline_names,
     eval_estimators,
     make_policy,
-    make_train_env,
+    make_run_env,
     system_dims,
 )
 from laa_rl.online.error_table import (
@@ -57,7 +57,7 @@ def measure_error_tables(
     network (true age), env and controls seeded ``seed``."""
     if num_episodes < 1 or episode_len < 1:
         raise ValueError(f"num_episodes={num_episodes} and episode_len={episode_len} must be >= 1")
-    env = make_train_env(cfg, num_envs=num_episodes, seed=seed)
+    env = make_run_env(cfg, num_envs=num_episodes, seed=seed)
     dims = system_dims(env)
     system = OmegaConf.to_container(cfg.system, resolve=True)
     estimators = eval_estimators(laa, baseline_names(cfg), system, dims, [keys.AGE])

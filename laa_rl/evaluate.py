@@ -45,7 +45,7 @@ from laa_rl.factories import (
     baseline_names,
     eval_estimators,
     make_policy,
-    make_train_env,
+    make_run_env,
     system_dims,
 )
 from laa_rl.scoring import (
@@ -96,7 +96,7 @@ def evaluate_network(
     sub.network = dict(network)  # replaced, not merged: a varying training network has other keys
     sub.age.noisy_age_model = noisy_age_model(cfg)
     eval_seed = int(cfg.seed) + int(ecfg.seed_offset)
-    env = make_train_env(sub, num_envs=int(ecfg.num_episodes), seed=eval_seed)
+    env = make_run_env(sub, num_envs=int(ecfg.num_episodes), seed=eval_seed)
     estimators = eval_estimators(laa, names, system, system_dims(env), age_keys)
     by_label = {f"{name}@{age_key}": est for (name, age_key), est in estimators.items()}
     start = time.perf_counter()

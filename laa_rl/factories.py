@@ -112,8 +112,10 @@ def check_snapshot_updates(milestones: Any) -> list[int]:
 
 
 # --------------------------------------------------------------------------- env and model
-def make_train_env(cfg: DictConfig, *, num_envs: int, seed: int) -> EnvBase:
-    """The env stack of the config (``laa_rl.envs.make_env``), batched over ``num_envs``."""
+def make_run_env(cfg: DictConfig, *, num_envs: int, seed: int) -> EnvBase:
+    """The config's env stack (``laa_rl.envs.make_env`` of its ``system``, ``network`` and
+    ``age``), batched over ``num_envs`` and seeded ``seed``: every env of a run (the training
+    rounds, the scale warm-up, the evaluation, the config checks, a checkpoint's dims)."""
     from laa_rl.envs import make_env
 
     return make_env(

@@ -56,7 +56,7 @@ from laa_rl.checkpoint import (
 from laa_rl.envs import with_system_target
 from laa_rl.error_by_age import write_error_by_age
 from laa_rl.evaluate import config_for_checkpoint, evaluate_config
-from laa_rl.factories import DEFAULT_OPTIMIZER, make_laa, make_train_env, system_dims
+from laa_rl.factories import DEFAULT_OPTIMIZER, make_laa, make_run_env, system_dims
 from laa_rl.rundir import (
     EVALUATIONS_DIR,
     METRICS_NAME,
@@ -376,7 +376,7 @@ def _conflicts(changes: list, prefixes: list[str]) -> list:
 
 def model_from_checkpoint(cfg: DictConfig, ckpt: dict):
     """The LAA of the effective config with the checkpoint's weights (signature checked)."""
-    env = make_train_env(cfg, num_envs=1, seed=int(cfg.seed))
+    env = make_run_env(cfg, num_envs=1, seed=int(cfg.seed))
     laa = make_laa(cfg, *system_dims(env))
     apply_model(ckpt, cfg.eval.checkpoint, cfg, laa)
     return laa

@@ -100,7 +100,7 @@ from laa_rl.factories import (
     make_optimizer,
     make_policy,
     make_replay_buffer,
-    make_train_env,
+    make_run_env,
     scheduled_lr,
     set_lr,
     system_dims,
@@ -255,7 +255,7 @@ def _build_run(cfg: DictConfig, run_dir: Path) -> _Run:
     seed_everything(int(cfg.seed))
     num_envs = int(tcfg["num_envs"])
     episode_len, num_rounds = episode_plan(tcfg, config_dict(cfg.network))
-    env = make_train_env(cfg, num_envs=num_envs, seed=int(cfg.seed))
+    env = make_run_env(cfg, num_envs=num_envs, seed=int(cfg.seed))
     laa = make_laa(cfg, *system_dims(env))
     env.append_transform(laa.make_tensordict_primer())
     policy = TensorDictSequential(laa, make_policy(cfg.get("policy"), env))

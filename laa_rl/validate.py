@@ -46,7 +46,7 @@ from laa_rl.factories import (
     baseline_names,
     eval_estimators,
     make_laa,
-    make_train_env,
+    make_run_env,
     system_dims,
     validate_train_cfg,
 )
@@ -327,7 +327,7 @@ def _check_env(cfg: DictConfig) -> tuple[int, int]:
     _check_network_lists(cfg, network)
     _named("network", network, lambda: make_network(network, seed=0), unstable=advice)
     _check_unstable_plan(cfg, network)
-    env = _named("age", cfg.age, lambda: make_train_env(cfg, num_envs=1, seed=0))
+    env = _named("age", cfg.age, lambda: make_run_env(cfg, num_envs=1, seed=0))
     _check_policy(cfg, system)
     return system_dims(env)
 

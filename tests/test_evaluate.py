@@ -170,9 +170,9 @@ def test_evaluation_episodes_are_not_training_episodes(monkeypatch, tmp_path):
     other initial states than the evaluation's (eval.seed_offset), even with as many envs."""
     starts: dict[str, list[tuple]] = {"train": [], "eval": []}
     phase = {"now": "train"}
-    real = train_mod.make_train_env
+    real = train_mod.make_run_env
 
-    def recording_make_train_env(*args, **kwargs):
+    def recording_make_run_env(*args, **kwargs):
         env = real(*args, **kwargs)
         reset = env.reset
 
@@ -186,7 +186,7 @@ def test_evaluation_episodes_are_not_training_episodes(monkeypatch, tmp_path):
 
     # the training rounds, the scale warm-up, the evaluation
     for module in (train_mod, episodes_mod, evaluate_mod):
-        monkeypatch.setattr(module, "make_train_env", recording_make_train_env)
+        monkeypatch.setattr(module, "make_run_env", recording_make_run_env)
     cfg = cfg_of("eval.baselines=[hold]")
     assert cfg.train.num_envs == cfg.eval.num_episodes  # the same batch: no help from shapes
     result = train_mod.train(cfg, tmp_path)

@@ -14,7 +14,7 @@ from tensordict.nn import TensorDictSequential
 from torchrl.envs.utils import RandomPolicy
 
 from laa_rl import keys
-from laa_rl.factories import make_laa, make_train_env
+from laa_rl.factories import make_laa, make_run_env
 from laa_rl.losses import make_loss_fn
 from laa_rl.train import experiences, train
 
@@ -40,7 +40,7 @@ def online_rollout(replay_state: str, slots: int = 40, num_envs: int = 6):
     gen = torch.Generator().manual_seed(0)
     with torch.no_grad():
         laa.fc2.weight.copy_(torch.randn(laa.fc2.weight.shape, generator=gen))
-    env = make_train_env(cfg, num_envs=num_envs, seed=3)
+    env = make_run_env(cfg, num_envs=num_envs, seed=3)
     env.append_transform(laa.make_tensordict_primer())
     torch.manual_seed(3)
     with torch.no_grad():
@@ -135,7 +135,7 @@ def test_an_lAA_trained_on_a_noise_free_vehicle_estimates_y_t_not_y_t_plus_1(tmp
         "++train.loss_weighting=none",
     )
     laa = train(cfg, tmp_path).model.eval()
-    env = make_train_env(cfg, num_envs=32, seed=99)
+    env = make_run_env(cfg, num_envs=32, seed=99)
     env.append_transform(laa.make_tensordict_primer())
     torch.manual_seed(5)
     with torch.no_grad():

@@ -16,7 +16,7 @@ from omegaconf import OmegaConf
 from laa_rl import jobs, keys
 from laa_rl.envs import make_env
 from laa_rl.episodes import SCALING_SEED_OFFSET
-from laa_rl.factories import baseline_names, make_laa, make_train_env
+from laa_rl.factories import baseline_names, make_laa, make_run_env
 from laa_rl.network import average_age
 from laa_rl.validate import (
     FLAGS,
@@ -205,7 +205,7 @@ def test_a_flag_written_as_yaml_false_is_false_everywhere(spelling):
     validate_config(cfg)
     reference = cfg_of("age.known_control=false", "estimator.use_age=false")
     assert cfg.age.known_control is False and cfg.estimator.use_age is False
-    env = make_train_env(cfg, num_envs=1, seed=0)
+    env = make_run_env(cfg, num_envs=1, seed=0)
     age_transform = next(t for t in env.transform if type(t).__name__ == "AgeTransform")
     assert age_transform.known_control is False
     assert baseline_names(cfg) == list(reference.system.baselines)  # not the known-control ones
@@ -320,7 +320,7 @@ def test_p_equal_q_equal_one_is_a_stable_network_with_age_zero():
     assert average_age(torch.tensor([1.0, 0.5]), torch.tensor([1.0, 1.0])).tolist() == [0, 1]
     cfg = cfg_of("network.p=1", "network.q=1", "train.episode_len_mean_ages=8")
     validate_config(cfg)
-    env = make_train_env(cfg, num_envs=4, seed=0)
+    env = make_run_env(cfg, num_envs=4, seed=0)
     rollout = env.rollout(50, break_when_any_done=False)
     assert (rollout["next", keys.AGE] == 0).all()
 
@@ -357,7 +357,7 @@ def test_the_refused_seed_offsets_are_those_whose_episodes_training_runs(offset)
     cfg, seed, n = cfg_of(), 3, 4
 
     def starts(env_seed):
-        return make_train_env(cfg, num_envs=n, seed=env_seed).reset()[keys.MEASUREMENT]
+        return make_run_env(cfg, num_envs=n, seed=env_seed).reset()[keys.MEASUREMENT]
 
     test = starts(seed + offset)
     trained = [starts(seed), starts(seed + SCALING_SEED_OFFSET)]

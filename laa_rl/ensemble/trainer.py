@@ -93,7 +93,7 @@ from laa_rl.factories import (
     make_logger,
     make_optimizer,
     make_policy,
-    make_train_env,
+    make_run_env,
     scheduled_lr,
     set_lr,
     system_dims,
@@ -298,9 +298,9 @@ def _build(cfgs, run_dirs, collect, n_envs):
         torch.manual_seed(int(cfg.seed))
         env = None
         if collect == "separate":
-            env = make_train_env(cfg, num_envs=n_envs, seed=int(cfg.seed))
+            env = make_run_env(cfg, num_envs=n_envs, seed=int(cfg.seed))
         if dims is None:
-            dims = system_dims(env or make_train_env(cfg, num_envs=1, seed=0))
+            dims = system_dims(env or make_run_env(cfg, num_envs=1, seed=0))
         laa = make_laa(cfg, *dims)
         if env is not None:
             env.append_transform(laa.make_tensordict_primer())
@@ -311,7 +311,7 @@ def _build(cfgs, run_dirs, collect, n_envs):
     if collect == "separate":
         return members, None, None
     seed = group_seed([int(c.seed) for c in cfgs])
-    env = make_train_env(_shared_config(cfgs, n_envs), num_envs=n_envs * len(cfgs), seed=seed)
+    env = make_run_env(_shared_config(cfgs, n_envs), num_envs=n_envs * len(cfgs), seed=seed)
     env.append_transform(members[0].laa.make_tensordict_primer())
     return members, env, torch.Generator().manual_seed(seed)
 
@@ -333,7 +333,7 @@ def shared_scaling(members: Sequence[Member]) -> None:
     for start in range(0, len(unfitted), per_rollout):
         part = unfitted[start : start + per_rollout]
         seed = group_seed([int(m.cfg.seed) for m in part]) + SCALING_SEED_OFFSET
-        env = make_train_env(_shared_config([m.cfg for m in part], envs), num_envs=envs * len(part),
+        env = make_run_env(_shared_config([m.cfg for m in part], envs), num_envs=envs * len(part),
                              seed=seed)  # fmt: skip
         with torch.random.fork_rng(devices=[]), torch.no_grad():
             torch.manual_seed(seed)
