@@ -18,8 +18,8 @@ defaults:
 seed: 0
 device: cpu
 # Rerunning a run directory resumes its checkpoint; a rerun whose model-defining settings
-# (system, network, age, estimator, train, seed) differ from the checkpoint's is refused,
-# naming them. true: go on training the stored model under the new settings (metrics.json
+# (system, policy, network, age, estimator, train, seed) differ from the checkpoint's is
+# refused, naming them. true: go on training the stored model under the new settings (metrics.json
 # lists the changes). See the README's "Runs".
 allow_config_change: false
 # A run that blows up ends as failed, saying why (docs/runs.md); null turns a test off.

@@ -14,13 +14,14 @@ from tensordict import TensorDictBase
 from laa_rl.envs import network_model
 from laa_rl.factories import make_policy, make_run_env
 from laa_rl.network import average_age
+from laa_rl.settings import TrainSettings
 
 #: the scale warm-up's env seed is ``seed + SCALING_SEED_OFFSET`` (evaluation uses
 #: ``seed + eval.seed_offset``, 1000 by default)
 SCALING_SEED_OFFSET = 7919
 
 
-def episode_plan(tcfg: Mapping, network: Mapping) -> tuple[int, int]:
+def episode_plan(train: TrainSettings | Mapping, network: Mapping) -> tuple[int, int]:
     """``(episode_len, rounds)`` of a run: ``train.episode_len`` and
     ``ceil(train.episodes / train.num_envs)`` rounds, unless episodes must be longer.
 
@@ -29,10 +30,11 @@ def episode_plan(tcfg: Mapping, network: Mapping) -> tuple[int, int]:
     fewer, keeping the batched slots (``rounds * episode_len``), hence the frames and the
     gradient updates, as planned: ``rounds`` becomes the largest count whose episodes are
     long enough (at least 1, so episodes reach at most ``rounds * episode_len`` slots).
+    ``train``: the settings, or a ``train`` section they are built from.
     """
-    episode_len = int(tcfg["episode_len"])
-    rounds = math.ceil(int(tcfg["episodes"]) / int(tcfg["num_envs"]))
-    needed = needed_episode_len(tcfg, network)
+    train = TrainSettings.from_config(train)
+    episode_len, rounds = train.episode_len, train.rounds
+    needed = needed_episode_len(train, network)
     if needed <= episode_len:
         return episode_len, rounds
     batched_slots = rounds * episode_len
@@ -40,7 +42,7 @@ def episode_plan(tcfg: Mapping, network: Mapping) -> tuple[int, int]:
     return batched_slots // rounds, rounds
 
 
-def needed_episode_len(tcfg: Mapping, network: Mapping) -> int:
+def needed_episode_len(train: TrainSettings, network: Mapping) -> int:
     """The shortest training episode a run needs, in slots (0: no minimum): the larger of
 
     - ``train.episode_len_min`` (by default ``system.min_train_episode_len``: the cartpole's
@@ -52,12 +54,12 @@ def needed_episode_len(tcfg: Mapping, network: Mapping) -> int:
       from the reset, never on the ages they are tested on; null: off; a varying network
       has no single mean age; per-env p, q lists: the largest of their mean ages).
     """
-    needed = int(tcfg.get("episode_len_min") or 0)
-    factor = tcfg["episode_len_mean_ages"]
+    needed = train.episode_len_min or 0
+    factor = train.episode_len_mean_ages
     if factor is not None and network.get("mode", "fixed") == "fixed":
         mean_age = _mean_age(network)
         if mean_age is not None:  # a model without theory (a trace, random delays): none
-            needed = max(needed, math.ceil(float(factor) * mean_age))
+            needed = max(needed, math.ceil(factor * mean_age))
     return needed
 
 
@@ -81,15 +83,17 @@ def chunk_lengths(episode_len: int, chunk_len: int) -> Iterator[int]:
         done += step
 
 
-def scaling_rollout(cfg: DictConfig) -> TensorDictBase:
+def scaling_rollout(cfg: DictConfig, train: TrainSettings | None = None) -> TensorDictBase:
     """The warm-up that fits the LAA's scales: ``train.scaling_envs`` episodes of
-    ``train.scaling_warmup`` slots under the random controls, on its own env stack.
+    ``train.scaling_warmup`` slots under the run's controls (``policy``), on its own env
+    stack; ``train``: the run's settings (default: built from ``cfg.train``).
 
     Its size is its own, not the training run's (``num_envs`` is 1 in the paper preset), so
     every preset fits the same scales for a system and network; its seed (env and controls)
     is derived from the run's seed and kept apart from the training and evaluation streams.
     """
-    envs, slots = int(cfg.train.scaling_envs), int(cfg.train.scaling_warmup)
+    train = TrainSettings.from_config(cfg.train if train is None else train)
+    envs, slots = train.scaling_envs, train.scaling_warmup
     seed = int(cfg.seed) + SCALING_SEED_OFFSET
     env = make_run_env(cfg, num_envs=envs, seed=seed)
     # the random controls draw from torch's global RNG: a forked, seeded one keeps the

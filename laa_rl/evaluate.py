@@ -26,8 +26,8 @@ the wall times of an ``eval=paper`` pass (``python benchmarks/bench.py eval``) a
 ``benchmarks/README.md``.
 
 Evaluating a checkpoint (``train.enabled=false``, ``+experiment=evaluate``):
-:func:`config_for_checkpoint` rebuilds the run's model-defining sections (system, network,
-age, estimator, train, seed) from the config stored in the checkpoint and keeps this
+:func:`config_for_checkpoint` rebuilds the run's model-defining sections (system, policy,
+network, age, estimator, train, seed) from the config stored in the checkpoint and keeps this
 command's ``eval``, ``device``, ``num_threads`` and ``logger``.
 """
 
@@ -48,13 +48,13 @@ from laa_rl.factories import (
     make_run_env,
     system_dims,
 )
+from laa_rl.rundir import MODEL_SECTIONS
 from laa_rl.scoring import (
     EstimatorScore,
     evaluate,
 )
 
 __all__ = [
-    "CHECKPOINT_SECTIONS",
     "config_for_checkpoint",
     "evaluate_config",
     "evaluate_network",
@@ -201,20 +201,18 @@ def evaluate_config(cfg, laa) -> dict:
     }
 
 
-#: sections of a checkpoint's config that define its model and its training network
-CHECKPOINT_SECTIONS = ("system", "network", "age", "estimator", "train", "seed")
-
-
 def config_for_checkpoint(cfg, stored: Mapping | None):
     """The config to evaluate a checkpoint with: ``stored`` (the config saved in the
-    checkpoint) for :data:`CHECKPOINT_SECTIONS`, this command's ``cfg`` for the rest
+    checkpoint) for the model-defining sections (:data:`laa_rl.rundir.MODEL_SECTIONS`: the
+    system, the controls, the training network and age, the estimator, the training, the
+    seed), this command's ``cfg`` for the rest
     (``eval`` above all), with :data:`CHECKPOINT_BACKFILL` for what an older checkpoint
     lacks; ``train.enabled`` stays false. ``stored=None``: ``cfg`` unchanged.
     """
     if stored is None:
         return cfg
     merged = OmegaConf.to_container(cfg, resolve=True)
-    for section in CHECKPOINT_SECTIONS:
+    for section in MODEL_SECTIONS:
         if section in stored:
             merged[section] = stored[section]
     for section, settings in CHECKPOINT_BACKFILL.items():

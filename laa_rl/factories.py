@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import inspect
 import math
-from collections.abc import Callable, Mapping, MutableMapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -23,12 +23,9 @@ from torchrl.data.replay_buffers import RandomSampler, SliceSampler
 from torchrl.envs import EnvBase, TransformedEnv
 
 from laa_rl import keys
-from laa_rl.checks import check_choice, check_flag, check_integer, check_number
+from laa_rl.checks import check_flag, check_integer
 from laa_rl.estimators.laa import LAA
-
-REPLAY_MODES = ("transition", "sequence")
-REPLAY_STATES = ("stored", "zero")
-RESUME_MODES = ("auto", True, False)
+from laa_rl.settings import TrainSettings, carries_lstm_state
 
 
 def config_dict(cfg: Any) -> dict:
@@ -36,79 +33,6 @@ def config_dict(cfg: Any) -> dict:
     if isinstance(cfg, DictConfig):
         return OmegaConf.to_container(cfg, resolve=True)  # type: ignore[return-value]
     return dict(cfg) if cfg is not None else {}
-
-
-#: the train settings that are flags (true/false)
-TRAIN_FLAGS = ("enabled", "save_buffer", "progress")
-
-
-def validate_train_cfg(tcfg: MutableMapping) -> None:
-    """``ValueError`` naming the first ``train.*`` setting out of its range (the sizes, the
-    episode plan, the warm-up, the update rate and the optimizer's, ``resume``,
-    ``max_grad_norm``, ``snapshot_updates``).
-
-    The flags (:data:`TRAIN_FLAGS`, and ``resume``'s true/false) are normalised in place to
-    bools: ``progress: no`` (YAML 1.1's false, a string on the command line) becomes
-    ``False``, where Python's truth would read it as true.
-    """
-    for name in ("num_envs", "episodes", "episode_len", "chunk_len", "batch_size", "buffer_size"):
-        check_integer(f"train.{name}", tcfg[name], 1)
-    check_integer("train.scaling_envs", tcfg["scaling_envs"], 1)
-    check_integer("train.scaling_warmup", tcfg["scaling_warmup"], 2)
-    check_integer("train.learning_starts", tcfg["learning_starts"], 0)
-    check_integer("train.checkpoint_every", tcfg["checkpoint_every"], 0)
-    if "seq_len" in tcfg:
-        check_integer("train.seq_len", tcfg["seq_len"], 1)
-        check_integer("train.burn_in", tcfg["burn_in"], 0)
-    factor = tcfg.get("episode_len_mean_ages")
-    if factor is not None:
-        check_number("train.episode_len_mean_ages", factor, strict=True, hint=" (or null: off)")
-    min_len = tcfg.get("episode_len_min")
-    integral = isinstance(min_len, (int, float)) and float(min_len).is_integer()
-    if min_len is not None and (isinstance(min_len, bool) or not integral or min_len < 1):
-        raise ValueError(
-            f"train.episode_len_min={min_len} must be an integer >= 1 (slots; or null: none)"
-        )
-    check_number("train.updates_per_step", tcfg["updates_per_step"])
-    lr = check_number("train.lr", tcfg["lr"], strict=True)
-    check_number("train.weight_decay", tcfg["weight_decay"])
-    lr_min = tcfg.get("lr_min", 0.0)
-    hint = f" (train.lr={lr:g}: the cosine schedule falls from train.lr to train.lr_min)"
-    check_number("train.lr_min", lr_min, maximum=lr, hint=hint)
-    for name in TRAIN_FLAGS:
-        if name in tcfg:
-            tcfg[name] = check_flag(f"train.{name}", tcfg[name])
-    resume = tcfg["resume"]
-    if resume != "auto":
-        try:
-            tcfg["resume"] = check_flag("train.resume", resume)
-        except ValueError:
-            raise ValueError(f"train.resume={resume!r} is not one of {RESUME_MODES}") from None
-    norm = tcfg.get("max_grad_norm")
-    if norm is not None:
-        check_number("train.max_grad_norm", norm, strict=True, hint=" (or null: no clipping)")
-    check_snapshot_updates(tcfg.get("snapshot_updates"))
-
-
-def check_snapshot_updates(milestones: Any) -> list[int]:
-    """``train.snapshot_updates`` as a list of gradient-step counts, each an integer >= 1,
-    strictly increasing (``null`` or ``[]``: none), else a ``ValueError`` naming it."""
-    if milestones is None:
-        return []
-    if OmegaConf.is_config(milestones):
-        milestones = OmegaConf.to_container(milestones, resolve=True)
-    example = "e.g. [16000, 32000]"
-    if not isinstance(milestones, (list, tuple)):
-        raise ValueError(
-            f"train.snapshot_updates={milestones!r} must be a list of gradient-step counts, "
-            f"{example} ([] or null: no snapshots)"
-        )
-    counts = [check_integer(f"train.snapshot_updates[{i}]", u, 1) for i, u in enumerate(milestones)]
-    if any(a >= b for a, b in zip(counts, counts[1:], strict=False)):
-        raise ValueError(
-            f"train.snapshot_updates={list(milestones)} must be strictly increasing, {example}"
-        )
-    return counts
 
 
 # --------------------------------------------------------------------------- env and model
@@ -149,10 +73,7 @@ def make_laa(cfg: DictConfig, measurement_dim: int, target_dim: int) -> LAA:
     written from :data:`laa_rl.evaluate.CHECKPOINT_BACKFILL`.
     """
     est = cfg.estimator
-    replay_state = cfg.train["replay_state"]
-    check_choice("train.replay_state", replay_state, REPLAY_STATES)
-    replay = cfg.train["replay"]
-    check_choice("train.replay", replay, REPLAY_MODES)
+    carry = carries_lstm_state(cfg.train.replay, cfg.train.replay_state)
     return LAA(
         measurement_dim,
         target_dim,
@@ -166,7 +87,7 @@ def make_laa(cfg: DictConfig, measurement_dim: int, target_dim: int) -> LAA:
         invariant_components=list(cfg.system.get("invariant_components") or []),
         age_transform=str(est.age_transform),
         age_scale=float(est.age_scale),
-        carry_lstm_state=not (replay == "transition" and replay_state == "zero"),
+        carry_lstm_state=carry,
         increment_scale=str(est["increment_scale"]),
     )
 
@@ -263,78 +184,58 @@ def _opt_list(value: Any) -> list[float] | None:
 
 
 # --------------------------------------------------------------------------- replay and updates
-def make_replay_buffer(tcfg: DictConfig | Mapping) -> TensorDictReplayBuffer:
-    """``TensorDictReplayBuffer`` over ``LazyTensorStorage(buffer_size)``.
+def make_replay_buffer(train: TrainSettings | Mapping) -> TensorDictReplayBuffer:
+    """``TensorDictReplayBuffer`` over ``LazyTensorStorage(train.buffer_size)``.
 
     Transition replay samples ``batch_size`` experiences uniformly; sequence replay samples
     ``batch_size // (seq_len - burn_in)`` slices of ``seq_len`` slots within one segment.
+    ``train``: the settings, or a ``train`` section they are built from.
     """
-    size = int(tcfg["buffer_size"])
-    if size < 1:
-        raise ValueError(f"train.buffer_size={size} must be >= 1")
-    if tcfg["replay"] == "sequence":
-        seq_len, burn_in = int(tcfg["seq_len"]), int(tcfg["burn_in"])
-        if not 0 <= burn_in < seq_len <= int(tcfg["chunk_len"]):
-            raise ValueError(
-                f"need 0 <= train.burn_in ({burn_in}) < train.seq_len ({seq_len}) "
-                f"<= train.chunk_len ({tcfg['chunk_len']})"
-            )
-        num_slices = max(1, int(tcfg["batch_size"]) // (seq_len - burn_in))
-        sampler = SliceSampler(slice_len=seq_len, traj_key="traj", strict_length=True)
-        batch = num_slices * seq_len
+    train = TrainSettings.from_config(train)
+    if train.replay == "sequence":
+        num_slices = max(1, train.batch_size // (train.seq_len - train.burn_in))
+        sampler = SliceSampler(slice_len=train.seq_len, traj_key="traj", strict_length=True)
+        batch = num_slices * train.seq_len
     else:
         sampler = RandomSampler()
-        batch = int(tcfg["batch_size"])
+        batch = train.batch_size
     return TensorDictReplayBuffer(
-        storage=LazyTensorStorage(size), sampler=sampler, batch_size=batch
+        storage=LazyTensorStorage(train.buffer_size), sampler=sampler, batch_size=batch
     )
 
 
-#: the optimizer a train section without ``optimizer`` gets (configs written before it)
-DEFAULT_OPTIMIZER = {"_target_": "torch.optim.Adam", "_partial_": True}
-
-
-def make_optimizer(model: torch.nn.Module, tcfg: DictConfig | Mapping) -> torch.optim.Optimizer:
+def make_optimizer(model: torch.nn.Module, train: TrainSettings | Mapping) -> torch.optim.Optimizer:
     """``train.optimizer`` (a ``_partial_`` ``_target_``, by default ``torch.optim.Adam``:
     Adam with the paper's coupled L2 weight decay) completed with the model's parameters,
     ``lr=train.lr`` and ``weight_decay=train.weight_decay``."""
     from hydra.utils import instantiate
 
-    spec = config_dict(tcfg.get("optimizer")) or dict(DEFAULT_OPTIMIZER)
-    if not isinstance(spec.get("_target_"), str):
-        raise ValueError(
-            f"train.optimizer={spec!r} must be a _target_ mapping, e.g. "
-            "{_target_: torch.optim.AdamW, _partial_: true}"
-        )
+    train = TrainSettings.from_config(train)
+    target = train.optimizer["_target_"]
     try:
-        partial = instantiate({**spec, "_partial_": True})
-        optimizer = partial(
-            model.parameters(), lr=float(tcfg["lr"]), weight_decay=float(tcfg["weight_decay"])
-        )
+        partial = instantiate({**train.optimizer, "_partial_": True})
+        optimizer = partial(model.parameters(), lr=train.lr, weight_decay=train.weight_decay)
     except Exception as err:
-        raise ValueError(f"train.optimizer._target_={spec['_target_']!r}: {err}") from err
+        raise ValueError(f"train.optimizer._target_={target!r}: {err}") from err
     if not isinstance(optimizer, torch.optim.Optimizer):
         raise ValueError(
-            f"train.optimizer._target_={spec['_target_']!r} built a {type(optimizer).__name__}, "
+            f"train.optimizer._target_={target!r} built a {type(optimizer).__name__}, "
             "not a torch.optim.Optimizer"
         )
     return optimizer
 
 
-def scheduled_lr(tcfg: Mapping, update: int, total_updates: int) -> float:
+def scheduled_lr(train: TrainSettings, update: int, total_updates: int) -> float:
     """Learning rate of gradient step ``update`` (0-based): ``constant`` (the paper) or
-    ``cosine`` from ``lr`` down to ``lr_min`` over the planned ``total_updates``.
+    ``cosine`` from ``train.lr`` down to ``train.lr_min`` over the planned
+    ``total_updates``.
 
     A pure function of the step counter, so a resumed run follows the same schedule.
     """
-    lr, schedule = float(tcfg["lr"]), tcfg.get("lr_schedule", "constant")
-    if schedule == "constant":
-        return lr
-    if schedule != "cosine":
-        raise ValueError(f"train.lr_schedule={schedule!r} is not one of ('constant', 'cosine')")
-    lr_min = float(tcfg.get("lr_min", 0.0))
+    if train.lr_schedule == "constant":
+        return train.lr
     frac = min(update / max(total_updates, 1), 1.0)
-    return lr_min + (lr - lr_min) * 0.5 * (1.0 + math.cos(math.pi * frac))
+    return train.lr_min + (train.lr - train.lr_min) * 0.5 * (1.0 + math.cos(math.pi * frac))
 
 
 def set_lr(optimizer: torch.optim.Optimizer, lr: float) -> None:
@@ -539,8 +440,8 @@ def eval_estimators(
     """
     estimators: dict[tuple[str, str], TensorDictModuleBase] = {}
     for age_key in age_keys:
-        if age_key not in (keys.AGE, keys.NOISY_AGE):
-            raise ValueError(f"eval.age_keys entry {age_key!r} is not one of ('age', 'noisy_age')")
+        if age_key not in keys.AGE_KEYS:
+            raise ValueError(f"eval.age_keys entry {age_key!r} is not one of {keys.AGE_KEYS}")
         if laa is not None:
             out_key = f"{keys.ESTIMATE}_laa_{age_key}"
             estimators[("laa", age_key)] = laa.clone(out_key=out_key, age_key=age_key).eval()

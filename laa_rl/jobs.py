@@ -56,7 +56,7 @@ from laa_rl.checkpoint import (
 from laa_rl.envs import with_system_target
 from laa_rl.error_by_age import write_error_by_age
 from laa_rl.evaluate import config_for_checkpoint, evaluate_config
-from laa_rl.factories import DEFAULT_OPTIMIZER, make_laa, make_run_env, system_dims
+from laa_rl.factories import make_laa, make_run_env, system_dims
 from laa_rl.rundir import (
     EVALUATIONS_DIR,
     METRICS_NAME,
@@ -76,6 +76,15 @@ from laa_rl.train import DivergedError, TrainResult, train
 from laa_rl.validate import check_command_line, validate_config
 
 log = logging.getLogger(__name__)
+
+#: what a checkpoint's stored config lacks when it was written before a section had the
+#: setting, as the run that wrote it behaved: the optimizer (Adam, before
+#: ``train.optimizer``) and the controls (TorchRL's ``RandomPolicy``, before ``policy``).
+#: Not defaults: the history of the configs, so an old run's rerun is not refused
+STORED_CONFIG_BACKFILL = {
+    ("train", "optimizer"): {"_target_": "torch.optim.Adam", "_partial_": True},
+    ("policy",): {"_target_": "torchrl.envs.utils.RandomPolicy"},
+}
 
 
 class RunDirectoryTakenError(ValueError):
@@ -303,11 +312,7 @@ def rerun_changes(cfg: DictConfig, run_dir: Path) -> list:
     stored = None if found is None else found[1].get("config")
     if stored is None:
         return []
-    if isinstance(stored.get("system"), Mapping):  # a checkpoint from before system targets
-        stored = {**stored, "system": with_system_target(stored["system"])}
-    if isinstance(stored.get("train"), Mapping) and "optimizer" not in stored["train"]:
-        stored = {**stored, "train": {**stored["train"], "optimizer": dict(DEFAULT_OPTIMIZER)}}
-    changes = changed_settings(stored, cfg)
+    changes = changed_settings(backfill_stored_config(stored), cfg)
     if changes and not cfg.get("allow_config_change", False):
         raise ConfigChangedError(
             f"run directory {run_dir} holds a model trained with other settings:\n"
@@ -317,6 +322,26 @@ def rerun_changes(cfg: DictConfig, run_dir: Path) -> list:
             "allow_config_change=true to go on training the stored model with these settings"
         )
     return changes
+
+
+def backfill_stored_config(stored: Mapping) -> dict:
+    """A checkpoint's stored config as the current config spells what it ran with: a
+    system of a name gets its ``_target_`` (:func:`laa_rl.envs.with_system_target`), and
+    each entry of :data:`STORED_CONFIG_BACKFILL` it lacks is added."""
+    stored = dict(stored)
+    if isinstance(stored.get("system"), Mapping):  # a checkpoint from before system targets
+        stored["system"] = with_system_target(stored["system"])
+    for path, value in STORED_CONFIG_BACKFILL.items():
+        *parents, name = path
+        node = stored
+        for parent in parents:
+            if not isinstance(node.get(parent), Mapping):
+                break
+            node[parent] = node = dict(node[parent])
+        else:
+            if name not in node:
+                node[name] = dict(value)
+    return stored
 
 
 # --------------------------------------------------------------------------- evaluation
@@ -334,7 +359,9 @@ def checkpoint_config(cfg: DictConfig, overrides: Sequence[str] = ()) -> tuple[D
         )
     path = checkpoint_file(cfg.eval.checkpoint)
     ckpt = load_checkpoint(path)
-    effective = config_for_checkpoint(cfg, ckpt.get("config"))
+    stored = ckpt.get("config")
+    stored = None if stored is None else backfill_stored_config(stored)
+    effective = config_for_checkpoint(cfg, stored)
     effective.eval.checkpoint = str(path)
     conflicts = _conflicts(changed_settings(effective, cfg), overridden_model_settings(overrides))
     if conflicts:

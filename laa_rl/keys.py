@@ -69,6 +69,8 @@ AGE = "age"  # true age Delta(t) per group, float [*B, 2]
 # once as D * U(0, 2) + N(0, (0.1 D)^2), then + 1 a slot; per slot, Delta(t) redrawn so
 NOISY_AGE = "noisy_age"
 NOISY_AGE_OFFSET = "noisy_age_offset"  # per-packet state: noisy_age - age, float [*B, 2]
+#: the age keys a run may read (estimator.age_key, eval.age_keys): the true and the noisy age
+AGE_KEYS = (AGE, NOISY_AGE)
 
 # --- episode bookkeeping (torchrl.envs.InitTracker) -------------------------------------
 IS_INIT = "is_init"  # bool [*B, 1], first slot of an episode

@@ -17,14 +17,10 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping
 
 import torch
-from omegaconf import DictConfig
 from tensordict import TensorDictBase
 
-from laa_rl.checks import check_choice, check_finite_positive
 from laa_rl.estimators.laa import LAA
-
-LOSS_UNITS = ("measurement", "increment")
-LOSS_WEIGHTINGS = ("none", "hold", "age_power")
+from laa_rl.settings import TrainSettings
 
 #: ``(squared_error [..., C], loss_age [..., 1] or None) -> scalar loss``
 LossReduction = Callable[[torch.Tensor, "torch.Tensor | None"], torch.Tensor]
@@ -81,7 +77,7 @@ def sequence_loss(
     return reduction(torch.stack(squared_errors, 1), loss_age)
 
 
-def make_loss_reduction(laa: LAA, tcfg: DictConfig | Mapping) -> LossReduction:
+def make_loss_reduction(laa: LAA, train: TrainSettings | Mapping) -> LossReduction:
     """``(squared_error [..., C], loss_age [..., 1]) -> scalar`` of the configured loss.
 
     ``train.loss_weighting`` (what each sample counts for):
@@ -106,36 +102,31 @@ def make_loss_reduction(laa: LAA, tcfg: DictConfig | Mapping) -> LossReduction:
     p = 0.3, q = 0.5) the decay wins, every weight goes to 0 and the LAA ends as the hold
     estimator; in increment units (and with ``hold``, which is unitless) the loss gradient
     is O(1) for every system.
+
+    ``train``: the settings (:class:`~laa_rl.settings.TrainSettings`, which check each of
+    these), or a ``train`` section they are built from.
     """
-    units = tcfg["loss_units"]
-    check_choice("train.loss_units", units, LOSS_UNITS)
-    weighting = tcfg["loss_weighting"]
-    check_choice("train.loss_weighting", weighting, LOSS_WEIGHTINGS)
-    if weighting == "hold":
-        return _hold_reduction(laa, tcfg.get("loss_hold_power"))
-    if weighting == "age_power":
-        age_scale = check_finite_positive("train.loss_age_scale", tcfg["loss_age_scale"])
-        power = check_finite_positive("train.loss_age_power", tcfg["loss_age_power"])
+    train = TrainSettings.from_config(train)
+    if train.loss_weighting == "hold":
+        return _hold_reduction(laa, train.loss_hold_power)
+    if train.loss_weighting == "age_power":
+        age_scale, power = train.loss_age_scale, train.loss_age_power
 
         def reduction(sq, age):
             weight = (1.0 + _need(age) / age_scale).pow(-power)
             return (sq.sum(-1, keepdim=True) * weight).sum() / weight.sum()
     else:
         reduction = paper_reduction
-    if units == "measurement":
+    if train.loss_units == "measurement":
         return reduction
     return lambda sq, age: reduction(sq, age) / laa.delta_scale.pow(2).mean()
 
 
 def _hold_reduction(laa: LAA, power: float | None) -> LossReduction:
-    """The age-balanced loss, tempered by ``power`` (``train.loss_hold_power``)."""
-    if power is not None:
-        numeric = isinstance(power, (int, float)) and not isinstance(power, bool)
-        if not (numeric and 0 < power <= 1):  # NaN fails both comparisons
-            raise ValueError(f"train.loss_hold_power={power!r} must be in (0, 1] (or null: 1)")
+    """The age-balanced loss, tempered by ``power`` (``train.loss_hold_power``, in (0, 1]
+    or None)."""
     if power is None or power == 1:  # the default: no powers in the train step
         return lambda sq, age: (sq / laa.hold_error_at(_need(age)).pow(2)).sum(-1).mean()
-    power = float(power)
 
     def reduction(sq: torch.Tensor, age: torch.Tensor | None) -> torch.Tensor:
         hold_mse = laa.hold_error_at(_need(age)).pow(2)
@@ -145,13 +136,14 @@ def _hold_reduction(laa: LAA, power: float | None) -> LossReduction:
     return reduction
 
 
-def make_loss_fn(laa: LAA, tcfg: DictConfig | Mapping):
+def make_loss_fn(laa: LAA, train: TrainSettings | Mapping):
     """The loss of the configured replay mode and weighting, ``batch -> scalar``
     (see :func:`make_loss_reduction`)."""
-    reduction = make_loss_reduction(laa, tcfg)
-    if tcfg["replay"] == "sequence":
-        seq_len, burn_in = int(tcfg["seq_len"]), int(tcfg["burn_in"])
-        zero = tcfg["replay_state"] == "zero"
+    train = TrainSettings.from_config(train)
+    reduction = make_loss_reduction(laa, train)
+    if train.replay == "sequence":
+        seq_len, burn_in = train.seq_len, train.burn_in
+        zero = train.replay_state == "zero"
         return lambda batch: sequence_loss(laa, batch, seq_len, burn_in, zero, reduction)
     return lambda batch: transition_loss(laa, batch, reduction)
 

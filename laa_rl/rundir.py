@@ -12,7 +12,8 @@ without ``flock`` (some network mounts) the run goes on unlocked, with a warning
 Reruns (:func:`changed_settings`)
 ---------------------------------
 Rerunning a directory resumes its checkpoint. The model-defining settings (the config
-sections ``system``, ``network``, ``age``, ``estimator``, ``train``, ``seed``, less the keys
+sections of :data:`MODEL_SECTIONS`: ``system``, ``policy``, ``network``, ``age``,
+``estimator``, ``train``, ``seed``, less the keys
 of :data:`RUN_CONTROL_KEYS`, which only steer the run) must then be those the checkpoint
 was trained with; :mod:`laa_rl.jobs` refuses a rerun that changes them, naming each
 setting, unless ``allow_config_change=true`` (then the stored model goes on training under
@@ -78,8 +79,11 @@ RUN_FILES = (
     "wandb",  # the wandb logger's own folder
     "error_by_age.json",  # laa_rl.online.error_table.ERROR_FILE_NAME
 )
-#: the config sections that define a run's model (and its training network)
-MODEL_SECTIONS = ("system", "network", "age", "estimator", "train", "seed")
+#: the config sections that define a run's model: what it estimates (system), from what
+#: (network, age), how (estimator, train, seed) and under which controls (policy: the
+#: training data's actions); the one list that reruns, evaluation records and a
+#: checkpoint's evaluation (laa_rl.evaluate.config_for_checkpoint) read
+MODEL_SECTIONS = ("system", "policy", "network", "age", "estimator", "train", "seed")
 #: keys of those sections that steer the run, not the model
 RUN_CONTROL_KEYS = frozenset(
     {

@@ -104,11 +104,11 @@ from laa_rl.factories import (
     scheduled_lr,
     set_lr,
     system_dims,
-    validate_train_cfg,
 )
 from laa_rl.losses import make_loss_fn
 from laa_rl.rng import rng_state, seed_everything, set_rng_state
 from laa_rl.rundir import trim_csv_logs
+from laa_rl.settings import TrainSettings
 
 __all__ = [
     "DivergedError",
@@ -201,7 +201,7 @@ def train(cfg: DictConfig, run_dir: str | Path) -> TrainResult:
         for _round in range(counters.round, run.num_rounds):
             updates_at_round_start = counters.updates
             td = run.env.reset()  # every round: a full reset (resume replays from here)
-            for steps in chunk_lengths(run.episode_len, int(run.tcfg["chunk_len"])):
+            for steps in chunk_lengths(run.episode_len, run.train.chunk_len):
                 td = _collect(run, td, steps, counters)
                 chunk_losses = _update_burst(run, counters, steps)
                 pbar.update(run.num_envs * steps)
@@ -224,7 +224,7 @@ class _Run:
     """What one training run is made of: its settings, its plan and its built parts."""
 
     cfg: DictConfig
-    tcfg: dict
+    train: TrainSettings
     run_dir: Path
     ckpt_path: Path
     num_envs: int
@@ -243,28 +243,27 @@ class _Run:
     @property
     def total_updates(self) -> int:
         """The gradient steps the whole run plans (the lr schedule's horizon)."""
-        return int(self.num_rounds * self.episode_len * float(self.tcfg["updates_per_step"]))
+        return int(self.num_rounds * self.episode_len * self.train.updates_per_step)
 
 
 def _build_run(cfg: DictConfig, run_dir: Path) -> _Run:
     """Check the ``train`` section, seed, plan the episodes and build the run's parts (env,
     LAA with its primer, policy, replay buffer, loss, optimizer, logger), in that order."""
-    tcfg = config_dict(cfg.train)
-    validate_train_cfg(tcfg)
+    settings = TrainSettings.from_config(cfg.train)
     run_dir.mkdir(parents=True, exist_ok=True)
     seed_everything(int(cfg.seed))
-    num_envs = int(tcfg["num_envs"])
-    episode_len, num_rounds = episode_plan(tcfg, config_dict(cfg.network))
+    num_envs = settings.num_envs
+    episode_len, num_rounds = episode_plan(settings, config_dict(cfg.network))
     env = make_run_env(cfg, num_envs=num_envs, seed=int(cfg.seed))
     laa = make_laa(cfg, *system_dims(env))
     env.append_transform(laa.make_tensordict_primer())
     policy = TensorDictSequential(laa, make_policy(cfg.get("policy"), env))
-    buffer = make_replay_buffer(tcfg)
-    loss_fn = make_loss_fn(laa, tcfg)
-    optimizer = make_optimizer(laa, tcfg)
+    buffer = make_replay_buffer(settings)
+    loss_fn = make_loss_fn(laa, settings)
+    optimizer = make_optimizer(laa, settings)
     return _Run(
         cfg=cfg,
-        tcfg=tcfg,
+        train=settings,
         run_dir=run_dir,
         ckpt_path=run_dir / CHECKPOINT_NAME,
         num_envs=num_envs,
@@ -277,7 +276,7 @@ def _build_run(cfg: DictConfig, run_dir: Path) -> _Run:
         loss_fn=loss_fn,
         optimizer=optimizer,
         logger=make_logger(cfg, run_dir),
-        with_state=tcfg["replay"] == "sequence" or tcfg["replay_state"] == "stored",
+        with_state=settings.keeps_lstm_state,
         loss_factor=OmegaConf.select(cfg, "divergence.loss_factor"),
     )
 
@@ -286,17 +285,17 @@ def _start(run: _Run) -> tuple[Counters, bool, float]:
     """Resume from the run directory's checkpoint (``train.resume``), or initialise (the
     weights of ``train.init_from``, the scales' warm-up); returns the counters, whether the
     run resumed, and the seconds trained before."""
-    resume = run.tcfg["resume"]
+    resume = run.train.resume
     found = resume_checkpoint(run.run_dir) if resume in ("auto", True) else None
     if resume is True and found is None:
         raise FileNotFoundError(f"train.resume=true but no checkpoint at {run.ckpt_path}")
     if found is None:
-        if run.tcfg.get("init_from"):
-            load_model(run.tcfg["init_from"], run.cfg, run.laa)
+        if run.train.init_from:
+            load_model(run.train.init_from, run.cfg, run.laa)
         if not run.laa.scaling_fitted:
-            run.laa.fit_scaling(scaling_rollout(run.cfg))
+            run.laa.fit_scaling(scaling_rollout(run.cfg, run.train))
         return Counters(), False, 0.0
-    counters = _restore(found, run.cfg, run.laa, run.optimizer, run.buffer, run.env)
+    counters = _restore(found, run)
     trim_csv_logs(run.run_dir / "logs", counters.frames)  # rows of the rounds to redo
     if counters.round >= run.num_rounds:
         run.logger = None  # finished already: a rerun logs nothing
@@ -309,7 +308,7 @@ def _progress_bar(run: _Run, counters: Counters) -> tqdm:
         total=run.num_rounds * run.num_envs * run.episode_len,
         initial=counters.frames,
         unit="frame",
-        disable=not run.tcfg["progress"],
+        disable=not run.train.progress,
         desc="train LAA",
     )
 
@@ -323,14 +322,14 @@ def _collect(run: _Run, td: TensorDictBase, steps: int, counters: Counters) -> T
     run.buffer.extend(experiences(run.laa, rollout, counters.segments, with_state=run.with_state))
     counters.segments += run.num_envs
     counters.frames += run.num_envs * steps
-    counters.credit += steps * float(run.tcfg["updates_per_step"])
+    counters.credit += steps * run.train.updates_per_step
     return step_mdp(rollout[..., -1])
 
 
 def _update_burst(run: _Run, counters: Counters, steps: int) -> list[float]:
     """The gradient steps the update credit allows after a chunk (none while the buffer
     holds fewer than ``learning_starts`` experiences); their losses."""
-    learning_starts = max(int(run.tcfg["learning_starts"]), 1)
+    learning_starts = max(run.train.learning_starts, 1)
     chunk_losses = []
     while counters.credit >= 1:
         counters.credit -= 1
@@ -354,13 +353,12 @@ def _update(run: _Run, counters: Counters) -> float:
     if counters.first_loss is None:
         counters.first_loss = loss_value
     elif _exploded(loss_value, run.loss_factor, counters.first_loss):
-        raise _diverged(loss_value, run.loss_factor, counters, run.ckpt_path, run.tcfg)
-    set_lr(run.optimizer, scheduled_lr(run.tcfg, counters.updates, run.total_updates))
+        raise _diverged(loss_value, run.loss_factor, counters, run.ckpt_path, run.train.lr)
+    set_lr(run.optimizer, scheduled_lr(run.train, counters.updates, run.total_updates))
     run.optimizer.zero_grad(set_to_none=True)
     loss.backward()
-    max_grad_norm = run.tcfg.get("max_grad_norm")
-    if max_grad_norm is not None:
-        torch.nn.utils.clip_grad_norm_(run.laa.parameters(), float(max_grad_norm))
+    if run.train.max_grad_norm is not None:
+        torch.nn.utils.clip_grad_norm_(run.laa.parameters(), run.train.max_grad_norm)
     run.optimizer.step()
     counters.updates += 1
     return loss_value
@@ -378,17 +376,17 @@ def _save_round(
 ) -> None:
     """After a round: the checkpoint (every ``checkpoint_every`` rounds and the last) and
     a snapshot of the weights if the round passed a ``snapshot_updates`` milestone."""
-    every = int(run.tcfg["checkpoint_every"])
+    every = run.train.checkpoint_every
     if every > 0 and (counters.round % every == 0 or counters.round == run.num_rounds):
-        rng, keep = rng_state(run.env), bool(run.tcfg["save_buffer"])
+        rng, keep = rng_state(run.env), run.train.save_buffer
         seconds = seconds_before + time.perf_counter() - start
         payload = make_payload(
             run.cfg, run.laa, run.optimizer, run.buffer, counters, rng,
             save_buffer=keep, seconds=seconds,
         )  # fmt: skip
         save_checkpoint(run.ckpt_path, payload)
-    snapshots = sorted(int(u) for u in run.tcfg.get("snapshot_updates") or ())
-    for milestone in snapshots:  # weights at planned update counts (learning curves)
+    # weights at planned update counts (learning curves)
+    for milestone in run.train.snapshot_updates:
         if updates_before < milestone <= counters.updates:
             save_snapshot(run.run_dir, run.cfg, run.laa, run.optimizer, counters)
             break
@@ -400,7 +398,7 @@ def _exploded(loss: float, factor: float | None, first_loss: float) -> bool:
 
 
 def _diverged(
-    loss: float, factor: float, counters: Counters, ckpt_path: Path, tcfg
+    loss: float, factor: float, counters: Counters, ckpt_path: Path, lr: float
 ) -> DivergedError:
     """The error of a loss that exploded (``divergence.loss_factor``)."""
     kept = ckpt_path if ckpt_path.is_file() else "none written yet"
@@ -408,33 +406,26 @@ def _diverged(
         f"training diverged: loss {loss:.4g} at update {counters.updates + 1} (round "
         f"{counters.round}) is above divergence.loss_factor={factor:g} x the first update's "
         f"loss {counters.first_loss:.4g}; stopped. Last good checkpoint kept: {kept}. Lower "
-        f"train.lr (now {tcfg['lr']}), or clip the gradients (train.max_grad_norm)"
+        f"train.lr (now {lr}), or clip the gradients (train.max_grad_norm)"
     )
 
 
-def _restore(
-    found: tuple[Path, dict],
-    cfg: DictConfig,
-    laa: LAA,
-    optimizer: torch.optim.Optimizer,
-    buffer: TensorDictReplayBuffer,
-    env: EnvBase,
-) -> Counters:
-    """Load a checkpoint ``(path, payload)`` into the run's parts; returns its counters.
+def _restore(found: tuple[Path, dict], run: _Run) -> Counters:
+    """Load a checkpoint ``(path, payload)`` into ``run``'s parts; returns its counters.
 
-    The model (checked against ``cfg``), the optimizer (with the config's ``lr`` and
+    The model (checked against the run's config), the optimizer (with the run's ``lr`` and
     ``weight_decay``, which win over the stored ones), the replay buffer if it was saved, and
     the RNG states of the globals and of every generator of ``env``.
     """
     path, ckpt = found
-    apply_model(ckpt, path, cfg, laa)
-    optimizer.load_state_dict(ckpt["optimizer"])
-    for group in optimizer.param_groups:  # the config's hyperparameters win
-        group.update(lr=float(cfg.train.lr), weight_decay=float(cfg.train.weight_decay))
+    apply_model(ckpt, path, run.cfg, run.laa)
+    run.optimizer.load_state_dict(ckpt["optimizer"])
+    for group in run.optimizer.param_groups:  # the config's hyperparameters win
+        group.update(lr=run.train.lr, weight_decay=run.train.weight_decay)
     if ckpt.get("buffer") is not None:
-        buffer.load_state_dict(ckpt["buffer"])
-    env.reset()  # builds the lazily created generators of the stack, then restore them
-    set_rng_state(ckpt["rng"], env)
+        run.buffer.load_state_dict(ckpt["buffer"])
+    run.env.reset()  # builds the lazily created generators of the stack, then restore them
+    set_rng_state(ckpt["rng"], run.env)
     return Counters(**ckpt["counters"])
 
 

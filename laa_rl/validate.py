@@ -37,25 +37,27 @@ from hydra.core.override_parser.overrides_parser import OverridesParser
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf, open_dict
 
-from laa_rl import factories
 from laa_rl.checks import check_choice, check_flag, check_integer, check_probability, closest
 from laa_rl.envs import make_env, make_network, make_system
 from laa_rl.episodes import SCALING_SEED_OFFSET, episode_plan
 from laa_rl.factories import (
-    RESUME_MODES,
     baseline_names,
+    check_policy,
     eval_estimators,
     make_laa,
+    make_optimizer,
+    make_policy,
+    make_replay_buffer,
     make_run_env,
     system_dims,
-    validate_train_cfg,
 )
+from laa_rl.keys import AGE_KEYS
 from laa_rl.losses import make_loss_fn
 from laa_rl.network.theory import check_stable
+from laa_rl.settings import RESUME_MODES, TrainSettings
 from laa_rl.transforms.age import NOISY_AGE_MODELS
 
 LOGGER_BACKENDS = ("csv", "tensorboard", "wandb", "none", None)
-AGE_KEYS = ("age", "noisy_age")
 #: every setting that is a flag (the optional ones of network and age too); ``train.resume``
 #: is ``auto`` or a flag
 FLAGS = (
@@ -86,18 +88,19 @@ def validate_config(cfg: DictConfig) -> None:
     Normalises the flags of ``cfg`` in place (:func:`normalise_flags`)."""
     normalise_flags(cfg)
     _check_run(cfg)
-    if cfg.train.enabled:
-        _check_train_budget(cfg)
+    # the train section checks itself (laa_rl.settings); an evaluation trains nothing
+    train = TrainSettings.from_config(cfg.train) if cfg.train.enabled else None
     _check_eval_budget(cfg)
-    dims = _check_env(cfg)
+    dims = _check_env(cfg, train)
     if cfg.estimator.age_key not in AGE_KEYS:
         raise ValueError(f"estimator.age_key={cfg.estimator.age_key!r} is not one of {AGE_KEYS}")
     integer("estimator.hidden_size", cfg.estimator.hidden_size, 1)
     laa = _named("estimator", None, lambda: _make_laa(cfg, dims))
-    if cfg.train.enabled:
-        _check_training_parts(cfg, laa)
-        _check_updates(cfg)
-        _check_first_batch(cfg)
+    if train is not None:
+        _check_training_parts(train, laa)
+        network = OmegaConf.to_container(cfg.network, resolve=True)
+        _check_updates(train, network)
+        _check_first_batch(train, network)
     _check_eval_parts(cfg, dims)
 
 
@@ -198,23 +201,15 @@ def _check_run(cfg: DictConfig) -> None:
         raise ValueError(f"logger.backend={backend!r} is not one of {LOGGER_BACKENDS}")
 
 
-def _check_train_budget(cfg: DictConfig) -> None:
-    """The sizes and rates of the training run (:func:`laa_rl.factories.validate_train_cfg`,
-    the checks ``train`` itself runs)."""
-    validate_train_cfg(OmegaConf.to_container(cfg.train, resolve=True))
-
-
-def _check_updates(cfg: DictConfig) -> None:
+def _check_updates(t: TrainSettings, network: Mapping) -> None:
     """That the run makes at least one gradient update (its episodes as planned by
-    :func:`laa_rl.episodes.episode_plan`)."""
-    t = cfg.train
-    ups, starts, size = float(t.updates_per_step), int(t.learning_starts), int(t.buffer_size)
+    :func:`laa_rl.episodes.episode_plan` on the training ``network``)."""
+    ups, starts, size = t.updates_per_step, t.learning_starts, t.buffer_size
     if ups == 0:
         log.warning("train.updates_per_step=0: no gradient update; the LAA stays untrained")
         return
-    tcfg = OmegaConf.to_container(t, resolve=True)
-    episode_len, rounds = episode_plan(tcfg, OmegaConf.to_container(cfg.network, resolve=True))
-    frames = rounds * int(t.num_envs) * episode_len
+    episode_len, rounds = episode_plan(t, network)
+    frames = rounds * t.num_envs * episode_len
     no_update = "no gradient update would be made"
     if size < starts:
         raise ValueError(
@@ -234,7 +229,7 @@ def _check_updates(cfg: DictConfig) -> None:
         )
 
 
-def _check_first_batch(cfg: DictConfig) -> None:
+def _check_first_batch(t: TrainSettings, network: Mapping) -> None:
     """That the first mini-batch finds as many experiences in the buffer as it samples.
 
     Updates start once the buffer holds ``train.learning_starts`` experiences; it grows by
@@ -242,21 +237,19 @@ def _check_first_batch(cfg: DictConfig) -> None:
     ``train.buffer_size``. A larger batch would repeat samples (the sampler draws with
     replacement): the first updates would fit a few experiences many times over.
     """
-    t = cfg.train
-    if float(t.updates_per_step) == 0:
+    if t.updates_per_step == 0:
         return
-    tcfg = OmegaConf.to_container(t, resolve=True)
-    episode_len, _ = episode_plan(tcfg, OmegaConf.to_container(cfg.network, resolve=True))
-    envs, chunk = int(t.num_envs), min(int(t.chunk_len), episode_len)
-    starts, per_round = max(int(t.learning_starts), 1), envs * episode_len
+    episode_len, _ = episode_plan(t, network)
+    envs, chunk = t.num_envs, min(t.chunk_len, episode_len)
+    starts, per_round = max(t.learning_starts, 1), envs * episode_len
     full_rounds, rest = divmod(starts - 1, per_round)
     chunks = -(-(rest + 1) // (envs * chunk))  # chunks of this round to reach `starts`
-    held = min(full_rounds * per_round + min(chunks * envs * chunk, per_round), int(t.buffer_size))
+    held = min(full_rounds * per_round + min(chunks * envs * chunk, per_round), t.buffer_size)
     if t.replay == "sequence":
-        slices = max(1, int(t.batch_size) // (int(t.seq_len) - int(t.burn_in)))
-        drawn, what = slices * int(t.seq_len), f"{slices} slices x train.seq_len={t.seq_len}"
+        slices = max(1, t.batch_size // (t.seq_len - t.burn_in))
+        drawn, what = slices * t.seq_len, f"{slices} slices x train.seq_len={t.seq_len}"
     else:
-        drawn, what = int(t.batch_size), "the batch"
+        drawn, what = t.batch_size, "the batch"
     if drawn > held:
         raise ValueError(
             f"train.batch_size={t.batch_size} ({what}: {drawn} samples) > the {held} "
@@ -313,8 +306,9 @@ def _check_eval_budget(cfg: DictConfig) -> None:
         )
 
 
-def _check_env(cfg: DictConfig) -> tuple[int, int]:
-    """Build the system, the training network and the whole stack (one env each)."""
+def _check_env(cfg: DictConfig, train: TrainSettings | None) -> tuple[int, int]:
+    """Build the system, the training network and the whole stack (one env each);
+    ``train``: the settings of a run that trains (None: an evaluation)."""
     system = OmegaConf.to_container(cfg.system, resolve=True)
     where = f"system={_system_label(system)}"
     if system.get("env") is not None:
@@ -324,9 +318,9 @@ def _check_env(cfg: DictConfig) -> tuple[int, int]:
     network = OmegaConf.to_container(cfg.network, resolve=True)
     flag = "network.allow_unstable=true"
     advice = flag if "allow_unstable" in network else f"+{flag}"
-    _check_network_lists(cfg, network)
+    _check_network_lists(cfg, network, train)
     _named("network", network, lambda: make_network(network, seed=0), unstable=advice)
-    _check_unstable_plan(cfg, network)
+    _check_unstable_plan(train, network)
     env = _named("age", cfg.age, lambda: make_run_env(cfg, num_envs=1, seed=0))
     _check_policy(cfg, system)
     return system_dims(env)
@@ -335,9 +329,6 @@ def _check_env(cfg: DictConfig) -> tuple[int, int]:
 def _check_policy(cfg: DictConfig, system: Mapping) -> None:
     """The controls (``policy``) are built and drive the system once, on a stack of one env
     behind a fixed network (the training network may hold per-env lists)."""
-    from laa_rl.envs import make_env
-    from laa_rl.factories import check_policy, make_policy
-
     age = OmegaConf.to_container(cfg.age, resolve=True)
     env = make_env(system, {"mode": "fixed", "p": 0.3, "q": 0.6}, age, num_envs=1, seed=0)
     policy_cfg = cfg.get("policy")
@@ -376,20 +367,21 @@ def per_env_lists(network: Mapping) -> dict[str, list]:
     return {k: list(network[k]) for k in ("p", "q") if isinstance(network.get(k), (list, tuple))}
 
 
-def _check_network_lists(cfg: DictConfig, network: Mapping) -> None:
+def _check_network_lists(cfg: DictConfig, network: Mapping, train: TrainSettings | None) -> None:
     """A per-env ``network.p`` / ``network.q`` list has one entry per env of every batch the
     training network runs in: the training rounds (``train.num_envs``) and the scale
     warm-up (``train.scaling_envs``). The evaluation scores one setting per (p, q), so a
     list network is tested on ``eval.networks``, never on itself."""
     lists = per_env_lists(network)
-    t = cfg.train
-    batches = {"train.num_envs": (t.num_envs, "the training rounds")}
-    batches["train.scaling_envs"] = (t.scaling_envs, "the scale warm-up")
+    batches = {}
+    if train is not None:
+        batches["train.num_envs"] = (train.num_envs, "the training rounds")
+        batches["train.scaling_envs"] = (train.scaling_envs, "the scale warm-up")
     for key, values in lists.items():
         for i, value in enumerate(values):
             check_probability(f"network.{key}[{i}]", value)
-        wrong = [name for name, (size, _) in batches.items() if int(size) != len(values)]
-        if cfg.train.enabled and wrong:
+        wrong = [name for name, (size, _) in batches.items() if size != len(values)]
+        if wrong:
             sizes = ", ".join(f"{name}={size} ({what})" for name, (size, what) in batches.items())
             raise ValueError(
                 f"network.{key}={values} is a per-env list of {len(values)} entries: it needs "
@@ -406,11 +398,11 @@ def _check_network_lists(cfg: DictConfig, network: Mapping) -> None:
         )
 
 
-def _check_unstable_plan(cfg: DictConfig, network: Mapping) -> None:
+def _check_unstable_plan(train: TrainSettings | None, network: Mapping) -> None:
     """An unstable queue (``allow_unstable``) has no stationary mean age to size the training
     episodes by (``train.episode_len_mean_ages``)."""
-    factor = cfg.train.get("episode_len_mean_ages")
-    if not cfg.train.enabled or factor is None or network.get("mode", "fixed") != "fixed":
+    factor = None if train is None else train.episode_len_mean_ages
+    if factor is None or network.get("mode", "fixed") != "fixed":
         return
     try:
         check_stable(torch.as_tensor(network["p"]), torch.as_tensor(network["q"]))
@@ -418,7 +410,7 @@ def _check_unstable_plan(cfg: DictConfig, network: Mapping) -> None:
         raise ValueError(
             f"network.allow_unstable=true with p={network['p']}, q={network['q']}: an "
             "unstable queue has no stationary mean age to size the training episodes by "
-            f"(train.episode_len_mean_ages={factor}); set train.episode_len_mean_ages=null"
+            f"(train.episode_len_mean_ages={factor:g}); set train.episode_len_mean_ages=null"
         ) from None
 
 
@@ -426,13 +418,11 @@ def _make_laa(cfg: DictConfig, dims: tuple[int, int]):
     return make_laa(cfg, *dims)
 
 
-def _check_training_parts(cfg: DictConfig, laa: torch.nn.Module) -> None:
-    """The buffer, optimizer, schedule and loss training would build."""
-    tcfg = OmegaConf.to_container(cfg.train, resolve=True)
-    factories.make_replay_buffer(tcfg)
-    factories.make_optimizer(laa, tcfg)
-    factories.scheduled_lr(tcfg, 0, 1)
-    make_loss_fn(laa, tcfg)
+def _check_training_parts(train: TrainSettings, laa: torch.nn.Module) -> None:
+    """The buffer, optimizer and loss training would build."""
+    make_replay_buffer(train)
+    make_optimizer(laa, train)
+    make_loss_fn(laa, train)
 
 
 def _check_eval_parts(cfg: DictConfig, dims: tuple[int, int]) -> None:

@@ -7,8 +7,8 @@
 #   python scripts/run.py +experiment=evaluate checkpoint=... \
 #       'eval.networks=[{mode:fixed,p:0.3,q:0.5},{mode:fixed,p:0.0007,q:0.007}]'
 #
-# The model-defining sections (system, network, age, estimator, train, seed) come from the
-# config stored in the checkpoint (laa_rl.evaluate.config_for_checkpoint), so the LAA is
+# The model-defining sections (system, policy, network, age, estimator, train, seed) come
+# from the config stored in the checkpoint (laa_rl.evaluate.config_for_checkpoint), so the LAA is
 # rebuilt exactly as trained and, by default, tested on its training network with the same
 # held-out episodes as its training run; everything under eval (budget, age keys, networks,
 # baselines) comes from this command. Results go to this run's metrics.json and

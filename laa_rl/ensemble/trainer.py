@@ -97,11 +97,11 @@ from laa_rl.factories import (
     scheduled_lr,
     set_lr,
     system_dims,
-    validate_train_cfg,
 )
 from laa_rl.losses import make_loss_fn
 from laa_rl.rng import rng_state, set_rng_state
 from laa_rl.rundir import trim_csv_logs
+from laa_rl.settings import TrainSettings
 from laa_rl.train import (
     Counters,
     DivergedError,
@@ -268,18 +268,17 @@ def train_ensemble(
     if len(cfgs) != len(run_dirs) or not cfgs:
         raise ValueError(f"need one run directory per config, got {len(cfgs)} and {len(run_dirs)}")
     check_batchable(cfgs)
-    for cfg in cfgs:
-        validate_train_cfg(config_dict(cfg.train))
-    tcfg = config_dict(cfgs[0].train)
+    # each member's train section checks itself; batch_key made them equal
+    train = [TrainSettings.from_config(cfg.train) for cfg in cfgs][0]
     plan = make_plan(cfgs)
     with torch.random.fork_rng(devices=[]):
         saved_python, saved_numpy = random.getstate(), np.random.get_state()  # noqa: NPY002
         try:
             device = torch.device(str(cfgs[0].device))
-            members, env, policy_stream = _build(cfgs, run_dirs, collect, int(tcfg["num_envs"]))
+            members, env, policy_stream = _build(cfgs, run_dirs, collect, train.num_envs)
             for member in members:
                 member.laa.to(device)
-            loop = _Loop(members, env, policy_stream, tcfg, plan, device)
+            loop = _Loop(members, env, policy_stream, train, plan, device)
             return loop.run()
         finally:
             random.setstate(saved_python)
@@ -327,7 +326,8 @@ def shared_scaling(members: Sequence[Member]) -> None:
     :data:`WARMUP_ENVS` envs, seeded from the models' seeds (the same distribution as a
     lone run's warm-up, other draws)."""
     cfg0 = members[0].cfg
-    envs, slots = int(cfg0.train.scaling_envs), int(cfg0.train.scaling_warmup)
+    train = TrainSettings.from_config(cfg0.train)
+    envs, slots = train.scaling_envs, train.scaling_warmup
     per_rollout = max(1, WARMUP_ENVS // envs)
     unfitted = [m for m in members if not m.laa.scaling_fitted]  # as a lone run: given scales
     for start in range(0, len(unfitted), per_rollout):
@@ -355,14 +355,14 @@ def _shared_config(cfgs: Sequence[DictConfig], envs_per_model: int) -> DictConfi
 class _Loop:
     """Algorithm 1 for the members in lockstep (the parts of :func:`laa_rl.train.train`)."""
 
-    def __init__(self, members, env, policy_stream, tcfg, plan: Plan, device) -> None:
+    def __init__(self, members, env, policy_stream, train, plan: Plan, device) -> None:
         self.members, self.env, self.policy_stream = members, env, policy_stream
-        self.tcfg, self.plan, self.device = tcfg, plan, device
-        self.n_envs, self.k = int(tcfg["num_envs"]), len(members)
+        self.train, self.plan, self.device = train, plan, device
+        self.n_envs, self.k = train.num_envs, len(members)
         self.clock = _Clock(Counters())
 
     def run(self) -> list[TrainResult | BaseException]:
-        tcfg, members = self.tcfg, self.members
+        train, members = self.train, self.members
         resumed = self._resume_or_fit()
         self.online = None
         if self.env is not None:
@@ -375,13 +375,13 @@ class _Loop:
                 trim_csv_logs(member.run_dir / "logs", member.counters.frames)
                 if self.clock.slot(self.n_envs) >= self.plan.total_slots:
                     member.logger = None  # finished already: a rerun logs nothing
-        self.template_loss = make_loss_fn(self.stacked.template, tcfg)
-        updates_per_step = float(tcfg["updates_per_step"])
+        self.template_loss = make_loss_fn(self.stacked.template, train)
+        updates_per_step = train.updates_per_step
         self.total_updates = int(self.plan.total_slots * updates_per_step)
-        self.snapshots = sorted(int(u) for u in tcfg.get("snapshot_updates") or ())
+        self.snapshots = train.snapshot_updates
         frames_total = self.plan.total_slots * self.n_envs * self.k
         pbar = tqdm(total=frames_total, initial=self.clock.frames * self.k, unit="frame",
-                    disable=not tcfg["progress"], desc=f"train {self.k} LAAs")  # fmt: skip
+                    disable=not train.progress, desc=f"train {self.k} LAAs")  # fmt: skip
         start = time.perf_counter()
         slot, td = 0, None
         for steps in self.plan.chunks:
@@ -395,7 +395,7 @@ class _Loop:
             chunk_losses = []
             while self.clock.credit >= 1:
                 self.clock.credit -= 1
-                if len(self.replay) >= max(int(tcfg["learning_starts"]), 1):
+                if len(self.replay) >= max(train.learning_starts, 1):
                     chunk_losses.append(self._update())
             pbar.update(self.n_envs * steps * self.k)
             _log_chunk(members, self.clock, chunk_losses, len(self.replay))
@@ -406,8 +406,8 @@ class _Loop:
 
     # --- set-up --------------------------------------------------------------------------
     def _resume_or_fit(self) -> bool:
-        tcfg, members = self.tcfg, self.members
-        resume = tcfg["resume"]
+        train, members = self.train, self.members
+        resume = train.resume
         found = _resume_points(members) if resume in ("auto", True) else [None] * self.k
         pairs = list(zip(members, found, strict=True))
         if resume is True and any(f is None for f in found):
@@ -428,11 +428,11 @@ class _Loop:
                 shared_scaling(members)
         self.stacked = StackedLAA([m.laa for m in members]).to(self.device)
         self.params = self.stacked.parameters_in_order()
-        self.optimizer = make_optimizer(_Params(self.params), tcfg)
-        self.replay = StackedReplay(self.k, int(tcfg["buffer_size"]), self.device)
+        self.optimizer = make_optimizer(_Params(self.params), train)
+        self.replay = StackedReplay(self.k, train.buffer_size, self.device)
         if resumed:
             _restore(found, members, self.stacked, self.optimizer, self.replay, self.env,
-                     self.policy_stream, tcfg)  # fmt: skip
+                     self.policy_stream, train)  # fmt: skip
             self.clock = _Clock(members[0].counters)
         for member in members:
             member.updates_at_round_start = member.counters.updates
@@ -455,7 +455,7 @@ class _Loop:
         return self.env.reset(td)
 
     def _collect(self, td, steps: int):
-        with_state = self.tcfg["replay_state"] == "stored"
+        with_state = self.train.replay_state == "stored"
         if self.env is None:
             return _collect_separate(self.members, self.stacked, td, steps, with_state,
                                      self.clock.segments)  # fmt: skip
@@ -464,10 +464,10 @@ class _Loop:
 
     # --- updates -----------------------------------------------------------------------
     def _update(self) -> torch.Tensor:
-        tcfg = self.tcfg
-        max_grad_norm = tcfg.get("max_grad_norm")
+        train = self.train
+        max_grad_norm = train.max_grad_norm
         return _update(self.members, self.stacked, self.params, self.optimizer, self.replay,
-                       self.template_loss, int(tcfg["batch_size"]), tcfg, self.clock,
+                       self.template_loss, train.batch_size, train, self.clock,
                        self.total_updates, max_grad_norm)  # fmt: skip
 
     # --- rounds, checkpoints -------------------------------------------------------------
@@ -478,7 +478,7 @@ class _Loop:
             if end and member.alive:
                 member.counters.round += 1
         if all(ended):
-            every = int(self.tcfg["checkpoint_every"])
+            every = self.train.checkpoint_every
             last = slot == self.plan.total_slots
             due = any(m.counters.round % every == 0 for m in self.members) if every > 0 else False
             if every > 0 and (due or last):
@@ -496,8 +496,8 @@ class _Loop:
     def _checkpoint(self, k: int, member: Member) -> None:
         laa = self.stacked.to_laa(k, member.laa)
         opt = StateDictOf(_member_optimizer_state(self.optimizer, k))
-        keep = bool(self.tcfg["save_buffer"])
-        buffer = StateDictOf(self.replay.member_state_dict(k, self.tcfg)) if keep else None
+        keep = self.train.save_buffer
+        buffer = StateDictOf(self.replay.member_state_dict(k, self.train)) if keep else None
         rng = _member_rng(member, self.env, self.policy_stream)
         payload = make_payload(member.cfg, laa, opt, buffer, member.counters, rng,
                                save_buffer=keep)  # fmt: skip
@@ -627,7 +627,7 @@ def _update(
     replay,
     template_loss,
     batch_size,
-    tcfg,
+    train,
     clock,
     total_updates,
     max_grad_norm,
@@ -647,7 +647,7 @@ def _update(
         elif member.alive:
             member.failure = _loss_check(member, values[k], clock.updates + 1)
     alive = torch.tensor([m.alive for m in members], device=losses.device)
-    set_lr(optimizer, scheduled_lr(tcfg, clock.updates, total_updates))
+    set_lr(optimizer, scheduled_lr(train, clock.updates, total_updates))
     optimizer.zero_grad(set_to_none=True)
     torch.where(alive, losses, torch.zeros_like(losses)).sum().backward()
     for p in params:  # weight_hh is off the graph with zero LSTM state: its gradient is 0
@@ -739,7 +739,7 @@ def _resume_points(members) -> list:
     return aligned
 
 
-def _restore(found, members, stacked, optimizer, replay, env, policy_stream, tcfg) -> None:
+def _restore(found, members, stacked, optimizer, replay, env, policy_stream, train) -> None:
     """Load every model's checkpoint into its slot (model, Adam rows, buffer row, streams)."""
     opt_state = optimizer.state_dict()
     stacked_state: dict[int, dict[str, list]] = {}
@@ -750,7 +750,7 @@ def _restore(found, members, stacked, optimizer, replay, env, policy_stream, tcf
             for name, v in s.items():
                 stacked_state.setdefault(int(i), {}).setdefault(name, []).append(v)
         if ckpt.get("buffer") is not None:
-            replay.load_member(k, ckpt["buffer"], tcfg)
+            replay.load_member(k, ckpt["buffer"], train)
         rng = ckpt["rng"]
         member.python_state, member.numpy_state = rng["python"], rng["numpy"]
         member.generator.set_state(rng["torch"])
@@ -774,4 +774,4 @@ def _restore(found, members, stacked, optimizer, replay, env, policy_stream, tcf
         }
     optimizer.load_state_dict({"state": state, "param_groups": opt_state["param_groups"]})
     for group in optimizer.param_groups:
-        group.update(lr=float(tcfg["lr"]), weight_decay=float(tcfg["weight_decay"]))
+        group.update(lr=train.lr, weight_decay=train.weight_decay)

@@ -54,9 +54,6 @@ from torchrl.modules import recurrent_mode as torchrl_recurrent_mode
 
 from laa_rl import keys
 
-#: the age layer's default age keys (an estimator accepts any key)
-AGE_KEYS = (keys.AGE, keys.NOISY_AGE)
-
 
 def state_key(out_key: NestedKey, name: str) -> NestedKey:
     """Tensordict key of the state entry ``name`` of the estimator writing ``out_key``

@@ -1,0 +1,261 @@
+"""The ``train`` section as a typed object that checks itself: :class:`TrainSettings`.
+
+Every rule of a ``train.*`` setting (its type, its range, the settings it depends on) is
+written here, once; a job builds ``TrainSettings.from_config(cfg.train)`` once and hands it
+down (:func:`laa_rl.train.train`, the episode plan, the builders of
+:mod:`laa_rl.factories`, the config checks of :mod:`laa_rl.validate`, the ensemble). The
+defaults live in ``conf/train/*.yaml`` only: a key the section lacks is an error naming it,
+and so is a key that is no setting. Every error names the setting as written, the value and
+what is allowed::
+
+    train.episodes=2.5 must be an integer >= 1
+    train.lr_min=0.1 must be a finite number >= 0 and <= 0.001 (train.lr=0.001: ...)
+
+Checks that combine the ``train`` section with another one (the episode plan against the
+network's mean age, the first mini-batch against the buffer it fills, per-env network
+lists) are the whole config's, in :mod:`laa_rl.validate`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+from omegaconf import DictConfig, OmegaConf
+
+from laa_rl.checks import (
+    check_choice,
+    check_finite_positive,
+    check_flag,
+    check_integer,
+    check_number,
+    closest,
+)
+
+REPLAY_MODES = ("transition", "sequence")
+REPLAY_STATES = ("stored", "zero")
+RESUME_MODES = ("auto", True, False)
+LR_SCHEDULES = ("constant", "cosine")
+LOSS_UNITS = ("measurement", "increment")
+LOSS_WEIGHTINGS = ("none", "hold", "age_power")
+#: the train settings that are flags (true/false); ``resume`` is ``auto`` or a flag
+TRAIN_FLAGS = ("enabled", "save_buffer", "progress")
+
+
+def carries_lstm_state(replay: Any, replay_state: Any) -> bool:
+    """Whether the LAA carries its LSTM state from slot to slot at test: always but under
+    transition replay from zero state (``train.replay=transition``,
+    ``train.replay_state=zero``), whose training never sees a carried state. The two
+    settings are checked (``ValueError`` naming the one out of its choices)."""
+    check_choice("train.replay_state", replay_state, REPLAY_STATES)
+    check_choice("train.replay", replay, REPLAY_MODES)
+    return not (replay == "transition" and replay_state == "zero")
+
+
+def check_snapshot_updates(milestones: Any) -> tuple[int, ...]:
+    """``train.snapshot_updates`` as gradient-step counts, each an integer >= 1, strictly
+    increasing (``null`` or ``[]``: none), else a ``ValueError`` naming it."""
+    if milestones is None:
+        return ()
+    if OmegaConf.is_config(milestones):
+        milestones = OmegaConf.to_container(milestones, resolve=True)
+    example = "e.g. [16000, 32000]"
+    if not isinstance(milestones, (list, tuple)):
+        raise ValueError(
+            f"train.snapshot_updates={milestones!r} must be a list of gradient-step counts, "
+            f"{example} ([] or null: no snapshots)"
+        )
+    counts = [check_integer(f"train.snapshot_updates[{i}]", u, 1) for i, u in enumerate(milestones)]
+    if any(a >= b for a, b in zip(counts, counts[1:], strict=False)):
+        raise ValueError(
+            f"train.snapshot_updates={list(milestones)} must be strictly increasing, {example}"
+        )
+    return tuple(counts)
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    """The ``train`` section (``conf/train/quick.yaml`` documents each setting), checked.
+
+    Built from a config with :meth:`from_config`; a variant with
+    ``dataclasses.replace(settings, lr=...)``, which checks again. The flags come out as
+    bools (``progress: no``, YAML 1.1's false and a string on the command line, is
+    ``False``), the integer settings as ints (``8.0`` is 8), ``snapshot_updates`` as a
+    tuple and ``optimizer`` as a plain dict.
+    """
+
+    enabled: bool
+    num_envs: int
+    episodes: int
+    episode_len: int
+    episode_len_mean_ages: float | None
+    episode_len_min: int | None
+    chunk_len: int
+    updates_per_step: float
+    batch_size: int
+    buffer_size: int
+    lr: float
+    lr_schedule: str
+    lr_min: float
+    weight_decay: float
+    optimizer: dict = field(hash=False)
+    max_grad_norm: float | None
+    loss_units: str
+    loss_weighting: str
+    loss_hold_power: float | None
+    loss_age_scale: float
+    loss_age_power: float
+    replay: str
+    replay_state: str
+    seq_len: int
+    burn_in: int
+    learning_starts: int
+    scaling_envs: int
+    scaling_warmup: int
+    checkpoint_every: int
+    save_buffer: bool
+    resume: str | bool
+    init_from: str | None
+    snapshot_updates: tuple[int, ...]
+    progress: bool
+
+    @classmethod
+    def from_config(cls, section: DictConfig | Mapping | TrainSettings) -> TrainSettings:
+        """The settings of a ``train`` section (resolved: ``episode_len_min`` defaults to
+        ``${system.min_train_episode_len}``); a ``TrainSettings`` is returned as it is.
+
+        ``ValueError`` naming a missing setting, one that is no setting (with the closest
+        name), or the first one out of its range."""
+        if isinstance(section, TrainSettings):
+            return section
+        if isinstance(section, DictConfig):
+            section = OmegaConf.to_container(section, resolve=True)
+        if not isinstance(section, Mapping):
+            raise ValueError(f"train={section!r} must be a mapping of the train settings")
+        names = [f.name for f in fields(cls)]
+        missing = [n for n in names if n not in section]
+        if missing:
+            raise ValueError(
+                f"train.{missing[0]} is missing from the train section (every train setting "
+                "is defined in conf/train/quick.yaml, which the other presets extend)"
+            )
+        unknown = sorted(str(k) for k in section if k not in names)
+        if unknown:
+            raise ValueError(f"train.{unknown[0]} is no train setting{closest(unknown[0], names)}")
+        return cls(**{n: section[n] for n in names})
+
+    def __post_init__(self) -> None:
+        def put(name: str, value: Any) -> None:
+            object.__setattr__(self, name, value)
+
+        for name in ("num_envs", "episodes", "episode_len", "chunk_len", "batch_size"):
+            put(name, check_integer(f"train.{name}", getattr(self, name), 1))
+        put("buffer_size", check_integer("train.buffer_size", self.buffer_size, 1))
+        put("scaling_envs", check_integer("train.scaling_envs", self.scaling_envs, 1))
+        put("scaling_warmup", check_integer("train.scaling_warmup", self.scaling_warmup, 2))
+        put("learning_starts", check_integer("train.learning_starts", self.learning_starts, 0))
+        every = check_integer("train.checkpoint_every", self.checkpoint_every, 0)
+        put("checkpoint_every", every)
+        put("seq_len", check_integer("train.seq_len", self.seq_len, 1))
+        put("burn_in", check_integer("train.burn_in", self.burn_in, 0))
+        self._check_episode_plan(put)
+        put("updates_per_step", check_number("train.updates_per_step", self.updates_per_step))
+        self._check_optimizer(put)
+        for name in TRAIN_FLAGS:
+            put(name, check_flag(f"train.{name}", getattr(self, name)))
+        if self.resume != "auto":
+            try:
+                put("resume", check_flag("train.resume", self.resume))
+            except ValueError:
+                raise ValueError(
+                    f"train.resume={self.resume!r} is not one of {RESUME_MODES}"
+                ) from None
+        if self.max_grad_norm is not None:
+            hint = " (or null: no clipping)"
+            norm = check_number("train.max_grad_norm", self.max_grad_norm, strict=True, hint=hint)
+            put("max_grad_norm", norm)
+        put("snapshot_updates", check_snapshot_updates(self.snapshot_updates))
+        self._check_loss(put)
+        self._check_replay()
+        if self.init_from is not None:
+            put("init_from", str(self.init_from))
+
+    def _check_episode_plan(self, put) -> None:
+        factor = self.episode_len_mean_ages
+        if factor is not None:
+            hint = " (or null: off)"
+            put(
+                "episode_len_mean_ages",
+                check_number("train.episode_len_mean_ages", factor, strict=True, hint=hint),
+            )
+        min_len = self.episode_len_min
+        integral = isinstance(min_len, (int, float)) and float(min_len).is_integer()
+        if min_len is not None and (isinstance(min_len, bool) or not integral or min_len < 1):
+            raise ValueError(
+                f"train.episode_len_min={min_len} must be an integer >= 1 (slots; or null: none)"
+            )
+        if min_len is not None:
+            put("episode_len_min", int(min_len))
+
+    def _check_optimizer(self, put) -> None:
+        lr = check_number("train.lr", self.lr, strict=True)
+        put("lr", lr)
+        put("weight_decay", check_number("train.weight_decay", self.weight_decay))
+        hint = f" (train.lr={lr:g}: the cosine schedule falls from train.lr to train.lr_min)"
+        put("lr_min", check_number("train.lr_min", self.lr_min, maximum=lr, hint=hint))
+        check_choice("train.lr_schedule", self.lr_schedule, LR_SCHEDULES)
+        spec = self.optimizer
+        if OmegaConf.is_config(spec):
+            spec = OmegaConf.to_container(spec, resolve=True)
+        if not isinstance(spec, Mapping) or not isinstance(spec.get("_target_"), str):
+            raise ValueError(
+                f"train.optimizer={spec!r} must be a _target_ mapping, e.g. "
+                "{_target_: torch.optim.AdamW, _partial_: true}"
+            )
+        put("optimizer", dict(spec))
+
+    def _check_loss(self, put) -> None:
+        check_choice("train.loss_units", self.loss_units, LOSS_UNITS)
+        check_choice("train.loss_weighting", self.loss_weighting, LOSS_WEIGHTINGS)
+        power = self.loss_hold_power
+        if power is not None:
+            numeric = isinstance(power, (int, float)) and not isinstance(power, bool)
+            if not (numeric and 0 < power <= 1):  # NaN fails both comparisons
+                raise ValueError(f"train.loss_hold_power={power!r} must be in (0, 1] (or null: 1)")
+            put("loss_hold_power", float(power))
+        put("loss_age_scale", check_finite_positive("train.loss_age_scale", self.loss_age_scale))
+        put("loss_age_power", check_finite_positive("train.loss_age_power", self.loss_age_power))
+
+    def _check_replay(self) -> None:
+        carries_lstm_state(self.replay, self.replay_state)
+        if self.replay == "sequence" and not (0 <= self.burn_in < self.seq_len <= self.chunk_len):
+            raise ValueError(
+                f"need 0 <= train.burn_in ({self.burn_in}) < train.seq_len ({self.seq_len}) "
+                f"<= train.chunk_len ({self.chunk_len})"
+            )
+
+    # ------------------------------------------------------------------ derived
+    @property
+    def rounds(self) -> int:
+        """``ceil(episodes / num_envs)``: the rounds of N episodes, before the episode plan
+        (:func:`laa_rl.episodes.episode_plan`) lengthens episodes."""
+        return -(-self.episodes // self.num_envs)
+
+    @property
+    def carry_lstm_state(self) -> bool:
+        """:func:`carries_lstm_state` of ``replay`` and ``replay_state``."""
+        return carries_lstm_state(self.replay, self.replay_state)
+
+    @property
+    def keeps_lstm_state(self) -> bool:
+        """Whether an experience stores the LSTM state it was collected with (sequence
+        replay or ``replay_state=stored`` read it)."""
+        return self.replay == "sequence" or self.replay_state == "stored"
+
+    def as_dict(self) -> dict[str, Any]:
+        """The settings as a plain dict (``snapshot_updates`` a list), as YAML writes them."""
+        out = dataclasses.asdict(self)
+        out["snapshot_updates"] = list(self.snapshot_updates)
+        return out
