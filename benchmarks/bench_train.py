@@ -30,9 +30,11 @@ import io
 import json
 import pstats
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import torch
+from hydra import compose, initialize_config_dir
 from tensordict.nn import TensorDictSequential
 from torchrl.envs.utils import RandomPolicy, step_mdp
 
@@ -41,6 +43,7 @@ from laa_rl.estimators.laa import LAA
 from laa_rl.factories import make_replay_buffer
 from laa_rl.losses import sequence_loss, transition_loss
 from laa_rl.network.queue import FCFSQueue
+from laa_rl.settings import TrainSettings
 from laa_rl.systems.linear_vehicle import linear_vehicle_step
 from laa_rl.train import experiences
 
@@ -59,6 +62,14 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--profile", choices=["none", "cprofile", "torch"], default="none")
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
     return ap.parse_args(argv)
+
+
+def train_settings(**changes) -> TrainSettings:
+    """The quick preset's train settings (``conf/train/quick.yaml``) with ``changes``."""
+    conf = Path(__file__).resolve().parents[1] / "conf"
+    with initialize_config_dir(config_dir=str(conf), version_base="1.3"):
+        cfg = compose(config_name="config")
+    return replace(TrainSettings.from_config(cfg.train), **changes)
 
 
 def best_rate(fn, work: float, repeats: int) -> float:
@@ -83,8 +94,9 @@ def torchrl_pipeline(args):
     laa = LAA(6, 4, invariant_components=[0, 1])
     env.append_transform(laa.make_tensordict_primer())
     policy = TensorDictSequential(laa, RandomPolicy(env.action_spec))
-    tcfg = {"buffer_size": 1_000_000, "replay": "transition", "batch_size": args.batch_size}
-    buffer = make_replay_buffer(tcfg)
+    buffer = make_replay_buffer(
+        train_settings(buffer_size=1_000_000, replay="transition", batch_size=args.batch_size)
+    )
     state = {"td": env.reset(), "segments": 0}
 
     def collect(chunks: int) -> None:
@@ -290,14 +302,14 @@ def main(argv: list[str] | None = None) -> dict:
     )
 
     seq_buffer = make_replay_buffer(
-        {
-            "buffer_size": 1_000_000,
-            "replay": "sequence",
-            "batch_size": args.batch_size,
-            "seq_len": 32,
-            "burn_in": 8,
-            "chunk_len": args.chunk_len,
-        }
+        train_settings(
+            buffer_size=1_000_000,
+            replay="sequence",
+            batch_size=args.batch_size,
+            seq_len=32,
+            burn_in=8,
+            chunk_len=args.chunk_len,
+        )
     )
     seq_buffer.extend(stored)
 

@@ -261,16 +261,20 @@ def test_a_checkpoint_config_from_before_system_targets_resumes_as_the_same_mode
 
 
 def test_the_optimizer_is_a_partial_target_completed_with_lr_and_weight_decay():
+    from dataclasses import replace
+
     from laa_rl.factories import make_optimizer
+    from laa_rl.settings import TrainSettings
 
     model = torch.nn.Linear(3, 2)
-    tcfg = dict(_compose().train)
-    adam = make_optimizer(model, tcfg)
+    settings = TrainSettings.from_config(_compose().train)
+    adam = make_optimizer(model, settings)
     assert type(adam) is torch.optim.Adam
-    assert adam.defaults["lr"] == tcfg["lr"] and adam.defaults["weight_decay"] == 1e-3
-    tcfg["optimizer"] = {"_target_": "torch.optim.AdamW", "_partial_": True, "amsgrad": True}
-    adamw = make_optimizer(model, tcfg)
+    assert adam.defaults["lr"] == settings.lr and adam.defaults["weight_decay"] == 1e-3
+    adamw_spec = {"_target_": "torch.optim.AdamW", "_partial_": True, "amsgrad": True}
+    adamw = make_optimizer(model, replace(settings, optimizer=adamw_spec))
     assert type(adamw) is torch.optim.AdamW and adamw.defaults["amsgrad"] is True
-    tcfg["optimizer"] = {"_target_": "torch.nn.Linear", "_partial_": True}
+    linear = {"_target_": "torch.nn.Linear", "_partial_": True}
+    not_an_optimizer = replace(settings, optimizer=linear)
     with pytest.raises(ValueError, match=r"^train.optimizer._target_='torch.nn.Linear'"):
-        make_optimizer(model, tcfg)
+        make_optimizer(model, not_an_optimizer)

@@ -18,6 +18,7 @@ from laa_rl.ensemble.replay import StackedReplay
 from laa_rl.estimators.laa import LAA
 from laa_rl.factories import make_replay_buffer
 from laa_rl.losses import make_loss_fn
+from laa_rl.settings import TrainSettings
 from laa_rl.train import DivergedError, NonFiniteLossError, TrainResult, train
 
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
@@ -65,8 +66,14 @@ def test_the_batched_step_loss_and_gradients_are_each_lone_models(carry):
         ref = laa.step(prev[i], y_tilde[i], age[i], h[i], c[i])
         for got, want in zip((est[i], h1[i], c1[i]), ref, strict=True):
             torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
-    tcfg = {"loss_units": "increment", "loss_weighting": "hold", "loss_hold_power": None}
-    tcfg.update(replay="transition", replay_state="stored" if carry else "zero")
+    tcfg = replace(
+        TrainSettings.from_config(cfg_of().train),
+        loss_units="increment",
+        loss_weighting="hold",
+        loss_hold_power=None,
+        replay="transition",
+        replay_state="stored" if carry else "zero",
+    )
     batch = TensorDict(
         prev=prev, y_tilde=y_tilde, age=age, h=h, c=c, loss_age=age[..., :1],
         target=torch.randn(k, b, 4, generator=gen), batch_size=[k, b],
@@ -103,7 +110,9 @@ def test_export_is_exactly_a_lone_laas_state_dict():
 def test_the_replay_rows_are_lone_buffers():
     """Model k's row, exported, is the buffer a lone run builds from the same writes
     (including the wrap-around), and reads back."""
-    tcfg = {"buffer_size": 7, "replay": "transition", "batch_size": 4}
+    tcfg = replace(
+        TrainSettings.from_config(cfg_of().train), buffer_size=7, replay="transition", batch_size=4
+    )
     replay, lone = StackedReplay(2, 7), [make_replay_buffer(tcfg) for _ in range(2)]
     for chunk in range(3):  # 3 x 4 writes into 7 cells
         data = TensorDict(x=torch.arange(8.0).reshape(2, 4) + 10 * chunk, batch_size=[2, 4])

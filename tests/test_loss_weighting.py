@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -15,6 +16,7 @@ from laa_rl.episodes import episode_plan, scaling_rollout
 from laa_rl.estimators.laa import AGE_GRID_SIZE, AGE_GRID_STEP, LAA, fit_hold_error
 from laa_rl.factories import make_laa
 from laa_rl.losses import make_loss_fn, make_loss_reduction
+from laa_rl.settings import TrainSettings
 
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
 
@@ -224,11 +226,18 @@ def test_scales_do_not_depend_on_the_preset_and_little_on_the_seed(network, max_
     ],
 )
 def test_episodes_grow_with_the_mean_age_at_constant_frames(p, q, plan):
-    tcfg = {"episode_len": 1000, "episodes": 512, "num_envs": 128, "episode_len_mean_ages": 8}
+    tcfg = _quick_plan()
     network = {"mode": "fixed", "p": p, "q": q}
     assert episode_plan(tcfg, network) == plan
-    assert episode_plan({**tcfg, "episode_len_mean_ages": None}, network) == (1000, 4)
+    assert episode_plan(replace(tcfg, episode_len_mean_ages=None), network) == (1000, 4)
     assert episode_plan(tcfg, {"mode": "varying"}) == (1000, 4)
+
+
+def _quick_plan() -> TrainSettings:
+    """The quick preset's plan: 512 episodes of 1000 slots, 128 at a time, 8 mean ages."""
+    settings = TrainSettings.from_config(cfg_of().train)
+    assert (settings.episode_len, settings.episodes, settings.num_envs) == (1000, 512, 128)
+    return replace(settings, episode_len_mean_ages=8, episode_len_min=None)
 
 
 @pytest.mark.parametrize(
@@ -243,8 +252,7 @@ def test_episodes_grow_with_the_mean_age_at_constant_frames(p, q, plan):
     ],
 )
 def test_a_minimum_episode_length_lengthens_episodes_at_constant_frames(network, min_len, plan):
-    tcfg = {"episode_len": 1000, "episodes": 512, "num_envs": 128, "episode_len_mean_ages": 8}
-    assert episode_plan({**tcfg, "episode_len_min": min_len}, network) == plan
+    assert episode_plan(replace(_quick_plan(), episode_len_min=min_len), network) == plan
 
 
 @pytest.mark.parametrize(

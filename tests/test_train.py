@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +16,9 @@ from tensordict import TensorDict
 import laa_rl.train as train_mod
 from laa_rl.checkpoint import load_model
 from laa_rl.evaluate import evaluate_config
-from laa_rl.factories import make_laa
+from laa_rl.factories import make_laa, scheduled_lr
+from laa_rl.losses import make_loss_fn
+from laa_rl.settings import TrainSettings
 from laa_rl.train import NonFiniteLossError, train
 
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
@@ -156,9 +159,9 @@ def test_transition_loss_in_both_units_equals_the_hand_formula():
         [2],
     )
     # errors est - target: [0, -2, 0, -1] (sum of squares 5) and [2, -1, 2, 1] (10): mean 7.5
-    tcfg = {**cfg.train, "loss_weighting": "none"}
-    measured = train_mod.make_loss_fn(laa, {**tcfg, "loss_units": "measurement"})(batch)
-    scaled = train_mod.make_loss_fn(laa, {**tcfg, "loss_units": "increment"})(batch)
+    settings = replace(TrainSettings.from_config(cfg.train), loss_weighting="none")
+    measured = make_loss_fn(laa, replace(settings, loss_units="measurement"))(batch)
+    scaled = make_loss_fn(laa, replace(settings, loss_units="increment"))(batch)
     torch.testing.assert_close(measured, torch.tensor(7.5))
     # increment units: divided by mean(delta_scale^2) = (4 + 4 + 0.25 + 0.25) / 4 = 2.125
     torch.testing.assert_close(scaled, torch.tensor(7.5 / 2.125))
@@ -184,19 +187,20 @@ def test_gradient_clipping_bounds_every_step(tmp_path, monkeypatch):
 
 
 def test_cosine_schedule_against_the_closed_form():
-    tcfg = {"lr": 1e-3, "lr_min": 1e-4, "lr_schedule": "cosine"}
+    base = TrainSettings.from_config(cfg_of().train)
+    settings = replace(base, lr=1e-3, lr_min=1e-4, lr_schedule="cosine")
     # lr_min + (lr - lr_min) (1 + cos(pi k / K)) / 2 with K = 8, by hand
     expected = {0: 1e-3, 2: 1e-4 + 9e-4 * (1 + math.sqrt(0.5)) / 2, 4: 5.5e-4, 8: 1e-4, 20: 1e-4}
     for update, lr in expected.items():
-        assert train_mod.scheduled_lr(tcfg, update, 8) == pytest.approx(lr, rel=1e-12)
+        assert scheduled_lr(settings, update, 8) == pytest.approx(lr, rel=1e-12)
     # a plan of one step (or none) still starts at lr and ends at lr_min
-    assert train_mod.scheduled_lr(tcfg, 0, 1) == pytest.approx(1e-3, rel=1e-12)
-    assert train_mod.scheduled_lr(tcfg, 1, 1) == pytest.approx(1e-4, rel=1e-12)
-    assert train_mod.scheduled_lr(tcfg, 1, 0) == pytest.approx(1e-4, rel=1e-12)
-    constant = {"lr": 3e-4, "lr_schedule": "constant"}
-    assert {train_mod.scheduled_lr(constant, k, 8) for k in (0, 5, 99)} == {3e-4}
+    assert scheduled_lr(settings, 0, 1) == pytest.approx(1e-3, rel=1e-12)
+    assert scheduled_lr(settings, 1, 1) == pytest.approx(1e-4, rel=1e-12)
+    assert scheduled_lr(settings, 1, 0) == pytest.approx(1e-4, rel=1e-12)
+    constant = replace(base, lr=3e-4, lr_min=0.0, lr_schedule="constant")
+    assert {scheduled_lr(constant, k, 8) for k in (0, 5, 99)} == {3e-4}
     with pytest.raises(ValueError, match="lr_schedule='linear'"):
-        train_mod.scheduled_lr({"lr": 1e-3, "lr_schedule": "linear"}, 0, 8)
+        replace(base, lr_schedule="linear")
 
 
 def test_every_gradient_step_uses_the_scheduled_learning_rate(tmp_path, monkeypatch):
