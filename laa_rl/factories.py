@@ -64,32 +64,72 @@ def system_dims(env: EnvBase) -> tuple[int, int]:
         layer = layer.base_env
 
 
+#: the estimator of a stored config written before ``estimator._target_`` (all of them were
+#: the LAA): a checkpoint's config cannot be edited as conf/ can, so it is read as written
+PRE_TARGET_ESTIMATOR = "laa_rl.estimators.LAA"
+
+
 def make_laa(cfg: DictConfig, measurement_dim: int, target_dim: int) -> LAA:
-    """The LAA of ``cfg.estimator`` for a system with these dims.
+    """The estimator of ``cfg.estimator`` (the LAA or a variant of it) for a system with
+    these dims.
+
+    The section is a ``_target_`` (``conf/estimator/laa.yaml``: ``laa_rl.estimators.LAA``
+    with ``_partial_: true``; ``name`` is its label, not an argument), called with its own
+    keys and completed with what the run knows, for each name its signature takes (all of
+    them for a ``**kwargs``) that the section does not give itself: ``measurement_dim`` and
+    ``target_dim``, the system's ``angle_components`` and ``invariant_components``, and
+    ``carry_lstm_state`` (the train section's replay,
+    :func:`laa_rl.settings.carries_lstm_state`). It must build an :class:`LAA` (a
+    subclass is a variant: training and the checkpoints use the LAA's interface).
 
     Every setting is read from the config as composed (``conf/estimator/*.yaml``,
     ``conf/system/*.yaml``, ``conf/train/*.yaml``: the defaults live there only); a missing
     key is an error. A checkpoint's stored config gets the settings added after it was
-    written from :data:`laa_rl.evaluate.CHECKPOINT_BACKFILL`.
+    written from :data:`laa_rl.evaluate.CHECKPOINT_BACKFILL` (and, written before
+    ``estimator._target_``, :data:`PRE_TARGET_ESTIMATOR`).
     """
-    est = cfg.estimator
-    carry = carries_lstm_state(cfg.train.replay, cfg.train.replay_state)
-    return LAA(
-        measurement_dim,
-        target_dim,
-        use_age=check_flag("estimator.use_age", est.use_age),
-        age_key=str(est.age_key),
-        hidden_size=check_integer("estimator.hidden_size", est.hidden_size, 1),
-        parameterisation=str(est.parameterisation),
-        feature_scale=_opt_list(est["feature_scale"]),
-        delta_scale=_opt_list(est["delta_scale"]),
-        angle_components=list(cfg.system.get("angle_components") or []),
-        invariant_components=list(cfg.system.get("invariant_components") or []),
-        age_transform=str(est.age_transform),
-        age_scale=float(est.age_scale),
-        carry_lstm_state=carry,
-        increment_scale=str(est["increment_scale"]),
-    )
+    from hydra.utils import instantiate
+
+    spec = {k: v for k, v in config_dict(cfg.estimator).items() if k != "name"}
+    target = spec.setdefault("_target_", PRE_TARGET_ESTIMATOR)
+    if not isinstance(target, str) or not target:
+        raise ValueError(f"estimator._target_={target!r} must name an LAA class or factory")
+    if "use_age" in spec:
+        spec["use_age"] = check_flag("estimator.use_age", spec["use_age"])
+    if "hidden_size" in spec:
+        spec["hidden_size"] = check_integer("estimator.hidden_size", spec["hidden_size"], 1)
+    for name in ("feature_scale", "delta_scale"):
+        if name in spec:
+            spec[name] = _opt_list(spec[name])
+    run_knows = {
+        "measurement_dim": measurement_dim,
+        "target_dim": target_dim,
+        "angle_components": list(cfg.system.get("angle_components") or []),
+        "invariant_components": list(cfg.system.get("invariant_components") or []),
+        "carry_lstm_state": carries_lstm_state(cfg.train.replay, cfg.train.replay_state),
+    }
+    try:
+        partial = instantiate({**spec, "_partial_": True, "_convert_": "all"})
+        laa = partial(**_taken(partial, run_knows))
+    except Exception as err:
+        raise ValueError(f"estimator._target_={target!r}: {type(err).__name__}: {err}") from err
+    if not isinstance(laa, LAA):
+        raise ValueError(
+            f"estimator._target_={target!r} built a {type(laa).__name__}, not an LAA "
+            "(laa_rl.estimators.LAA or a subclass of it)"
+        )
+    return laa
+
+
+def _taken(partial: Any, offered: Mapping[str, Any]) -> dict[str, Any]:
+    """The entries of ``offered`` that a ``functools.partial``'s callable takes (by name,
+    or all of them for a ``**kwargs``) and its keywords do not give already."""
+    func = partial.func
+    init = func.__init__ if isinstance(func, type) else func
+    params = inspect.signature(init).parameters
+    takes_all = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
+    given = set(partial.keywords)
+    return {k: v for k, v in offered.items() if k not in given and (k in params or takes_all)}
 
 
 # --------------------------------------------------------------------------- controls

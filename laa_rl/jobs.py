@@ -56,7 +56,7 @@ from laa_rl.checkpoint import (
 from laa_rl.envs import with_system_target
 from laa_rl.error_by_age import write_error_by_age
 from laa_rl.evaluate import config_for_checkpoint, evaluate_config
-from laa_rl.factories import make_laa, make_run_env, system_dims
+from laa_rl.factories import PRE_TARGET_ESTIMATOR, make_laa, make_run_env, system_dims
 from laa_rl.rundir import (
     EVALUATIONS_DIR,
     METRICS_NAME,
@@ -79,11 +79,14 @@ log = logging.getLogger(__name__)
 
 #: what a checkpoint's stored config lacks when it was written before a section had the
 #: setting, as the run that wrote it behaved: the optimizer (Adam, before
-#: ``train.optimizer``) and the controls (TorchRL's ``RandomPolicy``, before ``policy``).
-#: Not defaults: the history of the configs, so an old run's rerun is not refused
+#: ``train.optimizer``), the controls (TorchRL's ``RandomPolicy``, before ``policy``) and
+#: the estimator's class (the LAA, before ``estimator._target_``). Not defaults: the
+#: history of the configs, so an old run's rerun is not refused
 STORED_CONFIG_BACKFILL = {
     ("train", "optimizer"): {"_target_": "torch.optim.Adam", "_partial_": True},
     ("policy",): {"_target_": "torchrl.envs.utils.RandomPolicy"},
+    ("estimator", "_target_"): PRE_TARGET_ESTIMATOR,
+    ("estimator", "_partial_"): True,
 }
 
 
@@ -340,7 +343,7 @@ def backfill_stored_config(stored: Mapping) -> dict:
             node[parent] = node = dict(node[parent])
         else:
             if name not in node:
-                node[name] = dict(value)
+                node[name] = dict(value) if isinstance(value, Mapping) else value
     return stored
 
 

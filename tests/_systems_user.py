@@ -7,6 +7,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from laa_rl.estimators.laa import LAA
 from laa_rl.estimators.simple import HoldEstimator
 
 
@@ -105,3 +106,16 @@ class ScaledHold(HoldEstimator):
 
     def _filter_sequence(self, inputs):
         return self.gain * super()._filter_sequence(inputs)
+
+
+class TaggedLAA(LAA):
+    """A variant of the LAA of the user's: the LAA with one more setting, ``tag``.
+
+    laa-rl builds it from ``conf/estimator``-style YAML (``_target_: _systems_user.TaggedLAA``,
+    ``_partial_: true``), completing it with the dims, the system's components and
+    ``carry_lstm_state``; ``clone`` (the evaluation's copies) keeps the tag."""
+
+    def __init__(self, measurement_dim: int, target_dim: int, *, tag: str = "", **options):
+        super().__init__(measurement_dim, target_dim, **options)
+        self.tag = tag
+        self.init_kwargs = {**self.init_kwargs, "tag": tag}

@@ -13,6 +13,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from omegaconf import OmegaConf
 from torchrl.envs.utils import RandomPolicy
 
 from laa_rl.envs import make_env, make_system
@@ -203,19 +204,22 @@ def test_a_policy_that_cannot_drive_the_system_is_refused_before_any_work(tmp_pa
     assert not (tmp_path / "run").exists() or not any((tmp_path / "run").iterdir())
 
 
-def test_a_system_a_baseline_and_a_policy_from_tests_only_run_through_the_job(tmp_path):
-    """Nothing under laa_rl/ names them: the system, the policy and the baseline are the
-    user's classes in tests/, each a _target_ of the config."""
-    from omegaconf import OmegaConf, open_dict
+def test_a_system_a_baseline_a_policy_and_an_estimator_from_tests_only_run_through_the_job(
+    tmp_path,
+):
+    """Nothing under laa_rl/ names them: each is a YAML file in tests/conf/ (on Hydra's
+    search path, as a user's --config-dir) and a class of tests/_systems_user.py, composed
+    by its _target_ as conf/'s own are."""
+    from laa_rl.jobs import checkpoint_config, model_from_checkpoint, run
 
-    from laa_rl.jobs import run
-
-    cfg = _compose("eval.num_episodes=4", "eval.episode_len=30")
-    with open_dict(cfg):
-        cfg.system = OmegaConf.create({"_target_": f"{USER}.UnbatchedDrift", "step_size": 0.2})
-        cfg.policy = OmegaConf.create({"_target_": f"{USER}.ConstantPolicy", "value": 0.5})
-        scaled = {"_target_": f"{USER}.ScaledHold", "_partial_": True, "gain": 2.0}
-        cfg.eval.baselines = OmegaConf.create(["hold", {"name": "twice", **scaled}])
+    cfg = _compose(
+        f"hydra.searchpath=[file://{Path(__file__).parent / 'conf'}]",
+        "system=drift",
+        "policy=constant",
+        "estimator=tagged_laa",
+        "eval.num_episodes=4",
+        "eval.episode_len=30",
+    )
     metrics = run(cfg, tmp_path / "run")
     scores = metrics["settings"][0]["estimators"]
     assert set(scores) == {"laa", "hold", "twice"}
@@ -223,12 +227,20 @@ def test_a_system_a_baseline_and_a_policy_from_tests_only_run_through_the_job(tm
     # the scaled hold on the same episodes: 2 y~ - x = (y~ - x) + y~, so its error differs
     # from hold's exactly where y~ is not zero; under u = 0.5 the drift leaves zero
     assert scores["twice"]["rmse_total"] > scores["hold"]["rmse_total"]
+    # the controls are recorded with the model (model-defining: a rerun may not change them)
+    recorded = OmegaConf.load(tmp_path / "run" / ".hydra" / "config.yaml")
+    assert recorded.policy == {"_target_": f"{USER}.ConstantPolicy", "value": 0.5}
+    # the trained model is the user's LAA variant, its own setting and the YAML's cell kept
+    evaluated, ckpt = checkpoint_config(
+        _compose("train.enabled=false", f"eval.checkpoint={tmp_path / 'run'}")
+    )
+    laa = model_from_checkpoint(evaluated, ckpt)
+    assert type(laa).__name__ == "TaggedLAA" and laa.tag == "from-tests"
+    assert laa.hidden_size == 16 and laa.clone(out_key="x").tag == "from-tests"
 
 
 def test_a_partial_filter_target_is_completed_with_the_keys_and_the_systems_model():
     """The issue's own example: the UKF with held control as a _target_ equals ukf_held."""
-    from omegaconf import OmegaConf
-
     from laa_rl.factories import make_baseline
 
     system = OmegaConf.to_container(OmegaConf.load(ROOT / "conf" / "system" / "cartpole.yaml"))
@@ -247,8 +259,6 @@ def test_a_partial_filter_target_is_completed_with_the_keys_and_the_systems_mode
 
 
 def test_a_checkpoint_config_from_before_system_targets_resumes_as_the_same_model():
-    from omegaconf import OmegaConf
-
     from laa_rl.envs import with_system_target
     from laa_rl.rundir import changed_settings
 

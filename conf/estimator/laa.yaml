@@ -1,4 +1,9 @@
 # LAA (paper section IV): LSTM(64) -> FC1(64, ReLU) -> FC2(target_dim).
+# A _target_ like every part a user may swap (a variant: a subclass of the LAA), completed by
+# laa-rl with the dims, the system's angle and invariant components and the replay's
+# carry_lstm_state (laa_rl.factories.make_laa).
+_target_: laa_rl.estimators.LAA
+_partial_: true
 name: laa
 hidden_size: 64
 use_age: true            # false: the paper's No-Age ablation
