@@ -366,3 +366,44 @@ def test_a_bad_divergence_factor_is_refused_before_any_work(tmp_path, override):
     with pytest.raises(ValueError, match=rf"{override.split('=')[0]}=.* must be a number > 1"):
         jobs.run(cfg_of(override), tmp_path / "run")
     assert not (tmp_path / "run").exists()
+
+
+# --------------------------------------------------------------------------- the controls
+def test_rerun_under_other_controls_is_refused_naming_the_policy(finished, monkeypatch):
+    """The policy drives the training data, so it defines the model as the system does."""
+    monkeypatch.syspath_prepend(str(ROOT / "tests"))  # _systems_user.ConstantPolicy
+    record = (finished / ".hydra" / "config.yaml").read_text()
+    cfg = cfg_of("logger.backend=none", "policy._target_=_systems_user.ConstantPolicy")
+    with pytest.raises(ConfigChangedError) as err:
+        jobs.run(cfg, finished)
+    assert (
+        "policy._target_: 'torchrl.envs.utils.RandomPolicy' (run directory), "
+        "'_systems_user.ConstantPolicy' (this command)"
+    ) in str(err.value)
+    assert (finished / ".hydra" / "config.yaml").read_text() == record
+
+
+def test_evaluating_a_checkpoint_under_other_controls_is_refused(finished, tmp_path):
+    overrides = ["+experiment=evaluate", f"checkpoint={finished}"]
+    overrides += ["policy._target_=_systems_user.ConstantPolicy"]
+    with pytest.raises(ConfigChangedError, match=r"policy._target_: 'torchrl.envs.utils.Random"):
+        jobs.run(cfg_of(*overrides), tmp_path / "eval", overrides=overrides)
+    assert not (tmp_path / "eval").exists()
+
+
+def test_a_stored_config_from_before_policy_and_estimator_targets_is_the_same_model():
+    """A checkpoint written before the policy section, estimator._target_ and
+    train.optimizer ran RandomPolicy, the LAA and Adam: read so, its rerun changes nothing."""
+    cfg = cfg_of()
+    old = OmegaConf.to_container(cfg, resolve=True)
+    del old["policy"], old["estimator"]["_target_"], old["estimator"]["_partial_"]
+    del old["train"]["optimizer"]
+    assert {c[0] for c in changed_settings(old, cfg)} == {
+        "policy._target_",
+        "estimator._target_",
+        "estimator._partial_",
+        "train.optimizer._target_",
+        "train.optimizer._partial_",
+    }
+    assert changed_settings(jobs.backfill_stored_config(old), cfg) == []
+    assert "optimizer" not in old["train"]  # the stored config itself is left as it was

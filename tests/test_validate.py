@@ -392,3 +392,33 @@ def test_a_read_only_run_directory_is_refused(tmp_path):
 def test_a_bad_cartpole_parameter_names_itself():
     with pytest.raises(ValueError, match=r": gravity must be a finite number, got 'g'$"):
         validate_config(cfg_of("system=cartpole", "system.env.gravity=g"))
+
+
+# --------------------------------------------------------------------------- TrainSettings
+def test_train_settings_are_the_train_section_checked_once():
+    """The section as typed values: flags as bools, 8.0 as 8, the snapshots a tuple; a
+    variant by dataclasses.replace is checked again."""
+    from dataclasses import replace
+
+    from laa_rl.settings import TrainSettings
+
+    cfg = cfg_of("train.progress=no", "train.num_envs=8.0", "train.snapshot_updates=[3,9]")
+    settings = TrainSettings.from_config(cfg.train)
+    assert settings.progress is False and settings.enabled is True
+    assert settings.num_envs == 8 and type(settings.num_envs) is int
+    assert settings.snapshot_updates == (3, 9)
+    assert settings.rounds == -(-int(cfg.train.episodes) // 8)  # ceil(episodes / num_envs)
+    assert TrainSettings.from_config(settings) is settings
+    with pytest.raises(ValueError, match=r"^train.lr=0 must be a finite number > 0"):
+        replace(settings, lr=0)
+
+
+def test_train_settings_name_a_missing_or_unknown_setting():
+    from laa_rl.settings import TrainSettings
+
+    section = OmegaConf.to_container(cfg_of().train, resolve=True)
+    missing = {k: v for k, v in section.items() if k != "lr_min"}
+    with pytest.raises(ValueError, match=r"^train.lr_min is missing from the train section"):
+        TrainSettings.from_config(missing)
+    with pytest.raises(ValueError, match=r"^train.lrr is no train setting; did you mean 'lr'"):
+        TrainSettings.from_config({**section, "lrr": 0.5})
