@@ -239,7 +239,7 @@ def start_clean(cfg: DictConfig, run_dir: Path) -> DictConfig:
     if not (resume is False or (resume == "auto" and not has_checkpoint)):
         return cfg
     moved = set_aside_previous_run(run_dir)
-    init_from = cfg.train.get("init_from")
+    init_from = cfg.train.init_from
     if moved is not None and init_from:
         source = Path(str(init_from)).resolve()
         if source.is_relative_to(run_dir.resolve()) and not source.exists():

@@ -162,7 +162,7 @@ def unbatchable_reason(cfg: DictConfig) -> str | None:
         return "it evaluates a checkpoint (train.enabled=false): nothing to train"
     if cfg.train.replay != "transition":
         return f"train.replay={cfg.train.replay!r}: the ensemble replays transitions only"
-    if cfg.train.get("init_from"):
+    if cfg.train.init_from:
         return "train.init_from is set: it starts from its own checkpoint"
     return None
 
@@ -233,7 +233,7 @@ class Plan:
 
 def make_plan(cfgs: Sequence[DictConfig]) -> Plan:
     """The :class:`Plan` of configs that :func:`check_batchable` accepts."""
-    plans = [episode_plan(config_dict(c.train), config_dict(c.network)) for c in cfgs]
+    plans = [episode_plan(c.train, config_dict(c.network)) for c in cfgs]
     lens, rounds = [p[0] for p in plans], [p[1] for p in plans]
     chunk_len = int(cfgs[0].train.chunk_len)
     if len(set(lens)) == 1:
@@ -246,8 +246,9 @@ def make_plan(cfgs: Sequence[DictConfig]) -> Plan:
 def _plan_key(cfg: DictConfig) -> tuple:
     """What of the episode plan must agree across an ensemble: the total slots and, unless
     ``chunk_len`` divides the episodes, their length."""
-    length, rounds = episode_plan(config_dict(cfg.train), config_dict(cfg.network))
-    aligned = length % int(cfg.train.chunk_len) == 0
+    train = TrainSettings.from_config(cfg.train)
+    length, rounds = episode_plan(train, config_dict(cfg.network))
+    aligned = length % train.chunk_len == 0
     return (length * rounds, "chunk_len divides the episodes" if aligned else length)
 
 
@@ -268,8 +269,8 @@ def train_ensemble(
     if len(cfgs) != len(run_dirs) or not cfgs:
         raise ValueError(f"need one run directory per config, got {len(cfgs)} and {len(run_dirs)}")
     check_batchable(cfgs)
-    # each member's train section checks itself; batch_key made them equal
-    train = [TrainSettings.from_config(cfg.train) for cfg in cfgs][0]
+    settings = [TrainSettings.from_config(cfg.train) for cfg in cfgs]  # each checks itself
+    train = settings[0]  # check_batchable made them equal
     plan = make_plan(cfgs)
     with torch.random.fork_rng(devices=[]):
         saved_python, saved_numpy = random.getstate(), np.random.get_state()  # noqa: NPY002
