@@ -146,10 +146,12 @@ class TrainSettings:
             raise ValueError(f"train.{unknown[0]} is no train setting{closest(unknown[0], names)}")
         return cls(**{n: section[n] for n in names})
 
-    def __post_init__(self) -> None:
-        def put(name: str, value: Any) -> None:
-            object.__setattr__(self, name, value)
+    def _put(self, name: str, value: Any) -> None:
+        """Set a field of the frozen instance to its checked, normalised value."""
+        object.__setattr__(self, name, value)
 
+    def __post_init__(self) -> None:
+        put = self._put
         for name in ("num_envs", "episodes", "episode_len", "chunk_len", "batch_size"):
             put(name, check_integer(f"train.{name}", getattr(self, name), 1))
         put("buffer_size", check_integer("train.buffer_size", self.buffer_size, 1))
@@ -160,9 +162,9 @@ class TrainSettings:
         put("checkpoint_every", every)
         put("seq_len", check_integer("train.seq_len", self.seq_len, 1))
         put("burn_in", check_integer("train.burn_in", self.burn_in, 0))
-        self._check_episode_plan(put)
+        self._check_episode_plan()
         put("updates_per_step", check_number("train.updates_per_step", self.updates_per_step))
-        self._check_optimizer(put)
+        self._check_optimizer()
         for name in TRAIN_FLAGS:
             put(name, check_flag(f"train.{name}", getattr(self, name)))
         if self.resume != "auto":
@@ -177,12 +179,13 @@ class TrainSettings:
             norm = check_number("train.max_grad_norm", self.max_grad_norm, strict=True, hint=hint)
             put("max_grad_norm", norm)
         put("snapshot_updates", check_snapshot_updates(self.snapshot_updates))
-        self._check_loss(put)
+        self._check_loss()
         self._check_replay()
         if self.init_from is not None:
             put("init_from", str(self.init_from))
 
-    def _check_episode_plan(self, put) -> None:
+    def _check_episode_plan(self) -> None:
+        put = self._put
         factor = self.episode_len_mean_ages
         if factor is not None:
             hint = " (or null: off)"
@@ -199,7 +202,8 @@ class TrainSettings:
         if min_len is not None:
             put("episode_len_min", int(min_len))
 
-    def _check_optimizer(self, put) -> None:
+    def _check_optimizer(self) -> None:
+        put = self._put
         lr = check_number("train.lr", self.lr, strict=True)
         put("lr", lr)
         put("weight_decay", check_number("train.weight_decay", self.weight_decay))
@@ -216,7 +220,8 @@ class TrainSettings:
             )
         put("optimizer", dict(spec))
 
-    def _check_loss(self, put) -> None:
+    def _check_loss(self) -> None:
+        put = self._put
         check_choice("train.loss_units", self.loss_units, LOSS_UNITS)
         check_choice("train.loss_weighting", self.loss_weighting, LOSS_WEIGHTINGS)
         power = self.loss_hold_power

@@ -54,7 +54,7 @@ from laa_rl.factories import (
 from laa_rl.keys import AGE_KEYS
 from laa_rl.losses import make_loss_fn
 from laa_rl.network.theory import check_stable
-from laa_rl.settings import RESUME_MODES, TrainSettings
+from laa_rl.settings import RESUME_MODES, TRAIN_FLAGS, TrainSettings
 from laa_rl.transforms.age import NOISY_AGE_MODELS
 
 LOGGER_BACKENDS = ("csv", "tensorboard", "wandb", "none", None)
@@ -62,9 +62,7 @@ LOGGER_BACKENDS = ("csv", "tensorboard", "wandb", "none", None)
 #: is ``auto`` or a flag
 FLAGS = (
     "allow_config_change",
-    "train.enabled",
-    "train.save_buffer",
-    "train.progress",
+    *(f"train.{name}" for name in TRAIN_FLAGS),
     "estimator.use_age",
     "age.known_control",
     "age.noisy_age",
