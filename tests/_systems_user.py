@@ -119,3 +119,8 @@ class TaggedLAA(LAA):
         super().__init__(measurement_dim, target_dim, **options)
         self.tag = tag
         self.init_kwargs = {**self.init_kwargs, "tag": tag}
+
+
+def not_an_laa(**options) -> torch.nn.Module:
+    """An estimator factory that builds no LAA."""
+    return torch.nn.Linear(2, 2)

@@ -239,6 +239,21 @@ def test_a_system_a_baseline_a_policy_and_an_estimator_from_tests_only_run_throu
     assert laa.hidden_size == 16 and laa.clone(out_key="x").tag == "from-tests"
 
 
+@pytest.mark.parametrize(
+    ("target", "expected"),
+    [
+        ("no_such_module.LAA", r"^estimator._target_='no_such_module.LAA': "),
+        (f"{USER}.not_an_laa", r"built a Linear, not an LAA \(laa_rl.estimators.LAA or a sub"),
+    ],
+)
+def test_an_estimator_target_that_builds_no_laa_is_refused_naming_it(target, expected):
+    from laa_rl.factories import make_laa
+
+    cfg = _compose(f"estimator._target_={target}")
+    with pytest.raises(ValueError, match=expected):
+        make_laa(cfg, 6, 4)
+
+
 def test_a_partial_filter_target_is_completed_with_the_keys_and_the_systems_model():
     """The issue's own example: the UKF with held control as a _target_ equals ukf_held."""
     from laa_rl.factories import make_baseline
