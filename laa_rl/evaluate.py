@@ -26,8 +26,8 @@ the wall times of an ``eval=paper`` pass (``python benchmarks/bench.py eval``) a
 ``benchmarks/README.md``.
 
 Evaluating a checkpoint (``train.enabled=false``, ``+experiment=evaluate``):
-:func:`config_for_checkpoint` rebuilds the run's model-defining sections (system, network,
-age, estimator, train, seed) from the config stored in the checkpoint and keeps this
+:func:`config_for_checkpoint` rebuilds the run's model-defining sections (system, policy,
+network, age, estimator, train, seed) from the config stored in the checkpoint and keeps this
 command's ``eval``, ``device``, ``num_threads`` and ``logger``.
 """
 
@@ -44,16 +44,16 @@ from laa_rl.factories import (
     baseline_names,
     eval_estimators,
     make_policy,
-    make_train_env,
+    make_run_env,
     system_dims,
 )
 from laa_rl.scoring import (
     EstimatorScore,
     evaluate,
 )
+from laa_rl.storage.rundir import MODEL_SECTIONS
 
 __all__ = [
-    "CHECKPOINT_SECTIONS",
     "config_for_checkpoint",
     "evaluate_config",
     "evaluate_network",
@@ -95,7 +95,7 @@ def evaluate_network(
     sub.network = dict(network)  # replaced, not merged: a varying training network has other keys
     sub.age.noisy_age_model = noisy_age_model(cfg)
     eval_seed = int(cfg.seed) + int(ecfg.seed_offset)
-    env = make_train_env(sub, num_envs=int(ecfg.num_episodes), seed=eval_seed)
+    env = make_run_env(sub, num_envs=int(ecfg.num_episodes), seed=eval_seed)
     estimators = eval_estimators(laa, names, system, system_dims(env), age_keys)
     by_label = {f"{name}@{age_key}": est for (name, age_key), est in estimators.items()}
     start = time.perf_counter()
@@ -200,19 +200,17 @@ def evaluate_config(cfg, laa) -> dict:
     }
 
 
-#: sections of a checkpoint's config that define its model and its training network
-CHECKPOINT_SECTIONS = ("system", "network", "age", "estimator", "train", "seed")
-
-
 def config_for_checkpoint(cfg, stored: Mapping | None):
     """The config to evaluate a checkpoint with: ``stored`` (the config saved in the
-    checkpoint) for :data:`CHECKPOINT_SECTIONS`, this command's ``cfg`` for the rest
-    (``eval`` above all); ``train.enabled`` stays false. ``stored=None``: ``cfg`` unchanged.
+    checkpoint) for the model-defining sections (:data:`laa_rl.storage.rundir.MODEL_SECTIONS`:
+    the system, the controls, the training network and age, the estimator, the training, the
+    seed), this command's ``cfg`` for the rest (``eval`` above all); ``train.enabled`` stays
+    false. ``stored=None``: ``cfg`` unchanged.
     """
     if stored is None:
         return cfg
     merged = OmegaConf.to_container(cfg, resolve=True)
-    for section in CHECKPOINT_SECTIONS:
+    for section in MODEL_SECTIONS:
         if section in stored:
             merged[section] = stored[section]
     merged["train"] = {**dict(merged["train"]), "enabled": False}

@@ -13,6 +13,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from omegaconf import OmegaConf
 from torchrl.envs.utils import RandomPolicy
 
 from laa_rl.envs import make_env, make_system
@@ -203,19 +204,22 @@ def test_a_policy_that_cannot_drive_the_system_is_refused_before_any_work(tmp_pa
     assert not (tmp_path / "run").exists() or not any((tmp_path / "run").iterdir())
 
 
-def test_a_system_a_baseline_and_a_policy_from_tests_only_run_through_the_job(tmp_path):
-    """Nothing under laa_rl/ names them: the system, the policy and the baseline are the
-    user's classes in tests/, each a _target_ of the config."""
-    from omegaconf import OmegaConf, open_dict
+def test_a_system_a_baseline_a_policy_and_an_estimator_from_tests_only_run_through_the_job(
+    tmp_path,
+):
+    """Nothing under laa_rl/ names them: each is a YAML file in tests/conf/ (on Hydra's
+    search path, as a user's --config-dir) and a class of tests/_systems_user.py, composed
+    by its _target_ as conf/'s own are."""
+    from laa_rl.runs.jobs import checkpoint_config, model_from_checkpoint, run
 
-    from laa_rl.runs.jobs import run
-
-    cfg = _compose("eval.num_episodes=4", "eval.episode_len=30")
-    with open_dict(cfg):
-        cfg.system = OmegaConf.create({"_target_": f"{USER}.UnbatchedDrift", "step_size": 0.2})
-        cfg.policy = OmegaConf.create({"_target_": f"{USER}.ConstantPolicy", "value": 0.5})
-        scaled = {"_target_": f"{USER}.ScaledHold", "_partial_": True, "gain": 2.0}
-        cfg.eval.baselines = OmegaConf.create(["hold", {"name": "twice", **scaled}])
+    cfg = _compose(
+        f"hydra.searchpath=[file://{Path(__file__).parent / 'conf'}]",
+        "system=drift",
+        "policy=constant",
+        "estimator=tagged_laa",
+        "eval.num_episodes=4",
+        "eval.episode_len=30",
+    )
     metrics = run(cfg, tmp_path / "run")
     scores = metrics["settings"][0]["estimators"]
     assert set(scores) == {"laa", "hold", "twice"}
@@ -223,12 +227,35 @@ def test_a_system_a_baseline_and_a_policy_from_tests_only_run_through_the_job(tm
     # the scaled hold on the same episodes: 2 y~ - x = (y~ - x) + y~, so its error differs
     # from hold's exactly where y~ is not zero; under u = 0.5 the drift leaves zero
     assert scores["twice"]["rmse_total"] > scores["hold"]["rmse_total"]
+    # the controls are recorded with the model (model-defining: a rerun may not change them)
+    recorded = OmegaConf.load(tmp_path / "run" / ".hydra" / "config.yaml")
+    assert recorded.policy == {"_target_": f"{USER}.ConstantPolicy", "value": 0.5}
+    # the trained model is the user's LAA variant, its own setting and the YAML's cell kept
+    evaluated, ckpt = checkpoint_config(
+        _compose("train.enabled=false", f"eval.checkpoint={tmp_path / 'run'}")
+    )
+    laa = model_from_checkpoint(evaluated, ckpt)
+    assert type(laa).__name__ == "TaggedLAA" and laa.tag == "from-tests"
+    assert laa.hidden_size == 16 and laa.clone(out_key="x").tag == "from-tests"
+
+
+@pytest.mark.parametrize(
+    ("target", "expected"),
+    [
+        ("no_such_module.LAA", r"^estimator._target_='no_such_module.LAA': "),
+        (f"{USER}.not_an_laa", r"built a Linear, not an LAA \(laa_rl.estimators.LAA or a sub"),
+    ],
+)
+def test_an_estimator_target_that_builds_no_laa_is_refused_naming_it(target, expected):
+    from laa_rl.factories import make_laa
+
+    cfg = _compose(f"estimator._target_={target}")
+    with pytest.raises(ValueError, match=expected):
+        make_laa(cfg, 6, 4)
 
 
 def test_a_partial_filter_target_is_completed_with_the_keys_and_the_systems_model():
     """The issue's own example: the UKF with held control as a _target_ equals ukf_held."""
-    from omegaconf import OmegaConf
-
     from laa_rl.factories import make_baseline
 
     system = OmegaConf.to_container(OmegaConf.load(ROOT / "conf" / "system" / "cartpole.yaml"))
@@ -247,8 +274,6 @@ def test_a_partial_filter_target_is_completed_with_the_keys_and_the_systems_mode
 
 
 def test_a_checkpoint_config_from_before_system_targets_resumes_as_the_same_model():
-    from omegaconf import OmegaConf
-
     from laa_rl.envs import with_system_target
     from laa_rl.storage.rundir import changed_settings
 
@@ -261,16 +286,20 @@ def test_a_checkpoint_config_from_before_system_targets_resumes_as_the_same_mode
 
 
 def test_the_optimizer_is_a_partial_target_completed_with_lr_and_weight_decay():
+    from dataclasses import replace
+
     from laa_rl.factories import make_optimizer
+    from laa_rl.settings import TrainSettings
 
     model = torch.nn.Linear(3, 2)
-    tcfg = dict(_compose().train)
-    adam = make_optimizer(model, tcfg)
+    settings = TrainSettings.from_config(_compose().train)
+    adam = make_optimizer(model, settings)
     assert type(adam) is torch.optim.Adam
-    assert adam.defaults["lr"] == tcfg["lr"] and adam.defaults["weight_decay"] == 1e-3
-    tcfg["optimizer"] = {"_target_": "torch.optim.AdamW", "_partial_": True, "amsgrad": True}
-    adamw = make_optimizer(model, tcfg)
+    assert adam.defaults["lr"] == settings.lr and adam.defaults["weight_decay"] == 1e-3
+    adamw_spec = {"_target_": "torch.optim.AdamW", "_partial_": True, "amsgrad": True}
+    adamw = make_optimizer(model, replace(settings, optimizer=adamw_spec))
     assert type(adamw) is torch.optim.AdamW and adamw.defaults["amsgrad"] is True
-    tcfg["optimizer"] = {"_target_": "torch.nn.Linear", "_partial_": True}
+    linear = {"_target_": "torch.nn.Linear", "_partial_": True}
+    not_an_optimizer = replace(settings, optimizer=linear)
     with pytest.raises(ValueError, match=r"^train.optimizer._target_='torch.nn.Linear'"):
-        make_optimizer(model, tcfg)
+        make_optimizer(model, not_an_optimizer)

@@ -16,7 +16,7 @@ from omegaconf import OmegaConf
 from laa_rl import keys
 from laa_rl.envs import make_env
 from laa_rl.episodes import SCALING_SEED_OFFSET
-from laa_rl.factories import baseline_names, make_laa, make_train_env
+from laa_rl.factories import baseline_names, make_laa, make_run_env
 from laa_rl.network import average_age
 from laa_rl.runs import jobs
 from laa_rl.runs.validate import (
@@ -206,7 +206,7 @@ def test_a_flag_written_as_yaml_false_is_false_everywhere(spelling):
     validate_config(cfg)
     reference = cfg_of("age.known_control=false", "estimator.use_age=false")
     assert cfg.age.known_control is False and cfg.estimator.use_age is False
-    env = make_train_env(cfg, num_envs=1, seed=0)
+    env = make_run_env(cfg, num_envs=1, seed=0)
     age_transform = next(t for t in env.transform if type(t).__name__ == "AgeTransform")
     assert age_transform.known_control is False
     assert baseline_names(cfg) == list(reference.system.baselines)  # not the known-control ones
@@ -321,7 +321,7 @@ def test_p_equal_q_equal_one_is_a_stable_network_with_age_zero():
     assert average_age(torch.tensor([1.0, 0.5]), torch.tensor([1.0, 1.0])).tolist() == [0, 1]
     cfg = cfg_of("network.p=1", "network.q=1", "train.episode_len_mean_ages=8")
     validate_config(cfg)
-    env = make_train_env(cfg, num_envs=4, seed=0)
+    env = make_run_env(cfg, num_envs=4, seed=0)
     rollout = env.rollout(50, break_when_any_done=False)
     assert (rollout["next", keys.AGE] == 0).all()
 
@@ -358,7 +358,7 @@ def test_the_refused_seed_offsets_are_those_whose_episodes_training_runs(offset)
     cfg, seed, n = cfg_of(), 3, 4
 
     def starts(env_seed):
-        return make_train_env(cfg, num_envs=n, seed=env_seed).reset()[keys.MEASUREMENT]
+        return make_run_env(cfg, num_envs=n, seed=env_seed).reset()[keys.MEASUREMENT]
 
     test = starts(seed + offset)
     trained = [starts(seed), starts(seed + SCALING_SEED_OFFSET)]
@@ -393,3 +393,33 @@ def test_a_read_only_run_directory_is_refused(tmp_path):
 def test_a_bad_cartpole_parameter_names_itself():
     with pytest.raises(ValueError, match=r": gravity must be a finite number, got 'g'$"):
         validate_config(cfg_of("system=cartpole", "system.env.gravity=g"))
+
+
+# --------------------------------------------------------------------------- TrainSettings
+def test_train_settings_are_the_train_section_checked_once():
+    """The section as typed values: flags as bools, 8.0 as 8, the snapshots a tuple; a
+    variant by dataclasses.replace is checked again."""
+    from dataclasses import replace
+
+    from laa_rl.settings import TrainSettings
+
+    cfg = cfg_of("train.progress=no", "train.num_envs=8.0", "train.snapshot_updates=[3,9]")
+    settings = TrainSettings.from_config(cfg.train)
+    assert settings.progress is False and settings.enabled is True
+    assert settings.num_envs == 8 and type(settings.num_envs) is int
+    assert settings.snapshot_updates == (3, 9)
+    assert settings.rounds == -(-int(cfg.train.episodes) // 8)  # ceil(episodes / num_envs)
+    assert TrainSettings.from_config(settings) is settings
+    with pytest.raises(ValueError, match=r"^train.lr=0 must be a finite number > 0"):
+        replace(settings, lr=0)
+
+
+def test_train_settings_name_a_missing_or_unknown_setting():
+    from laa_rl.settings import TrainSettings
+
+    section = OmegaConf.to_container(cfg_of().train, resolve=True)
+    missing = {k: v for k, v in section.items() if k != "lr_min"}
+    with pytest.raises(ValueError, match=r"^train.lr_min is missing from the train section"):
+        TrainSettings.from_config(missing)
+    with pytest.raises(ValueError, match=r"^train.lrr is no train setting; did you mean 'lr'"):
+        TrainSettings.from_config({**section, "lrr": 0.5})
