@@ -352,7 +352,9 @@ def test_memory_per_stream_is_constant_over_a_long_stream():
     growth = tracemalloc.get_traced_memory()[0] - start
     tracemalloc.stop()
     assert state_bytes() == early  # the same tensors, the same sizes, 2500 slots later
-    assert growth < 2500  # under a byte a slot: no per-slot history in Python objects
+    # no per-slot history: the smallest Python object kept a slot (an int, 28 B) would add
+    # 70 kB; a few kB come and go with the interpreter's and torch's own caches
+    assert growth < 10 * 2500
     assert online.stats()["accepted"] > 2400 and online.stats()["stale"] > 300
 
 
