@@ -38,7 +38,9 @@ hydra:
     dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}
   sweep:
     dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
-    subdir: ${hydra.job.num}_${hydra.job.override_dirname}
+    # flat_dirname (laa_rl.sweep) turns the "/" of a group override (network/model=...)
+    # into ".", so each job gets one directory, not nested ones
+    subdir: ${hydra.job.num}_${flat_dirname:${hydra.job.override_dirname}}
   job:
     chdir: false
   # .hydra/ is written by the job (laa_rl.rundir.record_config) once it owns the run

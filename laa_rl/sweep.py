@@ -20,6 +20,12 @@ process only wait for them; a killed job is reported failed ("killed by signal 9
 callbacks, so the summary names it, and the others finish. The plugin's own launcher
 (``hydra/launcher=joblib``) runs the jobs in loky workers, and one killed worker breaks the
 whole pool: every unfinished job of the batch is lost with it.
+
+Each job's directory is ``<sweep dir>/<job number>_<its overrides>``, flat: the resolver
+``flat_dirname`` (:func:`flat_dirname`, registered when this module is imported, which
+Hydra does when it loads the project's launcher plugin and the callback) turns every ``/``
+of ``hydra.job.override_dirname`` (a config group, ``network/model=blocking``, or a path in
+a value) into ``.``, so no job nests in a subdirectory.
 """
 
 from __future__ import annotations
@@ -57,11 +63,22 @@ from hydra_plugins.hydra_joblib_launcher.joblib_launcher import (
     JoblibLauncher as PluginJoblibLauncher,
 )
 from joblib import Parallel, delayed, wrap_non_picklable_objects
-from omegaconf import DictConfig, open_dict
+from omegaconf import DictConfig, OmegaConf, open_dict
 
 STATUS_DIR = ".jobs"
 
 log = logging.getLogger(__name__)
+
+
+def flat_dirname(override_dirname: str) -> str:
+    """``override_dirname`` with every ``/`` turned into ``.``: one directory name, so a sweep
+    over a config group (``network/model=blocking``) or a path-valued setting gives each job
+    a directory of its own directly under the sweep directory (``conf/config.yaml``,
+    ``hydra.sweep.subdir``)."""
+    return str(override_dirname).replace("/", ".")
+
+
+OmegaConf.register_new_resolver("flat_dirname", flat_dirname, replace=True)
 
 
 class SweepReport(Callback):

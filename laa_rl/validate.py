@@ -519,7 +519,7 @@ class OutputDirCheck(Callback):
             raise SystemExit(
                 f"Error: hydra.sweep.subdir={subdir!r} is empty: every job of the sweep would "
                 "write into hydra.sweep.dir itself; keep the default "
-                "${hydra.job.num}_${hydra.job.override_dirname}"
+                "${hydra.job.num}_${flat_dirname:${hydra.job.override_dirname}}"
             )
 
 

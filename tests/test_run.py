@@ -151,11 +151,13 @@ SWEEP += ["train.scaling_warmup=20", "eval.num_episodes=4", "eval.episode_len=60
 def test_a_diverged_sweep_job_fails_alone_and_is_summarised(tmp_path, launcher):
     sweep = tmp_path / "sweep"
     args = ["-m", "train.lr=1e6,1e-3", "train.episodes=8", *SWEEP, f"hydra.sweep.dir={sweep}"]
+    args.append("network/model=fcfs")  # a group override: its "/" must not nest the job dirs
     if launcher == "local":  # side by side: the healthy job must not be killed
         args.append("hydra/launcher=local")
     proc = run_script(*args, cwd=tmp_path)
     assert proc.returncode != 0
     (healthy,) = sweep.glob("1_*/metrics.json")
+    assert healthy.parent.parent == sweep and ",network.model=fcfs," in healthy.parent.name
     assert json.loads(healthy.read_text())["train"]["updates"] > 0
     assert not list(sweep.glob("0_*/metrics.json"))
     summary = proc.stderr[proc.stderr.index("[sweep]") :]
@@ -200,6 +202,7 @@ def test_a_killed_job_fails_alone_and_is_named(tmp_path):
                     os.kill(left["pid"], signal.SIGKILL)
     assert proc.returncode != 0
     (healthy,) = sweep.glob("1_*/metrics.json")
+    assert healthy.parent.parent == sweep and ",network.model=fcfs," in healthy.parent.name
     assert json.loads(healthy.read_text())["train"]["updates"] > 0
     summary = stderr[stderr.index("[sweep]") :]
     assert summary.startswith("[sweep] 2 job(s): 1 completed, 1 failed or unfinished:")
