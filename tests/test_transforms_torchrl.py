@@ -26,6 +26,7 @@ from torchrl.envs.custom import PendulumEnv
 from torchrl.envs.utils import RandomPolicy, check_env_specs, step_mdp
 from torchrl.testing.mocking_classes import NestedCountingEnv
 
+import laa_rl.network.queue
 import laa_rl.transforms.age
 import laa_rl.transforms.network
 from laa_rl.envs import NetworkedEnv
@@ -498,7 +499,9 @@ def test_multi_sync_collector_reseeds_networked_envs_per_worker():
 
 
 # ---------------------------------------------------------------------- doctests
-@pytest.mark.parametrize("module", [laa_rl.transforms.network, laa_rl.transforms.age])
+@pytest.mark.parametrize(
+    "module", [laa_rl.transforms.network, laa_rl.transforms.age, laa_rl.network.queue]
+)
 def test_docstring_examples_run(module):
     result = doctest.testmod(module, optionflags=doctest.ELLIPSIS, raise_on_error=False)
     assert result.attempted > 0 and result.failed == 0

@@ -77,6 +77,35 @@ class FCFSQueue:
 
     Random numbers are drawn in blocks of slots, and a block's slots are simulated at once
     (:mod:`laa_rl.network.slots`, which says what that changes in the streams).
+
+    Examples:
+        Two queues, their coins given by hand (``arrive``, ``succeed``) to follow a slot:
+
+        >>> import torch
+        >>> from laa_rl.network import FCFSQueue
+        >>> queue = FCFSQueue(2, payload_shape=(1,), p=0.5, q=0.6, seed=0)
+        >>> both, neither = torch.tensor([True, True]), torch.tensor([False, False])
+        >>> out = queue.step(torch.tensor([[1.0], [10.0]]), arrive=both, succeed=neither)
+        >>> out.delivered, queue.length  # slot 1: y(1) joins both queues, none served
+        (tensor([False, False]), tensor([1, 1]))
+        >>> first = torch.tensor([True, False])
+        >>> out = queue.step(torch.tensor([[2.0], [20.0]]), arrive=first, succeed=both)
+        >>> out.payload.squeeze(-1), out.stamp  # slot 2: the heads (stamp 1) leave
+        (tensor([ 1., 10.]), tensor([1, 1]))
+        >>> queue.slot, queue.length, queue.arrivals, queue.deliveries
+        (tensor([2, 2]), tensor([1, 0]), tensor([2, 1]), tensor([1, 1]))
+        >>> queue.queued_stamps(0)  # env 0 still holds y(2)
+        tensor([2])
+
+        Coins drawn from the seeded generator (Bernoulli ``p``, ``q``); a partial reset
+        empties only the envs of its mask:
+
+        >>> out = queue.step(torch.zeros(2, 1))
+        >>> queue.slot
+        tensor([3, 3])
+        >>> queue.reset(torch.tensor([True, False]))
+        >>> queue.slot, queue.length[0]
+        (tensor([0, 3]), tensor(0))
     """
 
     def __init__(
