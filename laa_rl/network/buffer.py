@@ -19,26 +19,78 @@ the newest arrival takes). Each dropped packet counts in ``dropped``.
 
 from __future__ import annotations
 
+import functools
+
 import torch
 
 from laa_rl.network.simulator import SlotNetwork
 
-__all__ = ["DROP_POLICIES", "BufferedQueue"]
+__all__ = ["DROP_POLICIES", "MAX_BUFFER", "BufferedQueue", "slot_table"]
 
 DROP_POLICIES = ("arrival", "oldest", "newest")
+#: the largest finite buffer: the slot table has ``8 K (K + 1)`` rows (17 MB at 256)
+MAX_BUFFER = 256
+#: the slot table's columns
+NEXT, WRITE, READ, DELIVERED, DROPPED, LOST = range(6)
+
+
+@functools.lru_cache(maxsize=16)
+def slot_table(buffer: int, drop: str) -> torch.Tensor:
+    """int64 ``[8 K (K + 1), 6]``: what one slot does, for every state and coins.
+
+    Row ``8 s + c``: an env in state ``s = head K1 + length`` (``K1 = K + 1``; ``head`` the
+    ring cell of the oldest packet, ``0 <= length <= K`` packets held) whose slot has the
+    coins ``c = arrive + 2 serve + 4 erase``. Columns (:data:`NEXT` ...): ``8 s'`` (the state
+    after the slot, times 8, so the next row is ``8 s' + c'``), the cell the arrival is
+    written to (``K + 1``: a write sink, where nothing joins), the cell delivered from (``K``:
+    the empty packet), and the slot's delivered, dropped and lost flags (0/1). The module
+    docstring says what each drop policy does; with ``erase`` a served packet is lost.
+    """
+    k1 = buffer + 1
+    code = torch.arange(8 * buffer * k1)
+    state, coins = code // 8, code % 8
+    head, length = state // k1, state % k1
+    arrive, serve, erase = coins & 1, (coins >> 1) & 1, (coins >> 2) & 1
+    full = (length == buffer).long()
+    dropped = arrive * full
+    grows = arrive - dropped  # joins a free place
+    tail = (head + length) % buffer
+    if drop == "newest":  # a full buffer's last packet is replaced
+        place, written = torch.where(full.bool(), (tail - 1) % buffer, tail), arrive
+    elif drop == "oldest":  # a full buffer's tail cell is its head, which is dropped
+        place, written = tail, arrive
+        head = (head + dropped) % buffer
+    else:
+        place, written = tail, grows
+    write = torch.where(written.bool(), place, buffer + 1)
+    length = length + grows
+    served = serve * (length > 0).long()
+    delivered, lost = served * (1 - erase), served * erase
+    read = torch.where(delivered.bool(), head, buffer)
+    after = ((head + served) % buffer) * k1 + length - served
+    return torch.stack([8 * after, write, read, delivered, dropped, lost], dim=1)
 
 
 class BufferedQueue(SlotNetwork):
     """``N`` FCFS queues of ``buffer`` packets with a drop policy (module docstring).
 
+    A slot is one row of :func:`slot_table` per env, looked up from its state and coins:
+    a few indexing ops a slot, whatever the discipline.
+
     Args:
         num_envs, payload_shape: as in :class:`~laa_rl.network.simulator.SlotNetwork`.
-        buffer: ``K``, the packets the system holds (waiting or in service), ``>= 1``.
+        buffer: ``K``, the packets the system holds (waiting or in service),
+            ``1 <= K <=`` :data:`MAX_BUFFER`.
         drop: the drop policy, one of :data:`DROP_POLICIES`.
         **kwargs: the shared settings of :class:`~laa_rl.network.simulator.SlotNetwork`.
     """
 
     def __init__(self, num_envs: int, payload_shape=(), *, buffer: int, drop: str, **kwargs):
+        if not 1 <= buffer <= MAX_BUFFER:
+            raise ValueError(
+                f"buffer must be 1..{MAX_BUFFER} packets, got {buffer} (buffer=None: the "
+                "infinite FCFS queue)"
+            )
         super().__init__(num_envs, payload_shape, **kwargs)
         self.buffer, self.drop = buffer, drop
         # env-major cells: cell c of env i is row i * (K + 2) + c; cell K is the empty packet
@@ -50,58 +102,36 @@ class BufferedQueue(SlotNetwork):
         )
         self._stamps = torch.full((rows,), -1, dtype=torch.int64, device=self.device)
         self._row0 = self._env_index * self._cells
-        self._empty_row, self._sink_row = self._row0 + buffer, self._row0 + buffer + 1
-        # the ring's next and previous row of every row (one gather moves a pointer)
-        cell = torch.arange(rows, device=self.device) % self._cells
-        base = torch.arange(rows, device=self.device) - cell
-        ring = cell < buffer
-        self._next_row = torch.where(ring, base + (cell + 1) % buffer, base + cell)
-        self._prev_row = torch.where(ring, base + (cell - 1) % buffer, base + cell)
-        # the rows of the head and of the next free place, and the packets held
-        self._head = self._row0.clone()
-        self._tail = self._row0.clone()
-        self._length = torch.zeros(num_envs, dtype=torch.int64, device=self.device)
+        self._table = slot_table(buffer, drop).to(self.device)
+        # 8 x (head cell x (K + 1) + packets held), per env: the row of the table, less coins
+        self._state8 = torch.zeros(num_envs, dtype=torch.int64, device=self.device)
         self.reset()
 
     @property
     def length(self) -> torch.Tensor:
-        return self._length
+        return (self._state8 // 8) % (self.buffer + 1)
 
     def _empty(self, mask: torch.Tensor) -> None:
-        self._head = torch.where(mask, self._row0, self._head)
-        self._tail = torch.where(mask, self._row0, self._tail)
-        self._length = self._length.masked_fill(mask, 0)
+        self._state8 = self._state8.masked_fill(mask, 0)
 
     def queued_stamps(self, env: int) -> torch.Tensor:
         """Stamps of env ``env``'s packets, head first (for inspection and tests)."""
-        head = int(self._head[env]) - env * self._cells
-        cells = (head + torch.arange(int(self._length[env]))) % self.buffer
+        head = int(self._state8[env]) // 8 // (self.buffer + 1)
+        cells = (head + torch.arange(int(self.length[env]))) % self.buffer
         return self._stamps[env * self._cells + cells.to(self.device)]
 
     def _advance(self, payload, slot, arrive, serve, erase, uniforms, active):
-        head, tail, length = self._head, self._tail, self._length
-        full = length == self.buffer
-        dropped = arrive & full
-        grows = arrive > full  # joins a free place
-        if self.drop == "newest":  # a full buffer's last packet is replaced
-            place = torch.where(full, self._prev_row[tail], tail)
-            moves = grows
-        else:  # "oldest": the full buffer's tail is its head, which is dropped
-            place, moves = tail, grows if self.drop == "arrival" else arrive
-        write_row = torch.where(arrive if self.drop != "arrival" else grows, place, self._sink_row)
+        code = torch.add(self._state8, arrive)
+        code.add_(serve, alpha=2)
+        if erase is not None:
+            code.add_(erase, alpha=4)
+        step = self._table.index_select(0, code)
+        write_row = self._row0 + step[:, WRITE]
         self._payloads.index_copy_(0, write_row, payload)
         self._stamps.index_copy_(0, write_row, slot)
-        self._tail = torch.where(moves, self._next_row[tail], tail)
-        if self.drop == "oldest":  # the head made room
-            head = torch.where(dropped, self._next_row[head], head)
-        length = length + grows
-        served = serve & (length > 0)
-        delivered, lost = served, self._no_envs
-        if erase is not None:
-            delivered, lost = served & ~erase, served & erase
-        read_row = torch.where(delivered, head, self._empty_row)
+        read_row = self._row0 + step[:, READ]
         out = self._payloads.index_select(0, read_row)
         stamp = self._stamps.index_select(0, read_row)
-        self._head = torch.where(served, self._next_row[head], head)
-        self._length = length - served.to(torch.int64)
+        self._state8 = step[:, NEXT]
+        delivered, dropped, lost = step[:, DELIVERED:].bool().unbind(1)
         return delivered, out, stamp, dropped, lost

@@ -30,7 +30,7 @@ from typing import Any, ClassVar
 import torch
 
 from laa_rl.checks import check_choice, check_int
-from laa_rl.network.buffer import DROP_POLICIES, BufferedQueue
+from laa_rl.network.buffer import DROP_POLICIES, MAX_BUFFER, BufferedQueue
 from laa_rl.network.chain import chain_average_age
 from laa_rl.network.delay import DelayLine
 from laa_rl.network.params import Range, check_pmf, parameter_range
@@ -242,6 +242,11 @@ class FCFS(_QueueModel):
     def __init__(self, *, buffer: int | None = None, drop: str = "arrival", **kwargs) -> None:
         if buffer is not None:
             check_int("buffer", buffer, 1)
+            if buffer > MAX_BUFFER:
+                raise ValueError(
+                    f"buffer must be 1..{MAX_BUFFER} packets, got {buffer} (buffer=None: the "
+                    "infinite FCFS queue)"
+                )
         check_choice("drop", drop, DROP_POLICIES)
         if buffer is None and drop != "arrival":
             raise ValueError(f"drop={drop!r} needs a finite buffer (buffer=K); got buffer=None")

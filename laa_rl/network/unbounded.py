@@ -23,6 +23,12 @@ __all__ = ["UnboundedFCFS"]
 class UnboundedFCFS(SlotNetwork):
     """``N`` FCFS queues with an infinite (growing) buffer, behind the shared coins.
 
+    With Bernoulli service the queue is :class:`~laa_rl.network.FCFSQueue` itself, drawing
+    its arrival and service coins from this network's generator (one stream: the queue
+    shares the generator and ``p``, ``q``), so its slots are block-planned; the erasure
+    channel then acts on what it delivers. A delivery-opportunity trace gives the service
+    coins, so the queue takes both coins from the shared ones, slot by slot.
+
     Args:
         num_envs, payload_shape: as in :class:`~laa_rl.network.simulator.SlotNetwork`.
         capacity: the initial ring capacity of the queue (it doubles when needed).
@@ -31,7 +37,6 @@ class UnboundedFCFS(SlotNetwork):
 
     def __init__(self, num_envs: int, payload_shape=(), *, capacity: int = 64, **kwargs):
         super().__init__(num_envs, payload_shape, **kwargs)
-        # the queue's own p, q and generator are unused: every coin is passed in
         self.queue = FCFSQueue(
             num_envs,
             payload_shape,
@@ -43,22 +48,43 @@ class UnboundedFCFS(SlotNetwork):
             device=self.device,
             seed=0,
         )
+        self._share_stream()
         self.reset()
+
+    def _share_stream(self) -> None:
+        """The queue draws from this network's generator, with this episode's ``p``, ``q``."""
+        self.queue.generator, self.queue._pq = self.generator, self._pq
+        self.queue._discard_block()
+
+    @property
+    def arrivals(self) -> torch.Tensor:
+        # the queue's own count (with Bernoulli service it flips its arrival coins itself)
+        return self.queue.arrivals
 
     @property
     def length(self) -> torch.Tensor:
         return self.queue.length
 
+    def manual_seed(self, seed: int | None) -> None:
+        super().manual_seed(seed)
+        if hasattr(self, "queue"):
+            self.queue._discard_block()  # its pending draws go too
+
     def _empty(self, mask: torch.Tensor) -> None:
         if hasattr(self, "queue"):
+            self.queue._pq = self._pq  # (varying mode: this episode's)
             self.queue.reset(mask)
 
     def _advance(self, payload, slot, arrive, serve, erase, uniforms, active):
-        delivery = self.queue.step(payload, arrive=arrive, succeed=serve, active=active)
+        if self._opportunities is None:
+            delivery = self.queue.step(payload, active=active)
+        else:
+            delivery = self.queue.step(payload, arrive=arrive, succeed=serve, active=active)
         delivered, out, stamp = delivery
         lost = self._no_envs
         if erase is not None:
-            lost, delivered = delivered & erase, delivered & ~erase
+            lost = delivered & erase
+            delivered = delivered ^ lost
             out = torch.where(lost.view(-1, *[1] * len(self.payload_shape)), 0, out)
             stamp = stamp.masked_fill(lost, -1)
         return delivered, out, stamp, self._no_envs, lost
@@ -72,6 +98,7 @@ class UnboundedFCFS(SlotNetwork):
     def from_state_dict(cls, state: Mapping[str, Any]) -> UnboundedFCFS:
         network = super().from_state_dict({k: v for k, v in state.items() if k != "queue"})
         network.queue = FCFSQueue.from_state_dict(state["queue"])
+        network.queue.generator, network.queue._pq = network.generator, network._pq
         return network
 
     def apply(self, fn: Callable[[torch.Tensor], torch.Tensor]) -> None:
@@ -79,3 +106,4 @@ class UnboundedFCFS(SlotNetwork):
         super().apply(fn)
         queue.apply(fn)
         self.queue = queue
+        self._share_stream()
