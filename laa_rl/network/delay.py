@@ -61,7 +61,7 @@ class DelayLine(SlotNetwork):
             self._trace_code = code.to(self.device)
         self._block_delays = None  # [R, N]: the random delays of the block's packets
         self._code_now = self._block_codes = None  # the trace codes of this slot, the block
-        self._capacity = self._max_delay() + 1
+        self._capacity = grown_capacity(1, self._max_delay() + 1)  # a power of two
         self._allocate(self._capacity)
         self.reset()
 
@@ -97,17 +97,18 @@ class DelayLine(SlotNetwork):
     def _arrive(self, coin: torch.Tensor, slot: torch.Tensor) -> torch.Tensor:
         if self.kind != "trace":
             return coin
-        if self._rows_fresh:
-            self._code_now = self._block_codes[self._pos - 1]
+        if self._rows_fresh:  # this slot's (sent, lost, delay) rows of the block's
+            self._code_now = tuple(kind[self._pos - 1] for kind in self._block_codes)
         else:
-            self._code_now = self._trace_code[self._rows_now]
-        return self._code_now != -1  # the trace sends a packet (received or lost)
+            self._code_now = _split_codes(self._trace_code[self._rows_now])
+        return self._code_now[0]  # the trace sends a packet (received or lost)
 
     def _prepare_block(self) -> None:
         """The random delays of the block's slots at once, and room for the longest (or
         the trace's codes of the block's slots)."""
         if self.kind == "trace":
-            self._block_codes = self._trace_code[self._block_rows].unbind(0)
+            codes = _split_codes(self._trace_code[self._block_rows])
+            self._block_codes = tuple(kind.unbind(0) for kind in codes)
         if self.kind not in ("geometric", "uniform", "pmf"):
             return
         uniform = self._uniforms[:, self._coin_rows].to(torch.float64)
@@ -150,25 +151,33 @@ class DelayLine(SlotNetwork):
         if self.kind == "fixed":
             delay = self._episode["delay"]
         elif self.kind == "trace":
-            code = self._code_now
-            lost = (code == -2) & arrive
-            arrive = (code >= 0) & arrive
-            delay = code.clamp_min(0)
+            _, lost, delay = self._code_now
+            if active is not None:  # (arrive is already False in inactive envs)
+                lost = lost & arrive
+            arrive = arrive ^ lost  # sent and not lost: it joins the line
         else:
             delay = self._block_delays[self._pos - 1]  # (a per-slot view of the block's)
-        capacity, scratch = self._capacity, self._capacity * num + 1
-        due_row = ((slot + delay) % capacity) * num + self._env_index
+        # cell-major rings: the cell of slot s is s mod capacity (a power of two)
+        mask, scratch = self._capacity - 1, self._capacity * num + 1
+        due_row = torch.add(self._env_index, (slot + delay).bitwise_and_(mask), alpha=num)
         dropped = arrive & (self._stamps.index_select(0, due_row) >= 0)
         write_row = torch.where(arrive, due_row, scratch)
         self._payloads.index_copy_(0, write_row, payload)
         self._stamps.index_copy_(0, write_row, slot)
-        now_row = (slot % capacity) * num + self._env_index
+        now_row = torch.add(self._env_index, slot & mask, alpha=num)
         stamp = self._stamps.index_select(0, now_row)
         leaves = stamp >= 0  # (inactive envs: their current cell was emptied last slot)
         delivered = leaves
         if erase is not None:
             delivered = leaves & ~erase
             lost = lost | (leaves & erase)
-        self._stamps.index_fill_(0, torch.where(leaves, now_row, scratch), -1)
-        out = self._payloads.index_select(0, torch.where(delivered, now_row, capacity * num))
-        return delivered, out, stamp.masked_fill(~delivered, -1), dropped, lost
+            stamp = stamp.masked_fill(~delivered, -1)
+        self._stamps.index_fill_(0, now_row, -1)  # (the cell is empty where none leaves)
+        out = self._payloads.index_select(0, torch.where(delivered, now_row, scratch - 1))
+        return delivered, out, stamp, dropped, lost
+
+
+def _split_codes(code: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A trace's codes (the delay, ``-1``: no packet, ``-2``: lost) as ``(sent bool, lost
+    bool, delay int64)``."""
+    return code != -1, code == -2, code.clamp_min(0)

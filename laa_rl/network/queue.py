@@ -404,8 +404,8 @@ class FCFSQueue:
             succeed = drawn_succeed if succeed is None else succeed
         self._drop_plan()  # the state moves off the plan
         slot_tick = torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
-        coins = (slot_tick, arrive, succeed)
-        return torch.stack([c.reshape(self.num_envs).to(self.device, torch.int64) for c in coins])
+        coins = [c.reshape(self.num_envs).to(self.device, torch.bool) for c in (arrive, succeed)]
+        return torch.stack([slot_tick, *coins]).to(torch.int64)
 
     def _draw_block(self) -> None:
         """The uniforms of the coins of the next ``K`` slots, ``[K, 2, N]``."""
