@@ -20,37 +20,21 @@ per env and per episode. Varying mode: every reset env draws its ``p < q`` log-u
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping, Sequence
-from typing import Any, NamedTuple
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import torch
 
-from laa_rl.checks import all_finite, check_choice, check_int
-from laa_rl.network.rates import check_varying_ranges, draw_varying_rates, per_env_rate
-from laa_rl.network.seeding import seed_from_global_rng
+from laa_rl.checks import check_int
+from laa_rl.network.base import MODES, BatchedNetwork, Delivery
 from laa_rl.network.slots import SlotPlan, block_slots, plan_slots, step_slot
 from laa_rl.network.storage import allocate_rings, grow_rings, queued_rows
-from laa_rl.network.theory import check_stable
 from laa_rl.ring_buffer import grown_capacity
 
-MODES = ("fixed", "varying")
+__all__ = ["MODES", "Delivery", "FCFSQueue"]
 
 
-class Delivery(NamedTuple):
-    """What one slot delivers, per env.
-
-    Attributes:
-        delivered: bool ``[N]``, a packet completed service in this slot.
-        payload: ``[N, *payload_shape]``, its payload (zeros where nothing was delivered).
-        stamp: int64 ``[N]``, its generation slot (``-1`` where nothing was delivered).
-    """
-
-    delivered: torch.Tensor
-    payload: torch.Tensor
-    stamp: torch.Tensor
-
-
-class FCFSQueue:
+class FCFSQueue(BatchedNetwork):
     """``N`` independent discrete-time FCFS queues with an infinite (growing) buffer.
 
     Args:
@@ -126,29 +110,22 @@ class FCFSQueue:
         seed: int | None = None,
     ) -> None:
         check_int("num_envs", num_envs, 1)
-        check_choice("mode", mode, MODES)
         check_int("capacity", capacity, 1)
-        self.num_envs = num_envs
-        self.payload_shape = torch.Size(payload_shape)
-        self._batch_payload_shape = torch.Size((num_envs, *payload_shape))
-        self.mode = mode
-        self.check_finite = check_finite
-        self.dtype = dtype
-        self.device = torch.device(device) if device is not None else torch.device("cpu")
-        self._log_q_range, self._log_p_low = check_varying_ranges(q_range, p_low)
-        self.generator = torch.Generator(device=self.device)
         self._block_slots = block_slots(num_envs)
-        self._discard_block()
-        self.manual_seed(seed)
-
-        if mode == "fixed":
-            p = per_env_rate("p", p, num_envs, self.device)
-            q = per_env_rate("q", q, num_envs, self.device)
-            if not allow_unstable:
-                check_stable(p, q)
-            self._pq = torch.stack([p, q])
-        else:
-            self._pq = torch.empty(2, num_envs, dtype=torch.float32, device=self.device)
+        super().__init__(
+            num_envs,
+            payload_shape,
+            p,
+            q,
+            mode=mode,
+            q_range=q_range,
+            p_low=p_low,
+            stable_check=not allow_unstable,
+            check_finite=check_finite,
+            dtype=dtype,
+            device=device,
+            seed=seed,
+        )
         # [slot; arrivals; deliveries] per env: one add advances all three. The per-episode
         # counters double as the ring pointers (tail, head): packet number k of env i lives
         # in cell k mod capacity.
@@ -163,8 +140,11 @@ class FCFSQueue:
     # counter alone comes from the plan).
     @property
     def _state(self) -> torch.Tensor:
-        """int64 ``[3, N]``: ``[slot; arrivals; deliveries]``."""
-        return self._settle_state()
+        """int64 ``[3, N]``: ``[slot; arrivals; deliveries]`` (reading it changes nothing:
+        in a planned block it is built from the plan)."""
+        if self._state_now is None:
+            return self._plan.state(self._plan_slot)
+        return self._state_now
 
     @_state.setter
     def _state(self, state: torch.Tensor) -> None:
@@ -176,21 +156,6 @@ class FCFSQueue:
         if self._state_now is None:
             return self._plan.slots[self._plan_slot]
         return self._state_now[0]
-
-    @property
-    def p(self) -> torch.Tensor:
-        """float32 ``[N]``: arrival probability per slot (this episode's, in varying mode)."""
-        return self._pq[0]
-
-    @property
-    def q(self) -> torch.Tensor:
-        """float32 ``[N]``: service success probability per slot."""
-        return self._pq[1]
-
-    @property
-    def probabilities(self) -> torch.Tensor:
-        """float32 ``[2, N]``: ``[p; q]`` (a new tensor at every reset; do not modify)."""
-        return self._pq
 
     @property
     def arrivals(self) -> torch.Tensor:
@@ -219,54 +184,17 @@ class FCFSQueue:
             self.num_envs, self.payload_shape, capacity, self.dtype, self.device
         )
 
-    def manual_seed(self, seed: int | None) -> None:
-        """Re-seed the queue's generator (``None``: a seed from torch's global RNG).
-
-        Draws still pending in the current block are discarded, so the stream restarts.
-        """
-        self.generator.manual_seed(seed_from_global_rng() if seed is None else int(seed))
-        self._discard_block()
-
     # ---------------------------------------------------------------- state management
-    def clone(self) -> FCFSQueue:
-        """An independent copy: same packets, slots, counters and generator state (its
-        slots are planned again, from the same state and draws)."""
-        return FCFSQueue.from_state_dict(self.state_dict())
-
     def state_dict(self) -> dict[str, Any]:
-        """Everything needed to rebuild the queue (tensors cloned, the generator's state)."""
-        self._settle_state()  # (the plan is not saved)
-        state = {k: v.clone() if isinstance(v, torch.Tensor) else v for k, v in vars(self).items()}
-        state["generator"], state["_plan"] = self.generator.get_state(), None
+        state = super().state_dict()
+        state["_state_now"] = self._state.clone()  # (the plan is not saved: the copy
+        state["_plan"] = state["_plan_lengths"] = None  # plans its slots again)
         return state
 
-    @classmethod
-    def from_state_dict(cls, state: Mapping[str, Any]) -> FCFSQueue:
-        """The queue saved by :meth:`state_dict`."""
-        queue = cls.__new__(cls)
-        vars(queue).update({k: v for k, v in state.items() if k != "generator"})
-        queue.generator = torch.Generator(device=queue.device)
-        queue.generator.set_state(state["generator"])
-        return queue
-
     def apply(self, fn: Callable[[torch.Tensor], torch.Tensor]) -> None:
-        """Apply ``fn`` to every tensor (as ``nn.Module._apply`` does for ``.to()``).
-
-        On a new device the generator is rebuilt there, seeded from the old one (the draws
-        then differ from those the old device would have made); a new float dtype becomes
-        the payload storage dtype.
-        """
-        self._settle_state()  # (the plan is dropped)
-        self._plan = None  # planned again, on the new device
-        for name, value in list(vars(self).items()):
-            if isinstance(value, torch.Tensor):
-                setattr(self, name, fn(value))
-        device, self.dtype = self._state.device, self._payloads.dtype
-        if device != self.device:
-            seed = seed_from_global_rng(self.generator)
-            self.device, self.generator = device, torch.Generator(device=device)
-            self.generator.manual_seed(seed)
-            self._discard_block()
+        self._settle_state()
+        self._plan = self._plan_lengths = None  # planned again, on the new device
+        super().apply(fn)
 
     # ----------------------------------------------------------------------------- reset
     def reset(self, mask: torch.Tensor | None = None) -> None:
@@ -288,12 +216,6 @@ class FCFSQueue:
             if self.mode == "varying":
                 self._pq = torch.where(mask, self._draw_rates(), self._pq)
         self._plan = None  # the slots still to come are planned again from the new state
-
-    def _draw_rates(self) -> torch.Tensor:
-        """``[p; q]``, ``[2, N]``: this episode's probabilities (varying mode)."""
-        return draw_varying_rates(
-            self.num_envs, self._log_q_range, self._log_p_low, self.generator, self.device
-        )
 
     # ------------------------------------------------------------------------------ step
     def step(
@@ -319,14 +241,7 @@ class FCFSQueue:
         Raises:
             ValueError: ``payload`` of the wrong shape, or (``check_finite``) non-finite.
         """
-        if payload.shape != self._batch_payload_shape:
-            expected = tuple(self._batch_payload_shape)
-            raise ValueError(f"payload must have shape {expected}, got {tuple(payload.shape)}")
-        if self.check_finite and not all_finite(payload):
-            raise ValueError(
-                "a non-finite (NaN/inf) measurement reached the network; check the system, "
-                "or pass check_finite=False to skip this check"
-            )
+        payload = self._checked_payload(payload)
         if (
             arrive is not None
             or succeed is not None
@@ -341,8 +256,6 @@ class FCFSQueue:
         self._pos += 1
         # Arrival. The tail cell is always free (length < capacity), so writing it for
         # every env is harmless where nothing arrives: it stays outside the queue.
-        if payload.dtype != self.dtype:
-            payload = payload.to(self.dtype)
         self._payloads.index_copy_(0, plan.tails[slot_in_plan], payload)
         self._state_now, self._plan_slot = None, slot_in_plan
         delivered = self._payloads.index_select(0, plan.heads[slot_in_plan])
@@ -381,7 +294,7 @@ class FCFSQueue:
         self._state, served, head_row = step_slot(
             self._state,
             increment,
-            payload.to(self.dtype),
+            payload,
             self._payloads,
             self._stamps,
             self.capacity,

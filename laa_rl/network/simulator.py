@@ -27,17 +27,12 @@ uncounted.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Mapping, Sequence
-from typing import Any
+from collections.abc import Mapping, Sequence
 
 import torch
 
-from laa_rl.checks import all_finite
+from laa_rl.network.base import BatchedNetwork, Delivery
 from laa_rl.network.params import Range, draw_parameter
-from laa_rl.network.queue import Delivery
-from laa_rl.network.rates import check_varying_ranges, draw_varying_rates, per_env_rate
-from laa_rl.network.seeding import seed_from_global_rng
-from laa_rl.network.theory import check_stable
 
 __all__ = ["GILBERT_ELLIOTT_KEYS", "SlotNetwork"]
 
@@ -47,7 +42,7 @@ GILBERT_ELLIOTT_KEYS = ("good_to_bad", "bad_to_good", "loss_good", "loss_bad")
 _COUNTERS = ("slot", "arrivals", "deliveries", "dropped", "lost")
 
 
-class SlotNetwork(ABC):
+class SlotNetwork(BatchedNetwork, ABC):
     """Base of the batched slot-by-slot network simulators (see the module docstring).
 
     Args:
@@ -95,21 +90,20 @@ class SlotNetwork(ABC):
         device: torch.device | str | None = None,
         seed: int | None = None,
     ) -> None:
-        self.num_envs = num_envs
-        self.payload_shape = torch.Size(payload_shape)
-        self.mode, self.check_finite, self.dtype = mode, check_finite, dtype
-        self.device = torch.device(device) if device is not None else torch.device("cpu")
-        self._log_q_range, self._log_p_low = check_varying_ranges(q_range, p_low)
-        self.generator = torch.Generator(device=self.device)
-        self.manual_seed(seed)
-        if mode == "fixed":
-            p = per_env_rate("p", p, num_envs, self.device)
-            q = per_env_rate("q", q, num_envs, self.device)
-            if stable_check:
-                check_stable(p, q)
-            self._pq = torch.stack([p, q])
-        else:
-            self._pq = torch.empty(2, num_envs, dtype=torch.float32, device=self.device)
+        super().__init__(
+            num_envs,
+            payload_shape,
+            p,
+            q,
+            mode=mode,
+            q_range=q_range,
+            p_low=p_low,
+            stable_check=stable_check,
+            check_finite=check_finite,
+            dtype=dtype,
+            device=device,
+            seed=seed,
+        )
         ranges = dict(parameters or {})
         if loss is not None:
             ranges["loss"] = (loss, False)
@@ -177,21 +171,6 @@ class SlotNetwork(ABC):
         """int64 ``[N]``: packets held by the network (waiting, in service or in flight)."""
 
     @property
-    def p(self) -> torch.Tensor:
-        """float32 ``[N]``: arrival probability per slot (this episode's)."""
-        return self._pq[0]
-
-    @property
-    def q(self) -> torch.Tensor:
-        """float32 ``[N]``: service success probability per slot (this episode's)."""
-        return self._pq[1]
-
-    @property
-    def probabilities(self) -> torch.Tensor:
-        """float32 ``[2, N]``: ``[p; q]``."""
-        return self._pq
-
-    @property
     def trace_offset(self) -> torch.Tensor:
         """int64 ``[N]``: the trace row each env played in slot 1 of its episode."""
         return self._offset
@@ -201,10 +180,7 @@ class SlotNetwork(ABC):
         return self._episode[name]
 
     # ---------------------------------------------------------------------- seeding
-    def manual_seed(self, seed: int | None) -> None:
-        """Re-seed the generator (``None``: a seed from torch's global RNG); the draws still
-        pending in the current block are discarded."""
-        self.generator.manual_seed(seed_from_global_rng() if seed is None else int(seed))
+    def _discard_block(self) -> None:
         if hasattr(self, "_uniforms"):
             self._uniforms, self._pos, self._block_len = self._uniforms[:0], 0, 0
 
@@ -225,10 +201,7 @@ class SlotNetwork(ABC):
         self._slot = self._slot.masked_fill(mask, 0)
         self._counts = self._counts.masked_fill(mask, 0)
         if self.mode == "varying":
-            drawn = draw_varying_rates(
-                self.num_envs, self._log_q_range, self._log_p_low, self.generator, self.device
-            )
-            self._pq = torch.where(mask, drawn, self._pq)
+            self._pq = torch.where(mask, self._draw_rates(), self._pq)
         for name in self._ranges:
             self._episode[name] = torch.where(mask, self._draw(name), self._episode[name])
         self._bad = self._bad & ~mask
@@ -255,16 +228,7 @@ class SlotNetwork(ABC):
         Raises:
             ValueError: ``payload`` of the wrong shape, or (``check_finite``) non-finite.
         """
-        expected = (self.num_envs, *self.payload_shape)
-        if tuple(payload.shape) != expected:
-            raise ValueError(f"payload must have shape {expected}, got {tuple(payload.shape)}")
-        if self.check_finite and not all_finite(payload):
-            raise ValueError(
-                "a non-finite (NaN/inf) measurement reached the network; check the system, "
-                "or pass check_finite=False to skip this check"
-            )
-        if payload.dtype != self.dtype:
-            payload = payload.to(self.dtype)
+        payload = self._checked_payload(payload)
         if self._pos == self._block_len:
             self._draw_block()
         pos = self._pos
@@ -377,50 +341,3 @@ class SlotNetwork(ABC):
         network in this slot is lost instead of delivered (it counts in ``lost``).
         ``uniforms`` (``[N]``, with ``own_draws``; else ``None``) is the slot's own uniform
         of the discipline; ``arrive`` and ``serve`` are already False in inactive envs."""
-
-    # -------------------------------------------------------------- state management
-    def state_dict(self) -> dict[str, Any]:
-        """Everything needed to rebuild the simulator (tensors cloned, generator state)."""
-        state = {k: _clone(v) for k, v in vars(self).items() if k != "generator"}
-        state["generator_state"] = self.generator.get_state()
-        return state
-
-    @classmethod
-    def from_state_dict(cls, state: Mapping[str, Any]) -> SlotNetwork:
-        """The simulator saved by :meth:`state_dict`."""
-        network = cls.__new__(cls)
-        vars(network).update({k: _clone(v) for k, v in state.items() if k != "generator_state"})
-        network.generator = torch.Generator(device=network.device)
-        network.generator.set_state(state["generator_state"])
-        return network
-
-    def clone(self) -> SlotNetwork:
-        """An independent copy (same packets, counters, parameters and generator state)."""
-        return type(self).from_state_dict(self.state_dict())
-
-    def apply(self, fn: Callable[[torch.Tensor], torch.Tensor]) -> None:
-        """Apply ``fn`` to every tensor (``.to()``); on a new device the generator is
-        rebuilt there, seeded from the old one."""
-        for name, value in list(vars(self).items()):
-            if isinstance(value, torch.Tensor):
-                setattr(self, name, fn(value))
-            elif isinstance(value, dict):
-                setattr(
-                    self,
-                    name,
-                    {k: fn(v) if isinstance(v, torch.Tensor) else v for k, v in value.items()},
-                )
-        device = self._slot.device
-        self.dtype = self._empty_payload.dtype
-        if device != self.device:
-            seed = seed_from_global_rng(self.generator)
-            self.device, self.generator = device, torch.Generator(device=device)
-            self.generator.manual_seed(seed)
-
-
-def _clone(value: Any) -> Any:
-    if isinstance(value, torch.Tensor):
-        return value.clone()
-    if isinstance(value, dict):
-        return {k: _clone(v) for k, v in value.items()}
-    return value
