@@ -108,6 +108,25 @@ def test_an_opportunity_trace_is_the_service_process(tmp_path):
         assert int(network.deliveries.sum()) > 20
 
 
+@pytest.mark.parametrize("kind", ["trace", "loss"])
+def test_the_planned_infinite_queue_equals_its_slot_recursion(tmp_path, kind):
+    """FCFS with a service trace or losses plans its blocks; a step naming every env as
+    active takes the slot-by-slot recursion instead, on the same coins: the same slots."""
+    path = _write(tmp_path, "op.txt", "\n".join(str(ms) for ms in (100, 400, 500, 900, 1000)))
+    model = FCFS(service_trace=str(path), dt=0.1) if kind == "trace" else FCFS(loss=0.2)
+    rates = {"p": 0.4, "q": 0.5, "allow_unstable": True}
+    planned, recursion = (model.build(6, (2,), rates=rates, seed=2) for _ in range(2))
+    every = torch.ones(6, dtype=torch.bool)
+    for slot in range(1, 121):
+        payload = torch.full((6, 2), float(slot))
+        a, b = planned.step(payload), recursion.step(payload, active=every)
+        assert all(torch.equal(x, y) for x, y in zip(a, b, strict=True)), f"slot {slot}"
+        if slot % 37 == 0:  # a partial reset plans the rest of the block again
+            mask = torch.tensor([True, False, False, True, False, True])
+            planned.reset(mask), recursion.reset(mask)
+    assert int(planned.deliveries.sum()) > 50 and torch.equal(planned.length, recursion.length)
+
+
 def test_the_shipped_traces_are_what_the_script_makes(tmp_path):
     subprocess.run(
         [sys.executable, str(ROOT / "scripts" / "make_trace.py"), "--out", str(tmp_path)],

@@ -1,9 +1,8 @@
 """The infinite-buffer FCFS queue with an erasure channel or a delivery-opportunity trace.
 
-:class:`UnboundedFCFS` is :class:`~laa_rl.network.FCFSQueue`'s storage and slot recursion
-(:func:`laa_rl.network.slots.step_slot`, reached through its coin overrides) driven by the
-coins of :class:`~laa_rl.network.simulator.SlotNetwork`, which adds the erasures and the
-traces. The plain FCFS queue (no loss, Bernoulli service) stays
+:class:`UnboundedFCFS` runs :class:`~laa_rl.network.FCFSQueue` (its storage, block plan and
+slot recursion) behind the coins of :class:`~laa_rl.network.simulator.SlotNetwork`, which
+adds the erasures and the traces. The plain FCFS queue (no loss, Bernoulli service) stays
 :class:`~laa_rl.network.FCFSQueue` itself. Pure torch.
 """
 
@@ -23,11 +22,13 @@ __all__ = ["UnboundedFCFS"]
 class UnboundedFCFS(SlotNetwork):
     """``N`` FCFS queues with an infinite (growing) buffer, behind the shared coins.
 
-    With Bernoulli service the queue is :class:`~laa_rl.network.FCFSQueue` itself, drawing
-    its arrival and service coins from this network's generator (one stream: the queue
-    shares the generator and ``p``, ``q``), so its slots are block-planned; the erasure
-    channel then acts on what it delivers. A delivery-opportunity trace gives the service
-    coins, so the queue takes both coins from the shared ones, slot by slot.
+    The queue is :class:`~laa_rl.network.FCFSQueue` itself, its slots block-planned; the
+    erasure channel acts on what it delivers. With Bernoulli service it draws its arrival
+    and service coins from this network's generator (one stream: the queue shares the
+    generator and ``p``, ``q``); with a delivery-opportunity trace it plans each block of
+    this network's coins (the arrival uniforms, the trace's service), and a partial step,
+    which puts the envs' trace rows out of line with the block's, takes both coins slot by
+    slot.
 
     Args:
         num_envs, payload_shape: as in :class:`~laa_rl.network.simulator.SlotNetwork`.
@@ -52,9 +53,11 @@ class UnboundedFCFS(SlotNetwork):
         self.reset()
 
     def _share_stream(self) -> None:
-        """The queue draws from this network's generator, with this episode's ``p``, ``q``."""
-        self.queue.generator, self.queue._pq = self.generator, self._pq
-        self.queue._discard_block()
+        """The queue draws from this network's generator (with Bernoulli service: with this
+        episode's ``p``, ``q``; with a trace it plans the blocks this network gives it)."""
+        self.queue.generator = self.generator
+        if self._opportunities is None:
+            self.queue._pq = self._pq
 
     @property
     def arrivals(self) -> torch.Tensor:
@@ -72,13 +75,25 @@ class UnboundedFCFS(SlotNetwork):
 
     def _empty(self, mask: torch.Tensor) -> None:
         if hasattr(self, "queue"):
-            self.queue._pq = self._pq  # (varying mode: this episode's)
+            if self._opportunities is None:
+                self.queue._pq = self._pq  # (varying mode: this episode's)
             self.queue.reset(mask)
 
+    def _prepare_block(self) -> None:
+        """With a service trace, the queue plans the block from its coins: the arrival
+        uniforms, and the trace's service as uniforms 0 (serve) or 1 (not) against 0.5."""
+        if self._opportunities is None or not hasattr(self, "queue"):
+            return
+        queue, service = self.queue, self._opportunities[self._block_rows]
+        queue._drop_plan()
+        queue._uniforms = torch.stack([self._uniforms[:, 0], (~service).float()], dim=1)
+        queue._pq = torch.stack([self._pq[0], torch.full_like(self._pq[1], 0.5)])
+        queue._block_slots, queue._pos = len(service), self._pos
+
     def _advance(self, payload, slot, arrive, serve, erase, uniforms, active):
-        if self._opportunities is None:
-            delivery = self.queue.step(payload, active=active)
-        else:
+        if self._opportunities is None or (active is None and self._rows_fresh):
+            delivery = self.queue.step(payload, active=active)  # planned
+        else:  # a partial step: the envs' trace rows are out of line with the block's
             delivery = self.queue.step(payload, arrive=arrive, succeed=serve, active=active)
         delivered, out, stamp = delivery
         lost = self._no_envs
@@ -98,7 +113,7 @@ class UnboundedFCFS(SlotNetwork):
     def from_state_dict(cls, state: Mapping[str, Any]) -> UnboundedFCFS:
         network = super().from_state_dict({k: v for k, v in state.items() if k != "queue"})
         network.queue = FCFSQueue.from_state_dict(state["queue"])
-        network.queue.generator, network.queue._pq = network.generator, network._pq
+        network._share_stream()
         return network
 
     def apply(self, fn: Callable[[torch.Tensor], torch.Tensor]) -> None:
