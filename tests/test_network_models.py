@@ -214,6 +214,7 @@ def test_age_under_reordering_keeps_the_freshest_and_never_jumps_up():
     [
         (lambda: FCFS(buffer=0), "buffer"),
         (lambda: FCFS(buffer=True), "buffer"),
+        (lambda: FCFS(buffer=257), "buffer must be 1..256 packets, got 257"),
         (lambda: FCFS(drop="middle"), "drop"),
         (lambda: Blocking(loss=1.5), "loss"),
         (lambda: Blocking(loss=True), "loss"),
