@@ -15,6 +15,10 @@ age-of-information disciplines are instances: LCFS with preemption is ``K = 1, "
 (the newest packet replaces the one in service), blocking Geo/Geo/1/1 is ``K = 1,
 "arrival"``, and Geo/Geo/1/2* is ``K = 2, "newest"`` (one in service, one waiting place that
 the newest arrival takes). Each dropped packet counts in ``dropped``.
+
+A slot of every policy is one row of :func:`slot_table` per env (its state and coins give
+the next state, the cells written and read, and the flags), so the disciplines share one
+code path of a few indexing ops a slot.
 """
 
 from __future__ import annotations
