@@ -27,6 +27,7 @@ from torchrl.envs.utils import RandomPolicy, check_env_specs, step_mdp
 from torchrl.testing.mocking_classes import NestedCountingEnv
 
 import laa_rl.envs
+import laa_rl.network.queue
 import laa_rl.systems.cartpole
 import laa_rl.systems.linear_vehicle
 import laa_rl.transforms.age
@@ -507,6 +508,7 @@ DOCTESTED = [
     laa_rl.envs,
     laa_rl.systems.linear_vehicle,
     laa_rl.systems.cartpole,
+    laa_rl.network.queue,
 ]
 
 

@@ -1,9 +1,8 @@
 """The infinite-buffer FCFS queue with an erasure channel or a delivery-opportunity trace.
 
-:class:`UnboundedFCFS` is :class:`~laa_rl.network.FCFSQueue`'s storage and slot recursion
-(:func:`laa_rl.network.slots.step_slot`, reached through its coin overrides) driven by the
-coins of :class:`~laa_rl.network.simulator.SlotNetwork`, which adds the erasures and the
-traces. The plain FCFS queue (no loss, Bernoulli service) stays
+:class:`UnboundedFCFS` runs :class:`~laa_rl.network.FCFSQueue` (its storage, block plan and
+slot recursion) behind the coins of :class:`~laa_rl.network.simulator.SlotNetwork`, which
+adds the erasures and the traces. The plain FCFS queue (no loss, Bernoulli service) stays
 :class:`~laa_rl.network.FCFSQueue` itself. Pure torch.
 """
 
@@ -23,6 +22,14 @@ __all__ = ["UnboundedFCFS"]
 class UnboundedFCFS(SlotNetwork):
     """``N`` FCFS queues with an infinite (growing) buffer, behind the shared coins.
 
+    The queue is :class:`~laa_rl.network.FCFSQueue` itself, its slots block-planned; the
+    erasure channel acts on what it delivers. With Bernoulli service it draws its arrival
+    and service coins from this network's generator (one stream: the queue shares the
+    generator and ``p``, ``q``); with a delivery-opportunity trace it plans each block of
+    this network's coins (the arrival uniforms, the trace's service), and a partial step,
+    which puts the envs' trace rows out of line with the block's, takes both coins slot by
+    slot.
+
     Args:
         num_envs, payload_shape: as in :class:`~laa_rl.network.simulator.SlotNetwork`.
         capacity: the initial ring capacity of the queue (it doubles when needed).
@@ -31,7 +38,6 @@ class UnboundedFCFS(SlotNetwork):
 
     def __init__(self, num_envs: int, payload_shape=(), *, capacity: int = 64, **kwargs):
         super().__init__(num_envs, payload_shape, **kwargs)
-        # the queue's own p, q and generator are unused: every coin is passed in
         self.queue = FCFSQueue(
             num_envs,
             payload_shape,
@@ -43,22 +49,57 @@ class UnboundedFCFS(SlotNetwork):
             device=self.device,
             seed=0,
         )
+        self._share_stream()
         self.reset()
+
+    def _share_stream(self) -> None:
+        """The queue draws from this network's generator (with Bernoulli service: with this
+        episode's ``p``, ``q``; with a trace it plans the blocks this network gives it)."""
+        self.queue.generator = self.generator
+        if self._opportunities is None:
+            self.queue._pq = self._pq
+
+    @property
+    def arrivals(self) -> torch.Tensor:
+        # the queue's own count (with Bernoulli service it flips its arrival coins itself)
+        return self.queue.arrivals
 
     @property
     def length(self) -> torch.Tensor:
         return self.queue.length
 
+    def manual_seed(self, seed: int | None) -> None:
+        super().manual_seed(seed)
+        if hasattr(self, "queue"):
+            self.queue._discard_block()  # its pending draws go too
+
     def _empty(self, mask: torch.Tensor) -> None:
         if hasattr(self, "queue"):
+            if self._opportunities is None:
+                self.queue._pq = self._pq  # (varying mode: this episode's)
             self.queue.reset(mask)
 
+    def _prepare_block(self) -> None:
+        """With a service trace, the queue plans the block from its coins: the arrival
+        uniforms, and the trace's service as uniforms 0 (serve) or 1 (not) against 0.5."""
+        if self._opportunities is None or not hasattr(self, "queue"):
+            return
+        queue, service = self.queue, self._opportunities[self._block_rows]
+        queue._drop_plan()
+        queue._uniforms = torch.stack([self._uniforms[:, 0], (~service).float()], dim=1)
+        queue._pq = torch.stack([self._pq[0], torch.full_like(self._pq[1], 0.5)])
+        queue._block_slots, queue._pos = len(service), self._pos
+
     def _advance(self, payload, slot, arrive, serve, erase, uniforms, active):
-        delivery = self.queue.step(payload, arrive=arrive, succeed=serve, active=active)
+        if self._opportunities is None or (active is None and self._rows_fresh):
+            delivery = self.queue.step(payload, active=active)  # planned
+        else:  # a partial step: the envs' trace rows are out of line with the block's
+            delivery = self.queue.step(payload, arrive=arrive, succeed=serve, active=active)
         delivered, out, stamp = delivery
         lost = self._no_envs
         if erase is not None:
-            lost, delivered = delivered & erase, delivered & ~erase
+            lost = delivered & erase
+            delivered = delivered ^ lost
             out = torch.where(lost.view(-1, *[1] * len(self.payload_shape)), 0, out)
             stamp = stamp.masked_fill(lost, -1)
         return delivered, out, stamp, self._no_envs, lost
@@ -72,6 +113,7 @@ class UnboundedFCFS(SlotNetwork):
     def from_state_dict(cls, state: Mapping[str, Any]) -> UnboundedFCFS:
         network = super().from_state_dict({k: v for k, v in state.items() if k != "queue"})
         network.queue = FCFSQueue.from_state_dict(state["queue"])
+        network._share_stream()
         return network
 
     def apply(self, fn: Callable[[torch.Tensor], torch.Tensor]) -> None:
@@ -79,3 +121,4 @@ class UnboundedFCFS(SlotNetwork):
         super().apply(fn)
         queue.apply(fn)
         self.queue = queue
+        self._share_stream()
