@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import pytest
 import torch
@@ -17,6 +18,12 @@ from laa_rl.estimators.laa import (
     laa_parameter_count,
     wrap_angle,
 )
+from laa_rl.online.models import estimator_from_checkpoint
+
+ROOT = Path(__file__).resolve().parents[1]
+VARYING_VEHICLE = (
+    ROOT / "outputs" / "reference" / "runs" / "fig67_varying" / "linear_vehicle_default"
+) / "checkpoint.pt"
 
 # (measurement_dim, target_dim, use_age) -> hand-computed parameter count:
 # LSTM 4 (n_in 64 + 64 64 + 2 64), FC1 64 64 + 64, FC2 64 n_out + n_out
@@ -243,12 +250,28 @@ def test_fit_hold_error_puts_ages_past_the_grid_on_its_last_point():
         torch.testing.assert_close(fitted[k], torch.tensor(math.exp(3.0 * (k - 2) / (last - 2))))
 
 
-def test_a_checkpoint_from_before_the_hold_error_loads_a_flat_curve():
-    # a state dict without "hold_error" (older checkpoints): the curve is delta_scale at
-    # every age
-    old = LAA(6, 4, feature_scale=[1.0] * 6, delta_scale=[1.0, 2.0, 3.0, 4.0])
-    state = {k: v for k, v in old.state_dict().items() if k != "hold_error"}
-    new = LAA(6, 4, feature_scale=[1.0] * 6, delta_scale=[1.0] * 4)
-    new.load_state_dict(state)
-    expected = torch.tensor([1.0, 2.0, 3.0, 4.0]).expand(AGE_GRID_SIZE, 4)
-    assert torch.equal(new.hold_error, expected)
+def test_a_shipped_checkpoint_loads_its_unprefixed_weights_under_net():
+    """The reference checkpoints name the weights as the LAA did before its network was a
+    module of its own (``lstm.weight_ih``, ``hold_error``, ...): each lands, unchanged, at
+    ``net.<name>``, also when the LAA is itself a submodule (a prefixed state dict)."""
+    ckpt = torch.load(VARYING_VEHICLE, map_location="cpu", weights_only=False)
+    old = ckpt["model"]
+    assert "lstm.weight_ih" in old and "hold_error" in old  # the names before the split
+    laa, _ = estimator_from_checkpoint(VARYING_VEHICLE)
+    loaded = laa.state_dict()
+    assert sorted(loaded) == sorted(f"net.{name}" for name in old)
+    for name, value in old.items():
+        assert torch.equal(loaded[f"net.{name}"], value), name
+    assert laa.scaling_fitted and not torch.equal(laa.hold_error, torch.ones_like(laa.hold_error))
+    fresh = LAA(**laa.init_kwargs)
+    holder = torch.nn.ModuleDict({"laa": fresh})
+    holder.load_state_dict({f"laa.{name}": value for name, value in old.items()})
+    assert torch.equal(fresh.fc2.weight, old["fc2.weight"])
+
+
+def test_a_state_dict_without_the_hold_error_curve_is_refused():
+    """A state dict without the hold-error curve (no shipped checkpoint lacks it) is an
+    error naming the entry, not a silently flat curve."""
+    state = {k: v for k, v in LAA(6, 4).state_dict().items() if k != "net.hold_error"}
+    with pytest.raises(RuntimeError, match="net.hold_error"):
+        LAA(6, 4).load_state_dict(state)

@@ -1,13 +1,14 @@
 """K LAAs as one batched model: parameters stacked over a leading model dim, one update.
 
 ``torch.func.vmap`` has no batching rule for ``nn.LSTMCell``'s kernel, so the stacked
-models run :class:`PythonCellLAA`, an :class:`~laa_rl.estimators.laa.LAA` whose cell is
-written out in tensor ops (the same gates, in ``nn.LSTMCell``'s order ``i, f, g, o``, on
-the same parameters). Under ``vmap`` over the model dim each ``F.linear`` with a stacked
-weight becomes one batched matrix product (``bmm``), so the K models cost one update's
-kernel launches. Everything else of the LAA (its input scaling, output map, the fitted
-hold-error curve the balanced loss reads, :mod:`laa_rl.losses`) is the LAA's own code, run
-through ``torch.func.functional_call`` with model k's parameters and buffers.
+models run :class:`PythonCellLAA`, an :class:`~laa_rl.estimators.laa.LAA` whose network
+(:class:`PythonCellNet`) has its cell written out in tensor ops (the same gates, in
+``nn.LSTMCell``'s order ``i, f, g, o``, on the same parameters). Under ``vmap`` over the
+model dim each ``F.linear`` with a stacked weight becomes one batched matrix product
+(``bmm``), so the K models cost one update's kernel launches. Everything else of the LAA
+(its input scaling, output map, the fitted hold-error curve the balanced loss reads,
+:mod:`laa_rl.losses`) is the LAA's own code, run through ``torch.func.functional_call``
+with model k's parameters and buffers.
 
 The parameters are the LAA's own ``state_dict`` entries stacked: :meth:`StackedLAA.export`
 gives model k's ``state_dict``, exactly what a run of that model alone holds, and
@@ -17,6 +18,7 @@ gives model k's ``state_dict``, exactly what a run of that model alone holds, an
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -27,21 +29,28 @@ from torch.func import functional_call, stack_module_state, vmap
 
 from laa_rl.estimators.base import next_key
 from laa_rl.estimators.laa import LAA
+from laa_rl.estimators.laa_net import LAANet
 
 
-class PythonCellLAA(LAA):
-    """An LAA whose LSTM cell is plain tensor ops, so ``torch.func.vmap`` batches it.
+class PythonCellNet(LAANet):
+    """An :class:`~laa_rl.estimators.laa_net.LAANet` whose LSTM cell is plain tensor ops, so
+    ``torch.func.vmap`` batches it.
 
-    Same parameters, same ``state_dict`` and the same function as :class:`LAA` (up to float
-    rounding: the fused kernel sums the gates in another order). With
-    ``carry_lstm_state=False`` the incoming ``(h, c)`` are zero by construction (the LAA
-    zeroes them every slot, the zero-state replay starts from zeros), so the recurrent
-    product and the forget gate's rows are skipped: their gradients, exactly 0 in a lone
-    LAA, come out 0 (the forget rows) or absent (``weight_hh``, which the trainer fills with
-    zeros so that Adam's weight decay reaches it as in a lone run).
+    Same parameters, same ``state_dict`` and the same function as :class:`LAANet` (up to
+    float rounding: the fused kernel sums the gates in another order). With
+    ``zero_state=True`` (an LAA with ``carry_lstm_state=False``) the incoming ``(h, c)`` are
+    zero by construction (the LAA zeroes them every slot, the zero-state replay starts from
+    zeros), so the recurrent product and the forget gate's rows are skipped: their
+    gradients, exactly 0 in a lone LAA, come out 0 (the forget rows) or absent
+    (``weight_hh``, which the trainer fills with zeros so that Adam's weight decay reaches
+    it as in a lone run).
     """
 
-    def step(
+    def __init__(self, *args: Any, zero_state: bool = False, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.zero_state = bool(zero_state)
+
+    def forward(
         self,
         prev: torch.Tensor,
         y_tilde: torch.Tensor,
@@ -52,7 +61,7 @@ class PythonCellLAA(LAA):
         """One slot, differentiable: ``(y^(t), h(t), c(t))``, any leading batch shape."""
         x = self.features(prev, y_tilde, age)
         cell = self.lstm
-        if self.carry_lstm_state:
+        if not self.zero_state:
             gates = F.linear(x, cell.weight_ih, cell.bias_ih)
             gates = gates + F.linear(h, cell.weight_hh, cell.bias_hh)
             in_gate, forget_gate, cell_gate, out_gate = gates.chunk(4, dim=-1)
@@ -69,6 +78,16 @@ class PythonCellLAA(LAA):
         h = torch.sigmoid(out_gate) * _tanh(c)
         out = self.fc2(torch.relu(self.fc1(h)))
         return self.decode(out, y_tilde, age), h, c
+
+
+class PythonCellLAA(LAA):
+    """An :class:`~laa_rl.estimators.laa.LAA` around a :class:`PythonCellNet` (the same
+    constructor, keys and ``state_dict``), what :class:`StackedLAA` runs under ``vmap``."""
+
+    def build_net(self, measurement_dim: int, target_dim: int, **settings: Any) -> LAANet:
+        """A :class:`PythonCellNet`, told whether the LSTM state is always zero."""
+        zero_state = not self.carry_lstm_state
+        return PythonCellNet(measurement_dim, target_dim, zero_state=zero_state, **settings)
 
 
 def _tanh(x: torch.Tensor) -> torch.Tensor:
@@ -208,15 +227,19 @@ class StackedOnlineLAA(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         laa = self.stacked.template
         k, n = self.stacked.num_models, self.envs_per_model
-        prev, h, c = laa.effective_state(tensordict)
-        y_tilde = tensordict.get(laa.measurement_key).to(prev.dtype)
-        age = laa.age_input(tensordict)
+        inputs = laa.read_inputs(tensordict)  # the LAA's reading, checks and restart
+        state = laa.read_state(tensordict, inputs)
+        prev, h, c = laa.restart(inputs.measurement, inputs.is_init, state)
 
         def per_model(x):
             return None if x is None else x.reshape(k, n, *x.shape[1:])
 
         estimate, h, c = self.stacked.step(
-            per_model(prev), per_model(y_tilde), per_model(age), per_model(h), per_model(c)
+            per_model(prev),
+            per_model(inputs.measurement),
+            per_model(inputs.age),
+            per_model(h),
+            per_model(c),
         )
         estimate = estimate.reshape(k * n, -1)
         tensordict.set(laa.out_key, estimate)

@@ -19,7 +19,10 @@ This module keeps the pieces every estimator needs small and in one place:
 
 * :func:`state_key` -- the naming rule of state keys;
 * :class:`StepInputs` / :meth:`EstimatorBase.read_inputs` -- the inputs of one slot, cast to
-  float64, batch dims flattened to ``[N]``, with shape checks (``ValueError`` on bad dims);
+  the estimator's :attr:`~EstimatorBase.compute_dtype`, batch dims flattened to ``[N]``, with
+  shape checks (``ValueError`` on bad dims); an estimator that does not read the age or the
+  ``received`` flag (the LAA without age, any LAA) says so (:attr:`EstimatorBase.reads_age`,
+  :attr:`EstimatorBase.reads_received`) and gets ``None`` there;
 * :func:`require_input`, :func:`check_measurement`, :func:`check_age` -- the checks of
   the inputs (a ``KeyError`` naming an absent key, a ``ValueError`` naming a wrong size),
   which the LAA shares;
@@ -34,9 +37,10 @@ This module keeps the pieces every estimator needs small and in one place:
   (:mod:`laa_rl.estimators.sequence`), which is what the evaluation uses.
 
 Subclasses implement ``_step(inputs, state) -> (estimate, new_state, extras)`` on flat
-``[N, ...]`` float64 tensors; :meth:`EstimatorBase.forward` does the reading and writing.
-Estimates are written in float64 whatever the input dtype (the filters are float64
-throughout; cast downstream if needed).
+``[N, ...]`` tensors; :meth:`EstimatorBase.forward` does the reading and writing.
+Estimates are written in :attr:`EstimatorBase.compute_dtype` whatever the input dtype:
+float64 for the filters and the simple estimators (cast downstream if needed), the weights'
+dtype for the LAA.
 """
 
 from __future__ import annotations
@@ -86,21 +90,27 @@ class StepInputs:
     ``T`` slots, with every field carrying a time dim after the env dim (``[N, T, ...]``).
 
     Attributes:
-        measurement: y~(t) float64 [N, measurement_dim] (state part first, then control).
-        age: the age key, float64 [N, 2] (state group, control group), in slots.
-        received: bool [N], y~ was refreshed by a delivered packet in this slot.
+        measurement: y~(t) [N, measurement_dim] (state part first, then control), in the
+            estimator's compute dtype.
+        age: the age key, [N, 2] (state group, control group), in slots, in the compute
+            dtype; ``None`` for an estimator that does not read it.
+        received: bool [N], y~ was refreshed by a delivered packet in this slot; ``None``
+            for an estimator that does not read it.
         is_init: bool [N], first slot of an episode (restart from y~(0), age 0).
     """
 
     measurement: torch.Tensor
-    age: torch.Tensor
-    received: torch.Tensor
+    age: torch.Tensor | None
+    received: torch.Tensor | None
     is_init: torch.Tensor
 
     def at(self, t: int) -> StepInputs:
         """The inputs of slot ``t`` of a sequence (views)."""
         return StepInputs(
-            self.measurement[:, t], self.age[:, t], self.received[:, t], self.is_init[:, t]
+            self.measurement[:, t],
+            None if self.age is None else self.age[:, t],
+            None if self.received is None else self.received[:, t],
+            self.is_init[:, t],
         )
 
 
@@ -134,10 +144,17 @@ class EstimatorBase(TensorDictModuleBase):
             context: ``True`` makes a call run :meth:`filter_sequence` (default False).
     """
 
-    #: state entries: name -> (shape per env, dtype); set by subclasses.
-    state_specs: Mapping[str, tuple[tuple[int, ...], torch.dtype]] = {}
+    #: state entries: name -> (shape per env, dtype); set by subclasses (as a class
+    #: attribute, or on the instance before ``super().__init__``). A dtype of ``None`` is
+    #: the :attr:`compute_dtype` (the LAA's state follows its weights' dtype).
+    state_specs: Mapping[str, tuple[tuple[int, ...], torch.dtype | None]] = {}
     #: extra root outputs (not state): name -> key suffix; written as ``f"{out_key}_<name>"``.
     extra_outputs: tuple[str, ...] = ()
+    #: whether the age key is an input (False: not read, ``StepInputs.age`` is ``None``);
+    #: set like :attr:`state_specs`
+    reads_age: bool = True
+    #: whether the ``received`` flag is an input (False: ``StepInputs.received`` is ``None``)
+    reads_received: bool = True
 
     def __init__(
         self,
@@ -161,7 +178,8 @@ class EstimatorBase(TensorDictModuleBase):
         self.target_dim = int(target_dim)
         self._recurrent_mode = bool(default_recurrent_mode)
         state = [self.key(n) for n in self.state_specs]
-        inputs = [measurement_key, age_key, received_key, is_init_key]
+        inputs = [measurement_key] + ([age_key] if self.reads_age else [])
+        inputs += ([received_key] if self.reads_received else []) + [is_init_key]
         self.in_keys = [*inputs, *state]
         extras = [self.key(n) for n in self.extra_outputs]
         self.out_keys = [out_key, *extras, *[next_key(k) for k in state]]
@@ -169,6 +187,20 @@ class EstimatorBase(TensorDictModuleBase):
     def key(self, name: str) -> NestedKey:
         """State/extra key ``f"{out_key}_{name}"``."""
         return state_key(self.out_key, name)
+
+    @property
+    def compute_dtype(self) -> torch.dtype:
+        """The float dtype the inputs are cast to and the estimate is written in: float64
+        (the filters); the LAA overrides it with its weights' dtype."""
+        return torch.float64
+
+    def state_layout(self) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
+        """:attr:`state_specs` with each ``None`` dtype resolved to :attr:`compute_dtype`."""
+        own = self.compute_dtype
+        return {
+            name: (shape, own if dtype is None else dtype)
+            for name, (shape, dtype) in self.state_specs.items()
+        }
 
     @property
     def recurrent_mode(self) -> bool:
@@ -180,30 +212,34 @@ class EstimatorBase(TensorDictModuleBase):
         """The :class:`~torchrl.envs.TensorDictPrimer` that zero-fills the state at reset."""
         specs = {
             self.key(n): Unbounded(shape=shape, dtype=dtype)
-            for n, (shape, dtype) in self.state_specs.items()
+            for n, (shape, dtype) in self.state_layout().items()
         }
         return TensorDictPrimer(specs, expand_specs=True)
 
     # --- reading ---------------------------------------------------------------------
     def read_inputs(self, td: TensorDictBase, time_dim: bool = False) -> StepInputs:
-        """Read and check the inputs of one slot (float64, flat ``[N, ...]``); with
-        ``time_dim=True`` the last batch dim of ``td`` is time: ``[N, T, ...]``."""
+        """Read and check the inputs of one slot (:attr:`compute_dtype`, flat ``[N, ...]``);
+        with ``time_dim=True`` the last batch dim of ``td`` is time: ``[N, T, ...]``."""
         meas = self._require(td, self.measurement_key)
-        age = self._require(td, self.age_key)
         check_measurement(meas, self.measurement_key, self.measurement_dim, self.target_dim)
-        check_age(age, self.age_key)
+        age = None
+        if self.reads_age:
+            age = self._require(td, self.age_key)
+            check_age(age, self.age_key)
         lead = (td.batch_size.numel(),)
         if time_dim:
             check_time_dim(td)
             lead = (td.batch_size[:-1].numel(), td.batch_size[-1])
-        received = self._require(td, self.received_key)
+        received = self._require(td, self.received_key) if self.reads_received else None
         is_init = self._require(td, self.is_init_key)
         if td.batch_dims != len(lead):  # flatten (views where possible); [N] batches skip this
-            meas, age = meas.reshape(*lead, -1), age.reshape(*lead, 2)
+            meas = meas.reshape(*lead, -1)
+            age = None if age is None else age.reshape(*lead, 2)
+        dtype = self.compute_dtype
         return StepInputs(
-            measurement=_as(meas, torch.float64),
-            age=_as(age, torch.float64),
-            received=_as(received.reshape(lead), torch.bool),
+            measurement=_as(meas, dtype),
+            age=None if age is None else _as(age, dtype),
+            received=None if received is None else _as(received.reshape(lead), torch.bool),
             is_init=_as(is_init.reshape(lead), torch.bool),
         )
 
@@ -211,7 +247,7 @@ class EstimatorBase(TensorDictModuleBase):
         """State entries as flat ``[N, *shape]`` tensors; zeros if absent and all ``is_init``."""
         n = inputs.is_init.shape[0]
         out = {}
-        for name, (shape, dtype) in self.state_specs.items():
+        for name, (shape, dtype) in self.state_layout().items():
             val = td.get(self.key(name), None)
             if val is None:
                 if not bool(inputs.is_init.all()):
@@ -265,9 +301,10 @@ class EstimatorBase(TensorDictModuleBase):
     def filter_sequence(self, td: TensorDictBase) -> TensorDictBase:
         """Estimate every slot of a time-stacked tensordict ``[*B, T]`` (time last, as
         ``env.rollout`` returns it; root keys are the slot's inputs) into ``out_key``
-        ``[*B, T, target_dim]`` (float64). Each ``[*B]`` row is one env from its first slot,
-        which must be ``is_init``; the result equals calling the module slot by slot. Only the
-        estimate is written (no recurrent state, no extra outputs such as a covariance).
+        ``[*B, T, target_dim]`` (:attr:`compute_dtype`). Each ``[*B]`` row is one env from
+        its first slot, which must be ``is_init``; the result equals calling the module slot
+        by slot. Only the estimate is written (no recurrent state, no extra outputs such as a
+        covariance).
         """
         inputs = self.read_inputs(td, time_dim=True)
         if not bool(inputs.is_init[:, 0].all()):
@@ -283,7 +320,7 @@ class EstimatorBase(TensorDictModuleBase):
         out = inputs.measurement.new_empty(n, t_len, self.target_dim)
         state = {
             name: torch.zeros((n, *shape), dtype=dtype, device=out.device)
-            for name, (shape, dtype) in self.state_specs.items()
+            for name, (shape, dtype) in self.state_layout().items()
         }
         for t in range(t_len):
             out[:, t], state, _ = self._step(inputs.at(t), state)

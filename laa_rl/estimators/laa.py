@@ -1,5 +1,17 @@
 """LAA: the paper's LSTM-based approximation architecture (section IV) as a TensorDict module.
 
+The network and the estimator
+-----------------------------
+The network is a plain ``nn.Module`` on tensors, :class:`~laa_rl.estimators.laa_net.LAANet`
+(the input features ``phi``, the LSTM cell, FC1/FC2, the output map ``psi`` and the scale
+buffers), and :class:`LAA` wraps it as an estimator, on the same
+:class:`~laa_rl.estimators.base.EstimatorBase` as the filters (the keys, the primer, the
+recurrent mode, the preconditions of ``filter_sequence`` and the dtype rule are the base's),
+as ``tensordict.nn.TensorDictModule`` wraps a module. The LAA adds what is its own: the
+restart at ``is_init``, the fed-back estimate and ``(h, c)`` as recurrent state, and a
+whole-sequence loop on plain tensors. Its weights are ``net.*`` in the ``state_dict``
+(checkpoints written before the split, with the same names unprefixed, load unchanged).
+
 Architecture (paper, section IV)
 --------------------------------
 At slot ``t`` the network reads ``I(t) = [y^(t-1), y~(t), Delta(t)]`` (previous estimate, last
@@ -65,37 +77,27 @@ any stored state (``train.replay_state=zero``).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
-from torch import nn
-from torchrl.data import Unbounded
-from torchrl.envs import TensorDictPrimer
 
 from laa_rl import keys
-from laa_rl.checks import check_choice, check_positive
-from laa_rl.estimators.base import (
-    check_age,
-    check_key,
-    check_measurement,
-    check_time_dim,
-    next_key,
-    require_input,
-    resolve_recurrent_mode,
-    state_key,
+from laa_rl.estimators.base import EstimatorBase, StepInputs, check_age, require_input
+from laa_rl.estimators.laa_net import (
+    AGE_TRANSFORMS,
+    INCREMENT_SCALES,
+    NUM_AGE_GROUPS,
+    PARAMETERISATIONS,
+    LAANet,
 )
 from laa_rl.estimators.laa_scaling import (
     AGE_GRID_SIZE,
     AGE_GRID_STEP,
     MIN_GRID_SAMPLES,
-    component_mask,
-    default_hold_error,
     fit_hold_error,
-    hold_error_at,
-    scale_buffer,
     wrap_angle,
 )
 
@@ -105,6 +107,7 @@ __all__ = [
     "AGE_TRANSFORMS",
     "INCREMENT_SCALES",
     "LAA",
+    "LAANet",
     "MIN_GRID_SAMPLES",
     "NUM_AGE_GROUPS",
     "PARAMETERISATIONS",
@@ -113,10 +116,7 @@ __all__ = [
     "wrap_angle",
 ]
 
-PARAMETERISATIONS = ("relative", "raw")
-AGE_TRANSFORMS = ("log1p", "scale", "none")
-INCREMENT_SCALES = ("constant", "age")
-NUM_AGE_GROUPS = 2  # (state, control), see laa_rl.keys
+State = dict[str, torch.Tensor]
 
 
 def laa_parameter_count(input_size: int, output_size: int, hidden_size: int = 64) -> int:
@@ -127,19 +127,31 @@ def laa_parameter_count(input_size: int, output_size: int, hidden_size: int = 64
     return lstm + fc1 + fc2
 
 
-def _as_dtype(x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
-    """``x.to(dtype)``, skipping the call when it would be a no-op."""
-    return x if x.dtype == dtype else x.to(dtype)
+def _of_net(name: str, doc: str) -> property:
+    """A read-only attribute of the LAA that is its network's ``name``."""
+    return property(lambda self: getattr(self.net, name), doc=doc)
 
 
-class LAA(TensorDictModuleBase):
+def nest_network_keys(
+    module: LAA, state_dict: dict[str, Any], prefix: str, *args: Any, **kwargs: Any
+) -> None:
+    """Load-state-dict pre-hook: a ``state_dict`` of an LAA from before the network split
+    (``lstm.weight_ih``, ``feature_scale``, ... at the LAA's level) gets its entries moved
+    under ``net.``, where the network keeps them now; a current one is left alone."""
+    for name in module.net.state_dict():
+        old, new = prefix + name, f"{prefix}net.{name}"
+        if old in state_dict and new not in state_dict:
+            state_dict[new] = state_dict.pop(old)
+
+
+class LAA(EstimatorBase):
     """The paper's LSTM estimator, online inside ``env.rollout`` or a collector.
 
     Args:
         measurement_dim: size of ``y(t)`` (6 linear vehicle, 4 cartpole).
         target_dim: number of estimated components, the first ``target_dim`` of ``y(t)``.
         use_age: feed ``Delta(t)`` (2 entries: state and control group). ``False`` is the
-            paper's No-Age ablation.
+            paper's No-Age ablation (the age key is then not read).
         age_key: ``"age"`` (true) or ``"noisy_age"``; can be changed after training.
         out_key: where ``y^(t)`` goes; the recurrent keys are named after it.
         hidden_size: LSTM and FC1 width (64 in the paper).
@@ -158,11 +170,60 @@ class LAA(TensorDictModuleBase):
             error at the state-group age, see the module doc; needs ``use_age`` and the
             ``relative`` form).
         measurement_key, is_init_key: the age layer's ``y~(t)`` and the episode-start flag
-            (any nested key, as :class:`~laa_rl.estimators.base.EstimatorBase` takes them).
+            (any nested key, as :class:`~laa_rl.estimators.base.EstimatorBase` takes them;
+            the LAA does not read ``received``).
         default_recurrent_mode: the mode outside ``torchrl.modules.set_recurrent_mode``:
             ``True`` makes a call run :meth:`filter_sequence` on a ``[*B, T]`` tensordict,
             as TorchRL's ``LSTMModule`` does in recurrent mode.
+
+    The network is :attr:`net` (an :class:`~laa_rl.estimators.laa_net.LAANet`); its sizes,
+    settings, layers and scales read through the LAA too (``laa.lstm``, ``laa.delta_scale``,
+    ``laa.features(...)``, ...).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict.nn import TensorDictSequential
+        >>> from torchrl.envs.utils import RandomPolicy
+        >>> from laa_rl.envs import make_env
+        >>> from laa_rl.estimators import LAA
+        >>> env = make_env(
+        ...     {"name": "linear_vehicle"}, {"mode": "fixed", "p": 0.3, "q": 0.5}, {},
+        ...     num_envs=2, seed=0,
+        ... )
+        >>> _ = torch.manual_seed(0)
+        >>> laa = LAA(6, 4, invariant_components=[0, 1])  # y = [p, v, u]: estimate p, v
+        >>> warmup = env.rollout(50, RandomPolicy(env.action_spec), break_when_any_done=False)
+        >>> laa.fit_scaling(warmup)  # the input and increment scales of the relative form
+        >>> laa.scaling_fitted
+        True
+
+        Online, the LAA steps inside the rollout (its state primed at reset):
+
+        >>> env.append_transform(laa.make_tensordict_primer())
+        TransformedEnv(...)
+        >>> policy = TensorDictSequential(laa, RandomPolicy(env.action_spec))
+        >>> with torch.no_grad():
+        ...     online = env.rollout(20, policy, break_when_any_done=False)
+        >>> online["estimate"].shape, online["next", "estimate_h"].shape
+        (torch.Size([2, 20, 4]), torch.Size([2, 20, 1, 64]))
+
+        After the rollout, ``filter_sequence`` runs every slot at once: the same estimates.
+
+        >>> with torch.no_grad():
+        ...     again = laa.filter_sequence(online.exclude("estimate"))["estimate"]
+        >>> torch.testing.assert_close(again, online["estimate"])
+
+        Untrained, it starts as the hold estimator (its output is an increment of ~0):
+
+        >>> hold = online["received_measurement"][..., :4]
+        >>> bool((again - hold).abs().max() < 0.1 * hold.abs().max())
+        True
     """
+
+    #: the evaluation runs the LAA after the rollout, on its recorded inputs
+    fast_sequence = True
+    #: the LAA does not read the ``received`` flag: a fresh y~ shows in the age
+    reads_received = False
 
     def __init__(
         self,
@@ -186,72 +247,46 @@ class LAA(TensorDictModuleBase):
         is_init_key: NestedKey = keys.IS_INIT,
         default_recurrent_mode: bool = False,
     ) -> None:
-        super().__init__()
         self.init_kwargs = {k: v for k, v in locals().items() if k not in ("self", "__class__")}
-        if not 0 < target_dim <= measurement_dim:
-            raise ValueError(
-                f"target_dim={target_dim} must be in [1, measurement_dim={measurement_dim}]"
-            )
-        if hidden_size < 1:
-            raise ValueError(f"hidden_size={hidden_size} must be >= 1")
-        check_choice("parameterisation", parameterisation, PARAMETERISATIONS)
-        check_choice("age_transform", age_transform, AGE_TRANSFORMS)
-        check_positive("age_scale", age_scale)
-        check_choice("increment_scale", increment_scale, INCREMENT_SCALES)
-        if increment_scale == "age" and (not use_age or parameterisation != "relative"):
-            raise ValueError(
-                "increment_scale='age' needs use_age=True and parameterisation='relative' "
-                f"(got use_age={use_age}, parameterisation={parameterisation!r})"
-            )
-        angle_mask = component_mask("angle_components", angle_components, measurement_dim)
-        invariant = component_mask("invariant_components", invariant_components, measurement_dim)
-        self.measurement_dim = int(measurement_dim)
-        self.target_dim = int(target_dim)
-        self.use_age = bool(use_age)
-        self.age_key = age_key
-        self.out_key = out_key
-        self.hidden_size = int(hidden_size)
-        self.parameterisation = parameterisation
-        self.age_transform = age_transform
-        self.age_scale = float(age_scale)
-        self.angle_components = tuple(int(i) for i in angle_components)
-        self.carry_lstm_state = bool(carry_lstm_state)
-        self.increment_scale = increment_scale
-
-        self.lstm = nn.LSTMCell(self.input_size, hidden_size)
-        self.fc1 = nn.Linear(hidden_size, hidden_size)
-        self.fc2 = nn.Linear(hidden_size, target_dim)
-        if parameterisation == "relative":
-            with torch.no_grad():  # start as the hold estimator: increment ~ 0
-                self.fc2.weight.mul_(1e-2)
-                self.fc2.bias.zero_()
-        self.register_buffer(
-            "feature_scale", scale_buffer(feature_scale, measurement_dim, "feature_scale")
+        # the state: y^(t-1) and the cell's (h, c) in TorchRL LSTMModule's one-layer layout,
+        # in the weights' dtype
+        hidden = (1, int(hidden_size))
+        self.state_specs = {"prev": ((int(target_dim),), None), "h": (hidden, None)}
+        self.state_specs["c"] = (hidden, None)
+        self.reads_age = bool(use_age)
+        super().__init__(
+            measurement_dim,
+            target_dim,
+            age_key,
+            out_key,
+            measurement_key=measurement_key,
+            is_init_key=is_init_key,
+            default_recurrent_mode=default_recurrent_mode,
         )
-        self.register_buffer("delta_scale", scale_buffer(delta_scale, target_dim, "delta_scale"))
-        # sigma_c(Delta) on the age grid, [AGE_GRID_SIZE, target_dim]; fitted with the scales
-        self.register_buffer("hold_error", torch.ones(AGE_GRID_SIZE, target_dim))
-        self.register_load_state_dict_pre_hook(default_hold_error)
-        given = torch.tensor([feature_scale is not None, delta_scale is not None])
-        self.register_buffer("scale_given", given)
-        self.register_buffer("angle_mask", angle_mask, persistent=False)
-        self.invariant_components = tuple(int(i) for i in invariant_components)
-        absolute_mask = invariant.logical_not().to(torch.get_default_dtype())  # 0 at invariant
-        self.register_buffer("absolute_mask", absolute_mask, persistent=False)
-        self._has_angles = bool(self.angle_components)  # skip the wrap when there are none
-        self._has_invariant = bool(self.invariant_components)
+        self.carry_lstm_state = bool(carry_lstm_state)
+        self.net = self.build_net(
+            measurement_dim,
+            target_dim,
+            use_age=use_age,
+            hidden_size=hidden_size,
+            parameterisation=parameterisation,
+            feature_scale=feature_scale,
+            delta_scale=delta_scale,
+            angle_components=angle_components,
+            invariant_components=invariant_components,
+            age_transform=age_transform,
+            age_scale=age_scale,
+            increment_scale=increment_scale,
+        )
+        self.register_load_state_dict_pre_hook(nest_network_keys)
 
-        self.measurement_key = check_key("measurement_key", measurement_key)
-        self.is_init_key = check_key("is_init_key", is_init_key)
-        self._recurrent_mode = bool(default_recurrent_mode)
-        self.prev_key = state_key(out_key, "prev")
-        self.h_key = state_key(out_key, "h")
-        self.c_key = state_key(out_key, "c")
-        self.in_keys = [measurement_key, is_init_key, self.prev_key, self.h_key]
-        self.in_keys += [self.c_key] + ([age_key] if use_age else [])
-        self.out_keys = [out_key] + [next_key(k) for k in self.state_keys]
+    def build_net(self, measurement_dim: int, target_dim: int, **settings: Any) -> LAANet:
+        """The network this LAA wraps (an :class:`~laa_rl.estimators.laa_net.LAANet`); a
+        subclass may return another implementation of the same function and parameters
+        (the ensemble's vmap-able cell, :mod:`laa_rl.ensemble.stacked`)."""
+        return LAANet(measurement_dim, target_dim, **settings)
 
-    def clone(self, **overrides) -> LAA:
+    def clone(self, **overrides: Any) -> LAA:
         """A new LAA with the same weights and scales; ``overrides`` replace constructor
         arguments (e.g. ``out_key``, ``age_key``, ``carry_lstm_state``; not the sizes)."""
         kwargs = {**self.init_kwargs, **overrides}
@@ -259,118 +294,60 @@ class LAA(TensorDictModuleBase):
         new.load_state_dict(self.state_dict())
         return new
 
-    # --- sizes and state ---------------------------------------------------------------
-    @property
-    def input_size(self) -> int:
-        """``|I(t)|``: target_dim + measurement_dim (+ 2 age entries if ``use_age``)."""
-        return self.target_dim + self.measurement_dim + (NUM_AGE_GROUPS if self.use_age else 0)
+    # --- the network's sizes, settings, layers and scales, read through the LAA --------
+    use_age = _of_net("use_age", "``Delta(t)`` is an input of the network.")
+    hidden_size = _of_net("hidden_size", "LSTM and FC1 width.")
+    input_size = _of_net("input_size", "``|I(t)|``: target_dim + measurement_dim (+ 2).")
+    parameterisation = _of_net("parameterisation", "``'relative'`` or ``'raw'``.")
+    age_transform = _of_net("age_transform", "How the age enters ``phi``.")
+    age_scale = _of_net("age_scale", "The divisor of ``age_transform='scale'`` (slots).")
+    increment_scale = _of_net("increment_scale", "``'constant'`` or ``'age'``.")
+    angle_components = _of_net("angle_components", "Measurement indices that are angles.")
+    invariant_components = _of_net("invariant_components", "Indices not fed absolutely.")
+    lstm = _of_net("lstm", "The ``nn.LSTMCell``.")
+    fc1 = _of_net("fc1", "FC1 (``nn.Linear``, ReLU after it).")
+    fc2 = _of_net("fc2", "FC2 (``nn.Linear``, linear).")
+    feature_scale = _of_net("feature_scale", "Buffer [measurement_dim]: ``y~``'s ranges.")
+    delta_scale = _of_net("delta_scale", "Buffer [target_dim]: the increment scale.")
+    hold_error = _of_net("hold_error", "Buffer [AGE_GRID_SIZE, target_dim]: sigma_c.")
+    scale_given = _of_net("scale_given", "Buffer bool [2]: feature / delta scale set.")
+    features = _of_net("features", "The network's ``phi`` (:meth:`LAANet.features`).")
+    decode = _of_net("decode", "The network's ``psi`` (:meth:`LAANet.decode`).")
+    hold_error_at = _of_net("hold_error_at", "``sigma(Delta)`` (:meth:`LAANet.hold_error_at`).")
+    output_scale = _of_net("output_scale", "One unit of FC2's output, in units of ``y``.")
 
     @property
-    def state_keys(self) -> list[str]:
+    def scaling_fitted(self) -> bool:
+        """True once both scales are set (given or fitted)."""
+        return self.net.scaling_fitted
+
+    @property
+    def compute_dtype(self) -> torch.dtype:
+        """The weights' dtype: the inputs are cast to it and the estimate written in it."""
+        return self.net.dtype
+
+    # --- state keys --------------------------------------------------------------------
+    @property
+    def prev_key(self) -> NestedKey:
+        """Key of ``y^(t-1)`` (``f"{out_key}_prev"``)."""
+        return self.key("prev")
+
+    @property
+    def h_key(self) -> NestedKey:
+        """Key of the LSTM ``h`` [*B, 1, hidden] (``f"{out_key}_h"``)."""
+        return self.key("h")
+
+    @property
+    def c_key(self) -> NestedKey:
+        """Key of the LSTM ``c`` [*B, 1, hidden] (``f"{out_key}_c"``)."""
+        return self.key("c")
+
+    @property
+    def state_keys(self) -> list[NestedKey]:
         """Recurrent keys in the tensordict: previous estimate, LSTM h, LSTM c."""
         return [self.prev_key, self.h_key, self.c_key]
 
-    def make_tensordict_primer(self) -> TensorDictPrimer:
-        """The ``TensorDictPrimer`` registering the recurrent keys (zeros at reset)."""
-        hidden = (1, self.hidden_size)
-        return TensorDictPrimer(
-            {
-                self.prev_key: Unbounded(shape=(self.target_dim,)),
-                self.h_key: Unbounded(shape=hidden),
-                self.c_key: Unbounded(shape=hidden),
-            },
-            expand_specs=True,
-        )
-
-    def effective_state(
-        self, td: TensorDictBase
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """``(y^(t-1), h, c)`` the cell really uses at each slot of ``td`` (resets applied).
-
-        ``h, c`` are ``[*B, hidden]``. Works on any batch shape, e.g. a ``[N, T]`` rollout.
-        """
-        y_tilde = _as_dtype(self.measurement_input(td), self.feature_scale.dtype)
-        is_init = require_input(td, self.is_init_key, type(self).__name__)
-        anchor = y_tilde[..., : self.target_dim]
-        prev = td.get(self.prev_key, None)
-        h = td.get(self.h_key, None)
-        c = td.get(self.c_key, None)
-        if prev is None or h is None or c is None:
-            if not bool(is_init.all()):
-                raise ValueError(
-                    f"recurrent keys {self.state_keys} missing outside is_init; add "
-                    "LAA.make_tensordict_primer() to the env"
-                )
-            zeros = anchor.new_zeros(*anchor.shape[:-1], 1, self.hidden_size)
-            prev, h, c = anchor, zeros, zeros
-        dtype = anchor.dtype
-        prev = torch.where(is_init, anchor, _as_dtype(prev, dtype))
-        h, c = _as_dtype(h[..., 0, :], dtype), _as_dtype(c[..., 0, :], dtype)
-        if not self.carry_lstm_state:
-            return prev, torch.zeros_like(h), torch.zeros_like(c)
-        keep = is_init.logical_not()
-        return prev, h * keep, c * keep
-
-    def measurement_input(self, td: TensorDictBase) -> torch.Tensor:
-        """``y~(t)`` [*B, measurement_dim] as stored; checked as the other estimators check
-        it (``KeyError`` naming an absent key, ``ValueError`` naming a wrong size, e.g. the
-        other system's rollout)."""
-        y_tilde = require_input(td, self.measurement_key, type(self).__name__)
-        check_measurement(y_tilde, self.measurement_key, self.measurement_dim, self.target_dim)
-        return y_tilde
-
-    def age_input(self, td: TensorDictBase) -> torch.Tensor | None:
-        """The age entries the net reads (``None`` without age), float [*B, 2] (checked as
-        :meth:`measurement_input`)."""
-        if not self.use_age:
-            return None
-        age = require_input(td, self.age_key, type(self).__name__)
-        check_age(age, self.age_key)
-        return _as_dtype(age, self.feature_scale.dtype)
-
-    # --- the network ---------------------------------------------------------------------
-    def features(
-        self, prev: torch.Tensor, y_tilde: torch.Tensor, age: torch.Tensor | None
-    ) -> torch.Tensor:
-        """``phi(I(t))``: the network input built from the raw ``I(t)`` parts."""
-        if self.parameterisation == "raw":
-            parts = [prev, y_tilde] + ([age] if age is not None else [])
-            return torch.cat(parts, dim=-1)
-        anchor = y_tilde[..., : self.target_dim]
-        rel_prev = (prev - anchor) / self.delta_scale
-        if self._has_angles:
-            y_tilde = torch.where(self.angle_mask, wrap_angle(y_tilde), y_tilde)
-        absolute = y_tilde / self.feature_scale
-        if self._has_invariant:  # a multiply by ones would change nothing
-            absolute = absolute * self.absolute_mask
-        parts = [rel_prev, absolute]
-        if age is not None:
-            if self.age_transform == "log1p":
-                age = torch.sign(age) * torch.log1p(age.abs())
-            elif self.age_transform == "scale":
-                age = age / self.age_scale
-            parts.append(age)
-        return torch.cat(parts, dim=-1)
-
-    def hold_error_at(self, age: torch.Tensor) -> torch.Tensor:
-        """``sigma(Delta)`` [*B, target_dim]: the fitted hold error at the state-group age
-        ``age[..., 0]`` (slots), log-linear between grid points, flat past the grid."""
-        return hold_error_at(self.hold_error, age)
-
-    def output_scale(self, age: torch.Tensor | None) -> torch.Tensor:
-        """What one unit of FC2's output is worth, per target component (units of y)."""
-        if self.increment_scale == "age":
-            return self.hold_error_at(age)
-        return self.delta_scale
-
-    def decode(
-        self, out: torch.Tensor, y_tilde: torch.Tensor, age: torch.Tensor | None = None
-    ) -> torch.Tensor:
-        """``psi``: the FC2 output as an estimate in the units of ``y``."""
-        if self.parameterisation == "raw":
-            return out
-        return y_tilde[..., : self.target_dim] + self.output_scale(age) * out
-
+    # --- one slot ----------------------------------------------------------------------
     def step(
         self,
         prev: torch.Tensor,
@@ -379,67 +356,63 @@ class LAA(TensorDictModuleBase):
         h: torch.Tensor,
         c: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """One slot, differentiable: returns ``(y^(t), h(t), c(t))``; ``h, c`` are [*B, hidden]."""
-        x = self.features(prev, y_tilde, age)
-        lead = x.shape[:-1]
-        h, c = self.lstm(
-            x.reshape(-1, x.shape[-1]),
-            (h.reshape(-1, self.hidden_size), c.reshape(-1, self.hidden_size)),
-        )
-        out = self.fc2(torch.relu(self.fc1(h)))
-        h = h.reshape(*lead, self.hidden_size)
-        c = c.reshape(*lead, self.hidden_size)
-        return self.decode(out.reshape(*lead, self.target_dim), y_tilde, age), h, c
+        """One slot, differentiable: returns ``(y^(t), h(t), c(t))``; ``h, c`` are [*B, hidden]
+        (the network's :meth:`~laa_rl.estimators.laa_net.LAANet.forward`)."""
+        return self.net(prev, y_tilde, age, h, c)
 
-    @property
-    def recurrent_mode(self) -> bool:
-        """True: a call runs :meth:`filter_sequence` (``torchrl.modules.set_recurrent_mode``
-        decides, else ``default_recurrent_mode``), as TorchRL's ``LSTMModule``."""
-        return resolve_recurrent_mode(self._recurrent_mode)
+    def restart(
+        self, y_tilde: torch.Tensor, is_init: torch.Tensor, state: Mapping[str, torch.Tensor]
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(y^(t-1), h, c)`` the cell uses from the stored ``state`` (``prev`` [*B, D],
+        ``h``, ``c`` [*B, 1, hidden]): where ``is_init`` [*B] is set, ``y~(t)``'s state part
+        and zeros; ``(h, c)`` zero everywhere without ``carry_lstm_state``."""
+        anchor = y_tilde[..., : self.target_dim]
+        init = is_init.unsqueeze(-1)
+        prev = torch.where(init, anchor, state["prev"])
+        h, c = state["h"][..., 0, :], state["c"][..., 0, :]
+        if not self.carry_lstm_state:
+            return prev, torch.zeros_like(h), torch.zeros_like(c)
+        keep = init.logical_not()
+        return prev, h * keep, c * keep
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Write ``y^(t)`` to ``out_key`` and the next recurrent state to ``("next", ...)``;
-        in recurrent mode, every slot of a ``[*B, T]`` tensordict (:meth:`filter_sequence`)."""
-        if self.recurrent_mode:
-            return self.filter_sequence(tensordict)
-        prev, h, c = self.effective_state(tensordict)
-        y_tilde = _as_dtype(tensordict.get(self.measurement_key), prev.dtype)  # (checked)
-        estimate, h, c = self.step(prev, y_tilde, self.age_input(tensordict), h, c)
-        tensordict.set(self.out_key, estimate)
-        tensordict.set(next_key(self.prev_key), estimate)
-        tensordict.set(next_key(self.h_key), h.unsqueeze(-2))
-        tensordict.set(next_key(self.c_key), c.unsqueeze(-2))
-        return tensordict
+    def _step(self, inputs: StepInputs, state: State) -> tuple[torch.Tensor, State, State]:
+        prev, h, c = self.restart(inputs.measurement, inputs.is_init, state)
+        estimate, h, c = self.step(prev, inputs.measurement, inputs.age, h, c)
+        return estimate, {"prev": estimate, "h": h.unsqueeze(-2), "c": c.unsqueeze(-2)}, {}
+
+    def effective_state(
+        self, td: TensorDictBase
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(y^(t-1), h, c)`` the cell really uses at each slot of ``td`` (resets applied).
+
+        ``h, c`` are ``[*B, hidden]``. Works on any batch shape, e.g. a ``[N, T]`` rollout.
+        """
+        inputs = self.read_inputs(td)
+        prev, h, c = self.restart(inputs.measurement, inputs.is_init, self.read_state(td, inputs))
+        lead = td.batch_size
+        return prev.reshape(*lead, -1), h.reshape(*lead, -1), c.reshape(*lead, -1)
+
+    def age_input(self, td: TensorDictBase) -> torch.Tensor | None:
+        """The age entries the net reads (``None`` without age), [*B, 2] in the weights'
+        dtype, checked as the base checks every input."""
+        if not self.use_age:
+            return None
+        age = require_input(td, self.age_key, type(self).__name__)
+        check_age(age, self.age_key)
+        dtype = self.compute_dtype
+        return age if age.dtype == dtype else age.to(dtype)
 
     # --- a whole sequence ------------------------------------------------------------------
-    #: the evaluation runs the LAA after the rollout, on its recorded inputs
-    fast_sequence = True
-
-    def filter_sequence(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Estimate every slot of a time-stacked tensordict ``[*B, T]`` (time last, as
-        ``env.rollout`` returns it) into ``out_key`` ``[*B, T, target_dim]``.
-
-        The same cell as :meth:`forward`, stepped over the time dim on plain tensors (no
-        tensordict per slot); the state starts as at ``is_init``, which slot 0 of every row
-        must be. The estimate feeds back into the next slot's input, so the loop is
-        sequential in time; it is the recurrence of :meth:`forward`, so the estimates equal
-        a slot-by-slot rollout.
-        """
-        n_t = tensordict.batch_size[-1]
-        lead = tensordict.batch_size[:-1]
-        dtype = self.feature_scale.dtype
-        check_time_dim(tensordict)
-        y_seq = _as_dtype(self.measurement_input(tensordict), dtype)
-        y_seq = y_seq.reshape(-1, n_t, self.measurement_dim)
-        is_init = require_input(tensordict, self.is_init_key, type(self).__name__)
-        is_init = is_init.reshape(-1, n_t)
-        age = self.age_input(tensordict)
-        age = None if age is None else age.reshape(-1, n_t, NUM_AGE_GROUPS)
-        if not bool(is_init[:, 0].all()):
-            raise ValueError(f"filter_sequence needs {self.is_init_key} at slot 0 of every env")
+    def _filter_sequence(self, inputs: StepInputs) -> torch.Tensor:
+        """The same cell as a call, stepped over the time dim on plain tensors (no
+        tensordict per slot), the restarts applied only at the slots that have one. The
+        estimate feeds back into the next slot's input, so the loop is sequential in time;
+        it is the recurrence of a call, so the estimates equal a slot-by-slot rollout."""
+        y_seq, age, is_init = inputs.measurement, inputs.age, inputs.is_init
+        n, n_t = is_init.shape
         restarts = is_init.any(0).tolist()
-        out = y_seq.new_empty(y_seq.shape[0], n_t, self.target_dim)
-        zeros = y_seq.new_zeros(y_seq.shape[0], self.hidden_size)
+        out = y_seq.new_empty(n, n_t, self.target_dim)
+        zeros = y_seq.new_zeros(n, self.hidden_size)
         prev, h, c = y_seq[:, 0, : self.target_dim], zeros, zeros
         for t in range(n_t):
             y_t = y_seq[:, t]
@@ -451,46 +424,39 @@ class LAA(TensorDictModuleBase):
                 h, c = zeros, zeros
             prev, h, c = self.step(prev, y_t, None if age is None else age[:, t], h, c)
             out[:, t] = prev
-        tensordict.set(self.out_key, out.reshape(*lead, n_t, self.target_dim))
-        return tensordict
+        return out
 
     # --- scaling ---------------------------------------------------------------------------
     @torch.no_grad()
-    def fit_scaling(self, data: TensorDictBase, *, min_scale: float = 1e-3) -> None:
+    def fit_scaling(
+        self,
+        data: TensorDictBase,
+        *,
+        min_scale: float = 1e-3,
+        truth_key: NestedKey = keys.MEASUREMENT,
+        true_age_key: NestedKey = keys.AGE,
+    ) -> None:
         """Fit the scales not given at construction from a rollout (no-op for ``raw``).
 
-        ``data`` holds ``received_measurement`` (y~) and ``measurement`` (y) over any batch
-        shape, and ``age`` for the hold-error curve (kept as it is when absent).
-        ``delta_scale`` becomes the std of ``y - y~`` over the target components,
-        ``feature_scale`` the RMS of the wrapped ``y~``; all floored at ``min_scale``. The
-        hold-error curve is fitted for the ``raw`` form too (the balanced loss reads it).
+        ``data`` holds, over any batch shape, the LAA's ``measurement_key`` (y~), the true
+        measurement y at ``truth_key``, and the true age at ``true_age_key`` for the
+        hold-error curve (binned by the true state-group age whatever age the LAA reads;
+        the curve is kept as it is when that key is absent). ``delta_scale`` becomes the std
+        of ``y - y~`` over the target components, ``feature_scale`` the RMS of the wrapped
+        ``y~``; all floored at ``min_scale``
+        (:meth:`~laa_rl.estimators.laa_net.LAANet.fit_scaling`).
         """
-        y_tilde = data.get(self.measurement_key).reshape(-1, self.measurement_dim).float()
-        truth = data.get(keys.MEASUREMENT).reshape(-1, self.measurement_dim).float()
-        hold_delta = (truth - y_tilde)[:, : self.target_dim]
-        age = data.get(keys.AGE, None)
+        owner = type(self).__name__
+        size = self.measurement_dim
+        y_tilde = require_input(data, self.measurement_key, owner).reshape(-1, size).float()
+        truth = require_input(data, truth_key, owner).reshape(-1, size).float()
+        age = data.get(true_age_key, None)
         if age is not None:
             age = age.reshape(-1, NUM_AGE_GROUPS)[:, 0].float()
-            self.hold_error.copy_(fit_hold_error(hold_delta, age, min_scale=min_scale))
-        if self.parameterisation == "raw":
-            self.scale_given.fill_(True)
-            return
-        if not bool(self.scale_given[0]):
-            wrapped = torch.where(self.angle_mask, wrap_angle(y_tilde), y_tilde)
-            self.feature_scale.copy_(wrapped.pow(2).mean(0).sqrt().clamp_min(min_scale))
-        if not bool(self.scale_given[1]):
-            self.delta_scale.copy_(hold_delta.std(0).clamp_min(min_scale))
-        self.scale_given.fill_(True)
-
-    @property
-    def scaling_fitted(self) -> bool:
-        """True once both scales are set (given or fitted)."""
-        return bool(self.scale_given.all())
+        self.net.fit_scaling(y_tilde, truth, age, min_scale=min_scale)
 
     def extra_repr(self) -> str:
         return (
-            f"input_size={self.input_size}, target_dim={self.target_dim}, "
-            f"use_age={self.use_age}, age_key={self.age_key!r}, "
-            f"parameterisation={self.parameterisation!r}, "
-            f"carry_lstm_state={self.carry_lstm_state}, increment_scale={self.increment_scale!r}"
+            f"age_key={self.age_key!r}, out_key={self.out_key!r}, "
+            f"carry_lstm_state={self.carry_lstm_state}"
         )

@@ -82,14 +82,6 @@ def hold_error_at(hold_error: torch.Tensor, age: torch.Tensor) -> torch.Tensor:
     return torch.exp(torch.lerp(log_error[low], log_error[low + 1], frac))
 
 
-def default_hold_error(module, state_dict, prefix, *args, **kwargs) -> None:
-    """Checkpoints made before the hold-error curve load with a flat one (unused by them)."""
-    key = prefix + "hold_error"
-    if key not in state_dict and prefix + "delta_scale" in state_dict:
-        delta = state_dict[prefix + "delta_scale"]
-        state_dict[key] = delta.expand(AGE_GRID_SIZE, delta.shape[-1]).clone()
-
-
 def fit_hold_error(
     hold_delta: torch.Tensor, age: torch.Tensor, *, min_scale: float = 1e-3
 ) -> torch.Tensor:
