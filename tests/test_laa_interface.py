@@ -3,6 +3,7 @@ recurrent mode routes a call to the whole-sequence path, a sequence needs a time
 
 from __future__ import annotations
 
+import doctest
 import io
 
 import pytest
@@ -13,6 +14,7 @@ from torchrl.modules import set_recurrent_mode
 
 from laa_rl.envs import make_env
 from laa_rl.estimators import LAA
+from laa_rl.estimators import laa as laa_module
 
 
 @pytest.fixture(scope="module")
@@ -119,3 +121,9 @@ def test_an_age_of_the_wrong_size_is_refused(rollout, laa, path):
     call = laa.filter_sequence if path == "sequence" else laa
     with pytest.raises(ValueError, match="age has last dim 3; expected 2"):
         call(td)
+
+
+def test_docstring_examples_run():
+    """The ``Examples:`` of the LAA's docstring (construction, online rollout, sequence)."""
+    result = doctest.testmod(laa_module, optionflags=doctest.ELLIPSIS, raise_on_error=False)
+    assert result.attempted > 0 and result.failed == 0
