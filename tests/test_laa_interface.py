@@ -127,3 +127,53 @@ def test_docstring_examples_run():
     """The ``Examples:`` of the LAA's docstring (construction, online rollout, sequence)."""
     result = doctest.testmod(laa_module, optionflags=doctest.ELLIPSIS, raise_on_error=False)
     assert result.attempted > 0 and result.failed == 0
+
+
+# ------------------------------------------------------------------ keys, inputs, dtype
+def test_fit_scaling_reads_the_keys_it_is_given(rollout):
+    """The same warm-up under other keys (y~ at the LAA's measurement_key, y at truth_key,
+    the true age at true_age_key) fits the same scales and hold-error curve."""
+    reference = LAA(6, 4)
+    reference.fit_scaling(rollout)
+    moved = TensorDict(
+        {
+            ("net", "y"): rollout["received_measurement"],
+            ("sim", "y"): rollout["measurement"],
+            ("net", "true_age"): rollout["age"],
+        },
+        rollout.batch_size,
+    )
+    custom = LAA(6, 4, measurement_key=("net", "y"))
+    custom.fit_scaling(moved, truth_key=("sim", "y"), true_age_key=("net", "true_age"))
+    for name in ("feature_scale", "delta_scale", "hold_error"):
+        assert torch.equal(getattr(custom, name), getattr(reference, name)), name
+    assert not torch.equal(custom.hold_error, torch.ones_like(custom.hold_error))
+    with pytest.raises(KeyError, match="LAA reads 'measurement'"):
+        custom.fit_scaling(moved)  # y under another key than the default
+
+
+def test_an_laa_without_age_reads_no_age_and_no_received_flag(rollout, laa):
+    """use_age=False: the age key is not an input (absent is fine); no LAA reads
+    ``received`` (a fresh y~ shows in the age)."""
+    no_age = LAA(6, 4, use_age=False)
+    assert "age" not in no_age.in_keys and "received" not in laa.in_keys
+    slim = rollout.exclude("age", "noisy_age", "received")
+    full = no_age.filter_sequence(rollout.clone())["estimate"]
+    torch.testing.assert_close(no_age.filter_sequence(slim.clone())["estimate"], full)
+    stepped = no_age(slim[:, 0].clone())["estimate"]
+    torch.testing.assert_close(stepped, full[:, 0])
+
+
+def test_a_float64_laa_computes_reads_and_primes_in_float64(rollout, laa):
+    """The base's dtype rule: the LAA computes in its weights' dtype (inputs cast to it,
+    estimate and state written in it, the primer's specs too)."""
+    wide = laa.clone().double()
+    assert wide.compute_dtype == torch.float64
+    got = wide.filter_sequence(rollout.clone())["estimate"]
+    assert got.dtype == torch.float64
+    expected = laa.filter_sequence(rollout.clone())["estimate"]
+    torch.testing.assert_close(got.float(), expected, rtol=1e-4, atol=1e-4)
+    slot = wide(rollout[:, 0].clone())
+    assert slot["next", "estimate_h"].dtype == torch.float64
+    primer = wide.make_tensordict_primer()
+    assert all(spec.dtype == torch.float64 for spec in primer.primers.values())
