@@ -144,7 +144,7 @@ def test_checkpoint_of_another_system_is_a_clear_error(trained):
 def test_weights_that_do_not_fit_are_a_clear_error(trained):
     cfg = cfg_of()
     ckpt = load_checkpoint(trained)
-    del ckpt["model"]["fc2.weight"]
+    del ckpt["model"]["net.fc2.weight"]
     with pytest.raises(CheckpointError, match="weights in .* do not fit this LAA .*fc2.weight"):
         apply_model(ckpt, trained, cfg, make_laa(cfg, 6, 4))
 

@@ -81,7 +81,7 @@ def test_the_batched_step_loss_and_gradients_are_each_lone_models(carry):
         for name, param in laa.named_parameters():
             grad = stacked.stacked[name.replace(".", "__")].grad
             if grad is None:  # weight_hh off the graph at zero state: the lone grad is 0
-                assert not carry and name == "lstm.weight_hh"
+                assert not carry and name == "net.lstm.weight_hh"
                 assert param.grad.abs().max() == 0
             else:
                 torch.testing.assert_close(grad[i], param.grad, rtol=1e-4, atol=1e-6)

@@ -108,4 +108,4 @@ def test_a_sweep_trains_its_group_as_one_and_writes_lone_run_directories(tmp_pat
         cfg = compose("config", overrides=["+experiment=evaluate", f"checkpoint='{dirs[0]}'"])
     laa = model_from_checkpoint(*checkpoint_config(cfg))
     ckpt = torch.load(dirs[0] / "checkpoint.pt", weights_only=False)
-    assert torch.equal(laa.fc2.weight, ckpt["model"]["fc2.weight"])
+    assert torch.equal(laa.fc2.weight, ckpt["model"]["net.fc2.weight"])

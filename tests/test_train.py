@@ -127,7 +127,7 @@ def test_same_seed_same_result_and_other_seed_differs(tmp_path):
     b = train(cfg_of(), tmp_path / "b").model.state_dict()
     c = train(cfg_of("seed=1"), tmp_path / "c").model.state_dict()
     assert all(torch.equal(a[k], b[k]) for k in a)
-    assert not torch.equal(a["fc2.weight"], c["fc2.weight"])
+    assert not torch.equal(a["net.fc2.weight"], c["net.fc2.weight"])
 
 
 def test_transition_loss_in_both_units_equals_the_hand_formula():
@@ -229,7 +229,7 @@ def test_init_from_starts_from_the_checkpoint_weights_and_scales(tmp_path):
         assert torch.equal(loaded[name], value), name
     # without init_from the same run keeps its fresh initialisation, not the trained weights
     fresh = train(cfg_of("train.updates_per_step=0"), tmp_path / "fresh").model.state_dict()
-    assert not torch.equal(fresh["fc2.weight"], trained["fc2.weight"])
+    assert not torch.equal(fresh["net.fc2.weight"], trained["net.fc2.weight"])
 
 
 @pytest.fixture(scope="module")
