@@ -375,7 +375,7 @@ def _ukf_cls():
 
 def _model_filter(name: str, system_name: str, estimator_cls: Callable, control_model: str):
     """The factory of a model-based filter of ``system_name``, built with that system's
-    ``env`` block (its physical parameters) and ``control_model``."""
+    ``env`` block (its physical parameters, as ``params=``) and ``control_model``."""
 
     def make(system: Mapping, dims: tuple[int, int], age_key: str, out_key: str):
         from laa_rl.envs import system_kwargs
@@ -384,7 +384,7 @@ def _model_filter(name: str, system_name: str, estimator_cls: Callable, control_
         if name_of(system) != system_name:
             raise ValueError(f"{name} needs system {system_name}, got {name_of(system)!r}")
         params = system_kwargs(system)
-        return estimator_cls()(control_model, age_key=age_key, out_key=out_key, **params)
+        return estimator_cls()(control_model, age_key=age_key, out_key=out_key, params=params)
 
     return make
 
@@ -426,22 +426,39 @@ def baseline_label(entry: BaselineEntry) -> str:
     return str(entry.get("name") or entry["_target_"].rpartition(".")[2].lower())
 
 
-def system_model(system: Mapping) -> dict[str, Any]:
-    """The system's model parameters a filter is completed with: its ``model`` mapping, else
-    its ``env`` block (the paper's systems: the physical parameters their filters share with
-    the env), else none."""
-    for section in ("model", "env"):
-        if isinstance(system.get(section), Mapping):
-            return dict(system[section])
-    return {}
+def system_model(system: Mapping) -> tuple[str | None, dict[str, Any]]:
+    """The system's model a filter is completed with, and where it came from: its ``model``
+    mapping (``_target_`` entries in it instantiated, e.g. a ``transition``), else its
+    ``env`` block (the paper's systems: the physical parameters their filters share with the
+    env), else none: ``("model" | "env" | None, mapping)``."""
+    from hydra.utils import instantiate
+
+    if isinstance(system.get("model"), Mapping):
+        model = dict(system["model"])
+        return "model", {k: _instantiated(f"system.model.{k}", v, instantiate) for k, v in model.items()}
+    if isinstance(system.get("env"), Mapping):
+        return "env", dict(system["env"])
+    return None, {}
+
+
+def _instantiated(setting: str, value: Any, instantiate: Callable) -> Any:
+    """``value``, or the object it names when it is a mapping with a ``_target_``."""
+    if not (isinstance(value, Mapping) and "_target_" in value):
+        return value
+    try:
+        return instantiate(dict(value))
+    except Exception as err:
+        raise ValueError(f"{setting} (_target_={value['_target_']!r}): {err}") from err
 
 
 def _target_baseline(entry: Mapping, system: Mapping, dims: tuple[int, int], age_key, out_key):
     """A ``_target_`` baseline: Hydra ``instantiate`` of the entry (``_partial_: true``
     leaves a partial), completed with ``age_key``, ``out_key``, the dims its signature
     names (``measurement_dim``, ``target_dim``) and the system's model
-    (:func:`system_model`: the names its signature takes, all of them for a ``**kwargs``);
-    a key the entry gives itself is never overridden."""
+    (:func:`system_model`): a ``model`` mapping's names its signature takes (all of them for
+    a ``**kwargs``); an ``env`` block as ``params=`` when the signature takes ``params`` (the
+    filters of the paper's systems), else by name as a ``model`` mapping. A key the entry
+    gives itself is never overridden."""
     from hydra.utils import instantiate
 
     options = {k: v for k, v in entry.items() if k != "name"}
@@ -459,7 +476,12 @@ def _target_baseline(entry: Mapping, system: Mapping, dims: tuple[int, int], age
     given = set(getattr(built, "keywords", {}) or {})
     named = {"measurement_dim": dims[0], "target_dim": dims[1]}
     extra = {k: v for k, v in named.items() if k in params and k not in given}
-    model = {k: v for k, v in system_model(system).items() if k not in given and k not in named}
+    source, model = system_model(system)
+    if source == "env" and "params" in params:
+        if "params" not in given:
+            extra["params"] = model
+        model = {}
+    model = {k: v for k, v in model.items() if k not in given and k not in named}
     extra.update({k: v for k, v in model.items() if k in params or takes_all})
     return built(age_key=age_key, out_key=out_key, **extra)
 

@@ -8,18 +8,20 @@ components: [cos_theta, sin_theta, theta_dot]   # 1, 1, rad/s
 units: ["", "", rad/s]
 angle_components: []        # theta enters through cos and sin, which need no wrapping
 invariant_components: []
-# hold, and the UKF of the pendulum's model with the torque held between packets
-# (laa_rl.estimators.ModelUKFEstimator, completed with the dims, the age and out keys)
+# the model its filters are completed with (laa_rl.factories.make_baseline): gymnasium's step
+# in torch on the observation, the torque held between packets with the variance below
+model:
+  transition: {_target_: laa_rl.systems.pendulum.pendulum_step, _partial_: true}
+  dt: 0.05                        # s
+  process_var: 1.0e-6             # per slot, on (cos, sin, theta_dot)
+  control_var: 2.6666666666666665  # (N m)^2: Var(u - u') of two torques U[-2, 2]
+  linearize_at: [1.0, 0.0, 0.0]   # b, the torque response, taken at rest (theta = 0)
+# hold, and the UKF of that model with the torque held between packets
 baselines:
   - hold
-  - name: ukf_held
-    _target_: laa_rl.estimators.ModelUKFEstimator
-    _partial_: true
-    transition: {_target_: laa_rl.systems.pendulum.pendulum_step, _partial_: true}
-    dt: 0.05                        # s
-    process_var: 1.0e-6             # per slot, on (cos, sin, theta_dot)
-    control_var: 2.6666666666666665  # (N m)^2: Var(u - u') of two torques U[-2, 2]
-    linearize_at: [1.0, 0.0, 0.0]   # b, the torque response, taken at rest (theta = 0)
-baselines_known_control: [hold]
+  - {name: ukf_held, _target_: laa_rl.estimators.UKFEstimator, _partial_: true, control_model: held}
+baselines_known_control:   # ... with age.known_control=true: every torque known
+  - hold
+  - {name: ukf_known, _target_: laa_rl.estimators.UKFEstimator, _partial_: true, control_model: known}
 min_train_episode_len: null
 slot_seconds: 0.05   # s, Pendulum-v1's dt (the error-by-age tables, the online estimator)

@@ -4,9 +4,10 @@ All share the interface of :class:`laa_rl.estimators.base.EstimatorBase` (read
 ``received_measurement``, an age key, ``received``, ``is_init``; write ``out_key``; state
 under ``f"{out_key}_<name>"`` with primers), so one evaluation loop runs them all.
 
-* :class:`KalmanFilterEstimator` -- infinite-buffer TVKF, linear vehicle (known / held /
-  noise controls).
-* :class:`UKFEstimator` -- unscented KF with the same aged-packet handling, cartpole.
+* :class:`KalmanFilterEstimator` -- infinite-buffer TVKF of a linear model ``F``, ``B``,
+  ``Q`` (the linear vehicle by default; known / held / noise controls).
+* :class:`UKFEstimator` -- unscented KF with the same aged-packet handling, of a model given
+  as torch callables (the cartpole by default; known / held controls).
 * :class:`HoldEstimator`, :class:`DeadReckoningEstimator` -- model-free floors.
 * ``LAA`` -- the paper's LSTM estimator (``laa_rl.estimators.laa``), imported lazily.
 """
@@ -16,7 +17,6 @@ from __future__ import annotations
 from typing import Any
 
 from laa_rl.estimators.kalman import KalmanFilterEstimator
-from laa_rl.estimators.model_ukf import ModelUKFEstimator
 from laa_rl.estimators.simple import DeadReckoningEstimator, HoldEstimator
 from laa_rl.estimators.ukf import UKFEstimator
 
@@ -25,7 +25,6 @@ __all__ = [
     "DeadReckoningEstimator",
     "HoldEstimator",
     "KalmanFilterEstimator",
-    "ModelUKFEstimator",
     "UKFEstimator",
 ]
 

@@ -31,7 +31,7 @@ This module keeps the pieces every estimator needs small and in one place:
   tensordict ``[*B, T]`` (what ``env.rollout`` returns, time last) and write the estimate of
   every slot. The default steps :meth:`_step` slot by slot on raw tensors; the filters
   override :meth:`_filter_sequence` with an exact batched algorithm
-  (:mod:`laa_rl.estimators.sequence`), which is what the evaluation uses.
+  (:mod:`laa_rl.estimators.packet_events`), which is what the evaluation uses.
 
 Subclasses implement ``_step(inputs, state) -> (estimate, new_state, extras)`` on flat
 ``[N, ...]`` float64 tensors; :meth:`EstimatorBase.forward` does the reading and writing.

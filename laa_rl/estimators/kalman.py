@@ -1,6 +1,8 @@
 """Time-varying Kalman filter with an infinite buffer for aged, intermittent packets.
 
-The paper's TVKF baseline for the linear vehicle (eq. 7; Schenato 2008): the filter keeps
+The paper's TVKF baseline (eq. 7; Schenato 2008) for any linear model ``F``, ``B``, ``Q``
+(filterpy's ``KalmanFilter`` names), the linear vehicle by default
+(:meth:`KalmanFilterEstimator.linear_vehicle`). The filter keeps
 the posterior at the stamp of the newest measurement it has used (the *anchor*, stamp ``a``)
 and its estimate at slot ``t`` is that posterior predicted ``t - a`` slots with the model.
 When a packet of stamp ``s > a`` arrives at ``t``, the filter predicts the anchor to ``s``,
@@ -8,11 +10,13 @@ updates it with the packet's state part and makes it the new anchor; the estimat
 is then predicted from ``s``. This is the infinite-buffer TVKF: re-processing from the
 stamp with every control the filter knows, and predicting between packets.
 
-Model (eq. 7): ``x(k+1) = F x(k) + B u(k) + w(k)``, ``w ~ N(0, Q)``, ``Q = process_noise_cov
-(noise_var)``; measurement ``z = H x + v`` with ``H = I_4`` on the state part of y~ and
-``v ~ N(0, R)``, ``R = meas_var * I`` with ``meas_var = 1e-9`` by default: the paper's
-measurement is exact; a tiny ``R`` keeps ``S = H P H^T + R`` invertible when ``P`` is tiny (at
-reset, or with the noise switched off) and changes the posterior by ~1e-9 (relative).
+Model: ``x(k+1) = F x(k) + B u(k) + w(k)``, ``w ~ N(0, Q)`` (``F [n, n]``, ``B [n, c]``; the
+vehicle's eq. 7: ``Q = process_noise_cov(noise_var)``); the measurement ``y = [x, u]`` holds
+the state first (``n`` components), then the control (``c``): ``z = H x + v`` with ``H = I_n``
+on the state part of y~ and ``v ~ N(0, R)``, ``R = meas_var * I`` with ``meas_var = 1e-9`` by
+default (or a given ``[n, n]`` matrix): the paper's measurement is exact; a tiny ``R`` keeps
+``S = H P H^T + R`` invertible when ``P`` is tiny (at reset, or with the noise switched off)
+and changes the posterior by ~1e-9 (relative).
 
 The equations are :func:`~laa_rl.estimators.filtering.kalman_equations.predict` and
 :func:`~laa_rl.estimators.filtering.kalman_equations.update` (filterpy's, batched). A
@@ -36,8 +40,9 @@ Control models (``control_model``), all in one place (the "control model" sectio
     u(s-1), is applied at every slot after the anchor until a newer packet arrives
     (``B u`` summed over ``k`` slots: ``Gsum_k u``).
 ``"noise"``
-    unknown controls are zero-mean noise of covariance ``control_var * I`` (by default the
-    variance of ``U[-accel_max, accel_max]``: 3 (m/s^2)^2), ``Q_eff = Q + B Sigma_u B^T``:
+    unknown controls are zero-mean noise of covariance ``control_var * I`` (the vehicle's
+    default: the variance of ``U[-accel_max, accel_max]``, 3 (m/s^2)^2), ``Q_eff = Q + B
+    Sigma_u B^T``:
     the best linear estimator when the controls are unknown.
 
 Age and stale packets (:mod:`laa_rl.estimators.filtering.packets`): the stamp is inferred as
@@ -49,23 +54,29 @@ age raises ``ValueError``. Reset (``is_init``): the filter restarts from y~(0) (
 
 The filter ignores the environment's position/velocity walls (a nonlinearity); the paper's
 TVKF does too. Everything is float64; the estimate and, with ``return_cov=True``, the
-current covariance (``f"{out_key}_cov"``, [*B, 4, 4]) are float64.
+current covariance (``f"{out_key}_cov"``, [*B, n, n]) are float64.
 
-Tensordict state (``f"{out_key}_<name>"``): ``mean`` [n] (the estimate at ``t``: predicted
-one slot each call, re-estimated from the new anchor where a packet is used), ``anchor``
-[n + n*n + c] (``[base (x(a) - c(a) known, else x(a)), P_a (row-major), held control]``) and
-``since_anchor`` [1] int64 (``t - a``).
+Tensordict state (``f"{out_key}_<name>"``), named as the UKF's: ``mean`` [n] (the estimate at
+``t``: predicted one slot each call, re-estimated from the new anchor where a packet is
+used), ``anchor_mean`` [n] (the base at the anchor: ``x(a) - c(a)`` known, else ``x(a)``),
+``anchor_cov`` [n, n] (``P_a``), ``since_anchor`` [1] int64 (``t - a``) and
+``held_control`` [c] (the control of the anchor's packet).
 
 Whole sequences (:meth:`~laa_rl.estimators.base.EstimatorBase.filter_sequence`, what the
 evaluation uses; ``stale="ignore"``): the same filter reordered
-(:mod:`laa_rl.estimators.sequence`): the chain of posteriors once per event rank (batched
-over envs), then every slot's estimate is its anchor predicted to it, one batched
-gather-and-multiply over ``[N, T]``.
+(:mod:`laa_rl.estimators.packet_events`): :meth:`KalmanFilterEstimator._posterior_chain`, the
+chain of posteriors once per event rank (batched over envs), then
+:meth:`KalmanFilterEstimator._estimates`, every slot's estimate its anchor predicted to it,
+one batched gather-and-multiply over ``[N, T]``.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import Any
+
 import torch
+from tensordict.utils import NestedKey
 
 from laa_rl import keys
 from laa_rl.checks import check_choice, check_positive
@@ -79,43 +90,81 @@ from laa_rl.estimators.filtering.kalman_equations import (
 )
 from laa_rl.estimators.filtering.packets import STALE_POLICIES, check_ages, packet_lag, usable
 from laa_rl.estimators.filtering.power_tables import PowerTables
-from laa_rl.estimators.sequence import PacketEvents, packet_events
+from laa_rl.estimators.packet_events import PacketEvents, packet_events
 from laa_rl.ring_buffer import LagBound
+from laa_rl.systems.linear_vehicle import process_noise_cov, transition_matrices
 from laa_rl.systems.params import LinearVehicleParams, with_overrides
 
 State = dict[str, torch.Tensor]
 Matrices = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
+Matrix = torch.Tensor | list
+#: an anchor's ``(base [K, n], cov [K, n, n], held control [K, c])``
+Anchor = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
 CONTROL_MODELS = ("known", "held", "noise")
 _F64 = torch.float64
 
 
 def vehicle_matrices(params: LinearVehicleParams) -> Matrices:
     """``(F, B, Q)`` of eq. 7 for ``params`` (float64)."""
-    from laa_rl.systems.linear_vehicle import process_noise_cov, transition_matrices
-
     f, b = transition_matrices(params.dt, dtype=_F64)
     return f, b, process_noise_cov(params.noise_var, dtype=_F64)
 
 
 class KalmanFilterEstimator(EstimatorBase):
-    """Batched infinite-buffer TVKF for the linear vehicle (see the module docstring).
+    """Batched infinite-buffer TVKF of a linear model (see the module docstring).
 
     Args:
         control_model: ``"known"``, ``"held"`` or ``"noise"``.
-        params: the vehicle (:class:`~laa_rl.systems.params.LinearVehicleParams`; default:
-            the paper's); the filter uses ``dt``, ``noise_var`` and ``accel_max``.
-        control_var: control variance per axis for ``"noise"``, (m/s^2)^2 (default
-            ``params.control_var``, the variance of ``U[-accel_max, accel_max]``).
-        meas_var: measurement-noise variance ``R = meas_var * I`` (> 0; default 1e-9).
-        age_key: ``"age"`` or ``"noisy_age"``.
+        F, B, Q: the model, ``[n, n]``, ``[n, c]``, ``[n, n]`` (filterpy's ``KalmanFilter``
+            attributes); the measurement is ``[x, u]`` of size ``n + c``. All three or none:
+            none gives the linear vehicle of ``params`` (:meth:`linear_vehicle`).
+        R: measurement-noise covariance ``[n, n]``; default ``meas_var * I``.
+        params: the vehicle's physics when ``F, B, Q`` are not given
+            (:class:`~laa_rl.systems.params.LinearVehicleParams` or a mapping of its fields,
+            e.g. a system config's ``env`` block; default: the paper's).
+        control_var: control variance per axis for ``"noise"`` (the vehicle's default:
+            ``params.control_var``, the variance of ``U[-accel_max, accel_max]``; needed
+            with ``F, B, Q``).
+        meas_var: ``R = meas_var * I`` (> 0; default 1e-9).
+        age_key: ``"age"`` or ``"noisy_age"`` (any key holding an age ``[*B, 2]``).
         out_key: key of the estimate; state under ``f"{out_key}_<name>"``.
         stale: ``"ignore"`` or ``"clamp"`` for packets not newer than the anchor.
-        matrices: optional ``(F [n, n], B [n, c], Q [n, n])`` for another linear system
-            (measurement ``[x, u]`` of size ``n + c``); default: eq. 7 for ``params``.
         return_cov: also write the covariance at slot t to ``f"{out_key}_cov"`` (one more
             table gather and two batched matmuls per slot; off by default).
-        **overrides: fields of ``params`` to replace, e.g. ``dt=0.2`` (so a system config's
-            ``env`` block can be passed as is).
+        measurement_key, received_key, is_init_key, default_recurrent_mode: as every
+            estimator (:class:`~laa_rl.estimators.base.EstimatorBase`).
+
+    Examples:
+        A constant-velocity model (position, velocity; an acceleration as control), as
+        filterpy's ``KalmanFilter`` takes it, on hand-made inputs of two slots (a restart,
+        then a packet of age 1):
+
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from laa_rl.estimators import KalmanFilterEstimator
+        >>> dt = 0.1
+        >>> F = torch.tensor([[1.0, dt], [0.0, 1.0]])
+        >>> B = torch.tensor([[dt**2 / 2], [dt]])
+        >>> kf = KalmanFilterEstimator("known", F=F, B=B, Q=1e-4 * torch.eye(2))
+        >>> inputs = TensorDict(
+        ...     {
+        ...         "received_measurement": torch.tensor([[[0.0, 1.0, 0.0], [0.0, 1.0, 0.0]]]),
+        ...         "age": torch.tensor([[[0.0, 0.0], [1.0, 0.0]]]),
+        ...         "received": torch.tensor([[[False], [True]]]),
+        ...         "is_init": torch.tensor([[[True], [False]]]),
+        ...     },
+        ...     [1, 2],
+        ... )
+        >>> kf.filter_sequence(inputs)["estimate"][0, 1]  # the slot-0 state, one slot on
+        tensor([0.1000, 1.0000], dtype=torch.float64)
+
+        The paper's vehicle (eq. 7) with unknown controls as noise, on nested keys:
+
+        >>> vehicle = KalmanFilterEstimator.linear_vehicle(
+        ...     "noise", params={"dt": 0.2}, measurement_key=("net", "y"), out_key=("kf", "x")
+        ... )
+        >>> vehicle.F[0, 2].item(), vehicle.in_keys[0], vehicle.key("mean")
+        (0.2, ('net', 'y'), ('kf', 'x_mean'))
     """
 
     extra_outputs = ("cov",)
@@ -127,35 +176,53 @@ class KalmanFilterEstimator(EstimatorBase):
         self,
         control_model: str = "known",
         *,
-        params: LinearVehicleParams | None = None,
+        F: Matrix | None = None,
+        B: Matrix | None = None,
+        Q: Matrix | None = None,
+        R: Matrix | None = None,
+        params: LinearVehicleParams | Mapping[str, Any] | None = None,
         control_var: float | None = None,
         meas_var: float = 1e-9,
-        age_key: str = keys.AGE,
-        out_key: str = keys.ESTIMATE,
+        age_key: NestedKey = keys.AGE,
+        out_key: NestedKey = keys.ESTIMATE,
         stale: str = "ignore",
-        matrices: Matrices | None = None,
         return_cov: bool = False,
-        **overrides: float | None,
+        **keys_and_mode: Any,
     ) -> None:
         check_choice("control_model", control_model, CONTROL_MODELS)
         check_choice("stale", stale, STALE_POLICIES)
-        self.params = with_overrides(LinearVehicleParams, params, overrides)
-        control_var = self.params.control_var if control_var is None else control_var
         check_positive("meas_var", meas_var)
-        check_positive("control_var", control_var, allow_zero=True)
-        f, b, q = vehicle_matrices(self.params) if matrices is None else matrices
-        f, b, q = (torch.as_tensor(m, dtype=_F64) for m in (f, b, q))
-        n, c = b.shape
-        if f.shape != (n, n) or q.shape != (n, n):
+        given = [name for name, m in (("F", F), ("B", B), ("Q", Q)) if m is not None]
+        if given and len(given) < 3:
+            raise ValueError(f"give all of F, B, Q or none (the vehicle's), got only {given}")
+        self.params = None
+        if not given:  # the linear vehicle of params
+            if isinstance(params, Mapping):
+                params = with_overrides(LinearVehicleParams, None, params)
+            self.params = with_overrides(LinearVehicleParams, params, {})
+            F, B, Q = vehicle_matrices(self.params)
+            control_var = self.params.control_var if control_var is None else control_var
+        elif params is not None:
+            raise ValueError("params (the vehicle's physics) is used only without F, B, Q")
+        f, b, q = (torch.as_tensor(m, dtype=_F64) for m in (F, B, Q))
+        n, c = b.shape if b.ndim == 2 else (f.shape[0], -1)
+        if f.shape != (n, n) or q.shape != (n, n) or c < 1:
             raise ValueError(
-                f"matrices: F {tuple(f.shape)}, B {tuple(b.shape)}, Q {tuple(q.shape)}"
+                f"F [n, n], B [n, c], Q [n, n] expected, got F {list(f.shape)}, "
+                f"B {list(b.shape)}, Q {list(q.shape)}"
             )
+        if control_model == "noise" and control_var is None:
+            raise ValueError("control_model='noise' needs control_var (the controls' variance)")
+        if control_var is not None:
+            check_positive("control_var", control_var, allow_zero=True)
         self.state_specs = {
             "mean": ((n,), _F64),
-            "anchor": ((n + n * n + c,), _F64),
+            "anchor_mean": ((n,), _F64),
+            "anchor_cov": ((n, n), _F64),
             "since_anchor": ((1,), torch.int64),
+            "held_control": ((c,), _F64),
         }
-        super().__init__(n + c, n, age_key, out_key)
+        super().__init__(n + c, n, age_key, out_key, **keys_and_mode)
         self.control_model, self.stale = control_model, stale
         self.return_cov = bool(return_cov)
         if not self.return_cov:
@@ -165,10 +232,37 @@ class KalmanFilterEstimator(EstimatorBase):
             q = q + control_var * b @ b.mT
         self.F, self.B, self.Q = f, b, q
         self.meas_var = float(meas_var)
-        self.R = meas_var * torch.eye(n, dtype=_F64)
+        if R is None:
+            self.R = meas_var * torch.eye(n, dtype=_F64)
+            self._update_r: torch.Tensor | float = self.meas_var  # R = r I: a cheaper update
+        else:
+            self.R = torch.as_tensor(R, dtype=_F64)
+            if self.R.shape != (n, n):
+                raise ValueError(f"R must be [{n}, {n}], got {list(self.R.shape)}")
+            self._update_r = self.R
         self.tables = PowerTables(f, b, q)
         self._response = ControlResponse(f, b, self.initial_capacity)  # the known model's c
         self._lag_bound = LagBound()  # of max(since_anchor)
+
+    @classmethod
+    def linear_vehicle(
+        cls,
+        control_model: str = "known",
+        params: LinearVehicleParams | Mapping[str, Any] | None = None,
+        **kwargs: Any,
+    ) -> KalmanFilterEstimator:
+        """The paper's TVKF of the linear vehicle (eq. 7): ``F``, ``B``, ``Q`` built from
+        ``params`` (:class:`~laa_rl.systems.params.LinearVehicleParams`, or a mapping of its
+        fields; default: the paper's) by :func:`vehicle_matrices`, and ``control_var`` (for
+        ``"noise"``) its ``control_var``; ``kwargs`` as the constructor's."""
+        if isinstance(params, Mapping):
+            params = with_overrides(LinearVehicleParams, None, params)
+        params = with_overrides(LinearVehicleParams, params, {})
+        F, B, Q = vehicle_matrices(params)
+        kwargs.setdefault("control_var", params.control_var)
+        est = cls(control_model, F=F, B=B, Q=Q, **kwargs)
+        est.params = params
+        return est
 
     # --- the control model (the one place that knows it) --------------------------------
     def _slot_control(self, inp: StepInputs, held: torch.Tensor) -> torch.Tensor | None:
@@ -223,32 +317,22 @@ class KalmanFilterEstimator(EstimatorBase):
         """The anchors predicted ``gap`` slots to the packets' stamps, then updated with
         the measured base ``z_base`` [K, n, 1]: the new anchors' ``(base, cov)``."""
         prior_base, prior_cov = self._predict(base, cov, held, gap)
-        return update(prior_base, prior_cov, z_base, self.meas_var)
-
-    def _unpack(self, anchor: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Views of the packed anchors [K, n + n*n + c]: base, covariance, held control."""
-        n = self.n
-        base = anchor[:, :n, None]
-        cov = anchor[:, n : n + n * n].view(-1, n, n)
-        return base, cov, anchor[:, n + n * n :, None]
-
-    def _pack(self, base: torch.Tensor, cov: torch.Tensor, held: torch.Tensor) -> torch.Tensor:
-        return torch.cat([base.flatten(1), cov.flatten(1), held.flatten(1)], 1)
+        return update(prior_base, prior_cov, z_base, self._update_r)
 
     # --- one slot ---------------------------------------------------------------------
     def _step(self, inp: StepInputs, st: State) -> tuple[torch.Tensor, State, State]:
         check_ages(inp.age, self.age_key, self.control_model == "known")
         init = inp.is_init
         any_init = bool(init.any())
-        anchor, since, mean = st["anchor"], st["since_anchor"][:, 0] + 1, st["mean"]
-        held = anchor[:, self.n + self.n * self.n :]
+        since, mean = st["since_anchor"][:, 0] + 1, st["mean"]
+        anchor = (st["anchor_mean"], st["anchor_cov"], st["held_control"])
         # the estimate predicted one slot: x = F x + B u
-        mean = predict_mean_rows(mean, self.F, self._slot_control(inp, held), self.B)
+        mean = predict_mean_rows(mean, self.F, self._slot_control(inp, anchor[2]), self.B)
         if any_init:  # restart from y~(0): base z (c = 0), covariance R, age 0
             z, u = inp.measurement[:, : self.n], inp.measurement[:, self.n :]
-            restart = self._pack(z, self.R.expand(z.shape[0], -1, -1), u)
-            anchor, since = where_rows(init, restart, anchor), since.masked_fill(init, 0)
-            mean = where_rows(init, z, mean)
+            restart = (z, self.R.expand(z.shape[0], -1, -1), u)
+            anchor = tuple(where_rows(init, a, b) for a, b in zip(restart, anchor))
+            since, mean = since.masked_fill(init, 0), where_rows(init, z, mean)
         self._lag_bound.advance()
         self._ensure_tables(since)
         response = None
@@ -259,24 +343,30 @@ class KalmanFilterEstimator(EstimatorBase):
         anchor, since, mean = self._use_packets(inp, packets, anchor, since, mean, response)
         extras = {}
         if self.return_cov:
-            base, cov, held = self._unpack(anchor)
-            extras["cov"] = self._predict(base, cov, held, since)[1]
-        state = {"mean": mean, "anchor": anchor, "since_anchor": since[:, None]}
+            base, cov, held = anchor
+            extras["cov"] = self._predict(base[:, :, None], cov, held[:, :, None], since)[1]
+        state = {
+            "mean": mean,
+            "anchor_mean": anchor[0],
+            "anchor_cov": anchor[1],
+            "since_anchor": since[:, None],
+            "held_control": anchor[2],
+        }
         return mean, state, extras
 
     def _use_packets(
         self,
         inp: StepInputs,
         packets: torch.Tensor,
-        anchor: torch.Tensor,
+        anchor: Anchor,
         since: torch.Tensor,
         mean: torch.Tensor,
         response: torch.Tensor | None,
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    ) -> tuple[Anchor, torch.Tensor, torch.Tensor]:
         """Re-anchor the envs whose packet is newer than their anchor and re-estimate them
         from it: ``(anchor, since, mean)`` with those rows replaced. ``since`` and ``mean``
-        (fresh tensors of this slot) are updated in place; ``anchor`` (the input state) is
-        not."""
+        (fresh tensors of this slot) are updated in place; ``anchor`` (``(base [N, n], cov
+        [N, n, n], held control [N, c])``, the input state) is not."""
         rows = packets.nonzero()[:, 0]
         if rows.numel() == 0:
             return anchor, since, mean
@@ -293,15 +383,17 @@ class KalmanFilterEstimator(EstimatorBase):
         if response is not None:
             c_stamp = self._response.at_lag(lag, rows)[:, :, None]
             c_now = response.index_select(0, rows)[:, :, None]
-        base, cov, held = self._unpack(anchor.index_select(0, rows))
+        base, cov, held = (a.index_select(0, rows) for a in anchor)
         gap = since_rows - lag  # slots from the anchor to the stamp
-        post_base, post_cov = self._posterior(base, cov, held, gap, self._measured_base(z, c_stamp))
+        post_base, post_cov = self._posterior(
+            base[:, :, None], cov, held[:, :, None], gap, self._measured_base(z, c_stamp)
+        )
         base_now, _ = self._predict(post_base, None, packet_control, lag)
         estimate = self._estimate_of(base_now, c_now)[:, :, 0]
-        new_anchor = self._pack(post_base, post_cov, packet_control)
+        new_anchor = (post_base[:, :, 0], post_cov, packet_control[:, :, 0])
         since.index_copy_(0, rows, lag)
         mean.index_copy_(0, rows, estimate)
-        return anchor.index_copy(0, rows, new_anchor), since, mean
+        return tuple(a.index_copy(0, rows, b) for a, b in zip(anchor, new_anchor)), since, mean
 
     def _ensure_tables(self, since: torch.Tensor) -> None:
         """Tables that cover ``max(since)`` (one sync only when they grow)."""

@@ -1,7 +1,7 @@
 """The per-slot UKF's module-side history and its catch-up after an aged packet.
 
 For every env the module keeps its filter's mean and covariance at each slot from the
-env's anchor (the newest stamp used) to now, and the force applied from each slot to the
+env's anchor (the newest stamp used) to now, and the control applied from each slot to the
 next, in rings indexed by the module's call counter (:mod:`laa_rl.ring_buffer`): the prior
 at a packet's stamp ``s = t - lag`` is a lookup by lag, conditioned on everything received,
 because each catch-up rewrites the slots it re-predicts.
@@ -14,8 +14,8 @@ max(steps)`` are a prefix, and each step works on contiguous slices of a ``[D + 
 work space (no masks, no per-step gathers); the history is written back once per slot.
 The sequential depth ``D`` is inherent to a nonlinear model.
 
-Memory: ``2 x N x C x (3 + 9) x 8 + N x C x 8`` bytes, ``C`` the longest gap since the last
-packet rounded up to a power of two. One module instance serves one batch of envs, called
+Memory: ``2 x N x C x (n + n^2) x 8 + N x C x m x 8`` bytes (state size ``n``, control size
+``m``), ``C`` the longest gap since the last packet rounded up to a power of two. One module instance serves one batch of envs, called
 once per slot in order.
 """
 
@@ -23,12 +23,7 @@ from __future__ import annotations
 
 import torch
 
-from laa_rl.estimators.filtering.cartpole_unscented import (
-    N_SIGMA,
-    N_STATE,
-    RowUnscentedPredict,
-    check_factorizations,
-)
+from laa_rl.estimators.filtering.transition_model import RowPredictor, check_factorizations
 from laa_rl.ring_buffer import LagBound, grow_ring, grown_capacity
 
 __all__ = ["UnscentedHistory"]
@@ -37,32 +32,36 @@ _F64 = torch.float64
 
 
 class UnscentedHistory:
-    """Rings of the filter's mean ``[C, N, 3]``, covariance ``[C, N, 3, 3]`` and applied
-    force ``[C, N]`` (the entry of call ``k`` in cell ``k mod C``), and the catch-up.
+    """Rings of the filter's mean ``[C, N, n]``, covariance ``[C, N, n, n]`` and applied
+    control ``[C, N, m]`` (the entry of call ``k`` in cell ``k mod C``), and the catch-up.
 
     Args:
         predict: the unscented prediction of a batch of rows.
+        state_dim, control_dim: ``n``, ``m``.
         initial_capacity: calls the rings hold at first (doubled when a gap needs more).
     """
 
-    def __init__(self, predict: RowUnscentedPredict, initial_capacity: int = 16) -> None:
+    def __init__(
+        self, predict: RowPredictor, state_dim: int, control_dim: int, initial_capacity: int = 16
+    ) -> None:
         self.predict = predict
+        self.n, self.m = state_dim, control_dim
         self.initial_capacity = initial_capacity
         self.calls = 0  # module call counter: the clock of the rings
         self.lag_bound = LagBound()  # of max(since_anchor)
         self.mean: torch.Tensor | None = None
         self.cov: torch.Tensor | None = None
-        self.force: torch.Tensor | None = None  # applied from call k to call k + 1
-        self._work_mean_chol: torch.Tensor | None = None  # [C, N, 3, 4] catch-up work space
-        self._work_cov: torch.Tensor | None = None  # [C, N, 3, 3]
+        self.control: torch.Tensor | None = None  # applied from call k to call k + 1
+        self._work_mean_chol: torch.Tensor | None = None  # [C, N, n, n + 1] catch-up work space
+        self._work_cov: torch.Tensor | None = None  # [C, N, n, n]
 
     @property
     def capacity(self) -> int:
         return self.mean.shape[0]
 
-    def next_call(self, since: torch.Tensor, init: torch.Tensor, force: torch.Tensor) -> None:
+    def next_call(self, since: torch.Tensor, init: torch.Tensor, control: torch.Tensor) -> None:
         """Start call ``calls + 1``: rings for ``N`` envs covering ``max(since)`` slots back,
-        and the force ``[N]`` that moved every env from the previous call to this one."""
+        and the control ``[N, m]`` that moved every env from the previous call to this one."""
         self.calls += 1
         self.lag_bound.advance()
         n_env = since.shape[0]
@@ -70,9 +69,9 @@ class UnscentedHistory:
             if not bool(init.all()):
                 raise ValueError("batch size changed outside a full reset (is_init everywhere)")
             cap = self.initial_capacity
-            self.mean = torch.zeros(cap, n_env, N_STATE, dtype=_F64)
-            self.cov = torch.zeros(cap, n_env, N_STATE, N_STATE, dtype=_F64)
-            self.force = torch.zeros(cap, n_env, dtype=_F64)
+            self.mean = torch.zeros(cap, n_env, self.n, dtype=_F64)
+            self.cov = torch.zeros(cap, n_env, self.n, self.n, dtype=_F64)
+            self.control = torch.zeros(cap, n_env, self.m, dtype=_F64)
             self._new_work_space()
         elif not self.lag_bound.below(self.capacity, since):
             cap = self.capacity
@@ -80,13 +79,13 @@ class UnscentedHistory:
             first = self.calls - cap  # the rings hold calls - C .. calls - 1
             self.mean = grow_ring(self.mean, new_cap, first)
             self.cov = grow_ring(self.cov, new_cap, first)
-            self.force = grow_ring(self.force, new_cap, first)
+            self.control = grow_ring(self.control, new_cap, first)
             self._new_work_space()
-        self.force[(self.calls - 1) % self.capacity] = force
+        self.control[(self.calls - 1) % self.capacity] = control
 
     def _new_work_space(self) -> None:
         cap, n_env = self.mean.shape[:2]
-        self._work_mean_chol = self.mean.new_empty(cap, n_env, N_STATE, N_STATE + 1)
+        self._work_mean_chol = self.mean.new_empty(cap, n_env, self.n, self.n + 1)
         self._work_cov = torch.empty_like(self.cov)
 
     def at_lag(self, lag: torch.Tensor, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -107,7 +106,7 @@ class UnscentedHistory:
         held: torch.Tensor | None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Predict every env ``steps[i]`` slots from ``start`` to now (see the module
-        docstring), writing the rings; forces from the ring, or ``held`` [N] if given."""
+        docstring), writing the rings; controls from the ring, or ``held`` [N, m] if given."""
         depth = int(steps.max())
         if depth == 0:
             return start_mean, start_cov
@@ -127,16 +126,15 @@ class UnscentedHistory:
         work_cov[first_col, sorted_rows] = start_cov.index_select(0, order)
         cells = (self.calls - depth + torch.arange(depth + 1)) % cap  # calls t - D .. t
         if held is None:
-            forces = self.force[cells[:-1, None], order[None, :]]  # [D, N]
+            controls = self.control[cells[:-1, None], order[None, :]]  # [D, N, m]
         else:
-            forces = held.index_select(0, order).expand(depth, n_env)
-        forces = forces[:, :, None].expand(depth, n_env, N_SIGMA)  # one per sigma point
+            controls = held.index_select(0, order).expand(depth, n_env, self.m)
         infos: list[torch.Tensor] = []
         for j, n in enumerate(active):
             self.predict(
                 work_mean_chol[j, :n],
                 work_cov[j, :n],
-                forces[j, :n],
+                controls[j, :n],
                 work_mean[j + 1, :n],
                 work_cov[j + 1, :n],
                 infos,

@@ -1,6 +1,9 @@
-"""The cartpole UKF's fast unscented predictions.
+"""The cartpole as a UKF model, with its fast unscented predictions.
 
-Both compute :func:`~laa_rl.estimators.filtering.unscented.unscented_predict` with the
+:class:`CartpoleModel` is the cartpole's
+:class:`~laa_rl.estimators.filtering.transition_model.TransitionModel` (the transition
+:func:`cartpole_transition`, control the force ``F(t-1)``), whose two predictions are the
+classes below instead of the generic ones. Both compute :func:`~laa_rl.estimators.filtering.unscented.unscented_predict` with the
 Merwe points (:class:`~laa_rl.estimators.filtering.sigma_points.MerweScaledSigmaPoints`)
 and the cartpole model (:func:`~laa_rl.systems.cartpole.cartpole_step`) on the filter state
 ``(theta, theta_dot, x_dot)`` -- the measured components, in the measurement's order; the
@@ -23,18 +26,24 @@ from __future__ import annotations
 import torch
 
 from laa_rl.estimators.filtering.sigma_points import MerweScaledSigmaPoints
-from laa_rl.systems.cartpole import cartpole_accelerations, cartpole_integrate, cartpole_step
+from laa_rl.estimators.filtering.transition_model import RowPredictor, TransitionModel
+from laa_rl.systems.cartpole import (
+    DEFAULT_CARTPOLE,
+    cartpole_accelerations,
+    cartpole_integrate,
+    cartpole_step,
+)
 from laa_rl.systems.params import CartpoleParams
 
 __all__ = [
     "N_STATE",
+    "CartpoleModel",
     "ColumnUnscentedPredict",
     "RowUnscentedPredict",
-    "check_factorizations",
+    "cartpole_transition",
     "cholesky_3x3",
     "filter_to_gym",
     "gym_to_filter",
-    "not_positive_definite",
 ]
 
 N_STATE = 3
@@ -55,21 +64,47 @@ def gym_to_filter(gym: torch.Tensor) -> torch.Tensor:
     return gym[..., list(GYM_INDEX)]
 
 
-def not_positive_definite() -> torch.linalg.LinAlgError:
-    """The error of a covariance that lost positive definiteness."""
-    return torch.linalg.LinAlgError(
-        "UKF covariance lost positive definiteness (Cholesky failed); "
-        "increase process_var or meas_var"
-    )
+def cartpole_transition(
+    state: torch.Tensor,
+    control: torch.Tensor,
+    dt: float | None = None,
+    params: CartpoleParams = DEFAULT_CARTPOLE,
+) -> torch.Tensor:
+    """One slot of the cartpole on filter states ``(theta, theta_dot, x_dot)`` [..., 3]
+    under the force ``control[..., 0]`` (N): :func:`~laa_rl.systems.cartpole.cartpole_step`
+    with ``x = 0``. The step is ``params.dt`` (``dt``, if given, must equal it)."""
+    if dt is not None and dt != params.dt:
+        raise ValueError(f"dt={dt} differs from the cartpole's params.dt={params.dt}")
+    return gym_to_filter(cartpole_step(filter_to_gym(state), control[..., 0], params))
 
 
-def check_factorizations(infos: list[torch.Tensor]) -> None:
-    """Raise :func:`not_positive_definite` if a Cholesky factorisation failed (one sync)."""
-    if infos and bool(torch.cat(infos).any()):
-        raise not_positive_definite()
+class CartpoleModel(TransitionModel):
+    """The cartpole (``params``) as a UKF model: state ``(theta, theta_dot, x_dot)``, control
+    the force, with the fast predictions of this module.
+
+    A held-control filter assumes by default the force changes with variance
+    ``2 force_mag^2`` (N^2), the variance of the difference of two independent forces
+    ``+-force_mag``.
+    """
+
+    def __init__(self, params: CartpoleParams = DEFAULT_CARTPOLE) -> None:
+        super().__init__(cartpole_transition, N_STATE, 1, params.dt)
+        self.params = params
+        self.default_control_var = 2 * params.force_mag**2
+
+    def __call__(self, state: torch.Tensor, control: torch.Tensor) -> torch.Tensor:
+        return cartpole_transition(state, control, None, self.params)
+
+    def row_predictor(self, points: MerweScaledSigmaPoints, Q: torch.Tensor) -> RowPredictor:
+        return RowUnscentedPredict(points, Q, self.params)
+
+    def column_predictor(
+        self, points: MerweScaledSigmaPoints, Q: torch.Tensor
+    ) -> ColumnUnscentedPredict:
+        return ColumnUnscentedPredict(points, Q, self.params)
 
 
-class RowUnscentedPredict:
+class RowUnscentedPredict(RowPredictor):
     """One unscented prediction of ``K`` rows, in a fixed number of batched ops.
 
     Two constant maps do the linear work (gym order ``g``, filter order ``f``):
@@ -89,7 +124,7 @@ class RowUnscentedPredict:
     def __init__(
         self, points: MerweScaledSigmaPoints, Q: torch.Tensor, params: CartpoleParams
     ) -> None:
-        self.Q, self.params = Q, params
+        self.points, self.Q, self.params = points, Q, params
         coef = torch.zeros(N_SIGMA, N_STATE + 1, dtype=_F64)  # point s = coef[s] @ [mean, L]
         coef[:, 0] = 1.0
         root = torch.sqrt(points.spread)
@@ -113,7 +148,7 @@ class RowUnscentedPredict:
         self,
         mean_chol: torch.Tensor,
         cov: torch.Tensor,
-        force: torch.Tensor,
+        control: torch.Tensor,
         out_mean: torch.Tensor,
         out_cov: torch.Tensor,
         infos: list[torch.Tensor],
@@ -121,11 +156,13 @@ class RowUnscentedPredict:
         """Predict ``K`` rows into ``out_mean`` [K, 3] and ``out_cov`` [K, 3, 3].
 
         ``mean_chol`` [K, 3, 4] holds the mean in column 0; the Cholesky factor of ``cov``
-        is written into the other columns (a work space: no concatenation). ``force`` is
-        ``[K, 7]``, one per sigma point (an expanded view). The factorisation is unchecked;
-        its ``info`` is appended to ``infos`` (see :func:`check_factorizations`).
+        is written into the other columns (a work space: no concatenation). ``control`` is
+        the force ``[K, 1]``. The factorisation is unchecked; its ``info`` is appended to
+        ``infos`` (see :func:`~laa_rl.estimators.filtering.transition_model.
+        check_factorizations`).
         """
         k = mean_chol.shape[0]
+        force = control[:, 0, None].expand(k, N_SIGMA)  # one per sigma point
         chol, info = torch.linalg.cholesky_ex(cov)
         infos.append(info)
         mean_chol[:, :, 1:].copy_(chol)
@@ -136,19 +173,6 @@ class RowUnscentedPredict:
         y = stats[:, N_STATE:].view(k, N_STATE, -1)
         y_left = y if self.weight_sign is None else y * self.weight_sign
         torch.baddbmm(self.Q, y_left, y.mT, out=out_cov)
-
-    def predict(
-        self, mean: torch.Tensor, cov: torch.Tensor, force: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """The prior of means ``[K, 3]``, covariances ``[K, 3, 3]`` under forces ``[K]`` (N),
-        in new tensors; raises ``LinAlgError`` if a covariance is not positive definite."""
-        out_mean, out_cov, infos = torch.empty_like(mean), torch.empty_like(cov), []
-        mean_chol = mean.new_empty(mean.shape[0], N_STATE, N_STATE + 1)
-        mean_chol[:, :, 0] = mean
-        per_sigma = force.to(_F64)[:, None].expand(-1, N_SIGMA)
-        self(mean_chol, cov, per_sigma, out_mean, out_cov, infos)
-        check_factorizations(infos)
-        return out_mean, out_cov
 
 
 def cholesky_3x3(cov: torch.Tensor) -> tuple[torch.Tensor, ...]:
@@ -196,11 +220,12 @@ class ColumnUnscentedPredict:
         self.q_column = Q.reshape(-1, 1)
 
     def __call__(
-        self, mean: torch.Tensor, cov: torch.Tensor, force: torch.Tensor
+        self, mean: torch.Tensor, cov: torch.Tensor, control: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """The prior ``(mean [3, K], cov [3, 3, K])`` of ``mean [3, K]``, ``cov [3, 3, K]``
-        under ``force [K]``. A covariance that is not positive definite gives NaN (the
-        caller checks)."""
+        under the force ``control [K, 1]``. A covariance that is not positive definite gives
+        NaN (the caller checks)."""
+        force = control[:, 0]
         theta, theta_dot, x_dot = mean.unbind(0)
         l00, l10, l20, l11, l21, l22 = cholesky_3x3(cov)
         root = self.root
