@@ -39,6 +39,13 @@ def vehicle_matrices(noise_var: float = 0.2) -> tuple[torch.Tensor, torch.Tensor
     return f, b, noise_var * torch.eye(4, dtype=torch.float64)
 
 
+def vehicle_kf(control_model: str, matrices=None, **kwargs) -> KalmanFilterEstimator:
+    """The generic filter built from eq. 7's matrices typed in here (the noise model's
+    control variance: 3, that of U[-3, 3])."""
+    f, b, q = matrices or vehicle_matrices()
+    return KalmanFilterEstimator(control_model, F=f, B=b, Q=q, control_var=3.0, **kwargs)
+
+
 def simulate_vehicle(rng, n_env, n_slots, noise_var=0.2, matrices=None):
     """x [T+1, N, 4], u [T, N, 2] (u(t) moves x(t) to x(t+1)), from eq. 7."""
     f, b, _ = matrices or vehicle_matrices(noise_var)
@@ -125,7 +132,7 @@ def test_matches_filterpy(control_model, path):
     meas, age = age_inputs(x, u, received, stamp, known_control=control_model == "known")
     assert received.sum() > 50 and age[:, 0, 0].max() > 10  # intermittent and aged
     mats = vehicle_matrices()
-    est = KalmanFilterEstimator(control_model, matrices=mats)
+    est = vehicle_kf(control_model, mats)
     driver = run if path == "stepped" else drive_sequence
     got = driver(est, meas, age, received)[:, 0].numpy()
     u_step = np.concatenate([np.zeros_like(u[:1]), u])
@@ -144,7 +151,7 @@ def test_matches_filterpy_with_noisy_ages_stale_packets_and_restarts(control_mod
     rng = np.random.default_rng(21)
     data = vehicle_episodes(rng, [260, 90, 250], 0.2, 0.35, control_model == "known", 4.0)
     mats = vehicle_matrices()
-    est = KalmanFilterEstimator(control_model, matrices=mats, stale=stale, age_key="noisy_age")
+    est = vehicle_kf(control_model, mats, stale=stale, age_key="noisy_age")
     driver = run if path == "stepped" else drive_sequence
     got = driver(est, data["meas"], data["age"], data["received"], data["is_init"])[:, 0]
     ref, _, n_stale = filterpy_reference(
@@ -192,7 +199,7 @@ def test_fresh_packets_reach_noise_floor():
     x, u = simulate_vehicle(rng, n_env, n_slots)
     meas, age = age_inputs(x, u, received, stamp, known_control=True)
     f, b, q = vehicle_matrices()
-    est = KalmanFilterEstimator("known", matrices=(f, b, q))
+    est = vehicle_kf("known", (f, b, q))
     err2 = ((run(est, meas, age, received).numpy() - x) ** 2).sum(-1)[1:]
     age_s = age[1:, :, 0]
     assert err2[age_s == 0].max() < 1e-12  # a fresh exact measurement is the state
@@ -209,7 +216,7 @@ def test_noise_free_known_controls_are_exact():
     received, stamp = simulate_network(rng, 8, 400, p=0.05, q=0.3)
     x, u = simulate_vehicle(rng, 8, 400, noise_var=0.0, matrices=mats)
     meas, age = age_inputs(x, u, received, stamp, known_control=True)
-    got = run(KalmanFilterEstimator("known", matrices=mats), meas, age, received).numpy()
+    got = run(vehicle_kf("known", mats), meas, age, received).numpy()
     assert np.abs(got - x).max() < 1e-9
 
 
@@ -226,7 +233,7 @@ def test_long_outage_covariance_matches_filterpy(control_model):
     assert age[:, :, 0].max() > 2000
     mats = vehicle_matrices()
     out = {}
-    est = KalmanFilterEstimator(control_model, matrices=mats, return_cov=True)
+    est = vehicle_kf(control_model, mats, return_cov=True)
     got = run(est, meas, age, received, out=out).numpy()
     cov = out["cov"]
     for env in range(n_env):
@@ -250,7 +257,7 @@ def test_partial_reset_matches_fresh_filter():
     x, u = simulate_vehicle(rng, 2, n_slots)
     meas, age = age_inputs(x, u, received, stamp, known_control=True)
     mats = vehicle_matrices()
-    base = run(KalmanFilterEstimator("known", matrices=mats), meas, age, received)
+    base = run(vehicle_kf("known", mats), meas, age, received)
     # env 0 starts a new episode at t_reset (its network restarts; x(t_reset) is its x(0))
     sl = slice(t_reset, None)
     m2, a2, r2 = meas.copy(), age.copy(), received.copy()
@@ -261,8 +268,8 @@ def test_partial_reset_matches_fresh_filter():
     init = np.zeros_like(received)
     init[0] = True
     init[t_reset, 0] = True
-    mixed = run(KalmanFilterEstimator("known", matrices=mats), m2, a2, r2, is_init=init)
-    fresh = run(KalmanFilterEstimator("known", matrices=mats), sub_m, sub_a, received_new)
+    mixed = run(vehicle_kf("known", mats), m2, a2, r2, is_init=init)
+    fresh = run(vehicle_kf("known", mats), sub_m, sub_a, received_new)
     assert torch.equal(mixed[:, 1], base[:, 1])
     assert torch.allclose(mixed[sl, 0], fresh[:, 0], rtol=0, atol=1e-9)
 
@@ -271,7 +278,7 @@ def test_partial_reset_matches_fresh_filter():
 def test_stale_packet_by_hand(stale):
     """A packet whose stamp is not newer than the filter's newest: ignored, the estimate goes
     on from the anchor; clamped, it is used as if stamped just after the anchor (here: now)."""
-    est = KalmanFilterEstimator("held", matrices=vehicle_matrices(), stale=stale)
+    est = vehicle_kf("held", vehicle_matrices(), stale=stale)
     n = 2
     y0 = torch.tensor([[0.0, 0, 1, 0, 0, 0]] * n, dtype=torch.float64)
     seq = [  # (received, y~, age)
@@ -313,7 +320,7 @@ def test_bad_inputs():
         KalmanFilterEstimator(age_key="")  # any (nested) key is accepted; an empty one is not
     with pytest.raises(ValueError, match="meas_var"):
         KalmanFilterEstimator(meas_var=0.0)
-    est = KalmanFilterEstimator("noise", matrices=vehicle_matrices())
+    est = vehicle_kf("noise", vehicle_matrices())
     td = TensorDict(
         {
             "received_measurement": torch.zeros(2, 5),
@@ -328,7 +335,7 @@ def test_bad_inputs():
     td["received_measurement"] = torch.zeros(2, 6)
     td["age"] = torch.ones(2, 2)
     with pytest.raises(ValueError, match="known_control"):
-        KalmanFilterEstimator("known", matrices=vehicle_matrices())(td)
+        vehicle_kf("known", vehicle_matrices())(td)
     td["age"] = torch.tensor([[0.0, 0.0], [-1.5, 0.0]])
     with pytest.raises(ValueError, match=r"age must be >= 0 slots; got -1\.5"):
         est(td)
@@ -336,7 +343,16 @@ def test_bad_inputs():
     with pytest.raises(ValueError, match=r"age must be >= 0 slots; got -1\.5"):
         est.filter_sequence(seq)
     with pytest.raises(ValueError, match="unknown LinearVehicleParams field"):
-        KalmanFilterEstimator(tau=0.1)
+        KalmanFilterEstimator(params={"tau": 0.1})
+    f, b, q = vehicle_matrices()
+    with pytest.raises(ValueError, match=r"give all of F, B, Q or none .*got only \['F', 'B'\]"):
+        KalmanFilterEstimator(F=f, B=b)
+    with pytest.raises(ValueError, match="control_model='noise' needs control_var"):
+        KalmanFilterEstimator("noise", F=f, B=b, Q=q)
+    with pytest.raises(ValueError, match=r"F \[n, n\], B \[n, c\], Q \[n, n\] expected"):
+        KalmanFilterEstimator(F=f, B=b, Q=q[:2, :2])
+    with pytest.raises(ValueError, match="params .* only without F, B, Q"):
+        KalmanFilterEstimator(F=f, B=b, Q=q, params={"dt": 0.2})
 
 
 def test_default_matrices_are_the_systems_model():
@@ -346,7 +362,7 @@ def test_default_matrices_are_the_systems_model():
 
 
 def test_params_build_the_model():
-    """The system's params (or a config's ``env`` block as overrides) set F, B, Q and the
+    """The system's params (or a config's ``env`` block as a mapping) set F, B, Q and the
     control variance; the matrices are eq. 7 typed in for dt = 0.2 (independent)."""
     dt, var = 0.2, 0.5
     f = torch.eye(4, dtype=torch.float64)
@@ -355,7 +371,8 @@ def test_params_build_the_model():
     params = LinearVehicleParams(dt=dt, noise_var=var, accel_max=6.0)
     for est in (
         KalmanFilterEstimator("noise", params=params),
-        KalmanFilterEstimator("noise", dt=dt, noise_var=var, accel_max=6.0, pos_limit=50.0),
+        KalmanFilterEstimator("noise", params={"dt": dt, "noise_var": var, "accel_max": 6.0}),
+        KalmanFilterEstimator.linear_vehicle("noise", params),
     ):
         torch.testing.assert_close(est.F, f)
         torch.testing.assert_close(est.B, b)
@@ -464,7 +481,7 @@ def test_a_system_configs_env_block_builds_the_filter():
     from omegaconf import OmegaConf
 
     conf = OmegaConf.load(Path(__file__).parents[1] / "conf/system/linear_vehicle.yaml")
-    est = KalmanFilterEstimator("noise", **OmegaConf.to_container(conf.env))
+    est = KalmanFilterEstimator("noise", params=OmegaConf.to_container(conf.env))
     f, b, q = vehicle_matrices()
     assert est.params == LinearVehicleParams()
     torch.testing.assert_close(est.Q, q + 3.0 * b @ b.T)

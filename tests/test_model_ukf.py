@@ -1,4 +1,4 @@
-"""ModelUKFEstimator (a UKF for a model given as a torch callable) against filterpy's
+"""The generic UKFEstimator (a UKF for a model given as a torch callable) against filterpy's
 UnscentedKalmanFilter step by step, on gymnasium's Pendulum-v1 and its model."""
 
 from __future__ import annotations
@@ -7,11 +7,11 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from _driver import drive, infinite_buffer_reference, simulate_network
+from _driver import drive, drive_sequence, infinite_buffer_reference, simulate_network
 from filterpy.kalman import MerweScaledSigmaPoints as FilterpyPoints
 from filterpy.kalman import UnscentedKalmanFilter
 
-from laa_rl.estimators import ModelUKFEstimator
+from laa_rl.estimators import UKFEstimator
 from laa_rl.systems.pendulum import pendulum_step
 
 DT = 0.05
@@ -29,9 +29,10 @@ def test_the_pendulum_model_is_gymnasiums_step():
         obs = want
 
 
-def pendulum_inputs(rng, n_slots: int, p: float, q: float):
+def pendulum_inputs(rng, n_slots: int, p: float, q: float, known_control: bool = False):
     """One env: gymnasium's trajectory under random torques, what the network delivers of it
-    (held control: the packet carries y(s) = [obs(s), u(s - 1)]) and the ages."""
+    (held control: the packet carries y(s) = [obs(s), u(s - 1)]; known control: y~(t) =
+    [obs(s), u(t - 1)], control age 0), the ages and the torque applied from k - 1 to k."""
     env = gym.make("Pendulum-v1").unwrapped
     obs, _ = env.reset(seed=int(rng.integers(1000)))
     states, torques = [obs.astype(np.float64)], rng.uniform(-2, 2, n_slots)
@@ -42,10 +43,12 @@ def pendulum_inputs(rng, n_slots: int, p: float, q: float):
     u_prev = np.concatenate([[0.0], torques])  # u(t - 1), 0 at t = 0
     received, stamp = simulate_network(rng, 1, n_slots, p, q)
     stamp = stamp[:, 0]
-    meas = np.concatenate([states[stamp], u_prev[stamp][:, None]], -1)[:, None]
-    age_s = (np.arange(n_slots + 1) - stamp).astype(float)
-    age = np.stack([age_s, age_s], -1)[:, None]
-    return meas, age, received
+    slots = np.arange(n_slots + 1)
+    control = u_prev[slots] if known_control else u_prev[stamp]
+    meas = np.concatenate([states[stamp], control[:, None]], -1)[:, None]
+    age_s = (slots - stamp).astype(float)
+    age = np.stack([age_s, 0 * age_s if known_control else age_s], -1)[:, None]
+    return meas, age, received, u_prev
 
 
 def control_response() -> np.ndarray:
@@ -54,24 +57,30 @@ def control_response() -> np.ndarray:
     return np.array([0.0, np.sin(3 * DT**2), 3 * DT])
 
 
-@pytest.mark.parametrize(("p", "q"), [(0.1, 0.3), (0.3, 0.5)])
-def test_matches_filterpy_step_by_step(p, q):
+@pytest.mark.parametrize("path", ["stepped", "sequence"])
+@pytest.mark.parametrize(("p", "q", "control_model"), [(0.1, 0.3, "held"), (0.3, 0.5, "held"), (0.2, 0.4, "known")])
+def test_matches_filterpy_step_by_step(p, q, control_model, path):
     rng = np.random.default_rng(5)
-    meas, age, received = pendulum_inputs(rng, 400, p, q)
+    known = control_model == "known"
+    meas, age, received, u_step = pendulum_inputs(rng, 400, p, q, known)
     assert received.sum() > 30 and age[:, 0, 0].max() > 8
     process_var, control_var = 1e-6, 8.0 / 3.0
-    est = ModelUKFEstimator(
-        pendulum_step,
-        3,
-        4,
+    est = UKFEstimator(
+        control_model,
+        transition=pendulum_step,
+        target_dim=3,
+        measurement_dim=4,
         dt=DT,
         process_var=process_var,
         control_var=control_var,
         linearize_at=[1.0, 0.0, 0.0],
     )
-    got, _ = drive(est, meas, age, received, cov=True)
+    if path == "stepped":
+        got, _ = drive(est, meas, age, received, cov=True)
+    else:
+        got = drive_sequence(est, meas, age, received)
     b = control_response()
-    q_matrix = process_var * np.eye(3) + control_var * np.outer(b, b)
+    q_matrix = process_var * np.eye(3) + (0 if known else control_var) * np.outer(b, b)
     assert np.allclose(est.Q.numpy(), q_matrix, atol=1e-15)
 
     def fx(s, dt, u):
@@ -92,19 +101,29 @@ def test_matches_filterpy_step_by_step(p, q):
         np.arange(len(received)) == 0,
         dim=3,
         meas_var=1e-9,
-        control=lambda k, held: float(held[0]),
+        control=lambda k, held: u_step[k] if known else float(held[0]),
         before_update=draw_sigmas,
     )
     assert np.abs(got[:, 0].numpy() - ref).max() < 1e-9
 
 
 def test_bad_arguments_are_refused():
-    with pytest.raises(ValueError, match="control_model='known' is not one of"):
-        ModelUKFEstimator(pendulum_step, 3, 4, control_model="known")
+    with pytest.raises(ValueError, match="control_model='noise' is not one of"):
+        UKFEstimator("noise", transition=pendulum_step, target_dim=3)
     with pytest.raises(ValueError, match="linearize_at"):
-        ModelUKFEstimator(pendulum_step, 3, 4, control_var=1.0, linearize_at=[1.0])
+        UKFEstimator(
+            "held", transition=pendulum_step, target_dim=3, control_var=1.0, linearize_at=[1.0]
+        )
     with pytest.raises(ValueError, match="transition=3 must be a callable"):
-        ModelUKFEstimator(3, 3, 4)
+        UKFEstimator(transition=3, target_dim=3)
+    with pytest.raises(ValueError, match="transition needs target_dim"):
+        UKFEstimator(transition=pendulum_step)
+    with pytest.raises(ValueError, match="give one of transition, model or params"):
+        UKFEstimator(transition=pendulum_step, target_dim=3, params={"dt": 0.02})
+    with pytest.raises(ValueError, match=r"process_var as a matrix must be \[3, 3\]"):
+        UKFEstimator(transition=pendulum_step, target_dim=3, process_var=[[1.0]])
+    with pytest.raises(ValueError, match="target_dim=2 differs from the model's 3"):
+        UKFEstimator(target_dim=2)  # the cartpole's state has 3 components
 
 
 def test_the_pendulum_config_scores_against_its_held_torque_ukf():
@@ -122,8 +141,14 @@ def test_the_pendulum_config_scores_against_its_held_torque_ukf():
     assert [baseline_label(e) for e in entries] == ["hold", "ukf_held"]
     system = dict(cfg.system)
     est = make_baseline(entries[1], system, (4, 3), "age", "estimate_ukf_held_age")
-    assert isinstance(est, ModelUKFEstimator)
+    assert isinstance(est, UKFEstimator) and est.control_model == "held"
     assert (est.target_dim, est.measurement_dim, est.out_key) == (3, 4, "estimate_ukf_held_age")
     b = control_response()
     want = 1e-6 * np.eye(3) + 8.0 / 3.0 * np.outer(b, b)
     assert np.allclose(est.Q.numpy(), want, atol=1e-15)
+    with initialize_config_dir(str(conf), version_base="1.3"):
+        known = compose("config", ["system=pendulum", "age.known_control=true"])
+    entries = baseline_names(known)
+    assert [baseline_label(e) for e in entries] == ["hold", "ukf_known"]
+    est = make_baseline(entries[1], dict(known.system), (4, 3), "age", "estimate_ukf_known")
+    assert est.control_model == "known" and np.allclose(est.Q.numpy(), 1e-6 * np.eye(3))
