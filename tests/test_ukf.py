@@ -12,6 +12,8 @@ and its held-force covariance.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import pytest
 import torch
@@ -35,6 +37,8 @@ from laa_rl.estimators.filtering import (
     unscented_transform,
     unscented_update,
 )
+from laa_rl.estimators.filtering.cartpole_unscented import cartpole_transition
+from laa_rl.estimators.filtering.transition_model import TransitionModel
 from laa_rl.estimators.ukf import UKFEstimator
 from laa_rl.systems import CartpoleParams
 
@@ -166,15 +170,28 @@ def test_fast_predictions_equal_the_reference(integrator, alpha, kappa):
     """The two fast unscented predictions (row: sigma-point maps, LAPACK Cholesky; column:
     closed-form Cholesky, 5 distinct points) against the readable one (sigma points, the
     model, the unscented transform)."""
-    est = UKFEstimator("held", alpha=alpha, kappa=kappa, integrator=integrator)
+    est = UKFEstimator("held", alpha=alpha, kappa=kappa, params={"integrator": integrator})
     k = 64
     mean, cov, force = random_ukf_inputs(k)
     want_m, want_p = unscented_predict(
-        mean, cov, lambda s: est.fx(s, force[:, None]), est.points, est.Q
+        mean, cov, lambda s: est.model(s, force[:, None, None]), est.points, est.Q
     )
-    row_m, row_p = est.predict(mean, cov, force)
-    col_m, col_p = est.column_predict(mean.T.contiguous(), cov.permute(1, 2, 0), force)
-    for got_m, got_p in ((row_m, row_p), (col_m.T, col_p.permute(2, 0, 1))):
+    control = force[:, None]
+    row_m, row_p = est.predict(mean, cov, control)
+    col_m, col_p = est.column_predict(mean.T.contiguous(), cov.permute(1, 2, 0), control)
+    # the generic predictions of the same transition (what a model without its own uses)
+    transition = functools.partial(cartpole_transition, params=est.params)
+    generic = TransitionModel(transition, 3, 1, est.params.dt)
+    gen_m, gen_p = generic.row_predictor(est.points, est.Q).predict(mean, cov, control)
+    gcol_m, gcol_p = generic.column_predictor(est.points, est.Q)(
+        mean.T.contiguous(), cov.permute(1, 2, 0), control
+    )
+    for got_m, got_p in (
+        (row_m, row_p),
+        (col_m.T, col_p.permute(2, 0, 1)),
+        (gen_m, gen_p),
+        (gcol_m.T, gcol_p.permute(2, 0, 1)),
+    ):
         torch.testing.assert_close(got_m, want_m, rtol=0, atol=1e-12)
         torch.testing.assert_close(got_p, want_p, rtol=0, atol=1e-12)
 
@@ -195,7 +212,7 @@ def test_update_equals_the_unscented_update():
 
 @pytest.mark.parametrize("integrator", ["euler", "semi-implicit"])
 def test_held_force_covariance_is_the_hand_written_one(integrator):
-    est = UKFEstimator("held", process_var=1e-6, integrator=integrator)
+    est = UKFEstimator("held", process_var=1e-6, params={"integrator": integrator})
     np.testing.assert_allclose(
         est.Q.numpy(), held_process_noise(1e-6, integrator), rtol=1e-9, atol=1e-15
     )
@@ -251,7 +268,7 @@ def test_semi_implicit_matches_filterpy(path):
     """The semi-implicit integrator reaches the filter's model (and its held-force Q)."""
     rng = np.random.default_rng(16)
     x, f, meas, age, received = simulate(rng, 1, 400, 0.15, 0.3, False, "semi-implicit")
-    est = UKFEstimator("held", process_var=1e-6, integrator="semi-implicit")
+    est = UKFEstimator("held", process_var=1e-6, params={"integrator": "semi-implicit"})
     got = run(est, meas, age, received)[0] if path == "stepped" else None
     if got is None:
         got = drive_sequence(est, meas, age, received)
@@ -315,21 +332,22 @@ def test_partial_reset_matches_fresh_filter():
 def test_params_reach_the_filter():
     heavy = CartpoleParams(mass_pole=2.0)
     assert UKFEstimator(params=heavy).params == heavy
-    assert UKFEstimator(mass_pole=2.0, dt=0.01).params == heavy  # a config's env block
+    assert UKFEstimator(params={"mass_pole": 2.0, "dt": 0.01}).params == heavy  # an env block
     state = torch.tensor([[0.3, -0.2, 1.0]], dtype=torch.float64)
-    moved = UKFEstimator(params=heavy).fx(state, torch.tensor([10.0], dtype=torch.float64))
-    assert not torch.allclose(moved, UKFEstimator().fx(state, torch.tensor([10.0])))
+    push = torch.tensor([[10.0]], dtype=torch.float64)
+    moved = UKFEstimator(params=heavy).model(state, push)
+    assert not torch.allclose(moved, UKFEstimator().model(state, push))
 
 
 def test_bad_inputs():
     with pytest.raises(ValueError, match="control_model"):
         UKFEstimator("noise")
     with pytest.raises(ValueError, match="integrator"):
-        UKFEstimator(integrator="rk4")
+        UKFEstimator(params={"integrator": "rk4"})
     with pytest.raises(ValueError, match="meas_var"):
         UKFEstimator(meas_var=-1.0)
     with pytest.raises(ValueError, match="unknown CartpoleParams field"):
-        UKFEstimator(length=1.0)
+        UKFEstimator(params={"length": 1.0})
     rng = np.random.default_rng(0)
     x, f, meas, age, received = simulate(rng, 2, 20, 0.3, 0.5, known_control=False)
     age[7, 1, 0] = -2.0
@@ -344,7 +362,7 @@ def test_a_system_configs_env_block_builds_the_filter():
     from omegaconf import OmegaConf
 
     conf = OmegaConf.load(Path(__file__).parents[1] / "conf/system/cartpole.yaml")
-    est = UKFEstimator("held", **OmegaConf.to_container(conf.env))
+    est = UKFEstimator("held", params=OmegaConf.to_container(conf.env))
     assert est.params == CartpoleParams()
 
 
@@ -356,10 +374,10 @@ def test_ukf_prediction_with_a_zero_centre_weight_matches_filterpy():
     assert points.Wc[0] == 0.0
     k = 8
     mean, cov, force = random_ukf_inputs(k)
-    got_m, got_p = est.predict(mean, cov, force)
+    got_m, got_p = est.predict(mean, cov, force[:, None])
     for i in range(k):
         sigmas = torch.as_tensor(points.sigma_points(mean[i].numpy(), cov[i].numpy()))
-        moved = est.fx(sigmas[None], force[i].view(1, 1))[0].numpy()
+        moved = est.model(sigmas[None], force[i].view(1, 1, 1))[0].numpy()
         want_m, want_p = filterpy_transform(moved, points.Wm, points.Wc, est.Q.numpy())
         torch.testing.assert_close(got_m[i], torch.as_tensor(want_m), rtol=0, atol=1e-12)
         torch.testing.assert_close(got_p[i], torch.as_tensor(want_p), rtol=0, atol=1e-12)
