@@ -435,7 +435,9 @@ def system_model(system: Mapping) -> tuple[str | None, dict[str, Any]]:
 
     if isinstance(system.get("model"), Mapping):
         model = dict(system["model"])
-        return "model", {k: _instantiated(f"system.model.{k}", v, instantiate) for k, v in model.items()}
+        return "model", {
+            k: _instantiated(f"system.model.{k}", v, instantiate) for k, v in model.items()
+        }
     if isinstance(system.get("env"), Mapping):
         return "env", dict(system["env"])
     return None, {}

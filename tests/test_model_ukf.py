@@ -58,7 +58,9 @@ def control_response() -> np.ndarray:
 
 
 @pytest.mark.parametrize("path", ["stepped", "sequence"])
-@pytest.mark.parametrize(("p", "q", "control_model"), [(0.1, 0.3, "held"), (0.3, 0.5, "held"), (0.2, 0.4, "known")])
+@pytest.mark.parametrize(
+    ("p", "q", "control_model"), [(0.1, 0.3, "held"), (0.3, 0.5, "held"), (0.2, 0.4, "known")]
+)
 def test_matches_filterpy_step_by_step(p, q, control_model, path):
     rng = np.random.default_rng(5)
     known = control_model == "known"

@@ -331,7 +331,7 @@ class KalmanFilterEstimator(EstimatorBase):
         if any_init:  # restart from y~(0): base z (c = 0), covariance R, age 0
             z, u = inp.measurement[:, : self.n], inp.measurement[:, self.n :]
             restart = (z, self.R.expand(z.shape[0], -1, -1), u)
-            anchor = tuple(where_rows(init, a, b) for a, b in zip(restart, anchor))
+            anchor = tuple(where_rows(init, a, b) for a, b in zip(restart, anchor, strict=True))
             since, mean = since.masked_fill(init, 0), where_rows(init, z, mean)
         self._lag_bound.advance()
         self._ensure_tables(since)
@@ -393,7 +393,11 @@ class KalmanFilterEstimator(EstimatorBase):
         new_anchor = (post_base[:, :, 0], post_cov, packet_control[:, :, 0])
         since.index_copy_(0, rows, lag)
         mean.index_copy_(0, rows, estimate)
-        return tuple(a.index_copy(0, rows, b) for a, b in zip(anchor, new_anchor)), since, mean
+        return (
+            tuple(a.index_copy(0, rows, b) for a, b in zip(anchor, new_anchor, strict=True)),
+            since,
+            mean,
+        )
 
     def _ensure_tables(self, since: torch.Tensor) -> None:
         """Tables that cover ``max(since)`` (one sync only when they grow)."""

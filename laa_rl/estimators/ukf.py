@@ -244,7 +244,10 @@ class UKFEstimator(EstimatorBase):
             model = CartpoleModel(with_overrides(CartpoleParams, params, {}))
         sizes = (model.state_dim, model.state_dim + model.control_dim, model.dt)
         for name, value, want in zip(
-            ("target_dim", "measurement_dim", "dt"), (target_dim, measurement_dim, dt), sizes
+            ("target_dim", "measurement_dim", "dt"),
+            (target_dim, measurement_dim, dt),
+            sizes,
+            strict=True,
         ):
             if value is not None and value != want:
                 raise ValueError(f"{name}={value} differs from the model's {want}")

@@ -15,8 +15,8 @@ work space (no masks, no per-step gathers); the history is written back once per
 The sequential depth ``D`` is inherent to a nonlinear model.
 
 Memory: ``2 x N x C x (n + n^2) x 8 + N x C x m x 8`` bytes (state size ``n``, control size
-``m``), ``C`` the longest gap since the last packet rounded up to a power of two. One module instance serves one batch of envs, called
-once per slot in order.
+``m``), ``C`` the longest gap since the last packet rounded up to a power of two. One
+module instance serves one batch of envs, called once per slot in order.
 """
 
 from __future__ import annotations

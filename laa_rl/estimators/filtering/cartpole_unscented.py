@@ -3,9 +3,10 @@
 :class:`CartpoleModel` is the cartpole's
 :class:`~laa_rl.estimators.filtering.transition_model.TransitionModel` (the transition
 :func:`cartpole_transition`, control the force ``F(t-1)``), whose two predictions are the
-classes below instead of the generic ones. Both compute :func:`~laa_rl.estimators.filtering.unscented.unscented_predict` with the
-Merwe points (:class:`~laa_rl.estimators.filtering.sigma_points.MerweScaledSigmaPoints`)
-and the cartpole model (:func:`~laa_rl.systems.cartpole.cartpole_step`) on the filter state
+classes below instead of the generic ones. Both compute
+:func:`~laa_rl.estimators.filtering.unscented.unscented_predict` with the Merwe points
+(:class:`~laa_rl.estimators.filtering.sigma_points.MerweScaledSigmaPoints`) and the cartpole
+model (:func:`~laa_rl.systems.cartpole.cartpole_step`) on the filter state
 ``(theta, theta_dot, x_dot)`` -- the measured components, in the measurement's order; the
 cart position does not enter their dynamics and is 0 when calling the model. They are
 rearranged for the two shapes of work the UKF has, and tested equal to the reference:

@@ -187,8 +187,6 @@ class TransitionModel:
         """The unscented prediction of few rows (see the module docstring)."""
         return RowPredictor(self, points, Q)
 
-    def column_predictor(
-        self, points: MerweScaledSigmaPoints, Q: torch.Tensor
-    ) -> ColumnPredictor:
+    def column_predictor(self, points: MerweScaledSigmaPoints, Q: torch.Tensor) -> ColumnPredictor:
         """The unscented prediction of many rows, component-major."""
         return ColumnPredictor(self, points, Q)
