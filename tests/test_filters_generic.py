@@ -61,10 +61,14 @@ def cart_inputs(rng, n_slots: int, p: float, q: float, known: bool, step=None):
 
 
 def reference(filt, meas, age, received, u_step, control_model, **kw):
+    """filterpy's ``KalmanFilter.predict`` takes ``u`` as an array ``[1]``, the UKF's ``fx``
+    (here) a float."""
+    wrap = np.atleast_1d if isinstance(filt, KalmanFilter) else float
+
     def control(k, held):
         if control_model == "known":
-            return u_step[k]
-        return float(held[0]) if control_model == "held" else 0.0
+            return wrap(u_step[k])
+        return wrap(float(held[0]) if control_model == "held" else 0.0)
 
     n = len(received)
     return infinite_buffer_reference(
