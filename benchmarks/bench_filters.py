@@ -15,6 +15,13 @@ times the batched filters under each control model (``held``/``noise`` do the sa
 ``known``, so they are compared with the same filterpy loop; a model a filter lacks is
 skipped).
 
+``--generic`` also times, in the same run, each filter without its shortcut: the cartpole
+UKF with the generic :class:`~laa_rl.estimators.filtering.transition_model.TransitionModel`
+over :func:`~laa_rl.estimators.filtering.cartpole_unscented.cartpole_transition` instead of
+:class:`~laa_rl.estimators.filtering.cartpole_unscented.CartpoleModel`'s fast predictions,
+and the KF with ``R`` given as a matrix instead of ``meas_var`` (the scalar update); the
+ratio fast / generic decides whether a shortcut stays (>= 1.05).
+
 ``--cholesky`` also times the UKF sequence path's closed-form 3 x 3 Cholesky against
 ``torch.linalg.cholesky_ex`` at the batch, 2048 and ``UKFEstimator.block_rows`` rows (the
 reason the closed form is kept).
@@ -35,6 +42,7 @@ for the KF (cost independent of the age) the two agree.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import time
 
@@ -46,7 +54,8 @@ from torchrl.envs.utils import RandomPolicy
 
 from laa_rl.envs import make_env
 from laa_rl.estimators import KalmanFilterEstimator, UKFEstimator
-from laa_rl.estimators.filtering.cartpole_unscented import cholesky_3x3
+from laa_rl.estimators.filtering.cartpole_unscented import cartpole_transition, cholesky_3x3
+from laa_rl.estimators.filtering.transition_model import TransitionModel
 from laa_rl.systems import CartpoleParams
 
 IN_KEYS = ("received_measurement", "age", "received", "is_init")
@@ -255,6 +264,15 @@ def time_cholesky(rows: int, repeats: int = 20) -> tuple[float, float]:
     return best["closed form"], best["lapack"]
 
 
+def generic_variant(name: str, model: str):
+    """The filter of ``name`` without its shortcut (see ``--generic``)."""
+    if name == "kf":
+        return KalmanFilterEstimator(model, R=1e-9 * torch.eye(4, dtype=torch.float64))
+    params = CartpoleParams()
+    transition = functools.partial(cartpole_transition, params=params)
+    return UKFEstimator(model, model=TransitionModel(transition, 3, 1, params.dt))
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch", type=int, default=200)
@@ -268,6 +286,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--eval-slots", type=int, default=40000, help="0: skip")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", default=None, help="write the results here")
+    parser.add_argument(
+        "--generic",
+        action="store_true",
+        help="also time each filter without its shortcut (generic UKF model, matrix R)",
+    )
     parser.add_argument(
         "--cholesky",
         action="store_true",
@@ -315,6 +338,21 @@ def main(argv: list[str] | None = None) -> None:
                     eval_200x40000_naive_h=200 * 40000 / ours / 3600,
                     eval_200x40000_model_h=eval_hours(per_slot, data, p, args.q, args.seed),
                 )
+                if args.generic:
+                    gen_ours = time_batched(generic_variant(name, model), data)
+                    gen_seq = time_sequence(generic_variant(name, model), data)
+                    row.update(
+                        generic_stepped_steps_per_s=gen_ours,
+                        generic_sequence_steps_per_s=gen_seq,
+                        shortcut_gain_stepped=ours / gen_ours,
+                        shortcut_gain_sequence=seq / gen_seq,
+                    )
+                    print(
+                        f"{name:3s} {model:5s} p={p:<6} without the shortcut: stepped "
+                        f"{gen_ours:9.0f} (shortcut x{ours / gen_ours:5.2f}) | sequence "
+                        f"{gen_seq:10.0f} (shortcut x{seq / gen_seq:5.2f})",
+                        flush=True,
+                    )
                 if args.eval_slots:
                     est = cls(model)
                     long = synthetic_inputs(est, args.batch, args.eval_slots, p, args.q, args.seed)

@@ -11,13 +11,16 @@ Where the equations are:
 * :mod:`~laa_rl.estimators.filtering.sigma_points` -- Van der Merwe's scaled sigma points;
 * :mod:`~laa_rl.estimators.filtering.unscented` -- the unscented transform and the readable
   reference UKF steps;
-* :mod:`~laa_rl.estimators.filtering.cartpole_unscented` -- the cartpole UKF's fast
-  predictions (tested against the reference);
+* :mod:`~laa_rl.estimators.filtering.transition_model` -- a model ``f(x, u, dt)`` as the UKF
+  uses it (``TransitionModel``: its predictions of few rows and of many);
+* :mod:`~laa_rl.estimators.filtering.cartpole_unscented` -- the cartpole as such a model,
+  with its fast predictions (tested against the reference);
 * :mod:`~laa_rl.estimators.filtering.packets` -- a packet's lag, the stale policy, the age
   checks, shared by both filters.
 
 The estimators built on them: :mod:`laa_rl.estimators.kalman`, :mod:`laa_rl.estimators.ukf`
-(with :mod:`~laa_rl.estimators.ukf_history` and :mod:`~laa_rl.estimators.ukf_sequence`).
+(with :mod:`~laa_rl.estimators.ukf_history`), both reading a sequence's packets through
+:mod:`~laa_rl.estimators.packet_events`.
 """
 
 from laa_rl.estimators.filtering.kalman_equations import (
@@ -28,6 +31,7 @@ from laa_rl.estimators.filtering.kalman_equations import (
 )
 from laa_rl.estimators.filtering.power_tables import PowerTables
 from laa_rl.estimators.filtering.sigma_points import MerweScaledSigmaPoints, merwe_weights
+from laa_rl.estimators.filtering.transition_model import TransitionModel
 from laa_rl.estimators.filtering.unscented import (
     unscented_predict,
     unscented_transform,
@@ -37,6 +41,7 @@ from laa_rl.estimators.filtering.unscented import (
 __all__ = [
     "MerweScaledSigmaPoints",
     "PowerTables",
+    "TransitionModel",
     "merwe_weights",
     "predict",
     "predict_mean",
