@@ -338,9 +338,13 @@ def main(argv: list[str] | None = None) -> None:
                     eval_200x40000_naive_h=200 * 40000 / ours / 3600,
                     eval_200x40000_model_h=eval_hours(per_slot, data, p, args.q, args.seed),
                 )
-                if args.generic:
-                    gen_ours = time_batched(generic_variant(name, model), data)
-                    gen_seq = time_sequence(generic_variant(name, model), data)
+                if args.generic:  # alternating rounds, the best of each (a shared CPU)
+                    ours, seq, gen_ours, gen_seq = 0.0, 0.0, 0.0, 0.0
+                    for _ in range(3):
+                        ours = max(ours, time_batched(cls(model), data))
+                        gen_ours = max(gen_ours, time_batched(generic_variant(name, model), data))
+                        seq = max(seq, time_sequence(cls(model), data))
+                        gen_seq = max(gen_seq, time_sequence(generic_variant(name, model), data))
                     row.update(
                         generic_stepped_steps_per_s=gen_ours,
                         generic_sequence_steps_per_s=gen_seq,

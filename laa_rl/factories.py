@@ -428,13 +428,16 @@ def baseline_label(entry: BaselineEntry) -> str:
 
 def system_model(system: Mapping) -> tuple[str | None, dict[str, Any]]:
     """The system's model a filter is completed with, and where it came from: its ``model``
-    mapping (``_target_`` entries in it instantiated, e.g. a ``transition``), else its
+    mapping (``_target_`` entries in it instantiated, e.g. a ``transition``; one with a
+    ``_target_`` itself is the object passed as ``model=``), else its
     ``env`` block (the paper's systems: the physical parameters their filters share with the
     env), else none: ``("model" | "env" | None, mapping)``."""
     from hydra.utils import instantiate
 
     if isinstance(system.get("model"), Mapping):
         model = dict(system["model"])
+        if "_target_" in model:  # the model as one object (a filter's ``model=``)
+            return "model", {"model": _instantiated("system.model", model, instantiate)}
         return "model", {
             k: _instantiated(f"system.model.{k}", v, instantiate) for k, v in model.items()
         }

@@ -195,6 +195,40 @@ def test_both_filters_read_and_write_custom_nested_keys(make):
         torch.testing.assert_close(slot[NESTED["out_key"]], want[:, t], rtol=0, atol=1e-9)
 
 
+def test_a_systems_model_completes_a_filter_target():
+    """A system's ``model:`` as one ``_target_`` object, or as a mapping of the filter's
+    arguments (a ``transition`` instantiated), completes ``{_target_: UKFEstimator}``."""
+    from laa_rl.estimators.filtering.cartpole_unscented import CartpoleModel
+    from laa_rl.factories import make_baseline
+
+    entry = {"_target_": "laa_rl.estimators.UKFEstimator", "_partial_": True}
+    target = "laa_rl.estimators.filtering.cartpole_unscented.CartpoleModel"
+    system = {
+        "_target_": "x.Y",
+        "model": {
+            "_target_": target,
+            "params": {"_target_": "laa_rl.systems.CartpoleParams", "mass_pole": 2.0},
+        },
+    }
+    est = make_baseline({**entry, "control_model": "held"}, system, (4, 3), "age", "e")
+    assert isinstance(est.model, CartpoleModel) and est.model.params.mass_pole == 2.0
+    system = {
+        "_target_": "x.Y",
+        "model": {
+            "transition": {"_target_": f"{__name__}.move", "_partial_": True},
+            "dt": DT,
+            "process_var": 0.5,
+        },
+    }
+    est = make_baseline({**entry, "control_model": "known"}, system, (3, 2), "noisy_age", "e")
+    assert (est.target_dim, est.measurement_dim, est.age_key) == (2, 3, "noisy_age")
+    torch.testing.assert_close(est.Q, 0.5 * torch.eye(2, dtype=torch.float64))
+    step = est.model(torch.tensor([[1.0, 2.0]], dtype=torch.float64), torch.zeros(1, 1))
+    torch.testing.assert_close(
+        step, move(torch.tensor([[1.0, 2.0]]), torch.zeros(1, 1), DT).double()
+    )
+
+
 @pytest.mark.parametrize("module", [laa_rl.estimators.kalman, laa_rl.estimators.ukf])
 def test_docstring_examples_run(module):
     result = doctest.testmod(module, optionflags=doctest.ELLIPSIS, raise_on_error=False)

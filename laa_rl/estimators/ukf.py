@@ -223,7 +223,7 @@ class UKFEstimator(EstimatorBase):
         dt: float | None,
     ) -> TransitionModel:
         """The filter's model from the arguments (see the class docstring)."""
-        given = [name for name, v in (("transition", transition), ("model", model)) if v]
+        given = [k for k, v in (("transition", transition), ("model", model)) if v is not None]
         if len(given) > 1 or (given and params is not None):
             raise ValueError(
                 f"give one of transition, model or params (the cartpole's), got "
