@@ -18,8 +18,8 @@ skipped).
 ``--generic`` also times, in the same run, each filter without its shortcut: the cartpole
 UKF with the generic :class:`~laa_rl.estimators.filtering.transition_model.TransitionModel`
 over :func:`~laa_rl.estimators.filtering.cartpole_unscented.cartpole_transition` instead of
-:class:`~laa_rl.estimators.filtering.cartpole_unscented.CartpoleModel`'s fast predictions,
-and the KF with ``R`` given as a matrix instead of ``meas_var`` (the scalar update); the
+:class:`~laa_rl.estimators.filtering.cartpole_unscented.CartpoleModel`'s fast predictions
+(the KF has no shortcut left: its scalar-``R`` update measured no faster and went); the
 ratio fast / generic decides whether a shortcut stays (>= 1.05).
 
 ``--cholesky`` also times the UKF sequence path's closed-form 3 x 3 Cholesky against
@@ -266,8 +266,8 @@ def time_cholesky(rows: int, repeats: int = 20) -> tuple[float, float]:
 
 def generic_variant(name: str, model: str):
     """The filter of ``name`` without its shortcut (see ``--generic``)."""
-    if name == "kf":
-        return KalmanFilterEstimator(model, R=1e-9 * torch.eye(4, dtype=torch.float64))
+    if name == "kf":  # the scalar R measured no faster (removed): the same filter
+        return KalmanFilterEstimator(model)
     params = CartpoleParams()
     transition = functools.partial(cartpole_transition, params=params)
     return UKFEstimator(model, model=TransitionModel(transition, 3, 1, params.dt))

@@ -232,14 +232,13 @@ class KalmanFilterEstimator(EstimatorBase):
             q = q + control_var * b @ b.mT
         self.F, self.B, self.Q = f, b, q
         self.meas_var = float(meas_var)
-        if R is None:
-            self.R = meas_var * torch.eye(n, dtype=_F64)
-            self._update_r: torch.Tensor | float = self.meas_var  # R = r I: a cheaper update
-        else:
-            self.R = torch.as_tensor(R, dtype=_F64)
-            if self.R.shape != (n, n):
-                raise ValueError(f"R must be [{n}, {n}], got {list(self.R.shape)}")
-            self._update_r = self.R
+        # one path for any R: the scalar form of update() (R = r I) measured no faster here
+        # (benchmarks/README.md, the filters' shortcuts)
+        self.R = (
+            meas_var * torch.eye(n, dtype=_F64) if R is None else torch.as_tensor(R, dtype=_F64)
+        )
+        if self.R.shape != (n, n):
+            raise ValueError(f"R must be [{n}, {n}], got {list(self.R.shape)}")
         self.tables = PowerTables(f, b, q)
         self._response = ControlResponse(f, b, self.initial_capacity)  # the known model's c
         self._lag_bound = LagBound()  # of max(since_anchor)
@@ -317,7 +316,7 @@ class KalmanFilterEstimator(EstimatorBase):
         """The anchors predicted ``gap`` slots to the packets' stamps, then updated with
         the measured base ``z_base`` [K, n, 1]: the new anchors' ``(base, cov)``."""
         prior_base, prior_cov = self._predict(base, cov, held, gap)
-        return update(prior_base, prior_cov, z_base, self._update_r)
+        return update(prior_base, prior_cov, z_base, self.R)
 
     # --- one slot ---------------------------------------------------------------------
     def _step(self, inp: StepInputs, st: State) -> tuple[torch.Tensor, State, State]:
