@@ -4,9 +4,10 @@ All share the interface of :class:`laa_rl.estimators.base.EstimatorBase` (read
 ``received_measurement``, an age key, ``received``, ``is_init``; write ``out_key``; state
 under ``f"{out_key}_<name>"`` with primers), so one evaluation loop runs them all.
 
-* :class:`KalmanFilterEstimator` -- infinite-buffer TVKF, linear vehicle (known / held /
-  noise controls).
-* :class:`UKFEstimator` -- unscented KF with the same aged-packet handling, cartpole.
+* :class:`KalmanFilterEstimator` -- infinite-buffer TVKF of a linear model ``F``, ``B``,
+  ``Q`` (the linear vehicle by default; known / held / noise controls).
+* :class:`UKFEstimator` -- unscented KF with the same aged-packet handling, of a model given
+  as torch callables (the cartpole by default; known / held controls).
 * :class:`HoldEstimator`, :class:`DeadReckoningEstimator` -- model-free floors;
   :class:`ExtrapolationEstimator` -- dead reckoning of any system (finite differences).
 * ``LAA`` -- the paper's LSTM estimator (``laa_rl.estimators.laa``), imported lazily.
@@ -18,7 +19,6 @@ from typing import Any
 
 from laa_rl.estimators.extrapolation import ExtrapolationEstimator
 from laa_rl.estimators.kalman import KalmanFilterEstimator
-from laa_rl.estimators.model_ukf import ModelUKFEstimator
 from laa_rl.estimators.simple import DeadReckoningEstimator, HoldEstimator
 from laa_rl.estimators.ukf import UKFEstimator
 
@@ -28,7 +28,6 @@ __all__ = [
     "ExtrapolationEstimator",
     "HoldEstimator",
     "KalmanFilterEstimator",
-    "ModelUKFEstimator",
     "UKFEstimator",
 ]
 
