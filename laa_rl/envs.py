@@ -155,8 +155,8 @@ def system_target(system: Mapping[str, Any]) -> str:
 SYSTEM_DEFAULTS: dict[str, Any] = {
     "angle_components": [],
     "invariant_components": [],
-    "baselines": ["hold"],
-    "baselines_known_control": ["hold"],
+    "baselines": ["hold", "extrapolation"],
+    "baselines_known_control": ["hold", "extrapolation"],
     "min_train_episode_len": None,
 }
 

@@ -303,6 +303,17 @@ def _hold(system: Mapping, dims: tuple[int, int], age_key: str, out_key: str):
     return HoldEstimator(dims[1], dims[0], age_key=age_key, out_key=out_key)
 
 
+def _extrapolation(system: Mapping, dims: tuple[int, int], age_key: str, out_key: str):
+    """Dead reckoning of any system: the last two fresh packets' rate, extrapolated over the
+    age (:class:`~laa_rl.estimators.ExtrapolationEstimator`), angles wrapped."""
+    from laa_rl.estimators.extrapolation import ExtrapolationEstimator
+
+    angles = [int(i) for i in (system.get("angle_components") or [])]
+    return ExtrapolationEstimator(
+        dims[1], dims[0], angle_components=angles, age_key=age_key, out_key=out_key
+    )
+
+
 def _kalman_cls():
     from laa_rl.estimators.kalman import KalmanFilterEstimator
 
@@ -342,6 +353,7 @@ def _ukf(control_model: str):
 #: baseline name -> factory(system_cfg, (measurement_dim, target_dim), age_key, out_key)
 BASELINES: dict[str, Callable] = {
     "hold": _hold,
+    "extrapolation": _extrapolation,
     "kalman_noise": _kalman("noise"),
     "kalman_held": _kalman("held"),
     "kalman_known": _kalman("known"),

@@ -160,7 +160,7 @@ def test_a_users_system_outside_the_package_trains_and_scores_through_run_py(tmp
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert metrics["run"]["system"] == "DampedOscillatorEnv"
     scores = metrics["settings"][0]["estimators"]
-    assert set(scores) == {"laa", "hold"}
+    assert set(scores) == {"laa", "hold", "extrapolation"}
     assert set(scores["hold"]["rmse_components"]) == {"obs_0", "obs_1"}
     recorded = (tmp_path / ".hydra" / "config.yaml").read_text()
     assert "custom_system.DampedOscillatorEnv" in recorded and "components:" in recorded

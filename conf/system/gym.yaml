@@ -6,4 +6,5 @@ _target_: laa_rl.systems.gym.gym_system
 env_name: Pendulum-v1
 name: ${.env_name}
 # left out, laa-rl's defaults apply: components obs_0.., no angle or translation-invariant
-# components, the hold baseline, no minimum training-episode length (docs/systems.md)
+# components, the hold and extrapolation baselines, no minimum training-episode length
+# (docs/systems.md)

@@ -264,6 +264,29 @@ class KalmanFilterEstimator(EstimatorBase):
         return est
 
     # --- the control model (the one place that knows it) --------------------------------
+    #: the entries of :meth:`history_state` whose leading dim is a ring's capacity
+    history_rings = ("response_ring",)
+
+    def history_state(self) -> dict[str, torch.Tensor]:
+        """The module-side history (what the tensordict state does not hold) as tensors:
+        the known-control response ring ``response_ring`` ``[C, N, n]`` (``[0, 0, n]``
+        before the first slot), its call counter and the lag bound. A module given it by
+        :meth:`load_history_state` continues exactly as this one (the power tables are a
+        cache, rebuilt)."""
+        response = self._response.state()
+        return {
+            "response_ring": response["ring"],
+            "response_calls": response["calls"],
+            "lag_bound": torch.tensor(self._lag_bound.value, dtype=torch.int64),
+        }
+
+    def load_history_state(self, state: Mapping[str, torch.Tensor]) -> None:
+        """Restore :meth:`history_state`."""
+        self._response.load_state(
+            {"ring": state["response_ring"], "calls": state["response_calls"]}
+        )
+        self._lag_bound.value = int(state["lag_bound"])
+
     def _slot_control(self, inp: StepInputs, held: torch.Tensor) -> torch.Tensor | None:
         """The control moving every env from ``t - 1`` to ``t`` [N, c]: u(t-1) (known), the
         held control (held), none (noise: it is in ``Q``)."""

@@ -88,7 +88,7 @@ from laa_rl.estimators.filtering.transition_model import (
     not_positive_definite,
 )
 from laa_rl.estimators.packet_events import PacketEvents, packet_events
-from laa_rl.estimators.ukf_history import UnscentedHistory
+from laa_rl.estimators.ukf_history import RING_NAMES, UnscentedHistory
 from laa_rl.systems.params import CartpoleParams, with_overrides
 
 __all__ = ["CONTROL_MODELS", "UKFEstimator", "merwe_weights"]
@@ -212,6 +212,21 @@ class UKFEstimator(EstimatorBase):
         self.row_predict = self.model.row_predictor(self.points, self.Q)
         self.column_predict = self.model.column_predictor(self.points, self.Q)
         self.history = UnscentedHistory(self.row_predict, n, m, self.initial_capacity)
+
+    #: the entries of :meth:`history_state` whose leading dim is a ring's capacity
+    history_rings = RING_NAMES
+
+    def history_state(self) -> dict[str, torch.Tensor]:
+        """The module-side history (what the tensordict state does not hold) as tensors: the
+        rings of priors ``mean`` ``[C, N, n]``, ``cov`` ``[C, N, n, n]`` and applied controls
+        ``control`` ``[C, N, m]`` (``[0, 0, ...]`` before the first slot), the call counter
+        and the lag bound. A module given it by :meth:`load_history_state` continues
+        exactly as this one."""
+        return self.history.state()
+
+    def load_history_state(self, state: Mapping[str, torch.Tensor]) -> None:
+        """Restore :meth:`history_state`."""
+        self.history.load_state(dict(state))
 
     @staticmethod
     def _model_of(

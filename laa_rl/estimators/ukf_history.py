@@ -30,6 +30,14 @@ __all__ = ["UnscentedHistory"]
 
 _F64 = torch.float64
 
+#: the rings of :meth:`UnscentedHistory.state`, whose leading dim is the ring's capacity
+RING_NAMES = ("mean", "cov", "control")
+
+
+def _ring_or_empty(ring: torch.Tensor | None, trailing: tuple[int, ...]) -> torch.Tensor:
+    """A copy of ``ring``, or ``[0, 0, *trailing]`` when there is none yet."""
+    return torch.zeros(0, 0, *trailing, dtype=_F64) if ring is None else ring.clone()
+
 
 class UnscentedHistory:
     """Rings of the filter's mean ``[C, N, n]``, covariance ``[C, N, n, n]`` and applied
@@ -82,6 +90,28 @@ class UnscentedHistory:
             self.control = grow_ring(self.control, new_cap, first)
             self._new_work_space()
         self.control[(self.calls - 1) % self.capacity] = control
+
+    def state(self) -> dict[str, torch.Tensor]:
+        """The rings ``mean``, ``cov``, ``control`` (``[0, 0, ...]`` before the first call),
+        the call counter ``calls`` and the lag bound ``lag_bound``, as copies: what a
+        restored filter needs to continue exactly (the catch-up's work space is rebuilt)."""
+        n, m = self.n, self.m
+        return {
+            "mean": _ring_or_empty(self.mean, (n,)),
+            "cov": _ring_or_empty(self.cov, (n, n)),
+            "control": _ring_or_empty(self.control, (m,)),
+            "calls": torch.tensor(self.calls, dtype=torch.int64),
+            "lag_bound": torch.tensor(self.lag_bound.value, dtype=torch.int64),
+        }
+
+    def load_state(self, state: dict[str, torch.Tensor]) -> None:
+        """Restore :meth:`state` (a ring with a leading 0 is none yet)."""
+        rings = [None if state[k].shape[0] == 0 else state[k].clone() for k in RING_NAMES]
+        self.mean, self.cov, self.control = rings
+        self.calls = int(state["calls"])
+        self.lag_bound.value = int(state["lag_bound"])
+        if self.mean is not None:
+            self._new_work_space()
 
     def _new_work_space(self) -> None:
         cap, n_env = self.mean.shape[:2]

@@ -347,8 +347,9 @@ def _system_label(system: Mapping) -> str:
 def complete_system_config(cfg: DictConfig, target_dim: int) -> None:
     """Put the laa-rl keys the system config leaves out into ``cfg.system``, in place, with
     their defaults (:func:`laa_rl.envs.system_defaults`: a config of only a ``_target_``
-    gets its name, components, no angle or invariant components, the hold baseline), so
-    every part of the run reads one complete section and ``.hydra/config.yaml`` records it."""
+    gets its name, components, no angle or invariant components, the hold and extrapolation
+    baselines), so every part of the run reads one complete section and
+    ``.hydra/config.yaml`` records it."""
     from laa_rl.envs import system_defaults
 
     missing = system_defaults(OmegaConf.to_container(cfg.system, resolve=True), target_dim)

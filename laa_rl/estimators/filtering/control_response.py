@@ -72,6 +72,17 @@ class ControlResponse:
             c_now.masked_fill_(is_init[:, None], 0.0)
         return c_now
 
+    def state(self) -> dict[str, torch.Tensor]:
+        """The ring (``[0, 0, n]`` before the first call) and its call counter, as copies."""
+        n = self.F.shape[0]
+        ring = self.F.new_zeros(0, 0, n) if self.ring is None else self.ring.clone()
+        return {"ring": ring, "calls": torch.tensor(self.calls, dtype=torch.int64)}
+
+    def load_state(self, state: dict[str, torch.Tensor]) -> None:
+        """Restore :meth:`state` (a ring with a leading 0 is none yet)."""
+        self.ring = None if state["ring"].shape[0] == 0 else state["ring"].clone()
+        self.calls = int(state["calls"])
+
     def at_lag(self, lag: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
         """``c(t - lag)`` [K, n] of envs ``rows`` [K]."""
         return self.ring[(self.calls - lag) % self.ring.shape[0], rows]
