@@ -102,7 +102,7 @@ class FusedLAACell:
             w_age = w_ih[d + m :] if self.use_age else None
             if self.relative:
                 fs = laa.feature_scale.double()
-                mask = laa.absolute_mask.double() if laa.invariant_components else torch.ones(m)
+                mask = laa.net.absolute_mask.double() if laa.invariant_components else torch.ones(m)
                 angles = [int(i) for i in laa.angle_components]
                 read = [j for j in range(m) if mask[j] != 0]  # components the net reads
                 linear = [j for j in read if j not in angles]
