@@ -47,6 +47,11 @@ def test_jobs_group_by_everything_but_p_q_seed():
     assert "train.replay='sequence'" in alone[4]
     assert "train.enabled=false" in alone[5]
     assert "train.batch_size" in alone[6]
+    # two time-varying jobs differ only in seed, yet each runs alone, saying why (the
+    # trainer's envs take each model's fixed p, q)
+    _, varying = plan_groups([cfg_of("network=varying", f"seed={s}") for s in (0, 1)], 32)
+    assert varying == {i: "network.mode='varying': the ensemble trains on fixed networks "
+                       "(each model its p, q)" for i in (0, 1)}  # fmt: skip
     split, rest = plan_groups(cfgs[:2] + cfgs[3:4], max_models=2)
     assert split == [[0, 1]] and rest == {2: ALONE_NO_PARTNER}
 

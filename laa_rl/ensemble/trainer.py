@@ -164,6 +164,9 @@ def unbatchable_reason(cfg: DictConfig) -> str | None:
         return f"train.replay={cfg.train.replay!r}: the ensemble replays transitions only"
     if cfg.train.get("init_from"):
         return "train.init_from is set: it starts from its own checkpoint"
+    mode = cfg.network.get("mode", "fixed")
+    if mode != "fixed":
+        return f"network.mode={mode!r}: the ensemble trains on fixed networks (each model its p, q)"
     return None
 
 
