@@ -1,0 +1,10 @@
+- +experiment=fig4_age_vs_noage
+- train=quick
+- eval=reduced
+- train.progress=false
+- train.save_buffer=false
+- system=linear_vehicle
+- estimator.use_age=true
+- eval.age_keys=[age]
+- pq=q03_p01
+- seed=1

@@ -1,0 +1,7 @@
+- system=linear_vehicle
+- +experiment=fig67_varying
+- train=quick
+- eval=reduced
+- train.progress=False
+- train.save_buffer=False
+- seed=1
