@@ -1,0 +1,8 @@
+- +experiment=fig7_fixed
+- train=quick
+- eval=reduced
+- train.progress=false
+- train.save_buffer=false
+- system=linear_vehicle
+- network.p=0.0035
+- seed=2
