@@ -1,0 +1,7 @@
+- +experiment=fig67_varying
+- train=quick
+- eval=reduced
+- train.progress=false
+- train.save_buffer=false
+- system=linear_vehicle
+- seed=2
