@@ -1,0 +1,8 @@
+- system=linear_vehicle
+- network.p=0.0007
+- +experiment=fig7_fixed
+- train=quick
+- eval=reduced
+- train.progress=False
+- train.save_buffer=False
+- seed=2
