@@ -80,44 +80,69 @@ def _noisy_age_model(run: Path, setting: dict) -> str:
     return cfg["age"].get("noisy_age_model", "per_slot")
 
 
+def _seeds_cell(scores: list[dict]) -> str:
+    """The cell of one value from runs of several seeds: the mean, Student's t 95%
+    interval over the seeds (floored at 0), the mean of their intervals over episodes."""
+    t975 = {2: 12.706, 3: 4.303, 4: 3.182, 5: 2.776}
+    n = len(scores)
+    values = [s["rmse_total"] for s in scores]
+    mean = sum(values) / n
+    half = t975[n] * math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1) / n)
+    lo = sum(s["rmse_total_ci95"][0] for s in scores) / n
+    hi = sum(s["rmse_total_ci95"][1] for s in scores) / n
+    return (
+        f"{mean:.4g} [{max(mean - half, 0.0):.3g}, {mean + half:.3g}] over {n} seeds; "
+        f"episodes [{lo:.3g}, {hi:.3g}]"
+    )
+
+
 def _expected_laa_cells() -> dict[tuple[str, str, str], str]:
     """Every LAA cell of the paper's figures, rebuilt from each committed run's metrics.json
     by the figures' definitions: Fig. 3 the known-control LAA, Fig. 4 the LAA with / without
     age, Fig. 5 with the true / noisy age (each on its training network), Figs. 6-7 the
-    time-varying LAA on every tested network and the fixed ones on their own."""
-    cells = {}
+    time-varying LAA on every tested network and the fixed ones on their own; a cell that
+    runs of several seeds give (``runs_seeds/``) is their mean over seeds."""
+    by_seed: dict[tuple[str, str, str], dict[int, dict]] = {}
     per_slot = sorted((REFERENCE / "runs_noisy_per_slot").glob("*/metrics.json"))
-    for path in sorted((REFERENCE / "runs").glob("*/*/metrics.json")) + per_slot:
+    seeds = sorted((REFERENCE / "runs_seeds").glob("*/*/metrics.json"))
+    for path in sorted((REFERENCE / "runs").glob("*/*/metrics.json")) + per_slot + seeds:
         metrics = json.loads(path.read_text())
         run, system = metrics["run"], metrics["run"]["system"]
         train_net = run["train_network"]
         for setting in metrics["settings"]:
             net, age_key = setting["network"], setting["age_key"]
             p, q = f"{net['p']:g}", float(net["q"])
-            cell = _cell(setting["estimators"]["laa"])
+            seed, score = int(run.get("seed", 0)), setting["estimators"]["laa"]
+
+            def add(key: tuple[str, str, str], seed: int = seed, score: dict = score) -> None:
+                by_seed.setdefault(key, {}).setdefault(seed, score)  # a seed counts once
+
             slow = math.isclose(q, 0.007)
             if train_net["mode"] != "fixed":
                 if age_key == "age":
                     fig = "fig7_varying_vs_fixed" if slow else "fig6_varying_vs_fixed"
-                    cells[(_stem(fig, system, q), p, "LAA (time-varying)")] = cell
+                    add((_stem(fig, system, q), p, "LAA (time-varying)"))
                 continue
             if (train_net["p"], train_net["q"]) != (net["p"], net["q"]):
                 continue
             if run["known_control"]:
-                cells[(_stem("fig3_known_control", system, q), p, "LAA (known control)")] = cell
+                add((_stem("fig3_known_control", system, q), p, "LAA (known control)"))
             elif slow:
-                cells[(_stem("fig7_varying_vs_fixed", system, q), p, "LAA (fixed network)")] = cell
+                add((_stem("fig7_varying_vs_fixed", system, q), p, "LAA (fixed network)"))
             elif age_key == "age":
                 series = "LAA" if run["use_age"] else "LAA (no age)"
-                cells[(_stem("fig4_age_vs_noage", system, q), p, series)] = cell
+                add((_stem("fig4_age_vs_noage", system, q), p, series))
                 if run["use_age"]:
                     fig6 = _stem("fig6_varying_vs_fixed", system, q)
-                    cells[(fig6, p, "LAA (fixed network)")] = cell
+                    add((fig6, p, "LAA (fixed network)"))
             if run["use_age"] and not run["known_control"] and not slow:
                 model = _noisy_age_model(path.parent, setting).replace("_", " ")
                 series = "LAA, true age" if age_key == "age" else f"LAA, noisy age ({model})"
-                cells[(_stem("fig5_noisy_age", system, q), p, series)] = cell
-    return cells
+                add((_stem("fig5_noisy_age", system, q), p, series))
+    return {
+        key: _cell(*runs.values()) if len(runs) == 1 else _seeds_cell(list(runs.values()))
+        for key, runs in by_seed.items()
+    }
 
 
 def test_reference_table_is_the_runs_metrics():
