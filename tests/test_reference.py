@@ -126,8 +126,10 @@ def _expected_laa_cells() -> dict[tuple[str, str, str], str]:
                     fig6 = _stem("fig6_varying_vs_fixed", system, q)
                     add((fig6, p, "LAA (fixed network)"))
             if run["use_age"] and not run["known_control"] and not slow:
-                model = setting["noisy_age_model"].replace("_", " ")
-                series = "LAA, true age" if age_key == "age" else f"LAA, noisy age ({model})"
+                if age_key == "age":
+                    series = "LAA, true age"
+                else:
+                    series = f"LAA, noisy age ({setting['noisy_age_model'].replace('_', ' ')})"
                 add((_stem("fig5_noisy_age", system, q), p, series))
     return {
         key: _cell(*runs.values()) if len(runs) == 1 else _seeds_cell(list(runs.values()))

@@ -181,6 +181,7 @@ def test_a_killed_job_fails_alone_and_is_named(tmp_path):
     hydra/launcher=local: the other job finishes, the summary names the killed one."""
     sweep = tmp_path / "sweep"
     args = ["-m", "train.episodes=800,8", *SWEEP, "train.lr=1e-3", f"hydra.sweep.dir={sweep}"]
+    args.append("network/model=fcfs")  # a group override: its "/" must not nest the job dirs
     env = {**os.environ, "OMP_NUM_THREADS": "1", "HYDRA_FULL_ERROR": "0"}
     cmd = [sys.executable, str(ROOT / "scripts" / "run.py"), *args, "hydra/launcher=local"]
     proc = subprocess.Popen(
