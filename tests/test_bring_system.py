@@ -84,6 +84,33 @@ def test_an_unbatched_env_is_batched_and_its_copies_seeded_apart():
     assert torch.equal(step["measurement"][:, 2:], torch.ones(3, 2))
 
 
+def test_parallel_batching_and_float64_give_the_serial_trajectory():
+    """``batching: parallel`` runs the copies in worker processes (TorchRL's ParallelEnv):
+    the same seeds, so the same trajectory as ``serial``; ``float64: true`` casts the stack."""
+    actions = torch.linspace(-1.0, 1.0, 2 * 5 * 2).reshape(5, 2, 2)
+
+    def trajectory(**keys) -> torch.Tensor:
+        system = {"_target_": f"{USER}.UnbatchedDrift", "step_size": 0.5, **keys}
+        env = make_system(system, num_envs=2, seed=3)
+        try:
+            td, out = env.reset(), []
+            for action in actions:
+                td["action"] = action.to(td["measurement"].dtype)
+                td = env.step(td)["next"].clone()
+                out.append(td["measurement"])
+            return torch.stack(out)
+        finally:
+            env.close()
+
+    serial = trajectory()
+    assert torch.equal(trajectory(batching="parallel"), serial)
+    wide = trajectory(float64=True)
+    assert wide.dtype == torch.float64 and serial.dtype == torch.float32
+    assert torch.allclose(wide, serial.double(), atol=1e-5)
+    with pytest.raises(ValueError, match="system.batching"):
+        trajectory(batching="threads")
+
+
 def test_measurement_key_names_the_observation():
     system = {"_target_": f"{USER}.UnbatchedDrift", "obs_key": "pos", "measurement_key": "pos"}
     env = make_system(system, num_envs=2, seed=0)
