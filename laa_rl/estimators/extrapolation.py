@@ -11,13 +11,12 @@ and the current age ``Delta`` of ``y_b``,
 the stamps inferred from the ages (``s = t - Delta``). At a reset there is one packet and
 ``r = 0`` (hold); a packet whose inferred stamp is not later than the previous one's (a
 noisy age) sets ``r = 0`` too. Angle components take the wrapped difference and their
-estimate is wrapped to ``(-pi, pi]``. ``max_age`` caps the extrapolated age (an estimate
+estimate is wrapped to ``[-pi, pi)``. ``max_age`` caps the extrapolated age (an estimate
 from a rate measured long ago then stops growing).
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -26,13 +25,9 @@ from tensordict.utils import NestedKey
 
 from laa_rl import keys
 from laa_rl.estimators.base import EstimatorBase, StepInputs, where_rows
+from laa_rl.estimators.laa_scaling import wrap_angle
 
 State = dict[str, torch.Tensor]
-
-
-def wrap_angle(x: torch.Tensor) -> torch.Tensor:
-    """``x`` wrapped to ``(-pi, pi]``."""
-    return math.pi - torch.remainder(math.pi - x, 2 * math.pi)
 
 
 class ExtrapolationEstimator(EstimatorBase):
@@ -42,7 +37,7 @@ class ExtrapolationEstimator(EstimatorBase):
         target_dim: size of the estimate (the state part of y).
         measurement_dim: size of y, checked when given.
         angle_components: indices (into the state part) of angles in radians: their
-            difference and estimate are wrapped to ``(-pi, pi]``.
+            difference and estimate are wrapped to ``[-pi, pi)``.
         max_age: the largest age (slots) the rate is extrapolated over; ``None``: no cap.
         age_key: the age key (``"age"``, ``"noisy_age"`` or any); a noisy age places the
             packets at the stamps it implies, as a clock with that error would.
@@ -128,10 +123,9 @@ class ExtrapolationEstimator(EstimatorBase):
     def _step(self, inputs: StepInputs, state: State) -> tuple[torch.Tensor, State, State]:
         y = inputs.measurement[:, : self.target_dim]
         age = inputs.age[:, :1]
-        fresh = inputs.received & ~inputs.is_init
         new_rate = self._rate(y, age, state["last"], state["last_age"] + 1)
-        rate = where_rows(fresh, new_rate, state["rate"])
-        rate = where_rows(inputs.is_init, torch.zeros_like(rate), rate)
+        rate = where_rows(inputs.received, new_rate, state["rate"])
+        rate = where_rows(inputs.is_init, torch.zeros_like(rate), rate)  # a reset: hold
         # the held packet's age counted from its own slot (a per-slot noisy age is redrawn
         # every slot; the rate needs the stamps the packets had when they came)
         event = inputs.received | inputs.is_init
