@@ -9,6 +9,7 @@ import math
 
 import pytest
 import torch
+from _driver import drive
 from tensordict import TensorDict
 from torchrl.envs.utils import RandomPolicy
 
@@ -33,13 +34,15 @@ def sequence_td(y, age, received, is_init=None) -> TensorDict:
 
 
 def step_through(est: ExtrapolationEstimator, seq: TensorDict) -> torch.Tensor:
-    """Run the module slot by slot, carrying its state as a rollout does."""
-    outs, carried = [], TensorDict(batch_size=seq.batch_size[:1])
-    for t in range(seq.batch_size[1]):
-        td = est(seq[:, t].clone().update(carried))
-        outs.append(td[est.out_key])
-        carried = td["next"].clone()
-    return torch.stack(outs, 1)
+    """:func:`_driver.drive` (slot by slot, its state carried as a rollout does) over a
+    ``[N, T]`` sequence; estimates ``[N, T, d]``."""
+    return drive(
+        est,
+        seq["received_measurement"].transpose(0, 1),
+        seq[est.age_key].transpose(0, 1),
+        seq["received"][..., 0].T.numpy(),
+        seq["is_init"][..., 0].T.numpy(),
+    ).transpose(0, 1)
 
 
 def test_hand_case_rate_from_the_two_freshest_packets():
