@@ -6,14 +6,35 @@ payload shape and dtype on one device, the arrival and service probabilities ``[
 env (fixed, or drawn per episode: :mod:`laa_rl.network.rates`), the network's own
 ``torch.Generator`` (:mod:`laa_rl.network.seeding`), the check of each slot's payload, and
 the state's copy, save and move. Pure torch.
+
+Where the state lives
+---------------------
+A network is an ``nn.Module`` (a transform holds it as a submodule), so ``copy.deepcopy``
+(:meth:`BatchedNetwork.clone`), ``.to()`` and ``state_dict()`` / ``load_state_dict()`` come
+from torch:
+
+* its non-tensor settings are its constructor's arguments (:attr:`BatchedNetwork.settings`),
+  from which it is rebuilt;
+* its state (tensors, counters, the pending block of draws) is the attributes each class
+  names in ``_SAVED``, saved with the generator's state in the module's extra state
+  (``get_extra_state``: any shape, so a ring that grew loads as it is);
+* the state's tensors are plain attributes, not registered buffers: a step reads and
+  replaces them many times a slot, and ``nn.Module``'s attribute hooks for buffers cost
+  1.3-2x of a step (``benchmarks/README.md``). ``.to()`` reaches them through one
+  non-persistent buffer, a marker that every conversion replaces: the next use of the
+  network (a step, a reset, a save, its generator) sees the new marker and converts the
+  tensors named in ``_SAVED`` and ``_MOVED`` likewise (on a new device the generator is
+  rebuilt there, seeded from the old one).
 """
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Callable, Mapping, Sequence
-from typing import Any, NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 import torch
+from torch import nn
 
 from laa_rl.checks import all_finite, check_choice, check_int
 from laa_rl.network.rates import check_varying_ranges, draw_varying_rates, per_env_rate
@@ -39,7 +60,7 @@ class Delivery(NamedTuple):
     stamp: torch.Tensor
 
 
-class BatchedNetwork:
+class BatchedNetwork(nn.Module):
     """``N`` networks' shared settings (the module docstring).
 
     Args:
@@ -56,6 +77,21 @@ class BatchedNetwork:
         seed: seed of the generator (``None``: drawn from torch's global RNG, so
             ``torch.manual_seed`` still makes runs reproducible).
     """
+
+    #: the state attributes: saved, restored and converted by ``.to()`` (a subclass adds
+    #: its own); tensors, or ints, bools, ``None`` and tuples, lists, dicts of them
+    _SAVED: ClassVar[tuple[str, ...]] = ("_pq",)
+    #: tensors the constructor derives from the settings: converted by ``.to()``, not saved
+    _MOVED: ClassVar[tuple[str, ...]] = ()
+    #: the state attributes that hold payloads (their dtype follows ``.to(dtype)``)
+    _PAYLOADS: ClassVar[tuple[str, ...]] = ()
+    #: attributes a step sets that are derived again after a load or conversion (not saved)
+    _TRANSIENT: ClassVar[tuple[str, ...]] = ()
+    _PLAIN: ClassVar[frozenset[str]] = frozenset(_SAVED)
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        cls._PLAIN = frozenset((*cls._SAVED, *cls._TRANSIENT))
 
     def __init__(
         self,
@@ -75,12 +111,19 @@ class BatchedNetwork:
     ) -> None:
         check_int("num_envs", num_envs, 1)
         check_choice("mode", mode, MODES)
+        super().__init__()
+        # (a subclass's constructor arguments: it records them in self.settings)
+        self.settings: dict[str, Any] = {}
         self.num_envs = num_envs
         self.payload_shape = torch.Size(payload_shape)
         self._batch_payload_shape = torch.Size((num_envs, *payload_shape))
         self.mode, self.check_finite, self.dtype = mode, check_finite, dtype
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self._log_q_range, self._log_p_low = check_varying_ranges(q_range, p_low)
+        # every .to() / .double() ... replaces this buffer (and nothing else of the network's):
+        # the sign, read once a step, that the plain state attributes must follow
+        self.register_buffer("_marker", torch.zeros((), device=self.device), persistent=False)
+        self._marker_seen = self._marker
         self.generator = torch.Generator(device=self.device)
         self.manual_seed(seed)
         if mode == "fixed":
@@ -112,6 +155,8 @@ class BatchedNetwork:
     def manual_seed(self, seed: int | None) -> None:
         """Re-seed the generator (``None``: a seed from torch's global RNG); the draws still
         pending in the current block are discarded, so the stream restarts."""
+        if hasattr(self, "_marker_seen"):  # (not while the constructor seeds it)
+            self._follow_conversion()
         self.generator.manual_seed(seed_from_global_rng() if seed is None else int(seed))
         self._discard_block()
 
@@ -131,6 +176,7 @@ class BatchedNetwork:
         Raises:
             ValueError: ``payload`` of the wrong shape, or (``check_finite``) non-finite.
         """
+        self._follow_conversion()
         if payload.shape != self._batch_payload_shape:
             expected = tuple(self._batch_payload_shape)
             raise ValueError(f"payload must have shape {expected}, got {tuple(payload.shape)}")
@@ -142,38 +188,84 @@ class BatchedNetwork:
         return payload if payload.dtype == self.dtype else payload.to(self.dtype)
 
     # -------------------------------------------------------------- state management
-    def state_dict(self) -> dict[str, Any]:
-        """Everything needed to rebuild the network (tensors cloned, the generator's
-        state)."""
-        state = {k: _clone(v) for k, v in vars(self).items() if k != "generator"}
-        state["generator_state"] = self.generator.get_state()
-        return state
+    def __setattr__(self, name: str, value: Any) -> None:
+        # a step replaces its state attributes many times a slot; nn.Module.__setattr__
+        # (which checks for parameters, buffers and submodules) costs about a torch op
+        # each, so the declared plain state attributes skip it
+        if name in self._PLAIN:
+            object.__setattr__(self, name, value)
+        else:
+            super().__setattr__(name, value)
+
+    def get_extra_state(self) -> dict[str, Any]:
+        """The state (module docstring): ``{"settings", "state", "generator"}``, copied."""
+        self._follow_conversion()
+        return {
+            "settings": dict(self.settings),
+            "state": {name: _map(torch.clone, self._saved(name)) for name in self._SAVED},
+            "generator": self.generator.get_state(),
+        }
+
+    def set_extra_state(self, state: Mapping[str, Any]) -> None:
+        """Restore :meth:`get_extra_state` (tensors moved to this network's device)."""
+        self._follow_conversion()
+        device = self.device
+        for name in self._SAVED:
+            setattr(self, name, _map(lambda t: t.to(device, copy=True), state["state"][name]))
+        self.generator.set_state(state["generator"])
+        self.dtype = self._storage().dtype
+        self._loaded()
+
+    def _saved(self, name: str) -> Any:
+        """The value of state attribute ``name`` as saved (a subclass may settle it first)."""
+        return getattr(self, name)
+
+    def _loaded(self) -> None:  # noqa: B027 (an optional hook, empty by default)
+        """What a subclass derives again after its state was restored (nothing here)."""
+
+    def _storage(self) -> torch.Tensor:
+        """A tensor of the payload storage (its dtype is the network's)."""
+        raise NotImplementedError
 
     @classmethod
     def from_state_dict(cls, state: Mapping[str, Any]) -> BatchedNetwork:
-        """The network saved by :meth:`state_dict`."""
-        network = cls.__new__(cls)
-        vars(network).update({k: _clone(v) for k, v in state.items() if k != "generator_state"})
-        network.generator = torch.Generator(device=network.device)
-        network.generator.set_state(state["generator_state"])
+        """The network saved by ``state_dict()``, rebuilt from its settings and loaded."""
+        network = cls(**state["_extra_state"]["settings"], seed=0)  # (its state is loaded)
+        network.load_state_dict(state)
         return network
 
-    def clone(self) -> BatchedNetwork:
+    def clone(self) -> BatchedNetwork:  # (nn.Module has no clone)
         """An independent copy: same packets, slots, counters and generator state."""
-        return type(self).from_state_dict(self.state_dict())
+        self._follow_conversion()
+        return copy.deepcopy(self)
 
-    def apply(self, fn: Callable[[torch.Tensor], torch.Tensor]) -> None:
-        """Apply ``fn`` to every tensor (as ``nn.Module._apply`` does for ``.to()``).
+    def _follow_conversion(self) -> None:
+        """Convert the plain state as a ``.to()`` since the last call converted the marker
+        buffer (module docstring); nothing if none did (one identity check)."""
+        marker, seen = self._marker, self._marker_seen
+        if marker is seen:
+            return
+        self._marker_seen = marker
+        self._convert(marker.device, marker.dtype if marker.dtype != seen.dtype else None)
 
-        On a new device the generator is rebuilt there, seeded from the old one (the draws
-        then differ from those the old device would have made); a new float dtype of the
-        payloads becomes the storage dtype.
-        """
-        for name, value in list(vars(self).items()):
-            if isinstance(value, (torch.Tensor, dict)):
-                setattr(self, name, _apply(fn, value))
-        storage = vars(self).get("_empty_payload", vars(self).get("_payloads"))
-        device, self.dtype = self._pq.device, storage.dtype
+    def _convert(self, device: torch.device, dtype: torch.dtype | None) -> None:
+        """Move the state and the derived tensors to ``device``; a float ``dtype`` (``None``:
+        unchanged) becomes the payloads' (``p``, ``q`` and the uniforms stay float32). On a
+        new device the generator is rebuilt there, seeded from the old one (the draws then
+        differ from those the old device would have made), and the pending block of draws
+        is dropped."""
+
+        def payload(tensor: torch.Tensor) -> torch.Tensor:  # (as nn.Module.to converts)
+            return tensor.to(device, dtype if tensor.is_floating_point() else None)
+
+        def move(tensor: torch.Tensor) -> torch.Tensor:
+            return tensor.to(device)
+
+        for name in (*self._SAVED, *self._MOVED):
+            convert = payload if name in self._PAYLOADS else move
+            setattr(self, name, _map(convert, getattr(self, name)))
+        self.dtype = self._storage().dtype
+        self.settings.update(dtype=self.dtype, device=device)
         if device != self.device:
             seed = seed_from_global_rng(self.generator)
             self.device, self.generator = device, torch.Generator(device=device)
@@ -181,15 +273,13 @@ class BatchedNetwork:
             self._discard_block()
 
 
-def _clone(value: Any) -> Any:
-    if isinstance(value, torch.Tensor):
-        return value.clone()
-    if isinstance(value, dict):
-        return {k: _clone(v) for k, v in value.items()}
-    return value
-
-
-def _apply(fn: Callable[[torch.Tensor], torch.Tensor], value: Any) -> Any:
+def _map(fn: Callable[[torch.Tensor], torch.Tensor], value: Any) -> Any:
+    """``fn`` applied to every tensor of ``value`` (tensors, or tuples, lists and dicts of
+    them; anything else is returned as it is)."""
     if isinstance(value, torch.Tensor):
         return fn(value)
-    return {k: fn(v) if isinstance(v, torch.Tensor) else v for k, v in value.items()}
+    if isinstance(value, dict):
+        return {k: _map(fn, v) for k, v in value.items()}
+    if isinstance(value, (tuple, list)):
+        return type(value)(_map(fn, v) for v in value)
+    return value

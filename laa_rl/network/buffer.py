@@ -89,6 +89,10 @@ class BufferedQueue(SlotNetwork):
         **kwargs: the shared settings of :class:`~laa_rl.network.simulator.SlotNetwork`.
     """
 
+    _SAVED = (*SlotNetwork._SAVED, "_payloads", "_stamps", "_state8")
+    _MOVED = (*SlotNetwork._MOVED, "_row0", "_table")
+    _PAYLOADS = (*SlotNetwork._PAYLOADS, "_payloads")
+
     def __init__(self, num_envs: int, payload_shape=(), *, buffer: int, drop: str, **kwargs):
         if not 1 <= buffer <= MAX_BUFFER:
             raise ValueError(
@@ -96,6 +100,7 @@ class BufferedQueue(SlotNetwork):
                 "infinite FCFS queue)"
             )
         super().__init__(num_envs, payload_shape, **kwargs)
+        self.settings.update(buffer=buffer, drop=drop)
         self.buffer, self.drop = buffer, drop
         # env-major cells: cell c of env i is row i * (K + 2) + c; cell K is the empty packet
         # (zeros, stamp -1) read when nothing is delivered, cell K + 1 a write sink

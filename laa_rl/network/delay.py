@@ -45,6 +45,11 @@ class DelayLine(SlotNetwork):
     """
 
     own_draws = 1
+    # (the pmf's cdf stays a float64 CPU tensor: it is moved where it is used)
+    _SAVED = (*SlotNetwork._SAVED, "_payloads", "_stamps", "_capacity")
+    _SAVED += ("_block_delays", "_code_now", "_block_codes")
+    _MOVED = (*SlotNetwork._MOVED, "_trace_code")
+    _PAYLOADS = (*SlotNetwork._PAYLOADS, "_payloads")
 
     def __init__(
         self, num_envs: int, payload_shape=(), *, kind: str, pmf=None, trace=None, **kwargs
@@ -52,6 +57,7 @@ class DelayLine(SlotNetwork):
         if trace is not None:
             kwargs["trace_slots"] = len(trace[0])
         super().__init__(num_envs, payload_shape, **kwargs)
+        self.settings.update(kind=kind, pmf=pmf, trace=trace)
         self.kind = kind
         self._cdf = None if pmf is None else torch.tensor(pmf, dtype=torch.float64).cumsum(0)
         self._trace_code = None  # per trace slot: the delay, -1 (no packet) or -2 (lost)

@@ -92,6 +92,16 @@ class FCFSQueue(BatchedNetwork):
         (tensor([0, 3]), tensor(0))
     """
 
+    # the state (:mod:`laa_rl.network.base`); the plan of a block is derived again
+    _SAVED = (
+        *BatchedNetwork._SAVED,
+        *("_state_now", "_payloads", "_stamps", "capacity", "_longest_bound"),
+        *("_uniforms", "_pos", "_plan_start", "_plan_end", "_block_slots"),
+    )
+    _PAYLOADS = ("_payloads",)
+    _TRANSIENT = ("_state", "_plan", "_plan_slot", "_plan_lengths")
+    _MOVED = ("_env_index",)
+
     def __init__(
         self,
         num_envs: int,
@@ -125,6 +135,20 @@ class FCFSQueue(BatchedNetwork):
             dtype=dtype,
             device=device,
             seed=seed,
+        )
+        self.settings.update(
+            num_envs=num_envs,
+            payload_shape=tuple(payload_shape),
+            p=p,
+            q=q,
+            mode=mode,
+            q_range=q_range,
+            p_low=p_low,
+            allow_unstable=allow_unstable,
+            check_finite=check_finite,
+            capacity=capacity,
+            dtype=dtype,
+            device=self.device,
         )
         # [slot; arrivals; deliveries] per env: one add advances all three. The per-episode
         # counters double as the ring pointers (tail, head): packet number k of env i lives
@@ -185,16 +209,21 @@ class FCFSQueue(BatchedNetwork):
         )
 
     # ---------------------------------------------------------------- state management
-    def state_dict(self) -> dict[str, Any]:
-        state = super().state_dict()
-        state["_state_now"] = self._state.clone()  # (the plan is not saved: the copy
-        state["_plan"] = state["_plan_lengths"] = None  # plans its slots again)
-        return state
+    def _storage(self) -> torch.Tensor:
+        return self._payloads
 
-    def apply(self, fn: Callable[[torch.Tensor], torch.Tensor]) -> None:
+    def _saved(self, name: str) -> Any:
+        # (the plan is not saved: the state after its last slot is, and the copy plans
+        # its slots again)
+        return self._state if name == "_state_now" else getattr(self, name)
+
+    def _loaded(self) -> None:
+        self._plan = self._plan_lengths = None
+
+    def _convert(self, device: torch.device, dtype: torch.dtype | None) -> None:
         self._settle_state()
-        self._plan = self._plan_lengths = None  # planned again, on the new device
-        super().apply(fn)
+        self._plan = self._plan_lengths = None  # planned again, converted
+        super()._convert(device, dtype)
 
     # ----------------------------------------------------------------------------- reset
     def reset(self, mask: torch.Tensor | None = None) -> None:
@@ -203,6 +232,7 @@ class FCFSQueue(BatchedNetwork):
         Slot and counters restart at 0; varying mode redraws ``p`` and ``q`` of those envs.
         The other envs are untouched (their packets, slot, counters, ``p`` and ``q``).
         """
+        self._follow_conversion()
         if mask is None:
             self._state = torch.zeros_like(self._state)
             # pending draws go: after a full reset the stream depends on the generator's

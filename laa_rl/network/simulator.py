@@ -68,6 +68,15 @@ class SlotNetwork(BatchedNetwork, ABC):
 
     #: uniforms per env and slot the discipline draws itself (after the shared coins)
     own_draws = 0
+    # the state (saved, restored, converted) and the constants derived from the settings
+    _SAVED = (
+        *BatchedNetwork._SAVED,
+        *("_episode", "_bad", "_offset", "_slot", "_counts", "_empty_payload"),
+        *("_uniforms", "_pos", "_block_len", "_slot_coins", "_slot_uniforms"),
+        *("_block_rows", "_block_service", "_rows_now", "_rows_fresh"),
+    )
+    _MOVED = ("_opportunities", "_env_index", "_all_envs", "_no_envs")
+    _PAYLOADS = ("_empty_payload",)
 
     def __init__(
         self,
@@ -103,6 +112,24 @@ class SlotNetwork(BatchedNetwork, ABC):
             dtype=dtype,
             device=device,
             seed=seed,
+        )
+        self.settings.update(
+            num_envs=num_envs,
+            payload_shape=tuple(payload_shape),
+            p=p,
+            q=q,
+            mode=mode,
+            q_range=q_range,
+            p_low=p_low,
+            stable_check=stable_check,
+            parameters=parameters,
+            loss=loss,
+            gilbert_elliott=gilbert_elliott,
+            opportunities=opportunities,
+            trace_slots=trace_slots,
+            check_finite=check_finite,
+            dtype=dtype,
+            device=self.device,
         )
         ranges = dict(parameters or {})
         if loss is not None:
@@ -179,6 +206,9 @@ class SlotNetwork(BatchedNetwork, ABC):
         """``[N]``: this episode's value of the model parameter ``name`` per env."""
         return self._episode[name]
 
+    def _storage(self) -> torch.Tensor:
+        return self._empty_payload
+
     # ---------------------------------------------------------------------- seeding
     def _discard_block(self) -> None:
         if hasattr(self, "_uniforms"):
@@ -195,6 +225,7 @@ class SlotNetwork(BatchedNetwork, ABC):
         """Empty the networks of the envs where ``mask`` (bool ``[N]``) is True (all if
         None): counters to 0, parameters drawn again (varying ``p``, ``q``; ranges), the
         channel back to its good state, a new trace offset. Other envs are untouched."""
+        self._follow_conversion()
         if mask is None:
             mask = torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
         mask = mask.reshape(self.num_envs).to(device=self.device, dtype=torch.bool)

@@ -8,10 +8,8 @@ adds the erasures and the traces. The plain FCFS queue (no loss, Bernoulli servi
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
-from typing import Any
-
 import torch
+from torch import nn
 
 from laa_rl.network.queue import FCFSQueue
 from laa_rl.network.simulator import SlotNetwork
@@ -38,6 +36,7 @@ class UnboundedFCFS(SlotNetwork):
 
     def __init__(self, num_envs: int, payload_shape=(), *, capacity: int = 64, **kwargs):
         super().__init__(num_envs, payload_shape, **kwargs)
+        self.settings["capacity"] = capacity
         self.queue = FCFSQueue(
             num_envs,
             payload_shape,
@@ -50,6 +49,8 @@ class UnboundedFCFS(SlotNetwork):
             seed=0,
         )
         self._share_stream()
+        # a load restores the queue's own copy of the shared generator and p, q: share again
+        self.register_load_state_dict_post_hook(_share_after_load)
         self.reset()
 
     def _share_stream(self) -> None:
@@ -104,21 +105,12 @@ class UnboundedFCFS(SlotNetwork):
             stamp = stamp.masked_fill(lost, -1)
         return delivered, out, stamp, self._no_envs, lost
 
-    def state_dict(self) -> dict[str, Any]:
-        state = super().state_dict()
-        state["queue"] = self.queue.state_dict()
-        return state
-
-    @classmethod
-    def from_state_dict(cls, state: Mapping[str, Any]) -> UnboundedFCFS:
-        network = super().from_state_dict({k: v for k, v in state.items() if k != "queue"})
-        network.queue = FCFSQueue.from_state_dict(state["queue"])
-        network._share_stream()
-        return network
-
-    def apply(self, fn: Callable[[torch.Tensor], torch.Tensor]) -> None:
-        queue = vars(self).pop("queue")
-        super().apply(fn)
-        queue.apply(fn)
-        self.queue = queue
+    def _convert(self, device: torch.device, dtype: torch.dtype | None) -> None:
+        super()._convert(device, dtype)
+        self.queue._follow_conversion()  # (converted by the same .to(), its buffer says)
         self._share_stream()
+
+
+def _share_after_load(network: nn.Module, incompatible_keys: object) -> None:
+    """``load_state_dict``'s post hook: the queue draws from the network's generator."""
+    network._share_stream()

@@ -108,25 +108,28 @@ class ActionNetworkTransform(Transform):
 
     # ----------------------------------------------------------------- module state
     def get_extra_state(self) -> dict[str, Any]:
-        network = self.network
+        network = self.network  # (a submodule: its own state is saved with it)
         return {
             "seed": self._seed,
             "simulator": None if network is None else type(network).__name__,
-            "network": None if network is None else network.state_dict(),
+            "settings": None if network is None else network.settings,
             "held": (self._held, self._held_stamp, self._age),
         }
 
     def set_extra_state(self, state: dict[str, Any]) -> None:
+        # loaded before the submodule: build the saved simulator, whose own state loads next
         self._seed = state["seed"]
         self.network = None
-        if state["network"] is not None:
-            self.network = SIMULATORS[state["simulator"]].from_state_dict(state["network"])
+        if state["simulator"] is not None:
+            self.network = SIMULATORS[state["simulator"]](**state["settings"], seed=0)
         self._held, self._held_stamp, self._age = state["held"]
 
     def clone(self) -> ActionNetworkTransform:
-        """A copy with no parent and its own network (same packets and generator)."""
+        """A copy with no parent and its own network (same packets and generator):
+        TorchRL's ``Transform.clone`` shares the submodules, so the network is copied."""
         other = super().clone()
-        other.network = None if self.network is None else self.network.clone()
+        if self.network is not None:
+            other.network = self.network.clone()
         return other
 
     # -------------------------------------------------------------------- reset/step

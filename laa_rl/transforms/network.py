@@ -13,10 +13,13 @@ in the transform (module state), not in the tensordict: carrying it there would 
 whole buffer into every step of a rollout or replay buffer. The tensordict receives this
 slot's outputs only. The queue behaves like a TorchRL transform's buffers:
 
+* the simulator is an ``nn.Module``, the transform's submodule ``queue`` (built at the
+  first reset), so ``.to(device)`` moves it (the generator is rebuilt on the new device,
+  seeded from the old one) and ``state_dict()`` / ``load_state_dict()`` save and restore it
+  exactly (its own extra state: :mod:`laa_rl.network.base`); the transform's extra state
+  holds the simulator's class and settings, so a transform whose queue is not built yet
+  builds it before loading;
 * ``clone()`` gives an independent copy (same packets and generator state);
-* ``.to(device)`` moves it (the generator is rebuilt on the new device, seeded from the
-  old one); ``state_dict()`` / ``load_state_dict()`` save and restore it exactly (through
-  ``nn.Module``'s extra state);
 * under ``SerialEnv``/``ParallelEnv`` every worker holds its own queue.
 
 As for any stateful simulator, the env is stepped sequentially (``reset`` then ``step``,
@@ -38,7 +41,7 @@ it (see :mod:`laa_rl.transforms._common`).
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import torch
@@ -233,32 +236,33 @@ class NetworkTransform(Transform):
 
     # ----------------------------------------------------------- state follows the module
     def clone(self) -> NetworkTransform:
-        """A copy with no parent and its own queue (same packets and generator state)."""
+        """A copy with no parent and its own queue (same packets and generator state):
+        TorchRL's ``Transform.clone`` shares the submodules, so the queue is copied."""
         other = super().clone()
-        other.queue = None if self.queue is None else self.queue.clone()
+        if self.queue is not None:
+            other.queue = self.queue.clone()
         return other
 
     def get_extra_state(self) -> dict[str, Any]:
+        queue = self.queue
         return {
             "seed": self._seed,
-            "queue": None if self.queue is None else self.queue.state_dict(),
-            "simulator": None if self.queue is None else type(self.queue).__name__,
+            "simulator": None if queue is None else type(queue).__name__,
+            "settings": None if queue is None else queue.settings,
         }
 
     def set_extra_state(self, state: dict[str, Any]) -> None:
+        # loaded before the submodule: build the saved simulator, whose own state loads next
+        if "queue" in state:
+            raise ValueError(
+                "this NetworkTransform state was saved by an older laa-rl, which kept the "
+                "queue's attributes in the transform's extra state; it cannot be loaded"
+            )
         self._seed = state["seed"]
-        queue = state["queue"]
-        simulator = SIMULATORS[state.get("simulator") or "FCFSQueue"]
-        self.queue = None if queue is None else simulator.from_state_dict(queue)
+        self.queue = None
+        if state["simulator"] is not None:
+            self.queue = SIMULATORS[state["simulator"]](**state["settings"], seed=0)
         self._seed_epoch = torch_seed_epoch()  # the loaded stream runs on from here
-
-    def _apply(self, fn: Callable[[torch.Tensor], torch.Tensor], recurse: bool = True):
-        # nn.Module's one hook for .to() / .cuda() / .double(), overridden as TorchRL's
-        # VecNorm does: state that is no tensor (a generator) must follow the device too
-        out = super()._apply(fn, recurse)
-        if self.queue is not None:
-            self.queue.apply(fn)
-        return out
 
     # --------------------------------------------------------------------------- queue
     def _num_envs_of_pq(self) -> int:
