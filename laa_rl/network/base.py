@@ -85,13 +85,6 @@ class BatchedNetwork(nn.Module):
     _MOVED: ClassVar[tuple[str, ...]] = ()
     #: the state attributes that hold payloads (their dtype follows ``.to(dtype)``)
     _PAYLOADS: ClassVar[tuple[str, ...]] = ()
-    #: attributes a step sets that are derived again after a load or conversion (not saved)
-    _TRANSIENT: ClassVar[tuple[str, ...]] = ()
-    _PLAIN: ClassVar[frozenset[str]] = frozenset(_SAVED)
-
-    def __init_subclass__(cls, **kwargs: Any) -> None:
-        super().__init_subclass__(**kwargs)
-        cls._PLAIN = frozenset((*cls._SAVED, *cls._TRANSIENT))
 
     def __init__(
         self,
@@ -176,7 +169,8 @@ class BatchedNetwork(nn.Module):
         Raises:
             ValueError: ``payload`` of the wrong shape, or (``check_finite``) non-finite.
         """
-        self._follow_conversion()
+        if self._marker is not self._marker_seen:  # (one buffer read a step)
+            self._follow_conversion()
         if payload.shape != self._batch_payload_shape:
             expected = tuple(self._batch_payload_shape)
             raise ValueError(f"payload must have shape {expected}, got {tuple(payload.shape)}")
@@ -188,14 +182,11 @@ class BatchedNetwork(nn.Module):
         return payload if payload.dtype == self.dtype else payload.to(self.dtype)
 
     # -------------------------------------------------------------- state management
-    def __setattr__(self, name: str, value: Any) -> None:
-        # a step replaces its state attributes many times a slot; nn.Module.__setattr__
-        # (which checks for parameters, buffers and submodules) costs about a torch op
-        # each, so the declared plain state attributes skip it
-        if name in self._PLAIN:
-            object.__setattr__(self, name, value)
-        else:
-            super().__setattr__(name, value)
+    # A step replaces its state attributes many times a slot, and nn.Module.__setattr__
+    # (which looks for parameters, buffers and submodules) costs about a torch op each: every
+    # attribute of a network is a plain one, set as on any object. Its one buffer (the
+    # marker) and an UnboundedFCFS's queue are registered explicitly.
+    __setattr__ = object.__setattr__
 
     def get_extra_state(self) -> dict[str, Any]:
         """The state (module docstring): ``{"settings", "state", "generator"}``, copied."""

@@ -99,7 +99,6 @@ class FCFSQueue(BatchedNetwork):
         *("_uniforms", "_pos", "_plan_start", "_plan_end", "_block_slots"),
     )
     _PAYLOADS = ("_payloads",)
-    _TRANSIENT = ("_state", "_plan", "_plan_slot", "_plan_lengths")
     _MOVED = ("_env_index",)
 
     def __init__(

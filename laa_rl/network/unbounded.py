@@ -37,7 +37,8 @@ class UnboundedFCFS(SlotNetwork):
     def __init__(self, num_envs: int, payload_shape=(), *, capacity: int = 64, **kwargs):
         super().__init__(num_envs, payload_shape, **kwargs)
         self.settings["capacity"] = capacity
-        self.queue = FCFSQueue(
+        # a submodule (its state is saved and converted with it), read as a plain attribute
+        queue = FCFSQueue(
             num_envs,
             payload_shape,
             0.5,
@@ -48,6 +49,8 @@ class UnboundedFCFS(SlotNetwork):
             device=self.device,
             seed=0,
         )
+        self.add_module("queue", queue)
+        self.queue = queue
         self._share_stream()
         # a load restores the queue's own copy of the shared generator and p, q: share again
         self.register_load_state_dict_post_hook(_share_after_load)
