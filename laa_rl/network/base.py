@@ -110,14 +110,14 @@ class BatchedNetwork(nn.Module):
         self.num_envs = num_envs
         self.payload_shape = torch.Size(payload_shape)
         self._batch_payload_shape = torch.Size((num_envs, *payload_shape))
-        self.mode, self.check_finite, self.dtype = mode, check_finite, dtype
-        self.device = torch.device(device) if device is not None else torch.device("cpu")
+        self.mode, self.check_finite, self._dtype = mode, check_finite, dtype
+        self._device = torch.device(device) if device is not None else torch.device("cpu")
         self._log_q_range, self._log_p_low = check_varying_ranges(q_range, p_low)
         # every .to() / .double() ... replaces this buffer (and nothing else of the network's):
         # the sign, read once a step, that the plain state attributes must follow
-        self.register_buffer("_marker", torch.zeros((), device=self.device), persistent=False)
+        self.register_buffer("_marker", torch.zeros((), device=self._device), persistent=False)
         self._marker_seen = self._marker
-        self.generator = torch.Generator(device=self.device)
+        self._generator = torch.Generator(device=self._device)
         self.manual_seed(seed)
         if mode == "fixed":
             p = per_env_rate("p", p, num_envs, self.device)
@@ -129,6 +129,29 @@ class BatchedNetwork(nn.Module):
             self._pq = torch.empty(2, num_envs, dtype=torch.float32, device=self.device)
 
     # ------------------------------------------------------------------ what it shows
+    # (each of these first follows a .to() made since the network's last use)
+    @property
+    def dtype(self) -> torch.dtype:
+        """The payload storage's dtype."""
+        self._follow_conversion()
+        return self._dtype
+
+    @property
+    def device(self) -> torch.device:
+        """The device of every tensor and of the generator."""
+        self._follow_conversion()
+        return self._device
+
+    @property
+    def generator(self) -> torch.Generator:
+        """The network's own ``torch.Generator`` (every draw of the network)."""
+        self._follow_conversion()
+        return self._generator
+
+    @generator.setter
+    def generator(self, generator: torch.Generator) -> None:
+        self._generator = generator
+
     @property
     def p(self) -> torch.Tensor:
         """float32 ``[N]``: arrival probability per slot (this episode's, in varying mode)."""
@@ -148,8 +171,6 @@ class BatchedNetwork(nn.Module):
     def manual_seed(self, seed: int | None) -> None:
         """Re-seed the generator (``None``: a seed from torch's global RNG); the draws still
         pending in the current block are discarded, so the stream restarts."""
-        if hasattr(self, "_marker_seen"):  # (not while the constructor seeds it)
-            self._follow_conversion()
         self.generator.manual_seed(seed_from_global_rng() if seed is None else int(seed))
         self._discard_block()
 
@@ -179,7 +200,7 @@ class BatchedNetwork(nn.Module):
                 "a non-finite (NaN/inf) measurement reached the network; check the system, "
                 "or pass check_finite=False to skip this check"
             )
-        return payload if payload.dtype == self.dtype else payload.to(self.dtype)
+        return payload if payload.dtype == self._dtype else payload.to(self._dtype)
 
     # -------------------------------------------------------------- state management
     # A step replaces its state attributes many times a slot, and nn.Module.__setattr__
@@ -204,7 +225,7 @@ class BatchedNetwork(nn.Module):
         for name in self._SAVED:
             setattr(self, name, _map(lambda t: t.to(device, copy=True), state["state"][name]))
         self.generator.set_state(state["generator"])
-        self.dtype = self._storage().dtype
+        self._dtype = self._storage().dtype
         self._loaded()
 
     def _saved(self, name: str) -> Any:
@@ -255,12 +276,12 @@ class BatchedNetwork(nn.Module):
         for name in (*self._SAVED, *self._MOVED):
             convert = payload if name in self._PAYLOADS else move
             setattr(self, name, _map(convert, getattr(self, name)))
-        self.dtype = self._storage().dtype
-        self.settings.update(dtype=self.dtype, device=device)
-        if device != self.device:
-            seed = seed_from_global_rng(self.generator)
-            self.device, self.generator = device, torch.Generator(device=device)
-            self.generator.manual_seed(seed)
+        self._dtype = self._storage().dtype
+        self.settings.update(dtype=self._dtype, device=device)
+        if device != self._device:
+            seed = seed_from_global_rng(self._generator)
+            self._device, self._generator = device, torch.Generator(device=device)
+            self._generator.manual_seed(seed)
             self._discard_block()
 
 

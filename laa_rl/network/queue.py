@@ -20,7 +20,7 @@ per env and per episode. Varying mode: every reset env draws its ``p < q`` log-u
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import torch
