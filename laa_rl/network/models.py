@@ -72,6 +72,8 @@ class NetworkModel(ABC):
     name: ClassVar[str] = ""
     #: ``laa_rl.network.average_age``'s discipline of this model (``None``: no theory)
     discipline: ClassVar[str | None] = None
+    #: the settings the repr shows (those not ``None``)
+    shown: ClassVar[tuple[str, ...]] = ("loss", "gilbert_elliott")
 
     def __init__(
         self,
@@ -137,7 +139,7 @@ class NetworkModel(ABC):
         (``step``, ``reset``, ``slot``, ``clone``, ``state_dict`` ...)."""
 
     def __repr__(self) -> str:
-        settings = {k: v for k, v in vars(self).items() if v is not None}
+        settings = {k: getattr(self, k) for k in self.shown if getattr(self, k) is not None}
         return f"{type(self).__name__}({settings})"
 
 
@@ -159,6 +161,7 @@ class _QueueModel(NetworkModel):
 
     buffer: int | None = None
     drop: str = "arrival"
+    shown = (*NetworkModel.shown, "service_trace", "dt")
 
     def __init__(self, *, service_trace: str | None = None, dt: float | None = None, **erasure):
         super().__init__(**erasure)
@@ -238,6 +241,7 @@ class FCFS(_QueueModel):
 
     name = "fcfs"
     discipline = "fcfs"
+    shown = (*_QueueModel.shown, "buffer", "drop")
 
     def __init__(self, *, buffer: int | None = None, drop: str = "arrival", **kwargs) -> None:
         if buffer is not None:
@@ -292,6 +296,7 @@ class RandomDelay(NetworkModel):
     """
 
     name = "random_delay"
+    shown = (*NetworkModel.shown, "distribution", "low", "high", "pmf")
 
     def __init__(
         self,
@@ -371,6 +376,7 @@ class FixedDelay(NetworkModel):
     """
 
     name = "fixed_delay"
+    shown = (*NetworkModel.shown, "delay")
 
     def __init__(self, *, delay: int | Sequence[int] = 1, **erasure) -> None:
         super().__init__(**erasure)
@@ -425,6 +431,7 @@ class PacketTrace(NetworkModel):
     """
 
     name = "trace"
+    shown = (*NetworkModel.shown, "path", "dt")
 
     def __init__(self, *, path: str, dt: float, **erasure) -> None:
         super().__init__(**erasure)

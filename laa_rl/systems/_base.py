@@ -41,6 +41,10 @@ class BatchedSystemEnv(EnvBase):
     """
 
     batch_locked = True
+    # TorchRL's one way for an env to say that its _reset honours the state passed in the
+    # reset tensordict (reset(td, set_state=True)): a class attribute its subclasses set
+    # (EnvBase documents it so; TorchRL's PendulumEnv and mujoco envs do the same); no
+    # public argument or setter exists in TorchRL 0.15
     _supports_set_state = True
 
     def __init__(

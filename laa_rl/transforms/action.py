@@ -118,6 +118,11 @@ class ActionNetworkTransform(Transform):
 
     def set_extra_state(self, state: dict[str, Any]) -> None:
         # loaded before the submodule: build the saved simulator, whose own state loads next
+        if "network" in state:
+            raise ValueError(
+                "this ActionNetworkTransform state was saved by an older laa-rl, which kept "
+                "the network's attributes in the transform's extra state; it cannot be loaded"
+            )
         self._seed = state["seed"]
         self.network = None
         if state["simulator"] is not None:
