@@ -197,6 +197,7 @@ class NetworkTransform(Transform):
         self.model = model
         self.network_dropped_key, self.network_lost_key = network_dropped_key, network_lost_key
         self.queue: FCFSQueue | None = None
+        self.register_load_state_dict_pre_hook(_convert_old_state)
 
     @property
     def written_keys(self) -> list[NestedKey]:
@@ -253,11 +254,6 @@ class NetworkTransform(Transform):
 
     def set_extra_state(self, state: dict[str, Any]) -> None:
         # loaded before the submodule: build the saved simulator, whose own state loads next
-        if "queue" in state:
-            raise ValueError(
-                "this NetworkTransform state was saved by an older laa-rl, which kept the "
-                "queue's attributes in the transform's extra state; it cannot be loaded"
-            )
         self._seed = state["seed"]
         self.queue = None
         if state["simulator"] is not None:
@@ -430,6 +426,34 @@ class NetworkTransform(Transform):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         raise NotImplementedError(FORWARD_ERROR.format(type(self).__name__))
+
+
+def _convert_old_state(transform: NetworkTransform, state_dict: dict, prefix: str, *_) -> None:
+    """``load_state_dict``'s pre hook: an extra state saved by laa-rl before the simulators
+    were modules (the queue's attributes under ``"queue"``, an inner FCFS queue's under
+    ``"queue"`` of those) becomes today's: the simulator, built from this transform's
+    settings, and its state under ``"queue."``."""
+    state = state_dict.get(f"{prefix}_extra_state")
+    if not isinstance(state, dict) or "queue" not in state:
+        return
+    old = state["queue"]
+    state_dict[f"{prefix}_extra_state"] = {"seed": state["seed"], "simulator": None}
+    if old is None:
+        return
+    batch = torch.Size((old["num_envs"],))
+    payload = torch.empty((*batch, *old["payload_shape"]), dtype=old["dtype"], device=old["device"])
+    queue = transform._build_queue(payload, batch)
+    state_dict[f"{prefix}_extra_state"].update(
+        simulator=type(queue).__name__, settings=queue.settings
+    )
+    path = f"{prefix}queue."
+    while queue is not None:  # (UnboundedFCFS: its inner queue's state too)
+        state_dict[f"{path}_extra_state"] = {
+            "settings": queue.settings,
+            "state": {name: old[name] for name in queue._SAVED},
+            "generator": old["generator_state"],
+        }
+        queue, old, path = getattr(queue, "queue", None), old.get("queue"), f"{path}queue."
 
 
 def _grows_unbounded(model: NetworkModel | None) -> bool:
