@@ -14,11 +14,7 @@ from tensordict import TensorDictBase
 from laa_rl.envs import network_model
 from laa_rl.factories import make_policy, make_run_env
 from laa_rl.network import average_age
-from laa_rl.settings import TrainSettings
-
-#: the scale warm-up's env seed is ``seed + SCALING_SEED_OFFSET`` (evaluation uses
-#: ``seed + eval.seed_offset``, 1000 by default)
-SCALING_SEED_OFFSET = 7919
+from laa_rl.settings import SCALING_SEED_OFFSET, TrainSettings
 
 
 def episode_plan(train: TrainSettings | Mapping, network: Mapping) -> tuple[int, int]:

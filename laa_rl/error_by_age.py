@@ -36,6 +36,7 @@ from laa_rl.online.error_table import (
     table_from_samples,
     write_error_file,
 )
+from laa_rl.settings import eval_settings
 
 #: added to ``seed + eval.seed_offset``: the error episodes are not the scored ones
 ERROR_SEED_OFFSET = 7919
@@ -105,12 +106,13 @@ def write_error_by_age(cfg, laa, run_dir: str | Path) -> dict:
     """Measure the tables (``min(eval.num_episodes, MAX_ERROR_EPISODES)`` episodes of
     ``eval.episode_len`` slots) and write ``run_dir/error_by_age.json``; returns the
     summary for ``metrics.json``."""
-    seed = int(cfg.seed) + int(cfg.eval.seed_offset) + ERROR_SEED_OFFSET
+    settings = eval_settings(cfg)
+    seed = settings.env_seed(cfg.seed) + ERROR_SEED_OFFSET
     header, tables = measure_error_tables(
         cfg,
         laa,
-        num_episodes=min(int(cfg.eval.num_episodes), MAX_ERROR_EPISODES),
-        episode_len=int(cfg.eval.episode_len),
+        num_episodes=min(settings.num_episodes, MAX_ERROR_EPISODES),
+        episode_len=settings.episode_len,
         seed=seed,
     )
     write_error_file(Path(run_dir) / ERROR_FILE_NAME, header, tables)

@@ -51,6 +51,7 @@ from laa_rl.scoring import (
     EstimatorScore,
     evaluate,
 )
+from laa_rl.settings import eval_settings
 from laa_rl.storage.rundir import MODEL_SECTIONS
 
 __all__ = [
@@ -89,13 +90,13 @@ def evaluate_network(
     same trajectories, packets and controls; the noisy age is a separate key of the age
     layer, so it reaches only the estimators built with it, never the truth or the true age.
     """
-    ecfg = cfg.eval
+    settings = eval_settings(cfg)
     system = OmegaConf.to_container(cfg.system, resolve=True)
     sub = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
     sub.network = dict(network)  # replaced, not merged: a varying training network has other keys
     sub.age.noisy_age_model = noisy_age_model(cfg)
-    eval_seed = int(cfg.seed) + int(ecfg.seed_offset)
-    env = make_run_env(sub, num_envs=int(ecfg.num_episodes), seed=eval_seed)
+    eval_seed = settings.env_seed(cfg.seed)
+    env = make_run_env(sub, num_envs=settings.num_episodes, seed=eval_seed)
     estimators = eval_estimators(laa, names, system, system_dims(env), age_keys)
     by_label = {f"{name}@{age_key}": est for (name, age_key), est in estimators.items()}
     start = time.perf_counter()
@@ -104,7 +105,7 @@ def evaluate_network(
         scores = evaluate(
             env,
             by_label,
-            num_slots=int(ecfg.episode_len),
+            num_slots=settings.episode_len,
             components=list(cfg.system.components),
             defer=defer,
             driver=make_policy(cfg.get("policy"), env),
@@ -121,7 +122,7 @@ def noisy_age_model(cfg) -> str:
     or (null, the default) the run's own ``age.noisy_age_model``, i.e. the model it was
     trained with. The age model is a property of the test, not of the LAA, so a checkpoint
     trained with one can be tested with the other."""
-    model = cfg.eval.get("noisy_age_model")
+    model = eval_settings(cfg).noisy_age_model
     return str(model if model is not None else cfg.age.get("noisy_age_model", "per_packet"))
 
 
@@ -135,7 +136,7 @@ def run_info(cfg) -> dict:
         "known_control": bool(cfg.age.get("known_control", False)),
         "parameterisation": str(cfg.estimator.parameterisation),
         "trained_here": bool(cfg.train.enabled),
-        "checkpoint": cfg.eval.get("checkpoint"),
+        "checkpoint": eval_settings(cfg).checkpoint,
         "seed": int(cfg.seed),
     }
 
@@ -156,17 +157,12 @@ def evaluate_config(cfg, laa) -> dict:
     ``estimators`` (``{name: EstimatorScore.as_dict()}``); ``eval`` the budget; ``run``
     :func:`run_info`.
     """
-    ecfg = cfg.eval
-    # resolved in the whole config: a network model's dt is ${system.env.dt}
-    networks = ecfg.networks if ecfg.networks is not None else [cfg.network]
-    if OmegaConf.is_config(cfg):
-        networks = [
-            OmegaConf.to_container(n, resolve=True) if OmegaConf.is_config(n) else n
-            for n in networks
-        ]
-    age_keys = [str(a) for a in ecfg.age_keys]
-    if not age_keys:
-        raise ValueError("eval.age_keys is empty; use [age], [noisy_age] or [age, noisy_age]")
+    budget = eval_settings(cfg)  # resolved in the whole config: a model's dt is ${system...}
+    training = cfg.network
+    if OmegaConf.is_config(training):
+        training = OmegaConf.to_container(training, resolve=True)
+    networks = budget.networks if budget.networks is not None else [training]
+    age_keys = list(budget.age_keys)
     names = baseline_names(cfg)
     settings = []
     total = 0.0
@@ -189,9 +185,9 @@ def evaluate_config(cfg, laa) -> dict:
         "system": str(cfg.system.name),
         "settings": settings,
         "eval": {
-            "num_episodes": int(ecfg.num_episodes),
-            "episode_len": int(ecfg.episode_len),
-            "seed": int(cfg.seed) + int(ecfg.seed_offset),
+            "num_episodes": budget.num_episodes,
+            "episode_len": budget.episode_len,
+            "seed": budget.env_seed(cfg.seed),
             "age_keys": age_keys,
             "baselines": names,
             "seconds": total,

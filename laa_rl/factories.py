@@ -25,7 +25,7 @@ from torchrl.envs import EnvBase, TransformedEnv
 from laa_rl import keys
 from laa_rl.checks import check_flag, check_integer
 from laa_rl.estimators.laa import LAA
-from laa_rl.settings import TrainSettings, carries_lstm_state
+from laa_rl.settings import LoggerSettings, TrainSettings, carries_lstm_state, eval_settings
 
 
 def config_dict(cfg: Any) -> dict:
@@ -287,12 +287,12 @@ def make_logger(cfg: DictConfig, run_dir: Path):
     """A ``torchrl.record.loggers`` logger (``logger.backend``: csv, tensorboard, wandb, none)."""
     from torchrl.record.loggers import get_logger
 
-    backend = cfg.logger.backend
-    if backend in (None, "", "none"):
+    settings = LoggerSettings.from_config(cfg.logger)
+    if not settings.enabled:
         return None
-    kwargs = {}
+    backend, kwargs = settings.backend, {}
     if backend == "wandb":
-        kwargs["wandb_kwargs"] = {"project": cfg.logger.project, "dir": str(run_dir)}
+        kwargs["wandb_kwargs"] = {"project": settings.project, "dir": str(run_dir)}
     return get_logger(backend, logger_name=str(run_dir / "logs"), experiment_name="laa", **kwargs)
 
 
@@ -476,10 +476,8 @@ def baseline_names(cfg) -> list[BaselineEntry]:
     from laa_rl.envs import SYSTEM_DEFAULTS, system_name
 
     name = system_name(cfg.system)
-    chosen = cfg.eval.baselines
+    chosen = eval_settings(cfg).baselines
     if chosen is not None:
-        if OmegaConf.is_config(chosen):
-            chosen = OmegaConf.to_container(chosen, resolve=True)
         if isinstance(chosen, Mapping) and "_target_" in chosen:
             chosen = [chosen]  # one _target_ baseline
         elif isinstance(chosen, Mapping):

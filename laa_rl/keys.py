@@ -71,6 +71,9 @@ NOISY_AGE = "noisy_age"
 NOISY_AGE_OFFSET = "noisy_age_offset"  # per-packet state: noisy_age - age, float [*B, 2]
 #: the age keys a run may read (estimator.age_key, eval.age_keys): the true and the noisy age
 AGE_KEYS = (AGE, NOISY_AGE)
+#: how the noisy age is drawn (age.noisy_age_model, eval.noisy_age_model): the received
+#: packet's delay estimated once (per packet), or the age redrawn every slot (per slot)
+NOISY_AGE_MODELS = ("per_packet", "per_slot")
 
 # --- episode bookkeeping (torchrl.envs.InitTracker) -------------------------------------
 IS_INIT = "is_init"  # bool [*B, 1], first slot of an episode

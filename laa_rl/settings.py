@@ -1,4 +1,6 @@
-"""The ``train`` section as a typed object that checks itself: :class:`TrainSettings`.
+"""The config sections as typed objects that check themselves: :class:`TrainSettings`
+(``train``), :class:`EvalSettings` (``eval``), :class:`DivergenceSettings` (``divergence``)
+and :class:`LoggerSettings` (``logger``).
 
 Every rule of a ``train.*`` setting (its type, its range, the settings it depends on) is
 written here, once; a job builds ``TrainSettings.from_config(cfg.train)`` once and hands it
@@ -13,7 +15,14 @@ what is allowed::
 
 Checks that combine the ``train`` section with another one (the episode plan against the
 network's mean age, the first mini-batch against the buffer it fills, per-env network
-lists) are the whole config's, in :mod:`laa_rl.runs.validate`.
+lists) are the whole config's, in :mod:`laa_rl.runs.validate`; so are the checks that build
+what a setting names (``eval.baselines`` on the system, the env of each
+``eval.networks`` entry).
+
+The other sections are read the same way, ``EvalSettings.from_config(cfg.eval, seed=cfg.seed)``
+(or :func:`eval_settings` of the whole config), ``DivergenceSettings.from_config(
+cfg.get("divergence"))``, ``LoggerSettings.from_config(cfg.logger)``: every reader gets the
+checked values, never the raw strings of the config.
 """
 
 from __future__ import annotations
@@ -33,6 +42,7 @@ from laa_rl.checks import (
     check_number,
     closest,
 )
+from laa_rl.keys import AGE_KEYS, NOISY_AGE_MODELS
 
 REPLAY_MODES = ("transition", "sequence")
 REPLAY_STATES = ("stored", "zero")
@@ -42,6 +52,11 @@ LOSS_UNITS = ("measurement", "increment")
 LOSS_WEIGHTINGS = ("none", "hold", "age_power")
 #: the train settings that are flags (true/false); ``resume`` is ``auto`` or a flag
 TRAIN_FLAGS = ("enabled", "save_buffer", "progress")
+#: the scale warm-up's env seed is ``seed + SCALING_SEED_OFFSET`` (evaluation uses
+#: ``seed + eval.seed_offset``, 1000 by default)
+SCALING_SEED_OFFSET = 7919
+#: ``logger.backend``: a ``torchrl.record.loggers`` backend, or none
+LOGGER_BACKENDS = ("csv", "tensorboard", "wandb", "none", None)
 
 
 def carries_lstm_state(replay: Any, replay_state: Any) -> bool:
@@ -264,3 +279,210 @@ class TrainSettings:
         out = dataclasses.asdict(self)
         out["snapshot_updates"] = list(self.snapshot_updates)
         return out
+
+
+# --------------------------------------------------------------------------- sections
+def _plain(section: Any, name: str) -> dict:
+    """A config section as a plain, resolved dict (interpolations resolved against the whole
+    config it sits in), else a ``ValueError`` naming it."""
+    if OmegaConf.is_config(section):
+        section = OmegaConf.to_container(section, resolve=True)
+    if not isinstance(section, Mapping):
+        raise ValueError(f"{name}={section!r} must be a mapping of the {name} settings")
+    return dict(section)
+
+
+def _known_keys(section: Mapping, name: str, cls: type) -> list[str]:
+    """The setting names of ``cls``; a ``ValueError`` for a key of ``section`` that is none
+    of them, naming the closest."""
+    names = [f.name for f in fields(cls)]
+    unknown = sorted(str(k) for k in section if k not in names)
+    if unknown:
+        raise ValueError(f"{name}.{unknown[0]} is no {name} setting{closest(unknown[0], names)}")
+    return names
+
+
+def colliding_seed_offsets() -> dict[int, str]:
+    """``{eval.seed_offset: what training runs with that seed}``: 0 is the training env's
+    seed (seed + 0: training round 0's states, noise, packets and controls), the scale
+    warm-up's offset its episodes (:data:`SCALING_SEED_OFFSET`)."""
+    return {0: "training round 0", SCALING_SEED_OFFSET: "the scale warm-up (train.scaling_envs)"}
+
+
+#: the ``eval`` settings a section may leave out (a config not composed from ``conf/``)
+EVAL_OPTIONAL = {"noisy_age_model": None, "checkpoint": None}
+
+
+@dataclass(frozen=True)
+class EvalSettings:
+    """The ``eval`` section (``conf/eval/quick.yaml`` documents each setting), checked.
+
+    Built with :meth:`from_config` (or :func:`eval_settings` of a whole config): the
+    integers come out as ints, ``age_keys`` as a tuple, ``networks`` as a tuple of plain
+    dicts (``None``: the training network), ``baselines`` as a plain container (its entries
+    are checked against the system by :func:`laa_rl.factories.baseline_names`). ``seed``,
+    the run's, only words the error of a colliding ``seed_offset``.
+    """
+
+    num_episodes: int
+    episode_len: int
+    seed_offset: int
+    baselines: Any = field(hash=False)
+    age_keys: tuple[str, ...]
+    networks: tuple[dict, ...] | None = field(hash=False)
+    noisy_age_model: str | None = None
+    checkpoint: str | None = None
+    seed: dataclasses.InitVar[int] = 0
+
+    @classmethod
+    def from_config(cls, section: DictConfig | Mapping | EvalSettings, *, seed: int = 0):
+        """The settings of an ``eval`` section (``seed``: the run's); an ``EvalSettings`` is
+        returned as it is. ``ValueError`` naming a missing setting, one that is no setting
+        (with the closest name), or the first one out of its range."""
+        if isinstance(section, EvalSettings):
+            return section
+        section = {**EVAL_OPTIONAL, **_plain(section, "eval")}
+        names = _known_keys(section, "eval", cls)
+        missing = [n for n in names if n not in section]
+        if missing:
+            raise ValueError(
+                f"eval.{missing[0]} is missing from the eval section (every eval setting is "
+                "defined in conf/eval/quick.yaml)"
+            )
+        return cls(**{n: section[n] for n in names}, seed=seed)
+
+    def _put(self, name: str, value: Any) -> None:
+        object.__setattr__(self, name, value)
+
+    def __post_init__(self, seed: int) -> None:
+        put = self._put
+        put("num_episodes", check_integer("eval.num_episodes", self.num_episodes, 1))
+        put("episode_len", check_integer("eval.episode_len", self.episode_len, 1))
+        put("seed_offset", check_integer("eval.seed_offset", self.seed_offset, 0))
+        taken = colliding_seed_offsets()
+        if self.seed_offset in taken:
+            raise ValueError(
+                f"eval.seed_offset={self.seed_offset} must be an integer >= 1 other than "
+                f"{sorted(set(taken) - {0})}: the test episodes (seed + eval.seed_offset = "
+                f"{int(seed) + self.seed_offset}) would be those of "
+                f"{taken[self.seed_offset]}, with the same states, noise, packets and controls"
+            )
+        self._check_age_keys()
+        if self.noisy_age_model is not None:
+            check_choice("eval.noisy_age_model", self.noisy_age_model, (*NOISY_AGE_MODELS, None))
+        self._check_networks()
+        if OmegaConf.is_config(self.baselines):
+            put("baselines", OmegaConf.to_container(self.baselines, resolve=True))
+        if self.checkpoint is not None:
+            put("checkpoint", str(self.checkpoint))
+
+    def _check_age_keys(self) -> None:
+        age_keys = self.age_keys
+        if not isinstance(age_keys, (list, tuple)) or len(age_keys) == 0:
+            raise ValueError(
+                f"eval.age_keys={age_keys} must be a non-empty list: "
+                "[age], [noisy_age] or [age, noisy_age]"
+            )
+        age_keys = list(age_keys)
+        if len(set(age_keys)) != len(age_keys):
+            raise ValueError(f"eval.age_keys={age_keys} lists an age key twice")
+        unknown = [a for a in age_keys if a not in AGE_KEYS]
+        if unknown:
+            raise ValueError(
+                f"eval.age_keys={age_keys}: {unknown} not among {AGE_KEYS} "
+                "(the true age and the noisy age)"
+            )
+        self._put("age_keys", tuple(str(a) for a in age_keys))
+
+    def _check_networks(self) -> None:
+        networks = self.networks
+        if networks is None:
+            return
+        if not isinstance(networks, (list, tuple)) or len(networks) == 0:
+            raise ValueError(
+                f"eval.networks={networks} must be a non-empty list of network settings "
+                "(or null: the training network)"
+            )
+        for i, network in enumerate(networks):
+            if not isinstance(network, Mapping):
+                raise ValueError(
+                    f"eval.networks[{i}]={network!r} must be a network setting, e.g. "
+                    "{mode: fixed, p: 0.1, q: 0.3}"
+                )
+        self._put("networks", tuple(dict(n) for n in networks))
+
+    def env_seed(self, seed: int) -> int:
+        """The seed of the test episodes' env stack and controls: ``seed + seed_offset``."""
+        return int(seed) + self.seed_offset
+
+
+def eval_settings(cfg: DictConfig | Mapping) -> EvalSettings:
+    """:meth:`EvalSettings.from_config` of a whole config's ``eval`` section and ``seed``."""
+    return EvalSettings.from_config(cfg["eval"], seed=cfg.get("seed", 0))
+
+
+@dataclass(frozen=True)
+class DivergenceSettings:
+    """The ``divergence`` section (``conf/config.yaml``): when a run has blown up. Each
+    factor is ``None`` (that test off) or a number above 1: ``loss_factor`` x the first
+    update's loss stops training, ``rmse_factor`` x hold's RMSE fails the evaluation."""
+
+    loss_factor: float | None = None
+    rmse_factor: float | None = None
+
+    @classmethod
+    def from_config(cls, section: DictConfig | Mapping | DivergenceSettings | None):
+        """The settings of a ``divergence`` section; ``None`` (a config without it, one not
+        composed from ``conf/``) turns both tests off, and so does a factor it leaves out."""
+        if isinstance(section, DivergenceSettings):
+            return section
+        if section is None:
+            return cls()
+        section = _plain(section, "divergence")
+        _known_keys(section, "divergence", cls)
+        return cls(**section)
+
+    def __post_init__(self) -> None:
+        units = {"loss_factor": "first loss", "rmse_factor": "hold RMSE"}
+        for name, unit in units.items():
+            value = getattr(self, name)
+            if value is None:
+                continue
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 1:
+                raise ValueError(
+                    f"divergence.{name}={value!r} must be a number > 1 (a multiple of the "
+                    f"{unit}), or null to turn the test off"
+                )
+            object.__setattr__(self, name, float(value))
+
+
+@dataclass(frozen=True)
+class LoggerSettings:
+    """The ``logger`` section (``conf/config.yaml``): ``backend`` one of
+    :data:`LOGGER_BACKENDS` (``none`` or null: no logger), ``project`` the wandb project."""
+
+    backend: str | None
+    project: str | None = None
+
+    @classmethod
+    def from_config(cls, section: DictConfig | Mapping | LoggerSettings):
+        """The settings of a ``logger`` section (``ValueError`` naming a missing
+        ``backend``, a key that is no setting, or a backend out of its choices)."""
+        if isinstance(section, LoggerSettings):
+            return section
+        section = _plain(section, "logger")
+        _known_keys(section, "logger", cls)
+        if "backend" not in section:
+            raise ValueError(f"logger.backend is missing: one of {LOGGER_BACKENDS}")
+        return cls(**section)
+
+    def __post_init__(self) -> None:
+        if self.backend not in LOGGER_BACKENDS:
+            raise ValueError(f"logger.backend={self.backend!r} is not one of {LOGGER_BACKENDS}")
+        if self.project is not None:
+            object.__setattr__(self, "project", str(self.project))
+
+    @property
+    def enabled(self) -> bool:
+        """Whether the run logs (a backend other than ``none``)."""
+        return self.backend not in (None, "none")

@@ -74,7 +74,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictSequential
 from torchrl.data import TensorDictReplayBuffer
@@ -99,7 +99,7 @@ from laa_rl.factories import (
 )
 from laa_rl.losses import make_loss_fn
 from laa_rl.rng import rng_state, seed_everything, set_rng_state
-from laa_rl.settings import TrainSettings
+from laa_rl.settings import DivergenceSettings, TrainSettings
 from laa_rl.storage.checkpoint import (
     CHECKPOINT_NAME,
     apply_model,
@@ -277,7 +277,7 @@ def _build_run(cfg: DictConfig, run_dir: Path) -> _Run:
         optimizer=optimizer,
         logger=make_logger(cfg, run_dir),
         with_state=settings.keeps_lstm_state,
-        loss_factor=OmegaConf.select(cfg, "divergence.loss_factor"),
+        loss_factor=DivergenceSettings.from_config(cfg.get("divergence")).loss_factor,
     )
 
 

@@ -223,11 +223,61 @@ def corrected_rmse(score, mc_var: torch.Tensor) -> float:
     return math.sqrt(max(score.rmse_total**2 - inflation, 0.0))
 
 
+#: the age bins of ``--by-age`` (slots; the last is open)
+AGE_EDGES = (0, 8, 16, 28, 56, 112)
+
+
+def error_by_age(cfg, laa, network: dict, entry: dict) -> dict[str, list[tuple]]:
+    """Hold's, the oracle's (and the LAA's) squared error by state-group age bin on the
+    evaluation episodes of ``network``: ``{name: [(bin, share of hold's MSE, RMSE)]}``.
+    The episodes are rolled out as the evaluation does (same env seed, controls seeded
+    alike), so the totals equal the scored ones."""
+    from omegaconf import OmegaConf
+
+    from laa_rl.factories import eval_estimators, make_policy, make_run_env, system_dims
+    from laa_rl.settings import eval_settings
+
+    budget = eval_settings(cfg)
+    sub = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
+    sub.network = dict(network)
+    seed = budget.env_seed(cfg.seed)
+    env = make_run_env(sub, num_envs=budget.num_episodes, seed=seed)
+    dims = system_dims(env)
+    system = OmegaConf.to_container(cfg.system, resolve=True)
+    estimators = eval_estimators(laa, ["hold", entry], system, dims, [keys.AGE])
+    with torch.no_grad(), torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        td = env.rollout(budget.episode_len, make_policy(cfg.get("policy"), env))
+    truth = td.get(keys.MEASUREMENT)[..., : dims[1]].double()
+    age = td.get(keys.AGE)[..., 0].round().long()
+    bins = torch.bucketize(age, torch.tensor(AGE_EDGES[1:]), right=True)
+    squared = {}
+    for (name, _), est in estimators.items():
+        with torch.no_grad():
+            out = est.filter_sequence(td.clone(False)).get(est.out_key).double()
+        squared[name] = (out - truth).pow(2).sum(-1)  # [E, T]
+    hold_total = squared["hold"].sum()
+    rows: dict[str, list[tuple]] = {}
+    for name, sq in squared.items():
+        rows[name] = []
+        for b, low in enumerate(AGE_EDGES):
+            mask = bins == b
+            label = f"{low}-{AGE_EDGES[b + 1] - 1}" if b + 1 < len(AGE_EDGES) else f">={low}"
+            share = float(sq[mask].sum() / hold_total)
+            rmse = float(sq[mask].mean().sqrt()) if mask.any() else float("nan")
+            rows[name].append((label, int(mask.sum()), share, rmse))
+        total = float(sq.sum() / hold_total)
+        rows[name].append(("all", sq.numel(), total, float(sq.mean().sqrt())))
+    return rows
+
+
 def main(argv: Sequence[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("overrides", nargs="*", help="the job's Hydra overrides")
     parser.add_argument("--samples", type=int, default=1000, help="control sequences M")
     parser.add_argument("--out", type=Path, help="write the numbers to this JSON file")
+    parser.add_argument("--checkpoint", type=Path, help="also score this run's LAA")
+    parser.add_argument("--by-age", action="store_true", help="the errors by age bin too")
     args = parser.parse_args(argv)
     from omegaconf import OmegaConf
 
@@ -239,14 +289,20 @@ def main(argv: Sequence[str] | None = None) -> dict:
     cfg = compose_job(args.overrides)
     torch.set_num_threads(int(cfg.num_threads or 1))
     entry = oracle_entry(cfg, args.samples)
+    laa = None
+    if args.checkpoint is not None:
+        from laa_rl.online.models import estimator_from_checkpoint
+
+        laa, _ = estimator_from_checkpoint(args.checkpoint)
     networks = cfg.eval.networks if cfg.eval.networks is not None else [cfg.network]
     results = []
     for network in OmegaConf.to_container(OmegaConf.create(list(networks)), resolve=True):
         module.MC_VARIANCE.clear()
         by_age, seconds = evaluation.evaluate_network(
-            cfg, None, network, names=["hold", entry], age_keys=["age"]
+            cfg, laa, network, names=["hold", entry], age_keys=["age"]
         )
         hold, oracle = by_age["age"]["hold"], by_age["age"]["mmse"]
+        learnt = by_age["age"].get("laa")
         best = corrected_rmse(oracle, module.MC_VARIANCE[0])
         row = {
             "network": evaluation.network_label(network),
@@ -259,6 +315,19 @@ def main(argv: Sequence[str] | None = None) -> dict:
             "samples": args.samples,
             "seconds": seconds,
         }
+        if learnt is not None:
+            row["laa"] = learnt.rmse_total
+            row["laa_over_hold"] = learnt.rmse_total / hold.rmse_total
+            row["laa_over_oracle"] = learnt.rmse_total / best
+            print(
+                f"  LAA {learnt.rmse_total:.4f}: /hold {row['laa_over_hold']:.3f}, "
+                f"/oracle {row['laa_over_oracle']:.3f}"
+            )
+        if args.by_age:
+            row["by_age"] = error_by_age(cfg, laa, network, entry)
+            for name, cells in row["by_age"].items():
+                shown = ", ".join(f"{b}: {share:.3f} ({rmse:.2f})" for b, _, share, rmse in cells)
+                print(f"  {name} (share of hold's MSE (RMSE)): {shown}")
         results.append(row)
         print(
             f"{row['network']}: hold {hold.rmse_total:.4f}, oracle {best:.4f} "

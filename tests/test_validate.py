@@ -423,3 +423,73 @@ def test_train_settings_name_a_missing_or_unknown_setting():
         TrainSettings.from_config(missing)
     with pytest.raises(ValueError, match=r"^train.lrr is no train setting; did you mean 'lr'"):
         TrainSettings.from_config({**section, "lrr": 0.5})
+
+
+# --------------------------------------------------------------------------- other sections
+def test_eval_settings_are_the_eval_section_checked_once():
+    """Typed values (8.0 is 8, the age keys and networks tuples of plain values, resolved
+    in the whole config); the run's seed only words a colliding offset's error."""
+    from dataclasses import replace
+
+    from laa_rl.settings import EvalSettings, eval_settings
+
+    cfg = cfg_of(
+        "eval.num_episodes=8.0",
+        "eval.networks=[{mode: fixed, p: 0.1, q: 0.3},{mode: varying}]",
+        "eval.baselines=[hold]",
+        "seed=5",
+    )
+    settings = eval_settings(cfg)
+    assert settings.num_episodes == 8 and type(settings.num_episodes) is int
+    assert settings.age_keys == ("age",) and settings.baselines == ["hold"]
+    assert settings.networks == ({"mode": "fixed", "p": 0.1, "q": 0.3}, {"mode": "varying"})
+    assert all(type(n) is dict for n in settings.networks)
+    assert settings.noisy_age_model is None and settings.checkpoint is None
+    assert settings.env_seed(cfg.seed) == 5 + int(cfg.eval.seed_offset)
+    assert EvalSettings.from_config(settings) is settings
+    with pytest.raises(ValueError, match=r"^eval.episode_len=0 must be an integer >= 1"):
+        replace(settings, episode_len=0)
+    with pytest.raises(
+        ValueError, match=r"\(seed \+ eval.seed_offset = 7924\) would be those of the scale"
+    ):
+        EvalSettings.from_config({**OmegaConf.to_container(cfg.eval), "seed_offset": 7919}, seed=5)
+    section = OmegaConf.to_container(cfg.eval, resolve=True)
+    with pytest.raises(ValueError, match=r"^eval.age_keys is missing from the eval section"):
+        EvalSettings.from_config({k: v for k, v in section.items() if k != "age_keys"})
+    with pytest.raises(ValueError, match=r"^eval.num_episode is no eval setting; did you mean"):
+        EvalSettings.from_config({**section, "num_episode": 3})
+    with pytest.raises(ValueError, match=r"^eval.noisy_age_model='bogus' is not one of"):
+        EvalSettings.from_config({**section, "noisy_age_model": "bogus"})
+
+
+@pytest.mark.parametrize(
+    ("section", "message"),
+    [
+        ({"loss_factor": 1}, "divergence.loss_factor=1 must be a number > 1 (a multiple of the "),
+        ({"rmse_factor": True}, "divergence.rmse_factor=True must be a number > 1"),
+        ({"rmse_factor": float("nan")}, "divergence.rmse_factor=nan must be a number > 1"),
+        ({"loss_factr": 5}, "divergence.loss_factr is no divergence setting; did you mean"),
+    ],
+)
+def test_divergence_settings_refuse_a_factor_out_of_range(section, message):
+    from laa_rl.settings import DivergenceSettings
+
+    with pytest.raises(ValueError, match=f"^{re.escape(message)}"):
+        DivergenceSettings.from_config(section)
+
+
+def test_divergence_and_logger_settings_read_their_sections():
+    from laa_rl.settings import DivergenceSettings, LoggerSettings
+
+    cfg = cfg_of("divergence.rmse_factor=null")
+    divergence = DivergenceSettings.from_config(cfg.divergence)
+    assert divergence.rmse_factor is None and divergence.loss_factor == 1.0e4
+    assert DivergenceSettings.from_config(None) == DivergenceSettings(None, None)  # no section
+    assert DivergenceSettings.from_config({"loss_factor": 50}).loss_factor == 50.0
+    logger = LoggerSettings.from_config(cfg_of("logger.backend=csv").logger)
+    assert logger.enabled and logger.project == "laa-rl"
+    assert not LoggerSettings.from_config(cfg.logger).enabled  # TINY: none
+    with pytest.raises(ValueError, match=r"^logger.backend='mlflow' is not one of"):
+        LoggerSettings.from_config({"backend": "mlflow"})
+    with pytest.raises(ValueError, match=r"^logger.projet is no logger setting; did you mean"):
+        LoggerSettings.from_config({"backend": "csv", "projet": "x"})

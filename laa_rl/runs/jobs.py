@@ -50,6 +50,7 @@ from laa_rl.error_by_age import write_error_by_age
 from laa_rl.evaluate import config_for_checkpoint, evaluate_config
 from laa_rl.factories import PRE_TARGET_ESTIMATOR, make_laa, make_run_env, system_dims
 from laa_rl.runs.validate import check_command_line, validate_config
+from laa_rl.settings import DivergenceSettings, eval_settings
 from laa_rl.storage.checkpoint import (
     CHECKPOINT_NAME,
     PREVIOUS_NAME,
@@ -120,8 +121,7 @@ def run(
     if not cfg.train.enabled:
         cfg, ckpt = checkpoint_config(cfg, overrides)
     validate_config(cfg)
-    rmse_factor = divergence_factor(cfg, "rmse_factor")
-    divergence_factor(cfg, "loss_factor")
+    rmse_factor = DivergenceSettings.from_config(cfg.get("divergence")).rmse_factor
     if cfg.get("num_threads"):
         torch.set_num_threads(int(cfg.num_threads))
 
@@ -173,30 +173,13 @@ def load_here(cfg: DictConfig, ckpt: dict, run_dir: Path) -> tuple[Any, dict, di
     if not joins_training:
         record_config(run_dir, cfg)
     laa = model_from_checkpoint(cfg, ckpt)
-    info = {"checkpoint": str(cfg.eval.checkpoint)}
+    info = {"checkpoint": str(eval_settings(cfg).checkpoint)}
     if joins_training:
         info = training_record(run_dir) or info
     return laa, info, model_identity(ckpt.get("counters"), cfg)
 
 
 # --------------------------------------------------------------------------- divergence
-def divergence_factor(cfg: DictConfig, name: str) -> float | None:
-    """``divergence.<name>`` (``loss_factor`` or ``rmse_factor``): None (the test off; also
-    for a config without the section, one not composed from ``conf/``) or a number above
-    1, else ``ValueError`` naming the setting."""
-    section = cfg.get("divergence")
-    value = None if section is None else section.get(name)
-    if value is None:
-        return None
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 1:
-        raise ValueError(
-            f"divergence.{name}={value!r} must be a number > 1 (a multiple of the "
-            f"{'first loss' if name == 'loss_factor' else 'hold RMSE'}), or null to turn "
-            "the test off"
-        )
-    return float(value)
-
-
 def exploded_settings(metrics: Mapping, factor: float | None) -> list[str]:
     """The settings where the LAA's RMSE is not finite or above ``factor`` times hold's
     (one line each); ``[]`` when ``factor`` is None or hold was not evaluated."""
@@ -258,7 +241,7 @@ def evaluation_target(run_dir: Path, cfg: DictConfig) -> str:
     metrics_path = run_dir / METRICS_NAME
     if not any(p.exists() for p in (record, metrics_path, run_dir / CHECKPOINT_NAME)):
         return "new"
-    checkpoint = Path(str(cfg.eval.checkpoint)).resolve()
+    checkpoint = Path(str(eval_settings(cfg).checkpoint)).resolve()
     if checkpoint == (run_dir / CHECKPOINT_NAME).resolve():
         return "training"
     stored = OmegaConf.load(record) if record.is_file() else None
@@ -355,12 +338,13 @@ def checkpoint_config(cfg: DictConfig, overrides: Sequence[str] = ()) -> tuple[D
     ``eval.checkpoint`` is the file (a run directory gives its ``checkpoint.pt``).
     ``ConfigChangedError`` when an override in ``overrides`` contradicts the checkpoint.
     """
-    if not cfg.eval.checkpoint:
+    checkpoint = eval_settings(cfg).checkpoint
+    if not checkpoint:
         raise ValueError(
             "train.enabled=false needs eval.checkpoint=<path to checkpoint.pt or a run "
             "directory> (or +experiment=evaluate checkpoint=<path>)"
         )
-    path = checkpoint_file(cfg.eval.checkpoint)
+    path = checkpoint_file(checkpoint)
     ckpt = load_checkpoint(path)
     stored = ckpt.get("config")
     stored = None if stored is None else backfill_stored_config(stored)
@@ -408,5 +392,5 @@ def model_from_checkpoint(cfg: DictConfig, ckpt: dict):
     """The LAA of the effective config with the checkpoint's weights (signature checked)."""
     env = make_run_env(cfg, num_envs=1, seed=int(cfg.seed))
     laa = make_laa(cfg, *system_dims(env))
-    apply_model(ckpt, cfg.eval.checkpoint, cfg, laa)
+    apply_model(ckpt, eval_settings(cfg).checkpoint, cfg, laa)
     return laa

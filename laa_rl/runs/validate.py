@@ -37,9 +37,9 @@ from hydra.core.override_parser.overrides_parser import OverridesParser
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf, open_dict
 
-from laa_rl.checks import check_choice, check_flag, check_integer, check_probability, closest
+from laa_rl.checks import check_flag, check_integer, check_probability, closest
 from laa_rl.envs import make_env, make_network, make_system
-from laa_rl.episodes import SCALING_SEED_OFFSET, episode_plan
+from laa_rl.episodes import episode_plan
 from laa_rl.factories import (
     baseline_names,
     check_policy,
@@ -54,10 +54,17 @@ from laa_rl.factories import (
 from laa_rl.keys import AGE_KEYS
 from laa_rl.losses import make_loss_fn
 from laa_rl.network.theory import check_stable
-from laa_rl.settings import RESUME_MODES, TRAIN_FLAGS, TrainSettings
-from laa_rl.transforms.age import NOISY_AGE_MODELS
+from laa_rl.settings import (
+    RESUME_MODES,
+    TRAIN_FLAGS,
+    DivergenceSettings,
+    EvalSettings,
+    LoggerSettings,
+    TrainSettings,
+    eval_settings,
+)
+from laa_rl.settings import colliding_seed_offsets as colliding_seed_offsets  # the rule's home
 
-LOGGER_BACKENDS = ("csv", "tensorboard", "wandb", "none", None)
 #: every setting that is a flag (the optional ones of network and age too); ``train.resume``
 #: is ``auto`` or a flag
 FLAGS = (
@@ -86,10 +93,10 @@ def validate_config(cfg: DictConfig) -> None:
     Normalises the flags of ``cfg`` in place (:func:`normalise_flags`)."""
     normalise_flags(cfg)
     _check_run(cfg)
-    # the train section checks itself (laa_rl.settings); an evaluation trains nothing
+    # the sections check themselves (laa_rl.settings); an evaluation trains nothing
     train = TrainSettings.from_config(cfg.train) if cfg.train.enabled else None
-    _check_eval_budget(cfg)
-    dims = _check_env(cfg, train)
+    evaluation = eval_settings(cfg)
+    dims = _check_env(cfg, train, evaluation)
     if cfg.estimator.age_key not in AGE_KEYS:
         raise ValueError(f"estimator.age_key={cfg.estimator.age_key!r} is not one of {AGE_KEYS}")
     integer("estimator.hidden_size", cfg.estimator.hidden_size, 1)
@@ -99,7 +106,7 @@ def validate_config(cfg: DictConfig) -> None:
         network = OmegaConf.to_container(cfg.network, resolve=True)
         _check_updates(train, network)
         _check_first_batch(train, network)
-    _check_eval_parts(cfg, dims)
+    _check_eval_parts(cfg, evaluation, dims)
 
 
 def check_command_line(cfg: DictConfig, overrides: Sequence[str]) -> None:
@@ -194,9 +201,8 @@ def _check_run(cfg: DictConfig) -> None:
     device = _named("device", cfg.device, lambda: torch.device(str(cfg.device)))
     if device.type == "cuda" and not torch.cuda.is_available():
         raise ValueError(f"device={cfg.device!r}: torch sees no CUDA device here; use device=cpu")
-    backend = cfg.logger.backend
-    if backend not in LOGGER_BACKENDS:
-        raise ValueError(f"logger.backend={backend!r} is not one of {LOGGER_BACKENDS}")
+    LoggerSettings.from_config(cfg.logger)
+    DivergenceSettings.from_config(cfg.get("divergence"))
 
 
 def _check_updates(t: TrainSettings, network: Mapping) -> None:
@@ -258,53 +264,9 @@ def _check_first_batch(t: TrainSettings, network: Mapping) -> None:
         )
 
 
-#: eval.seed_offset values whose episodes training also runs: 0 is the training env's seed
-#: (seed + 0: training round 0's states, noise, packets and controls), the scale warm-up's
-#: offset its episodes (laa_rl.episodes.SCALING_SEED_OFFSET)
-def colliding_seed_offsets() -> dict[int, str]:
-    """``{eval.seed_offset: what training runs with that seed}``."""
-    return {0: "training round 0", SCALING_SEED_OFFSET: "the scale warm-up (train.scaling_envs)"}
-
-
-def _check_eval_budget(cfg: DictConfig) -> None:
-    e = cfg.eval
-    integer("eval.num_episodes", e.num_episodes, 1)
-    integer("eval.episode_len", e.episode_len, 1)
-    integer("eval.seed_offset", e.seed_offset, 0)
-    taken = colliding_seed_offsets()
-    if int(e.seed_offset) in taken:
-        raise ValueError(
-            f"eval.seed_offset={e.seed_offset} must be an integer >= 1 other than "
-            f"{sorted(set(taken) - {0})}: the test episodes (seed + eval.seed_offset = "
-            f"{int(cfg.seed) + int(e.seed_offset)}) would be those of "
-            f"{taken[int(e.seed_offset)]}, with the same states, noise, packets and controls"
-        )
-    age_keys = e.age_keys
-    if not OmegaConf.is_list(age_keys) or len(age_keys) == 0:
-        raise ValueError(
-            f"eval.age_keys={_container(age_keys)} must be a non-empty list: "
-            "[age], [noisy_age] or [age, noisy_age]"
-        )
-    if len(set(age_keys)) != len(age_keys):
-        raise ValueError(f"eval.age_keys={_container(age_keys)} lists an age key twice")
-    unknown = [a for a in age_keys if a not in AGE_KEYS]
-    if unknown:
-        raise ValueError(
-            f"eval.age_keys={_container(age_keys)}: {unknown} not among {AGE_KEYS} "
-            "(the true age and the noisy age)"
-        )
-    model = e.get("noisy_age_model")
-    if model is not None:
-        check_choice("eval.noisy_age_model", model, (*NOISY_AGE_MODELS, None))
-    networks = e.networks
-    if networks is not None and (not OmegaConf.is_list(networks) or len(networks) == 0):
-        raise ValueError(
-            f"eval.networks={_container(networks)} must be a non-empty list of network settings "
-            "(or null: the training network)"
-        )
-
-
-def _check_env(cfg: DictConfig, train: TrainSettings | None) -> tuple[int, int]:
+def _check_env(
+    cfg: DictConfig, train: TrainSettings | None, evaluation: EvalSettings
+) -> tuple[int, int]:
     """Build the system, the training network and the whole stack (one env each);
     ``train``: the settings of a run that trains (None: an evaluation)."""
     system = OmegaConf.to_container(cfg.system, resolve=True)
@@ -316,7 +278,7 @@ def _check_env(cfg: DictConfig, train: TrainSettings | None) -> tuple[int, int]:
     network = OmegaConf.to_container(cfg.network, resolve=True)
     flag = "network.allow_unstable=true"
     advice = flag if "allow_unstable" in network else f"+{flag}"
-    _check_network_lists(cfg, network, train)
+    _check_network_lists(evaluation, network, train)
     _named("network", network, lambda: make_network(network, seed=0), unstable=advice)
     _check_unstable_plan(train, network)
     env = _named("age", cfg.age, lambda: make_run_env(cfg, num_envs=1, seed=0))
@@ -366,7 +328,9 @@ def per_env_lists(network: Mapping) -> dict[str, list]:
     return {k: list(network[k]) for k in ("p", "q") if isinstance(network.get(k), (list, tuple))}
 
 
-def _check_network_lists(cfg: DictConfig, network: Mapping, train: TrainSettings | None) -> None:
+def _check_network_lists(
+    evaluation: EvalSettings, network: Mapping, train: TrainSettings | None
+) -> None:
     """A per-env ``network.p`` / ``network.q`` list has one entry per env of every batch the
     training network runs in: the training rounds (``train.num_envs``) and the scale
     warm-up (``train.scaling_envs``). The evaluation scores one setting per (p, q), so a
@@ -388,7 +352,7 @@ def _check_network_lists(cfg: DictConfig, network: Mapping, train: TrainSettings
                 f"Set {' and '.join(f'{name}={len(values)}' for name in wrong)}, or give "
                 f"network.{key} one value"
             )
-    if lists and cfg.eval.networks is None:
+    if lists and evaluation.networks is None:
         raise ValueError(
             f"network.{next(iter(lists))} is a per-env list and eval.networks=null tests on "
             "the training network, but a test setting takes one p and one q (metrics.json "
@@ -424,23 +388,16 @@ def _check_training_parts(train: TrainSettings, laa: torch.nn.Module) -> None:
     make_loss_fn(laa, train)
 
 
-def _check_eval_parts(cfg: DictConfig, dims: tuple[int, int]) -> None:
+def _check_eval_parts(cfg: DictConfig, evaluation: EvalSettings, dims: tuple[int, int]) -> None:
     """Every baseline of every age key on this system, the env of every test network."""
-    e = cfg.eval
-    names = _named("eval.baselines", e.baselines, lambda: baseline_names(cfg))
+    names = _named("eval.baselines", evaluation.baselines, lambda: baseline_names(cfg))
     system = OmegaConf.to_container(cfg.system, resolve=True)
-    age_keys = [str(a) for a in e.age_keys]
+    age_keys = list(evaluation.age_keys)
     where = f"eval.baselines={names} on system {_system_label(system)}"
     _named(where, None, lambda: eval_estimators(None, names, system, dims, age_keys))
     env_system = system
     age = OmegaConf.to_container(cfg.age, resolve=True)
-    for i, network in enumerate(e.networks or []):
-        network = _container(network)
-        if not isinstance(network, Mapping):
-            raise ValueError(
-                f"eval.networks[{i}]={network!r} must be a network setting, e.g. "
-                "{mode: fixed, p: 0.1, q: 0.3}"
-            )
+    for i, network in enumerate(evaluation.networks or []):
         lists = per_env_lists(network)
         if lists:
             key, values = next(iter(lists.items()))
