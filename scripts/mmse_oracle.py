@@ -177,7 +177,7 @@ def packet_segments(
 
 
 # --------------------------------------------------------------------------- the script
-def oracle_entry(cfg, num_samples: int) -> dict:
+def oracle_entry(cfg, num_samples: int, seed: int = ORACLE_SEED) -> dict:
     """The oracle as a ``_target_`` baseline of ``cfg``'s system (completed by the framework
     with the system's ``model.transition`` and ``dt``), or a ``ValueError`` naming what is
     missing for the bound to hold (a model, random controls over a bounded action spec)."""
@@ -205,6 +205,7 @@ def oracle_entry(cfg, num_samples: int) -> dict:
         "control_low": low,
         "control_high": high,
         "num_samples": num_samples,
+        "seed": seed,
     }
 
 
@@ -275,6 +276,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("overrides", nargs="*", help="the job's Hydra overrides")
     parser.add_argument("--samples", type=int, default=1000, help="control sequences M")
+    parser.add_argument("--seed", type=int, default=ORACLE_SEED, help="of the oracle's draws")
     parser.add_argument("--out", type=Path, help="write the numbers to this JSON file")
     parser.add_argument("--checkpoint", type=Path, help="also score this run's LAA")
     parser.add_argument("--by-age", action="store_true", help="the errors by age bin too")
@@ -288,7 +290,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
 
     cfg = compose_job(args.overrides)
     torch.set_num_threads(int(cfg.num_threads or 1))
-    entry = oracle_entry(cfg, args.samples)
+    entry = oracle_entry(cfg, args.samples, args.seed)
     laa = None
     if args.checkpoint is not None:
         from laa_rl.online.models import estimator_from_checkpoint

@@ -273,7 +273,8 @@ def test_baselines_per_system_mapping_and_defaults():
         baseline_names(cfg_of("eval.baselines={linear_vehicle:[hold]}", "system=cartpole"))
     with pytest.raises(ValueError, match="unknown baseline"):
         baseline_names(cfg_of("eval.baselines=[nope]"))
-    with pytest.raises(ValueError, match="eval.age_keys entry 'true_age'"):
+    # the eval section's own rule (laa_rl.settings.EvalSettings), as validate_config words it
+    with pytest.raises(ValueError, match=r"eval.age_keys=\['true_age'\]: \['true_age'\] not among"):
         evaluate_config(cfg_of("eval.age_keys=[true_age]", "eval.baselines=[hold]"), None)
 
 
