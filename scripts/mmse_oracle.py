@@ -2,11 +2,15 @@
 any estimator can score on a job's evaluation episodes.
 
     python scripts/mmse_oracle.py system=pendulum \\
-        'eval.networks=[{mode: fixed, p: 0.1, q: 0.3},{mode: varying}]' [--samples 1000]
+        'eval.networks=[{mode: fixed, p: 0.1, q: 0.3},{mode: varying}]' [--samples 1000] \\
+        [--checkpoint RUN/checkpoint.pt] [--by-age] [--seed S] [--out FILE.json]
 
 The arguments are a ``scripts/run.py`` job's overrides; the script scores hold and the
 oracle on that job's evaluation episodes (the same env seed, packets and controls: its
-hold numbers equal the job's ``metrics.json``) and prints ``oracle / hold`` per network.
+hold numbers equal the job's ``metrics.json``) and prints ``oracle / hold`` per network;
+with ``--checkpoint`` the run's LAA too (``LAA / hold``, ``LAA / oracle``), with
+``--by-age`` each one's squared error by age bin (its share of hold's, and its RMSE there),
+from a rollout of the same episodes.
 
 Why it is the bound. When the measurement is the system's whole Markov state (Pendulum-v1's
 observation ``(cos theta, sin theta, theta_dot)`` is), the controls are i.i.d. and
