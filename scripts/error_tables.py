@@ -23,6 +23,7 @@ from tqdm import tqdm
 from laa_rl.error_by_age import ERROR_SEED_OFFSET, measure_error_tables
 from laa_rl.online.error_table import ERROR_FILE_NAME, write_error_file
 from laa_rl.online.models import MODELS_INDEX, REPO_ROOT, estimator_from_checkpoint, model_config
+from laa_rl.settings import eval_settings
 from laa_rl.storage.checkpoint import load_checkpoint
 
 
@@ -43,7 +44,7 @@ def main() -> None:
         path = root / entry["checkpoint"]
         cfg = model_config(load_checkpoint(path), path)
         laa, _ = estimator_from_checkpoint(path)
-        seed = int(cfg.seed) + int(cfg.eval.seed_offset) + ERROR_SEED_OFFSET
+        seed = eval_settings(cfg).env_seed(cfg.seed) + ERROR_SEED_OFFSET
         start = time.perf_counter()
         header, tables = measure_error_tables(
             cfg, laa, num_episodes=args.episodes, episode_len=args.slots, seed=seed
