@@ -40,8 +40,7 @@ import torch
 from filterpy.kalman import KalmanFilter
 
 from laa_rl.online import OnlineEstimator
-from laa_rl.online.cores import CellCore
-from laa_rl.online.estimator import _laa_cell
+from laa_rl.online.cores import CellCore, laa_cell
 from laa_rl.online.fused import FusedLAACell
 from laa_rl.systems.linear_vehicle import process_noise_cov, transition_matrices
 
@@ -145,7 +144,7 @@ def eager(online: OnlineEstimator) -> OnlineEstimator:
     """``online`` running the LAA's eager step (``LAA.step``) instead of the fused cell."""
     laa = online.estimator
     online.core = CellCore(
-        _laa_cell(laa),
+        laa_cell(laa),
         num_streams=online.num_streams,
         target_dim=online.target_dim,
         hidden_size=int(laa.hidden_size),

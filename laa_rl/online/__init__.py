@@ -10,7 +10,8 @@
 from __future__ import annotations
 
 from laa_rl.online.error_table import ERROR_FILE_NAME, ErrorByAge, read_error_file
-from laa_rl.online.estimator import ClockSkewWarning, OnlineEstimate, OnlineEstimator
+from laa_rl.online.estimator import OnlineEstimate, OnlineEstimator
+from laa_rl.online.stepping import ClockSkewWarning
 
 __all__ = [
     "ERROR_FILE_NAME",

@@ -20,12 +20,16 @@ The inputs are exactly those the age layer hands an estimator in the simulator
   serves one batch of envs, called once per slot in order") gets one copy of the module
   per stream (:func:`keeps_module_history`), whose module-side history is saved and
   restored through :mod:`laa_rl.online.history`.
+
+:func:`make_core` picks the core of an estimator.
 """
 
 from __future__ import annotations
 
 import copy
+import warnings
 from collections.abc import Callable, Mapping
+from typing import Any
 
 import numpy as np
 import torch
@@ -35,6 +39,7 @@ from tensordict.nn import TensorDictModuleBase
 from laa_rl.estimators.base import next_key
 from laa_rl.estimators.kalman import KalmanFilterEstimator
 from laa_rl.estimators.ukf import UKFEstimator
+from laa_rl.online.fused import FusedLAACell, fusable
 from laa_rl.online.history import history_state, load_history_state, ring_entries
 
 StepFn = Callable[..., tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
@@ -209,3 +214,53 @@ class ModuleCore:
         for key, value in self.state.items():
             _put(value, rows, td.get(next_key(key)))
         return td.get(m.out_key).double()
+
+
+def make_core(
+    estimator: Any, *, num_streams: int, target_dim: int, description: str
+) -> FusedLAACell | CellCore | ModuleCore:
+    """The core that steps ``estimator`` for ``num_streams`` streams: an exported LAA step
+    (its ``cell_step``) as a :class:`CellCore`; an LAA as the fused cell where
+    :func:`~laa_rl.online.fused.fusable` covers it and it matches the LAA's step (else,
+    with a warning naming ``description`` and why, its :meth:`~laa_rl.estimators.laa.LAA.step`
+    as a :class:`CellCore`); any other estimator module as a :class:`ModuleCore`."""
+    cell = getattr(estimator, "cell_step", None)  # an exported step
+    if cell is None and hasattr(estimator, "step") and hasattr(estimator, "hidden_size"):
+        if fusable(estimator) is None:  # the LAA, fused (checked against its step)
+            try:
+                fused = FusedLAACell(estimator, num_streams=num_streams)
+                fused.check()
+                return fused
+            except (AttributeError, ValueError) as err:  # an LAA it does not know
+                warnings.warn(
+                    f"{description}: the fused LAA cell is not used ({err}); the online "
+                    "estimator runs LAA.step (same estimates, slower)",
+                    stacklevel=3,
+                )
+        cell = laa_cell(estimator)  # an LAA the fused cell does not cover
+    if cell is None:
+        return ModuleCore(estimator, num_streams=num_streams)
+    dtype = estimator.dtype if hasattr(estimator, "dtype") else _weights_dtype(estimator)
+    return CellCore(
+        cell,
+        num_streams=num_streams,
+        target_dim=target_dim,
+        hidden_size=int(estimator.hidden_size),
+        carry_lstm_state=bool(estimator.carry_lstm_state),
+        dtype=dtype,
+    )
+
+
+def laa_cell(laa: torch.nn.Module) -> StepFn:
+    """The LAA's :meth:`~laa_rl.estimators.laa.LAA.step` as a :class:`CellCore`'s step,
+    reading the age only if it is an input of the model."""
+    use_age = bool(laa.use_age)
+
+    def cell(prev, y_tilde, age, h, c):
+        return laa.step(prev, y_tilde, age if use_age else None, h, c)
+
+    return cell
+
+
+def _weights_dtype(module: torch.nn.Module) -> torch.dtype:
+    return next(module.parameters()).dtype
