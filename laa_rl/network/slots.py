@@ -6,7 +6,7 @@ the arrival and service coins of the next ``R`` slots at once (:func:`block_slot
 :func:`plan_slots` turns them, with the queue's counters, into everything each of those
 slots does: the storage row its payload goes to, the row it delivers from, whether it
 delivers and the delivered stamp. A slot then costs two indexing ops on the payload
-storage (store, read). The two agree slot by slot (``tests/test_transforms_queue.py``).
+storage (store, read). The two agree slot by slot (``tests/test_network_queue.py``).
 Pure torch.
 
 Streams: a block is one ``torch.rand(R, 2, N)``; on the CPU it holds exactly the numbers
