@@ -1,13 +1,23 @@
-"""The examples run (at a tiny budget): what a TorchRL user copies must keep working."""
+"""What a TorchRL user copies must keep working: the examples run (at a tiny budget), and the
+docstring examples of the transforms, the envs, the systems and the queue."""
 
 from __future__ import annotations
 
+import doctest
 import importlib.util
 import math
 import sys
 from pathlib import Path
 
+import pytest
 import torch
+
+import laa_rl.envs
+import laa_rl.network.queue
+import laa_rl.systems.cartpole
+import laa_rl.systems.linear_vehicle
+import laa_rl.transforms.age
+import laa_rl.transforms.network
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
@@ -58,3 +68,19 @@ def test_delayed_agent_sees_the_held_observation_its_age_and_the_actions_since()
         padding = torch.zeros(history - len(taken))
         assert torch.equal(td["past_actions"][t], torch.cat([padding, taken]))
     assert "state_action_value" in qvalue(td)
+
+
+DOCTESTED = [
+    laa_rl.transforms.network,
+    laa_rl.transforms.age,
+    laa_rl.envs,
+    laa_rl.systems.linear_vehicle,
+    laa_rl.systems.cartpole,
+    laa_rl.network.queue,
+]
+
+
+@pytest.mark.parametrize("module", DOCTESTED, ids=lambda module: module.__name__)
+def test_docstring_examples_run(module):
+    result = doctest.testmod(module, optionflags=doctest.ELLIPSIS, raise_on_error=False)
+    assert result.attempted > 0 and result.failed == 0

@@ -1,14 +1,31 @@
-"""TorchRL's transform contract, one class per transform.
+"""TorchRL's transform contract, and the map of the transform tests.
 
 TorchRL checks each of its transforms with the methods of ``TransformBase`` (its transform
 tests): single, serial, parallel, transformed-serial, transformed-parallel, no-env,
-compose, env, model, replay buffer, inverse. Each class below runs that set on one laa-rl
-transform over a foreign env (gymnasium's ``Pendulum-v1`` through TorchRL's ``GymEnv``),
+compose, env, model, replay buffer, inverse. ``ContractBase`` below is that set; each
+transform's test file subclasses it (naming the transform and what it needs below it) and
+runs it over a foreign env (gymnasium's ``Pendulum-v1`` through TorchRL's ``GymEnv``),
 against TorchRL's own ``check_env_specs`` or the behaviour a stateful transform owes: it
-runs inside ``env.reset`` / ``env.step`` only and says so anywhere else. The transforms'
-other behaviour (queue, ages, seeding, clones, state dicts, the action channel) is in
-``test_transforms*.py``, ``test_action_channel.py``,
-``test_network_transform.py`` and ``test_age_transform.py``.
+runs inside ``env.reset`` / ``env.step`` only and says so anywhere else.
+
+The transform tests, one file per transform and one class per aspect (the network and
+the age transforms stacked, as a user stacks them, have a file of their own):
+
+- NetworkTransform, ``test_transforms_network.py``: the contract, reset and step (the
+  received measurement is the one generated at its stamp), partial resets and steps, the
+  rates (long-run mean age, varying rates), bad inputs. Also ``test_network_transform.py``
+  (outputs, specs, per-env rates, seeds, missing keys); its queue: ``test_network_queue.py``.
+- AgeTransform, ``test_transforms_age.py``: the contract, the noisy age (per slot, per
+  packet, its distribution), target_dim and the known control, partial resets, seeding,
+  the state spec, bad inputs.
+- ActionNetworkTransform, ``test_transforms_action.py``: the contract (its path is the
+  inverse one), the action channel (fixed and random delays, both channels on one env).
+- NetworkTransform + AgeTransform, ``test_transforms_pair.py``: ``check_env_specs`` in
+  every mode, foreign and batched envs, payloads (multi-dim, integer, scalar), clone /
+  state_dict / to, seeding (seeds, set_seed, collectors' workers), wrong stacks.
+- Shared: this contract; the stand-in env and the stacks in ``_transform_envs.py``. The
+  transforms' doctests run in ``test_examples.py``, the estimators over custom keys of the
+  age transform in ``test_estimator_keys.py``.
 """
 
 from __future__ import annotations
@@ -18,22 +35,20 @@ from collections.abc import Callable
 import pytest
 import torch
 from tensordict import TensorDict
-from test_action_channel import ActuatorEcho
 from torch import nn
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.envs import (
     Compose,
     EnvBase,
+    GymEnv,
     InitTracker,
     ParallelEnv,
     SerialEnv,
     TransformedEnv,
 )
-from torchrl.envs.libs.gym import GymEnv
 from torchrl.envs.utils import check_env_specs
 
-from laa_rl.network import FixedDelay
-from laa_rl.transforms import ActionNetworkTransform, AgeTransform, NetworkTransform
+from laa_rl.transforms import AgeTransform, NetworkTransform
 
 STATEFUL = "is stateful: it runs inside env.reset / env.step only"
 
@@ -129,37 +144,3 @@ class ContractBase:
         assert list(transform.in_keys_inv) == []
         td = TensorDict({"action": torch.ones(2, 1)}, batch_size=[2])
         assert torch.equal(transform.inv(td.clone())["action"], td["action"])
-
-
-class TestNetworkTransform(ContractBase):
-    make = staticmethod(network)
-
-
-class TestAgeTransform(ContractBase):
-    make = staticmethod(age)
-    below = staticmethod(lambda: [network()])
-
-
-class TestActionNetworkTransform(ContractBase):
-    make = staticmethod(lambda: ActionNetworkTransform(1.0, 1.0, model=FixedDelay(delay=2)))
-
-    def test_transform_rb(self):
-        # in a replay buffer the inverse runs on extend: refused, no env has reset it
-        buffer = ReplayBuffer(storage=LazyTensorStorage(10), transform=self.make())
-        with pytest.raises(RuntimeError, match="call env.reset"):
-            buffer.extend(TensorDict({"action": torch.zeros(4, 1)}, batch_size=[4]))
-
-    def test_transform_inverse(self):
-        # the action path is the inverse one: the base env applies the action of 2 steps
-        # ago (the default, 0, before); ActuatorEcho observes what it applied
-        transform = self.make()
-        assert list(transform.in_keys_inv) == ["action"]
-        with pytest.raises(RuntimeError, match="call env.reset"):
-            transform.inv(TensorDict({"action": torch.ones(1, 1)}, batch_size=[1]))
-        env = TransformedEnv(ActuatorEcho(1), transform)
-        td, applied = env.reset(), []
-        for t in range(1, 6):
-            td = env.step(td.set("action", torch.full((1, 1), float(t))))
-            applied.append(float(td["next", "applied"].item()))
-            td = td["next"]
-        assert applied == [0.0, 0.0, 1.0, 2.0, 3.0]

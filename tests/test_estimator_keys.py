@@ -1,5 +1,6 @@
-"""Estimators fed by an age layer with custom keys, in recurrent mode, and the bad inputs
-around them (in the transforms and the estimator base)."""
+"""Estimators fed by an age layer with custom keys, in recurrent mode, and the bad keys and
+missing inputs the estimator base refuses. (The bad inputs of the transforms it stands on are
+in ``test_transforms_network.py``.)"""
 
 from __future__ import annotations
 
@@ -11,7 +12,6 @@ from torchrl.modules import set_recurrent_mode
 from laa_rl.envs import make_env
 from laa_rl.estimators import DeadReckoningEstimator, HoldEstimator
 from laa_rl.estimators.base import state_key
-from laa_rl.network import FCFSQueue
 from laa_rl.systems import LinearVehicleEnv
 from laa_rl.transforms import AgeTransform, NetworkTransform
 
@@ -95,30 +95,3 @@ def test_recurrent_mode_refuses_a_batch_without_a_time_dim():
         HoldEstimator(4)(td)
     one_env = env.rollout(5)[0]  # [T] with its dim named "time": accepted
     assert HoldEstimator(4).filter_sequence(one_env)["estimate"].shape == (5, 4)
-
-
-# -------------------------------------------------------------------- bad inputs
-def test_nan_in_the_reset_measurement_is_refused():
-    class NaNAtReset(LinearVehicleEnv):
-        def _reset(self, tensordict=None, **kwargs):
-            out = super()._reset(tensordict, **kwargs)
-            out["measurement"][0, 1] = float("nan")
-            return out
-
-    env = TransformedEnv(NaNAtReset(batch_size=(2,)), Compose(NetworkTransform(), AgeTransform()))
-    with pytest.raises(ValueError, match=r"non-finite \(NaN/inf\) measurement y\(0\)"):
-        env.reset()
-
-
-@pytest.mark.parametrize("where", ["p", "q"])
-def test_a_bool_probability_is_refused(where):
-    kwargs = {"p": 0.1, "q": 0.3, where: True}
-    with pytest.raises(ValueError, match="must be a number in .*got the bool True"):
-        NetworkTransform(**kwargs)
-    with pytest.raises(ValueError, match="got the bool True"):
-        FCFSQueue(2, (1,), **kwargs)
-    with pytest.raises(ValueError, match="got the bool"):
-        NetworkTransform(torch.tensor([True, True]), 0.3)
-    network = {"mode": "fixed", "p": 0.1, "q": 0.3, where: True}
-    with pytest.raises(ValueError, match="got the bool True"):
-        make_env({"name": "linear_vehicle"}, network)
