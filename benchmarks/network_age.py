@@ -20,18 +20,29 @@ no age formula.
 
     python benchmarks/network_age.py [--envs 512] [--slots 200000] [--warmup 50000]
         [--disciplines fcfs lcfs_preemptive blocking replace] [--points 12] [--seed 0]
+
+``--planned`` runs the FCFS points a block of slots at a time through the queue's own block
+plan (:func:`laa_rl.network.slots.plan_slots`, what :class:`~laa_rl.network.FCFSQueue`
+steps, without the payloads), ~10x faster a slot, for the long runs the heaviest points
+need (near ``p = q`` the plain estimate's variance per env-slot grows as ``(1 - p/q)^-2``):
+e.g. ``--planned --q 0.3 --only-last 1 --envs 1024 --slots 12000000 --warmup 500000``.
+``--checkpoint FILE`` saves the run every ``--save-every`` blocks and resumes from it.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import os
 import time
+from pathlib import Path
 
 import torch
 
 from laa_rl.figures.age_vs_rate import discipline_grid, rate_grid
 from laa_rl.network import DISCIPLINES, MODELS, average_age
+from laa_rl.network.slots import plan_slots
+from laa_rl.ring_buffer import grow_ring, grown_capacity
 
 
 @torch.no_grad()
@@ -68,6 +79,72 @@ def simulate(
     return (age_sum / n).view(shape), (length_sum / n).view(shape)
 
 
+@torch.no_grad()
+def simulate_planned(
+    p: list[float],
+    q: list[float],
+    envs: int,
+    slots: int,
+    warmup: int,
+    seed: int,
+    block: int = 64,
+    checkpoint: Path | None = None,
+    save_every: int = 2000,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`simulate` for FCFS, a block of ``block`` slots at a time through
+    :func:`~laa_rl.network.slots.plan_slots` (the stamps only: the age needs no payload).
+    ``slots`` and ``warmup`` are rounded up to whole blocks."""
+    num = len(p) * envs
+    pq = torch.tensor([p, q], dtype=torch.float32).repeat_interleave(envs, dim=1)
+    run = {
+        "block": 0,
+        "capacity": 1024,
+        "stamps": torch.zeros(1024 * num + 2, dtype=torch.int64),
+        "state": torch.zeros(3, num, dtype=torch.int64),
+        "held": torch.zeros(num, dtype=torch.int64),  # y(0): stamp 0
+        "sums": torch.zeros(2, num, dtype=torch.float64),  # age, queue length
+        "generator": torch.Generator().manual_seed(seed).get_state(),
+    }
+    run["stamps"][1024 * num] = -1
+    if checkpoint is not None and checkpoint.exists():
+        run = torch.load(checkpoint)
+        print(f"(resumed at slot {run['block'] * block})", flush=True)
+    generator = torch.Generator()
+    generator.set_state(run["generator"])
+    env_index = torch.arange(num)
+    blocks, first = -(-slots // block), -(-warmup // block)
+    while run["block"] < blocks:
+        _grow(run, num, block)
+        uniforms = torch.rand(block, 2, num, generator=generator)
+        plan = plan_slots(uniforms, pq, run["state"], run["stamps"], run["capacity"], env_index)
+        held = torch.maximum(plan.stamps.cummax(0).values, run["held"])
+        if run["block"] >= first:
+            run["sums"][0] += (plan.slots - held).sum(0)
+            run["sums"][1] += plan.lengths().sum(0)
+        run["held"], run["state"] = held[-1], plan.state(block - 1)
+        run["block"] += 1
+        if checkpoint is not None and (run["block"] % save_every == 0 or run["block"] == blocks):
+            run["generator"] = generator.get_state()
+            torch.save(run, f"{checkpoint}.tmp")
+            os.replace(f"{checkpoint}.tmp", checkpoint)
+    means = run["sums"] / ((blocks - first) * block)
+    return means[0].view(len(p), envs), means[1].view(len(p), envs)
+
+
+def _grow(run: dict, num: int, block: int) -> None:
+    """Room in the stamp ring for the longest queue plus a block (plan_slots' contract)."""
+    capacity = run["capacity"]
+    longest = int((run["state"][1] - run["state"][2]).max())
+    if 4 * (longest + block) <= 3 * capacity:
+        return
+    grown = grown_capacity(capacity, 2 * (longest + block))
+    ring = run["stamps"][: capacity * num].view(capacity, num)
+    stamps = torch.zeros(grown * num + 2, dtype=torch.int64)
+    stamps[: grown * num] = grow_ring(ring, grown, run["state"][2]).flatten()
+    stamps[grown * num] = -1
+    run["stamps"], run["capacity"] = stamps, grown
+
+
 def control_variate(age: torch.Tensor, length: torch.Tensor, mean_length: torch.Tensor):
     """``(estimate, standard error)`` per row of the age corrected by the length's deviation
     from ``mean_length`` (its exact stationary mean), the coefficient fitted per row."""
@@ -85,11 +162,18 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--discipline-q", type=float, default=0.5, help="the others' q")
     parser.add_argument("--points", type=int, default=12)
     parser.add_argument("--only-last", type=int, default=0, help="only the last N points")
+    parser.add_argument("--p", type=float, nargs="+", help="FCFS's points (p, one a --q)")
     parser.add_argument("--envs", type=int, default=512, help="envs per point")
     parser.add_argument("--slots", type=int, default=200_000)
     parser.add_argument("--warmup", type=int, default=50_000)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--planned", action="store_true", help="FCFS by its block plan")
+    parser.add_argument("--block", type=int, default=64, help="slots a block (--planned)")
+    parser.add_argument("--checkpoint", type=Path, help="save and resume here (--planned)")
+    parser.add_argument("--save-every", type=int, default=2000, help="blocks (--planned)")
     args = parser.parse_args(argv)
+    if args.planned:
+        args.disciplines = ["fcfs"]
     torch.set_num_threads(1)
     print(f"{args.envs} envs per point, slots {args.warmup}..{args.slots}, seed {args.seed}")
     print(
@@ -103,6 +187,8 @@ def main(argv: list[str] | None = None) -> None:
 def grid(name: str, args: argparse.Namespace) -> list[tuple[float, float]]:
     """The ``(p, q)`` points of ``name``: Fig. 2's grids (``--only-last``: the heaviest)."""
     qs = args.q if name == "fcfs" else [args.discipline_q]
+    if name == "fcfs" and args.p:
+        return list(zip(args.p, qs, strict=True))
     pairs = []
     for q in qs:
         fcfs = name == "fcfs"
@@ -117,9 +203,11 @@ def report(name: str, args: argparse.Namespace) -> None:
     p = torch.tensor([a for a, _ in pairs], dtype=torch.float64)
     q = torch.tensor([b for _, b in pairs], dtype=torch.float64)
     start = time.process_time()
-    age, length = simulate(
-        name, p.tolist(), q.tolist(), args.envs, args.slots, args.warmup, args.seed
-    )
+    common = (p.tolist(), q.tolist(), args.envs, args.slots, args.warmup, args.seed)
+    if args.planned:
+        age, length = simulate_planned(*common, args.block, args.checkpoint, args.save_every)
+    else:
+        age, length = simulate(name, *common)
     elapsed = time.process_time() - start
     theory = torch.tensor([float(average_age(a, b, name)) for a, b in pairs])
     theory = theory.to(torch.float64)
