@@ -18,13 +18,21 @@ reads one cell. Two packets due in the same slot cannot both be delivered (at mo
 slot): the fresher (later) one takes the cell and the older one counts in ``dropped``;
 it would carry nothing new to a receiver that keeps the freshest measurement. Unbounded
 delays (geometric) grow the ring when a delay does not fit. Pure torch.
+
+Full steps are planned a block at a time (:meth:`DelayLine._plan_block`): a block's
+arrivals and delays are known from its draws (or the trace), so the stamp each of its slots
+delivers, the drops, the losses and the counters follow at once from the ring's stamps, and
+a slot is then three indexing ops (write the payload, write the stamps, read the payload).
+The plan uses the same draws as the slot recursion (which a partial step and the
+Gilbert-Elliott channel take), so the results are the same.
 """
 
 from __future__ import annotations
 
 import torch
 
-from laa_rl.network.simulator import SlotNetwork
+from laa_rl.network.base import Delivery
+from laa_rl.network.simulator import BLOCK_SLOTS, SlotNetwork
 from laa_rl.ring_buffer import grow_ring, grown_capacity
 
 __all__ = ["DELAY_KINDS", "DelayLine"]
@@ -61,7 +69,9 @@ class DelayLine(SlotNetwork):
             self._trace_code = code.to(self.device)
         self._block_delays = None  # [R, N]: the random delays of the block's packets
         self._code_now = self._block_codes = None  # the trace codes of this slot, the block
-        self._capacity = grown_capacity(1, self._max_delay() + 1)  # a power of two
+        # a power of two with room for a block's slots past the longest delay, so a plan
+        # never meets a cell of another due slot (see _plan_block)
+        self._capacity = grown_capacity(1, self._max_delay() + 1 + BLOCK_SLOTS)
         self._allocate(self._capacity)
         self.reset()
 
@@ -108,8 +118,9 @@ class DelayLine(SlotNetwork):
         the trace's codes of the block's slots)."""
         if self.kind == "trace":
             codes = _split_codes(self._trace_code[self._block_rows])
-            self._block_codes = tuple(kind.unbind(0) for kind in codes)
+            self._block_codes = codes
         if self.kind not in ("geometric", "uniform", "pmf"):
+            self._plan_block(codes if self.kind == "trace" else None)
             return
         uniform = self._uniforms[:, self._coin_rows].to(torch.float64)
         if self.kind == "uniform":
@@ -123,9 +134,94 @@ class DelayLine(SlotNetwork):
             log_fail = torch.log1p(-self._pq[1].to(torch.float64)).clamp_max(-1e-300)
             delays = (torch.log1p(-uniform) / log_fail).floor().clamp_max(2**40)
             delays = delays.to(torch.int64)
-        self._block_delays = delays.unbind(0)
+        self._block_delays = delays
         if self._block_len and self.kind == "geometric":
-            self._fit(int(delays.max()))
+            self._fit(int(delays.max()) + self._block_len)
+        self._plan_block((None, None, delays))
+
+    def _plan_block(self, codes) -> None:
+        """Plan the block's slots left (``_pos`` on) from the ring's stamps now.
+
+        ``codes``: the block's ``(sent, lost, delay)`` rows ``[R, N]`` (the trace's; the
+        random delays' with ``sent`` and ``lost`` None; None for a fixed delay). A slot
+        delivers the freshest packet due then: one held before the block, or the latest of
+        the block's arrivals due then; an arrival is dropped where its cell already holds
+        a packet (one from before the block, or an earlier arrival due in the same slot).
+        The ring has room for the block past the longest delay, so each of these cells
+        holds only packets due in its own slot. Gilbert-Elliott erasures stay slot by slot
+        (their channel state is a chain).
+        """
+        pos, num = self._pos, self.num_envs
+        left = self._block_len - pos
+        self._planned = left > 0 and self._erasure != "gilbert_elliott"
+        if not self._planned:
+            return
+        ahead = torch.arange(left, device=self.device).unsqueeze(1)
+        slots = self._slot + 1 + ahead  # [J, N]: the slot counter after each slot
+        delay = self._episode["delay"].expand(left, num) if codes is None else codes[2][pos:]
+        if codes is None or codes[0] is None:
+            counted = arrive = self._uniforms[pos:, 0] < self._pq[0]
+            lost = torch.zeros_like(arrive)
+        else:  # the trace: sent (counted as an arrival), lost in it, or on its way
+            counted, lost = codes[0][pos:], codes[1][pos:]
+            arrive = counted & ~lost
+        mask, stamps = self._capacity - 1, self._stamps
+        scratch = self._capacity * num + 1  # (row scratch - 1: the empty packet)
+        due_ahead = ahead + delay  # the due slot, counted from the block's first
+        due_row = torch.add(self._env_index, (slots + delay) & mask, alpha=num)
+        now_row = torch.add(self._env_index, slots & mask, alpha=num)
+        # the freshest stamp due in each slot: the ring's, then the block's arrivals (a sink
+        # row for those due after the block)
+        freshest = stamps.index_select(0, now_row.flatten()).view(left, num)
+        freshest = torch.cat([freshest, freshest.new_full((1, num), -1)])
+        sink = torch.where(arrive & (due_ahead < left), due_ahead, left)
+        freshest.scatter_reduce_(0, sink, slots, reduce="amax")
+        leaves = freshest[:left] >= 0
+        dropped = self._collisions(arrive, due_row, due_ahead, slots)
+        delivered, stamp = leaves, freshest[:left]
+        if self._erasure == "iid":
+            erase = self._uniforms[pos:, 2] < self._episode["loss"]
+            delivered = leaves & ~erase
+            lost = lost | (leaves & erase)
+            stamp = stamp.masked_fill(~delivered, -1)
+        # the stamps' writes of a slot in one op: its arrival (a sink where it leaves in its
+        # own slot, delay 0), then the slot's cell emptied
+        write_stamp = torch.where(arrive & (delay > 0), due_row, scratch)
+        increments = torch.stack([counted, delivered, dropped, lost], dim=1).long()
+        self._plan = (
+            slots,
+            torch.where(arrive, due_row, scratch),
+            torch.cat([write_stamp, now_row], dim=1),
+            torch.cat([slots, torch.full_like(slots, -1)], dim=1),
+            torch.where(delivered, now_row, scratch - 1),
+            delivered,
+            stamp,
+            increments.cumsum(0).add_(self._counts),
+            pos,
+        )
+
+    def _collisions(
+        self, arrive: torch.Tensor, due_row: torch.Tensor, due_ahead: torch.Tensor, slots
+    ) -> torch.Tensor:
+        """bool ``[J, N]``: the block's arrivals whose cell already holds a packet (one
+        from before the block, or the block's first arrival due in the same slot, found
+        by the smallest stamp a due slot gets). A fixed delay has none: its packets' due
+        slots increase with their stamps."""
+        if self.kind == "fixed":
+            return torch.zeros_like(arrive)
+        held = self._stamps.index_select(0, due_row.flatten()).view_as(arrive) >= 0
+        spot = torch.where(arrive, due_ahead, self._capacity)  # (capacity: a sink)
+        first = slots.new_full((self._capacity + 1, self.num_envs), torch.iinfo(slots.dtype).max)
+        first.scatter_reduce_(0, spot, slots, reduce="amin")
+        return arrive & (held | (first.gather(0, spot) < slots))
+
+    def _planned_slot(self, payload: torch.Tensor, pos: int) -> Delivery:
+        slots, write, stamp_rows, stamp_values, read, delivered, stamp, counts, first = self._plan
+        k = pos - first
+        self._payloads.index_copy_(0, write[k], payload)
+        self._stamps.index_copy_(0, stamp_rows[k], stamp_values[k])
+        self._slot, self._counts = slots[k], counts[k]
+        return Delivery(delivered[k], self._payloads.index_select(0, read[k]), stamp[k])
 
     def _fit(self, longest: int) -> None:
         """Grow the ring (geometric delays) so that a delay of ``longest`` slots fits."""

@@ -34,7 +34,10 @@ import torch
 from laa_rl.network.base import BatchedNetwork, Delivery
 from laa_rl.network.params import Range, draw_parameter
 
-__all__ = ["GILBERT_ELLIOTT_KEYS", "SlotNetwork"]
+__all__ = ["BLOCK_SLOTS", "GILBERT_ELLIOTT_KEYS", "SlotNetwork"]
+
+#: the most slots one block of draws serves
+BLOCK_SLOTS = 64
 
 #: the Gilbert-Elliott channel's parameters: transitions good -> bad and bad -> good per
 #: slot, and the loss probability of a delivered packet in each state
@@ -68,6 +71,8 @@ class SlotNetwork(BatchedNetwork, ABC):
 
     #: uniforms per env and slot the discipline draws itself (after the shared coins)
     own_draws = 0
+    #: the rest of the block is planned (:meth:`_planned_slot`); a partial step ends that
+    _planned = False
 
     def __init__(
         self,
@@ -233,6 +238,11 @@ class SlotNetwork(BatchedNetwork, ABC):
             self._draw_block()
         pos = self._pos
         self._pos += 1
+        if active is None and self._planned:
+            return self._planned_slot(payload, pos)
+        if self._planned:  # a partial step: slot by slot to the block's end
+            self._planned = False
+            self._split_coins()
         tick = self._all_envs
         if active is not None:
             tick = active.reshape(self.num_envs).to(device=self.device, dtype=torch.bool)
@@ -268,13 +278,27 @@ class SlotNetwork(BatchedNetwork, ABC):
         """The uniforms of the next slots at once, ``[R, rows, N]`` (on the CPU the numbers
         of ``R`` calls of ``torch.rand(rows, N)``), and their Bernoulli coins."""
         rows = self._coin_rows + self.own_draws
-        slots = max(1, min(64, 32768 // (rows * self.num_envs)))
+        slots = max(1, min(BLOCK_SLOTS, 32768 // (rows * self.num_envs)))
         shape = (slots, rows, self.num_envs)
         self._uniforms = torch.rand(shape, generator=self.generator, device=self.device)
         self._pos, self._block_len = 0, slots
         self._flip_coins()
 
     def _flip_coins(self) -> None:
+        """Prepare the block's slots left: the trace rows, the discipline's block
+        (:meth:`_prepare_block`) and, unless it planned them, the coins of each slot."""
+        if self._trace_slots is not None:  # the rows of the block's slots, if all are full
+            ahead = torch.arange(self._block_len, device=self.device).unsqueeze(1)
+            first = self._offset + self._slot - self._pos  # row of block slot 0
+            self._block_rows = (first + ahead).remainder(self._trace_slots)
+            self._rows_fresh = True
+            if self._opportunities is not None:
+                self._block_service = self._opportunities[self._block_rows].unbind(0)
+        self._prepare_block()
+        if not self._planned:
+            self._split_coins()
+
+    def _split_coins(self) -> None:
         """The block's coins from its uniforms and this episode's probabilities: arrival
         (``p``), service (``q``) and, with i.i.d. loss, erasure (``loss``)."""
         thresholds = [self._pq[0], self._pq[1]]
@@ -284,17 +308,15 @@ class SlotNetwork(BatchedNetwork, ABC):
         # per kind, one view per slot (unbind: cheaper than indexing a tensor every slot)
         self._slot_coins = [kind.unbind(0) for kind in coins.unbind(1)]
         self._slot_uniforms = [kind.unbind(0) for kind in self._uniforms.unbind(1)]
-        if self._trace_slots is not None:  # the rows of the block's slots, if all are full
-            ahead = torch.arange(self._block_len, device=self.device).unsqueeze(1)
-            first = self._offset + self._slot - self._pos  # row of block slot 0
-            self._block_rows = (first + ahead).remainder(self._trace_slots)
-            self._rows_fresh = True
-            if self._opportunities is not None:
-                self._block_service = self._opportunities[self._block_rows].unbind(0)
-        self._prepare_block()
 
     def _prepare_block(self) -> None:  # noqa: B027 (an optional hook, empty by default)
-        """What the discipline derives from a block of uniforms at once (none here)."""
+        """What the discipline derives from a block of uniforms at once (none here); a
+        discipline that plans the block's slots left from the state now sets
+        ``_planned``."""
+
+    def _planned_slot(self, payload: torch.Tensor, pos: int) -> Delivery:
+        """Block slot ``pos`` from the plan (a full step; only where ``_planned``)."""
+        raise NotImplementedError(f"{type(self).__name__} plans no slots")
 
     def _arrive(self, coin: torch.Tensor, slot: torch.Tensor) -> torch.Tensor:
         """bool ``[N]``: a packet enters the network in this slot (``coin``: Bernoulli
