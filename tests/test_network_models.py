@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from pathlib import Path
 
 import pytest
 import torch
@@ -284,3 +285,48 @@ def test_the_fcfs_model_is_the_default_queue_bit_for_bit():
         return env.rollout(300, break_when_any_done=False)["next", "delivered_stamp"]
 
     assert torch.equal(stamps(None), stamps(FCFS()))
+
+
+TRACES = Path(__file__).resolve().parents[1] / "examples" / "traces"
+GILBERT_ELLIOTT = {"good_to_bad": 0.1, "bad_to_good": 0.3, "loss_good": 0.05, "loss_bad": 0.9}
+PLANNED_MODELS = [
+    Blocking(loss=0.2),
+    Replace(gilbert_elliott=GILBERT_ELLIOTT),
+    FCFS(buffer=3, drop="oldest"),
+    LCFSPreemptive(service_trace=str(TRACES / "opportunities.txt"), dt=0.1),
+    RandomDelay(loss=0.3),
+    RandomDelay(distribution="pmf", pmf=[0.2, 0.0, 0.8], gilbert_elliott=GILBERT_ELLIOTT),
+    FixedDelay(delay=[0, 4]),
+    PacketTrace(path=str(TRACES / "link.csv"), dt=0.1, loss=0.2),
+]
+
+
+@pytest.mark.parametrize("num_envs", [1, 40])
+@pytest.mark.parametrize("model", PLANNED_MODELS, ids=repr)
+def test_planned_full_steps_equal_the_slot_recursion(model, num_envs):
+    """Full steps take the block plan; the same steps named active for every env take the
+    slot recursion on the same draws: the two agree slot by slot, through partial resets,
+    partial steps and copies."""
+    planned, stepped = (model.build(num_envs, (2,), rates=RATES, seed=7) for _ in range(2))
+    every = torch.ones(num_envs, dtype=torch.bool)
+    events, delivered = torch.Generator().manual_seed(1), 0
+    for t in range(300):
+        payload = torch.full((num_envs, 2), float(t + 1))
+        draw = torch.rand(3, generator=events)
+        if draw[0] < 0.03:
+            mask = torch.rand(num_envs, generator=events) < 0.5
+            planned.reset(mask)
+            stepped.reset(mask)
+        if draw[1] < 0.03:
+            some = torch.rand(num_envs, generator=events) < 0.5
+            got, want = planned.step(payload, active=some), stepped.step(payload, active=some)
+        else:
+            got, want = planned.step(payload), stepped.step(payload, active=every)
+        if draw[2] < 0.02:
+            planned = planned.clone()
+        for a, b in zip(got, want, strict=True):
+            assert torch.equal(a, b)
+        delivered += int(got.delivered.sum())
+        for name in ("slot", "arrivals", "deliveries", "dropped", "lost", "length"):
+            assert torch.equal(getattr(planned, name), getattr(stepped, name)), name
+    assert delivered > 20

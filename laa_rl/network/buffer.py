@@ -27,27 +27,28 @@ import functools
 
 import torch
 
+from laa_rl.network.base import Delivery
 from laa_rl.network.simulator import SlotNetwork
 
 __all__ = ["DROP_POLICIES", "MAX_BUFFER", "BufferedQueue", "slot_table"]
 
 DROP_POLICIES = ("arrival", "oldest", "newest")
-#: the largest finite buffer: the slot table has ``8 K (K + 1)`` rows (17 MB at 256)
+#: the largest finite buffer: the slot table has ``8 K (K + 1)`` rows (29 MB at 256)
 MAX_BUFFER = 256
-#: the slot table's columns
-NEXT, WRITE, READ, DELIVERED, DROPPED, LOST = range(6)
+#: the slot table's columns (the last four in the order of the counters)
+NEXT, WRITE, READ, ARRIVED, DELIVERED, DROPPED, LOST = range(7)
 
 
 @functools.lru_cache(maxsize=16)
 def slot_table(buffer: int, drop: str) -> torch.Tensor:
-    """int64 ``[8 K (K + 1), 6]``: what one slot does, for every state and coins.
+    """int64 ``[8 K (K + 1), 7]``: what one slot does, for every state and coins.
 
     Row ``8 s + c``: an env in state ``s = head K1 + length`` (``K1 = K + 1``; ``head`` the
     ring cell of the oldest packet, ``0 <= length <= K`` packets held) whose slot has the
     coins ``c = arrive + 2 serve + 4 erase``. Columns (:data:`NEXT` ...): ``8 s'`` (the state
     after the slot, times 8, so the next row is ``8 s' + c'``), the cell the arrival is
     written to (``K + 1``: a write sink, where nothing joins), the cell delivered from (``K``:
-    the empty packet), and the slot's delivered, dropped and lost flags (0/1). The module
+    the empty packet), and the slot's arrival, delivered, dropped and lost flags (0/1). The module
     docstring says what each drop policy does; with ``erase`` a served packet is lost.
     """
     k1 = buffer + 1
@@ -72,7 +73,7 @@ def slot_table(buffer: int, drop: str) -> torch.Tensor:
     delivered, lost = served * (1 - erase), served * erase
     read = torch.where(delivered.bool(), head, buffer)
     after = ((head + served) % buffer) * k1 + length - served
-    return torch.stack([8 * after, write, read, delivered, dropped, lost], dim=1)
+    return torch.stack([8 * after, write, read, arrive, delivered, dropped, lost], dim=1)
 
 
 class BufferedQueue(SlotNetwork):
@@ -123,6 +124,43 @@ class BufferedQueue(SlotNetwork):
         head = int(self._state8[env]) // 8 // (self.buffer + 1)
         cells = (head + torch.arange(int(self.length[env]))) % self.buffer
         return self._stamps[env * self._cells + cells.to(self.device)]
+
+    def _prepare_block(self) -> None:
+        """Full steps look up their coins' code (``arrive + 2 serve + 4 erase``), drawn
+        for the block's slots left at once (the Gilbert-Elliott channel's states too)."""
+        pos = self._pos
+        left = self._block_len - pos
+        self._planned, bad = left > 0, None
+        if not self._planned:
+            return
+        uniforms = self._uniforms[pos:]
+        code = (uniforms[:, 0] < self._pq[0]).long()
+        if self._opportunities is None:
+            code.add_(uniforms[:, 1] < self._pq[1], alpha=2)
+        else:
+            code.add_(self._opportunities[self._block_rows[pos:]], alpha=2)
+        if self._erasure == "iid":
+            code.add_(uniforms[:, 2] < self._episode["loss"], alpha=4)
+        elif self._erasure == "gilbert_elliott":
+            erase, bad = self._bursty_block(pos)
+            code.add_(erase, alpha=4)
+        ahead = torch.arange(1, left + 1, device=self.device).unsqueeze(1)
+        self._plan = (code, self._slot + ahead, bad, pos)
+
+    def _planned_slot(self, payload: torch.Tensor, pos: int) -> Delivery:
+        codes, slots, bad, first = self._plan
+        slot = slots[pos - first]
+        if bad is not None:
+            self._bad = bad[pos - first]
+        step = self._table.index_select(0, self._state8 + codes[pos - first])
+        write_row, read_row = (step[:, WRITE : READ + 1] + self._row0.unsqueeze(1)).unbind(1)
+        self._payloads.index_copy_(0, write_row, payload)
+        self._stamps.index_copy_(0, write_row, slot)
+        out = self._payloads.index_select(0, read_row)
+        stamp = self._stamps.index_select(0, read_row)
+        self._state8, self._slot = step[:, NEXT], slot
+        self._counts = self._counts + step[:, ARRIVED:].T  # (the counters' order)
+        return Delivery(step[:, DELIVERED].bool(), out, stamp)
 
     def _advance(self, payload, slot, arrive, serve, erase, uniforms, active):
         code = torch.add(self._state8, arrive)

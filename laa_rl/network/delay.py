@@ -148,12 +148,11 @@ class DelayLine(SlotNetwork):
         the block's arrivals due then; an arrival is dropped where its cell already holds
         a packet (one from before the block, or an earlier arrival due in the same slot).
         The ring has room for the block past the longest delay, so each of these cells
-        holds only packets due in its own slot. Gilbert-Elliott erasures stay slot by slot
-        (their channel state is a chain).
+        holds only packets due in its own slot.
         """
         pos, num = self._pos, self.num_envs
         left = self._block_len - pos
-        self._planned = left > 0 and self._erasure != "gilbert_elliott"
+        self._planned, bad = left > 0, None
         if not self._planned:
             return
         ahead = torch.arange(left, device=self.device).unsqueeze(1)
@@ -179,8 +178,11 @@ class DelayLine(SlotNetwork):
         leaves = freshest[:left] >= 0
         dropped = self._collisions(arrive, due_row, due_ahead, slots)
         delivered, stamp = leaves, freshest[:left]
-        if self._erasure == "iid":
-            erase = self._uniforms[pos:, 2] < self._episode["loss"]
+        if self._erasure != "none":
+            if self._erasure == "iid":
+                erase = self._uniforms[pos:, 2] < self._episode["loss"]
+            else:
+                erase, bad = self._bursty_block(pos)
             delivered = leaves & ~erase
             lost = lost | (leaves & erase)
             stamp = stamp.masked_fill(~delivered, -1)
@@ -197,6 +199,7 @@ class DelayLine(SlotNetwork):
             delivered,
             stamp,
             increments.cumsum(0).add_(self._counts),
+            bad,
             pos,
         )
 
@@ -216,8 +219,12 @@ class DelayLine(SlotNetwork):
         return arrive & (held | (first.gather(0, spot) < slots))
 
     def _planned_slot(self, payload: torch.Tensor, pos: int) -> Delivery:
-        slots, write, stamp_rows, stamp_values, read, delivered, stamp, counts, first = self._plan
+        slots, write, stamp_rows, stamp_values, read, delivered, stamp, counts, bad, first = (
+            self._plan
+        )
         k = pos - first
+        if bad is not None:
+            self._bad = bad[k]
         self._payloads.index_copy_(0, write[k], payload)
         self._stamps.index_copy_(0, stamp_rows[k], stamp_values[k])
         self._slot, self._counts = slots[k], counts[k]

@@ -333,6 +333,25 @@ class SlotNetwork(BatchedNetwork, ABC):
             return self._block_rows[self._pos - 1]  # (only for a discipline that asks)
         return (self._offset + slot - 1).remainder(self._trace_slots)
 
+    def _bursty_block(self, pos: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """bool ``[J, N]`` ``(erase, bad)`` of the block's slots left (``pos`` on): the
+        Gilbert-Elliott channel of :meth:`_bursty_erasure` over full steps at once. A slot
+        sets the state whatever it was (its uniform makes both moves agree), keeps it or
+        flips it; the state after a slot is the last setting slot's, flipped once per flip
+        since (the state before the block where none set it)."""
+        move, erase = self._uniforms[pos:, 2], self._uniforms[pos:, 3]
+        stay_bad = move >= self._episode["bad_to_good"]
+        go_bad = move < self._episode["good_to_bad"]
+        ahead = torch.arange(len(move), device=self.device).unsqueeze(1).expand_as(move)
+        last_set = torch.where(stay_bad == go_bad, ahead, -1).cummax(0).values
+        flips = (go_bad & ~stay_bad).cumsum(0)
+        at, was_set = last_set.clamp_min(0), last_set >= 0
+        start = torch.where(was_set, go_bad.gather(0, at), self._bad)
+        flipped = flips - torch.where(was_set, flips.gather(0, at), 0)
+        bad = start ^ flipped.bitwise_and_(1).bool()
+        loss = torch.where(bad, self._episode["loss_bad"], self._episode["loss_good"])
+        return erase < loss, bad
+
     def _bursty_erasure(
         self, move: torch.Tensor, erase: torch.Tensor, active: torch.Tensor | None
     ) -> torch.Tensor:
