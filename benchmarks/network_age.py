@@ -23,8 +23,9 @@ no age formula.
 
 ``--planned`` runs the FCFS points a block of slots at a time through the queue's own block
 plan (:func:`laa_rl.network.slots.plan_slots`, what :class:`~laa_rl.network.FCFSQueue`
-steps, without the payloads), ~10x faster a slot, for the long runs the heaviest points
-need (near ``p = q`` the plain estimate's variance per env-slot grows as ``(1 - p/q)^-2``):
+steps, without the payloads), ~80 ns an env-slot (~2.5x faster), for the long runs the
+heaviest points need (near ``p = q`` the plain estimate's variance per env-slot grows as
+``(1 - p/q)^-2``):
 e.g. ``--planned --q 0.3 --only-last 1 --envs 1024 --slots 12000000 --warmup 500000``.
 ``--checkpoint FILE`` saves the run every ``--save-every`` blocks and resumes from it.
 """
