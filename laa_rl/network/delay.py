@@ -23,8 +23,8 @@ Full steps are planned a block at a time (:meth:`DelayLine._plan_block`): a bloc
 arrivals and delays are known from its draws (or the trace), so the stamp each of its slots
 delivers, the drops, the losses and the counters follow at once from the ring's stamps, and
 a slot is then three indexing ops (write the payload, write the stamps, read the payload).
-The plan uses the same draws as the slot recursion (which a partial step and the
-Gilbert-Elliott channel take), so the results are the same.
+The plan uses the same draws as the slot recursion (which partial steps take), so the
+results are the same.
 """
 
 from __future__ import annotations
