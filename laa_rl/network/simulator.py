@@ -34,7 +34,10 @@ import torch
 from laa_rl.network.base import BatchedNetwork, Delivery
 from laa_rl.network.params import Range, draw_parameter
 
-__all__ = ["GILBERT_ELLIOTT_KEYS", "SlotNetwork"]
+__all__ = ["BLOCK_SLOTS", "GILBERT_ELLIOTT_KEYS", "SlotNetwork"]
+
+#: the most slots one block of draws serves
+BLOCK_SLOTS = 64
 
 #: the Gilbert-Elliott channel's parameters: transitions good -> bad and bad -> good per
 #: slot, and the loss probability of a delivered packet in each state
@@ -73,7 +76,7 @@ class SlotNetwork(BatchedNetwork, ABC):
         *BatchedNetwork._SAVED,
         *("_episode", "_bad", "_offset", "_slot", "_counts", "_empty_payload"),
         *("_uniforms", "_pos", "_block_len", "_slot_coins", "_slot_uniforms"),
-        *("_block_rows", "_block_service", "_rows_now", "_rows_fresh"),
+        *("_block_rows", "_block_service", "_rows_now", "_rows_fresh", "_planned", "_plan"),
     )
     _MOVED = ("_opportunities", "_env_index", "_all_envs", "_no_envs")
     _PAYLOADS = ("_empty_payload",)
@@ -162,6 +165,9 @@ class SlotNetwork(BatchedNetwork, ABC):
         )
         self._pos = self._block_len = 0
         self._slot_coins, self._slot_uniforms = [(), (), ()], [()] * 4
+        # the rest of the block is planned (_planned_slot, from _plan: a discipline's own
+        # tuple of tensors); a partial step ends that
+        self._planned, self._plan = False, None
         self._empty_payload = torch.zeros(
             num_envs, *self.payload_shape, dtype=dtype, device=self.device
         )
@@ -264,6 +270,11 @@ class SlotNetwork(BatchedNetwork, ABC):
             self._draw_block()
         pos = self._pos
         self._pos += 1
+        if active is None and self._planned:
+            return self._planned_slot(payload, pos)
+        if self._planned:  # a partial step: slot by slot to the block's end
+            self._planned = False
+            self._split_coins()
         tick = self._all_envs
         if active is not None:
             tick = active.reshape(self.num_envs).to(device=self.device, dtype=torch.bool)
@@ -299,13 +310,27 @@ class SlotNetwork(BatchedNetwork, ABC):
         """The uniforms of the next slots at once, ``[R, rows, N]`` (on the CPU the numbers
         of ``R`` calls of ``torch.rand(rows, N)``), and their Bernoulli coins."""
         rows = self._coin_rows + self.own_draws
-        slots = max(1, min(64, 32768 // (rows * self.num_envs)))
+        slots = max(1, min(BLOCK_SLOTS, 32768 // (rows * self.num_envs)))
         shape = (slots, rows, self.num_envs)
         self._uniforms = torch.rand(shape, generator=self.generator, device=self.device)
         self._pos, self._block_len = 0, slots
         self._flip_coins()
 
     def _flip_coins(self) -> None:
+        """Prepare the block's slots left: the trace rows, the discipline's block
+        (:meth:`_prepare_block`) and, unless it planned them, the coins of each slot."""
+        if self._trace_slots is not None:  # the rows of the block's slots, if all are full
+            ahead = torch.arange(self._block_len, device=self.device).unsqueeze(1)
+            first = self._offset + self._slot - self._pos  # row of block slot 0
+            self._block_rows = (first + ahead).remainder(self._trace_slots)
+            self._rows_fresh = True
+            if self._opportunities is not None:
+                self._block_service = self._opportunities[self._block_rows].unbind(0)
+        self._prepare_block()
+        if not self._planned:
+            self._split_coins()
+
+    def _split_coins(self) -> None:
         """The block's coins from its uniforms and this episode's probabilities: arrival
         (``p``), service (``q``) and, with i.i.d. loss, erasure (``loss``)."""
         thresholds = [self._pq[0], self._pq[1]]
@@ -315,17 +340,15 @@ class SlotNetwork(BatchedNetwork, ABC):
         # per kind, one view per slot (unbind: cheaper than indexing a tensor every slot)
         self._slot_coins = [kind.unbind(0) for kind in coins.unbind(1)]
         self._slot_uniforms = [kind.unbind(0) for kind in self._uniforms.unbind(1)]
-        if self._trace_slots is not None:  # the rows of the block's slots, if all are full
-            ahead = torch.arange(self._block_len, device=self.device).unsqueeze(1)
-            first = self._offset + self._slot - self._pos  # row of block slot 0
-            self._block_rows = (first + ahead).remainder(self._trace_slots)
-            self._rows_fresh = True
-            if self._opportunities is not None:
-                self._block_service = self._opportunities[self._block_rows].unbind(0)
-        self._prepare_block()
 
     def _prepare_block(self) -> None:  # noqa: B027 (an optional hook, empty by default)
-        """What the discipline derives from a block of uniforms at once (none here)."""
+        """What the discipline derives from a block of uniforms at once (none here); a
+        discipline that plans the block's slots left from the state now sets
+        ``_planned``."""
+
+    def _planned_slot(self, payload: torch.Tensor, pos: int) -> Delivery:
+        """Block slot ``pos`` from the plan (a full step; only where ``_planned``)."""
+        raise NotImplementedError(f"{type(self).__name__} plans no slots")
 
     def _arrive(self, coin: torch.Tensor, slot: torch.Tensor) -> torch.Tensor:
         """bool ``[N]``: a packet enters the network in this slot (``coin``: Bernoulli
@@ -341,6 +364,25 @@ class SlotNetwork(BatchedNetwork, ABC):
         if self._rows_fresh:
             return self._block_rows[self._pos - 1]  # (only for a discipline that asks)
         return (self._offset + slot - 1).remainder(self._trace_slots)
+
+    def _bursty_block(self, pos: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """bool ``[J, N]`` ``(erase, bad)`` of the block's slots left (``pos`` on): the
+        Gilbert-Elliott channel of :meth:`_bursty_erasure` over full steps at once. A slot
+        sets the state whatever it was (its uniform makes both moves agree), keeps it or
+        flips it; the state after a slot is the last setting slot's, flipped once per flip
+        since (the state before the block where none set it)."""
+        move, erase = self._uniforms[pos:, 2], self._uniforms[pos:, 3]
+        stay_bad = move >= self._episode["bad_to_good"]
+        go_bad = move < self._episode["good_to_bad"]
+        ahead = torch.arange(len(move), device=self.device).unsqueeze(1).expand_as(move)
+        last_set = torch.where(stay_bad == go_bad, ahead, -1).cummax(0).values
+        flips = (go_bad & ~stay_bad).cumsum(0)
+        at, was_set = last_set.clamp_min(0), last_set >= 0
+        start = torch.where(was_set, go_bad.gather(0, at), self._bad)
+        flipped = flips - torch.where(was_set, flips.gather(0, at), 0)
+        bad = start ^ flipped.bitwise_and_(1).bool()
+        loss = torch.where(bad, self._episode["loss_bad"], self._episode["loss_good"])
+        return erase < loss, bad
 
     def _bursty_erasure(
         self, move: torch.Tensor, erase: torch.Tensor, active: torch.Tensor | None
