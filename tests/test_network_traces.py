@@ -155,3 +155,23 @@ def test_a_partial_reset_replays_from_a_new_offset(tmp_path):
         rows = (offset + network.slot - 1) % period  # delay 0: sent and delivered at once
         assert torch.equal(stamp >= 0, rows % 3 == 0)
     assert torch.equal(start[mask], torch.zeros(2, dtype=torch.int64))
+
+
+def test_a_trace_loss_and_an_erasure_in_one_slot_both_count(tmp_path):
+    # every third packet is lost in the trace, the others arrive after one slot, and the
+    # erasure channel takes every delivered packet: a slot then loses the trace's packet and
+    # the one leaving, and the conservation law holds only if both count.
+    rows = ["sent_at,received_at"] + [
+        f"{k * 0.1:.2f}," if k % 3 == 0 else f"{k * 0.1:.2f},{k * 0.1 + 0.1:.2f}" for k in range(30)
+    ]
+    path = _write(tmp_path, "t.csv", "\n".join(rows) + "\n")
+    model = PacketTrace(path=str(path), dt=0.1, loss=1.0)
+    for steps in ("planned", "partial"):
+        network = model.build(4, (), rates={"p": 0.5, "q": 0.5}, seed=1)
+        active = torch.tensor([True, True, True, False]) if steps == "partial" else None
+        for _ in range(45):
+            network.step(torch.zeros(4), active=active)
+        assert int(network.deliveries.sum()) == 0
+        held = network.arrivals - network.deliveries - network.dropped - network.lost
+        assert held.tolist() == network.length.tolist()
+        assert (held >= 0).all() and (held <= 1).all()

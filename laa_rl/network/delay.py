@@ -190,7 +190,7 @@ class DelayLine(SlotNetwork):
             else:
                 erase, bad = self._bursty_block(pos)
             delivered = leaves & ~erase
-            lost = lost | (leaves & erase)
+            lost = lost + (leaves & erase).long()  # (a trace's loss and an erasure: 2)
             stamp = stamp.masked_fill(~delivered, -1)
         # the stamps' writes of a slot in one op: its arrival (a sink where it leaves in its
         # own slot, delay 0), then the slot's cell emptied
@@ -279,7 +279,8 @@ class DelayLine(SlotNetwork):
         delivered = leaves
         if erase is not None:
             delivered = leaves & ~erase
-            lost = lost | (leaves & erase)
+            # a packet the trace loses and one the channel erases may fall in one slot
+            lost = lost + (leaves & erase).long()
             stamp = stamp.masked_fill(~delivered, -1)
         self._stamps.index_fill_(0, now_row, -1)  # (the cell is empty where none leaves)
         out = self._payloads.index_select(0, torch.where(delivered, now_row, scratch - 1))

@@ -408,7 +408,9 @@ class SlotNetwork(BatchedNetwork, ABC):
         active: torch.Tensor | None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """One slot of the discipline: ``(delivered bool [N], payload [N, *F] (zeros where
-        none), stamp int64 [N] (-1 where none), dropped bool [N], lost bool [N])``.
+        none), stamp int64 [N] (-1 where none), dropped bool [N], lost [N])``; ``lost`` is
+        bool, or int64 where a slot may lose two packets (a trace's own loss and an erasure
+        of the packet leaving).
 
         ``erase`` (bool ``[N]``, ``None``: no erasure channel): a packet leaving the
         network in this slot is lost instead of delivered (it counts in ``lost``).
