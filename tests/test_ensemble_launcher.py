@@ -13,13 +13,15 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
+from laa_rl.ensemble import train_ensemble
 from laa_rl.ensemble.launching import (
     ALONE_NO_PARTNER,
     check_devices,
     check_launcher_options,
     plan_groups,
 )
-from laa_rl.runs.jobs import checkpoint_config, model_from_checkpoint
+from laa_rl.ensemble.workers import check_eval_workers, run_calls, worker_count
+from laa_rl.runs.jobs import checkpoint_config, model_from_checkpoint, run
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF = str(ROOT / "conf")
@@ -64,6 +66,50 @@ def test_jobs_group_by_everything_but_p_q_seed():
 def test_launcher_options_out_of_range_are_refused(collect, max_models, match):
     with pytest.raises(ValueError, match=match):
         check_launcher_options(collect, max_models)
+
+
+@pytest.mark.parametrize("value", [0, -2, 1.5, True, "2"])
+def test_eval_workers_out_of_range_are_refused(value):
+    with pytest.raises(ValueError, match=f"eval_workers={value!r}"):
+        check_eval_workers(value)
+    assert check_eval_workers(None) is None and check_eval_workers(3) == 3
+    assert worker_count(8, jobs=3) == 3 and worker_count(1, jobs=3) == 1
+
+
+def test_calls_run_in_forked_workers_in_order_and_errors_come_back():
+    here = os.getpid()
+    calls = [lambda i=i: (i, os.getpid()) for i in range(4)]
+    forked = run_calls(calls, workers=2)
+    assert [i for i, _ in forked] == [0, 1, 2, 3] and all(pid != here for _, pid in forked)
+    assert run_calls(calls, workers=1) == [(i, here) for i in range(4)]
+
+    def fails():
+        raise ValueError("job 1 failed")
+
+    with pytest.raises(ValueError, match="job 1 failed"):
+        run_calls([calls[0], fails], workers=2)
+
+
+def test_evaluations_in_workers_write_what_the_jobs_evaluated_here_write(tmp_path):
+    short = ["train.episodes=8", "train.episode_len=50"]
+    cfgs = [cfg_of("seed=0", "network.p=0.1", *short), cfg_of("seed=1", "network.p=0.2", *short)]
+    trained = train_ensemble(cfgs, [tmp_path / "t0", tmp_path / "t1"])
+
+    def finish(where: str, workers: int) -> list[dict]:
+        calls = [
+            lambda k=k: run(cfgs[k], tmp_path / f"{where}{k}", train_fn=lambda _c, _d: trained[k])
+            for k in range(2)
+        ]
+        run_calls(calls, workers)
+        return [json.loads((tmp_path / f"{where}{k}" / "metrics.json").read_text()) for k in (0, 1)]
+
+    def scores(metrics: dict) -> list:
+        return [(s["label"], s["estimators"]) for s in metrics["settings"]]
+
+    here, forked = finish("here", 1), finish("forked", 2)
+    for a, b in zip(here, forked, strict=True):
+        assert scores(a) == scores(b) and a["error_by_age"] == b["error_by_age"]
+    assert scores(here[0]) != scores(here[1])  # each on its own network and episodes
 
 
 def test_an_unavailable_device_is_refused_naming_it():

@@ -3,6 +3,7 @@
 # no `from __future__ import annotations`: Hydra execs plugin modules outside sys.modules,
 # where dataclasses cannot resolve string annotations
 from dataclasses import dataclass
+from typing import Optional
 
 from hydra.core.config_store import ConfigStore
 
@@ -17,6 +18,8 @@ class EnsembleLauncherConf:
     collect: str = "shared"
     #: the most models one ensemble holds (a larger group is split), >= 1
     max_models: int = 32
+    #: processes that evaluate the ensembles' jobs side by side, >= 1; null: one per core
+    eval_workers: Optional[int] = None  # noqa: UP045 (OmegaConf reads Optional)
 
 
 ConfigStore.instance().store(

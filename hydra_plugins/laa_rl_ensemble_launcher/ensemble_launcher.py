@@ -9,7 +9,8 @@ Jobs join a group when their configs differ only in ``network.p``, ``network.q``
 episode plans fit one clock (:func:`laa_rl.ensemble.batch_key`); see ``docs/ensemble.md``.
 Every other job runs as the basic launcher runs it, after a line saying why. A grouped job
 runs ``laa_rl.runs.jobs.run`` (the job of ``scripts/run.py``) with its model's ensemble result in
-place of its training.
+place of its training; those evaluations run in ``eval_workers`` forked processes side by
+side (:mod:`laa_rl.ensemble.workers`), the jobs that run alone after them, one by one.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from laa_rl.ensemble.launching import (
     plan_groups,
     prepare_group,
 )
+from laa_rl.ensemble.workers import check_eval_workers, run_calls, worker_count
 
 log = logging.getLogger(__name__)
 
@@ -43,11 +45,16 @@ class EnsembleLauncher(Launcher):
     Args:
         collect: ``"shared"`` or ``"separate"`` (:func:`laa_rl.ensemble.train_ensemble`).
         max_models: the most models in one ensemble (>= 1; 1 runs every job alone).
+        eval_workers: processes that evaluate the ensembles' jobs side by side (>= 1;
+            ``None``: one per CPU core).
     """
 
-    def __init__(self, collect: str = "shared", max_models: int = 32) -> None:
+    def __init__(
+        self, collect: str = "shared", max_models: int = 32, eval_workers: int | None = None
+    ) -> None:
         super().__init__()
         self.collect, self.max_models = check_launcher_options(collect, max_models)
+        self.eval_workers = check_eval_workers(eval_workers)
         self.config: DictConfig | None = None
         self.task_function: TaskFunction | None = None
         self.hydra_context: HydraContext | None = None
@@ -81,27 +88,41 @@ class EnsembleLauncher(Launcher):
                 continue
             log.info("[ensemble] jobs %s trained as one ensemble", ", ".join(f"#{n}" for n in nums))
             results.update(zip(members, trained, strict=True))
+        finished = self._finish_trained(jobs, job_overrides, results)
         runs = []
         for i, config in enumerate(jobs):
+            if i in finished:
+                runs.append(finished[i])
+                continue
             num, lst = int(config.hydra.job.num), " ".join(filter_overrides(job_overrides[i]))
-            if i in results:
-                log.info(f"\t#{num} : {lst} (trained in an ensemble)")
-                task = ensemble_task(results[i])
-            else:
-                log.info(f"\t#{num} : {lst}")
-                log.info("[ensemble] job #%s runs alone: %s", num, alone[i])
-                task = self.task_function
-            runs.append(
-                run_job(
-                    hydra_context=self.hydra_context,
-                    task_function=task,
-                    config=config,
-                    job_dir_key="hydra.sweep.dir",
-                    job_subdir_key="hydra.sweep.subdir",
-                )
-            )
-            configure_log(self.config.hydra.hydra_logging, self.config.hydra.verbose)
+            log.info(f"\t#{num} : {lst}")
+            log.info("[ensemble] job #%s runs alone: %s", num, alone[i])
+            runs.append(self._run_job(config, self.task_function))
         return runs
+
+    def _finish_trained(self, jobs, job_overrides, results: dict) -> dict[int, JobReturn]:
+        """Each job trained in an ensemble finished as its lone run (evaluation, files),
+        in ``eval_workers`` processes side by side."""
+        positions = sorted(results)
+        for i in positions:
+            num, lst = int(jobs[i].hydra.job.num), " ".join(filter_overrides(job_overrides[i]))
+            log.info(f"\t#{num} : {lst} (trained in an ensemble)")
+        calls = [lambda i=i: self._run_job(jobs[i], ensemble_task(results[i])) for i in positions]
+        workers = worker_count(self.eval_workers, len(calls))
+        if workers > 1:
+            log.info("[ensemble] %d jobs evaluated in %d processes", len(calls), workers)
+        return dict(zip(positions, run_calls(calls, workers), strict=True))
+
+    def _run_job(self, config: DictConfig, task: TaskFunction) -> JobReturn:
+        out = run_job(
+            hydra_context=self.hydra_context,
+            task_function=task,
+            config=config,
+            job_dir_key="hydra.sweep.dir",
+            job_subdir_key="hydra.sweep.subdir",
+        )
+        configure_log(self.config.hydra.hydra_logging, self.config.hydra.verbose)
+        return out
 
     def _sweep_config(self, idx: int, overrides: Sequence[str]) -> DictConfig:
         config = self.hydra_context.config_loader.load_sweep_config(self.config, list(overrides))

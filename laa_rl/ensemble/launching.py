@@ -16,7 +16,7 @@ import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-from laa_rl.ensemble.trainer import COLLECT_MODES, MEMBER_SETTINGS, batch_key, unbatchable_reason
+from laa_rl.ensemble.grouping import COLLECT_MODES, MEMBER_SETTINGS, batch_key, unbatchable_reason
 from laa_rl.figures.metrics_table import table_from_metrics
 from laa_rl.runs.jobs import rerun_changes, run, start_clean
 from laa_rl.runs.validate import validate_config

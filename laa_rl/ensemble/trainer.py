@@ -73,9 +73,23 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import step_mdp
 from tqdm.auto import tqdm
 
+from laa_rl.ensemble.checkpoints import (
+    lone_optimizer_flags,
+    member_optimizer_state,
+    member_rng,
+    restore,
+    resume_points,
+)
+from laa_rl.ensemble.grouping import (
+    COLLECT_MODES,
+    Plan,
+    check_batchable,
+    group_seed,
+    make_plan,
+)
 from laa_rl.ensemble.replay import StackedReplay, StateDictOf
 from laa_rl.ensemble.stacked import StackedLAA, StackedOnlineLAA
-from laa_rl.episodes import SCALING_SEED_OFFSET, chunk_lengths, episode_plan, scaling_rollout
+from laa_rl.episodes import SCALING_SEED_OFFSET, scaling_rollout
 from laa_rl.estimators.laa import LAA
 from laa_rl.factories import (
     config_dict,
@@ -89,16 +103,11 @@ from laa_rl.factories import (
     system_dims,
 )
 from laa_rl.losses import make_loss_fn
-from laa_rl.rng import rng_state, set_rng_state
 from laa_rl.settings import TrainSettings
 from laa_rl.storage.checkpoint import (
     CHECKPOINT_NAME,
-    PREVIOUS_NAME,
     CheckpointError,
-    apply_model,
-    load_checkpoint,
     make_payload,
-    resume_checkpoint,
     save_checkpoint,
 )
 from laa_rl.storage.rundir import trim_csv_logs
@@ -110,10 +119,6 @@ from laa_rl.train import (
     experiences,
     snapshot_path,
 )
-
-COLLECT_MODES = ("shared", "separate")
-#: the settings the models of one ensemble may differ in
-MEMBER_SETTINGS = ("network.p", "network.q", "seed")
 
 
 @dataclass
@@ -137,122 +142,6 @@ class Member:
     @property
     def alive(self) -> bool:
         return self.failure is None
-
-
-# --------------------------------------------------------------------------- grouping
-def batch_key(cfg: DictConfig) -> tuple:
-    """What must be equal for two jobs to train as one ensemble: the resolved config less
-    ``network.p``, ``network.q``, ``seed``, ``eval`` and ``hydra``; of the episode plans
-    (which the network's mean age can lengthen), the total slots and, unless ``chunk_len``
-    divides the episodes, their length (:class:`Plan`)."""
-    flat = config_dict(cfg)
-    flat.pop("hydra", None)
-    flat.pop("eval", None)
-    flat.pop("seed", None)
-    network = dict(flat.get("network", {}))
-    network.pop("p", None)
-    network.pop("q", None)
-    flat["network"] = network
-    return (repr(sorted(_flatten(flat).items())), _plan_key(cfg))
-
-
-def unbatchable_reason(cfg: DictConfig) -> str | None:
-    """Why a job cannot train in an ensemble (``None``: it can)."""
-    if not cfg.train.enabled:
-        return "it evaluates a checkpoint (train.enabled=false): nothing to train"
-    if cfg.train.replay != "transition":
-        return f"train.replay={cfg.train.replay!r}: the ensemble replays transitions only"
-    if cfg.train.init_from:
-        return "train.init_from is set: it starts from its own checkpoint"
-    mode = cfg.network.get("mode", "fixed")
-    if mode != "fixed":
-        return f"network.mode={mode!r}: the ensemble trains on fixed networks (each model its p, q)"
-    return None
-
-
-def check_batchable(cfgs: Sequence[DictConfig]) -> None:
-    """``ValueError`` naming the first job that cannot join the first one's ensemble."""
-    for i, cfg in enumerate(cfgs):
-        reason = unbatchable_reason(cfg)
-        if reason:
-            raise ValueError(f"job {i} cannot train in an ensemble: {reason}")
-        if batch_key(cfg) != batch_key(cfgs[0]):
-            diff = _differences(cfgs[0], cfg)
-            raise ValueError(
-                f"job {i} differs from job 0 in more than {', '.join(MEMBER_SETTINGS)}: "
-                f"{diff or 'its episode plan (the network mean age lengthens episodes)'}"
-            )
-
-
-def _differences(a: DictConfig, b: DictConfig) -> list[str]:
-    fa, fb = _flatten(config_dict(a)), _flatten(config_dict(b))
-    skip = set(MEMBER_SETTINGS)
-    return sorted(
-        k
-        for k in fa.keys() | fb.keys()
-        if fa.get(k) != fb.get(k) and k not in skip and not k.startswith(("hydra.", "eval."))
-    )
-
-
-def _flatten(value, prefix: str = "") -> dict:
-    if isinstance(value, dict):
-        out = {}
-        for k, v in value.items():
-            out.update(_flatten(v, f"{prefix}{k}."))
-        return out
-    return {prefix[:-1]: repr(value)}
-
-
-def group_seed(seeds: Sequence[int]) -> int:
-    """The shared collection's seed: one 62-bit draw of ``numpy.random.SeedSequence(seeds)``."""
-    state = np.random.SeedSequence([int(s) for s in seeds]).generate_state(1, dtype=np.uint64)
-    return int(state[0] >> np.uint64(2))
-
-
-# --------------------------------------------------------------------------- the loop
-@dataclass
-class Plan:
-    """The slots of an ensemble: each model's episodes (its lone run's plan) on one clock.
-
-    ``chunks``: the chunk lengths, in slots, every model collects in (its lone run's);
-    ``episode_lens[k]`` / ``rounds[k]``: model k's episodes. Every model has the same
-    ``total_slots``; where the episode lengths differ, ``chunk_len`` divides each of them, so
-    every model resets on a chunk boundary (its envs alone: a partial reset). A *sync
-    point* is a slot where every model ends a round: checkpoints are written there.
-    """
-
-    episode_lens: list[int]
-    rounds: list[int]
-    chunks: list[int]
-
-    @property
-    def total_slots(self) -> int:
-        return self.episode_lens[0] * self.rounds[0]
-
-    def resets(self, slot: int) -> list[bool]:
-        """Which models start an episode at ``slot``."""
-        return [slot % length == 0 for length in self.episode_lens]
-
-
-def make_plan(cfgs: Sequence[DictConfig]) -> Plan:
-    """The :class:`Plan` of configs that :func:`check_batchable` accepts."""
-    plans = [episode_plan(c.train, config_dict(c.network)) for c in cfgs]
-    lens, rounds = [p[0] for p in plans], [p[1] for p in plans]
-    chunk_len = int(cfgs[0].train.chunk_len)
-    if len(set(lens)) == 1:
-        chunks = list(chunk_lengths(lens[0], chunk_len)) * rounds[0]
-    else:
-        chunks = [chunk_len] * (lens[0] * rounds[0] // chunk_len)
-    return Plan(lens, rounds, chunks)
-
-
-def _plan_key(cfg: DictConfig) -> tuple:
-    """What of the episode plan must agree across an ensemble: the total slots and, unless
-    ``chunk_len`` divides the episodes, their length."""
-    train = TrainSettings.from_config(cfg.train)
-    length, rounds = episode_plan(train, config_dict(cfg.network))
-    aligned = length % train.chunk_len == 0
-    return (length * rounds, "chunk_len divides the episodes" if aligned else length)
 
 
 def train_ensemble(
@@ -412,7 +301,7 @@ class _Loop:
     def _resume_or_fit(self) -> bool:
         train, members = self.train, self.members
         resume = train.resume
-        found = _resume_points(members) if resume in ("auto", True) else [None] * self.k
+        found = resume_points(members) if resume in ("auto", True) else [None] * self.k
         pairs = list(zip(members, found, strict=True))
         if resume is True and any(f is None for f in found):
             missing = [str(m.run_dir / CHECKPOINT_NAME) for m, f in pairs if f is None]
@@ -433,9 +322,11 @@ class _Loop:
         self.stacked = StackedLAA([m.laa for m in members]).to(self.device)
         self.params = self.stacked.parameters_in_order()
         self.optimizer = make_optimizer(_Params(self.params), train)
+        self.lone_flags = lone_optimizer_flags(self.optimizer)  # before fusing it
+        fuse_optimizer(self.optimizer)
         self.replay = StackedReplay(self.k, train.buffer_size, self.device)
         if resumed:
-            _restore(found, members, self.stacked, self.optimizer, self.replay, self.env,
+            restore(found, members, self.stacked, self.optimizer, self.replay, self.env,
                      self.policy_stream, train)  # fmt: skip
             self.clock = _Clock(members[0].counters)
         for member in members:
@@ -499,17 +390,17 @@ class _Loop:
 
     def _checkpoint(self, k: int, member: Member) -> None:
         laa = self.stacked.to_laa(k, member.laa)
-        opt = StateDictOf(_member_optimizer_state(self.optimizer, k))
+        opt = StateDictOf(member_optimizer_state(self.optimizer, k, self.lone_flags))
         keep = self.train.save_buffer
         buffer = StateDictOf(self.replay.member_state_dict(k, self.train)) if keep else None
-        rng = _member_rng(member, self.env, self.policy_stream)
+        rng = member_rng(member, self.env, self.policy_stream)
         payload = make_payload(member.cfg, laa, opt, buffer, member.counters, rng,
                                save_buffer=keep)  # fmt: skip
         save_checkpoint(member.run_dir / CHECKPOINT_NAME, payload)
 
     def _snapshot(self, k: int, member: Member) -> None:
         laa = self.stacked.to_laa(k, member.laa)
-        opt = StateDictOf(_member_optimizer_state(self.optimizer, k))
+        opt = StateDictOf(member_optimizer_state(self.optimizer, k, self.lone_flags))
         path = snapshot_path(member.run_dir, member.counters.updates)
         path.parent.mkdir(parents=True, exist_ok=True)
         payload = make_payload(member.cfg, laa, opt, None, member.counters, {}, save_buffer=False)
@@ -536,6 +427,24 @@ class _Loop:
                 )
             )
         return results
+
+
+def fuse_optimizer(optimizer: torch.optim.Optimizer) -> bool:
+    """Run the stacked Adam (or AdamW) as torch's fused kernel where the config left the
+    implementation to torch: the same update as a lone run's per-tensor Adam to float
+    rounding (~1e-7), one kernel for all the tensors instead of a dozen ops on each
+    (about 4x faster a step on this CPU). Returns whether it did."""
+    if not isinstance(optimizer, torch.optim.Adam):
+        return False
+    groups = optimizer.param_groups
+    unset = all(not g.get("fused") and g.get("foreach") is None for g in groups)
+    if not unset or any(g.get("differentiable") or g.get("capturable") for g in groups):
+        return False
+    if any(p.device.type not in ("cpu", "cuda") for g in groups for p in g["params"]):
+        return False
+    for group in groups:
+        group["fused"], group["foreach"] = True, False
+    return True
 
 
 class _Params:
@@ -697,85 +606,3 @@ def _log_chunk(members, clock, chunk_losses, buffer_len) -> None:
                 },
                 step=clock.frames,
             )
-
-
-# --------------------------------------------------------------------------- checkpoints
-def _member_optimizer_state(optimizer: torch.optim.Optimizer, k: int) -> dict:
-    """Model ``k``'s rows of the stacked Adam state, as a lone run's Adam ``state_dict``."""
-    full = optimizer.state_dict()
-    state = {
-        i: {name: (v if name == "step" else v[k]).detach().clone().cpu() for name, v in s.items()}
-        for i, s in full["state"].items()
-    }
-    return {"state": state, "param_groups": full["param_groups"]}
-
-
-def _member_rng(member: Member, env, policy_stream) -> dict:
-    """The ``rng`` entry of model k's checkpoint: its streams as a lone run's globals."""
-    rng = rng_state(member.env if member.env is not None else env)
-    rng["python"], rng["numpy"] = member.python_state, member.numpy_state
-    rng["torch"] = member.generator.get_state()
-    if policy_stream is not None:
-        rng["ensemble"] = {"controls": policy_stream.get_state()}
-    return rng
-
-
-def _resume_points(members) -> list:
-    """Each model's ``(path, checkpoint)`` at one common slot (``None``: none at all)."""
-    found = [resume_checkpoint(m.run_dir) for m in members]
-    rounds = [f[1]["counters"]["frames"] for f in found if f is not None]
-    if not rounds or len(set(rounds)) == 1:
-        return found
-    target = min(rounds)
-    aligned = []
-    for member, point in zip(members, found, strict=True):
-        if point is not None and point[1]["counters"]["frames"] != target:
-            previous = member.run_dir / PREVIOUS_NAME
-            ckpt = load_checkpoint(previous) if previous.is_file() else None
-            if ckpt is None or ckpt["counters"]["frames"] != target:
-                raise CheckpointError(
-                    "the runs of this ensemble stopped at different points (frames "
-                    f"{sorted(set(rounds))}) and {member.run_dir} keeps no checkpoint at "
-                    f"{target} frames: train them alone"
-                )
-            point = (previous, ckpt)
-        aligned.append(point)
-    return aligned
-
-
-def _restore(found, members, stacked, optimizer, replay, env, policy_stream, train) -> None:
-    """Load every model's checkpoint into its slot (model, Adam rows, buffer row, streams)."""
-    opt_state = optimizer.state_dict()
-    stacked_state: dict[int, dict[str, list]] = {}
-    for k, ((path, ckpt), member) in enumerate(zip(found, members, strict=True)):
-        apply_model(ckpt, path, member.cfg, member.laa)
-        stacked.load_member(k, member.laa.state_dict())
-        for i, s in ckpt["optimizer"]["state"].items():
-            for name, v in s.items():
-                stacked_state.setdefault(int(i), {}).setdefault(name, []).append(v)
-        if ckpt.get("buffer") is not None:
-            replay.load_member(k, ckpt["buffer"], train)
-        rng = ckpt["rng"]
-        member.python_state, member.numpy_state = rng["python"], rng["numpy"]
-        member.generator.set_state(rng["torch"])
-        member.counters = Counters(**ckpt["counters"])
-        member.resumed = True
-        if member.env is not None:
-            member.env.reset()
-            set_rng_state(rng, member.env)
-    if env is not None:
-        env.reset()  # builds the lazily created generators, then restore them
-        set_rng_state(found[0][1]["rng"], env)
-        controls = found[0][1]["rng"].get("ensemble", {}).get("controls")
-        if controls is not None:
-            policy_stream.set_state(controls)
-    device = stacked.template.feature_scale.device
-    state = {}
-    for i, entries in stacked_state.items():
-        state[i] = {
-            name: (values[0] if name == "step" else torch.stack(values).to(device))
-            for name, values in entries.items()
-        }
-    optimizer.load_state_dict({"state": state, "param_groups": opt_state["param_groups"]})
-    for group in optimizer.param_groups:
-        group.update(lr=train.lr, weight_decay=train.weight_decay)
