@@ -27,7 +27,8 @@ What is shared and what is each model's
   :func:`laa_rl.episodes.scaling_rollout`; with ``shared``, its envs of warm-ups batched
   over the models, :func:`shared_scaling`), its row of the replay memory
   (:class:`~laa_rl.ensemble.replay.StackedReplay`), its Adam moments (one Adam over the
-  stacked parameters: Adam is elementwise, so that is K Adams), its learning rate schedule
+  stacked parameters: Adam is elementwise, so that is K Adams; fused, :func:`fuse_optimizer`),
+  its learning rate schedule
   (the same function of the same step count for all), its random stream for the
   mini-batches (seeded as a lone run's global stream), its counters, gradient-norm clip,
   logger, checkpoint and snapshots.
