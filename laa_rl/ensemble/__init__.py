@@ -5,6 +5,7 @@
 * :mod:`laa_rl.ensemble.grouping`: which jobs batch, on which clock (:class:`Plan`);
 * :mod:`laa_rl.ensemble.trainer`: Algorithm 1 for the K models in lockstep
   (:func:`train_ensemble`), each model's run directory as its lone run writes it;
+* :mod:`laa_rl.ensemble.steps`: one chunk's collection and one batched update;
 * :mod:`laa_rl.ensemble.checkpoints`: each model's checkpoint in the lone format, and back;
 * :mod:`laa_rl.ensemble.workers`: the jobs' evaluations in forked processes side by side;
 * :mod:`laa_rl.ensemble.launching`: what the Hydra launcher
