@@ -117,7 +117,7 @@ def ensemble(cfgs, root: Path, collect: str, eval_workers: int | None = None) ->
         lambda i=i: run(cfgs[i], root / f"ens{i}", train_fn=lambda _c, _d, r=trained[i]: r)
         for i in positions
     ]
-    workers = worker_count(eval_workers, len(calls))
+    workers = worker_count(eval_workers, len(calls), [cfgs[i].num_threads for i in positions])
     metrics = dict(zip(positions, run_calls(calls, workers), strict=True))
     for i, cfg in enumerate(cfgs):
         if i not in metrics:

@@ -74,6 +74,8 @@ def test_eval_workers_out_of_range_are_refused(value):
         check_eval_workers(value)
     assert check_eval_workers(None) is None and check_eval_workers(3) == 3
     assert worker_count(8, jobs=3) == 3 and worker_count(1, jobs=3) == 1
+    assert worker_count(8, jobs=3, threads=[1, None]) == 3
+    assert worker_count(8, jobs=3, threads=[1, 2]) == 1  # a forked child: one thread only
 
 
 def test_calls_run_in_forked_workers_in_order_and_errors_come_back():
@@ -88,6 +90,20 @@ def test_calls_run_in_forked_workers_in_order_and_errors_come_back():
 
     with pytest.raises(ValueError, match="job 1 failed"):
         run_calls([calls[0], fails], workers=2)
+
+
+def test_forked_workers_of_a_multithreaded_parent_run_one_thread_each():
+    # GNU OpenMP hangs in a forked child that enters the pool its parent started
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        x = torch.randn(256, 256)
+        (x @ x).sum()  # the parent's pool is started
+        out = run_calls([lambda: (torch.get_num_threads(), float((x @ x).sum()))] * 2, workers=2)
+    finally:
+        torch.set_num_threads(before)
+    assert [n for n, _ in out] == [1, 1]
+    assert out[0][1] == pytest.approx(float((x @ x).sum()), rel=1e-4)
 
 
 def test_evaluations_in_workers_write_what_the_jobs_evaluated_here_write(tmp_path):

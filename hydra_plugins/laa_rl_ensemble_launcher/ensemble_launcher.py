@@ -108,7 +108,8 @@ class EnsembleLauncher(Launcher):
             num, lst = int(jobs[i].hydra.job.num), " ".join(filter_overrides(job_overrides[i]))
             log.info(f"\t#{num} : {lst} (trained in an ensemble)")
         calls = [lambda i=i: self._run_job(jobs[i], ensemble_task(results[i])) for i in positions]
-        workers = worker_count(self.eval_workers, len(calls))
+        threads = [jobs[i].get("num_threads") for i in positions]
+        workers = worker_count(self.eval_workers, len(calls), threads)
         if workers > 1:
             log.info("[ensemble] %d jobs evaluated in %d processes", len(calls), workers)
         return dict(zip(positions, run_calls(calls, workers), strict=True))

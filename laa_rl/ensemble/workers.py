@@ -8,6 +8,10 @@ per-slot Python work that one process cannot batch across jobs without changing 
 episodes. So they run in ``workers`` processes side by side: forked from the launching
 process, they inherit the trained models and Hydra's state without pickling them; each
 returns its job's result (which must pickle: a ``JobReturn``, a metrics dict).
+
+A forked child must not enter the OpenMP thread pool its parent started (GNU OpenMP then
+hangs): each worker runs its calls with one torch thread (a job's ``num_threads`` set
+anew by its run still applies; the evaluations are per-slot work, not wide kernels).
 """
 
 from __future__ import annotations
@@ -17,6 +21,8 @@ import os
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any
+
+import torch
 
 #: the calls the forked workers run (set before the pool forks: a closure is inherited,
 #: never pickled)
@@ -43,9 +49,12 @@ def check_eval_workers(value: int | None) -> int | None:
     return value
 
 
-def worker_count(requested: int | None, jobs: int) -> int:
+def worker_count(requested: int | None, jobs: int, threads: Sequence[int | None] = ()) -> int:
     """How many processes evaluate ``jobs`` jobs: ``requested`` (``None``: one per
-    available core), at most one per job."""
+    available core), at most one per job; 1 when a job asks for more than one torch thread
+    (``threads``: the jobs' ``num_threads``), which a forked child cannot start safely."""
+    if any(t is not None and int(t) > 1 for t in threads):
+        return 1
     wanted = available_cores() if requested is None else requested
     return max(1, min(wanted, jobs))
 
@@ -59,7 +68,11 @@ def run_calls(calls: Sequence[Callable[[], Any]], workers: int) -> list[Any]:
     _PENDING[:] = list(calls)
     try:
         context = multiprocessing.get_context("fork")
-        with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+        pool = ProcessPoolExecutor(
+            max_workers=workers, mp_context=context, initializer=torch.set_num_threads,
+            initargs=(1,),
+        )  # fmt: skip
+        with pool:
             return list(pool.map(_run_pending, range(len(calls))))
     finally:
         _PENDING.clear()
