@@ -27,7 +27,8 @@ What is shared and what is each model's
   :func:`laa_rl.episodes.scaling_rollout`; with ``shared``, its envs of warm-ups batched
   over the models, :func:`shared_scaling`), its row of the replay memory
   (:class:`~laa_rl.ensemble.replay.StackedReplay`), its Adam moments (one Adam over the
-  stacked parameters: Adam is elementwise, so that is K Adams), its learning rate schedule
+  stacked parameters: Adam is elementwise, so that is K Adams; fused, :func:`fuse_optimizer`),
+  its learning rate schedule
   (the same function of the same step count for all), its random stream for the
   mini-batches (seeded as a lone run's global stream), its counters, gradient-norm clip,
   logger, checkpoint and snapshots.
@@ -70,12 +71,26 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict.nn import TensorDictSequential
 from torchrl.envs import EnvBase
-from torchrl.envs.utils import step_mdp
 from tqdm.auto import tqdm
 
+from laa_rl.ensemble.checkpoints import (
+    lone_optimizer_flags,
+    member_optimizer_state,
+    member_rng,
+    restore,
+    resume_points,
+)
+from laa_rl.ensemble.grouping import (
+    COLLECT_MODES,
+    Plan,
+    check_batchable,
+    group_seed,
+    make_plan,
+)
 from laa_rl.ensemble.replay import StackedReplay, StateDictOf
 from laa_rl.ensemble.stacked import StackedLAA, StackedOnlineLAA
-from laa_rl.episodes import SCALING_SEED_OFFSET, chunk_lengths, episode_plan, scaling_rollout
+from laa_rl.ensemble.steps import collect_separate, collect_shared, log_chunk, update
+from laa_rl.episodes import SCALING_SEED_OFFSET, scaling_rollout
 from laa_rl.estimators.laa import LAA
 from laa_rl.factories import (
     config_dict,
@@ -84,36 +99,22 @@ from laa_rl.factories import (
     make_optimizer,
     make_policy,
     make_run_env,
-    scheduled_lr,
-    set_lr,
     system_dims,
 )
 from laa_rl.losses import make_loss_fn
-from laa_rl.rng import rng_state, set_rng_state
 from laa_rl.settings import TrainSettings
 from laa_rl.storage.checkpoint import (
     CHECKPOINT_NAME,
-    PREVIOUS_NAME,
     CheckpointError,
-    apply_model,
-    load_checkpoint,
     make_payload,
-    resume_checkpoint,
     save_checkpoint,
 )
 from laa_rl.storage.rundir import trim_csv_logs
 from laa_rl.train import (
     Counters,
-    DivergedError,
-    NonFiniteLossError,
     TrainResult,
-    experiences,
     snapshot_path,
 )
-
-COLLECT_MODES = ("shared", "separate")
-#: the settings the models of one ensemble may differ in
-MEMBER_SETTINGS = ("network.p", "network.q", "seed")
 
 
 @dataclass
@@ -137,122 +138,6 @@ class Member:
     @property
     def alive(self) -> bool:
         return self.failure is None
-
-
-# --------------------------------------------------------------------------- grouping
-def batch_key(cfg: DictConfig) -> tuple:
-    """What must be equal for two jobs to train as one ensemble: the resolved config less
-    ``network.p``, ``network.q``, ``seed``, ``eval`` and ``hydra``; of the episode plans
-    (which the network's mean age can lengthen), the total slots and, unless ``chunk_len``
-    divides the episodes, their length (:class:`Plan`)."""
-    flat = config_dict(cfg)
-    flat.pop("hydra", None)
-    flat.pop("eval", None)
-    flat.pop("seed", None)
-    network = dict(flat.get("network", {}))
-    network.pop("p", None)
-    network.pop("q", None)
-    flat["network"] = network
-    return (repr(sorted(_flatten(flat).items())), _plan_key(cfg))
-
-
-def unbatchable_reason(cfg: DictConfig) -> str | None:
-    """Why a job cannot train in an ensemble (``None``: it can)."""
-    if not cfg.train.enabled:
-        return "it evaluates a checkpoint (train.enabled=false): nothing to train"
-    if cfg.train.replay != "transition":
-        return f"train.replay={cfg.train.replay!r}: the ensemble replays transitions only"
-    if cfg.train.init_from:
-        return "train.init_from is set: it starts from its own checkpoint"
-    mode = cfg.network.get("mode", "fixed")
-    if mode != "fixed":
-        return f"network.mode={mode!r}: the ensemble trains on fixed networks (each model its p, q)"
-    return None
-
-
-def check_batchable(cfgs: Sequence[DictConfig]) -> None:
-    """``ValueError`` naming the first job that cannot join the first one's ensemble."""
-    for i, cfg in enumerate(cfgs):
-        reason = unbatchable_reason(cfg)
-        if reason:
-            raise ValueError(f"job {i} cannot train in an ensemble: {reason}")
-        if batch_key(cfg) != batch_key(cfgs[0]):
-            diff = _differences(cfgs[0], cfg)
-            raise ValueError(
-                f"job {i} differs from job 0 in more than {', '.join(MEMBER_SETTINGS)}: "
-                f"{diff or 'its episode plan (the network mean age lengthens episodes)'}"
-            )
-
-
-def _differences(a: DictConfig, b: DictConfig) -> list[str]:
-    fa, fb = _flatten(config_dict(a)), _flatten(config_dict(b))
-    skip = set(MEMBER_SETTINGS)
-    return sorted(
-        k
-        for k in fa.keys() | fb.keys()
-        if fa.get(k) != fb.get(k) and k not in skip and not k.startswith(("hydra.", "eval."))
-    )
-
-
-def _flatten(value, prefix: str = "") -> dict:
-    if isinstance(value, dict):
-        out = {}
-        for k, v in value.items():
-            out.update(_flatten(v, f"{prefix}{k}."))
-        return out
-    return {prefix[:-1]: repr(value)}
-
-
-def group_seed(seeds: Sequence[int]) -> int:
-    """The shared collection's seed: one 62-bit draw of ``numpy.random.SeedSequence(seeds)``."""
-    state = np.random.SeedSequence([int(s) for s in seeds]).generate_state(1, dtype=np.uint64)
-    return int(state[0] >> np.uint64(2))
-
-
-# --------------------------------------------------------------------------- the loop
-@dataclass
-class Plan:
-    """The slots of an ensemble: each model's episodes (its lone run's plan) on one clock.
-
-    ``chunks``: the chunk lengths, in slots, every model collects in (its lone run's);
-    ``episode_lens[k]`` / ``rounds[k]``: model k's episodes. Every model has the same
-    ``total_slots``; where the episode lengths differ, ``chunk_len`` divides each of them, so
-    every model resets on a chunk boundary (its envs alone: a partial reset). A *sync
-    point* is a slot where every model ends a round: checkpoints are written there.
-    """
-
-    episode_lens: list[int]
-    rounds: list[int]
-    chunks: list[int]
-
-    @property
-    def total_slots(self) -> int:
-        return self.episode_lens[0] * self.rounds[0]
-
-    def resets(self, slot: int) -> list[bool]:
-        """Which models start an episode at ``slot``."""
-        return [slot % length == 0 for length in self.episode_lens]
-
-
-def make_plan(cfgs: Sequence[DictConfig]) -> Plan:
-    """The :class:`Plan` of configs that :func:`check_batchable` accepts."""
-    plans = [episode_plan(c.train, config_dict(c.network)) for c in cfgs]
-    lens, rounds = [p[0] for p in plans], [p[1] for p in plans]
-    chunk_len = int(cfgs[0].train.chunk_len)
-    if len(set(lens)) == 1:
-        chunks = list(chunk_lengths(lens[0], chunk_len)) * rounds[0]
-    else:
-        chunks = [chunk_len] * (lens[0] * rounds[0] // chunk_len)
-    return Plan(lens, rounds, chunks)
-
-
-def _plan_key(cfg: DictConfig) -> tuple:
-    """What of the episode plan must agree across an ensemble: the total slots and, unless
-    ``chunk_len`` divides the episodes, their length."""
-    train = TrainSettings.from_config(cfg.train)
-    length, rounds = episode_plan(train, config_dict(cfg.network))
-    aligned = length % train.chunk_len == 0
-    return (length * rounds, "chunk_len divides the episodes" if aligned else length)
 
 
 def train_ensemble(
@@ -402,7 +287,7 @@ class _Loop:
                 if len(self.replay) >= max(train.learning_starts, 1):
                     chunk_losses.append(self._update())
             pbar.update(self.n_envs * steps * self.k)
-            _log_chunk(members, self.clock, chunk_losses, len(self.replay))
+            log_chunk(members, self.clock, chunk_losses, len(self.replay))
             slot += steps
             self._end_of_chunk(slot)
         pbar.close()
@@ -412,7 +297,7 @@ class _Loop:
     def _resume_or_fit(self) -> bool:
         train, members = self.train, self.members
         resume = train.resume
-        found = _resume_points(members) if resume in ("auto", True) else [None] * self.k
+        found = resume_points(members) if resume in ("auto", True) else [None] * self.k
         pairs = list(zip(members, found, strict=True))
         if resume is True and any(f is None for f in found):
             missing = [str(m.run_dir / CHECKPOINT_NAME) for m, f in pairs if f is None]
@@ -433,9 +318,11 @@ class _Loop:
         self.stacked = StackedLAA([m.laa for m in members]).to(self.device)
         self.params = self.stacked.parameters_in_order()
         self.optimizer = make_optimizer(_Params(self.params), train)
+        self.lone_flags = lone_optimizer_flags(self.optimizer)  # before fusing it
+        fuse_optimizer(self.optimizer)
         self.replay = StackedReplay(self.k, train.buffer_size, self.device)
         if resumed:
-            _restore(found, members, self.stacked, self.optimizer, self.replay, self.env,
+            restore(found, members, self.stacked, self.optimizer, self.replay, self.env,
                      self.policy_stream, train)  # fmt: skip
             self.clock = _Clock(members[0].counters)
         for member in members:
@@ -461,16 +348,16 @@ class _Loop:
     def _collect(self, td, steps: int):
         with_state = self.train.replay_state == "stored"
         if self.env is None:
-            return _collect_separate(self.members, self.stacked, td, steps, with_state,
+            return collect_separate(self.members, self.stacked, td, steps, with_state,
                                      self.clock.segments)  # fmt: skip
-        return _collect_shared(self.online, self.env, td, steps, self.policy_stream, self.stacked,
+        return collect_shared(self.online, self.env, td, steps, self.policy_stream, self.stacked,
                                with_state, self.clock.segments, self.k, self.n_envs)  # fmt: skip
 
     # --- updates -----------------------------------------------------------------------
     def _update(self) -> torch.Tensor:
         train = self.train
         max_grad_norm = train.max_grad_norm
-        return _update(self.members, self.stacked, self.params, self.optimizer, self.replay,
+        return update(self.members, self.stacked, self.params, self.optimizer, self.replay,
                        self.template_loss, train.batch_size, train, self.clock,
                        self.total_updates, max_grad_norm)  # fmt: skip
 
@@ -499,17 +386,17 @@ class _Loop:
 
     def _checkpoint(self, k: int, member: Member) -> None:
         laa = self.stacked.to_laa(k, member.laa)
-        opt = StateDictOf(_member_optimizer_state(self.optimizer, k))
+        opt = StateDictOf(member_optimizer_state(self.optimizer, k, self.lone_flags))
         keep = self.train.save_buffer
         buffer = StateDictOf(self.replay.member_state_dict(k, self.train)) if keep else None
-        rng = _member_rng(member, self.env, self.policy_stream)
+        rng = member_rng(member, self.env, self.policy_stream)
         payload = make_payload(member.cfg, laa, opt, buffer, member.counters, rng,
                                save_buffer=keep)  # fmt: skip
         save_checkpoint(member.run_dir / CHECKPOINT_NAME, payload)
 
     def _snapshot(self, k: int, member: Member) -> None:
         laa = self.stacked.to_laa(k, member.laa)
-        opt = StateDictOf(_member_optimizer_state(self.optimizer, k))
+        opt = StateDictOf(member_optimizer_state(self.optimizer, k, self.lone_flags))
         path = snapshot_path(member.run_dir, member.counters.updates)
         path.parent.mkdir(parents=True, exist_ok=True)
         payload = make_payload(member.cfg, laa, opt, None, member.counters, {}, save_buffer=False)
@@ -536,6 +423,24 @@ class _Loop:
                 )
             )
         return results
+
+
+def fuse_optimizer(optimizer: torch.optim.Optimizer) -> bool:
+    """Run the stacked Adam (or AdamW) as torch's fused kernel where the config left the
+    implementation to torch: the same update as a lone run's per-tensor Adam to float
+    rounding (~1e-7), one kernel for all the tensors instead of a dozen ops on each
+    (about 4x faster a step on this CPU). Returns whether it did."""
+    if not isinstance(optimizer, torch.optim.Adam):
+        return False
+    groups = optimizer.param_groups
+    unset = all(not g.get("fused") and g.get("foreach") is None for g in groups)
+    if not unset or any(g.get("differentiable") or g.get("capturable") for g in groups):
+        return False
+    if any(p.device.type not in ("cpu", "cuda") for g in groups for p in g["params"]):
+        return False
+    for group in groups:
+        group["fused"], group["foreach"] = True, False
+    return True
 
 
 class _Params:
@@ -568,214 +473,3 @@ class _Clock:
     def to(self, counters: Counters) -> None:
         counters.frames, counters.updates = self.frames, self.updates
         counters.credit, counters.segments = self.credit, self.segments
-
-
-# --------------------------------------------------------------------------- collection
-def _collect_shared(online, env, td, steps, policy_stream, stacked, with_state, segments, k, n):
-    """One chunk on the shared env batch; experiences ``[K, N * steps]``."""
-    with torch.no_grad(), torch.random.fork_rng(devices=[]):
-        torch.set_rng_state(policy_stream.get_state())
-        rollout = env.rollout(
-            steps, online, tensordict=td, auto_reset=False, break_when_any_done=False
-        )
-        policy_stream.set_state(torch.get_rng_state())
-    data = experiences(stacked.template, rollout, segments, with_state=with_state)
-    data = data.reshape(k, n * steps)
-    data["traj"] = (segments + torch.arange(n)).repeat_interleave(steps).expand(k, -1).clone()
-    return data, step_mdp(rollout[..., -1])
-
-
-def _collect_separate(members, stacked, tds, steps, with_state, segments):
-    """One chunk on each model's own env stack, its controls from its own stream."""
-    parts, next_tds = [], []
-    for k, (member, td) in enumerate(zip(members, tds, strict=True)):
-        laa = stacked.to_laa(k, member.laa)
-        policy = TensorDictSequential(laa, make_policy(member.cfg.get("policy"), member.env))
-        with torch.no_grad(), torch.random.fork_rng(devices=[]):
-            torch.set_rng_state(member.generator.get_state())
-            rollout = member.env.rollout(
-                steps, policy, tensordict=td, auto_reset=False, break_when_any_done=False
-            )
-            member.generator.set_state(torch.get_rng_state())
-        parts.append(experiences(laa, rollout, segments, with_state=with_state))
-        next_tds.append(step_mdp(rollout[..., -1]))
-    return torch.stack(parts), next_tds
-
-
-# --------------------------------------------------------------------------- updates
-def _loss_check(member: Member, loss: float, update: int) -> DivergedError | None:
-    """The lone run's divergence test (``divergence.loss_factor`` x the model's first
-    loss, :func:`laa_rl.train.train`) for one model: its error, or None (the first loss
-    is recorded)."""
-    counters = member.counters
-    if counters.first_loss is None:
-        counters.first_loss = loss
-        return None
-    factor = OmegaConf.select(member.cfg, "divergence.loss_factor")
-    if factor is None or counters.first_loss <= 0 or loss <= factor * counters.first_loss:
-        return None
-    return DivergedError(
-        f"training diverged: loss {loss:.4g} at update {update} (round {counters.round}) is "
-        f"above divergence.loss_factor={factor:g} x the first update's loss "
-        f"{counters.first_loss:.4g}; stopped. Last good checkpoint kept: {_last_good(member)}. "
-        f"Lower train.lr (now {member.cfg.train.lr}), or clip the gradients "
-        "(train.max_grad_norm)"
-    )
-
-
-def _update(
-    members,
-    stacked,
-    params,
-    optimizer,
-    replay,
-    template_loss,
-    batch_size,
-    train,
-    clock,
-    total_updates,
-    max_grad_norm,
-):
-    """One batched gradient step of every alive model; returns the ``[K]`` losses."""
-    cells = replay.sample_indices([m.generator for m in members], batch_size)
-    losses = stacked.losses(lambda laa, b: template_loss(b), replay.gather(cells))
-    finite = torch.isfinite(losses).tolist()
-    values = losses.detach().tolist()
-    for k, member in enumerate(members):
-        if member.alive and not finite[k]:
-            member.failure = NonFiniteLossError(
-                f"non-finite loss {values[k]} at update {clock.updates + 1} "
-                f"(round {member.counters.round}); stopped. Last good checkpoint kept: "
-                f"{_last_good(member)}"
-            )
-        elif member.alive:
-            member.failure = _loss_check(member, values[k], clock.updates + 1)
-    alive = torch.tensor([m.alive for m in members], device=losses.device)
-    set_lr(optimizer, scheduled_lr(train, clock.updates, total_updates))
-    optimizer.zero_grad(set_to_none=True)
-    torch.where(alive, losses, torch.zeros_like(losses)).sum().backward()
-    for p in params:  # weight_hh is off the graph with zero LSTM state: its gradient is 0
-        if p.grad is None:
-            p.grad = torch.zeros_like(p)
-        else:
-            p.grad.masked_fill_(~alive.view(-1, *[1] * (p.dim() - 1)), 0.0)
-    if max_grad_norm is not None:
-        _clip_per_model(params, float(max_grad_norm))
-    optimizer.step()
-    clock.updates += 1
-    return losses.detach()
-
-
-def _clip_per_model(params, max_norm: float) -> None:
-    """``clip_grad_norm_`` of each model's own gradient (the stacked grads' row k)."""
-    norms = torch.stack([p.grad.flatten(1).pow(2).sum(1) for p in params]).sum(0).sqrt()
-    scale = (max_norm / (norms + 1e-6)).clamp(max=1.0)
-    for p in params:
-        p.grad.mul_(scale.view(-1, *[1] * (p.dim() - 1)))
-
-
-def _last_good(member: Member) -> str:
-    path = member.run_dir / CHECKPOINT_NAME
-    return str(path) if path.is_file() else "none written yet"
-
-
-def _log_chunk(members, clock, chunk_losses, buffer_len) -> None:
-    means = torch.stack(chunk_losses).mean(0).tolist() if chunk_losses else None
-    for k, member in enumerate(members):
-        if not member.alive:
-            continue
-        clock.to(member.counters)
-        if means is None:
-            continue
-        member.losses.append(float(means[k]))
-        if member.logger is not None:
-            member.logger.log_metrics(
-                {
-                    "train/loss": member.losses[-1],
-                    "train/updates": clock.updates,
-                    "train/buffer": buffer_len,
-                },
-                step=clock.frames,
-            )
-
-
-# --------------------------------------------------------------------------- checkpoints
-def _member_optimizer_state(optimizer: torch.optim.Optimizer, k: int) -> dict:
-    """Model ``k``'s rows of the stacked Adam state, as a lone run's Adam ``state_dict``."""
-    full = optimizer.state_dict()
-    state = {
-        i: {name: (v if name == "step" else v[k]).detach().clone().cpu() for name, v in s.items()}
-        for i, s in full["state"].items()
-    }
-    return {"state": state, "param_groups": full["param_groups"]}
-
-
-def _member_rng(member: Member, env, policy_stream) -> dict:
-    """The ``rng`` entry of model k's checkpoint: its streams as a lone run's globals."""
-    rng = rng_state(member.env if member.env is not None else env)
-    rng["python"], rng["numpy"] = member.python_state, member.numpy_state
-    rng["torch"] = member.generator.get_state()
-    if policy_stream is not None:
-        rng["ensemble"] = {"controls": policy_stream.get_state()}
-    return rng
-
-
-def _resume_points(members) -> list:
-    """Each model's ``(path, checkpoint)`` at one common slot (``None``: none at all)."""
-    found = [resume_checkpoint(m.run_dir) for m in members]
-    rounds = [f[1]["counters"]["frames"] for f in found if f is not None]
-    if not rounds or len(set(rounds)) == 1:
-        return found
-    target = min(rounds)
-    aligned = []
-    for member, point in zip(members, found, strict=True):
-        if point is not None and point[1]["counters"]["frames"] != target:
-            previous = member.run_dir / PREVIOUS_NAME
-            ckpt = load_checkpoint(previous) if previous.is_file() else None
-            if ckpt is None or ckpt["counters"]["frames"] != target:
-                raise CheckpointError(
-                    "the runs of this ensemble stopped at different points (frames "
-                    f"{sorted(set(rounds))}) and {member.run_dir} keeps no checkpoint at "
-                    f"{target} frames: train them alone"
-                )
-            point = (previous, ckpt)
-        aligned.append(point)
-    return aligned
-
-
-def _restore(found, members, stacked, optimizer, replay, env, policy_stream, train) -> None:
-    """Load every model's checkpoint into its slot (model, Adam rows, buffer row, streams)."""
-    opt_state = optimizer.state_dict()
-    stacked_state: dict[int, dict[str, list]] = {}
-    for k, ((path, ckpt), member) in enumerate(zip(found, members, strict=True)):
-        apply_model(ckpt, path, member.cfg, member.laa)
-        stacked.load_member(k, member.laa.state_dict())
-        for i, s in ckpt["optimizer"]["state"].items():
-            for name, v in s.items():
-                stacked_state.setdefault(int(i), {}).setdefault(name, []).append(v)
-        if ckpt.get("buffer") is not None:
-            replay.load_member(k, ckpt["buffer"], train)
-        rng = ckpt["rng"]
-        member.python_state, member.numpy_state = rng["python"], rng["numpy"]
-        member.generator.set_state(rng["torch"])
-        member.counters = Counters(**ckpt["counters"])
-        member.resumed = True
-        if member.env is not None:
-            member.env.reset()
-            set_rng_state(rng, member.env)
-    if env is not None:
-        env.reset()  # builds the lazily created generators, then restore them
-        set_rng_state(found[0][1]["rng"], env)
-        controls = found[0][1]["rng"].get("ensemble", {}).get("controls")
-        if controls is not None:
-            policy_stream.set_state(controls)
-    device = stacked.template.feature_scale.device
-    state = {}
-    for i, entries in stacked_state.items():
-        state[i] = {
-            name: (values[0] if name == "step" else torch.stack(values).to(device))
-            for name, values in entries.items()
-        }
-    optimizer.load_state_dict({"state": state, "param_groups": opt_state["param_groups"]})
-    for group in optimizer.param_groups:
-        group.update(lr=train.lr, weight_decay=train.weight_decay)
