@@ -15,7 +15,6 @@ from omegaconf import OmegaConf
 
 from laa_rl import keys
 from laa_rl.envs import make_env
-from laa_rl.episodes import SCALING_SEED_OFFSET
 from laa_rl.factories import baseline_names, make_laa, make_run_env
 from laa_rl.network import average_age
 from laa_rl.runs import jobs
@@ -27,6 +26,7 @@ from laa_rl.runs.validate import (
     integer,
     validate_config,
 )
+from laa_rl.settings import SCALING_SEED_OFFSET
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF = str(ROOT / "conf")

@@ -8,7 +8,6 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 import torch
-from omegaconf import OmegaConf
 from tensordict.nn import TensorDictSequential
 from torchrl.envs.utils import step_mdp
 
@@ -60,7 +59,7 @@ def _loss_check(member: Member, loss: float, update: int) -> DivergedError | Non
     if counters.first_loss is None:
         counters.first_loss = loss
         return None
-    factor = OmegaConf.select(member.cfg, "divergence.loss_factor")
+    factor = member.loss_factor
     if factor is None or counters.first_loss <= 0 or loss <= factor * counters.first_loss:
         return None
     return DivergedError(

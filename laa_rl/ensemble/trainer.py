@@ -64,6 +64,7 @@ import random
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -90,7 +91,7 @@ from laa_rl.ensemble.grouping import (
 from laa_rl.ensemble.replay import StackedReplay, StateDictOf
 from laa_rl.ensemble.stacked import StackedLAA, StackedOnlineLAA
 from laa_rl.ensemble.steps import collect_separate, collect_shared, log_chunk, update
-from laa_rl.episodes import SCALING_SEED_OFFSET, scaling_rollout
+from laa_rl.episodes import scaling_rollout
 from laa_rl.estimators.laa import LAA
 from laa_rl.factories import (
     config_dict,
@@ -102,7 +103,7 @@ from laa_rl.factories import (
     system_dims,
 )
 from laa_rl.losses import make_loss_fn
-from laa_rl.settings import TrainSettings
+from laa_rl.settings import SCALING_SEED_OFFSET, DivergenceSettings, TrainSettings
 from laa_rl.storage.checkpoint import (
     CHECKPOINT_NAME,
     CheckpointError,
@@ -138,6 +139,11 @@ class Member:
     @property
     def alive(self) -> bool:
         return self.failure is None
+
+    @cached_property
+    def loss_factor(self) -> float | None:
+        """Its config's ``divergence.loss_factor`` (``DivergenceSettings``), read once."""
+        return DivergenceSettings.from_config(self.cfg.get("divergence")).loss_factor
 
 
 def train_ensemble(

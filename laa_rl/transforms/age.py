@@ -35,6 +35,7 @@ from torchrl.envs.transforms import Transform
 
 from laa_rl import keys
 from laa_rl.checks import check_choice, check_finite_positive, check_int, check_seed
+from laa_rl.keys import NOISY_AGE_MODELS
 from laa_rl.network.seeding import (
     clone_generator,
     seed_from_global_rng,
@@ -60,9 +61,9 @@ from laa_rl.transforms.layout import (
     measurement_layout,
     split_index,
 )
-from laa_rl.transforms.noisy_age import NOISY_AGE_MODELS, NoiseFactors, noise_block_slots
+from laa_rl.transforms.noisy_age import NoiseFactors, noise_block_slots
 
-__all__ = ["NOISY_AGE_MODELS", "AgeTransform", "noise_block_slots"]
+__all__ = ["AgeTransform", "noise_block_slots"]
 
 ORDER_HINT = (
     "AgeTransform reads what NetworkTransform writes: put NetworkTransform before "

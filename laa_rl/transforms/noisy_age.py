@@ -24,8 +24,6 @@ from __future__ import annotations
 
 import torch
 
-from laa_rl.keys import NOISY_AGE_MODELS as NOISY_AGE_MODELS  # written once, in keys
-
 #: about how many noise draws one block makes (see :func:`noise_block_slots`)
 NOISE_BLOCK_NUMBERS = 16384
 #: the most slots one block of noise draws serves
