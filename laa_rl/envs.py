@@ -17,7 +17,17 @@ from typing import Any
 
 import numpy as np
 import torch
-from torchrl.envs import Compose, EnvBase, InitTracker, StepCounter, Transform, TransformedEnv
+from hydra.utils import get_object, instantiate
+from torchrl.envs import (
+    Compose,
+    EnvBase,
+    InitTracker,
+    ParallelEnv,
+    SerialEnv,
+    StepCounter,
+    Transform,
+    TransformedEnv,
+)
 
 from laa_rl import keys
 from laa_rl.checks import check_choice, check_flag, closest
@@ -213,8 +223,6 @@ def system_kwargs(system: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def _resolve(target: str) -> Callable[..., Any]:
-    from hydra.utils import get_object
-
     try:
         factory = get_object(target)
     except Exception as err:  # ImportError, AttributeError, ValueError: all "not found"
@@ -244,8 +252,6 @@ def _runtime_args(factory: Callable[..., Any], runtime: Mapping[str, Any]) -> di
 
 def _instantiate_values(kwargs: Mapping[str, Any]) -> dict[str, Any]:
     """The kwargs with each nested ``_target_`` mapping built (Hydra ``instantiate``)."""
-    from hydra.utils import instantiate
-
     return {
         k: instantiate(v) if isinstance(v, Mapping) and "_target_" in v else v
         for k, v in kwargs.items()
@@ -317,8 +323,6 @@ def _batch(
     system: Mapping[str, Any], factory: Callable, target: str, kwargs: dict, runtime: dict
 ) -> EnvBase:
     """``num_envs`` copies of an unbatched env in TorchRL's SerialEnv / ParallelEnv."""
-    from torchrl.envs import ParallelEnv, SerialEnv
-
     batching = system.get("batching") or "serial"
     check_choice("system.batching", batching, BATCHINGS)
     single = {**runtime, "num_envs": 1, "batch_size": (), "seed": None}
@@ -414,8 +418,6 @@ def network_model(model: Mapping[str, Any] | NetworkModel | None) -> NetworkMode
             f"network.model must be a mapping with a _target_ (conf/network/model/*.yaml) or "
             f"null, got {model!r}"
         )
-    from hydra.utils import instantiate
-
     try:
         built = instantiate(dict(model), _convert_="all")
     except Exception as err:  # Hydra wraps the model's ValueError: show the model's message

@@ -16,15 +16,23 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from hydra.utils import get_object, instantiate
 from omegaconf import DictConfig, OmegaConf
 from tensordict.nn import TensorDictModuleBase
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler, SliceSampler
 from torchrl.envs import EnvBase, TransformedEnv
+from torchrl.envs.utils import RandomPolicy
+from torchrl.record.loggers import get_logger
 
 from laa_rl import keys
 from laa_rl.checks import check_flag, check_integer
+from laa_rl.envs import SYSTEM_DEFAULTS, make_env, system_kwargs, system_name
+from laa_rl.estimators.extrapolation import ExtrapolationEstimator
+from laa_rl.estimators.kalman import KalmanFilterEstimator
 from laa_rl.estimators.laa import LAA
+from laa_rl.estimators.simple import HoldEstimator
+from laa_rl.estimators.ukf import UKFEstimator
 from laa_rl.settings import LoggerSettings, TrainSettings, carries_lstm_state, eval_settings
 
 
@@ -40,8 +48,6 @@ def make_run_env(cfg: DictConfig, *, num_envs: int, seed: int) -> EnvBase:
     """The config's env stack (``laa_rl.envs.make_env`` of its ``system``, ``network`` and
     ``age``), batched over ``num_envs`` and seeded ``seed``: every env of a run (the training
     rounds, the scale warm-up, the evaluation, the config checks, a checkpoint's dims)."""
-    from laa_rl.envs import make_env
-
     return make_env(
         config_dict(cfg.system),
         config_dict(cfg.network),
@@ -87,8 +93,6 @@ def make_laa(cfg: DictConfig, measurement_dim: int, target_dim: int) -> LAA:
     key is an error. A checkpoint's stored config written before ``estimator._target_``
     gets :data:`PRE_TARGET_ESTIMATOR`.
     """
-    from hydra.utils import instantiate
-
     spec = {k: v for k, v in config_dict(cfg.estimator).items() if k != "name"}
     target = spec.setdefault("_target_", PRE_TARGET_ESTIMATOR)
     if not isinstance(target, str) or not target:
@@ -142,7 +146,6 @@ def make_policy(policy_cfg: Any, env: EnvBase) -> Callable[[Any], Any]:
     ``tensordict -> tensordict`` that writes the env's action: any TorchRL policy module,
     e.g. one loaded by :func:`load_policy` (``conf/policy/checkpoint.yaml``).
     """
-    from torchrl.envs.utils import RandomPolicy
 
     options = config_dict(policy_cfg)
     if not options:
@@ -150,8 +153,6 @@ def make_policy(policy_cfg: Any, env: EnvBase) -> Callable[[Any], Any]:
     target = options.pop("_target_", None)
     if not isinstance(target, str) or not target:
         raise ValueError(f"policy._target_={target!r} must name a callable returning a policy")
-    from hydra.utils import get_object
-
     try:
         factory = get_object(target)
     except Exception as err:
@@ -247,8 +248,6 @@ def make_optimizer(model: torch.nn.Module, train: TrainSettings | Mapping) -> to
     """``train.optimizer`` (a ``_partial_`` ``_target_``, by default ``torch.optim.Adam``:
     Adam with the paper's coupled L2 weight decay) completed with the model's parameters,
     ``lr=train.lr`` and ``weight_decay=train.weight_decay``."""
-    from hydra.utils import instantiate
-
     train = TrainSettings.from_config(train)
     target = train.optimizer["_target_"]
     try:
@@ -285,8 +284,6 @@ def set_lr(optimizer: torch.optim.Optimizer, lr: float) -> None:
 
 def make_logger(cfg: DictConfig, run_dir: Path):
     """A ``torchrl.record.loggers`` logger (``logger.backend``: csv, tensorboard, wandb, none)."""
-    from torchrl.record.loggers import get_logger
-
     settings = LoggerSettings.from_config(cfg.logger)
     if not settings.enabled:
         return None
@@ -298,56 +295,39 @@ def make_logger(cfg: DictConfig, run_dir: Path):
 
 # --------------------------------------------------------------------------- baselines
 def _hold(system: Mapping, dims: tuple[int, int], age_key: str, out_key: str):
-    from laa_rl.estimators.simple import HoldEstimator
-
     return HoldEstimator(dims[1], dims[0], age_key=age_key, out_key=out_key)
 
 
 def _extrapolation(system: Mapping, dims: tuple[int, int], age_key: str, out_key: str):
     """Dead reckoning of any system: the last two fresh packets' rate, extrapolated over the
     age (:class:`~laa_rl.estimators.ExtrapolationEstimator`), angles wrapped."""
-    from laa_rl.estimators.extrapolation import ExtrapolationEstimator
-
     angles = [int(i) for i in (system.get("angle_components") or [])]
     return ExtrapolationEstimator(
         dims[1], dims[0], angle_components=angles, age_key=age_key, out_key=out_key
     )
 
 
-def _kalman_cls():
-    from laa_rl.estimators.kalman import KalmanFilterEstimator
-
-    return KalmanFilterEstimator
-
-
-def _ukf_cls():
-    from laa_rl.estimators.ukf import UKFEstimator
-
-    return UKFEstimator
-
-
-def _model_filter(name: str, system_name: str, estimator_cls: Callable, control_model: str):
-    """The factory of a model-based filter of ``system_name``, built with that system's
-    ``env`` block (its physical parameters, as ``params=``) and ``control_model``."""
+def _model_filter(name: str, expected: str, estimator_cls: Callable, control_model: str):
+    """The factory of a model-based filter of the system ``expected``, built with that
+    system's ``env`` block (its physical parameters, as ``params=``) and ``control_model``."""
 
     def make(system: Mapping, dims: tuple[int, int], age_key: str, out_key: str):
-        from laa_rl.envs import system_kwargs
-        from laa_rl.envs import system_name as name_of
-
-        if name_of(system) != system_name:
-            raise ValueError(f"{name} needs system {system_name}, got {name_of(system)!r}")
+        if system_name(system) != expected:
+            raise ValueError(f"{name} needs system {expected}, got {system_name(system)!r}")
         params = system_kwargs(system)
-        return estimator_cls()(control_model, age_key=age_key, out_key=out_key, params=params)
+        return estimator_cls(control_model, age_key=age_key, out_key=out_key, params=params)
 
     return make
 
 
 def _kalman(control_model: str):
-    return _model_filter(f"kalman_{control_model}", "linear_vehicle", _kalman_cls, control_model)
+    return _model_filter(
+        f"kalman_{control_model}", "linear_vehicle", KalmanFilterEstimator, control_model
+    )
 
 
 def _ukf(control_model: str):
-    return _model_filter(f"ukf_{control_model}", "cartpole", _ukf_cls, control_model)
+    return _model_filter(f"ukf_{control_model}", "cartpole", UKFEstimator, control_model)
 
 
 #: baseline name -> factory(system_cfg, (measurement_dim, target_dim), age_key, out_key)
@@ -386,21 +366,17 @@ def system_model(system: Mapping) -> tuple[str | None, dict[str, Any]]:
     ``_target_`` itself is the object passed as ``model=``), else its
     ``env`` block (the paper's systems: the physical parameters their filters share with the
     env), else none: ``("model" | "env" | None, mapping)``."""
-    from hydra.utils import instantiate
-
     if isinstance(system.get("model"), Mapping):
         model = dict(system["model"])
         if "_target_" in model:  # the model as one object (a filter's ``model=``)
-            return "model", {"model": _instantiated("system.model", model, instantiate)}
-        return "model", {
-            k: _instantiated(f"system.model.{k}", v, instantiate) for k, v in model.items()
-        }
+            return "model", {"model": _instantiated("system.model", model)}
+        return "model", {k: _instantiated(f"system.model.{k}", v) for k, v in model.items()}
     if isinstance(system.get("env"), Mapping):
         return "env", dict(system["env"])
     return None, {}
 
 
-def _instantiated(setting: str, value: Any, instantiate: Callable) -> Any:
+def _instantiated(setting: str, value: Any) -> Any:
     """``value``, or the object it names when it is a mapping with a ``_target_``."""
     if not (isinstance(value, Mapping) and "_target_" in value):
         return value
@@ -418,8 +394,6 @@ def _target_baseline(entry: Mapping, system: Mapping, dims: tuple[int, int], age
     a ``**kwargs``); an ``env`` block as ``params=`` when the signature takes ``params`` (the
     filters of the paper's systems), else by name as a ``model`` mapping. A key the entry
     gives itself is never overridden."""
-    from hydra.utils import instantiate
-
     options = {k: v for k, v in entry.items() if k != "name"}
     label = baseline_label(entry)
     try:
@@ -473,8 +447,6 @@ def baseline_names(cfg) -> list[BaselineEntry]:
     control). An entry is a name of :data:`BASELINES` or a ``_target_`` mapping
     (:func:`make_baseline`), e.g. ``{_target_: laa_rl.estimators.UKFEstimator, _partial_:
     true, control_model: held}``, completed with the keys and the system's model."""
-    from laa_rl.envs import SYSTEM_DEFAULTS, system_name
-
     name = system_name(cfg.system)
     chosen = eval_settings(cfg).baselines
     if chosen is not None:

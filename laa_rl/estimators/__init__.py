@@ -10,15 +10,14 @@ under ``f"{out_key}_<name>"`` with primers), so one evaluation loop runs them al
   as torch callables (the cartpole by default; known / held controls).
 * :class:`HoldEstimator`, :class:`DeadReckoningEstimator` -- model-free floors;
   :class:`ExtrapolationEstimator` -- dead reckoning of any system (finite differences).
-* ``LAA`` -- the paper's LSTM estimator (``laa_rl.estimators.laa``), imported lazily.
+* ``LAA`` -- the paper's LSTM estimator (``laa_rl.estimators.laa``).
 """
 
 from __future__ import annotations
 
-from typing import Any
-
 from laa_rl.estimators.extrapolation import ExtrapolationEstimator
 from laa_rl.estimators.kalman import KalmanFilterEstimator
+from laa_rl.estimators.laa import LAA
 from laa_rl.estimators.simple import DeadReckoningEstimator, HoldEstimator
 from laa_rl.estimators.ukf import UKFEstimator
 
@@ -30,12 +29,3 @@ __all__ = [
     "KalmanFilterEstimator",
     "UKFEstimator",
 ]
-
-
-def __getattr__(name: str) -> Any:
-    """Import ``LAA`` (and its torch.nn dependencies) only when asked for."""
-    if name == "LAA":
-        from laa_rl.estimators.laa import LAA
-
-        return LAA
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -18,6 +18,7 @@ from typing import Any
 from omegaconf import OmegaConf
 
 from laa_rl import keys
+from laa_rl.envs import system_dt
 from laa_rl.factories import BASELINES, make_baseline, make_laa
 from laa_rl.online.error_table import ERROR_FILE_NAME, read_error_file
 from laa_rl.storage.checkpoint import (
@@ -95,8 +96,6 @@ def slot_seconds(system: Mapping) -> float:
     """The system's slot length in seconds (:func:`laa_rl.envs.system_dt`); a
     ``ValueError`` for a system whose config gives none (the online estimator turns
     seconds into slots with it)."""
-    from laa_rl.envs import system_dt
-
     dt = system_dt(system)
     if dt is None:
         raise ValueError(

@@ -38,7 +38,7 @@ from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf, open_dict
 
 from laa_rl.checks import check_flag, check_integer, check_probability, closest
-from laa_rl.envs import make_env, make_network, make_system
+from laa_rl.envs import make_env, make_network, make_system, system_defaults, system_name
 from laa_rl.episodes import episode_plan
 from laa_rl.factories import (
     baseline_names,
@@ -298,8 +298,6 @@ def _check_policy(cfg: DictConfig, system: Mapping) -> None:
 
 
 def _system_label(system: Mapping) -> str:
-    from laa_rl.envs import system_name
-
     try:
         return system_name(system)
     except ValueError:
@@ -312,8 +310,6 @@ def complete_system_config(cfg: DictConfig, target_dim: int) -> None:
     gets its name, components, no angle or invariant components, the hold and extrapolation
     baselines), so every part of the run reads one complete section and
     ``.hydra/config.yaml`` records it."""
-    from laa_rl.envs import system_defaults
-
     missing = system_defaults(OmegaConf.to_container(cfg.system, resolve=True), target_dim)
     if missing:
         with open_dict(cfg.system):

@@ -130,7 +130,7 @@ class RunLock:
     def acquire(self) -> None:
         """Take the lock, or raise :class:`RunDirectoryBusyError`."""
         try:
-            import fcntl
+            import fcntl  # lazy: POSIX only; elsewhere the run is not locked
         except ImportError:  # not a POSIX system
             log.warning("cannot lock %s on this platform: the run is not protected", self.path)
             return
