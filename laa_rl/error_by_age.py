@@ -22,7 +22,6 @@ import torch
 from omegaconf import OmegaConf
 
 from laa_rl import keys
-from laa_rl.envs import system_dt
 from laa_rl.factories import (
     baseline_names,
     eval_estimators,
@@ -37,6 +36,7 @@ from laa_rl.online.error_table import (
     write_error_file,
 )
 from laa_rl.settings import eval_settings
+from laa_rl.systems.config import system_dt
 
 #: added to ``seed + eval.seed_offset``: the error episodes are not the scored ones
 ERROR_SEED_OFFSET = 7919

@@ -27,13 +27,14 @@ from torchrl.record.loggers import get_logger
 
 from laa_rl import keys
 from laa_rl.checks import check_flag, check_integer
-from laa_rl.envs import SYSTEM_DEFAULTS, make_env, system_kwargs, system_name
+from laa_rl.envs import make_env
 from laa_rl.estimators.extrapolation import ExtrapolationEstimator
 from laa_rl.estimators.kalman import KalmanFilterEstimator
 from laa_rl.estimators.laa import LAA
 from laa_rl.estimators.simple import HoldEstimator
 from laa_rl.estimators.ukf import UKFEstimator
 from laa_rl.settings import LoggerSettings, TrainSettings, carries_lstm_state, eval_settings
+from laa_rl.systems.config import SYSTEM_DEFAULTS, system_kwargs, system_name
 
 
 def config_dict(cfg: Any) -> dict:

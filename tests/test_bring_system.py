@@ -16,8 +16,9 @@ import torch
 from omegaconf import OmegaConf
 from torchrl.envs.utils import RandomPolicy
 
-from laa_rl.envs import make_env, make_system
+from laa_rl.envs import make_env
 from laa_rl.factories import system_dims
+from laa_rl.systems.config import make_system
 
 ROOT = Path(__file__).resolve().parents[1]
 FIXED = {"mode": "fixed", "p": 0.5, "q": 0.8}
@@ -301,8 +302,8 @@ def test_a_partial_filter_target_is_completed_with_the_keys_and_the_systems_mode
 
 
 def test_a_checkpoint_config_from_before_system_targets_resumes_as_the_same_model():
-    from laa_rl.envs import with_system_target
     from laa_rl.storage.rundir import changed_settings
+    from laa_rl.systems.config import with_system_target
 
     cfg = _compose()
     old = OmegaConf.to_container(cfg, resolve=True)

@@ -18,7 +18,6 @@ from typing import Any
 from omegaconf import OmegaConf
 
 from laa_rl import keys
-from laa_rl.envs import system_dt
 from laa_rl.factories import BASELINES, make_baseline, make_laa
 from laa_rl.online.error_table import ERROR_FILE_NAME, read_error_file
 from laa_rl.storage.checkpoint import (
@@ -27,6 +26,7 @@ from laa_rl.storage.checkpoint import (
     checkpoint_file,
     load_checkpoint,
 )
+from laa_rl.systems.config import system_dt
 
 #: where the reference index lives, relative to the repository root
 MODELS_INDEX = Path("outputs") / "reference" / "models.json"
@@ -93,7 +93,7 @@ def estimator_from_checkpoint(
 
 
 def slot_seconds(system: Mapping) -> float:
-    """The system's slot length in seconds (:func:`laa_rl.envs.system_dt`); a
+    """The system's slot length in seconds (:func:`laa_rl.systems.config.system_dt`); a
     ``ValueError`` for a system whose config gives none (the online estimator turns
     seconds into slots with it)."""
     dt = system_dt(system)

@@ -45,7 +45,6 @@ import torch
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from omegaconf import DictConfig, OmegaConf
 
-from laa_rl.envs import with_system_target
 from laa_rl.error_by_age import write_error_by_age
 from laa_rl.evaluate import config_for_checkpoint, evaluate_config
 from laa_rl.factories import PRE_TARGET_ESTIMATOR, make_laa, make_run_env, system_dims
@@ -74,6 +73,7 @@ from laa_rl.storage.rundir import (
     set_aside_previous_run,
     write_json,
 )
+from laa_rl.systems.config import with_system_target
 from laa_rl.train import DivergedError, TrainResult, train
 
 log = logging.getLogger(__name__)
@@ -312,7 +312,7 @@ def rerun_changes(cfg: DictConfig, run_dir: Path) -> list:
 
 def backfill_stored_config(stored: Mapping) -> dict:
     """A checkpoint's stored config as the current config spells what it ran with: a
-    system of a name gets its ``_target_`` (:func:`laa_rl.envs.with_system_target`), and
+    system of a name gets its ``_target_`` (:func:`laa_rl.systems.config.with_system_target`), and
     each entry of :data:`STORED_CONFIG_BACKFILL` it lacks is added."""
     stored = dict(stored)
     if isinstance(stored.get("system"), Mapping):  # a checkpoint from before system targets

@@ -38,7 +38,7 @@ from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf, open_dict
 
 from laa_rl.checks import check_flag, check_integer, check_probability, closest
-from laa_rl.envs import make_env, make_network, make_system, system_defaults, system_name
+from laa_rl.envs import make_env, make_network
 from laa_rl.episodes import episode_plan
 from laa_rl.factories import (
     baseline_names,
@@ -64,6 +64,7 @@ from laa_rl.settings import (
     eval_settings,
 )
 from laa_rl.settings import colliding_seed_offsets as colliding_seed_offsets  # the rule's home
+from laa_rl.systems.config import make_system, system_defaults, system_name
 
 #: every setting that is a flag (the optional ones of network and age too); ``train.resume``
 #: is ``auto`` or a flag
@@ -306,7 +307,7 @@ def _system_label(system: Mapping) -> str:
 
 def complete_system_config(cfg: DictConfig, target_dim: int) -> None:
     """Put the laa-rl keys the system config leaves out into ``cfg.system``, in place, with
-    their defaults (:func:`laa_rl.envs.system_defaults`: a config of only a ``_target_``
+    their defaults (:func:`laa_rl.systems.config.system_defaults`: a config of only a ``_target_``
     gets its name, components, no angle or invariant components, the hold and extrapolation
     baselines), so every part of the run reads one complete section and
     ``.hydra/config.yaml`` records it."""

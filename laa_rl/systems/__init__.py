@@ -15,6 +15,7 @@ use live beside the envs: :func:`laa_rl.systems.linear_vehicle.transition_matric
 Any other TorchRL env is a system too (docs/systems.md): :class:`ObservedSystemEnv` gives it
 the measurement ``y(t) = [observation(t), u(t-1)]``, and
 :func:`laa_rl.systems.gym.gym_system` makes a gymnasium id one (``conf/system/gym.yaml``).
+A config's system mapping becomes one in :mod:`laa_rl.systems.config` (``make_system``).
 """
 
 from laa_rl.systems.cartpole import CartpoleEnv, cartpole_step
