@@ -22,13 +22,8 @@ import torch
 from omegaconf import OmegaConf
 
 from laa_rl import keys
-from laa_rl.factories import (
-    baseline_names,
-    eval_estimators,
-    make_policy,
-    make_run_env,
-    system_dims,
-)
+from laa_rl.baselines import baseline_names, eval_estimators
+from laa_rl.factories import make_policy, make_run_env, system_dims
 from laa_rl.online.error_table import (
     ERROR_FILE_NAME,
     ErrorByAge,

@@ -2,7 +2,7 @@
 
 The scoring engine (one batched rollout, every estimator over the recorded sequence, the
 RMSE and its interval) is :mod:`laa_rl.scoring`; the baselines are built by
-:mod:`laa_rl.factories` (``BASELINES``, ``make_baseline``, ``eval_estimators``); a metrics
+:mod:`laa_rl.baselines` (``BASELINES``, ``make_baseline``, ``eval_estimators``); a metrics
 dict prints as a table with :func:`laa_rl.figures.metrics_table.table_from_metrics`. Import each
 name from its own module.
 
@@ -40,13 +40,8 @@ import torch
 from omegaconf import OmegaConf
 from tensordict.nn import TensorDictModuleBase
 
-from laa_rl.factories import (
-    baseline_names,
-    eval_estimators,
-    make_policy,
-    make_run_env,
-    system_dims,
-)
+from laa_rl.baselines import baseline_names, eval_estimators
+from laa_rl.factories import make_policy, make_run_env, system_dims
 from laa_rl.scoring import (
     EstimatorScore,
     evaluate,

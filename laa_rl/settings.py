@@ -320,7 +320,7 @@ class EvalSettings:
     Built with :meth:`from_config` (or :func:`eval_settings` of a whole config): the
     integers come out as ints, ``age_keys`` as a tuple, ``networks`` as a tuple of plain
     dicts (``None``: the training network), ``baselines`` as a plain container (its entries
-    are checked against the system by :func:`laa_rl.factories.baseline_names`). ``seed``,
+    are checked against the system by :func:`laa_rl.baselines.baseline_names`). ``seed``,
     the run's, only words the error of a colliding ``seed_offset``.
     """
 

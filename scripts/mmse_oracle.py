@@ -239,7 +239,8 @@ def error_by_age(cfg, laa, network: dict, entry: dict) -> dict[str, list[tuple]]
     alike), so the totals equal the scored ones."""
     from omegaconf import OmegaConf
 
-    from laa_rl.factories import eval_estimators, make_policy, make_run_env, system_dims
+    from laa_rl.baselines import eval_estimators
+    from laa_rl.factories import make_policy, make_run_env, system_dims
     from laa_rl.settings import eval_settings
 
     budget = eval_settings(cfg)

@@ -284,7 +284,7 @@ def test_an_estimator_target_that_builds_no_laa_is_refused_naming_it(target, exp
 
 def test_a_partial_filter_target_is_completed_with_the_keys_and_the_systems_model():
     """The issue's own example: the UKF with held control as a _target_ equals ukf_held."""
-    from laa_rl.factories import make_baseline
+    from laa_rl.baselines import make_baseline
 
     system = OmegaConf.to_container(OmegaConf.load(ROOT / "conf" / "system" / "cartpole.yaml"))
     system["env"]["mass_cart"] = 3.0  # the model must follow the system's own parameters

@@ -15,11 +15,11 @@ import laa_rl.episodes as episodes_mod
 import laa_rl.evaluate as evaluate_mod
 import laa_rl.train as train_mod
 from laa_rl import keys
+from laa_rl.baselines import baseline_names
 from laa_rl.envs import make_env
 from laa_rl.estimators.laa import LAA
 from laa_rl.estimators.simple import DeadReckoningEstimator, HoldEstimator
 from laa_rl.evaluate import config_for_checkpoint, evaluate_config
-from laa_rl.factories import baseline_names
 from laa_rl.scoring import Z95, evaluate, score
 
 CONF = str(Path(__file__).resolve().parents[1] / "conf")

@@ -198,8 +198,8 @@ def test_both_filters_read_and_write_custom_nested_keys(make):
 def test_a_systems_model_completes_a_filter_target():
     """A system's ``model:`` as one ``_target_`` object, or as a mapping of the filter's
     arguments (a ``transition`` instantiated), completes ``{_target_: UKFEstimator}``."""
+    from laa_rl.baselines import make_baseline
     from laa_rl.estimators.filtering.cartpole_unscented import CartpoleModel
-    from laa_rl.factories import make_baseline
 
     entry = {"_target_": "laa_rl.estimators.UKFEstimator", "_partial_": True}
     target = "laa_rl.estimators.filtering.cartpole_unscented.CartpoleModel"

@@ -134,7 +134,7 @@ def test_the_pendulum_config_scores_against_its_held_torque_ukf():
 
     from hydra import compose, initialize_config_dir
 
-    from laa_rl.factories import baseline_label, baseline_names, make_baseline
+    from laa_rl.baselines import baseline_label, baseline_names, make_baseline
 
     conf = Path(__file__).resolve().parents[1] / "conf"
     with initialize_config_dir(str(conf), version_base="1.3"):

@@ -14,8 +14,8 @@ import pytest
 import torch
 from _online_replay import replay, rollout
 
+from laa_rl.baselines import make_baseline
 from laa_rl.estimators import LAA, HoldEstimator, KalmanFilterEstimator
-from laa_rl.factories import make_baseline
 from laa_rl.online import ClockSkewWarning, OnlineEstimator
 from laa_rl.online.cores import CellCore
 from laa_rl.online.fused import TORCH_FROM, FusedLAACell

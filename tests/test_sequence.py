@@ -11,10 +11,10 @@ import torch
 from _driver import drive, drive_sequence, simulate_network
 from tensordict import TensorDict
 
+from laa_rl.baselines import make_baseline
 from laa_rl.envs import make_env
 from laa_rl.estimators import KalmanFilterEstimator, UKFEstimator
 from laa_rl.estimators.packet_events import packet_events
-from laa_rl.factories import make_baseline
 from laa_rl.scoring import evaluate
 
 

@@ -14,8 +14,9 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
 from laa_rl import keys
+from laa_rl.baselines import baseline_names
 from laa_rl.envs import make_env
-from laa_rl.factories import baseline_names, make_laa, make_run_env
+from laa_rl.factories import make_laa, make_run_env
 from laa_rl.network import average_age
 from laa_rl.runs import jobs
 from laa_rl.runs.validate import (

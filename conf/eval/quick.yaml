@@ -4,7 +4,7 @@
 num_episodes: 32
 episode_len: 1000
 seed_offset: 1000        # eval env seed = seed + seed_offset (held-out episodes)
-# names in laa_rl.factories.BASELINES: a list, or {system name: list}; null: system.baselines
+# names in laa_rl.baselines.BASELINES: a list, or {system name: list}; null: system.baselines
 # (system.baselines_known_control with age.known_control=true)
 baselines: null
 age_keys: [age]          # evaluate with the true age and/or noisy_age (each estimator per key)

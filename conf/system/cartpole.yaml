@@ -13,7 +13,7 @@ env:
 components: [theta, theta_dot, x_dot]   # rad (unwrapped), rad/s, m/s
 angle_components: [0]
 invariant_components: []
-baselines: [hold, ukf_held]         # compared in the eval (laa_rl.factories.BASELINES)
+baselines: [hold, ukf_held]         # compared in the eval (laa_rl.baselines.BASELINES)
 baselines_known_control: [hold, ukf_known]  # ... with age.known_control=true
 # slots: the shortest training episode (train.episode_len_min's default). The explicit Euler
 # integration adds energy, so the pole spins up over an episode and a test's late slots reach

@@ -10,7 +10,7 @@ env:
 components: [p_x, p_y, v_x, v_y]   # the estimated part of y, units m, m, m/s, m/s
 angle_components: []               # measurement indices that are angles (wrapped by LAA)
 invariant_components: [0, 1]       # positions: fed to LAA only relative to y~ (translation-invariant)
-baselines: [hold, kalman_noise]    # compared in the eval (laa_rl.factories.BASELINES)
+baselines: [hold, kalman_noise]    # compared in the eval (laa_rl.baselines.BASELINES)
 baselines_known_control: [hold, kalman_known]  # ... with age.known_control=true
 # slots, train.episode_len_min's default; null: none (its state distribution settles within
 # the first slots, so longer episodes show it nothing new: docs/training.md, "Training

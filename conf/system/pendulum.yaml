@@ -8,7 +8,7 @@ components: [cos_theta, sin_theta, theta_dot]   # 1, 1, rad/s
 units: ["", "", rad/s]
 angle_components: []        # theta enters through cos and sin, which need no wrapping
 invariant_components: []
-# the model its filters are completed with (laa_rl.factories.make_baseline): gymnasium's step
+# the model its filters are completed with (laa_rl.baselines.make_baseline): gymnasium's step
 # in torch on the observation, the torque held between packets with the variance below
 model:
   transition: {_target_: laa_rl.systems.pendulum.pendulum_step, _partial_: true}

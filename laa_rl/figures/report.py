@@ -46,7 +46,7 @@ from laa_rl.storage.rundir import PREVIOUS_DIR
 
 FIG7_Q = 0.007  # the slow network of Fig. 7
 
-#: display names of the estimators (``laa_rl.factories.BASELINES`` plus ``laa``)
+#: display names of the estimators (``laa_rl.baselines.BASELINES`` plus ``laa``)
 DISPLAY = {
     "hold": "hold",
     "kalman_noise": "KF (noise control)",

@@ -18,7 +18,8 @@ from typing import Any
 from omegaconf import OmegaConf
 
 from laa_rl import keys
-from laa_rl.factories import BASELINES, make_baseline, make_laa
+from laa_rl.baselines import BASELINES, make_baseline
+from laa_rl.factories import make_laa
 from laa_rl.online.error_table import ERROR_FILE_NAME, read_error_file
 from laa_rl.storage.checkpoint import (
     CheckpointError,
@@ -63,7 +64,7 @@ def estimator_from_checkpoint(
     path: str | Path, estimator: str = "laa", *, age_key: str = keys.AGE
 ) -> tuple[Any, dict]:
     """``(module, info)``: the checkpoint's LAA with its weights (``estimator="laa"``) or
-    one of the baselines (:data:`laa_rl.factories.BASELINES`, built for its system), and
+    one of the baselines (:data:`laa_rl.baselines.BASELINES`, built for its system), and
     ``info``: ``dt``, ``known_control``, ``system``, ``measurement_dim``, ``target_dim``,
     ``components``, ``checkpoint``."""
     path = checkpoint_file(path)

@@ -37,13 +37,12 @@ from hydra.core.override_parser.overrides_parser import OverridesParser
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf, open_dict
 
+from laa_rl.baselines import baseline_names, eval_estimators
 from laa_rl.checks import check_flag, check_integer, check_probability, closest
 from laa_rl.envs import make_env, make_network
 from laa_rl.episodes import episode_plan
 from laa_rl.factories import (
-    baseline_names,
     check_policy,
-    eval_estimators,
     make_laa,
     make_optimizer,
     make_policy,
