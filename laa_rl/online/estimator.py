@@ -70,6 +70,7 @@ from laa_rl.online.inputs import (
     finite_times,
     time_one,
 )
+from laa_rl.online.models import checkpoint_of_name, online_from_checkpoint
 from laa_rl.online.stepping import COUNTERS, StreamStepper
 
 
@@ -178,17 +179,12 @@ class OnlineEstimator(StreamStepper):
         checkpoint's own config (system, ``dt``, age, known control); keyword arguments go
         to :func:`laa_rl.online.models.estimator_from_checkpoint` (``estimator="laa"`` or a
         baseline's name, ``age_key``) and to the constructor (``num_streams``, ``origin``)."""
-        # imported here: models pulls in TorchRL, which an exported step does without
-        from laa_rl.online.models import online_from_checkpoint
-
         return online_from_checkpoint(cls, path, **kwargs)
 
     @classmethod
     def from_name(cls, name: str, *, models: str | Path | None = None, **kwargs: Any):
         """The model named ``name`` in ``outputs/reference/models.json`` (or ``models``),
         as :meth:`from_checkpoint`."""
-        from laa_rl.online.models import checkpoint_of_name  # (TorchRL: as above)
-
         return cls.from_checkpoint(checkpoint_of_name(name, models), **kwargs)
 
     @classmethod
