@@ -83,7 +83,8 @@ class BatchedNetwork(nn.Module):
     _SAVED: ClassVar[tuple[str, ...]] = ("_pq",)
     #: tensors the constructor derives from the settings: converted by ``.to()``, not saved
     _MOVED: ClassVar[tuple[str, ...]] = ()
-    #: the state attributes that hold payloads (their dtype follows ``.to(dtype)``)
+    #: the state attributes that hold payloads (their dtype follows ``.to(dtype)``); the
+    #: first is the storage whose dtype is the network's
     _PAYLOADS: ClassVar[tuple[str, ...]] = ()
 
     def __init__(
@@ -225,7 +226,7 @@ class BatchedNetwork(nn.Module):
         for name in self._SAVED:
             setattr(self, name, _map(lambda t: t.to(device, copy=True), state["state"][name]))
         self.generator.set_state(state["generator"])
-        self._dtype = self._storage().dtype
+        self._dtype = self._payload_dtype()
         self._loaded()
 
     def _saved(self, name: str) -> Any:
@@ -235,9 +236,9 @@ class BatchedNetwork(nn.Module):
     def _loaded(self) -> None:  # noqa: B027 (an optional hook, empty by default)
         """What a subclass derives again after its state was restored (nothing here)."""
 
-    def _storage(self) -> torch.Tensor:
-        """A tensor of the payload storage (its dtype is the network's)."""
-        raise NotImplementedError
+    def _payload_dtype(self) -> torch.dtype:
+        """The dtype of the payload storage: the first of ``_PAYLOADS``."""
+        return getattr(self, self._PAYLOADS[0]).dtype
 
     @classmethod
     def from_state_dict(cls, state: Mapping[str, Any]) -> BatchedNetwork:
@@ -276,7 +277,7 @@ class BatchedNetwork(nn.Module):
         for name in (*self._SAVED, *self._MOVED):
             convert = payload if name in self._PAYLOADS else move
             setattr(self, name, _map(convert, getattr(self, name)))
-        self._dtype = self._storage().dtype
+        self._dtype = self._payload_dtype()
         self.settings.update(dtype=self._dtype, device=device)
         if device != self._device:
             seed = seed_from_global_rng(self._generator)

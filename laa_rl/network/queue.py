@@ -208,9 +208,6 @@ class FCFSQueue(BatchedNetwork):
         )
 
     # ---------------------------------------------------------------- state management
-    def _storage(self) -> torch.Tensor:
-        return self._payloads
-
     def _saved(self, name: str) -> Any:
         # (the plan is not saved: the state after its last slot is, and the copy plans
         # its slots again)

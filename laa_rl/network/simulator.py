@@ -212,9 +212,6 @@ class SlotNetwork(BatchedNetwork, ABC):
         """``[N]``: this episode's value of the model parameter ``name`` per env."""
         return self._episode[name]
 
-    def _storage(self) -> torch.Tensor:
-        return self._empty_payload
-
     # ---------------------------------------------------------------------- seeding
     def _discard_block(self) -> None:
         if hasattr(self, "_uniforms"):
