@@ -1,0 +1,10 @@
+- system=linear_vehicle
+- pq=q03_p01
+- estimator.use_age=False
+- +experiment=fig4_age_vs_noage
+- train=quick
+- eval=reduced
+- train.progress=False
+- train.save_buffer=False
+- eval.age_keys=[age]
+- seed=2
