@@ -39,13 +39,17 @@ def config_dict(cfg: Any) -> dict:
 
 
 # --------------------------------------------------------------------------- env and model
-def make_run_env(cfg: DictConfig, *, num_envs: int, seed: int) -> EnvBase:
+def make_run_env(
+    cfg: DictConfig, *, num_envs: int, seed: int, network: Mapping | None = None
+) -> EnvBase:
     """The config's env stack (``laa_rl.envs.make_env`` of its ``system``, ``network`` and
     ``age``), batched over ``num_envs`` and seeded ``seed``: every env of a run (the training
-    rounds, the scale warm-up, the evaluation, the config checks, a checkpoint's dims)."""
+    rounds, the scale warm-up, the evaluation, the config checks, a checkpoint's dims).
+    ``network``: a plain mapping in place of ``cfg.network`` (an ensemble's per-env ``p``
+    and ``q`` lists, thousands of entries, which an OmegaConf node would wrap one by one)."""
     return make_env(
         config_dict(cfg.system),
-        config_dict(cfg.network),
+        config_dict(cfg.network) if network is None else dict(network),
         config_dict(cfg.age),
         num_envs=num_envs,
         seed=seed,

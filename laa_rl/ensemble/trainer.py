@@ -69,11 +69,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 from tensordict.nn import TensorDictSequential
 from torchrl.envs import EnvBase
+from torchrl.envs.utils import step_mdp
 from tqdm.auto import tqdm
 
+from laa_rl import keys
 from laa_rl.ensemble.checkpoints import (
     lone_optimizer_flags,
     member_optimizer_state,
@@ -205,46 +207,55 @@ def _build(cfgs, run_dirs, collect, n_envs):
     if collect == "separate":
         return members, None, None
     seed = group_seed([int(c.seed) for c in cfgs])
-    env = make_run_env(_shared_config(cfgs, n_envs), num_envs=n_envs * len(cfgs), seed=seed)
+    env = shared_env(cfgs, n_envs, seed)
     env.append_transform(members[0].laa.make_tensordict_primer())
     return members, env, torch.Generator().manual_seed(seed)
 
 
-#: the most envs one shared warm-up rollout runs (its memory grows with envs x slots)
-WARMUP_ENVS = 1024
+#: the most env-slots one piece of the shared warm-up records (its memory grows with them:
+#: ~300 bytes each); a longer warm-up runs on in pieces of fewer slots
+WARMUP_ENV_SLOTS = 1024 * 1000
 
 
 def shared_scaling(members: Sequence[Member]) -> None:
-    """Fit every model's scales on warm-ups batched over the models: each model's
+    """Fit every model's scales on one warm-up batched over the models: each model's
     ``train.scaling_envs`` envs on its own network, ``train.scaling_warmup`` slots, as
-    :func:`laa_rl.episodes.scaling_rollout` (random controls), in rollouts of at most
-    :data:`WARMUP_ENVS` envs, seeded from the models' seeds (the same distribution as a
-    lone run's warm-up, other draws)."""
+    :func:`laa_rl.episodes.scaling_rollout` (random controls), seeded from the models'
+    seeds (the same distribution as a lone run's warm-up, other draws). One env batch for
+    all the models: its per-slot cost is mostly fixed, so one batch of K x 256 envs costs
+    far less than K / 4 of 1024; the slots run in pieces of at most
+    :data:`WARMUP_ENV_SLOTS` env-slots, of which only what the fit reads is kept."""
     cfg0 = members[0].cfg
     train = TrainSettings.from_config(cfg0.train)
-    envs, slots = train.scaling_envs, train.scaling_warmup
-    per_rollout = max(1, WARMUP_ENVS // envs)
+    envs, slots = train.scaling_envs, max(train.scaling_warmup, 2)
     unfitted = [m for m in members if not m.laa.scaling_fitted]  # as a lone run: given scales
-    for start in range(0, len(unfitted), per_rollout):
-        part = unfitted[start : start + per_rollout]
-        seed = group_seed([int(m.cfg.seed) for m in part]) + SCALING_SEED_OFFSET
-        env = make_run_env(_shared_config([m.cfg for m in part], envs), num_envs=envs * len(part),
-                             seed=seed)  # fmt: skip
-        with torch.random.fork_rng(devices=[]), torch.no_grad():
-            torch.manual_seed(seed)
-            rollout = env.rollout(max(slots, 2), make_policy(cfg0.get("policy"), env),
-                                  break_when_any_done=False)  # fmt: skip
-        rollout = rollout.reshape(len(part), envs, -1)
-        for k, member in enumerate(part):
-            member.laa.fit_scaling(rollout[k])
+    if not unfitted:
+        return
+    seed = group_seed([int(m.cfg.seed) for m in unfitted]) + SCALING_SEED_OFFSET
+    env = shared_env([m.cfg for m in unfitted], envs, seed)
+    read = {m.laa.measurement_key for m in unfitted} | {keys.MEASUREMENT, keys.AGE}
+    piece = max(1, WARMUP_ENV_SLOTS // env.batch_size[0])
+    parts, td = [], None
+    with torch.random.fork_rng(devices=[]), torch.no_grad():
+        torch.manual_seed(seed)
+        policy = make_policy(cfg0.get("policy"), env)
+        for done in range(0, slots, piece):
+            rollout = env.rollout(min(piece, slots - done), policy, tensordict=td,
+                                  auto_reset=td is None, break_when_any_done=False)  # fmt: skip
+            parts.append(rollout.select(*read))
+            td = step_mdp(rollout[..., -1])
+    warmup = torch.cat(parts, dim=1).reshape(len(unfitted), envs, -1)
+    for k, member in enumerate(unfitted):
+        member.laa.fit_scaling(warmup[k])
 
 
-def _shared_config(cfgs: Sequence[DictConfig], envs_per_model: int) -> DictConfig:
-    """The first config with a per-env network: model k's p, q on its envs."""
-    shared = OmegaConf.create(config_dict(cfgs[0]))
-    shared.network.p = [float(c.network.p) for c in cfgs for _ in range(envs_per_model)]
-    shared.network.q = [float(c.network.q) for c in cfgs for _ in range(envs_per_model)]
-    return shared
+def shared_env(cfgs: Sequence[DictConfig], envs_per_model: int, seed: int) -> EnvBase:
+    """The first config's env stack over ``envs_per_model`` envs a model, model k's
+    ``p``, ``q`` on its envs (``k * envs_per_model ...``), seeded ``seed``."""
+    network = config_dict(cfgs[0].network)
+    network["p"] = [float(c.network.p) for c in cfgs for _ in range(envs_per_model)]
+    network["q"] = [float(c.network.q) for c in cfgs for _ in range(envs_per_model)]
+    return make_run_env(cfgs[0], num_envs=envs_per_model * len(cfgs), seed=seed, network=network)
 
 
 class _Loop:
