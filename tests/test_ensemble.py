@@ -15,6 +15,7 @@ from tensordict import TensorDict
 import laa_rl.ensemble.trainer as trainer_mod
 from laa_rl.ensemble import StackedLAA, check_batchable, train_ensemble
 from laa_rl.ensemble.replay import StackedReplay
+from laa_rl.ensemble.stacked_loss import make_stacked_loss
 from laa_rl.estimators.laa import LAA
 from laa_rl.factories import make_replay_buffer
 from laa_rl.losses import make_loss_fn
@@ -36,11 +37,11 @@ def cfg_of(*overrides: str):
         return compose(config_name="config", overrides=[*SMALL, *overrides])
 
 
-def _members(k: int, carry: bool) -> list[LAA]:
+def _members(k: int, carry: bool, **settings) -> list[LAA]:
     out = []
     for i in range(k):
         torch.manual_seed(i)
-        laa = LAA(6, 4, invariant_components=[0, 1], carry_lstm_state=carry)
+        laa = LAA(6, 4, invariant_components=[0, 1], carry_lstm_state=carry, **settings)
         with torch.no_grad():  # each model its own scales and hold-error curve
             laa.feature_scale.uniform_(0.5, 2.0)
             laa.delta_scale.uniform_(0.5, 2.0)
@@ -50,9 +51,23 @@ def _members(k: int, carry: bool) -> list[LAA]:
     return out
 
 
+#: (LAA settings, train settings): the default, then every other loss and input form
+LOSS_CASES = [
+    ({}, {}),
+    ({}, {"loss_hold_power": 0.5}),
+    ({"increment_scale": "age", "age_transform": "log1p"}, {"loss_weighting": "none"}),
+    ({"parameterisation": "raw"}, {"loss_weighting": "none", "loss_units": "measurement"}),
+    ({"use_age": False}, {"loss_weighting": "age_power"}),
+    ({}, {"loss_weighting": "age_power", "loss_units": "measurement"}),
+]
+
+
 @pytest.mark.parametrize("carry", [False, True])
-def test_the_batched_step_loss_and_gradients_are_each_lone_models(carry):
-    members = _members(3, carry)
+@pytest.mark.parametrize(("laa_settings", "loss_settings"), LOSS_CASES)
+def test_the_batched_step_loss_and_gradients_are_each_lone_models(
+    carry, laa_settings, loss_settings
+):
+    members = _members(3, carry, **laa_settings)
     stacked = StackedLAA(members)
     gen = torch.Generator().manual_seed(0)
     k, b = 3, 64
@@ -61,9 +76,10 @@ def test_the_batched_step_loss_and_gradients_are_each_lone_models(carry):
     h, c = torch.randn(k, b, 64, generator=gen), torch.randn(k, b, 64, generator=gen)
     if not carry:  # the LAA zeroes (h, c) every slot: the batched cell relies on that
         h, c = torch.zeros_like(h), torch.zeros_like(c)
-    est, h1, c1 = stacked.step(prev, y_tilde, age, h, c)
+    use_age = members[0].use_age
+    est, h1, c1 = stacked.step(prev, y_tilde, age if use_age else None, h, c)
     for i, laa in enumerate(members):
-        ref = laa.step(prev[i], y_tilde[i], age[i], h[i], c[i])
+        ref = laa.step(prev[i], y_tilde[i], age[i] if use_age else None, h[i], c[i])
         for got, want in zip((est[i], h1[i], c1[i]), ref, strict=True):
             torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
     tcfg = replace(
@@ -74,12 +90,12 @@ def test_the_batched_step_loss_and_gradients_are_each_lone_models(carry):
         replay="transition",
         replay_state="stored" if carry else "zero",
     )
+    tcfg = replace(tcfg, **loss_settings)
     batch = TensorDict(
         prev=prev, y_tilde=y_tilde, age=age, h=h, c=c, loss_age=age[..., :1],
         target=torch.randn(k, b, 4, generator=gen), batch_size=[k, b],
     )  # fmt: skip
-    template_loss = make_loss_fn(stacked.template, tcfg)
-    losses = stacked.losses(lambda laa, data: template_loss(data), batch)
+    losses = make_stacked_loss(stacked, tcfg)(batch)
     losses.sum().backward()
     for i, laa in enumerate(members):
         lone = make_loss_fn(laa, tcfg)(batch[i])
@@ -92,6 +108,24 @@ def test_the_batched_step_loss_and_gradients_are_each_lone_models(carry):
                 assert param.grad.abs().max() == 0
             else:
                 torch.testing.assert_close(grad[i], param.grad, rtol=1e-4, atol=1e-6)
+
+
+def test_the_vmapped_loss_is_the_batched_one():
+    """StackedLAA.vmapped (any function of one LAA, model k's tensors in each call) gives
+    the batched losses."""
+    members = _members(2, False)
+    stacked = StackedLAA(members)
+    tcfg = TrainSettings.from_config(cfg_of().train)
+    gen = torch.Generator().manual_seed(1)
+    batch = TensorDict(
+        prev=torch.randn(2, 16, 4, generator=gen), y_tilde=torch.randn(2, 16, 6, generator=gen),
+        age=torch.rand(2, 16, 2, generator=gen) * 30, target=torch.randn(2, 16, 4, generator=gen),
+        batch_size=[2, 16],
+    )  # fmt: skip
+    batch["loss_age"] = batch["age"][..., :1]
+    lone_loss = make_loss_fn(stacked.template, tcfg)
+    vmapped = stacked.losses(lambda laa, data: lone_loss(data), batch)
+    torch.testing.assert_close(vmapped, make_stacked_loss(stacked, tcfg)(batch))
 
 
 def test_export_is_exactly_a_lone_laas_state_dict():
@@ -249,17 +283,21 @@ def test_models_of_different_episode_plans_train_together_as_their_lone_runs(tmp
 def test_a_nan_in_one_model_stops_that_model_only(tmp_path, monkeypatch):
     cfgs = [cfg_of("seed=3"), cfg_of("seed=4", "network.p=0.2")]
     reference = train_ensemble(cfgs[:1] * 2, [tmp_path / "r0", tmp_path / "r1"], collect="separate")
-    real_losses = StackedLAA.losses
     calls = []
 
-    def poisoned(self, loss_fn, batch):
-        losses = real_losses(self, loss_fn, batch)
-        calls.append(1)
-        if len(calls) >= 40:  # model 1 diverges at its 40th update
-            losses = torch.where(torch.arange(len(losses)) == 1, math.nan, losses)
-        return losses
+    def poisoned(stacked, train):
+        real = make_stacked_loss(stacked, train)
 
-    monkeypatch.setattr(StackedLAA, "losses", poisoned)
+        def losses_of(batch):
+            losses = real(batch)
+            calls.append(1)
+            if len(calls) >= 40:  # model 1 diverges at its 40th update
+                losses = torch.where(torch.arange(len(losses)) == 1, math.nan, losses)
+            return losses
+
+        return losses_of
+
+    monkeypatch.setattr(trainer_mod, "make_stacked_loss", poisoned)
     dirs = [tmp_path / "a", tmp_path / "b"]
     results = train_ensemble([cfgs[0], cfgs[1]], dirs, collect="separate")
     assert isinstance(results[1], NonFiniteLossError)
@@ -274,17 +312,21 @@ def test_a_nan_in_one_model_stops_that_model_only(tmp_path, monkeypatch):
 
 def test_an_exploding_loss_in_one_model_stops_that_model_only(tmp_path, monkeypatch):
     """divergence.loss_factor as in a lone run: a finite loss 1e12 x the first stops it."""
-    real_losses = StackedLAA.losses
     calls = []
 
-    def exploding(self, loss_fn, batch):
-        losses = real_losses(self, loss_fn, batch)
-        calls.append(1)
-        if len(calls) >= 30:  # model 1's loss explodes (finite) at its 30th update
-            losses = torch.where(torch.arange(len(losses)) == 1, losses * 1e12, losses)
-        return losses
+    def exploding(stacked, train):
+        real = make_stacked_loss(stacked, train)
 
-    monkeypatch.setattr(StackedLAA, "losses", exploding)
+        def losses_of(batch):
+            losses = real(batch)
+            calls.append(1)
+            if len(calls) >= 30:  # model 1's loss explodes (finite) at its 30th update
+                losses = torch.where(torch.arange(len(losses)) == 1, losses * 1e12, losses)
+            return losses
+
+        return losses_of
+
+    monkeypatch.setattr(trainer_mod, "make_stacked_loss", exploding)
     cfgs = [cfg_of("seed=3"), cfg_of("seed=4", "network.p=0.2")]
     results = train_ensemble(cfgs, [tmp_path / "a", tmp_path / "b"], collect="separate")
     assert isinstance(results[1], DivergedError)

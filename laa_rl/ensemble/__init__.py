@@ -1,6 +1,7 @@
 """K LAA runs trained as one batched run (the engine of ``hydra/launcher=ensemble``).
 
-* :mod:`laa_rl.ensemble.stacked`: K LAAs' parameters stacked, one ``vmap``-ed step and loss;
+* :mod:`laa_rl.ensemble.stacked`: K LAAs' parameters stacked, one batched step;
+* :mod:`laa_rl.ensemble.stacked_loss`: the K models' transition losses in one call;
 * :mod:`laa_rl.ensemble.replay`: one replay memory with a row per model;
 * :mod:`laa_rl.ensemble.grouping`: which jobs batch, on which clock (:class:`Plan`);
 * :mod:`laa_rl.ensemble.trainer`: Algorithm 1 for the K models in lockstep

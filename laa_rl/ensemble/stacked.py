@@ -1,14 +1,16 @@
 """K LAAs as one batched model: parameters stacked over a leading model dim, one update.
 
-``torch.func.vmap`` has no batching rule for ``nn.LSTMCell``'s kernel, so the stacked
-models run :class:`PythonCellLAA`, an :class:`~laa_rl.estimators.laa.LAA` whose network
+``nn.LSTMCell``'s kernel takes one weight matrix, so the stacked models run
+:class:`PythonCellLAA`, an :class:`~laa_rl.estimators.laa.LAA` whose network
 (:class:`PythonCellNet`) has its cell written out in tensor ops (the same gates, in
-``nn.LSTMCell``'s order ``i, f, g, o``, on the same parameters). Under ``vmap`` over the
-model dim each ``F.linear`` with a stacked weight becomes one batched matrix product
-(``bmm``), so the K models cost one update's kernel launches. Everything else of the LAA
-(its input scaling, output map, the fitted hold-error curve the balanced loss reads,
-:mod:`laa_rl.losses`) is the LAA's own code, run through ``torch.func.functional_call``
-with model k's parameters and buffers.
+``nn.LSTMCell``'s order ``i, f, g, o``, on the same parameters), each linear layer a
+batched matrix product (``baddbmm``) when its weight is stacked ``[K, out, in]``. The K
+models then run as one call of the LAA's own code (its input scaling, output map and the
+fitted hold-error curve, broadcast over the model dim) through
+``torch.func.functional_call`` with the stacked parameters and buffers
+(:meth:`StackedLAA.batched`): one update's kernel launches for K models. The stacked
+losses are :mod:`laa_rl.ensemble.stacked_loss`. :meth:`StackedLAA.vmapped` runs any
+function of one LAA under ``torch.func.vmap`` instead (model k's tensors in each call).
 
 The parameters are the LAA's own ``state_dict`` entries stacked: :meth:`StackedLAA.export`
 gives model k's ``state_dict``, exactly what a run of that model alone holds, and
@@ -34,7 +36,8 @@ from laa_rl.estimators.laa_net import LAANet
 
 class PythonCellNet(LAANet):
     """An :class:`~laa_rl.estimators.laa_net.LAANet` whose LSTM cell is plain tensor ops, so
-    ``torch.func.vmap`` batches it.
+    that it runs on K stacked models at once (weights ``[K, out, in]``: :func:`linear`) or
+    under ``torch.func.vmap``.
 
     Same parameters, same ``state_dict`` and the same function as :class:`LAANet` (up to
     float rounding: the fused kernel sums the gates in another order). With
@@ -49,6 +52,9 @@ class PythonCellNet(LAANet):
     def __init__(self, *args: Any, zero_state: bool = False, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self.zero_state = bool(zero_state)
+        hidden = self.hidden_size  # the rows of the input, cell and output gates
+        keep = torch.cat([torch.arange(hidden), torch.arange(2 * hidden, 4 * hidden)])
+        self.register_buffer("gate_rows", keep, persistent=False)
 
     def forward(
         self,
@@ -58,31 +64,41 @@ class PythonCellNet(LAANet):
         h: torch.Tensor,
         c: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """One slot, differentiable: ``(y^(t), h(t), c(t))``, any leading batch shape."""
+        """One slot, differentiable: ``(y^(t), h(t), c(t))``, any leading batch shape; with
+        stacked weights (``[K, out, in]``), the inputs are ``[K, *B, ...]``, row k model k's."""
         x = self.features(prev, y_tilde, age)
         cell = self.lstm
         if not self.zero_state:
-            gates = F.linear(x, cell.weight_ih, cell.bias_ih)
-            gates = gates + F.linear(h, cell.weight_hh, cell.bias_hh)
+            gates = linear(x, cell.weight_ih, cell.bias_ih)
+            gates = gates + linear(h, cell.weight_hh, cell.bias_hh)
             in_gate, forget_gate, cell_gate, out_gate = gates.chunk(4, dim=-1)
             c = torch.sigmoid(forget_gate) * c + torch.sigmoid(in_gate) * _tanh(cell_gate)
         else:  # (h, c) are zero: h W_hh^T is 0 and the forget gate multiplies 0, so only the
             # rows of the input, cell and output gates are computed
-            hidden = self.hidden_size
-            keep = torch.cat([torch.arange(hidden), torch.arange(2 * hidden, 4 * hidden)])
-            keep = keep.to(x.device)
+            keep = self.gate_rows
             bias = cell.bias_ih.index_select(-1, keep) + cell.bias_hh.index_select(-1, keep)
-            gates = F.linear(x, cell.weight_ih.index_select(-2, keep), bias)
+            gates = linear(x, cell.weight_ih.index_select(-2, keep), bias)
             in_gate, cell_gate, out_gate = gates.chunk(3, dim=-1)
             c = torch.sigmoid(in_gate) * _tanh(cell_gate)
         h = torch.sigmoid(out_gate) * _tanh(c)
-        out = self.fc2(torch.relu(self.fc1(h)))
+        hidden = torch.relu(linear(h, self.fc1.weight, self.fc1.bias))
+        out = linear(hidden, self.fc2.weight, self.fc2.bias)
         return self.decode(out, y_tilde, age), h, c
+
+
+def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """``F.linear`` of one layer (``weight`` [out, in]), or of K stacked layers (``weight``
+    [K, out, in], ``bias`` [K, out], ``x`` [K, *B, in]) as one ``baddbmm``."""
+    if weight.dim() == 2:
+        return F.linear(x, weight, bias)
+    k, size = x.shape[0], x.shape[-1]
+    out = torch.baddbmm(bias.unsqueeze(-2), x.reshape(k, -1, size), weight.transpose(-1, -2))
+    return out.reshape(*x.shape[:-1], weight.shape[-2])
 
 
 class PythonCellLAA(LAA):
     """An :class:`~laa_rl.estimators.laa.LAA` around a :class:`PythonCellNet` (the same
-    constructor, keys and ``state_dict``), what :class:`StackedLAA` runs under ``vmap``."""
+    constructor, keys and ``state_dict``), what :class:`StackedLAA` runs."""
 
     def build_net(self, measurement_dim: int, target_dim: int, **settings: Any) -> LAANet:
         """A :class:`PythonCellNet`, told whether the LSTM state is always zero."""
@@ -175,6 +191,14 @@ class StackedLAA(nn.Module):
             f"laa.{k}": v for k, v in buffers.items()
         }
 
+    def batched(self, fn: Callable, *args):
+        """``fn(laa, *args)`` once, ``laa`` holding the K models' stacked tensors: weights
+        ``[K, out, in]``, vector buffers ``[K, 1, n]`` (they broadcast over a ``[K, B, ...]``
+        batch), the hold-error curves ``[K, grid, C]``; ``args`` are ``[K, B, ...]``."""
+        params, buffers = self._prefixed()
+        buffers = {k: v.unsqueeze(1) if v.dim() == 2 else v for k, v in buffers.items()}
+        return functional_call(_Call(self.template, fn), (params, buffers), args)
+
     def vmapped(self, fn: Callable, *args):
         """``fn(laa_k, *args_k)`` for every model k at once; ``args`` are ``[K, ...]``."""
         module = _Call(self.template, fn)
@@ -186,12 +210,8 @@ class StackedLAA(nn.Module):
         return vmap(one)(params, buffers, *args)
 
     def step(self, prev, y_tilde, age, h, c):
-        """``LAA.step`` of every model on its own inputs ``[K, B, ...]``."""
-        if age is None:
-            return self.vmapped(
-                lambda laa, p, y, h_, c_: laa.step(p, y, None, h_, c_), prev, y_tilde, h, c
-            )
-        return self.vmapped(_step, prev, y_tilde, age, h, c)
+        """``LAA.step`` of every model on its own inputs ``[K, B, ...]`` (:meth:`batched`)."""
+        return self.batched(_step, prev, y_tilde, age, h, c)
 
     def losses(self, loss_fn: Callable, batch: TensorDictBase) -> torch.Tensor:
         """``[K]`` losses, model k on ``batch[k]`` (a ``[K, B]`` tensordict)."""

@@ -77,16 +77,17 @@ def update(
     params,
     optimizer,
     replay,
-    template_loss,
+    stacked_loss,
     batch_size,
     train,
     clock,
     total_updates,
     max_grad_norm,
 ):
-    """One batched gradient step of every alive model; returns the ``[K]`` losses."""
+    """One batched gradient step of every alive model (``stacked_loss``: ``[K, B] -> [K]``,
+    :func:`laa_rl.ensemble.stacked_loss.make_stacked_loss`); returns the ``[K]`` losses."""
     cells = replay.sample_indices([m.generator for m in members], batch_size)
-    losses = stacked.losses(lambda laa, b: template_loss(b), replay.gather(cells))
+    losses = stacked_loss(replay.gather(cells))
     finite = torch.isfinite(losses).tolist()
     values = losses.detach().tolist()
     for k, member in enumerate(members):

@@ -32,9 +32,11 @@ What is shared and what is each model's
   (the same function of the same step count for all), its random stream for the
   mini-batches (seeded as a lone run's global stream), its counters, gradient-norm clip,
   logger, checkpoint and snapshots.
-* **One update**: the K mini-batches' losses in one ``vmap`` of the LAA's loss
-  (:mod:`laa_rl.losses`), one backward of their sum (the models share no parameter, so each
-  gets its own gradient), one optimizer step.
+* **One update**: the K mini-batches' losses in one call of the LAA's own step over the
+  stacked parameters, a ``baddbmm`` a layer, each reduced over its own samples as
+  :mod:`laa_rl.losses` reduces a lone run's (:mod:`laa_rl.ensemble.stacked_loss`), one
+  backward of their sum (the models share no parameter, so each gets its own gradient),
+  one optimizer step.
 
 A non-finite loss stops that model only: it is left out of every later update (its
 gradient is masked to 0), keeps its last good checkpoint, and its result is the
@@ -92,6 +94,7 @@ from laa_rl.ensemble.grouping import (
 )
 from laa_rl.ensemble.replay import StackedReplay, StateDictOf
 from laa_rl.ensemble.stacked import StackedLAA, StackedOnlineLAA
+from laa_rl.ensemble.stacked_loss import make_stacked_loss
 from laa_rl.ensemble.steps import collect_separate, collect_shared, log_chunk, update
 from laa_rl.episodes import scaling_rollout
 from laa_rl.estimators.laa import LAA
@@ -104,7 +107,6 @@ from laa_rl.factories import (
     make_run_env,
     system_dims,
 )
-from laa_rl.losses import make_loss_fn
 from laa_rl.settings import SCALING_SEED_OFFSET, DivergenceSettings, TrainSettings
 from laa_rl.storage.checkpoint import (
     CHECKPOINT_NAME,
@@ -281,7 +283,7 @@ class _Loop:
                 trim_csv_logs(member.run_dir / "logs", member.counters.frames)
                 if self.clock.slot(self.n_envs) >= self.plan.total_slots:
                     member.logger = None  # finished already: a rerun logs nothing
-        self.template_loss = make_loss_fn(self.stacked.template, train)
+        self.stacked_loss = make_stacked_loss(self.stacked, train)
         updates_per_step = train.updates_per_step
         self.total_updates = int(self.plan.total_slots * updates_per_step)
         self.snapshots = train.snapshot_updates
@@ -375,7 +377,7 @@ class _Loop:
         train = self.train
         max_grad_norm = train.max_grad_norm
         return update(self.members, self.stacked, self.params, self.optimizer, self.replay,
-                       self.template_loss, train.batch_size, train, self.clock,
+                       self.stacked_loss, train.batch_size, train, self.clock,
                        self.total_updates, max_grad_norm)  # fmt: skip
 
     # --- rounds, checkpoints -------------------------------------------------------------

@@ -73,13 +73,22 @@ def grid_position(age: torch.Tensor) -> torch.Tensor:
 def hold_error_at(hold_error: torch.Tensor, age: torch.Tensor) -> torch.Tensor:
     """``sigma(Delta)`` [*B, C]: the curve ``hold_error`` [AGE_GRID_SIZE, C] at the
     state-group age ``age[..., 0]`` (slots), log-linear between grid points, flat past the
-    grid."""
+    grid.
+
+    Stacked curves ``[K, AGE_GRID_SIZE, C]`` (K models, :mod:`laa_rl.ensemble`) read ages
+    ``[K, *B, ...]``: curve k at the ages of row k, the same values as one curve at a time.
+    """
     position = grid_position(age[..., 0])
     position = position.clamp(max=AGE_GRID_SIZE - 1.0)
     low = position.floor().long().clamp(max=AGE_GRID_SIZE - 2)
     frac = (position - low).unsqueeze(-1)
     log_error = hold_error.log()
-    return torch.exp(torch.lerp(log_error[low], log_error[low + 1], frac))
+    if hold_error.dim() == 2:
+        return torch.exp(torch.lerp(log_error[low], log_error[low + 1], frac))
+    rows = low.reshape(low.shape[0], -1, 1).expand(-1, -1, log_error.shape[-1])
+    below = log_error.gather(1, rows).reshape(frac.shape[:-1] + log_error.shape[-1:])
+    above = log_error.gather(1, rows + 1).reshape(below.shape)
+    return torch.exp(torch.lerp(below, above, frac))
 
 
 def fit_hold_error(
