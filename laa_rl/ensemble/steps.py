@@ -99,15 +99,20 @@ def update(
             )
         elif member.alive:
             member.failure = _loss_check(member, values[k], clock.updates + 1)
-    alive = torch.tensor([m.alive for m in members], device=losses.device)
+    flags = [m.alive for m in members]
     set_lr(optimizer, scheduled_lr(train, clock.updates, total_updates))
     optimizer.zero_grad(set_to_none=True)
-    torch.where(alive, losses, torch.zeros_like(losses)).sum().backward()
+    if all(flags):
+        losses.sum().backward()
+    else:  # a stopped model's gradient is 0 (masked: a NaN in its graph would leak into it)
+        alive = torch.tensor(flags, device=losses.device)
+        torch.where(alive, losses, torch.zeros_like(losses)).sum().backward()
+        for p in params:
+            if p.grad is not None:
+                p.grad.masked_fill_(~alive.view(-1, *[1] * (p.dim() - 1)), 0.0)
     for p in params:  # weight_hh is off the graph with zero LSTM state: its gradient is 0
         if p.grad is None:
             p.grad = torch.zeros_like(p)
-        else:
-            p.grad.masked_fill_(~alive.view(-1, *[1] * (p.dim() - 1)), 0.0)
     if max_grad_norm is not None:
         _clip_per_model(params, float(max_grad_norm))
     optimizer.step()

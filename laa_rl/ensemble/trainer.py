@@ -24,7 +24,7 @@ What is shared and what is each model's
   (the batched cell sums in another order).
 * **Each model's own**: its parameters and fitted scales (fitted on its own warm-up
   episodes: with ``collect="separate"`` its lone run's,
-  :func:`laa_rl.episodes.scaling_rollout`; with ``shared``, its envs of warm-ups batched
+  :func:`laa_rl.episodes.scaling_rollout`; with ``shared``, its envs of one warm-up batched
   over the models, :func:`shared_scaling`), its row of the replay memory
   (:class:`~laa_rl.ensemble.replay.StackedReplay`), its Adam moments (one Adam over the
   stacked parameters: Adam is elementwise, so that is K Adams; fused, :func:`fuse_optimizer`),
