@@ -283,7 +283,7 @@ class LAA(EstimatorBase):
     def build_net(self, measurement_dim: int, target_dim: int, **settings: Any) -> LAANet:
         """The network this LAA wraps (an :class:`~laa_rl.estimators.laa_net.LAANet`); a
         subclass may return another implementation of the same function and parameters
-        (the ensemble's vmap-able cell, :mod:`laa_rl.ensemble.stacked`)."""
+        (the ensemble's batched cell, :mod:`laa_rl.ensemble.stacked`)."""
         return LAANet(measurement_dim, target_dim, **settings)
 
     def clone(self, **overrides: Any) -> LAA:
