@@ -364,12 +364,13 @@ def test_the_shared_warm_up_in_pieces_fits_what_one_rollout_fits(tmp_path, monke
     fitted scales, as one rollout of all its slots."""
     cfgs = [cfg_of("train.scaling_envs=8", "train.scaling_warmup=30", f"seed={s}") for s in (1, 2)]
     fitted = []
-    for envs_slots in (10**6, 8 * 2 * 7):  # one piece; pieces of 7 slots (the last of 2)
+    for envs_slots in (10**6, 16 * 7, 16 * 29):  # one piece; 7 slots a piece; 29 and 1
         monkeypatch.setattr(trainer_mod, "WARMUP_ENV_SLOTS", envs_slots)
         members, _, _ = trainer_mod._build(cfgs, [tmp_path / "a", tmp_path / "b"], "shared", 4)
         trainer_mod.shared_scaling(members)
         fitted.append([dict(m.laa.state_dict()) for m in members])
-    for one, pieces in zip(*fitted, strict=True):
-        for key in ("net.feature_scale", "net.delta_scale", "net.hold_error"):
-            assert torch.equal(one[key], pieces[key]), key
+    for pieces in fitted[1:]:
+        for one, cut in zip(fitted[0], pieces, strict=True):
+            for key in ("net.feature_scale", "net.delta_scale", "net.hold_error"):
+                assert torch.equal(one[key], cut[key]), key
     assert not torch.equal(fitted[0][0]["net.delta_scale"], fitted[0][1]["net.delta_scale"])

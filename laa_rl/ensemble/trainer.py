@@ -224,9 +224,10 @@ def shared_scaling(members: Sequence[Member]) -> None:
     ``train.scaling_envs`` envs on its own network, ``train.scaling_warmup`` slots, as
     :func:`laa_rl.episodes.scaling_rollout` (random controls), seeded from the models'
     seeds (the same distribution as a lone run's warm-up, other draws). One env batch for
-    all the models: its per-slot cost is mostly fixed, so one batch of K x 256 envs costs
-    far less than K / 4 of 1024; the slots run in pieces of at most
-    :data:`WARMUP_ENV_SLOTS` env-slots, of which only what the fit reads is kept."""
+    all the models, since a slot's cost is mostly fixed (one batch of 18 x 256 envs takes
+    half the time of five of 1024); its slots run in pieces of at most
+    :data:`WARMUP_ENV_SLOTS` env-slots, the same episodes as one rollout, of which only
+    what the fit reads is kept."""
     cfg0 = members[0].cfg
     train = TrainSettings.from_config(cfg0.train)
     envs, slots = train.scaling_envs, max(train.scaling_warmup, 2)
