@@ -245,11 +245,10 @@ def shared_scaling(members: Sequence[Member]) -> None:
         for done in range(0, slots, piece):
             rollout = env.rollout(min(piece, slots - done), policy, tensordict=td,
                                   auto_reset=td is None, break_when_any_done=False)  # fmt: skip
-            parts.append(rollout.select(*read))
+            parts.append(rollout.select(*read).reshape(len(unfitted), envs, -1))
             td = step_mdp(rollout[..., -1])
-    warmup = torch.cat(parts, dim=1).reshape(len(unfitted), envs, -1)
-    for k, member in enumerate(unfitted):
-        member.laa.fit_scaling(warmup[k])
+    for k, member in enumerate(unfitted):  # joined one model at a time: no second copy
+        member.laa.fit_scaling(torch.cat([part[k] for part in parts], dim=1))
 
 
 def shared_env(cfgs: Sequence[DictConfig], envs_per_model: int, seed: int) -> EnvBase:
