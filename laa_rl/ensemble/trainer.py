@@ -24,7 +24,7 @@ What is shared and what is each model's
   (the batched cell sums in another order).
 * **Each model's own**: its parameters and fitted scales (fitted on its own warm-up
   episodes: with ``collect="separate"`` its lone run's,
-  :func:`laa_rl.episodes.scaling_rollout`; with ``shared``, its envs of warm-ups batched
+  :func:`laa_rl.episodes.scaling_rollout`; with ``shared``, its envs of one warm-up batched
   over the models, :func:`shared_scaling`), its row of the replay memory
   (:class:`~laa_rl.ensemble.replay.StackedReplay`), its Adam moments (one Adam over the
   stacked parameters: Adam is elementwise, so that is K Adams; fused, :func:`fuse_optimizer`),
@@ -32,9 +32,11 @@ What is shared and what is each model's
   (the same function of the same step count for all), its random stream for the
   mini-batches (seeded as a lone run's global stream), its counters, gradient-norm clip,
   logger, checkpoint and snapshots.
-* **One update**: the K mini-batches' losses in one ``vmap`` of the LAA's loss
-  (:mod:`laa_rl.losses`), one backward of their sum (the models share no parameter, so each
-  gets its own gradient), one optimizer step.
+* **One update**: the K mini-batches' losses in one call of the LAA's own step over the
+  stacked parameters, a ``baddbmm`` a layer, each reduced over its own samples as
+  :mod:`laa_rl.losses` reduces a lone run's (:mod:`laa_rl.ensemble.stacked_loss`), one
+  backward of their sum (the models share no parameter, so each gets its own gradient),
+  one optimizer step.
 
 A non-finite loss stops that model only: it is left out of every later update (its
 gradient is masked to 0), keeps its last good checkpoint, and its result is the
@@ -69,11 +71,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 from tensordict.nn import TensorDictSequential
 from torchrl.envs import EnvBase
+from torchrl.envs.utils import step_mdp
 from tqdm.auto import tqdm
 
+from laa_rl import keys
 from laa_rl.ensemble.checkpoints import (
     lone_optimizer_flags,
     member_optimizer_state,
@@ -90,6 +94,7 @@ from laa_rl.ensemble.grouping import (
 )
 from laa_rl.ensemble.replay import StackedReplay, StateDictOf
 from laa_rl.ensemble.stacked import StackedLAA, StackedOnlineLAA
+from laa_rl.ensemble.stacked_loss import make_stacked_loss
 from laa_rl.ensemble.steps import collect_separate, collect_shared, log_chunk, update
 from laa_rl.episodes import scaling_rollout
 from laa_rl.estimators.laa import LAA
@@ -102,7 +107,6 @@ from laa_rl.factories import (
     make_run_env,
     system_dims,
 )
-from laa_rl.losses import make_loss_fn
 from laa_rl.settings import SCALING_SEED_OFFSET, DivergenceSettings, TrainSettings
 from laa_rl.storage.checkpoint import (
     CHECKPOINT_NAME,
@@ -205,46 +209,55 @@ def _build(cfgs, run_dirs, collect, n_envs):
     if collect == "separate":
         return members, None, None
     seed = group_seed([int(c.seed) for c in cfgs])
-    env = make_run_env(_shared_config(cfgs, n_envs), num_envs=n_envs * len(cfgs), seed=seed)
+    env = shared_env(cfgs, n_envs, seed)
     env.append_transform(members[0].laa.make_tensordict_primer())
     return members, env, torch.Generator().manual_seed(seed)
 
 
-#: the most envs one shared warm-up rollout runs (its memory grows with envs x slots)
-WARMUP_ENVS = 1024
+#: the most env-slots one piece of the shared warm-up records (its memory grows with them:
+#: ~300 bytes each); a longer warm-up runs on in pieces of fewer slots
+WARMUP_ENV_SLOTS = 1024 * 1000
 
 
 def shared_scaling(members: Sequence[Member]) -> None:
-    """Fit every model's scales on warm-ups batched over the models: each model's
+    """Fit every model's scales on one warm-up batched over the models: each model's
     ``train.scaling_envs`` envs on its own network, ``train.scaling_warmup`` slots, as
-    :func:`laa_rl.episodes.scaling_rollout` (random controls), in rollouts of at most
-    :data:`WARMUP_ENVS` envs, seeded from the models' seeds (the same distribution as a
-    lone run's warm-up, other draws)."""
+    :func:`laa_rl.episodes.scaling_rollout` (random controls), seeded from the models'
+    seeds (the same distribution as a lone run's warm-up, other draws). One env batch for
+    all the models, since a slot's cost is mostly fixed (one batch of 18 x 256 envs takes
+    half the time of five of 1024); its slots run in pieces of at most
+    :data:`WARMUP_ENV_SLOTS` env-slots, the same episodes as one rollout, of which only
+    what the fit reads is kept."""
     cfg0 = members[0].cfg
     train = TrainSettings.from_config(cfg0.train)
-    envs, slots = train.scaling_envs, train.scaling_warmup
-    per_rollout = max(1, WARMUP_ENVS // envs)
+    envs, slots = train.scaling_envs, max(train.scaling_warmup, 2)
     unfitted = [m for m in members if not m.laa.scaling_fitted]  # as a lone run: given scales
-    for start in range(0, len(unfitted), per_rollout):
-        part = unfitted[start : start + per_rollout]
-        seed = group_seed([int(m.cfg.seed) for m in part]) + SCALING_SEED_OFFSET
-        env = make_run_env(_shared_config([m.cfg for m in part], envs), num_envs=envs * len(part),
-                             seed=seed)  # fmt: skip
-        with torch.random.fork_rng(devices=[]), torch.no_grad():
-            torch.manual_seed(seed)
-            rollout = env.rollout(max(slots, 2), make_policy(cfg0.get("policy"), env),
-                                  break_when_any_done=False)  # fmt: skip
-        rollout = rollout.reshape(len(part), envs, -1)
-        for k, member in enumerate(part):
-            member.laa.fit_scaling(rollout[k])
+    if not unfitted:
+        return
+    seed = group_seed([int(m.cfg.seed) for m in unfitted]) + SCALING_SEED_OFFSET
+    env = shared_env([m.cfg for m in unfitted], envs, seed)
+    read = {m.laa.measurement_key for m in unfitted} | {keys.MEASUREMENT, keys.AGE}
+    piece = max(1, WARMUP_ENV_SLOTS // env.batch_size[0])
+    parts, td = [], None
+    with torch.random.fork_rng(devices=[]), torch.no_grad():
+        torch.manual_seed(seed)
+        policy = make_policy(cfg0.get("policy"), env)
+        for done in range(0, slots, piece):
+            rollout = env.rollout(min(piece, slots - done), policy, tensordict=td,
+                                  auto_reset=td is None, break_when_any_done=False)  # fmt: skip
+            parts.append(rollout.select(*read).reshape(len(unfitted), envs, -1))
+            td = step_mdp(rollout[..., -1])
+    for k, member in enumerate(unfitted):  # joined one model at a time: no second copy
+        member.laa.fit_scaling(torch.cat([part[k] for part in parts], dim=1))
 
 
-def _shared_config(cfgs: Sequence[DictConfig], envs_per_model: int) -> DictConfig:
-    """The first config with a per-env network: model k's p, q on its envs."""
-    shared = OmegaConf.create(config_dict(cfgs[0]))
-    shared.network.p = [float(c.network.p) for c in cfgs for _ in range(envs_per_model)]
-    shared.network.q = [float(c.network.q) for c in cfgs for _ in range(envs_per_model)]
-    return shared
+def shared_env(cfgs: Sequence[DictConfig], envs_per_model: int, seed: int) -> EnvBase:
+    """The first config's env stack over ``envs_per_model`` envs a model, model k's
+    ``p``, ``q`` on its envs (``k * envs_per_model ...``), seeded ``seed``."""
+    network = config_dict(cfgs[0].network)
+    network["p"] = [float(c.network.p) for c in cfgs for _ in range(envs_per_model)]
+    network["q"] = [float(c.network.q) for c in cfgs for _ in range(envs_per_model)]
+    return make_run_env(cfgs[0], num_envs=envs_per_model * len(cfgs), seed=seed, network=network)
 
 
 class _Loop:
@@ -270,7 +283,7 @@ class _Loop:
                 trim_csv_logs(member.run_dir / "logs", member.counters.frames)
                 if self.clock.slot(self.n_envs) >= self.plan.total_slots:
                     member.logger = None  # finished already: a rerun logs nothing
-        self.template_loss = make_loss_fn(self.stacked.template, train)
+        self.stacked_loss = make_stacked_loss(self.stacked, train)
         updates_per_step = train.updates_per_step
         self.total_updates = int(self.plan.total_slots * updates_per_step)
         self.snapshots = train.snapshot_updates
@@ -364,7 +377,7 @@ class _Loop:
         train = self.train
         max_grad_norm = train.max_grad_norm
         return update(self.members, self.stacked, self.params, self.optimizer, self.replay,
-                       self.template_loss, train.batch_size, train, self.clock,
+                       self.stacked_loss, train.batch_size, train, self.clock,
                        self.total_updates, max_grad_norm)  # fmt: skip
 
     # --- rounds, checkpoints -------------------------------------------------------------
