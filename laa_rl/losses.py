@@ -77,7 +77,9 @@ def sequence_loss(
     return reduction(torch.stack(squared_errors, 1), loss_age)
 
 
-def make_loss_reduction(laa: LAA, train: TrainSettings | Mapping) -> LossReduction:
+def make_loss_reduction(
+    laa: LAA, train: TrainSettings | Mapping, *, per_model: bool = False
+) -> LossReduction:
     """``(squared_error [..., C], loss_age [..., 1]) -> scalar`` of the configured loss.
 
     ``train.loss_weighting`` (what each sample counts for):
@@ -104,34 +106,59 @@ def make_loss_reduction(laa: LAA, train: TrainSettings | Mapping) -> LossReducti
     is O(1) for every system.
 
     ``train``: the settings (:class:`~laa_rl.settings.TrainSettings`, which check each of
-    these), or a ``train`` section they are built from.
+    these), or a ``train`` section they are built from. ``per_model``: the tensors, ``laa``'s
+    ``delta_scale`` and hold-error curves included, carry a leading model dim K (the
+    stacked LAA of :mod:`laa_rl.ensemble`): each model's loss is reduced over its own
+    samples, ``[K]`` out, the same function of model k's batch as its lone loss.
     """
     train = TrainSettings.from_config(train)
+    over = _SampleReduce(per_model)
     if train.loss_weighting == "hold":
-        return _hold_reduction(laa, train.loss_hold_power)
+        return _hold_reduction(laa, train.loss_hold_power, over)
     if train.loss_weighting == "age_power":
         age_scale, power = train.loss_age_scale, train.loss_age_power
 
         def reduction(sq, age):
             weight = (1.0 + _need(age) / age_scale).pow(-power)
-            return (sq.sum(-1, keepdim=True) * weight).sum() / weight.sum()
+            return over.sum(sq.sum(-1, keepdim=True) * weight) / over.sum(weight)
     else:
-        reduction = paper_reduction
+
+        def reduction(sq, age):
+            return over.mean(sq.sum(-1))
+
     if train.loss_units == "measurement":
         return reduction
-    return lambda sq, age: reduction(sq, age) / laa.delta_scale.pow(2).mean()
+    return lambda sq, age: reduction(sq, age) / over.mean(laa.delta_scale.pow(2))
 
 
-def _hold_reduction(laa: LAA, power: float | None) -> LossReduction:
+class _SampleReduce:
+    """Means and sums over the samples: every dim of one model's tensors, or every dim but
+    the leading model dim (``per_model``)."""
+
+    def __init__(self, per_model: bool) -> None:
+        self.per_model = per_model
+
+    def mean(self, x: torch.Tensor) -> torch.Tensor:
+        return x.flatten(1).mean(1) if self.per_model else x.mean()
+
+    def sum(self, x: torch.Tensor) -> torch.Tensor:
+        return x.flatten(1).sum(1) if self.per_model else x.sum()
+
+    def like(self, per_model: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """``per_model`` (a scalar, or ``[K]``) shaped to broadcast against ``x``."""
+        return per_model.reshape(per_model.shape + (1,) * (x.dim() - per_model.dim()))
+
+
+def _hold_reduction(laa: LAA, power: float | None, over: _SampleReduce) -> LossReduction:
     """The age-balanced loss, tempered by ``power`` (``train.loss_hold_power``, in (0, 1]
     or None)."""
     if power is None or power == 1:  # the default: no powers in the train step
-        return lambda sq, age: (sq / laa.hold_error_at(_need(age)).pow(2)).sum(-1).mean()
+        return lambda sq, age: over.mean((sq / laa.hold_error_at(_need(age)).pow(2)).sum(-1))
 
     def reduction(sq: torch.Tensor, age: torch.Tensor | None) -> torch.Tensor:
         hold_mse = laa.hold_error_at(_need(age)).pow(2)
-        scale = hold_mse.pow(power) * laa.delta_scale.pow(2).mean().pow(1.0 - power)
-        return (sq / scale).sum(-1).mean()
+        units = over.like(over.mean(laa.delta_scale.pow(2)), hold_mse)
+        return over.mean((sq / (hold_mse.pow(power) * units.pow(1.0 - power))).sum(-1))
 
     return reduction
 

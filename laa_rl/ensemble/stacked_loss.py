@@ -18,7 +18,7 @@ from tensordict import TensorDictBase
 
 from laa_rl.ensemble.stacked import StackedLAA
 from laa_rl.estimators.laa import LAA
-from laa_rl.losses import LossReduction
+from laa_rl.losses import make_loss_reduction
 from laa_rl.settings import TrainSettings
 
 #: ``batch [K, B] -> losses [K]``
@@ -32,7 +32,7 @@ def make_stacked_loss(stacked: StackedLAA, train: TrainSettings | Mapping) -> St
     train = TrainSettings.from_config(train)
     if train.replay != "transition":
         raise ValueError(f"an ensemble trains train.replay=transition, not {train.replay!r}")
-    reduction = stacked_reduction(stacked.template, train)
+    reduction = make_loss_reduction(stacked.template, train, per_model=True)
 
     def loss(laa: LAA, fields: dict) -> torch.Tensor:
         prev = fields["prev"]
@@ -45,44 +45,3 @@ def make_stacked_loss(stacked: StackedLAA, train: TrainSettings | Mapping) -> St
         return reduction((est - fields["target"]).pow(2), fields.get("loss_age"))
 
     return lambda batch: stacked.batched(loss, batch.to_dict())
-
-
-def stacked_reduction(laa: LAA, train: TrainSettings) -> LossReduction:
-    """:func:`laa_rl.losses.make_loss_reduction` per model: ``(squared_error [K, B, C],
-    loss_age [K, B, 1]) -> [K]``, ``laa`` read inside :meth:`StackedLAA.batched` (its
-    ``delta_scale`` ``[K, 1, C]``, its hold-error curves stacked)."""
-    if train.loss_weighting == "hold":
-        return _hold_reduction(laa, train.loss_hold_power)
-    if train.loss_weighting == "age_power":
-        age_scale, power = train.loss_age_scale, train.loss_age_power
-
-        def reduction(sq, age):
-            weight = (1.0 + _need(age) / age_scale).pow(-power)
-            return (sq.sum(-1, keepdim=True) * weight).sum((-2, -1)) / weight.sum((-2, -1))
-    else:
-
-        def reduction(sq, age):
-            return sq.sum(-1).mean(-1)
-
-    if train.loss_units == "measurement":
-        return reduction
-    return lambda sq, age: reduction(sq, age) / laa.delta_scale.pow(2).mean((-2, -1))
-
-
-def _hold_reduction(laa: LAA, power: float | None) -> LossReduction:
-    """The age-balanced loss per model (``train.loss_hold_power``: in (0, 1] or None)."""
-    if power is None or power == 1:
-        return lambda sq, age: (sq / laa.hold_error_at(_need(age)).pow(2)).sum(-1).mean(-1)
-
-    def reduction(sq: torch.Tensor, age: torch.Tensor | None) -> torch.Tensor:
-        hold_mse = laa.hold_error_at(_need(age)).pow(2)
-        units = laa.delta_scale.pow(2).mean(-1, keepdim=True).pow(1.0 - power)
-        return (sq / (hold_mse.pow(power) * units)).sum(-1).mean(-1)
-
-    return reduction
-
-
-def _need(loss_age: torch.Tensor | None) -> torch.Tensor:
-    if loss_age is None:
-        raise KeyError("an age-weighted loss needs 'loss_age' in the batch (see experiences())")
-    return loss_age
