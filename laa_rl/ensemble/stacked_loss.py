@@ -18,7 +18,7 @@ from tensordict import TensorDictBase
 
 from laa_rl.ensemble.stacked import StackedLAA
 from laa_rl.estimators.laa import LAA
-from laa_rl.losses import make_loss_reduction
+from laa_rl.losses import make_loss_reduction, transition_loss
 from laa_rl.settings import TrainSettings
 
 #: ``batch [K, B] -> losses [K]``
@@ -34,14 +34,7 @@ def make_stacked_loss(stacked: StackedLAA, train: TrainSettings | Mapping) -> St
         raise ValueError(f"an ensemble trains train.replay=transition, not {train.replay!r}")
     reduction = make_loss_reduction(stacked.template, train, per_model=True)
 
-    def loss(laa: LAA, fields: dict) -> torch.Tensor:
-        prev = fields["prev"]
-        if laa.carry_lstm_state:
-            h, c = fields["h"], fields["c"]
-        else:
-            h = c = prev.new_zeros(*prev.shape[:-1], laa.hidden_size)
-        age = fields.get("age") if laa.use_age else None
-        est, _, _ = laa.step(prev, fields["y_tilde"], age, h, c)
-        return reduction((est - fields["target"]).pow(2), fields.get("loss_age"))
+    def loss(laa: LAA, batch: TensorDictBase) -> torch.Tensor:
+        return transition_loss(laa, batch, reduction)
 
-    return lambda batch: stacked.batched(loss, batch.to_dict())
+    return lambda batch: stacked.batched(loss, batch)
