@@ -6,13 +6,16 @@
 #   python scripts/run.py -m ... hydra/launcher=local            # in parallel on this machine
 #   python scripts/run.py -m ... hydra/launcher=slurm            # on a Slurm cluster (submitit)
 defaults:
-  - system: linear_vehicle
   - policy: random    # the controls (conf/policy/): random, checkpoint, or your _target_
   - network: fixed
   - age: default
   - estimator: laa
   - train: quick
   - eval: quick
+  # after estimator, train and eval: a system file may tune their keys for its plant (a
+  # `# @package _global_` file, as conf/system/pendulum.yaml; docs/systems.md), over any
+  # preset (train=medium system=pendulum keeps them); a command-line key still wins
+  - system: linear_vehicle
   - _self_
 
 seed: 0
