@@ -31,10 +31,11 @@ system:
 # How the LAA learns on this plant, over every train preset (a command-line key still wins;
 # docs/systems.md, "A system's own training settings"). The budget (episodes, slots, envs,
 # updates, batch) stays the preset's. Measured at the quick budget on the varying network
-# (outputs/reference/systems/README.md): the LAA 0.745x hold with the presets, 0.703x with these.
+# (outputs/reference/systems/README.md): the LAA 0.745x hold with the presets, 0.699x with these.
 train:
   lr: 3.0e-3            # the quick preset's 1e-3 under-trains the swing in 16k updates
   weight_decay: 0.0     # the coupled L2 of 1e-3 holds the weights back from the fine structure
   loss_weighting: none  # the RMSE scored is the unweighted mean, which this loss is
+  max_grad_norm: 1.0    # the squared errors of long outages are heavy-tailed: clip each step
 estimator:
   hidden_size: 128
