@@ -106,13 +106,25 @@ class BatchedNetwork(nn.Module):
         check_int("num_envs", num_envs, 1)
         check_choice("mode", mode, MODES)
         super().__init__()
-        # (a subclass's constructor arguments: it records them in self.settings)
-        self.settings: dict[str, Any] = {}
         self.num_envs = num_envs
         self.payload_shape = torch.Size(payload_shape)
         self._batch_payload_shape = torch.Size((num_envs, *payload_shape))
         self.mode, self.check_finite, self._dtype = mode, check_finite, dtype
         self._device = torch.device(device) if device is not None else torch.device("cpu")
+        # the subclass's constructor arguments: these shared ones here, a subclass adds its
+        # own (stable_check is not one: a subclass may take it in another form)
+        self.settings: dict[str, Any] = dict(
+            num_envs=num_envs,
+            payload_shape=tuple(payload_shape),
+            p=p,
+            q=q,
+            mode=mode,
+            q_range=q_range,
+            p_low=p_low,
+            check_finite=check_finite,
+            dtype=dtype,
+            device=self._device,
+        )
         self._log_q_range, self._log_p_low = check_varying_ranges(q_range, p_low)
         # every .to() / .double() ... replaces this buffer (and nothing else of the network's):
         # the sign, read once a step, that the plain state attributes must follow

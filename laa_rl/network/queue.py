@@ -135,20 +135,7 @@ class FCFSQueue(BatchedNetwork):
             device=device,
             seed=seed,
         )
-        self.settings.update(
-            num_envs=num_envs,
-            payload_shape=tuple(payload_shape),
-            p=p,
-            q=q,
-            mode=mode,
-            q_range=q_range,
-            p_low=p_low,
-            allow_unstable=allow_unstable,
-            check_finite=check_finite,
-            capacity=capacity,
-            dtype=dtype,
-            device=self.device,
-        )
+        self.settings.update(allow_unstable=allow_unstable, capacity=capacity)
         # [slot; arrivals; deliveries] per env: one add advances all three. The per-episode
         # counters double as the ring pointers (tail, head): packet number k of env i lives
         # in cell k mod capacity.

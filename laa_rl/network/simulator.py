@@ -117,22 +117,12 @@ class SlotNetwork(BatchedNetwork, ABC):
             seed=seed,
         )
         self.settings.update(
-            num_envs=num_envs,
-            payload_shape=tuple(payload_shape),
-            p=p,
-            q=q,
-            mode=mode,
-            q_range=q_range,
-            p_low=p_low,
             stable_check=stable_check,
             parameters=parameters,
             loss=loss,
             gilbert_elliott=gilbert_elliott,
             opportunities=opportunities,
             trace_slots=trace_slots,
-            check_finite=check_finite,
-            dtype=dtype,
-            device=self.device,
         )
         ranges = dict(parameters or {})
         if loss is not None:
@@ -345,7 +335,10 @@ class SlotNetwork(BatchedNetwork, ABC):
 
     def _planned_slot(self, payload: torch.Tensor, pos: int) -> Delivery:
         """Block slot ``pos`` from the plan (a full step; only where ``_planned``)."""
-        raise NotImplementedError(f"{type(self).__name__} plans no slots")
+        raise RuntimeError(
+            f"{type(self).__name__} set _planned in _prepare_block without a _planned_slot "
+            "to step the plan"
+        )
 
     def _arrive(self, coin: torch.Tensor, slot: torch.Tensor) -> torch.Tensor:
         """bool ``[N]``: a packet enters the network in this slot (``coin``: Bernoulli
