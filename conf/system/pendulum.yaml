@@ -30,8 +30,8 @@ system:
 
 # How the LAA learns on this plant, over every train preset (a command-line key still wins;
 # docs/systems.md, "A system's own training settings"). The budget (episodes, slots, envs,
-# updates, batch) stays the preset's. Measured at the quick budget on the varying network
-# (outputs/reference/systems/README.md): the LAA 0.745x hold with the presets, 0.699x with these.
+# updates, batch) stays the preset's; what each setting does on the varying network, measured:
+# outputs/reference/systems/README.md.
 train:
   lr: 3.0e-3            # the quick preset's 1e-3 under-trains the swing in 16k updates
   weight_decay: 0.0     # the coupled L2 of 1e-3 holds the weights back from the fine structure

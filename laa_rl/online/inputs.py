@@ -233,10 +233,7 @@ class InputChecks:
                 f"{list(expected)} (measurement_dim={self.measurement_dim}"
                 f"{'' if single else f', {count} stream(s)'})"
             )
-        y = y.astype(np.float64).reshape(count, self.measurement_dim)
-        if not np.isfinite(y).all():
-            raise ValueError(f"measurement {y.tolist()} has NaN or inf entries: refused")
-        return y
+        return _finite_rows("measurement", y, count, self.measurement_dim)
 
     def control(self, control: Any, count: int) -> np.ndarray | None:
         """The applied control as float64 [count, control_dim] (known control), or None."""
@@ -260,7 +257,12 @@ class InputChecks:
                 f"control has shape {list(u.shape)}; {self.description} takes "
                 f"{self.control_dim} entries per stream ({count} stream(s))"
             )
-        u = u.astype(np.float64).reshape(count, self.control_dim)
-        if not np.isfinite(u).all():
-            raise ValueError(f"control {u.tolist()} has NaN or inf entries: refused")
-        return u
+        return _finite_rows("control", u, count, self.control_dim)
+
+
+def _finite_rows(name: str, values: np.ndarray, count: int, dim: int) -> np.ndarray:
+    """``values`` as float64 ``[count, dim]``; NaN or inf entries refused, naming ``name``."""
+    rows = values.astype(np.float64).reshape(count, dim)
+    if not np.isfinite(rows).all():
+        raise ValueError(f"{name} {rows.tolist()} has NaN or inf entries: refused")
+    return rows
