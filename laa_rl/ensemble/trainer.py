@@ -33,8 +33,9 @@ What is shared and what is each model's
   mini-batches (seeded as a lone run's global stream), its counters, gradient-norm clip,
   logger, checkpoint and snapshots.
 * **One update**: the K mini-batches' losses in one call of the LAA's own step over the
-  stacked parameters, a ``baddbmm`` a layer, each reduced over its own samples as
-  :mod:`laa_rl.losses` reduces a lone run's (:mod:`laa_rl.ensemble.stacked_loss`), one
+  stacked parameters, a ``baddbmm`` a layer: the lone run's
+  :func:`~laa_rl.losses.transition_loss`, each model's reduced over its own samples
+  (:mod:`laa_rl.ensemble.stacked_loss`), one
   backward of their sum (the models share no parameter, so each gets its own gradient),
   one optimizer step.
 
